@@ -1,0 +1,211 @@
+"""The control cycle: read -> estimate -> control -> safety -> write -> sample.
+
+One piece of code for all three clocks (DESIGN.md principle 1): the offline simulation steps it on a
+virtual clock as fast as it can (host/sim.py), the target daemon steps it on the real clock at 1 kHz
+(target/loop.py) against the sim or the CAN backend. The state machine lives here too, so an offline
+run arms and starts exactly as the rig does.
+
+States: IDLE (valve at null) -> ARMED (closed loop, holding the position captured at arm) ->
+RUNNING (tracking the trajectory) -> ARMED again at the trajectory's end, holding its last point.
+FAULT latches with the valve at null until ``reset`` (back to IDLE).
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum
+from typing import Protocol
+
+from drivers.hal import HAL, HALError, Reading
+from protocol.fields import TELEMETRY_FIELDS
+from target.control.base import SIGNALS, Controller, Measurement, Reference
+from target.safety import FAULTS, Safety
+
+
+class Mode(IntEnum):
+    IDLE = 0
+    ARMED = 1
+    RUNNING = 2
+    FAULT = 3
+
+
+class Trajectory(Protocol):
+    duration: float  # s; math.inf for an endless reference
+
+    def eval(self, t: float) -> Reference: ...
+
+
+class StateError(RuntimeError):
+    """A command not allowed in the current state (e.g. start while IDLE). Nothing changed."""
+
+
+_NAN4 = (math.nan,) * 4
+_NSIG = len(SIGNALS)
+assert TELEMETRY_FIELDS[9 : 9 + _NSIG] == SIGNALS, "telemetry columns and controller signals out of step"
+
+
+class Cycle:
+    """One control period per :meth:`step`. Not thread-safe: commands are applied by the owner of
+    the loop between two steps (the loop drains its command queue at the cycle boundary)."""
+
+    def __init__(self, hal: HAL, controller: Controller, safety: Safety, dt: float,
+                 fade_in: float = 0.0) -> None:
+        self.hal = hal
+        self.controller = controller
+        self.safety = safety
+        self.dt = float(dt)
+        self.fade_in = float(fade_in)
+        self.mode = Mode.IDLE
+        self.fault: str | None = None
+        self.fault_detail = ""
+        self.k = 0  # cycle counter (= telemetry seq)
+        self.t = 0.0
+        self.gains_version = 0
+        self.trajectory: Trajectory | None = None
+        self._t0 = 0.0  # trajectory start time on the cycle clock
+        self._hold = Reference(0.0, 0.0, 0.0, 0.0)
+        self._last = Reading(0.0, 0.0, 0.0, 0.0, ok=False, fault="no reading yet")
+        self._good = Measurement(0.0, 0.0, 0.0, 0.0)
+        self._ref = self._hold
+        self._truth = getattr(hal, "truth", None)
+        self.events: list[tuple[float, str, str]] = []  # (t, kind, text), drained by the owner
+
+    # --- commands (between cycles) ---------------------------------------------------------------
+
+    def _event(self, kind: str, text: str) -> None:
+        self.events.append((self.t, kind, text))
+
+    def arm(self) -> None:
+        if self.mode != Mode.IDLE:
+            raise StateError(f"arm: only from IDLE (state is {self.mode.name})")
+        if not self._last.ok:
+            raise StateError("arm: no valid sensor reading yet")
+        self.controller.reset(self._good)
+        self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
+        self._ref = self._hold
+        self.mode = Mode.ARMED
+        self._event("state", f"ARMED, holding y = {self._good.y * 1e3:.3f} mm")
+
+    def start(self, trajectory: Trajectory) -> None:
+        if self.mode != Mode.ARMED:
+            raise StateError(f"start: only from ARMED (state is {self.mode.name})")
+        from target.control.trajectory import fade_in
+
+        self.trajectory = fade_in(trajectory, self.fade_in, self._ref.x) if self.fade_in > 0 else trajectory
+        self._t0 = self.t
+        self.mode = Mode.RUNNING
+        self._event("state", "RUNNING")
+
+    def stop(self) -> None:
+        """RUNNING -> ARMED, holding the reference position reached (valve stays in closed loop)."""
+        if self.mode != Mode.RUNNING:
+            raise StateError(f"stop: only from RUNNING (state is {self.mode.name})")
+        self._hold = Reference(self._ref.x, 0.0, 0.0, 0.0)
+        self._ref = self._hold
+        self.trajectory = None
+        self.mode = Mode.ARMED
+        self._event("state", "ARMED (stopped)")
+
+    def disarm(self) -> None:
+        if self.mode == Mode.FAULT:
+            raise StateError("disarm: state is FAULT, use reset")
+        if self.mode == Mode.RUNNING:
+            self.trajectory = None
+        self.mode = Mode.IDLE
+        self.hal.null()
+        self._event("state", "IDLE")
+
+    def trip(self, fault: str, detail: str = "") -> None:
+        """Latch a fault: valve to null now, FAULT until reset. Idempotent."""
+        if self.mode == Mode.FAULT:
+            return
+        self.mode = Mode.FAULT
+        self.fault = fault
+        self.fault_detail = detail or FAULTS.get(fault, fault)
+        self.trajectory = None
+        self.hal.null()
+        self._event("fault", f"{fault}: {self.fault_detail}")
+
+    def reset(self) -> None:
+        if self.mode != Mode.FAULT:
+            raise StateError(f"reset: only from FAULT (state is {self.mode.name})")
+        self.mode = Mode.IDLE
+        self.fault = None
+        self.fault_detail = ""
+        self.safety.bad_in_row = 0
+        self._event("state", "IDLE (reset)")
+
+    def set_controller(self, controller: Controller) -> None:
+        if self.mode not in (Mode.IDLE, Mode.FAULT):
+            raise StateError(f"controller: change only while IDLE (state is {self.mode.name})")
+        self.controller = controller
+        self.gains_version += 1
+
+    def set_gains(self, gains: dict) -> dict:
+        applied = self.controller.set_gains(gains)  # raises GainError, changing nothing
+        self.gains_version += 1
+        return applied
+
+    # --- the cycle -------------------------------------------------------------------------------
+
+    def step(self, lateness_us: float = 0.0, tet_us: float = 0.0) -> tuple:
+        """Run one period at ``self.t``; return the telemetry row (protocol.fields order)."""
+        t = self.t
+        mode = self.mode
+        try:
+            rd = self.hal.read(t)
+        except HALError as exc:
+            rd = Reading(t, math.nan, math.nan, math.nan, ok=False, fault=str(exc))
+            self.trip("hal_error", str(exc))
+            mode = self.mode
+        self._last = rd
+        active = mode == Mode.ARMED or mode == Mode.RUNNING
+        fault = self.safety.check_reading(rd, active)
+        if rd.ok and rd.finite():
+            g = self._good
+            g.t, g.y, g.p_L, g.p_s = t, rd.position, rd.p_load, rd.p_supply
+        if fault is not None and mode != Mode.FAULT:
+            self.trip(fault, self.safety.last_detail)
+            mode = self.mode
+            active = False
+
+        u = 0.0
+        if active:
+            ref = self._hold
+            if mode == Mode.RUNNING:
+                traj = self.trajectory
+                tau = t - self._t0
+                if tau >= traj.duration:
+                    end = traj.eval(traj.duration)
+                    self._hold = Reference(end.x, 0.0, 0.0, 0.0)
+                    ref = self._hold
+                    self.trajectory = None
+                    self.mode = mode = Mode.ARMED
+                    self._event("state", "ARMED (trajectory done)")
+                else:
+                    ref = traj.eval(tau)
+            self._ref = ref
+            u = self.controller.step(self._good, ref)
+            if self.safety.check_command(u) is not None:
+                self.trip("nonfinite_command")
+                mode = self.mode
+                u = 0.0
+        try:
+            u_w = self.hal.write(u, t) if mode != Mode.FAULT else self.hal.write(0.0, t)
+        except HALError as exc:
+            self.trip("hal_error", str(exc))
+            u_w = 0.0
+        if active:
+            self.controller.applied(u_w)
+            sig = self.controller.signals()
+        else:
+            sig = (math.nan,) * _NSIG
+        xd = self._ref.x if active else math.nan
+        truth = self._truth() if self._truth is not None else _NAN4
+        row = (self.k, t, int(self.mode), xd, rd.position, xd - rd.position, u_w, rd.p_load, rd.p_supply,
+               *sig, *truth, self.gains_version, lateness_us, tet_us)
+        self.hal.advance(self.dt)
+        self.k += 1
+        # k * dt, not t += dt: no drift of the cycle clock over long runs
+        self.t = self.k * self.dt
+        return row
