@@ -1,0 +1,351 @@
+"""Simulated hydraulic servo actuator: the *true* plant of paper Eqs. 1-3, SI units.
+
+Model (paper Eqs. 1-3 with the rig's ``[sim]`` section made real)::
+
+    m y''            = p_L A - B y' - F_fr(y') - f(t) + F_stop                       (Eq. 1)
+    V_t/(4 beta) p_L' = Q_L - A y' - C_t p_L + q(t)                                  (Eq. 2)
+    Q_L              = k_t x_v sqrt(P_s - sign(x_v) p_L)                            (Eq. 3)
+
+* True parameters = nominal ``rig.plant`` times the ``rig.sim`` mismatch factors (mass, bulk modulus,
+  flow gain, viscous, leakage). The controllers only know the nominal ones.
+* beta(t) = beta_true (1 + drift sin(2 pi t / T_drift + phi_b)): slow bulk modulus drift.
+* f(t) = F0 + F1 sin(2 pi f_f t + phi_f), q(t) = Q0 + Q1 sin(2 pi f_q t + phi_q) (Eqs. 1-2).
+  With ``seed == 0`` all phases are 0 (the formulas stated in the rig files); another seed draws the
+  three phases uniformly from [0, 2 pi) with ``random.Random(seed)``: a different, reproducible
+  disturbance realisation per seed. Nothing else in the plant is random.
+* F_fr(v) = (F_c + F_s exp(-(v/v_s)^2)) tanh(v / v_band): Coulomb + Stribeck friction, smoothed by
+  tanh over a velocity band ``friction_band`` (default 1 mm/s) so the model has no chattering
+  discontinuity at v = 0. Below the band the friction acts as a stiff viscous term (stick is
+  approximated by a very slow creep, not an exact stick).
+* x_v is the valve spool, normalised so its steady state equals the command u (volts). With
+  ``rig.valve.spool_bandwidth_hz == 0`` x_v = u (ideal valve, Eq. 3 as printed); otherwise
+  x_v'' = w_s^2 (u - x_v) - 2 zeta w_s x_v' with w_s = 2 pi spool_bandwidth_hz.
+* sign(0) = +1 as Eq. 4. The square root's argument is clamped at 0 and |p_L| <= p_s is enforced after
+  every substep (physically: relief / cavitation; the valve itself can never push p_L past p_s).
+* End stops at +-half_stroke are inelastic: the position is clamped, the velocity into the stop is
+  zeroed, and while the net force pushes into the stop a stop force F_stop balances it (a = 0).
+
+Integration (the pressure equation is stiff: 4 beta / V_t ~ 3e13 Pa/m^3 times dQ_L/dp_L, which grows
+without bound as p_L -> p_s; the friction band adds a stiff velocity term): each call of
+:meth:`step` splits ``dt`` into ``n = ceil(dt / max_substep)`` equal substeps (default max_substep =
+0.2 ms, 5 substeps per 1 ms cycle). One substep is a semi-implicit (symplectic) Euler step of the
+hydraulic oscillator:
+
+1. spool: exact discretisation (2x2 matrix exponential, precomputed per substep length) with u held;
+   the flow uses the spool's mean over the substep.
+2. velocity: linearly implicit Euler, explicit in p_L, implicit in the viscous + friction slope
+   (Jacobian B + (F_c + F_s e^..) (1 - tanh^2) / v_band), so any friction band is stable.
+3. position: y += h v_new, then the end-stop rule.
+4. pressure: fully implicit Euler in p_L with v_new, solved in closed form: with w = sqrt(P_s - s p),
+   s = sign(x_v), the update is the quadratic a w^2 + b w + c0 = 0 (root taken in the cancellation-
+   free form w = -2 c0 / (b + sqrt(b^2 - 4 a c0))). Implicit Euler is L-stable, so the square-root
+   singularity at p_L -> p_s and a stopped piston pressurising its chamber are both unconditionally
+   stable and p_L approaches p_s monotonically instead of overshooting it.
+
+Symplectic Euler keeps the lightly damped hydraulic oscillation (~110-125 Hz on the bench rig)
+neither growing nor decaying artificially; its frequency error is (w_h h)^2 / 24 ~ 0.1 % at 0.2 ms.
+The scheme is first order overall; tests/test_plant.py checks it against an independent RK4 at a
+20x finer step (tolerances stated there) and checks the natural frequency, steady state and stops.
+
+Cost: scalar ``math`` only, locals in the loop, no allocation in :meth:`step`; bench/bench_plant.py
+prints the microseconds per 1 ms step.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+from drivers.config import RigConfig
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _expm2(m00: float, m01: float, m10: float, m11: float) -> tuple[float, float, float, float]:
+    """exp of a 2x2 matrix by scaling and squaring with a 16-term Taylor series (used at init only)."""
+    norm = max(abs(m00) + abs(m01), abs(m10) + abs(m11))
+    k = 0
+    while norm > 0.5:
+        norm *= 0.5
+        k += 1
+    s = 0.5**k
+    a00, a01, a10, a11 = m00 * s, m01 * s, m10 * s, m11 * s
+    # Taylor: E = I + A + A^2/2! + ...
+    e00, e01, e10, e11 = 1.0, 0.0, 0.0, 1.0
+    t00, t01, t10, t11 = 1.0, 0.0, 0.0, 1.0
+    for n in range(1, 17):
+        t00, t01, t10, t11 = ((t00 * a00 + t01 * a10) / n, (t00 * a01 + t01 * a11) / n,
+                              (t10 * a00 + t11 * a10) / n, (t10 * a01 + t11 * a11) / n)
+        e00 += t00
+        e01 += t01
+        e10 += t10
+        e11 += t11
+    for _ in range(k):
+        e00, e01, e10, e11 = (e00 * e00 + e01 * e10, e00 * e01 + e01 * e11,
+                              e10 * e00 + e11 * e10, e10 * e01 + e11 * e11)
+    return e00, e01, e10, e11
+
+
+class Plant:
+    """The true hydraulic servo actuator (see the module docstring for model and integrator).
+
+    State attributes (SI): ``t`` (s), ``y`` (m), ``v`` (m/s), ``p_L`` (Pa), ``p_s`` (Pa; writable, e.g.
+    set to 0 to simulate a pump loss), ``u_applied`` (spool position, V). ``a`` (m/s^2) and
+    ``d_true`` (m/s^3) are computed from the state on access.
+    """
+
+    __slots__ = (
+        "rig", "seed", "max_substep", "friction_band",
+        "t", "y", "v", "p_L", "p_s", "u_applied", "u_cmd", "xv_rate",
+        # true parameters
+        "m", "A", "Vt", "beta", "B", "Ct", "kt", "hs",
+        "Fc", "Fs", "inv_vs", "inv_band",
+        "F0", "F1", "wf", "phf", "Q0", "Q1", "wq", "phq", "drift", "wb", "phb",
+        "spool_w", "spool_z",
+        # nominal parameters (for d_true)
+        "n_f1", "n_f2", "n_f3",
+        "_cache_dt", "_cache",
+    )
+
+    def __init__(self, rig: RigConfig, seed: int = 0, *, max_substep: float = 2e-4,
+                 friction_band: float = 1e-3) -> None:
+        if not (math.isfinite(max_substep) and max_substep > 0):
+            raise ValueError(f"Plant: max_substep must be a positive finite time (s), got {max_substep!r}")
+        if not (math.isfinite(friction_band) and friction_band > 0):
+            raise ValueError(f"Plant: friction_band must be a positive speed (m/s), got {friction_band!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ValueError(f"Plant: seed must be an int, got {seed!r}")
+        self.rig = rig
+        self.seed = seed
+        self.max_substep = float(max_substep)
+        self.friction_band = float(friction_band)
+        p, s, vl = rig.plant, rig.sim, rig.valve
+        # true plant = nominal x mismatch factor
+        self.m = p.mass * s.mass_factor
+        self.A = p.piston_area
+        self.Vt = p.total_volume
+        self.beta = p.bulk_modulus * s.bulk_modulus_factor
+        self.B = p.viscous_friction * s.viscous_factor
+        self.Ct = p.leakage * s.leakage_factor
+        self.kt = p.flow_gain * s.flow_gain_factor
+        self.hs = p.half_stroke
+        self.Fc = s.coulomb_friction
+        self.Fs = s.stribeck_friction
+        self.inv_vs = 1.0 / s.stribeck_velocity
+        self.inv_band = 1.0 / self.friction_band
+        if seed == 0:
+            phf = phq = phb = 0.0
+        else:
+            r = random.Random(seed)
+            phf, phq, phb = (r.uniform(0.0, _TWO_PI) for _ in range(3))
+        self.F0, self.F1 = s.load_force, s.load_force_amplitude
+        self.wf, self.phf = _TWO_PI * s.load_force_frequency, phf
+        self.Q0, self.Q1 = s.flow_disturbance, s.flow_disturbance_amplitude
+        self.wq, self.phq = _TWO_PI * s.flow_disturbance_frequency, phq
+        self.drift = s.bulk_modulus_drift
+        self.wb, self.phb = _TWO_PI / s.bulk_modulus_drift_period, phb
+        self.spool_w = _TWO_PI * vl.spool_bandwidth_hz
+        self.spool_z = vl.spool_damping
+        # nominal Eq. 6 coefficients: f1 = n_f1 sqrt(.), f2 = n_f2 x2, f3 = n_f3 x3
+        g = 4.0 * p.bulk_modulus / (p.mass * p.total_volume)
+        self.n_f1 = g * p.piston_area * p.flow_gain
+        self.n_f2 = g * (p.piston_area**2 + p.viscous_friction * p.leakage)
+        self.n_f3 = g * (p.leakage * p.mass + p.viscous_friction * p.total_volume / (4.0 * p.bulk_modulus))
+        self._cache_dt = -1.0
+        self._cache: tuple = ()
+        self.reset(0.0)
+
+    # --- state ----------------------------------------------------------------------------------
+
+    def load_force_at(self, t: float) -> float:
+        """f(t) of Eq. 1, N."""
+        return self.F0 + self.F1 * math.sin(self.wf * t + self.phf)
+
+    def flow_disturbance_at(self, t: float) -> float:
+        """q(t) of Eq. 2, m^3/s."""
+        return self.Q0 + self.Q1 * math.sin(self.wq * t + self.phq)
+
+    def bulk_modulus_at(self, t: float) -> float:
+        """True beta_e(t), Pa (mismatch factor and drift)."""
+        return self.beta * (1.0 + self.drift * math.sin(self.wb * t + self.phb))
+
+    def friction(self, v: float) -> float:
+        """F_fr(v): smoothed Coulomb + Stribeck friction, N."""
+        x = v * self.inv_vs
+        return (self.Fc + self.Fs * math.exp(-x * x)) * math.tanh(v * self.inv_band)
+
+    def reset(self, y0: float = 0.0) -> None:
+        """At rest at ``y0`` at t = 0: v = 0, valve null, p_L = f(0) / A (balancing the static load,
+        clamped to +-p_s), p_s = nominal supply pressure."""
+        if not (math.isfinite(y0) and abs(y0) <= self.hs):
+            raise ValueError(f"Plant.reset: y0 = {y0!r} m is not within the stroke +-{self.hs:g} m")
+        self.t = 0.0
+        self.y = float(y0)
+        self.v = 0.0
+        self.p_s = self.rig.plant.supply_pressure
+        p = self.load_force_at(0.0) / self.A
+        self.p_L = max(-self.p_s, min(self.p_s, p))
+        self.u_applied = 0.0
+        self.u_cmd = 0.0
+        self.xv_rate = 0.0
+
+    def _constants(self, dt: float) -> tuple:
+        """Per-dt constants (substep count, spool transition matrix); cached for the last dt."""
+        n = max(1, math.ceil(dt / self.max_substep - 1e-9))
+        h = dt / n
+        w, z = self.spool_w, self.spool_z
+        if w > 0.0:
+            # state (e, e') with e = x_v - u:  d/dt [e, e'] = [[0, 1], [-w^2, -2 z w]] [e, e']
+            e00, e01, e10, e11 = _expm2(0.0, h, -w * w * h, -2.0 * z * w * h)
+            # mean of e over the substep: (1/h) int_0^h exp(M s) ds [e0, e0'], by the same series on
+            # the augmented 3x3 would be exact; Simpson on the 2x2 flow is accurate to O((w h)^4).
+            m00, m01, m10, m11 = _expm2(0.0, 0.5 * h, -w * w * 0.5 * h, -z * w * h)
+            g0 = (1.0 + 4.0 * m00 + e00) / 6.0
+            g1 = (4.0 * m01 + e01) / 6.0
+            spool = (e00, e01, e10, e11, g0, g1)
+        else:
+            spool = None
+        self._cache_dt = dt
+        self._cache = (n, h, spool)
+        return self._cache
+
+    def step(self, u: float, dt: float) -> None:
+        """Advance by ``dt`` seconds with the valve command ``u`` (V) held (zero-order hold)."""
+        if not -1e300 < u < 1e300:
+            raise ValueError(f"Plant.step: valve command u must be finite, got {u!r}")
+        if not 0.0 < dt <= 1.0:
+            raise ValueError(f"Plant.step: dt must be in (0, 1] s, got {dt!r}")
+        if dt == self._cache_dt:
+            n, h, spool = self._cache
+        else:
+            n, h, spool = self._constants(dt)
+        t, y, v, p = self.t, self.y, self.v, self.p_L
+        ps = self.p_s
+        m, A, B, Ct, kt, hs = self.m, self.A, self.B, self.Ct, self.kt, self.hs
+        Fc, Fs, inv_vs, inv_band = self.Fc, self.Fs, self.inv_vs, self.inv_band
+        F0, F1, wf, phf = self.F0, self.F1, self.wf, self.phf
+        Q0, Q1, wq, phq = self.Q0, self.Q1, self.wq, self.phq
+        sin, tanh, exp, sqrt = math.sin, math.tanh, math.exp, math.sqrt
+        fric = Fc > 0.0 or Fs > 0.0
+        # slow drift: beta at the step midpoint
+        beta = self.beta * (1.0 + self.drift * math.sin(self.wb * (t + 0.5 * dt) + self.phb))
+        c = h * 4.0 * beta / self.Vt
+        ca = 1.0 + c * Ct
+        ck = c * kt
+        hm = h / m
+        xv = u
+        if spool is not None:
+            e00, e01, e10, e11, g0, g1 = spool
+            e, ed = self.u_applied - u, self.xv_rate
+        for k in range(n):
+            tm = t + (k + 0.5) * h
+            f = F0 + F1 * sin(wf * tm + phf)
+            q = Q0 + Q1 * sin(wq * tm + phq)
+            if spool is not None:
+                xv = u + g0 * e + g1 * ed  # mean spool position over the substep
+                e, ed = e00 * e + e01 * ed, e10 * e + e11 * ed
+            # velocity: linearly implicit in the viscous + friction slope
+            if fric:
+                x = v * inv_vs
+                st = Fc + Fs * exp(-x * x)
+                th = tanh(v * inv_band)
+                jac = B + st * (1.0 - th * th) * inv_band
+                v = v + hm * (A * p - B * v - st * th - f) / (1.0 + hm * jac)
+            else:
+                v = v + hm * (A * p - B * v - f) / (1.0 + hm * B)
+            y += h * v
+            if y > hs:
+                y = hs
+                if v > 0.0:
+                    v = 0.0
+            elif y < -hs:
+                y = -hs
+                if v < 0.0:
+                    v = 0.0
+            # pressure: implicit Euler, closed form in w = sqrt(p_s - s p)
+            r = p + c * (q - A * v)
+            if xv == 0.0:
+                p = r / ca
+            else:
+                if xv > 0.0:
+                    c0 = r - ca * ps
+                    b = ck * xv
+                    if c0 < 0.0:
+                        w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
+                        p = ps - w * w
+                    else:
+                        p = r / ca
+                else:
+                    c0 = -r - ca * ps
+                    b = -ck * xv
+                    if c0 < 0.0:
+                        w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
+                        p = w * w - ps
+                    else:
+                        p = r / ca
+            if p > ps:
+                p = ps
+            elif p < -ps:
+                p = -ps
+        if spool is not None:
+            self.u_applied = u + e
+            self.xv_rate = ed
+        else:
+            self.u_applied = u
+        self.u_cmd = u
+        self.t = t + dt
+        self.y, self.v, self.p_L = y, v, p
+
+    # --- derived quantities (computed on access) -------------------------------------------------
+
+    def derivatives(self) -> tuple[float, float]:
+        """(a, jerk): true acceleration y'' (Eq. 1) and its derivative at the current state.
+
+        At an end stop with the net force pushing into it, the stop force balances it: a = jerk = 0.
+        """
+        t, y, v, p = self.t, self.y, self.v, self.p_L
+        ps = self.p_s
+        f = self.load_force_at(t)
+        fd = self.F1 * self.wf * math.cos(self.wf * t + self.phf)
+        xr = v * self.inv_vs
+        ex = math.exp(-xr * xr)
+        st = self.Fc + self.Fs * ex
+        th = math.tanh(v * self.inv_band)
+        fr = st * th
+        net = self.A * p - self.B * v - fr - f
+        if (y >= self.hs and net >= 0.0 and v >= 0.0) or (y <= -self.hs and net <= 0.0 and v <= 0.0):
+            return 0.0, 0.0
+        a = net / self.m
+        xv = self.u_applied
+        arg = ps - p if xv >= 0.0 else ps + p
+        Q = self.kt * xv * math.sqrt(arg) if arg > 0.0 else 0.0
+        beta = self.bulk_modulus_at(t)
+        pd = 4.0 * beta / self.Vt * (Q - self.A * v - self.Ct * p + self.flow_disturbance_at(t))
+        dfr = st * (1.0 - th * th) * self.inv_band - 2.0 * self.Fs * ex * xr * self.inv_vs * th
+        jerk = (self.A * pd - (self.B + dfr) * a - fd) / self.m
+        return a, jerk
+
+    @property
+    def a(self) -> float:
+        """True acceleration, m/s^2."""
+        return self.derivatives()[0]
+
+    def nominal_model(self, u: float, v: float, a: float) -> float:
+        """f1(u, p_L) u - f2(x2) - f3(x3) of Eq. 6 with the NOMINAL parameters (rig.plant) on the
+        current p_L, p_s; m/s^3."""
+        arg = self.p_s - self.p_L if u >= 0.0 else self.p_s + self.p_L
+        f1 = self.n_f1 * math.sqrt(arg) if arg > 0.0 else 0.0
+        return f1 * u - self.n_f2 * v - self.n_f3 * a
+
+    def truth(self) -> tuple[float, float, float, float]:
+        """(y, v, a, d_true) of the current state, SI."""
+        a, jerk = self.derivatives()
+        return self.y, self.v, a, jerk - self.nominal_model(self.u_cmd, self.v, a)
+
+    @property
+    def d_true(self) -> float:
+        """True lumped disturbance x4 of Eq. 7, m/s^3: the true x3' minus the nominal
+        f1(u, p_L) u - f2(x2) - f3(x3) of Eq. 6 on the true state. ``u`` is the command held over the
+        last step (what the controllers' model sees), so spool lag, friction, f(t), q(t), parameter
+        mismatch and drift all land in d_true."""
+        return self.truth()[3]
