@@ -1,0 +1,236 @@
+"""Offline subcommands of ``hsa-host``: ``sim``, ``sim paper-table2``, ``tune``, ``check``.
+
+They need no target: the closed loop runs in this process on a virtual clock (host/sim.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from drivers.config import ConfigError, load_rig, resolve_preset
+from host.analysis import format_table, plot_comparison, plot_run
+from host.sim import PAPER_TABLE2, simulate
+from target.control import CONTROLLERS, load_gains
+from target.control.base import GainError
+from target.control.feasibility import check as feasibility_check
+from target.control.trajectory import load_trajectory
+
+TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
+TABLE2_CONTROLLERS = ("pid", "smc", "astsmc")
+TABLE2_SEED = 1  # tuning uses seed 0: the evaluation sees other noise than the training did
+
+
+class CliError(Exception):
+    """A refused request: printed as one line, exit code 2 (3 for infeasible)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _ref_name(p: str) -> str:
+    return Path(p).stem
+
+
+def _load(args, controller: str | None = None):
+    rig = load_rig(args.rig)
+    gains = None
+    if controller is not None:
+        gains = load_gains(args.gains or rig.name, controller)
+    return rig, gains
+
+
+def _feasible_or_raise(traj, rig, force: bool, name: str) -> None:
+    rep = feasibility_check(traj, rig)
+    if not rep.ok:
+        msg = f"{name} on rig {rig.name}: {rep.message()}"
+        if not force:
+            raise CliError(msg + "\n(use --force to run anyway)", code=3)
+        print(f"warning: {msg}", file=sys.stderr)
+
+
+def cmd_sim(args) -> int:
+    if args.scenario == "paper-table2":
+        return cmd_table2(args)
+    if not args.controller or not args.trajectory:
+        raise CliError("sim: --controller and --trajectory are required (or use 'sim paper-table2')")
+    rig, gains = _load(args, args.controller)
+    traj = load_trajectory(args.trajectory)
+    _feasible_or_raise(traj, rig, args.force, _ref_name(args.trajectory))
+    r = simulate(rig, args.controller, gains, traj, reference_name=_ref_name(args.trajectory),
+                 duration=args.duration, seed=args.seed)
+    if args.plot:
+        plot_run(r.data, args.plot, f"{r.controller} / {r.reference} / {r.rig}",
+                 prefix=f"{r.rig}-{r.reference}-{r.controller}")
+    row = r.row()
+    if args.json:
+        row.update(samples=int(len(r.data["t"])), wall_s=r.wall_s, fault=r.fault)
+        print(json.dumps(row))
+    else:
+        print(format_table([row], with_paper=row["paper"] is not None))
+        sim_s = len(r.data["t"]) * rig.dt
+        print(f"{len(r.data['t'])} cycles, {sim_s:.2f} s simulated in {r.wall_s:.2f} s wall "
+              f"({sim_s / r.wall_s:.1f}x real time)" + (f"; FAULT {r.fault}" if r.fault else ""))
+    return 1 if r.fault else 0
+
+
+def cmd_table2(args) -> int:
+    rig = load_rig(args.rig)
+    problems = []
+    trajs = {}
+    for ref in TABLE2_REFERENCES:
+        trajs[ref] = load_trajectory(ref)
+        rep = feasibility_check(trajs[ref], rig)
+        if not rep.ok:
+            problems.append(f"{ref} on rig {rig.name}: {rep.message()}")
+    if problems and not args.force:
+        raise CliError("infeasible references:\n" + "\n".join(problems) + "\n(use --force to run anyway)", 3)
+    for p in problems:
+        print(f"warning: {p}", file=sys.stderr)
+    rows = []
+    for ref in TABLE2_REFERENCES:
+        runs = {}
+        for c in TABLE2_CONTROLLERS:
+            gains = load_gains(args.gains or rig.name, c)
+            r = simulate(rig, c, gains, trajs[ref], reference_name=ref, seed=args.seed)
+            runs[c] = r.data
+            rows.append(r.row() | ({"fault": r.fault} if r.fault else {}))
+            if args.plot and c == "astsmc":
+                plot_run(r.data, args.plot, f"{c} / {ref} / {rig.name}", prefix=f"{rig.name}-{ref}-{c}")
+        if args.plot:
+            plot_comparison(runs, args.plot, f"{ref} / {rig.name}", prefix=f"{rig.name}-{ref}")
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"Paper Table 2 beside ours: rig {rig.name}, gains {args.gains or rig.name}, seed {args.seed}, "
+          f"disturbances and mismatch as stated in {rig.source} [sim]")
+    print(format_table(rows))
+    print()
+    for ref in TABLE2_REFERENCES:
+        by = {r["controller"]: r for r in rows if r["reference"] == ref}
+        pid = by["pid"]["max_abs_error"]
+        red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
+        pp = PAPER_TABLE2[ref]
+        pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
+        print(f"{ref}: Me reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
+              f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from host.tune import tune, write_gain_section
+
+    rig, start = _load(args, args.controller)
+    traj = load_trajectory(args.trajectory)
+    _feasible_or_raise(traj, rig, False, _ref_name(args.trajectory))
+    if _ref_name(args.trajectory) in TABLE2_REFERENCES:
+        raise CliError(f"tune: {args.trajectory} is an evaluated reference; tune on a training trajectory")
+
+    def progress(i, best, sigma):
+        print(f"\r[{i}/{args.budget}] best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="",
+              file=sys.stderr, flush=True)
+
+    res = tune(rig, args.controller, start, traj, args.budget, seed=args.seed, progress=progress)
+    print(file=sys.stderr)
+    command = "hsa-host " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    out = {"controller": args.controller, "rig": rig.name, "trajectory": _ref_name(args.trajectory),
+           "budget": args.budget, "seed": args.seed, "start_cost": res.start_cost, "cost": res.cost,
+           "gains": res.gains, "command": command}
+    if args.out:
+        path = Path(args.out)
+        write_gain_section(path, args.controller, res.gains,
+                           f"tuned by `{command}`\ncost J = mean|e| + 0.2 max|e| on {out['trajectory']}: "
+                           f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
+    print(json.dumps(out) if args.json else
+          f"{args.controller}: J {res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm after "
+          f"{res.evaluations} evaluations\n" + "\n".join(f"  {k} = {v:.6g}" for k, v in res.gains.items()))
+    return 0
+
+
+def cmd_check(args) -> int:
+    rig = load_rig(args.rig)
+    traj = load_trajectory(args.trajectory)
+    rep = feasibility_check(traj, rig)
+    if args.json:
+        print(json.dumps(rep.as_dict() if hasattr(rep, "as_dict") else {"ok": rep.ok, "message": rep.message()}))
+    else:
+        print(f"{_ref_name(args.trajectory)} on rig {rig.name}: {'feasible' if rep.ok else 'INFEASIBLE'}")
+        print(rep.message())
+    return 0 if rep.ok else 3
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rig", default="bench", help="rig preset (configs/rig/NAME.toml) or file (default: bench)")
+    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    ctrl_names = sorted(CONTROLLERS)
+    p = sub.add_parser("sim", help="offline closed-loop simulation (no target needed)",
+                       description="Run one closed loop on a virtual clock with the target's cycle code, "
+                                   "or 'sim paper-table2' for the paper's comparison.")
+    p.add_argument("scenario", nargs="?", choices=["paper-table2"], help="run the paper's Table 2 comparison")
+    _common(p)
+    p.add_argument("--controller", choices=ctrl_names)
+    p.add_argument("--gains", help="gain-set preset (configs/gains/NAME.toml) or file (default: the rig's)")
+    p.add_argument("--trajectory", help="trajectory preset (configs/trajectories) or .toml/.csv file")
+    p.add_argument("--duration", type=float, help="seconds to run (default: the trajectory's duration)")
+    p.add_argument("--seed", type=int, default=None, help="noise/disturbance seed (default 0; table2: 1)")
+    p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--force", action="store_true", help="run even if the feasibility check refuses")
+    p.set_defaults(func=_sim_entry)
+
+    p = sub.add_parser("tune", help="tune a controller's gains on a training trajectory (same procedure for all)",
+                       description=(__import__("host.tune").tune.__doc__ or ""),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _common(p)
+    p.add_argument("--controller", required=True, choices=ctrl_names)
+    p.add_argument("--gains", help="start gain set (default: the rig's)")
+    p.add_argument("--trajectory", required=True, help="training trajectory (not an evaluated reference)")
+    p.add_argument("--budget", type=int, default=100, help="closed-loop evaluations (default 100)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the tuned [controller] table into this gain-set TOML")
+    p.set_defaults(func=_guard(cmd_tune))
+
+    p = sub.add_parser("check", help="feasibility of a trajectory on a rig (force, flow, stroke)")
+    _common(p)
+    p.add_argument("--trajectory", required=True)
+    p.set_defaults(func=_guard(cmd_check))
+
+
+def _sim_entry(args) -> int:
+    if args.seed is None:
+        args.seed = TABLE2_SEED if args.scenario == "paper-table2" else 0
+    return _guard(cmd_sim)(args)
+
+
+def _guard(fn):
+    def run(args) -> int:
+        try:
+            return fn(args)
+        except CliError as exc:
+            print(f"hsa-host: {exc}", file=sys.stderr)
+            return exc.code
+        except (ConfigError, GainError, KeyError, ValueError) as exc:
+            print(f"hsa-host: {exc}", file=sys.stderr)
+            return 2
+
+    return run
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry (``python -m host.offline``), used until/besides host.cli."""
+    ap = argparse.ArgumentParser(prog="hsa-host")
+    register(ap.add_subparsers(dest="command", required=True))
+    args = ap.parse_args(argv)
+    return args.func(args)
+
+
+__all__ = ["register", "main", "PAPER_TABLE2", "resolve_preset"]
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""Offline closed-loop simulation: the target's cycle on a virtual clock, as fast as it runs.
+
+Same code as the rig (DESIGN.md principle 1): ``target.cycle.Cycle`` stepping the controller against
+the HAL's ``sim`` backend, armed and started through the same state machine. Only the clock differs:
+here the next cycle starts as soon as the last one is done.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.config import RigConfig, load_rig
+from drivers.sim.backend import SimBackend
+from host.analysis import indices_of_run
+from protocol.fields import TELEMETRY_FIELDS
+from target.control import load_gains, make_controller
+from target.control.trajectory import load_trajectory
+from target.cycle import Cycle, Mode
+from target.safety import Safety
+
+# The paper's Table 2 (mm): (Me, mu_e, sigma_e) per reference and controller.
+PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {
+    "paper-sine": {"pid": (6.147, 1.682, 1.225), "smc": (5.023, 1.459, 1.111), "astsmc": (3.145, 0.881, 0.595)},
+    "paper-multisine": {"pid": (20.471, 3.909, 3.825), "smc": (14.237, 2.267, 2.463),
+                        "astsmc": (8.690, 1.556, 1.435)},
+}
+
+
+@dataclass
+class SimResult:
+    rig: str
+    reference: str
+    controller: str
+    data: dict[str, np.ndarray]
+    indices: dict[str, float]
+    wall_s: float
+    skip_s: float
+    fault: str | None = None
+    gains: dict[str, float] = field(default_factory=dict)
+
+    def row(self) -> dict:
+        """The ``sim --json`` row (metres)."""
+        paper = PAPER_TABLE2.get(self.reference, {}).get(self.controller)
+        return {
+            "rig": self.rig,
+            "reference": self.reference,
+            "controller": self.controller,
+            **self.indices,
+            "paper": [v * 1e-3 for v in paper] if paper else None,
+        }
+
+
+def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajectory, *,
+             reference_name: str = "", duration: float | None = None, seed: int = 0,
+             settle: float = 0.05) -> SimResult:
+    """Run one closed loop: ``settle`` s ARMED at rest, then the trajectory to its end.
+
+    The indices are taken over RUNNING samples after the trajectory's fade-in. A fault ends the
+    run early; the result then carries it and infinite indices.
+    """
+    dt = rig.dt
+    fade = float(getattr(trajectory, "fade_in", 0.0))
+    hal = SimBackend(rig, seed=seed)
+    ctrl = make_controller(controller, rig, gains, dt)
+    cycle = Cycle(hal, ctrl, Safety(rig), dt, fade_in=fade)
+    run_for = trajectory.duration if duration is None else duration
+    if not math.isfinite(run_for):
+        raise ValueError("an endless trajectory needs --duration")
+    n_settle = max(1, round(settle / dt))
+    n_run = round(run_for / dt)
+    rows = []
+    t0 = time.perf_counter()
+    rows.append(cycle.step())
+    cycle.arm()
+    for _ in range(n_settle):
+        rows.append(cycle.step())
+    cycle.start(trajectory)
+    step = cycle.step
+    for _ in range(n_run):
+        rows.append(step())
+        if cycle.mode == Mode.FAULT:
+            break
+    wall = time.perf_counter() - t0
+    arr = np.array(rows, dtype=float)
+    data = {name: arr[:, i] for i, name in enumerate(TELEMETRY_FIELDS)}
+    if cycle.fault is None:
+        indices = indices_of_run(data, skip=fade)
+    else:
+        indices = dict.fromkeys(("max_abs_error", "mean_abs_error", "std_error", "std_abs_error"), math.inf)
+    return SimResult(rig.name, reference_name, controller, data, indices, wall, fade, cycle.fault,
+                     dict(ctrl.gains))
+
+
+def simulate_named(rig: str, controller: str, trajectory: str, gains: str | None = None,
+                   duration: float | None = None, seed: int = 0) -> SimResult:
+    """Convenience: everything by preset name or path (as the CLI takes them)."""
+    rc = load_rig(rig)
+    g = load_gains(gains or rc.name, controller)
+    traj = load_trajectory(trajectory)
+    return simulate(rc, controller, g, traj, reference_name=_ref_name(trajectory), duration=duration,
+                    seed=seed)
+
+
+def _ref_name(name_or_path: str) -> str:
+    from pathlib import Path
+
+    return Path(name_or_path).stem

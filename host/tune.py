@@ -1,0 +1,120 @@
+"""Fair gain tuning: one procedure, the same budget for every controller.
+
+Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
+
+1. Start from the controller's gains in a start set (default: the rig's own gain file).
+2. Search the tunable gains (:data:`TUNABLE`) in log space with a (1+1) evolution strategy: a
+   candidate multiplies each gain by ``exp(sigma * N(0, 1))`` (clipped to the gain's admissible
+   range); it replaces the incumbent if its cost is lower. Step size by the 1/5 success rule
+   (x1.5 on success, x0.904 on failure), sigma0 = 0.5, seeded.
+3. Cost of a candidate: one closed-loop simulation (host.sim.simulate, the rig's stated
+   disturbances and mismatch) on a *training* trajectory that is not an evaluated reference:
+   ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples after the fade-in, in metres. A run that
+   faults, or keeps the valve saturated (|u| >= 0.99 u_max) on more than 2 % of its samples, costs
+   infinity: a gain set that only works by bang-bang control is not one a lab would run.
+4. ``--budget N`` closed-loop evaluations in all, the start point included.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.config import RigConfig
+from host.analysis import evaluation_mask
+from host.sim import simulate
+from target.control import CONTROLLERS
+
+# Gains the search moves; the others (filter constants, saturation widths, bounds) stay as set.
+TUNABLE: dict[str, tuple[str, ...]] = {
+    "pid": ("kp", "ki", "kd"),
+    "smc": ("k1", "k2", "k3", "w0"),
+    "astsmc": ("k1", "k2", "w0", "alpha0", "epsilon", "omega1"),
+}
+SIGMA0 = 0.5
+SAT_LIMIT = 0.02
+
+
+@dataclass
+class TuneResult:
+    controller: str
+    gains: dict[str, float]
+    cost: float
+    start_cost: float
+    evaluations: int
+    history: list[float]
+
+
+def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seed: int) -> float:
+    try:
+        r = simulate(rig, controller, gains, traj, seed=seed)
+    except (ValueError, ArithmeticError):
+        return math.inf
+    if r.fault is not None:
+        return math.inf
+    m = evaluation_mask(r.data, r.skip_s)
+    u = r.data["u"][m]
+    if np.mean(np.abs(u) >= 0.99 * rig.valve.u_max) > SAT_LIMIT:
+        return math.inf
+    return r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
+
+
+def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budget: int, seed: int = 0,
+         progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
+    if budget < 1:
+        raise ValueError("budget must be >= 1 evaluation")
+    cls = CONTROLLERS[controller]
+    names = [g for g in TUNABLE[controller] if g in cls.GAINS]
+    rng = random.Random(seed)
+    best = dict(start)
+    best_cost = cost_of(rig, controller, best, traj, seed)
+    start_cost = best_cost
+    history = [best_cost]
+    sigma = SIGMA0
+    for i in range(1, budget):
+        cand = dict(best)
+        for g in names:
+            spec = cls.GAINS[g]
+            x = best[g] * math.exp(sigma * rng.gauss(0.0, 1.0)) if best[g] > 0 else spec.lo
+            cand[g] = min(max(x, spec.lo if spec.lo > 0 else 1e-12), spec.hi)
+        c = cost_of(rig, controller, cand, traj, seed)
+        if c < best_cost:
+            best, best_cost = cand, c
+            sigma *= 1.5
+        else:
+            sigma *= 1.5 ** -0.25
+        history.append(best_cost)
+        if progress:
+            progress(i + 1, best_cost, sigma)
+    return TuneResult(controller, best, best_cost, start_cost, budget, history)
+
+
+def write_gain_section(path: Path, controller: str, gains: Mapping[str, float], comment: str) -> None:
+    """Replace (or add) the ``[controller]`` table of a gain-set TOML, keeping the other tables."""
+    lines = path.read_text().splitlines() if path.exists() else []
+    out: list[str] = []
+    skip = False
+    for ln in lines:
+        s = ln.strip()
+        if s.startswith("[") and s.endswith("]"):
+            skip = s == f"[{controller}]"
+            if skip:
+                # drop the comment block that introduced the old table
+                while out and out[-1].startswith("#") and out[-1].startswith(f"# {controller}:"):
+                    out.pop()
+                continue
+        if not skip:
+            out.append(ln)
+    while out and not out[-1].strip():
+        out.pop()
+    if out:
+        out.append("")
+    out.extend(f"# {controller}: {c}" for c in comment.splitlines())
+    out.append(f"[{controller}]")
+    out.extend(f"{k} = {float(v)!r}" for k, v in gains.items())
+    path.write_text("\n".join(out) + "\n")

@@ -1,0 +1,91 @@
+"""Rig configs load, and invalid ones are refused with the key named (issue 2, item 5)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+
+from drivers.config import CONFIG_DIR, ConfigError, load_rig, load_toml, parse_quantity, resolve_preset, rig_from_dict
+
+
+@pytest.fixture(scope="module")
+def bench_raw() -> dict:
+    return load_toml(CONFIG_DIR / "rig" / "bench.toml")
+
+
+def test_presets_load_in_si() -> None:
+    bench = load_rig("bench")
+    paper = load_rig("paper")
+    assert paper.plant.mass == 300.0
+    assert paper.plant.piston_area == pytest.approx(3.14e-4)
+    assert paper.plant.bulk_modulus == pytest.approx(6.9e8)
+    # Table 1's Ct = 4e-3 read as L/(min bar)
+    assert paper.plant.leakage == pytest.approx(4e-3 * 1e-3 / 60 / 1e5)
+    # Table 1's kt = 7.2e-7 with rho = 900 folded in: 7.2e-7 / sqrt(900)
+    assert paper.plant.flow_gain == pytest.approx(7.2e-7 / math.sqrt(900.0))
+    assert bench.plant.supply_pressure == pytest.approx(28e6)
+    assert bench.dt == pytest.approx(1e-3)
+
+
+def test_path_and_preset_resolve_to_same(tmp_path) -> None:
+    p = resolve_preset("rig", "bench")
+    assert load_rig(str(p)).plant == load_rig("bench").plant
+    with pytest.raises(ConfigError, match="no preset named 'nope'.*bench"):
+        resolve_preset("rig", "nope")
+    with pytest.raises(ConfigError, match="file not found"):
+        load_rig(str(tmp_path / "missing.toml"))
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "match"),
+    [
+        ("plant", "mass", None, r"plant\.mass: missing required key"),
+        ("plant", "mass", -5.0, r"plant\.mass: must be > 0"),
+        ("plant", "mass", "300 mm", r"plant\.mass: unit 'mm' is not a mass unit"),
+        ("plant", "supply_pressure", "28 kg", r"plant\.supply_pressure: unit 'kg' is not a pressure unit"),
+        ("plant", "bulk_modulus", math.nan, r"plant\.bulk_modulus: value must be finite"),
+        ("plant", "piston_area", math.inf, r"plant\.piston_area: value must be finite"),
+        ("plant", "piston_area", "big", r"plant\.piston_area: cannot read 'big'"),
+        ("plant", "mass", True, r"plant\.mass: expected a number"),
+        ("plant", "colour", 3.0, r"plant\.colour: unknown key"),
+        ("sim", "bulk_modulus_drift", 2.0, r"sim\.bulk_modulus_drift: 2 is outside"),
+        ("loop", "overrun_max", 2.5, r"loop\.overrun_max: must be a whole number"),
+        ("limits", "position", "0.2 m", r"limits\.position: 0\.2 m must be inside plant\.half_stroke"),
+    ],
+)
+def test_invalid_configs_name_the_key(bench_raw, section, key, value, match) -> None:
+    raw = copy.deepcopy(bench_raw)
+    if value is None:
+        del raw[section][key]
+    else:
+        raw[section][key] = value
+    with pytest.raises(ConfigError, match=match):
+        rig_from_dict(raw, "bench.toml")
+
+
+def test_missing_section_and_unknown_section(bench_raw) -> None:
+    raw = copy.deepcopy(bench_raw)
+    del raw["valve"]
+    with pytest.raises(ConfigError, match=r"\[valve\]: missing section"):
+        rig_from_dict(raw, "x.toml")
+    raw = copy.deepcopy(bench_raw)
+    raw["pump"] = {}
+    with pytest.raises(ConfigError, match=r"\[pump\]: unknown section"):
+        rig_from_dict(raw, "x.toml")
+
+
+def test_units_convert() -> None:
+    assert parse_quantity("21 MPa", "pressure", "k") == 21e6
+    assert parse_quantity("210 bar", "pressure", "k") == pytest.approx(21e6)
+    assert parse_quantity("60 mm", "length", "k") == pytest.approx(0.06)
+    assert parse_quantity("63 L/min", "flow", "k") == pytest.approx(1.05e-3)
+    assert parse_quantity(5, "mass", "k") == 5.0
+
+
+def test_invalid_toml_is_a_config_error(tmp_path) -> None:
+    p = tmp_path / "bad.toml"
+    p.write_text("[plant\nmass = 3\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_rig(str(p))
