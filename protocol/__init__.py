@@ -1,0 +1,135 @@
+"""hsa-rig wire contract, schema version 1: everything a client in any language needs.
+
+Transport
+---------
+Eclipse Zenoh 1.x (peer or client mode). The target LISTENS on ``tcp/127.0.0.1:7447`` by default; a
+host CONNECTS to it. Multicast scouting and gossip are off on both sides
+(``scouting.multicast.enabled = false``, ``scouting.gossip.enabled = false``); see
+``configs/zenoh/*.json5``. All payloads are msgpack (maps with string keys, 64-bit floats, UTF-8
+strings). Units are SI everywhere (m, Pa, V, s); ``*_us`` fields are microseconds, as named.
+
+Keys (``<rig>`` is the rig id, default ``rig1``; 1-64 of ``[A-Za-z0-9_.-]``)
+--------------------------------------------------------------------------------------------------
+=============================  ===========================  =========================================
+key                            kind                         payload
+=============================  ===========================  =========================================
+``hsa/<rig>/cmd/<verb>``       queryable (target)           request map -> one reply (below)
+``hsa/<rig>/telemetry``        publication (target, ~50/s)  telemetry batch (below)
+``hsa/<rig>/status``           publication (target, ~5 Hz)  status map (below)
+``hsa/<rig>/events``           publication (target)         event map (below)
+``hsa/<rig>/alive``            liveliness token (target)    (none) present while the target runs
+``hsa/<rig>/operator/<id>``    liveliness token (host)      (none) one per host session; ``<id>`` unique
+=============================  ===========================  =========================================
+
+The target watches ``hsa/<rig>/operator/**``. If the last operator token disappears while the rig is
+ARMED or RUNNING the target trips fault ``operator_lost`` (valve to null). A host that wants to keep
+the rig moving must hold a token for as long as it is connected.
+
+Requests and replies
+--------------------
+Send a zenoh query (``get``) on ``hsa/<rig>/cmd/<verb>`` with a msgpack map payload
+``{"v": 1, ...arguments}``. The target answers with exactly one reply:
+
+- success, a normal reply: ``{"v": 1, "ok": true, ...fields}``
+- refusal, through zenoh's *error* reply (``reply_err``): ``{"v": 1, "ok": false, "error": <code>,
+  "message": <text>}``. A refused command changes nothing.
+
+Error codes (:data:`protocol.errors.ERROR_CODES`): ``bad_payload`` (not msgpack, not a map, non-string
+keys, empty), ``bad_version`` (``v`` missing or not 1; the message names both versions), ``unknown_key``
+(names it), ``bad_value`` (wrong type, non-finite number, out of range; names the key), ``bad_state``
+(not allowed in this state), ``infeasible`` (trajectory exceeds the rig; numbers in the message),
+``unknown_verb``, ``internal``.
+
+Verbs (arguments -> reply fields besides ``v`` and ``ok``):
+
+=============  ============================================  =======================================
+verb           arguments                                      reply
+=============  ============================================  =======================================
+status         (none)                                        the status map
+config         (none)                                        ``rig`` (summary map: name, rate_hz,
+                                                             u_max, limits, ...), ``backend``
+                                                             ("sim"|"can"), ``rig_id``
+gains          (none)                                        ``controller``, ``gains`` {name: float},
+                                                             ``gains_version``
+gains          ``gains``: {name: number} (subset allowed)    same plus ``applied_at_seq``: the first
+                                                             telemetry seq computed with the new gains
+controller     ``name``: "pid"|"smc"|"astsmc", optional      as ``gains``; only in IDLE or FAULT
+               ``gains`` {name: number}
+trajectory     exactly one of ``preset``: name |             ``trajectory`` {name, duration (s),
+               ``spec``: {table as in                        peaks {...}}, ``feasibility`` {...};
+               configs/trajectories/*.toml} |                not while RUNNING
+               ``points``: {"t": [s...], "x": [m...]};
+               optional ``force``: bool (accept although
+               infeasible)
+arm            (none)                                        ``state``; IDLE -> ARMED (holds position)
+start          (none)                                        ``state``, ``seq``; ARMED -> RUNNING (needs
+                                                             a trajectory)
+stop           (none)                                        ``state``; RUNNING -> ARMED
+disarm         (none)                                        ``state``; ARMED/RUNNING -> IDLE
+estop          optional ``reason``: str                      ``state`` (FAULT, fault ``estop``)
+reset          (none)                                        ``state``; FAULT -> IDLE
+=============  ============================================  =======================================
+
+A gain change is applied between two control cycles: sample ``applied_at_seq`` is the first one
+computed with the new gains and its ``gains_version`` telemetry value is the new version.
+
+Telemetry batch (``hsa/<rig>/telemetry``)
+-----------------------------------------
+``{"v": 1, "rig": <rig>, "seq0": int, "n": int, "fields": {name: [n values]}}``, columnar; the names
+are exactly :data:`protocol.fields.TELEMETRY_FIELDS` (``seq``, ``state``, ``gains_version`` are ints,
+the rest floats, NaN where a signal does not exist). ``fields["seq"]`` is ``seq0 .. seq0+n-1`` and
+``seq`` is contiguous across batches from target start: a gap is lost samples. ``state`` is 0 IDLE,
+1 ARMED, 2 RUNNING, 3 FAULT. ``t`` is the target's cycle clock (s, = seq / rate_hz).
+
+Status map (``hsa/<rig>/status`` and the ``status`` reply)
+----------------------------------------------------------
+``{"v": 1, "rig", "t": target time s, "wall": unix time s, "state": "IDLE"|"ARMED"|"RUNNING"|"FAULT",
+"fault": code|null, "fault_detail": str, "controller": name, "gains": {..}, "gains_version": int,
+"trajectory": {"name", "duration", "progress"}|null, "seq": last seq, "loop": {"rate_hz", "cycles",
+"lateness_us": {"p50","p99","p999","max"}, "tet_us": {same}, "overruns": int (cycles that started more
+than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int,
+"rt": {step: "ok" | reason}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last
+few seconds of cycles.
+
+Event map (``hsa/<rig>/events``)
+--------------------------------
+``{"v": 1, "t": target time s, "seq": event counter, "kind": "state"|"fault"|"command"|"info",
+"text": str, ...}``; ``fault`` events carry ``"fault": code``, ``command`` events ``"verb"`` and
+``"ok"`` (and ``"error"`` when refused).
+
+Python API: :mod:`protocol.keys` (key builders), :mod:`protocol.messages` (validation, replies,
+telemetry), :mod:`protocol.codec` (msgpack), :mod:`protocol.errors` (codes).
+"""
+
+from protocol import keys
+from protocol.codec import decode, encode
+from protocol.errors import ERROR_CODES, ProtocolError
+from protocol.fields import FIELD_INDEX, STATE_NAMES, TELEMETRY_FIELDS
+from protocol.messages import (
+    CONTROLLERS,
+    EVENT_KINDS,
+    SCHEMA_VERSION,
+    VERBS,
+    TelemetryBatch,
+    decode_event,
+    decode_status,
+    decode_telemetry,
+    encode_error,
+    encode_ok,
+    encode_telemetry,
+    error_reply,
+    make_event,
+    make_request,
+    ok_reply,
+    parse_reply,
+    parse_request,
+    validate_request,
+)
+
+__all__ = [
+    "CONTROLLERS", "ERROR_CODES", "EVENT_KINDS", "FIELD_INDEX", "SCHEMA_VERSION", "STATE_NAMES",
+    "TELEMETRY_FIELDS", "VERBS", "ProtocolError", "TelemetryBatch", "decode", "decode_event",
+    "decode_status", "decode_telemetry", "encode", "encode_error", "encode_ok", "encode_telemetry",
+    "error_reply", "keys", "make_event", "make_request", "ok_reply", "parse_reply", "parse_request",
+    "validate_request",
+]
