@@ -1,0 +1,413 @@
+"""``hsa-host``: the operator's command line (a thin layer over :class:`host.client.RigClient`).
+
+Exit status: 0 ok; 1 the rig faulted / a run ended early / other failure; 2 bad input (usage, file,
+gains); 3 target unreachable or no reply within ``--timeout``; 4 command refused by the target (its
+error code and message are printed). Errors are one line on stderr, ``hsa-host: ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from host.client import (
+    DEFAULT_CONNECT,
+    CommandRefused,
+    RigClient,
+    RigError,
+    RigFault,
+    RigUnreachable,
+    WaitTimeout,
+    analyze_file,
+    resolve_gains,
+)
+from protocol.keys import DEFAULT_RIG
+
+EPILOG = ("exit status: 0 ok, 1 failure (fault, run ended early), 2 bad input, 3 target unreachable / "
+          "no reply within --timeout, 4 command refused by the target")
+
+
+class CliError(Exception):
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _progress_bar(label: str):
+    """A rich progress bar on stderr; returns (context manager, callback(frac, text))."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    prog = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f} %"),
+                    TimeElapsedColumn(), console=_stderr_console(), transient=False)
+    task = prog.add_task(label, total=1.0)
+
+    def cb(frac: float, text: str) -> None:
+        prog.update(task, completed=max(0.0, min(1.0, frac)), description=f"{label}: {text:<10}")
+
+    return prog, cb
+
+
+def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(obj, indent=None, default=_json_default))
+    else:
+        print(human() if callable(human) else human)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no NaN/inf: replace them by null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def _client(args) -> RigClient:
+    return RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode)
+
+
+# --- commands -------------------------------------------------------------------------------------
+
+
+def _fmt_status(st: dict) -> str:
+    lp = st.get("loop", {})
+    lat, tet = lp.get("lateness_us", {}), lp.get("tet_us", {})
+    tr = st.get("trajectory")
+
+    def pc(d: dict) -> str:
+        return "/".join("-" if d.get(k) is None else f"{d[k]:.0f}" for k in ("p50", "p99", "p999", "max"))
+
+    lines = [
+        f"rig {st.get('rig')}: {st.get('state')}" + (f"  FAULT {st.get('fault')}: {st.get('fault_detail')}"
+                                                     if st.get("fault") else ""),
+        f"controller {st.get('controller')}  gains v{st.get('gains_version')}: "
+        + ", ".join(f"{k}={v:g}" for k, v in (st.get("gains") or {}).items()),
+        "trajectory " + (f"{tr.get('name')} ({tr.get('duration'):g} s, progress "
+                         f"{100 * (tr.get('progress') or 0):.1f} %)" if tr else "none"),
+        f"t {st.get('t', 0):.3f} s  seq {st.get('seq')}  operators {st.get('operators')}",
+        f"loop {lp.get('rate_hz')} Hz, {lp.get('cycles')} cycles, overruns {lp.get('overruns')}, "
+        f"missed {lp.get('missed')}; lateness us p50/p99/p99.9/max {pc(lat)}; TET us {pc(tet)}",
+    ]
+    rt = st.get("rt") or {}
+    if rt:
+        lines.append("rt setup: " + ", ".join(f"{k} {v}" for k, v in rt.items()))
+    return "\n".join(lines)
+
+
+def cmd_status(args) -> int:
+    with _client(args) as c:
+        st = c.status()
+    _out(args, _finite(st), lambda: _fmt_status(st))
+    return 0
+
+
+def cmd_config(args) -> int:
+    with _client(args) as c:
+        cf = c.config()
+    _out(args, _finite(cf), lambda: json.dumps(_finite(cf), indent=2))
+    return 0
+
+
+def _fmt_gains(r: dict) -> str:
+    s = f"{r.get('controller')} gains v{r.get('gains_version')}: " + \
+        ", ".join(f"{k}={v:g}" for k, v in (r.get("gains") or {}).items())
+    if "applied_at_seq" in r:
+        s += f"\napplied at seq {r['applied_at_seq']}"
+    return s
+
+
+def _parse_gains_args(items: list[str], controller: str) -> dict[str, float]:
+    gains: dict[str, float] = {}
+    for item in items:
+        if "=" in item and not Path(item).is_file():
+            k, _, v = item.partition("=")
+            try:
+                gains[k.strip()] = float(v)
+            except ValueError:
+                raise CliError(f"gains: {item!r}: value is not a number") from None
+        else:
+            gains.update(resolve_gains(item, controller) or {})
+    return gains
+
+
+def cmd_gains(args) -> int:
+    with _client(args) as c:
+        if args.action == "get":
+            r = c.gains()
+        else:
+            if not args.source:
+                raise CliError("gains set: give a gain-set preset/file and/or NAME=VALUE items")
+            controller = args.controller or c.gains()["controller"]
+            r = c.set_gains(_parse_gains_args(args.source, controller))
+    _out(args, r, lambda: _fmt_gains(r))
+    return 0
+
+
+def cmd_controller(args) -> int:
+    with _client(args) as c:
+        r = c.set_controller(args.name, args.gains)
+    _out(args, r, lambda: _fmt_gains(r))
+    return 0
+
+
+def cmd_trajectory(args) -> int:
+    with _client(args) as c:
+        r = c.set_trajectory(args.trajectory, force=args.force)
+
+    def human() -> str:
+        tr = r["trajectory"]
+        s = f"trajectory {tr.get('name')}: {tr.get('duration'):g} s"
+        if tr.get("peaks"):
+            s += "  peaks: " + ", ".join(f"{k}={v:.4g}" for k, v in tr["peaks"].items()
+                                         if isinstance(v, int | float))
+        fe = r.get("feasibility") or {}
+        if fe:
+            s += "\nfeasibility: " + ", ".join(f"{k}={v}" for k, v in fe.items())
+        return s
+
+    _out(args, _finite(r), human)
+    return 0
+
+
+def _simple(verb: str) -> Callable:
+    def run(args) -> int:
+        with _client(args) as c:
+            r = getattr(c, verb)()
+        _out(args, r, lambda: f"{verb}: state {r.get('state')}")
+        return 0
+
+    return run
+
+
+def cmd_monitor(args) -> int:
+    from host.monitor import monitor
+
+    with _client(args) as c:
+        c.status()  # fail fast, with the unreachable message, before the live view starts
+        res = monitor(c, duration=args.duration)
+    if args.json:
+        print(json.dumps(res))
+    return 0
+
+
+def cmd_record(args) -> int:
+    with _client(args) as c:
+        prog, cb = _progress_bar("record")
+        with prog:
+            r = c.record(args.out, duration=args.duration, until_state=args.until,
+                         progress=cb if args.duration else None,
+                         max_duration=None if (args.duration or args.until) else 3600.0)
+    _out(args, r, lambda: f"{r['samples']} samples to {r['path']} ({r['lost']} lost in {len(r['gaps'])} "
+                          f"gap(s)); ended: {r['message']}")
+    if r["end"] in ("target_lost", "stalled"):
+        print(f"hsa-host: record: {r['message']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _row_human(row: dict) -> str:
+    from host.analysis import format_table
+
+    r = {**row, "rig": str(row.get("rig")), "reference": str(row.get("reference")),
+         "controller": str(row.get("controller"))}
+    s = format_table([r], with_paper=False)
+    s += (f"\n{row.get('evaluated')} of {row.get('samples')} samples evaluated (RUNNING, after the "
+          f"{row.get('skip_s', 0):g} s fade-in); {row.get('lost')} lost")
+    if row.get("complete") is False:
+        s += f"\nfile is TRUNCATED: {row.get('truncated_reason') or 'no footer'}"
+    for p in row.get("plots", []):
+        s += f"\nplot: {p}"
+    if row.get("warning"):
+        s += f"\nwarning: {row['warning']}"
+    return s
+
+
+def cmd_run(args) -> int:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = args.out or f"hsa-run-{args.controller}-{Path(args.trajectory).stem}-{stamp}.mcap"
+    with _client(args) as c:
+        prog, cb = _progress_bar("run")
+        with prog:
+            row = c.run_experiment(args.controller, args.gains, args.trajectory, out, plot_dir=args.plot,
+                                   progress=cb, force=args.force, settle=args.settle)
+    _out(args, _finite(row), lambda: _row_human(row))
+    return 0 if row.get("end") == "state" else 1
+
+
+def cmd_analyze(args) -> int:
+    from host.analysis import plot_run
+
+    if not Path(args.file).is_file():
+        raise CliError(f"analyze: no such file: {args.file}")
+    row = analyze_file(args.file, skip=args.skip)
+    data = row.pop("_data")
+    if args.plot:
+        row["plots"] = [str(p) for p in plot_run(data, args.plot, f"{row.get('controller')} on "
+                                                                   f"{row.get('reference')}")]
+    _out(args, _finite(row), lambda: _row_human(row))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from host.demo import run_demo
+
+    prog, cb = _progress_bar("demo")
+    def log(text: str) -> None:
+        if args.json:
+            prog.console.print(text, markup=False, highlight=False)  # stderr: stdout is the JSON
+        else:
+            print(text, flush=True)
+
+    with prog:
+        res = run_demo(args.out, progress=cb, log=log, timeout=args.timeout)
+    if args.json:
+        print(json.dumps(_finite(res), default=_json_default))
+    return 0 if res.get("end") == "state" else 1
+
+
+# --- parser ---------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="hsa-host", description="Operate an hsa-rig target over zenoh: commands, live view, MCAP "
+                                     "recording, experiments, analysis; and offline sim/tune/check.",
+        epilog=EPILOG)
+    ap.add_argument("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT",
+                    help=f"zenoh endpoint of the target (default {DEFAULT_CONNECT})")
+    ap.add_argument("--rig", dest="rig_id", default=DEFAULT_RIG, metavar="ID",
+                    help=f"rig id: keys hsa/ID/... (default {DEFAULT_RIG}); offline commands take their "
+                         "own --rig (a rig config preset)")
+    ap.add_argument("--timeout", type=float, default=3.0, metavar="S",
+                    help="seconds to wait for a reply (default 3)")
+    ap.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
+                    help="zenoh session mode (default client)")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name: str, func: Callable, help: str, json_flag: bool = True, **kw) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help, epilog=EPILOG, **kw)
+        if json_flag:
+            p.add_argument("--json", action="store_true", help="print JSON on stdout")
+        p.set_defaults(func=func)
+        return p
+
+    add("status", cmd_status, "the target's status: state, fault, controller, gains, loop timing")
+    add("config", cmd_config, "the target's rig configuration summary and backend")
+    p = add("gains", cmd_gains, "get or set the active controller's gains (set lands at a cycle boundary)")
+    p.add_argument("action", choices=("get", "set"))
+    p.add_argument("source", nargs="*", metavar="FILE_OR_PRESET|NAME=VALUE",
+                   help="set: a gain-set preset (configs/gains/NAME.toml) or TOML file, and/or NAME=VALUE")
+    p.add_argument("--controller", help="which section of the gain set to read (default: the active one)")
+    p = add("controller", cmd_controller, "choose the controller (only while IDLE or FAULT)")
+    p.add_argument("action", choices=("set",))
+    p.add_argument("name", choices=("pid", "smc", "astsmc"))
+    p.add_argument("--gains", help="gain-set preset or TOML file to apply with it")
+    p = add("trajectory", cmd_trajectory, "load a reference trajectory (feasibility-checked on the target)")
+    p.add_argument("action", choices=("set",))
+    p.add_argument("trajectory", metavar="NAME|FILE", help="preset (configs/trajectories) or .toml/.csv file")
+    p.add_argument("--force", action="store_true", help="accept although the feasibility check refuses")
+    for verb, text in (("arm", "IDLE -> ARMED: close the loop, hold the position"),
+                       ("start", "ARMED -> RUNNING: track the loaded trajectory"),
+                       ("stop", "RUNNING -> ARMED: hold the reference reached"),
+                       ("disarm", "ARMED/RUNNING -> IDLE: valve to null"),
+                       ("estop", "emergency stop: FAULT estop, valve to null"),
+                       ("reset", "FAULT -> IDLE")):
+        add(verb, _simple(verb), text)
+    p = add("monitor", cmd_monitor, "live terminal view of the main signals and loop timing (Ctrl-C ends)")
+    p.add_argument("--duration", type=float, metavar="S", help="end after S seconds")
+    p = add("record", cmd_record, "record telemetry, status and events to an MCAP file")
+    p.add_argument("out", metavar="OUT.mcap")
+    p.add_argument("--duration", type=float, metavar="S", help="seconds of samples to record")
+    p.add_argument("--until", choices=("IDLE", "ARMED", "RUNNING", "FAULT"),
+                   help="end when the rig enters this state (e.g. ARMED: the trajectory's end)")
+    p = add("run", cmd_run, "one experiment: controller, gains, trajectory; arm; start; record to the end; "
+                            "disarm; print the indices")
+    p.add_argument("--controller", required=True, choices=("pid", "smc", "astsmc"))
+    p.add_argument("--gains", help="gain-set preset or TOML file (default: the target's defaults)")
+    p.add_argument("--trajectory", required=True, help="preset or .toml/.csv file")
+    p.add_argument("--out", metavar="OUT.mcap",
+                   help="recording (default hsa-run-<controller>-<traj>-<time>.mcap)")
+    p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--force", action="store_true", help="accept an infeasible trajectory")
+    p.add_argument("--settle", type=float, default=0.2, metavar="S", help="seconds ARMED before start (0.2)")
+    p = add("analyze", cmd_analyze, "indices of a recording (RUNNING samples after the fade-in), same JSON "
+                                    "row keys as 'sim --json'; reads truncated files too")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--skip", type=float, metavar="S",
+                   help="seconds after the start to leave out (default: the recorded fade-in)")
+    p = add("demo", cmd_demo, "start a sim target, run ASTSMC on exp-40mm-5hz, record, print indices, plot, "
+                              "stop the target")
+    p.add_argument("--out", default="demo-out", metavar="DIR", help="output directory (default demo-out)")
+    try:
+        from host import offline
+    except ImportError as exc:  # the offline commands are optional for the rig commands
+        missing = str(exc)
+
+        def unavailable(_args) -> int:
+            raise CliError(f"offline commands unavailable: {missing}", 1)
+
+        for name in ("sim", "tune", "check"):
+            sub.add_parser(name, help="offline command (unavailable here)").set_defaults(func=unavailable)
+    else:
+        offline.register(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        if hasattr(args, "timeout") and not (args.timeout > 0 and math.isfinite(args.timeout)):
+            raise CliError(f"--timeout {args.timeout}: must be a positive number of seconds")
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"hsa-host: {exc}", file=sys.stderr)
+        return exc.code
+    except RigUnreachable as exc:
+        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+        return 3
+    except CommandRefused as exc:
+        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+        return 4
+    except (RigFault, WaitTimeout) as exc:
+        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+        return 1
+    except RigError as exc:
+        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+        return 1
+    except (ValueError, OSError) as exc:  # bad file, bad gain set, config errors (ValueError subclasses)
+        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hsa-host: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

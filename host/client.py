@@ -1,0 +1,609 @@
+"""Python client of an hsa-rig target: everything the ``hsa-host`` CLI does, for scripts and notebooks.
+
+>>> from host.client import RigClient
+>>> with RigClient("tcp/127.0.0.1:7447", rig="rig1") as rig:          # doctest: +SKIP
+...     rig.status()["state"]
+...     result = rig.run_experiment("astsmc", "bench", "exp-40mm-5hz", "out/run.mcap", plot_dir="out")
+...     result["max_abs_error"]
+
+The session is a zenoh *client* (or peer) that connects to the one endpoint given, with multicast
+scouting and gossip off, and declares the operator liveliness token ``hsa/<rig>/operator/<host_id>``
+for as long as it is open: the target trips ``operator_lost`` (valve to null) when the last operator
+goes away while the rig is ARMED or RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>``
+(protocol/__init__.py has the contract).
+
+Errors: :class:`RigUnreachable` (no session, or no reply within ``timeout``: the message names the
+endpoint and rig), :class:`CommandRefused` (the target's error reply: ``code`` and ``message``),
+:class:`WaitTimeout` (a state was not reached in time), :class:`RigFault` (the rig faulted while we
+waited for something else).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import queue
+import socket
+import threading
+import time
+import tomllib
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from protocol import keys
+from protocol.codec import decode
+from protocol.errors import ProtocolError
+from protocol.fields import STATE_NAMES
+from protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+
+
+class RigError(Exception):
+    """Base of the client's errors; ``str()`` is one line for a person."""
+
+
+class RigUnreachable(RigError):
+    """No zenoh session to the endpoint, or no reply from the rig within the timeout."""
+
+
+class CommandRefused(RigError):
+    """The target refused a command (its error reply). Nothing was changed on the target."""
+
+    def __init__(self, verb: str, code: str, message: str) -> None:
+        super().__init__(f"{verb} refused: {code}: {message}")
+        self.verb = verb
+        self.code = code
+        self.message = message
+
+
+class WaitTimeout(RigError):
+    """A waited-for state was not reached in time."""
+
+
+class RigFault(RigError):
+    """The rig is in FAULT (reported while waiting for another state)."""
+
+    def __init__(self, fault: str | None, detail: str) -> None:
+        super().__init__(f"rig faulted: {fault}: {detail}")
+        self.fault = fault
+        self.detail = detail
+
+
+def zenoh_config(connect: str | None = None, listen: str | None = None, mode: str = "client") -> zenoh.Config:
+    """A loopback-only zenoh config: the given endpoints only, no multicast scouting, no gossip."""
+    if mode not in ("client", "peer"):
+        raise ValueError(f"zenoh mode {mode!r}: use 'client' or 'peer'")
+    c = zenoh.Config()
+    c.insert_json5("mode", f'"{mode}"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("connect/endpoints", f'["{connect}"]' if connect else "[]")
+    c.insert_json5("listen/endpoints", f'["{listen}"]' if listen else "[]")
+    return c
+
+
+def _host_id() -> str:
+    h = "".join(ch if ch.isalnum() or ch in "_-." else "-" for ch in socket.gethostname())[:24] or "host"
+    return f"{h}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def read_trajectory_file(path: str | Path) -> dict[str, Any]:
+    """A trajectory file as request arguments: ``.toml`` -> ``{"spec": table}``, ``.csv`` ->
+    ``{"points": {"t": [s], "x": [m]}}`` (columns named ``t`` and ``x``, SI units; ``#`` comments;
+    without a header the first two columns are t and x)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"trajectory file not found: {p}")
+    if p.suffix == ".toml":
+        try:
+            with open(p, "rb") as f:
+                return {"spec": tomllib.load(f)}
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{p}: not valid TOML: {exc}") from None
+    if p.suffix == ".csv":
+        rows = [r for r in csv.reader(line for line in p.read_text().splitlines()
+                                      if line.strip() and not line.lstrip().startswith("#"))]
+        if not rows:
+            raise ValueError(f"{p}: no rows")
+        it, ix = 0, 1
+        try:
+            float(rows[0][0])
+        except ValueError:
+            head = [h.strip() for h in rows[0]]
+            if "t" not in head or "x" not in head:
+                raise ValueError(f"{p}: header {head} needs columns 't' and 'x'") from None
+            it, ix = head.index("t"), head.index("x")
+            rows = rows[1:]
+        try:
+            t = [float(r[it]) for r in rows]
+            x = [float(r[ix]) for r in rows]
+        except (ValueError, IndexError) as exc:
+            raise ValueError(f"{p}: bad row: {exc}") from None
+        return {"points": {"t": t, "x": x}}
+    raise ValueError(f"trajectory file {p}: use .toml (a spec) or .csv (t, x points)")
+
+
+def resolve_gains(gains: str | Path | Mapping[str, float] | None, controller: str) -> dict[str, float] | None:
+    """A gain set: a mapping as is, or a preset name / TOML path (``configs/gains/``) read for
+    ``controller`` with the same loader as the offline simulation."""
+    if gains is None or isinstance(gains, Mapping):
+        return None if gains is None else {k: float(v) for k, v in gains.items()}
+    from target.control import load_gains
+
+    return dict(load_gains(str(gains), controller))
+
+
+class Subscription:
+    """A live subscription; :meth:`close` (or the context manager) undeclares it."""
+
+    def __init__(self, sub: Any) -> None:
+        self._sub = sub
+
+    def close(self) -> None:
+        if self._sub is not None:
+            with contextlib.suppress(Exception):  # the session may be closed already
+                self._sub.undeclare()
+            self._sub = None
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RigClient:
+    """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
+
+    def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
+                 mode: str = "client", host_id: str | None = None, operator: bool = True) -> None:
+        self.connect = connect
+        self.rig = keys.check_id(rig)
+        self.timeout = float(timeout)
+        if not (self.timeout > 0 and math.isfinite(self.timeout)):
+            raise ValueError(f"timeout {timeout!r}: must be a positive number of seconds")
+        self.host_id = keys.check_id(host_id or _host_id(), "host id")
+        try:
+            self.session = zenoh.open(zenoh_config(connect=connect, mode=mode))
+        except zenoh.ZError as exc:
+            raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}): {str(exc).split(' at ')[0]}") \
+                from None
+        self._token = self.session.liveliness().declare_token(keys.operator(self.rig, self.host_id)) \
+            if operator else None
+
+    # --- session ---------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        if getattr(self, "session", None) is None:
+            return
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            self.session.close()
+        except Exception:  # noqa: BLE001 - closing twice / after the peer died
+            pass
+        self.session = None
+
+    def __enter__(self) -> RigClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def where(self) -> str:
+        return f"rig {self.rig!r} at {self.connect}"
+
+    # --- commands --------------------------------------------------------------------------------
+
+    def request(self, verb: str, timeout: float | None = None, **args: Any) -> dict[str, Any]:
+        """Send one command and return the target's ok reply map (``v``, ``ok`` and fields).
+
+        The request is validated before it leaves (a malformed one raises CommandRefused locally,
+        code as the target would answer). Raises RigUnreachable, CommandRefused."""
+        try:
+            payload = make_request(verb, **args)
+        except ProtocolError as exc:
+            raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
+        return self._query(verb, payload, timeout)
+
+    def _query(self, verb: str, payload: bytes, timeout: float | None) -> dict[str, Any]:
+        to = self.timeout if timeout is None else timeout
+        key = keys.cmd(self.rig, verb)
+        t0 = time.monotonic()
+        try:
+            replies = self.session.get(key, payload=payload, timeout=to)
+            reply = next(iter(replies), None)
+        except zenoh.ZError as exc:
+            raise RigUnreachable(f"{verb}: {self.where()}: {exc}") from None
+        if reply is None:
+            waited = time.monotonic() - t0
+            raise RigUnreachable(f"{verb}: no reply from {self.where()} within {to:g} s "
+                                 f"(waited {waited:.2f} s; is hsa-target running with --rig {self.rig}?)")
+        try:
+            if reply.ok is not None:
+                return parse_reply(reply.ok.payload.to_bytes())
+            return parse_reply(reply.err.payload.to_bytes(), is_error=True)
+        except ProtocolError as exc:
+            raise CommandRefused(verb, exc.code, exc.message) from None
+
+    def status(self) -> dict[str, Any]:
+        return self.request("status")
+
+    def config(self) -> dict[str, Any]:
+        return self.request("config")
+
+    def gains(self) -> dict[str, Any]:
+        return self.request("gains")
+
+    def set_gains(self, gains: Mapping[str, float]) -> dict[str, Any]:
+        """Applied at the next cycle boundary; reply has ``gains_version`` and ``applied_at_seq``."""
+        return self.request("gains", gains={k: float(v) for k, v in gains.items()})
+
+    def set_controller(self, name: str, gains: Mapping[str, float] | str | None = None) -> dict[str, Any]:
+        args: dict[str, Any] = {"name": name}
+        g = resolve_gains(gains, name)
+        if g is not None:
+            args["gains"] = g
+        return self.request("controller", **args)
+
+    def set_trajectory(self, preset: str | None = None, *, spec: Mapping | None = None,
+                       points: Mapping[str, list] | None = None, path: str | Path | None = None,
+                       force: bool = False) -> dict[str, Any]:
+        """Exactly one of preset / spec / points / path (a .toml or .csv read here and sent as spec
+        or points). A name that is an existing file is taken as a path."""
+        given = [a for a in (preset, spec, points, path) if a is not None]
+        if len(given) != 1:
+            raise ValueError("set_trajectory: give exactly one of preset, spec, points, path")
+        if preset is not None and (Path(preset).is_file() or Path(preset).suffix in (".toml", ".csv")):
+            path, preset = preset, None
+        if path is not None:
+            args = read_trajectory_file(path)
+        elif preset is not None:
+            args = {"preset": preset}
+        elif spec is not None:
+            args = {"spec": dict(spec)}
+        else:
+            args = {"points": {"t": [float(v) for v in points["t"]], "x": [float(v) for v in points["x"]]}}
+        if force:
+            args["force"] = True
+        return self.request("trajectory", **args)
+
+    def arm(self) -> dict[str, Any]:
+        return self.request("arm")
+
+    def start(self) -> dict[str, Any]:
+        return self.request("start")
+
+    def stop(self) -> dict[str, Any]:
+        return self.request("stop")
+
+    def disarm(self) -> dict[str, Any]:
+        return self.request("disarm")
+
+    def estop(self, reason: str | None = None) -> dict[str, Any]:
+        return self.request("estop", **({"reason": reason} if reason else {}))
+
+    def reset(self) -> dict[str, Any]:
+        return self.request("reset")
+
+    def wait_state(self, state: str, timeout: float = 10.0, poll: float = 0.02,
+                   fault_ok: bool = False) -> dict[str, Any]:
+        """Poll status until ``state``; return that status. Raises WaitTimeout, or RigFault if the
+        rig faults while waiting for another state (unless ``fault_ok``)."""
+        if state not in STATE_NAMES:
+            raise ValueError(f"state {state!r}: one of {', '.join(STATE_NAMES)}")
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.status()
+            if st["state"] == state:
+                return st
+            if st["state"] == "FAULT" and not fault_ok:
+                raise RigFault(st.get("fault"), st.get("fault_detail", ""))
+            if time.monotonic() > deadline:
+                raise WaitTimeout(f"{self.where()}: state {st['state']} after {timeout:g} s, "
+                                  f"waited for {state}")
+            time.sleep(poll)
+
+    def wait_alive(self, timeout: float | None = None) -> bool:
+        """True if the target's ``alive`` token is visible within ``timeout``."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            for r in self.session.liveliness().get(keys.alive(self.rig), timeout=0.5):
+                if r.ok is not None:
+                    return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.05)
+
+    # --- subscriptions ---------------------------------------------------------------------------
+
+    def subscribe_telemetry(self, callback: Callable[[Any], None],
+                            on_error: Callable[[Exception], None] | None = None) -> Subscription:
+        """``callback(batch)`` for each telemetry batch (protocol.messages.TelemetryBatch), in a zenoh
+        thread. A batch that fails to decode goes to ``on_error`` (default: dropped)."""
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                b = decode_telemetry(sample.payload.to_bytes())
+            except ProtocolError as exc:
+                if on_error:
+                    on_error(exc)
+                return
+            callback(b)
+
+        return Subscription(self.session.declare_subscriber(keys.telemetry(self.rig), cb))
+
+    def iter_telemetry(self, timeout: float = 1.0) -> Iterator[Any]:
+        """Yield telemetry batches; stops when none arrives for ``timeout`` s."""
+        q: queue.Queue = queue.Queue()
+        with self.subscribe_telemetry(q.put):
+            while True:
+                try:
+                    yield q.get(timeout=timeout)
+                except queue.Empty:
+                    return
+
+    def subscribe_status(self, callback: Callable[[dict], None]) -> Subscription:
+        def cb(sample: zenoh.Sample) -> None:
+            with contextlib.suppress(ProtocolError):
+                callback(decode_status(sample.payload.to_bytes()))
+
+        return Subscription(self.session.declare_subscriber(keys.status(self.rig), cb))
+
+    def subscribe_events(self, callback: Callable[[dict], None]) -> Subscription:
+        def cb(sample: zenoh.Sample) -> None:
+            with contextlib.suppress(ProtocolError):
+                callback(decode_event(sample.payload.to_bytes()))
+
+        return Subscription(self.session.declare_subscriber(keys.events(self.rig), cb))
+
+    def subscribe_alive(self, callback: Callable[[bool], None]) -> Subscription:
+        """``callback(True)`` when the target's token appears, ``callback(False)`` when it goes."""
+        def cb(sample: zenoh.Sample) -> None:
+            callback(sample.kind == zenoh.SampleKind.PUT)
+
+        return Subscription(self.session.liveliness().declare_subscriber(keys.alive(self.rig), cb))
+
+    # --- recording -------------------------------------------------------------------------------
+
+    def record(self, path: str | Path, duration: float | None = None, until_state: str | None = None,
+               metadata: Mapping[str, Any] | None = None,
+               progress: Callable[[float, str], None] | None = None,
+               stall: float = 2.0, started: threading.Event | None = None,
+               max_duration: float | None = None) -> dict[str, Any]:
+        """Record telemetry, status and events to an MCAP file until the first of:
+
+        - ``duration`` seconds of samples (target time) have been recorded;
+        - ``until_state``: a sample in that state follows a sample in another state (e.g. "ARMED"
+          after RUNNING: the trajectory's end), or any FAULT sample;
+        - the target's liveliness token goes (target gone) or no telemetry for ``stall`` s;
+        - ``max_duration`` wall seconds.
+
+        ``started`` is set once the recorder is subscribed (so a caller can then start the rig).
+        Returns ``{"path", "samples", "lost", "gaps", "end", "message", "first_seq", "last_seq"}``;
+        ``end`` is "duration" | "state" | "fault" | "target_lost" | "stalled" | "max_duration".
+        """
+        from host.record import Recorder
+
+        if duration is None and until_state is None and max_duration is None:
+            raise ValueError("record: give duration, until_state or max_duration")
+        if until_state is not None and until_state not in STATE_NAMES:
+            raise ValueError(f"until_state {until_state!r}: one of {', '.join(STATE_NAMES)}")
+        st = self.status()
+        wall0 = float(st["wall"]) - float(st["t"])
+        meta = {"rig_id": self.rig, "endpoint": self.connect, "controller": st.get("controller"),
+                "gains": st.get("gains"), "gains_version": st.get("gains_version"),
+                "trajectory": st.get("trajectory")}
+        with contextlib.suppress(RigError):
+            meta["rig_config"] = self.config().get("rig")
+        meta.update(metadata or {})
+        rec = Recorder(path, self.rig, wall0=wall0, metadata=meta)
+        done = threading.Event()
+        end: dict[str, str] = {}
+        want = STATE_NAMES.index(until_state) if until_state else None
+        info = {"t0": None, "last_rx": time.monotonic(), "prev_state": None}
+
+        def finish(kind: str, message: str) -> None:
+            if not end:
+                end["end"], end["message"] = kind, message
+                done.set()
+
+        def on_tel(b) -> None:
+            if done.is_set():
+                return
+            info["last_rx"] = time.monotonic()
+            rec.add_telemetry({"n": b.n, "fields": b.fields})
+            ts, states = b.fields["t"], b.fields["state"]
+            if info["t0"] is None:
+                info["t0"] = ts[0]
+            if progress is not None and duration:
+                progress(min(1.0, (ts[-1] - info["t0"]) / duration), "recording")
+            for s in states:
+                if s == 3 and info["prev_state"] is not None and info["prev_state"] != 3:
+                    finish("fault", "the rig went to FAULT")
+                prev = info["prev_state"]
+                if want is not None and s == want and prev is not None and prev != want:
+                    finish("state", f"state {until_state} reached")
+                info["prev_state"] = s
+            if duration is not None and ts[-1] - info["t0"] >= duration:
+                finish("duration", f"{duration:g} s recorded")
+
+        def on_alive(up: bool) -> None:
+            if not up:
+                finish("target_lost", f"target {self.where()} went away (liveliness token lost): "
+                                      "recording ends here, the file is complete up to the last sample")
+
+        subs = [self.subscribe_telemetry(on_tel), self.subscribe_status(rec.add_status),
+                self.subscribe_events(rec.add_event), self.subscribe_alive(on_alive)]
+        if started is not None:
+            started.set()
+        t_start = time.monotonic()
+        try:
+            while not done.wait(0.05):
+                now = time.monotonic()
+                if now - info["last_rx"] > stall:
+                    finish("stalled", f"no telemetry from {self.where()} for {stall:g} s")
+                elif max_duration is not None and now - t_start > max_duration:
+                    finish("max_duration", f"stopped after {max_duration:g} s wall time")
+        finally:
+            for s in subs:
+                s.close()
+            rec.close(end.get("end", "interrupted"))
+        return {"path": str(rec.path), "samples": rec.samples, "lost": rec.lost, "gaps": rec.gaps,
+                "end": end.get("end", "interrupted"), "message": end.get("message", ""),
+                "first_seq": rec.first_seq, "last_seq": rec.last_seq}
+
+    # --- experiment ------------------------------------------------------------------------------
+
+    def run_experiment(self, controller: str, gains: Mapping[str, float] | str | None,
+                       trajectory: str | Mapping,
+                       out_mcap: str | Path, plot_dir: str | Path | None = None,
+                       progress: Callable[[float, str], None] | None = None, force: bool = False,
+                       settle: float = 0.2) -> dict[str, Any]:
+        """One experiment: controller (+ gains) and trajectory pushed, arm, ``settle`` s holding,
+        start, record until the trajectory ends, disarm (valve to null), indices of the recording.
+
+        ``trajectory``: preset name, .toml/.csv path, or a spec mapping. The rig must be IDLE or
+        ARMED (disarmed first). Returns the ``analyze --json`` row plus ``samples``, ``lost``,
+        ``mcap``, ``plots``, ``end``, ``trajectory`` (the target's reply), ``gains``.
+        """
+        from host.analysis import plot_run
+
+        def step(frac: float, text: str) -> None:
+            if progress is not None:
+                progress(frac, text)
+
+        st = self.status()
+        if st["state"] == "RUNNING":
+            raise CommandRefused("run", "bad_state", "the rig is RUNNING another trajectory; stop it first")
+        if st["state"] == "FAULT":
+            raise CommandRefused("run", "bad_state",
+                                 f"the rig is in FAULT ({st.get('fault')}); reset it first")
+        if st["state"] == "ARMED":
+            self.disarm()
+        step(0.0, "controller")
+        ctl = self.set_controller(controller, gains)
+        step(0.0, "trajectory")
+        if isinstance(trajectory, Mapping):
+            tr = self.set_trajectory(spec=trajectory, force=force)
+            ref_name = str(tr["trajectory"].get("name", "spec"))
+        else:
+            tr = self.set_trajectory(str(trajectory), force=force)
+            ref_name = Path(str(trajectory)).stem if Path(str(trajectory)).suffix else str(trajectory)
+        info = tr["trajectory"]
+        duration = float(info["duration"])
+        fade = fade_in_of(info, trajectory)
+        started = threading.Event()
+        result: dict[str, Any] = {}
+        errors: list[BaseException] = []
+
+        meta = {"controller": controller, "gains": ctl.get("gains"), "trajectory": info,
+                "reference": ref_name,
+                "fade_in": fade, "feasibility": tr.get("feasibility")}
+        running = {"t0": None}
+
+        def recorder() -> None:
+            try:
+                result.update(self.record(out_mcap, until_state="ARMED", metadata=meta, started=started,
+                                          max_duration=duration + settle + 30.0))
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+                errors.append(exc)
+                started.set()
+
+        th = threading.Thread(target=recorder, name="hsa-record", daemon=True)
+        th.start()
+        started.wait(self.timeout)
+        if errors:
+            raise errors[0]
+        try:
+            step(0.0, "arm")
+            self.arm()
+            time.sleep(settle)
+            step(0.0, "start")
+            self.start()
+            running["t0"] = time.monotonic()
+            while th.is_alive():
+                th.join(0.1)
+                el = time.monotonic() - running["t0"]
+                step(min(1.0, el / duration) if duration > 0 else 1.0, "running")
+        finally:
+            if th.is_alive():  # an exception on our side: stop the rig before leaving
+                with contextlib.suppress(RigError):
+                    self.stop()
+                th.join(5.0)
+            try:
+                if self.status()["state"] in ("ARMED", "RUNNING"):
+                    self.disarm()
+            except RigError:
+                pass
+        if errors:
+            raise errors[0]
+        step(1.0, "analysis")
+        row = analyze_file(out_mcap, skip=fade)
+        plots = [str(p) for p in plot_run(row.pop("_data"), plot_dir, f"{controller} on {ref_name}")] \
+            if plot_dir is not None else []
+        row.update({"samples": result["samples"], "lost": result["lost"], "end": result["end"],
+                    "end_message": result["message"], "mcap": str(out_mcap), "plots": plots,
+                    "trajectory": info, "gains": ctl.get("gains")})
+        if result["end"] != "state":
+            row["warning"] = f"recording ended early: {result['message']}"
+        return row
+
+
+def fade_in_of(info: Mapping[str, Any], trajectory: Any) -> float:
+    """The trajectory's fade-in (s): from the target's reply if it says, else from loading the same
+    preset/file on the host (same loader), else 0."""
+    v = info.get("fade_in")
+    if isinstance(v, int | float) and math.isfinite(v):
+        return float(v)
+    if isinstance(trajectory, str | Path):
+        try:
+            from target.control.trajectory import load_trajectory
+
+            return float(getattr(load_trajectory(str(trajectory)), "fade_in", 0.0))
+        except Exception:  # noqa: BLE001 - not loadable here: no fade-in known
+            return 0.0
+    if isinstance(trajectory, Mapping):
+        f = trajectory.get("fade_in")
+        return float(f) if isinstance(f, int | float) else 0.0
+    return 0.0
+
+
+def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
+    """The indices of a recording (``sim --json`` row keys) over its RUNNING samples after the
+    fade-in (``skip``; default: the ``fade_in`` of the run metadata, else 0). The row also has
+    ``samples``, ``evaluated``, ``lost``, ``complete``, ``skip_s`` and ``_data`` (the columns)."""
+    from host.analysis import evaluation_mask, indices_of_run
+    from host.record import read_recording
+
+    rec = read_recording(path)
+    run = rec.run
+    if skip is None:
+        f = run.get("fade_in")
+        skip = float(f) if isinstance(f, int | float) else 0.0
+    if rec.samples == 0:
+        raise ValueError(f"{path}: no telemetry samples")
+    idx = indices_of_run(rec.data, skip=skip)
+    rig_cfg = run.get("rig_config")
+    rig_name = rig_cfg.get("name") if isinstance(rig_cfg, Mapping) else run.get("rig")
+    return {"rig": rig_name, "reference": run.get("reference") or _traj_name(run.get("trajectory")),
+            "controller": run.get("controller"), **idx, "paper": None,
+            "rig_id": run.get("rig_id", run.get("rig")), "samples": rec.samples,
+            "evaluated": int(evaluation_mask(rec.data, skip).sum()), "skip_s": skip, "lost": rec.lost,
+            "gaps": len(rec.gaps), "complete": rec.complete, "truncated_reason": rec.truncated_reason,
+            "_data": rec.data}
+
+
+def _traj_name(t: Any) -> str | None:
+    return t.get("name") if isinstance(t, Mapping) else None
+
+
+def decode_any(payload: bytes) -> dict[str, Any]:
+    """Decode a msgpack map (for tools that inspect raw replies)."""
+    return decode(payload)
