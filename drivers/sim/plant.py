@@ -28,24 +28,29 @@ Model (paper Eqs. 1-3 with the rig's ``[sim]`` section made real)::
 Integration (the pressure equation is stiff: 4 beta / V_t ~ 3e13 Pa/m^3 times dQ_L/dp_L, which grows
 without bound as p_L -> p_s; the friction band adds a stiff velocity term): each call of
 :meth:`step` splits ``dt`` into ``n = ceil(dt / max_substep)`` equal substeps (default max_substep =
-0.2 ms, 5 substeps per 1 ms cycle). One substep is a semi-implicit (symplectic) Euler step of the
-hydraulic oscillator:
+0.2 ms, 5 substeps per 1 ms cycle) of a velocity-Verlet (kick-drift-kick, leapfrog) scheme for the
+hydraulic oscillator, with the stiff self-terms made implicit just where they are stiff:
 
-1. spool: exact discretisation (2x2 matrix exponential, precomputed per substep length) with u held;
-   the flow uses the spool's mean over the substep.
-2. velocity: linearly implicit Euler, explicit in p_L, implicit in the viscous + friction slope
-   (Jacobian B + (F_c + F_s e^..) (1 - tanh^2) / v_band), so any friction band is stable.
-3. position: y += h v_new, then the end-stop rule.
-4. pressure: fully implicit Euler in p_L with v_new, solved in closed form: with w = sqrt(P_s - s p),
-   s = sign(x_v), the update is the quadratic a w^2 + b w + c0 = 0 (root taken in the cancellation-
-   free form w = -2 c0 / (b + sqrt(b^2 - 4 a c0))). Implicit Euler is L-stable, so the square-root
-   singularity at p_L -> p_s and a stopped piston pressurising its chamber are both unconditionally
-   stable and p_L approaches p_s monotonically instead of overshooting it.
+1. kick: v over h/2 at the ends of dt and over h between substeps (fused half kicks), with the viscous
+   + friction slope J = B + (F_c + F_s e^..)(1 - tanh^2) / v_band handled by a linearised theta-method
+   (theta = 1/2, i.e. trapezoidal and second order, while z = h J / m <= 2; theta = 1 - 1/z beyond,
+   so the amplification factor never goes negative: no ringing however narrow the band).
+2. drift: y over h with the mid-substep velocity, then the end-stop rule.
+3. spool: exact discretisation (2x2 matrix exponential, precomputed per substep length) with u held;
+   the flow uses the spool's mean over the substep (Simpson).
+4. pressure: theta-method in p_L over h with the mid-substep velocity (theta = 1/2 while the local
+   stiffness z_p = c (k_t |x_v| / (2 sqrt(P_s - s p_L)) + C_t) <= 2, then theta = 1 - 1/z_p -> 1:
+   implicit Euler, L-stable, at the square-root singularity), solved in closed form: with
+   w = sqrt(P_s - s p), s = sign(x_v), the update is the quadratic a w^2 + b w + c0 = 0, root taken in
+   the cancellation-free form w = -2 c0 / (b + sqrt(b^2 - 4 a c0)) >= 0. So p_L never passes p_s
+   through the valve, and a blocked piston pressurises its chamber monotonically.
 
-Symplectic Euler keeps the lightly damped hydraulic oscillation (~110-125 Hz on the bench rig)
-neither growing nor decaying artificially; its frequency error is (w_h h)^2 / 24 ~ 0.1 % at 0.2 ms.
-The scheme is first order overall; tests/test_plant.py checks it against an independent RK4 at a
-20x finer step (tolerances stated there) and checks the natural frequency, steady state and stops.
+Accuracy (tests/test_plant.py, against an independent RK4 at a 20x finer step, bench rig, two-tone u
+of 1.3 V peak, ~110 mm and ~2.3 m/s peaks): without friction the scheme is second order (0.7 um,
+0.4 mm/s, 5 kPa at 0.2 ms; 4x smaller per halving). With friction the error is dominated by velocity
+reversals: the tanh band is crossed in ~20 us, which a fixed substep does not resolve, giving a
+velocity error up to about (F_c + F_s) h / m per reversal (~2 mm/s on the bench rig; ~6 um, ~40 kPa
+overall). ``max_substep=1e-4`` halves that at twice the cost.
 
 Cost: scalar ``math`` only, locals in the loop, no allocation in :meth:`step`; bench/bench_plant.py
 prints the microseconds per 1 ms step.
@@ -227,32 +232,32 @@ class Plant:
         Q0, Q1, wq, phq = self.Q0, self.Q1, self.wq, self.phq
         sin, tanh, exp, sqrt = math.sin, math.tanh, math.exp, math.sqrt
         fric = Fc > 0.0 or Fs > 0.0
+        inv_m = 1.0 / m
         # slow drift: beta at the step midpoint
-        beta = self.beta * (1.0 + self.drift * math.sin(self.wb * (t + 0.5 * dt) + self.phb))
+        beta = self.beta * (1.0 + self.drift * sin(self.wb * (t + 0.5 * dt) + self.phb))
         c = h * 4.0 * beta / self.Vt
-        ca = 1.0 + c * Ct
-        ck = c * kt
-        hm = h / m
         xv = u
         if spool is not None:
             e00, e01, e10, e11, g0, g1 = spool
             e, ed = self.u_applied - u, self.xv_rate
+        hk = 0.5 * h  # kick length: half at the ends of dt, full in between (fused half kicks)
+        tk = t
         for k in range(n):
-            tm = t + (k + 0.5) * h
-            f = F0 + F1 * sin(wf * tm + phf)
-            q = Q0 + Q1 * sin(wq * tm + phq)
-            if spool is not None:
-                xv = u + g0 * e + g1 * ed  # mean spool position over the substep
-                e, ed = e00 * e + e01 * ed, e10 * e + e11 * ed
-            # velocity: linearly implicit in the viscous + friction slope
+            # --- kick: v over hk at time tk, theta-linearised in viscous + friction slope (Eq. 1)
+            f = F0 + F1 * sin(wf * tk + phf)
             if fric:
                 x = v * inv_vs
                 st = Fc + Fs * exp(-x * x)
                 th = tanh(v * inv_band)
-                jac = B + st * (1.0 - th * th) * inv_band
-                v = v + hm * (A * p - B * v - st * th - f) / (1.0 + hm * jac)
+                z = hk * inv_m * (B + st * (1.0 - th * th) * inv_band)
+                dv = hk * inv_m * (A * p - B * v - st * th - f)
             else:
-                v = v + hm * (A * p - B * v - f) / (1.0 + hm * B)
+                z = hk * inv_m * B
+                dv = hk * inv_m * (A * p - B * v - f)
+            v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
+            if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
+                v = 0.0  # pressed into a stop: the stop force balances
+            # --- drift: position over h with the mid-substep velocity
             y += h * v
             if y > hs:
                 y = hs
@@ -262,31 +267,58 @@ class Plant:
                 y = -hs
                 if v < 0.0:
                     v = 0.0
-            # pressure: implicit Euler, closed form in w = sqrt(p_s - s p)
+            # --- spool (exact) and load pressure over h (Eqs. 2-3), theta-method in p_L
+            if spool is not None:
+                xv = u + g0 * e + g1 * ed  # mean spool position over the substep
+                e, ed = e00 * e + e01 * ed, e10 * e + e11 * ed
+            q = Q0 + Q1 * sin(wq * (tk + 0.5 * h) + phq)
             r = p + c * (q - A * v)
             if xv == 0.0:
-                p = r / ca
+                cl = c * Ct
+                th_p = 0.5 if cl <= 2.0 else 1.0 - 1.0 / cl
+                p = (r - (1.0 - th_p) * cl * p) / (1.0 + th_p * cl)
             else:
                 if xv > 0.0:
-                    c0 = r - ca * ps
-                    b = ck * xv
-                    if c0 < 0.0:
-                        w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
-                        p = ps - w * w
-                    else:
-                        p = r / ca
+                    sg, ax, dp0 = 1.0, xv, ps - p
                 else:
-                    c0 = -r - ca * ps
-                    b = -ck * xv
-                    if c0 < 0.0:
-                        w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
-                        p = w * w - ps
-                    else:
-                        p = r / ca
+                    sg, ax, dp0 = -1.0, -xv, ps + p
+                if dp0 > 0.0:
+                    w0 = sqrt(dp0)
+                    z = c * (kt * ax * 0.5 / w0 + Ct)  # local stiffness of the self terms
+                    th_p = 0.5 if z <= 2.0 else 1.0 - 1.0 / z
+                    r += (1.0 - th_p) * c * (kt * xv * w0 - Ct * p)
+                else:
+                    th_p = 1.0
+                ct = c * th_p
+                ca = 1.0 + ct * Ct
+                c0 = sg * r - ca * ps
+                if c0 < 0.0:
+                    b = ct * kt * ax
+                    w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
+                    p = sg * (ps - w * w)
+                else:
+                    p = r / ca
             if p > ps:
                 p = ps
             elif p < -ps:
                 p = -ps
+            tk = t + (k + 1) * h
+            hk = h
+        # --- closing half kick at t + dt: v synchronised with y and p_L again
+        f = F0 + F1 * sin(wf * tk + phf)
+        hk = 0.5 * h
+        if fric:
+            x = v * inv_vs
+            st = Fc + Fs * exp(-x * x)
+            th = tanh(v * inv_band)
+            z = hk * inv_m * (B + st * (1.0 - th * th) * inv_band)
+            dv = hk * inv_m * (A * p - B * v - st * th - f)
+        else:
+            z = hk * inv_m * B
+            dv = hk * inv_m * (A * p - B * v - f)
+        v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
+        if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
+            v = 0.0
         if spool is not None:
             self.u_applied = u + e
             self.xv_rate = ed
