@@ -1,0 +1,162 @@
+"""Adaptive super-twisting sliding mode controller with ESO compensation, paper Eqs. 18-22.
+
+Errors (Eq. 18) and surface (Eq. 19) as in :mod:`target.control.smc`: z1 = y - x_d,
+z2 = x2_hat - x_d', z3 = x3_hat - x_d'', s = k1 z1 + k2 z2 + z3 (m/s^2).
+
+Law, Eq. 21 CORRECTED (DESIGN.md, known slips):
+
+    u  = (1/f1) [ f2(x2_hat) + f3(x3_hat) + x_d''' - k1 z2 - k2 z3 - x4_hat
+                  - alpha |s|^(1/2) sat(s/phi) + v ]
+    v' = -beta sat(s/phi),   beta = 2 epsilon alpha
+
+- Eq. 20 gives s' = k1 z2 + k2 z3 + z3', so the term is -k1 z2 (Eq. 21 prints -k1 z1);
+- the feedforward is x_d''' (Eq. 21's overset symbol), the derivative of z3's reference;
+- the ESO's estimate x4_hat of the lumped disturbance d(t) (Eq. 7) is subtracted to compensate it
+  (the paper's core idea, missing from the printed Eq. 21);
+- Eq. 21 prints the integral term as -int theta/2 sign(s); Eq. 22's super-twisting law is that of
+  Shtessel, Taleb and Plestan, "A novel adaptive-gain supertwisting sliding mode controller",
+  Automatica 48 (2012): v' = -beta sign(s) with beta = 2 epsilon alpha. The paper's "theta = 5" in its
+  gain list is that epsilon;
+- sign() is replaced by sat(s/phi), boundary layer width phi (a gain; Section 3 says saturation is
+  used but gives no width).
+With the nominal model and a perfect x4_hat: s' = -alpha |s|^(1/2) sat(s/phi) + v.
+
+Adaptive gain, Eq. 22 as in Shtessel et al. 2012:
+
+    alpha' = omega1 sqrt(gamma1 / 2) sign(|s| - mu)   while alpha > alpha_min
+    alpha' = eta (> 0)                                 when alpha <= alpha_min
+
+and alpha is clamped to [alpha_min, alpha_max]. The paper prints the rate as gamma1 sqrt(omega/2)
+(3.46 1/s with its gamma1 = 2, omega = 6): we use Shtessel's omega1 sqrt(gamma1/2) (6 1/s with the
+same numbers), the law the paper cites. The paper's "v = 2" is mu (the band |s| < mu where alpha
+decreases); its k3 = 2e2 appears nowhere in Eq. 21 and is read as the initial alpha (alpha0).
+
+Discrete time: v and alpha are integrated by forward Euler at the control period. Anti-windup: when
+the applied u was clamped (differs from the computed u by more than 1e-3 u_max), the v step that would
+push u further into the limit is skipped, and alpha does not grow.
+
+f1 depends on sign(u) (Eq. 4); f1 > 0, so sign(u) = sign of the bracket, which is what f1 uses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+from target.control.base import GainError, GainSpec, Measurement, Reference
+from target.control.model import NominalModel
+from target.control.smc import ESO_GAINS, ESOController
+
+_ALPHA_UNIT = "m^0.5/s^2"  # alpha |s|^(1/2) is m/s^3 with s in m/s^2
+
+
+class ASTSMC(ESOController):
+    name = "astsmc"
+    GAINS = {
+        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 2e3"),
+        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 6e2"),
+        "alpha0": GainSpec(0.0, 1e9, _ALPHA_UNIT, "initial alpha; paper k3 = 2e2 read as alpha0"),
+        "alpha_min": GainSpec(0.0, 1e9, _ALPHA_UNIT, "lower bound alpha_m, Shtessel 2012 (not in the paper)"),
+        "alpha_max": GainSpec(0.0, 1e9, _ALPHA_UNIT, "upper clamp of alpha (not in the paper)"),
+        "gamma1": GainSpec(0.0, 1e12, "", "adaptation constant gamma1 (Eq. 22); paper 2"),
+        "omega1": GainSpec(0.0, 1e9, _ALPHA_UNIT + "/s", "adaptation constant omega1 (Eq. 22); paper 6"),
+        "epsilon": GainSpec(0.0, 1e6, "1/s", "beta = 2 epsilon alpha (Eq. 22); paper theta = 5"),
+        "mu": GainSpec(0.0, 1e9, "m/s^2", "adaptation band |s| < mu (Eq. 22); paper v = 2"),
+        "eta": GainSpec(0.0, 1e12, _ALPHA_UNIT + "/s", "alpha rate when alpha <= alpha_min (Shtessel 2012)"),
+        "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)"),
+        **ESO_GAINS,
+    }
+
+    __slots__ = ("k1", "k2", "alpha0", "alpha_min", "alpha_max", "rate", "two_eps_dt", "mu", "eta_dt",
+                 "inv_phi", "alpha", "v", "_s", "_sat")
+
+    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
+        super().__init__(model, gains, dt, u_max)
+        self._s = 0.0
+        self._sat = 0.0
+        self.v = 0.0
+        self._apply_gains(self.gains)
+        self.alpha = self.alpha0
+
+    @classmethod
+    def validate_gains(cls, gains: Mapping[str, object], partial: bool = True,
+                       base: Mapping[str, float] | None = None) -> dict[str, float]:
+        out = super().validate_gains(gains, partial, base)
+        if {"alpha_min", "alpha0", "alpha_max"} <= set(out):
+            lo, a0, hi = out["alpha_min"], out["alpha0"], out["alpha_max"]
+            if not lo <= hi:
+                raise GainError(f"{cls.name}: gain 'alpha_max' = {hi:g} is below alpha_min = {lo:g}")
+            if not lo <= a0 <= hi:
+                raise GainError(f"{cls.name}: gain 'alpha0' = {a0:g} is outside "
+                                f"[alpha_min, alpha_max] = [{lo:g}, {hi:g}]")
+        return out
+
+    def _apply_gains(self, new: dict[str, float]) -> None:
+        super()._apply_gains(new)
+        dt = self.dt
+        self.k1, self.k2 = new["k1"], new["k2"]
+        self.alpha0, self.alpha_min, self.alpha_max = new["alpha0"], new["alpha_min"], new["alpha_max"]
+        self.rate = new["omega1"] * math.sqrt(new["gamma1"] / 2.0) * dt  # Shtessel 2012, per period
+        self.two_eps_dt = 2.0 * new["epsilon"] * dt  # beta dt = 2 epsilon alpha dt
+        self.mu = new["mu"]
+        self.eta_dt = new["eta"] * dt
+        self.inv_phi = 1.0 / new["phi"]
+        if hasattr(self, "alpha"):  # bumpless: keep alpha, only inside the new bounds
+            self.alpha = min(self.alpha_max, max(self.alpha_min, self.alpha))
+
+    def reset(self, m: Measurement) -> None:
+        self._reset_common(m)
+        self._s = 0.0
+        self._sat = 0.0
+        self.v = 0.0
+        self.alpha = self.alpha0
+
+    def step(self, m: Measurement, r: Reference) -> float:
+        eso = self.eso
+        eso.update(m.y, self._w)
+        x2, x3, x4 = eso.x2, eso.x3, eso.x4
+        self._pL, self._ps = m.p_L, m.p_s
+        h = self.h  # dt/2 with half_step, else 0: states and reference taken at t + h (first order)
+        j = r.j
+        z1 = m.y - r.x + h * (x2 - r.v)
+        x2 += h * x3
+        z2 = x2 - r.v - h * r.a
+        z3 = x3 - r.a - h * j
+        k1 = self.k1
+        k2 = self.k2
+        s = k1 * z1 + k2 * z2 + z3  # Eq. 19
+        self._s = s
+        q = s * self.inv_phi
+        sat = 1.0 if q > 1.0 else -1.0 if q < -1.0 else q
+        self._sat = sat
+        n = (self.a2 * x2 + self.a3 * x3 + j - k1 * z2 - k2 * z3 - x4
+             - self.alpha * math.sqrt(abs(s)) * sat + self.v)  # Eq. 21 corrected
+        drop = m.p_s - m.p_L if n >= 0.0 else m.p_s + m.p_L  # sign(u) = sign(n) since f1 > 0
+        md = self.min_drop
+        u = n / (self.c1 * math.sqrt(drop if drop > md else md))
+        self._u_raw = u
+        return u
+
+    def applied(self, u: float) -> None:
+        self._observer_input(u)
+        over = self._u_raw - u
+        clamped = over > self._tol or over < -self._tol
+        a = self.alpha
+        dv = -self.two_eps_dt * a * self._sat  # v' = -beta sat(s/phi), beta = 2 epsilon alpha
+        # v enters u with a + sign: skip a step that pushes u further into the limit it hit
+        if not ((over > self._tol and dv > 0.0) or (over < -self._tol and dv < 0.0)):
+            self.v += dv
+        if a > self.alpha_min:  # Eq. 22 (Shtessel 2012)
+            if abs(self._s) > self.mu:
+                if not clamped:
+                    a += self.rate
+            else:
+                a -= self.rate
+        else:
+            a += self.eta_dt
+        lo, hi = self.alpha_min, self.alpha_max
+        self.alpha = lo if a < lo else hi if a > hi else a
+
+    def signals(self) -> tuple[float, ...]:
+        e = self.eso
+        return (e.x1, e.x2, e.x3, e.x4, self._s, self.alpha)

@@ -1,0 +1,210 @@
+"""Extended state observer, paper Eq. 8, with the corrected gains of Eq. 11.
+
+Extended model (Eq. 7): x1' = x2, x2' = x3, x3' = f1 u - f2(x2) - f3(x3) + x4, x4' = d'(t), where x4
+is the lumped disturbance d(t) of Eq. 6 (plus, in practice, every model error f~ of Eq. 9).
+
+Observer (Eq. 8), with e1 = y - x1_hat (y measured):
+
+    x1_hat' = x2_hat + beta1 e1
+    x2_hat' = x3_hat + beta2 e1
+    x3_hat' = f1(p_L, p_s, sign u) u - f2(x2_hat) - f3(x3_hat) + x4_hat + beta3 e1
+    x4_hat' = beta4 e1
+
+Gains, Eq. 11 CORRECTED: beta1 = 4 w0, beta2 = 6 w0^2, beta3 = 4 w0^3, beta4 = w0^4, the coefficients
+of (s + w0)^4 (Eq. 10), so that A - L C (A the chain of integrators of Eq. 9) has all four poles at
+-w0. The paper prints beta2 = -6 w0^2 and beta4 = -4 w0^4: typos (a negative beta2 or beta4 makes
+A - L C unstable; 4 w0^4 is not a coefficient of (s + w0)^4).
+
+Not in the paper (option ``matched=True``): with the model's own terms f2 = a2 x2_hat and
+f3 = a3 x3_hat inside the observer, its error dynamics are A_m - L C, where A_m has -a2, -a3 in row 3
+(Eq. 9 assumes the chain of integrators A). Their characteristic polynomial is
+
+    s^4 + (b1 + a3) s^3 + (b2 + a3 b1 + a2) s^2 + (b3 + a3 b2 + a2 b1) s + b4,
+
+so Eq. 11's gains put the poles off -w0: a quadruple root is sensitive, and on the bench rig
+(a2 = 6.1e5 1/s^2) at w0 = 2000 rad/s they land at -3830, -1792 +- 1831j and -636 rad/s. With
+``matched=True`` the gains are chosen so that this polynomial is exactly (s + w0)^4:
+b1 = 4 w0 - a3, b2 = 6 w0^2 - a2 - a3 b1, b3 = 4 w0^3 - a3 b2 - a2 b1, b4 = w0^4 (Eq. 11 when
+a2 = a3 = 0). ``matched=False`` is Eq. 11 (corrected) as the paper means it.
+
+Discretisation (not in the paper, which is continuous-time). f2 and f3 are linear in the estimates,
+so Eq. 7 is a linear system in x driven by w = f1(p_L, p_s, sign u) u, and the D/A holds u over the
+period. The continuous observer cannot be discretised exactly from samples of y: its high-gain
+injection (beta4 = w0^4 = 1.6e13 at w0 = 2000 rad/s) multiplies whatever shape one assumes for y
+between samples; at 1 kHz that alone gives x4_hat errors of ~2e4 m/s^3 on an exact plant. So the
+MODEL is discretised exactly (zero-order hold on w: Phi = exp(A_m dt), Gamma = int exp(A_m t) dt B,
+matrix exponential computed once with numpy at init and on a w0 change) and the observer is its
+discrete "current" form, which uses the sample y[k] in the estimate of the same cycle:
+
+    predict  x_bar[k] = Phi x_hat[k-1] + Gamma w[k-1]
+    correct  x_hat[k] = x_bar[k] + L (y[k] - x_bar1[k])
+
+with L placed (Ackermann) so that the error matrix (I - L C) Phi has the poles z = exp(-w0 dt), four
+times: the exact image of Eq. 10's (s + w0)^4. Stable for any w0 * dt; exact (error -> 0) for the
+sampled linear plant with constant d. For dt -> 0, L / dt -> the continuous gains (beta1..beta4)
+(tested). With ``matched=False`` L is placed for the paper's chain of integrators A (the discrete
+counterpart of Eq. 11's gains; poles then move as described above), with ``matched=True`` for A_m
+(poles exactly at exp(-w0 dt)). The per-step update is scalar Python float arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from target.control.model import NominalModel
+
+
+def expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with a Taylor series (small, well-scaled matrices).
+
+    Accurate to a few ulps for ||m|| up to hundreds; callers balance their matrices first.
+    """
+    m = np.asarray(m, dtype=float)
+    norm = float(np.max(np.sum(np.abs(m), axis=1)))
+    k = max(0, int(math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0)
+    a = m / (2.0 ** k)
+    n = a.shape[0]
+    out = np.eye(n)
+    term = np.eye(n)
+    for i in range(1, 30):
+        term = term @ a / i
+        out = out + term
+        if float(np.max(np.abs(term))) < 1e-18 * max(1.0, float(np.max(np.abs(out)))):
+            break
+    for _ in range(k):
+        out = out @ out
+    return out
+
+
+def eso_gains(w0: float) -> tuple[float, float, float, float]:
+    """Eq. 11 corrected: the coefficients of (s + w0)^4 = s^4 + 4 w0 s^3 + 6 w0^2 s^2 + 4 w0^3 s + w0^4."""
+    return 4.0 * w0, 6.0 * w0 ** 2, 4.0 * w0 ** 3, w0 ** 4
+
+
+def matched_gains(model: NominalModel, w0: float) -> tuple[float, float, float, float]:
+    """Gains putting the poles of A_m - L C (the observer with f2, f3 of the model) at (s + w0)^4."""
+    a2, a3 = model.a2, model.a3
+    b1 = 4.0 * w0 - a3
+    b2 = 6.0 * w0 ** 2 - a2 - a3 * b1
+    b3 = 4.0 * w0 ** 3 - a3 * b2 - a2 * b1
+    return b1, b2, b3, w0 ** 4
+
+
+def observer_matrices(model: NominalModel, w0: float, matched: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous observer x_hat' = F x_hat + g_w w + g_y y (Eq. 8 with f2, f3 linear)."""
+    b1, b2, b3, b4 = matched_gains(model, w0) if matched else eso_gains(w0)
+    f = np.array([[-b1, 1.0, 0.0, 0.0],
+                  [-b2, 0.0, 1.0, 0.0],
+                  [-b3, -model.a2, -model.a3, 1.0],
+                  [-b4, 0.0, 0.0, 0.0]])
+    g_w = np.array([0.0, 0.0, 1.0, 0.0])
+    g_y = np.array([b1, b2, b3, b4])
+    return f, g_w, g_y
+
+
+def model_matrices(model: NominalModel) -> tuple[np.ndarray, np.ndarray]:
+    """Extended model Eq. 7 with f2, f3 linear: x' = A_m x + B w, x = (x1, x2, x3, x4), w = f1 u."""
+    a_m = np.array([[0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                    [0.0, -model.a2, -model.a3, 1.0],
+                    [0.0, 0.0, 0.0, 0.0]])
+    return a_m, np.array([0.0, 0.0, 1.0, 0.0])
+
+
+def _zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation, computed in balanced coordinates x = D xi, D = diag(1, c, c^2, c^3),
+    c = 1/dt, where every entry of the scaled matrix is O(1) (a2 dt^2 = 0.6 on the bench rig)."""
+    c = 1.0 / dt
+    d = np.array([1.0, c, c * c, c ** 3])
+    m = np.zeros((5, 5))
+    m[:4, :4] = a * d[None, :] / d[:, None] * dt
+    m[:4, 4] = b / d * dt
+    e = expm(m)
+    return e[:4, :4] * d[:, None] / d[None, :], e[:4, 4] * d
+
+
+def discrete_gain(model: NominalModel, w0: float, dt: float, matched: bool = False) -> np.ndarray:
+    """Current-estimator gain L: eigenvalues of (I - L C) Phi_g all at exp(-w0 dt) (Ackermann on the
+    pair (Phi_g, C Phi_g)); Phi_g from A_m (matched) or from the chain of integrators (Eq. 9's A)."""
+    a_m, b = model_matrices(model)
+    if not matched:
+        a_m = a_m.copy()
+        a_m[2, 1] = a_m[2, 2] = 0.0
+    phi, _ = _zoh(a_m, b, dt)
+    # balanced: xi = D^-1 x with D = diag(1, c, c^2, c^3), c = 1/dt
+    c = 1.0 / dt
+    d = np.array([1.0, c, c * c, c ** 3])
+    ph = phi * d[None, :] / d[:, None]
+    cc = ph[0, :]  # C Phi (C = e1) in balanced coordinates
+    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(4)])
+    z0 = math.exp(-w0 * dt)
+    coef = np.poly([z0] * 4)  # (z - z0)^4
+    p_of = sum(coef[i] * np.linalg.matrix_power(ph, 4 - i) for i in range(5))
+    l_bal = p_of @ np.linalg.solve(obs, np.array([0.0, 0.0, 0.0, 1.0]))
+    return l_bal * d
+
+
+def discretise(model: NominalModel, w0: float, dt: float, matched: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x_hat[k] = M x_hat[k-1] + N w[k-1] + L y[k], M = (I - L C) Phi, N = (I - L C) Gamma."""
+    a_m, b = model_matrices(model)
+    phi, gam = _zoh(a_m, b, dt)
+    lg = discrete_gain(model, w0, dt, matched)
+    ilc = np.eye(4)
+    ilc[:, 0] -= lg
+    return ilc @ phi, ilc @ gam, lg
+
+
+class ESO:
+    """The observer of Eq. 8 (gains Eq. 11 corrected), exactly discretised, one step per cycle.
+
+    Use: ``reset(y)`` at rest, then each cycle ``update(y, w_prev)`` with ``w_prev = f1 * u`` of the
+    command applied over the last period (the controller computes it in ``applied``). ``x_hat`` is
+    (x1..x4) in m, m/s, m/s^2, m/s^3.
+    """
+
+    __slots__ = ("model", "dt", "w0", "matched", "x1", "x2", "x3", "x4", "_c")
+
+    def __init__(self, model: NominalModel, w0: float, dt: float, matched: bool = False) -> None:
+        self.model = model
+        self.dt = float(dt)
+        self.matched = bool(matched)
+        self.w0 = 0.0
+        self.x1 = self.x2 = self.x3 = self.x4 = 0.0
+        self._c: tuple[float, ...] = ()
+        self.set_bandwidth(w0)
+
+    def set_bandwidth(self, w0: float, matched: bool | None = None) -> None:
+        """Recompute the discrete matrices for bandwidth ``w0`` (rad/s); the estimates are kept."""
+        w0 = float(w0)
+        if not (math.isfinite(w0) and w0 > 0.0):
+            raise ValueError(f"ESO bandwidth w0 must be finite and > 0, got {w0!r}")
+        matched = self.matched if matched is None else bool(matched)
+        mm, nn, ll = discretise(self.model, w0, self.dt, matched)
+        c = tuple(float(v) for v in (*mm.ravel(), *nn, *ll))
+        if not all(math.isfinite(v) for v in c):
+            raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
+        self._c = c
+        self.w0 = w0
+        self.matched = matched
+
+    def reset(self, y: float) -> None:
+        """At rest at position y: x_hat = (y, 0, 0, 0)."""
+        self.x1, self.x2, self.x3, self.x4 = float(y), 0.0, 0.0, 0.0
+
+    @property
+    def x_hat(self) -> tuple[float, float, float, float]:
+        return (self.x1, self.x2, self.x3, self.x4)
+
+    def update(self, y: float, w: float) -> None:
+        """Advance one period to the current sample y; ``w = f1 u`` held over the period (m/s^3)."""
+        (p11, p12, p13, p14, p21, p22, p23, p24, p31, p32, p33, p34, p41, p42, p43, p44,
+         w1, w2, w3, w4, l1, l2, l3, l4) = self._c
+        x1, x2, x3, x4 = self.x1, self.x2, self.x3, self.x4
+        self.x1 = p11 * x1 + p12 * x2 + p13 * x3 + p14 * x4 + w1 * w + l1 * y
+        self.x2 = p21 * x1 + p22 * x2 + p23 * x3 + p24 * x4 + w2 * w + l2 * y
+        self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + w3 * w + l3 * y
+        self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + w4 * w + l4 * y

@@ -1,0 +1,141 @@
+"""Sliding mode controller of the paper's comparison, Eq. 37 (corrected as Eq. 21), on ESO states.
+
+Errors (Eq. 18) z1 = y - x_d, z2 = x2_hat - x_d', z3 = x3_hat - x_d''; surface (Eq. 19)
+s = k1 z1 + k2 z2 + z3 (m/s^2). Only y is measured, so x2, x3 come from this controller's own ESO
+(Eq. 8, :mod:`target.control.eso`); z1 uses the measured y.
+
+Law (Eq. 37 as printed: u = (1/f1)[f2 + f3 + x_d'' - k1 z1 - k2 z3 - k3 sign(s)]), CORRECTED:
+
+    u = (1/f1) [ f2(x2_hat) + f3(x3_hat) + x_d''' - k1 z2 - k2 z3 - k3 sat(s/phi) ]
+
+- by Eq. 20, s' = k1 z2 + k2 z3 + z3', so the term is -k1 z2 (the printed -k1 z1 is a slip) and the
+  feedforward is the third derivative x_d''' (z3' = x3' - x_d'''), not the second;
+- sign(s) is replaced by sat(s/phi), boundary layer of width phi (a gain, m/s^2), so u is continuous;
+- no x4_hat compensation: that is the ASTSMC's addition (Eq. 21); the ESO's x4_hat is still
+  published in telemetry.
+With the nominal model, s' = -k3 sat(s/phi) + d: inside the layer s decays at the rate k3/phi, and
+on s = 0 the error obeys z1'' + k2 z1' + k1 z1 = 0.
+
+f1 depends on sign(u) (Eq. 4); f1 > 0, so sign(u) = sign of the bracket, which is what f1 uses.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+from target.control.base import Controller, GainError, GainSpec, Measurement, Reference
+from target.control.eso import ESO
+from target.control.model import NominalModel
+
+ESO_GAINS = {
+    "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)"),
+    "eso_matched": GainSpec(0.0, 1.0, "", "0: Eq. 11 gains (corrected); 1: gains placing the poles of the "
+                                         "observer with the model's f2, f3 at (s + w0)^4 (see eso.py)"),
+    "half_step": GainSpec(0.0, 1.0, "", "1: evaluate the law at t + dt/2 (first-order prediction), "
+                                       "compensating the zero-order hold's half-period lag; 0: at t"),
+}
+_FLAGS = ("eso_matched", "half_step")
+
+
+class ESOController(Controller):
+    """Common part of the model-based controllers: own ESO, f1 of the applied command as its input."""
+
+    __slots__ = ("model", "eso", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw", "_tol")
+
+    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
+        super().__init__(gains, dt, u_max)
+        self.model = model
+        self.c1, self.a2, self.a3, self.min_drop = model.c1, model.a2, model.a3, model.min_drop
+        self.eso = ESO(model, self.gains["w0"], self.dt, matched=self.gains["eso_matched"] >= 0.5)
+        self._w = 0.0  # f1 u of the command applied over the last period (ESO input, m/s^3)
+        self._pL = 0.0
+        self._ps = 0.0
+        self._u_raw = 0.0
+        self._tol = 1e-3 * self.u_max  # a written u further than this from the computed one was clamped
+
+    @classmethod
+    def validate_gains(cls, gains: Mapping[str, object], partial: bool = True,
+                       base: Mapping[str, float] | None = None) -> dict[str, float]:
+        out = super().validate_gains(gains, partial, base)
+        for k in _FLAGS:
+            if out.get(k, 0.0) not in (0.0, 1.0):
+                raise GainError(f"{cls.name}: gain {k!r} must be 0 or 1, got {out[k]:g}")
+        return out
+
+    def _apply_gains(self, new: dict[str, float]) -> None:
+        old = self.gains
+        if hasattr(self, "eso") and (new["w0"] != old["w0"] or new["eso_matched"] != old["eso_matched"]):
+            self.eso.set_bandwidth(new["w0"], new["eso_matched"] >= 0.5)  # estimates kept: bumpless
+        self.gains = dict(new)
+        self.h = 0.5 * self.dt if new["half_step"] >= 0.5 else 0.0
+
+    def _reset_common(self, m: Measurement) -> None:
+        self.eso.reset(m.y)
+        self._w = 0.0
+        self._pL, self._ps = m.p_L, m.p_s
+        self._u_raw = 0.0
+
+    def _observer_input(self, u: float) -> None:
+        """ESO input of the next period: f1(p_L, p_s, sign u) u with the applied u (Eq. 8)."""
+        drop = self._ps - self._pL if u >= 0.0 else self._ps + self._pL
+        md = self.min_drop
+        self._w = self.c1 * math.sqrt(drop if drop > md else md) * u
+
+
+class SMC(ESOController):
+    name = "smc"
+    GAINS = {
+        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 4e3"),
+        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 2e3"),
+        "k3": GainSpec(0.0, 1e9, "m/s^3", "switching gain (Eq. 37); paper k3 = 2e2"),
+        "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)"),
+        **ESO_GAINS,
+    }
+
+    __slots__ = ("k1", "k2", "k3", "inv_phi", "_s")
+
+    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
+        super().__init__(model, gains, dt, u_max)
+        self._s = 0.0
+        self._apply_gains(self.gains)
+
+    def _apply_gains(self, new: dict[str, float]) -> None:
+        super()._apply_gains(new)
+        self.k1, self.k2, self.k3 = new["k1"], new["k2"], new["k3"]
+        self.inv_phi = 1.0 / new["phi"]
+
+    def reset(self, m: Measurement) -> None:
+        self._reset_common(m)
+        self._s = 0.0
+
+    def step(self, m: Measurement, r: Reference) -> float:
+        eso = self.eso
+        eso.update(m.y, self._w)
+        x2, x3 = eso.x2, eso.x3
+        self._pL, self._ps = m.p_L, m.p_s
+        h = self.h  # dt/2 with half_step, else 0: states and reference taken at t + h (first order)
+        j = r.j
+        z1 = m.y - r.x + h * (x2 - r.v)
+        x2 += h * x3
+        z2 = x2 - r.v - h * r.a
+        z3 = x3 - r.a - h * j
+        k1 = self.k1
+        k2 = self.k2
+        s = k1 * z1 + k2 * z2 + z3  # Eq. 19
+        self._s = s
+        q = s * self.inv_phi
+        sat = 1.0 if q > 1.0 else -1.0 if q < -1.0 else q
+        n = self.a2 * x2 + self.a3 * x3 + j - k1 * z2 - k2 * z3 - self.k3 * sat  # Eq. 37 corrected
+        drop = m.p_s - m.p_L if n >= 0.0 else m.p_s + m.p_L  # sign(u) = sign(n) since f1 > 0
+        md = self.min_drop
+        u = n / (self.c1 * math.sqrt(drop if drop > md else md))
+        self._u_raw = u
+        return u
+
+    def applied(self, u: float) -> None:
+        self._observer_input(u)
+
+    def signals(self) -> tuple[float, ...]:
+        e = self.eso
+        return (e.x1, e.x2, e.x3, e.x4, self._s, math.nan)
