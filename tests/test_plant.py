@@ -132,6 +132,21 @@ def test_pressure_rises_to_supply_monotonically_at_a_blocked_piston():
     assert P["Ps"] - pl.p_L > 100.0  # it is the balance, not the clamp, that holds p_L below p_s
 
 
+def test_overload_is_relieved_at_supply_pressure():
+    """A load force far above p_s A (20 kN vs 8.8 kN) drives the piston back: the oil it compresses is
+    relieved at p_s (the clamp), never beyond, and the piston ends on the lower stop."""
+    rig = nominal(BENCH, load_force=20e3)
+    pl = Plant(rig)
+    assert pl.p_L == pl.p_s  # reset: the static balance is beyond supply, clamped
+    hit_relief = False
+    for _ in range(300):
+        pl.step(0.0, DT)
+        assert abs(pl.p_L) <= pl.p_s
+        hit_relief |= pl.p_L == pl.p_s and pl.v < 0.0
+    assert hit_relief
+    assert pl.y == -rig.plant.half_stroke and pl.v == 0.0
+
+
 def test_supply_loss_drains_load_pressure():
     pl = Plant(nominal(BENCH, load_force=300.0))
     pl.p_s = 0.0
