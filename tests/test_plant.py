@@ -315,6 +315,20 @@ def test_integrator_is_second_order_without_friction():
     assert all(a > 3 * b for a, b in zip(e1, e2, strict=True)), (e1, e2)
 
 
+def test_small_steps_agree_with_substeps():
+    """The CAN emulator steps the plant in short steps (e.g. 0.1 ms); that must be the same physics as
+    one 1 ms step split into 0.1 ms substeps (differences only from where friction is linearised)."""
+    a = Plant(BENCH, max_substep=1e-4)
+    b = Plant(BENCH)
+    for u in TWO_TONE[:500]:
+        a.step(u, DT)
+        for _ in range(10):
+            b.step(u, DT / 10)
+    assert b.t == pytest.approx(a.t)
+    assert abs(a.y - b.y) < 1e-6 and abs(a.v - b.v) < 1e-4 and abs(a.p_L - b.p_L) < 1e3  # 0.09 um, 2 Pa
+    assert a.u_applied == pytest.approx(b.u_applied, abs=1e-9)
+
+
 # --- d_true (Eqs. 6-7) -----------------------------------------------------------------------------
 
 
@@ -377,6 +391,10 @@ def test_bad_input_is_refused_and_changes_nothing():
         pl.reset(1.0)
     with pytest.raises(ValueError, match="max_substep"):
         Plant(BENCH, max_substep=0.0)
+    with pytest.raises(ValueError, match="supply pressure"):
+        pl.p_s = -1.0
+    with pytest.raises(ValueError, match="supply pressure"):
+        pl.p_s = math.nan
     assert (pl.t, pl.y, pl.v, pl.p_L) == before
 
 

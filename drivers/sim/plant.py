@@ -101,7 +101,7 @@ class Plant:
 
     __slots__ = (
         "rig", "seed", "max_substep", "friction_band",
-        "t", "y", "v", "p_L", "p_s", "u_applied", "u_cmd", "xv_rate",
+        "t", "y", "v", "p_L", "_ps", "u_applied", "u_cmd", "xv_rate",
         # true parameters
         "m", "A", "Vt", "beta", "B", "Ct", "kt", "hs",
         "Fc", "Fs", "inv_vs", "inv_band",
@@ -109,7 +109,7 @@ class Plant:
         "spool_w", "spool_z",
         # nominal parameters (for d_true)
         "n_f1", "n_f2", "n_f3",
-        "_cache_dt", "_cache",
+        "_cache_dt", "_cache", "_caches",
     )
 
     def __init__(self, rig: RigConfig, seed: int = 0, *, max_substep: float = 2e-4,
@@ -158,9 +158,21 @@ class Plant:
         self.n_f3 = g * (p.leakage * p.mass + p.viscous_friction * p.total_volume / (4.0 * p.bulk_modulus))
         self._cache_dt = -1.0
         self._cache: tuple = ()
+        self._caches: dict[float, tuple] = {}
         self.reset(0.0)
 
     # --- state ----------------------------------------------------------------------------------
+
+    @property
+    def p_s(self) -> float:
+        """Supply pressure, Pa. Writable (e.g. 0 to simulate a pump loss); must be finite and >= 0."""
+        return self._ps
+
+    @p_s.setter
+    def p_s(self, value: float) -> None:
+        if not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"Plant.p_s: supply pressure must be finite and >= 0 Pa, got {value!r}")
+        self._ps = float(value)
 
     def load_force_at(self, t: float) -> float:
         """f(t) of Eq. 1, N."""
@@ -195,7 +207,11 @@ class Plant:
         self.xv_rate = 0.0
 
     def _constants(self, dt: float) -> tuple:
-        """Per-dt constants (substep count, spool transition matrix); cached for the last dt."""
+        """Per-dt constants (substep count, spool transition matrix), cached per dt (a few kept)."""
+        hit = self._caches.get(dt)
+        if hit is not None:
+            self._cache_dt, self._cache = dt, hit
+            return hit
         n = max(1, math.ceil(dt / self.max_substep - 1e-9))
         h = dt / n
         w, z = self.spool_w, self.spool_z
@@ -212,6 +228,9 @@ class Plant:
             spool = None
         self._cache_dt = dt
         self._cache = (n, h, spool)
+        if len(self._caches) >= 16:
+            self._caches.clear()
+        self._caches[dt] = self._cache
         return self._cache
 
     def step(self, u: float, dt: float) -> None:
@@ -225,7 +244,7 @@ class Plant:
         else:
             n, h, spool = self._constants(dt)
         t, y, v, p = self.t, self.y, self.v, self.p_L
-        ps = self.p_s
+        ps = self._ps
         m, A, B, Ct, kt, hs = self.m, self.A, self.B, self.Ct, self.kt, self.hs
         Fc, Fs, inv_vs, inv_band = self.Fc, self.Fs, self.inv_vs, self.inv_band
         F0, F1, wf, phf = self.F0, self.F1, self.wf, self.phf
