@@ -1,0 +1,344 @@
+"""The ``can`` HAL backend: the rig's I/O nodes reached over a CAN bus through python-can.
+
+Selected with ``hsa-target --backend can``; configured by the rig config's ``[can]`` section
+(drivers/can/bus.py: interface, channel, deadline, node ids, python-can options), so the same code
+runs on SocketCAN ``vcan0``/``can0``, ``udp_multicast`` and ``virtual``. Frames: drivers/can/codec.py
+and configs/rig.dbc.
+
+One control cycle (drivers/hal.py contract):
+
+1. ``read(t)`` sends SYNC with the next counter (mod 256), then collects the position and pressure
+   TPDOs that answer *this* SYNC until ``deadline`` after it (default 400 us, inside the 1 ms cycle).
+   The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
+   of this cycle, a rolling counter that moved, A/D status ok and values inside the rig's converter
+   ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.
+2. ``write(u, t)`` applies :func:`drivers.hal.safe_command` (non-finite -> 0 V, clamp to +-u_max),
+   quantises to the frame's 1 mV and sends the valve command (RPDO1 of the D/A node) carrying this
+   cycle's SYNC counter. Returns the voltage sent.
+3. ``advance(dt)``: nothing; real time passes on its own. ``null()`` sends a 0 V command (mode Null)
+   at once.
+
+Faults. A bad reading is not a fault by itself: the safety layer (target/safety.py) trips
+``stale_sensor`` after ``rig.loop.stale_max`` bad readings in a row (5 on the bench and paper rigs),
+i.e. within 5 cycles of the first bad one, valve to null in that cycle. These raise HALError, which
+the cycle turns into fault ``hal_error`` at once: a send or receive failure (interface down or gone,
+transmit buffer full), a bus-off error frame, more than ``bus_error_max`` error frames within 1 s, an
+EMCY from the D/A node (it rejected or stopped getting commands), and the D/A heartbeat missing for
+4 heartbeat periods after it was seen once.
+
+Counters in ``stats.extra`` (status): ``frames`` (A/D frames accepted), ``rx`` (all frames received),
+``missing`` (A/D frames not in by the deadline, counted per frame), ``late`` (frames that then arrived
+after their deadline, a subset of missing), ``out_of_sequence`` (SYNC echo of no outstanding SYNC,
+repeated rolling counter: duplicated or frozen frames), ``out_of_range`` (A/D status not ok or value
+outside the converter range), ``malformed`` (wrong length or CRC), ``bus_errors`` (error frames),
+``emcy``, ``last_emcy``, ``da_applied`` (the voltage the D/A reports applying, from its heartbeat),
+and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 65536 cycles.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from array import array
+
+import can
+
+from drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
+from drivers.can.codec import (
+    EMCY_NO_ERROR,
+    MODE_CLOSED_LOOP,
+    MODE_NULL,
+    STATUS_OK,
+    VOLTAGE_LSB,
+    FrameError,
+    RigCodec,
+    Sample,
+)
+from drivers.config import RigConfig
+from drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+
+# socketcan error-frame classes (linux/can/error.h)
+CAN_ERR_BUSOFF = 0x40
+CAN_ERR_RESTARTED = 0x100
+
+LATENCY_RING = 1 << 16
+_LATE_WINDOW = 16  # SYNCs for which a late answer is still recognised as late (not out of sequence)
+_SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is a HAL error
+
+
+class CanStats(HALStats):
+    """HALStats whose dict adds the SYNC-to-last-frame latency percentiles (us)."""
+
+    __slots__ = ("latency", "n_latency")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.latency = array("d", bytes(8 * LATENCY_RING))
+        self.n_latency = 0
+
+    def latencies(self) -> list[float]:
+        """The recorded latencies (s), oldest first (at most the last 65536)."""
+        n = self.n_latency
+        if n <= LATENCY_RING:
+            return self.latency[:n].tolist()
+        k = n % LATENCY_RING
+        return (self.latency[k:] + self.latency[:k]).tolist()
+
+    def as_dict(self) -> dict:
+        d = super().as_dict()
+        lat = sorted(self.latencies())
+        if lat:
+            n = len(lat)
+            d["latency_us"] = {"n": n, "p50": lat[n // 2] * 1e6, "p99": lat[min(n - 1, int(n * 0.99))] * 1e6,
+                               "max": lat[-1] * 1e6}
+        else:
+            d["latency_us"] = {"n": 0, "p50": None, "p99": None, "max": None}
+        return d
+
+
+class CanBackend:
+    """HAL over CAN. ``can_cfg`` is the raw ``[can]`` table (with command-line overrides applied) or
+    a parsed :class:`CanConfig`. Opening the bus fails with HALError naming the bus."""
+
+    def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None) -> None:
+        self.rig = rig
+        self.cfg = (can_cfg if isinstance(can_cfg, CanConfig)
+                    else parse_can_config(can_cfg, f"{rig.source or rig.name}: [can]", period=rig.dt))
+        self.codec = c = RigCodec(self.cfg.nodes)
+        v, s = rig.valve, rig.sensors
+        # D/A: the frame's 1 mV LSB is coarser than the bench D/A's 0.3 mV, so it is the resolution.
+        self.valve = ChannelSpec("valve", "V", -v.u_max, v.u_max, max(VOLTAGE_LSB, v.resolution))
+        self.position = ChannelSpec("position", "m", -s.position_range, s.position_range, 1e-6)
+        self.p_load = ChannelSpec("p_load", "Pa", -s.pressure_range, s.pressure_range, 1e4)
+        self.p_supply = ChannelSpec("p_supply", "Pa", 0.0, s.pressure_range, 1e4)
+        self.stats = CanStats()
+        self.stats.extra.update(
+            interface=self.cfg.interface, channel=self.cfg.channel, deadline_us=self.cfg.deadline * 1e6,
+            frames=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
+            bus_errors=0, emcy=0, last_emcy=None, da_applied=None, da_timeout=None,
+            heartbeats={"valve": None, "position": None, "pressure": None})
+        self._x = self.stats.extra
+        self.deadline = self.cfg.deadline
+        self._ids = {c.pos_id: 0, c.pres_id: 1}
+        self.bus = open_bus(self.cfg, [c.pos_id, c.pres_id, *c.hb_ids, *c.emcy_ids], "CAN backend")
+        self._sync = 0
+        self._cmd_counter = 0
+        self._last_counter = [-1, -1]
+        # per node, per SYNC counter: True while that SYNC's answer is outstanding
+        self._pending = [bytearray(256), bytearray(256)]
+        self._fresh: list[Sample | None] = [None, None]
+        self._why: list[str | None] = [None, None]
+        self._good = [0.0, 0.0, 0.0]  # last good y, p_L, p_s
+        self._nulled = True
+        self._err_times: list[float] = []
+        self._hb_seen: float | None = None  # perf_counter of the last D/A heartbeat
+        self._hb_timeout = 4.0 * self.cfg.heartbeat_period
+        self._closed = False
+
+    # --- frames ----------------------------------------------------------------------------------
+
+    def _send(self, arb_id: int, data: bytes, what: str) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False),
+                          timeout=_SEND_TIMEOUT)
+        except (can.CanError, OSError) as exc:
+            raise HALError(f"CAN {self.cfg.label}: sending {what} failed: {describe_error(exc)} "
+                           f"(interface down or gone, or no node acknowledging)") from None
+
+    def _on_frame(self, msg: can.Message, now: float) -> None:
+        x = self._x
+        x["rx"] += 1
+        if msg.is_error_frame:
+            self._on_error_frame(msg, now)
+            return
+        aid = msg.arbitration_id
+        k = self._ids.get(aid)
+        c = self.codec
+        if k is None:
+            if aid in c.hb_ids:
+                self._on_heartbeat(c.hb_ids[aid], msg.data, now)
+            elif aid in c.emcy_ids:
+                self._on_emcy(c.emcy_ids[aid], msg.data)
+            return
+        name = "position" if k == 0 else "pressure"
+        try:
+            smp = c.decode_position(msg.data) if k == 0 else c.decode_pressure(msg.data)
+        except FrameError as exc:
+            x["malformed"] += 1
+            self._why[k] = str(exc)
+            return
+        pend = self._pending[k]
+        if smp.sync != self._sync or self._fresh[k] is not None:
+            if pend[smp.sync] and smp.sync != self._sync:
+                pend[smp.sync] = 0
+                x["late"] += 1
+                self._last_counter[k] = smp.counter
+                self._why[k] = f"{name} frame late (answer to SYNC {smp.sync} after its deadline)"
+            else:
+                x["out_of_sequence"] += 1
+                self._why[k] = (f"{name} frame out of sequence (SYNC echo {smp.sync}, expected "
+                                f"{self._sync}: duplicated or frozen node)")
+            return
+        if smp.counter == self._last_counter[k]:
+            x["out_of_sequence"] += 1
+            self._why[k] = f"{name} frame repeats rolling counter {smp.counter} (frozen node)"
+            return
+        self._last_counter[k] = smp.counter
+        pend[smp.sync] = 0
+        if smp.status != STATUS_OK:
+            x["out_of_range"] += 1
+            self._why[k] = f"{name} A/D status {smp.status} (1 over range, 2 sensor fault)"
+            return
+        if k == 0:
+            ok = self.position.lo <= smp.values[0] <= self.position.hi
+        else:
+            ok = (self.p_load.lo <= smp.values[0] <= self.p_load.hi
+                  and self.p_supply.lo <= smp.values[1] <= self.p_supply.hi)
+        if not ok:
+            x["out_of_range"] += 1
+            self._why[k] = f"{name} value {smp.values} outside the converter range"
+            return
+        x["frames"] += 1
+        self._fresh[k] = smp
+
+    def _on_error_frame(self, msg: can.Message, now: float) -> None:
+        x = self._x
+        x["bus_errors"] += 1
+        cls = msg.arbitration_id
+        if cls & CAN_ERR_BUSOFF:
+            raise HALError(f"CAN {self.cfg.label}: controller is bus-off (error frame class 0x{cls:X})")
+        t = self._err_times
+        t.append(now)
+        while t and now - t[0] > 1.0:
+            t.pop(0)
+        if len(t) > self.cfg.bus_error_max:
+            raise HALError(f"CAN {self.cfg.label}: {len(t)} error frames within 1 s (last class 0x{cls:X}, "
+                           f"data {bytes(msg.data).hex()})")
+
+    def _on_heartbeat(self, node: str, data: bytes, now: float) -> None:
+        try:
+            hb = self.codec.decode_heartbeat(node, data)
+        except FrameError:
+            self._x["malformed"] += 1
+            return
+        self._x["heartbeats"][node] = hb["state"]
+        if node == "valve":
+            self._hb_seen = now
+            self._x["da_applied"] = hb["applied"]
+            self._x["da_timeout"] = hb["timeout"]
+
+    def _on_emcy(self, node: str, data: bytes) -> None:
+        try:
+            e = self.codec.decode_emcy(node, data)
+        except FrameError:
+            self._x["malformed"] += 1
+            return
+        x = self._x
+        x["emcy"] += 1
+        x["last_emcy"] = {"node": node, **e}
+        if node == "valve" and e["code"] != EMCY_NO_ERROR:
+            what = "commands stopped: output at 0 V" if e["code"] == 0x8250 else "command rejected"
+            raise HALError(f"CAN {self.cfg.label}: D/A node EMCY 0x{e['code']:04X} ({what})")
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError) as exc:
+            raise HALError(f"CAN {self.cfg.label}: receive failed: {describe_error(exc)} "
+                           f"(interface down or gone)") from None
+
+    # --- HAL -------------------------------------------------------------------------------------
+
+    def read(self, t: float) -> Reading:
+        if self._closed:
+            raise HALError("CAN backend is closed")
+        st = self.stats
+        st.reads += 1
+        s = self._sync = (self._sync + 1) & 0xFF
+        old = (s - _LATE_WINDOW) & 0xFF
+        for pend in self._pending:
+            pend[old] = 0
+            pend[s] = 1
+        fresh = self._fresh
+        fresh[0] = fresh[1] = None
+        why = self._why
+        why[0] = why[1] = None
+        now = time.perf_counter
+        t_sync = now()
+        self._send(self.codec.sync_id, self.codec.encode_sync(s), "SYNC")
+        end = t_sync + self.deadline
+        t_last = t_sync
+        while fresh[0] is None or fresh[1] is None:
+            left = end - now()
+            if left <= 0.0:
+                break
+            msg = self._recv(left)
+            if msg is None:
+                break
+            t_last = now()
+            self._on_frame(msg, t_last)
+        if self._hb_seen is not None and t_last - self._hb_seen > self._hb_timeout:
+            raise HALError(f"CAN {self.cfg.label}: D/A node heartbeat lost for "
+                           f"{(t_last - self._hb_seen) * 1e3:.0f} ms")
+        g = self._good
+        p, q = fresh
+        if p is not None and q is not None:
+            st.latency[st.n_latency % LATENCY_RING] = t_last - t_sync
+            st.n_latency += 1
+            g[0] = p.values[0]
+            g[1], g[2] = q.values
+            return Reading(t, g[0], g[1], g[2])
+        st.bad_reads += 1
+        reasons = []
+        for k, name in ((0, "position"), (1, "pressure")):
+            if fresh[k] is None:
+                if self._pending[k][s]:
+                    self._x["missing"] += 1
+                reasons.append(why[k] or f"{name} frame missing at the {self.deadline * 1e6:.0f} us deadline")
+        if p is not None:
+            g[0] = p.values[0]
+        if q is not None:
+            g[1], g[2] = q.values
+        return Reading(t, g[0], g[1], g[2], ok=False, fault="; ".join(reasons))
+
+    def write(self, u: float, t: float) -> float:
+        if self._closed:
+            raise HALError("CAN backend is closed")
+        spec = self.valve
+        c = safe_command(u, spec, self.stats)
+        c = spec.clamp(round(c / VOLTAGE_LSB) * VOLTAGE_LSB)
+        if c != 0.0:
+            self._nulled = False
+        self.stats.writes += 1
+        self._send_command(c, MODE_NULL if self._nulled else MODE_CLOSED_LOOP)
+        return c
+
+    def _send_command(self, u: float, mode: int) -> None:
+        self._cmd_counter = (self._cmd_counter + 1) & 0xF
+        self._send(self.codec.cmd_id, self.codec.encode_command(u, self._sync, mode, self._cmd_counter),
+                   "valve command")
+
+    def advance(self, dt: float) -> None:
+        return None
+
+    def null(self) -> None:
+        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null."""
+        self._nulled = True
+        if not self._closed:
+            self._send_command(0.0, MODE_NULL)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        with contextlib.suppress(HALError):
+            self.null()
+        self._closed = True
+        with contextlib.suppress(can.CanError, OSError):
+            self.bus.shutdown()
+
+    def __enter__(self) -> CanBackend:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+

@@ -1,0 +1,500 @@
+"""``hsa-rig-emulator``: the rig's three CAN I/O nodes played by the simulated plant.
+
+A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
+
+* **Plant clock.** The true plant (drivers/sim/plant.py, paper Eqs. 1-3) runs on the emulator's own
+  wall clock from the first SYNC on: at every event (SYNC, command, idle tick of at most 5 ms) it is
+  advanced to *now* in fixed substeps of ``--substep-us`` (default 200 us, the plant's own integration
+  step), ``round(elapsed / h)`` of them, so plant time follows wall time within half a substep and a
+  late target does not slow the physics. Before the first SYNC the plant rests, valve null.
+* **A/D nodes** (position 2, pressure 3): on each SYNC they sample the plant through the sensor model
+  (drivers/sim/sensors.py: noise, quantisation 1 um / 10 kPa, range) and answer with their TPDOs,
+  echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
+  is beyond the converter range.
+* **D/A node** (valve, 1): applies each valid command clamped to +-u_max and quantised to the D/A's
+  ``rig.valve.resolution`` (after the frame's 1 mV), and holds it. ``--actuation sync`` (default,
+  CANopen synchronous RPDO) applies the last command received at the next SYNC, jitter-free, one
+  cycle after the sim backend would; ``--actuation arrival`` applies it when the frame arrives. No
+  valid command for ``command_timeout`` (default 20 ms, [can] section or ``--command-timeout-ms``) ->
+  output 0 V, EMCY 0x8250 once; the next valid command clears it (EMCY 0x0000). A frame that fails
+  its length or CRC check is ignored (EMCY 0x8210, at most once per 100 ms).
+* **Heartbeats** every ``heartbeat_period`` (50 ms) from all three nodes; the D/A's carries the
+  voltage it is applying and its timeout flag, so a test (or ``cantools monitor``) sees the valve.
+
+Fault injection (what), active inside an injection window (when: from ``--fault-after S`` seconds
+after the first SYNC, default 0, or from SIGUSR1 with ``--fault-on-signal``; SIGUSR2 closes the window,
+SIGUSR1 opens it again):
+
+  --drop-rate P             each A/D frame is not sent with probability P (its counter is used up)
+  --delay-us N              A/D frames leave N us after the SYNC arrived
+  --freeze-sensor NODE      that A/D node repeats its last frame byte for byte (hung node, stale buffer)
+  --stop-after S            the A/D nodes stop answering S s after the window opened (heartbeats go on)
+  --garbage-rate P          each A/D frame is replaced with probability P by garbage: random bytes,
+                            or a well-framed frame with a random value, or a wrong SYNC echo
+
+SIGTERM / SIGINT: the D/A goes to 0 V, a last heartbeat (state Stopped) is sent, the bus is closed,
+exit 0. Every 5 s (``--status-period``) an INFO line reports SYNCs, commands and the applied voltage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import heapq
+import logging
+import math
+import random
+import signal
+import sys
+import time
+
+import can
+
+from drivers.can.bus import (
+    CanConfig,
+    describe_error,
+    load_can_file,
+    open_bus,
+    parse_can_config,
+    with_overrides,
+)
+from drivers.can.codec import (
+    EMCY_NO_ERROR,
+    EMCY_PDO_REJECTED,
+    EMCY_RPDO_TIMEOUT,
+    MODE_NULL,
+    NMT_OPERATIONAL,
+    NMT_STOPPED,
+    STATUS_OK,
+    STATUS_OVER_RANGE,
+    FrameError,
+    Nodes,
+    RigCodec,
+)
+from drivers.config import ConfigError, RigConfig, load_rig
+from drivers.hal import HALError
+from drivers.sim.plant import Plant
+from drivers.sim.sensors import SensorModel
+
+log = logging.getLogger("hsa.emulator")
+
+
+class Faults:
+    """What to inject, and the injection window."""
+
+    def __init__(self, drop_rate: float = 0.0, delay_us: float = 0.0, freeze: str | None = None,
+                 stop_after: float | None = None, garbage_rate: float = 0.0, fault_after: float = 0.0,
+                 on_signal: bool = False) -> None:
+        for name, p in (("drop-rate", drop_rate), ("garbage-rate", garbage_rate)):
+            if not (math.isfinite(p) and 0.0 <= p <= 1.0):
+                raise ValueError(f"--{name} must be a probability in [0, 1], got {p!r}")
+        if not (math.isfinite(delay_us) and 0.0 <= delay_us <= 1e6):
+            raise ValueError(f"--delay-us must be in [0, 1e6] us, got {delay_us!r}")
+        if freeze not in (None, "position", "pressure"):
+            raise ValueError(f"--freeze-sensor must be position or pressure, got {freeze!r}")
+        if stop_after is not None and not (math.isfinite(stop_after) and stop_after >= 0.0):
+            raise ValueError(f"--stop-after must be a time >= 0 s, got {stop_after!r}")
+        if not (math.isfinite(fault_after) and fault_after >= 0.0):
+            raise ValueError(f"--fault-after must be a time >= 0 s, got {fault_after!r}")
+        self.drop_rate = drop_rate
+        self.delay = delay_us * 1e-6
+        self.freeze = freeze
+        self.stop_after = stop_after
+        self.garbage_rate = garbage_rate
+        self.fault_after = fault_after
+        self.on_signal = on_signal
+
+    @property
+    def any(self) -> bool:
+        return bool(self.drop_rate or self.delay or self.freeze or self.stop_after is not None
+                    or self.garbage_rate)
+
+    def describe(self) -> str:
+        parts = []
+        if self.drop_rate:
+            parts.append(f"drop {self.drop_rate:g}")
+        if self.delay:
+            parts.append(f"delay {self.delay * 1e6:.0f} us")
+        if self.freeze:
+            parts.append(f"freeze {self.freeze}")
+        if self.stop_after is not None:
+            parts.append(f"stop answering after {self.stop_after:g} s")
+        if self.garbage_rate:
+            parts.append(f"garbage {self.garbage_rate:g}")
+        return ", ".join(parts) or "none"
+
+
+class Emulator:
+    """The three I/O nodes. :meth:`run` loops until :meth:`stop` (or SIGTERM in :func:`main`)."""
+
+    def __init__(self, rig: RigConfig, cfg: CanConfig, seed: int = 0, faults: Faults | None = None,
+                 actuation: str = "sync", substep: float = 200e-6, bus: can.BusABC | None = None) -> None:
+        if actuation not in ("sync", "arrival"):
+            raise ValueError(f"actuation must be sync or arrival, got {actuation!r}")
+        if not (math.isfinite(substep) and 10e-6 <= substep <= 1e-3):
+            raise ValueError(f"substep must be in [10, 1000] us, got {substep * 1e6:g} us")
+        self.rig = rig
+        self.cfg = cfg
+        self.faults = faults or Faults()
+        self.actuation = actuation
+        self.h = substep
+        self.codec = c = RigCodec(cfg.nodes)
+        self.plant = Plant(rig, seed)
+        self.sensors = SensorModel(rig, seed)
+        self.rng = random.Random(seed * 7919 + 17)
+        self.u_max = rig.valve.u_max
+        self.da_res = rig.valve.resolution
+        self.bus = bus if bus is not None else open_bus(cfg, [c.sync_id, c.cmd_id], "rig emulator")
+        self._own_bus = bus is None
+        self._running = True
+        # plant clock
+        self._t0: float | None = None  # perf_counter of the first SYNC
+        self._steps = 0
+        # D/A
+        self.applied = 0.0  # V on the valve now
+        self._pending_u: float | None = None  # sync actuation: applied at the next SYNC
+        self._last_cmd: float | None = None  # perf_counter of the last valid command
+        self._timed_out = False
+        self._last_reject = -1.0
+        # A/D
+        self._counter = [0, 0]
+        self._last_frame: list[bytes | None] = [None, None]
+        self._frozen: list[bytes | None] = [None, None]
+        self._queue: list[tuple[float, int, int, bytes]] = []  # (due, seq, id, data), delayed frames
+        self._qseq = 0
+        # injection window
+        self._window_open: float | None = None  # perf_counter when it opened
+        self._window_closed = self.faults.on_signal
+        # counters
+        self.n_sync = 0
+        self.n_cmd = 0
+        self.n_rejected = 0
+        self.n_sent = 0
+        self.n_dropped = 0
+        self.n_garbage = 0
+        self._next_hb = 0.0
+        self._next_status = 0.0
+        self._request: str | None = None
+
+    # --- control ---------------------------------------------------------------------------------
+
+    def stop(self, *_args) -> None:
+        self._running = False
+
+    def request(self, signum: int, _frame=None) -> None:
+        """Signal handler: SIGUSR1 opens the fault window, SIGUSR2 closes it (acted on in the loop)."""
+        self._request = "open" if signum == signal.SIGUSR1 else "close"
+
+    def open_window(self) -> None:
+        self._window_closed = False
+        self._window_open = time.perf_counter()
+        self._frozen = [None, None]
+        log.info("fault injection ON: %s", self.faults.describe())
+
+    def close_window(self) -> None:
+        self._window_closed = True
+        self._window_open = None
+        self._frozen = [None, None]
+        log.info("fault injection OFF")
+
+    def injecting(self, now: float) -> bool:
+        if not self.faults.any or self._window_closed or self._t0 is None:
+            return False
+        if self._window_open is None:
+            if now - self._t0 < self.faults.fault_after:
+                return False
+            self._window_open = now
+            log.info("fault injection ON: %s", self.faults.describe())
+        return True
+
+    # --- plant -----------------------------------------------------------------------------------
+
+    def advance_to(self, now: float) -> None:
+        if self._t0 is None:
+            return
+        target = round((now - self._t0) / self.h)
+        n = target - self._steps
+        if n <= 0:
+            return
+        if n > 5000:  # emulator stalled > 1 s: step 1 s of physics, drop the rest of the gap
+            log.warning("plant clock stalled %.2f s; stepping 1 s of it", n * self.h)
+            self._steps = target - 5000
+            n = 5000
+        step, u, h = self.plant.step, self.applied, self.h
+        for _ in range(n):
+            step(u, h)
+        self._steps = target
+
+    # --- frames ----------------------------------------------------------------------------------
+
+    def _send(self, arb_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False), timeout=0.01)
+            self.n_sent += 1
+        except (can.CanError, OSError) as exc:
+            raise HALError(f"rig emulator: send on {self.cfg.label} failed: {describe_error(exc)}") from None
+
+    def _emit(self, now: float, arb_id: int, data: bytes) -> None:
+        delay = self.faults.delay if self.injecting(now) else 0.0
+        if delay > 0.0:
+            self._qseq += 1
+            heapq.heappush(self._queue, (now + delay, self._qseq, arb_id, data))
+        else:
+            self._send(arb_id, data)
+
+    def _garbage(self, k: int, good: bytes, sync: int) -> bytes:
+        c = self.codec
+        r = self.rng
+        kind = r.randrange(3)
+        if kind == 0:  # noise: random length and bytes (fails length or CRC)
+            return bytes(r.randrange(256) for _ in range(r.randrange(9)))
+        if kind == 1:  # well framed, random value (SYNC echo and counter right)
+            b = bytearray(good)
+            for i in ((0, 1, 2) if k == 0 else (0, 1, 2, 3)):
+                b[i] = r.randrange(256)
+            b[7] = 0
+            return c._seal(c.pos_id if k == 0 else c.pres_id, bytes(b))
+        b = bytearray(good)  # well framed, wrong SYNC echo
+        b[3 if k == 0 else 4] = (sync + r.randrange(100, 200)) & 0xFF
+        return c._seal(c.pos_id if k == 0 else c.pres_id, bytes(b))
+
+    def on_sync(self, sync: int, now: float) -> None:
+        if self._t0 is None:
+            self._t0 = now
+            self._next_hb = now
+            log.info("first SYNC: plant clock started")
+        self.advance_to(now)
+        self.n_sync += 1
+        if self.actuation == "sync" and self._pending_u is not None:
+            self.applied = self._pending_u
+            self._pending_u = None
+        pl = self.plant
+        y, p_L, p_s = pl.y, pl.p_L, pl.p_s
+        ym, plm, psm = self.sensors.measure(y, p_L, p_s)
+        s = self.rig.sensors
+        st_y = STATUS_OVER_RANGE if abs(y) > s.position_range else STATUS_OK
+        st_p = STATUS_OVER_RANGE if (abs(p_L) > s.pressure_range or p_s > s.pressure_range) else STATUS_OK
+        c = self.codec
+        self._counter[0] = (self._counter[0] + 1) & 0xF
+        self._counter[1] = (self._counter[1] + 1) & 0xF
+        frames = [(c.pos_id, c.encode_position(ym, sync, st_y, self._counter[0])),
+                  (c.pres_id, c.encode_pressure(plm, psm, sync, st_p, self._counter[1]))]
+        inj = self.injecting(now)
+        f = self.faults
+        if inj and f.stop_after is not None and now - self._window_open >= f.stop_after:
+            return
+        for k, (arb_id, data) in enumerate(frames):
+            out = data
+            if inj:
+                if f.freeze == ("position", "pressure")[k]:
+                    if self._frozen[k] is None:
+                        self._frozen[k] = self._last_frame[k] or data
+                    out = self._frozen[k]
+                if f.garbage_rate and self.rng.random() < f.garbage_rate:
+                    out = self._garbage(k, data, sync)
+                    self.n_garbage += 1
+                if f.drop_rate and self.rng.random() < f.drop_rate:
+                    self.n_dropped += 1
+                    continue
+            self._last_frame[k] = data
+            self._emit(now, arb_id, out)
+
+    def on_command(self, data: bytes, now: float) -> None:
+        try:
+            cmd = self.codec.decode_command(data)
+        except FrameError as exc:
+            self.n_rejected += 1
+            if now - self._last_reject > 0.1:
+                self._last_reject = now
+                log.warning("D/A: command rejected: %s", exc)
+                self._send(self.codec.emcy_id["valve"], self.codec.encode_emcy(
+                    "valve", EMCY_PDO_REJECTED, 0x11, self.applied))
+            return
+        self.n_cmd += 1
+        u = 0.0 if cmd.mode == MODE_NULL else max(-self.u_max, min(self.u_max, cmd.u))
+        if self.da_res > 0.0:
+            u = max(-self.u_max, min(self.u_max, round(u / self.da_res) * self.da_res))
+        self._last_cmd = now
+        if self._timed_out:
+            self._timed_out = False
+            log.info("D/A: commands back after timeout")
+            self._send(self.codec.emcy_id["valve"], self.codec.encode_emcy("valve", EMCY_NO_ERROR))
+        if self.actuation == "arrival":
+            self.advance_to(now)
+            self.applied = u
+        else:
+            self._pending_u = u
+
+    def _check_timeout(self, now: float) -> None:
+        if self._last_cmd is None or self._timed_out:
+            return
+        if now - self._last_cmd > self.cfg.command_timeout:
+            self.advance_to(now)
+            self._timed_out = True
+            self._pending_u = None
+            held = self.applied
+            self.applied = 0.0
+            log.warning("D/A: no command for %.0f ms: output to 0 V (was %.3f V)",
+                        (now - self._last_cmd) * 1e3, held)
+            self._send(self.codec.emcy_id["valve"],
+                       self.codec.encode_emcy("valve", EMCY_RPDO_TIMEOUT, 0x11, held))
+
+    def _heartbeats(self, now: float, state: int = NMT_OPERATIONAL) -> None:
+        c = self.codec
+        inj = self.injecting(now)
+        for node in ("valve", "position", "pressure"):
+            data = c.encode_heartbeat(node, state, applied=self.applied, timeout=self._timed_out,
+                                      injecting=inj)
+            self._send(c.hb_id[node], data)
+
+    # --- main loop -------------------------------------------------------------------------------
+
+    def run(self) -> None:
+        c = self.codec
+        now = time.perf_counter
+        sync_id, cmd_id = c.sync_id, c.cmd_id
+        log.info("emulator ready on %s: nodes valve=%d position=%d pressure=%d, actuation %s, "
+                 "faults: %s%s", self.cfg.label, c.nodes.valve, c.nodes.position, c.nodes.pressure,
+                 self.actuation, self.faults.describe(),
+                 " (waiting for SIGUSR1)" if self.faults.on_signal and self.faults.any else "")
+        self._next_status = now() + self.status_period
+        while self._running:
+            t = now()
+            wait = 0.005
+            if self._queue:
+                wait = min(wait, self._queue[0][0] - t)
+            if self._t0 is not None:
+                wait = min(wait, self._next_hb - t)
+            try:
+                msg = self.bus.recv(max(wait, 0.0))
+            except (can.CanError, OSError) as exc:
+                raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
+                               f"{describe_error(exc)}") from None
+            t = now()
+            if msg is not None and not msg.is_error_frame:
+                if msg.arbitration_id == sync_id:
+                    try:
+                        self.on_sync(c.decode_sync(msg.data), t)
+                    except FrameError:
+                        self.n_rejected += 1
+                elif msg.arbitration_id == cmd_id:
+                    self.on_command(bytes(msg.data), t)
+            q = self._queue
+            while q and q[0][0] <= t:
+                _, _, arb_id, data = heapq.heappop(q)
+                self._send(arb_id, data)
+            self._check_timeout(t)
+            if self._t0 is not None:
+                self.advance_to(t)
+                if t >= self._next_hb:
+                    self._heartbeats(t)
+                    self._next_hb += self.cfg.heartbeat_period
+                    if self._next_hb < t:
+                        self._next_hb = t + self.cfg.heartbeat_period
+            if self._request is not None:
+                r, self._request = self._request, None
+                self.open_window() if r == "open" else self.close_window()
+            if t >= self._next_status:
+                self._next_status = t + self.status_period
+                self.log_status()
+        self.shutdown()
+
+    status_period = 5.0
+
+    def log_status(self) -> None:
+        log.info("status: syncs %d, commands %d (rejected %d), frames sent %d (dropped %d, garbage %d), "
+                 "plant t %.3f s y %.6f m, D/A applied %.3f V%s", self.n_sync, self.n_cmd, self.n_rejected,
+                 self.n_sent, self.n_dropped, self.n_garbage, self.plant.t, self.plant.y, self.applied,
+                 " (command timeout)" if self._timed_out else "")
+
+    def shutdown(self) -> None:
+        self.applied = 0.0
+        with contextlib.suppress(HALError):
+            if self._t0 is not None:
+                self._heartbeats(time.perf_counter(), NMT_STOPPED)
+        self.log_status()
+        log.info("emulator stopped: D/A at 0 V")
+        if self._own_bus:
+            with contextlib.suppress(can.CanError, OSError):
+                self.bus.shutdown()
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hsa-rig-emulator",
+        description="Play the rig's CAN I/O nodes (valve D/A, position and pressure A/D) with the "
+                    "simulated plant, on a python-can bus.",
+        epilog="Fault windows: faults act from --fault-after S after the first SYNC (or from SIGUSR1 "
+               "with --fault-on-signal); SIGUSR2 ends them, SIGUSR1 starts them again.")
+    p.add_argument("--config", metavar="F", help="TOML file with a [can] table (default: the rig config's)")
+    p.add_argument("--rig-config", metavar="NAME", default="bench", help="rig preset or file (default bench)")
+    p.add_argument("--can-interface", metavar="I", help="python-can interface (overrides the config)")
+    p.add_argument("--can-channel", metavar="C", help="python-can channel (overrides the config)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="plant disturbance phases and sensor noise (default 0)")
+    p.add_argument("--node-ids", type=int, nargs=3, metavar=("VALVE", "POSITION", "PRESSURE"),
+                   help="CANopen node ids (default from config, else 1 2 3)")
+    p.add_argument("--actuation", choices=("sync", "arrival"), default="sync",
+                   help="D/A applies a command at the next SYNC (CANopen synchronous RPDO, default) "
+                        "or when it arrives")
+    p.add_argument("--substep-us", type=float, default=200.0, help="plant substep (default 200 us)")
+    p.add_argument("--command-timeout-ms", type=float,
+                   help="D/A goes to 0 V after this long without a valid command (default [can] "
+                        "command_timeout, 20 ms)")
+    g = p.add_argument_group("fault injection")
+    g.add_argument("--drop-rate", type=float, default=0.0, metavar="P",
+                   help="drop each A/D frame with prob. P")
+    g.add_argument("--delay-us", type=float, default=0.0, metavar="N", help="send A/D frames N us after SYNC")
+    g.add_argument("--freeze-sensor", choices=("position", "pressure"), help="node repeats its last frame")
+    g.add_argument("--stop-after", type=float, metavar="S",
+                   help="A/D nodes stop answering S s into the window")
+    g.add_argument("--garbage-rate", type=float, default=0.0, metavar="P",
+                   help="replace each A/D frame by garbage with prob. P")
+    g.add_argument("--fault-after", type=float, default=0.0, metavar="S",
+                   help="open the fault window S s after the first SYNC (default 0)")
+    g.add_argument("--fault-on-signal", action="store_true", help="open the fault window on SIGUSR1 only")
+    p.add_argument("--status-period", type=float, default=5.0, metavar="S", help="INFO status line period")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s hsa-rig-emulator %(levelname)s %(message)s")
+    try:
+        rig = load_rig(args.rig_config)
+        raw = load_can_file(args.config) if args.config else rig.extra.get("can", {})
+        raw = with_overrides(raw, args.can_interface, args.can_channel)
+        if args.node_ids:
+            raw["nodes"] = dict(zip(("valve", "position", "pressure"), args.node_ids, strict=True))
+        if args.command_timeout_ms is not None:
+            raw["command_timeout"] = args.command_timeout_ms * 1e-3
+        cfg = parse_can_config(raw, f"{args.config or rig.source}: [can]", period=rig.dt)
+        faults = Faults(args.drop_rate, args.delay_us, args.freeze_sensor, args.stop_after,
+                        args.garbage_rate, args.fault_after, args.fault_on_signal)
+        if not (math.isfinite(args.status_period) and args.status_period > 0):
+            raise ValueError(f"--status-period must be > 0 s, got {args.status_period!r}")
+        if args.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {args.seed}")
+        emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6)
+    except (ConfigError, ValueError, HALError) as exc:
+        print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
+        return 2
+    emu.status_period = args.status_period
+    signal.signal(signal.SIGTERM, emu.stop)
+    signal.signal(signal.SIGINT, emu.stop)
+    signal.signal(signal.SIGUSR1, emu.request)
+    signal.signal(signal.SIGUSR2, emu.request)
+    try:
+        emu.run()
+    except HALError as exc:
+        print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+__all__ = ["Emulator", "Faults", "Nodes", "main"]
+
+if __name__ == "__main__":
+    sys.exit(main())
