@@ -52,8 +52,8 @@ reversals: the tanh band is crossed in ~20 us, which a fixed substep does not re
 velocity error up to about (F_c + F_s) h / m per reversal (~2 mm/s on the bench rig; ~6 um, ~40 kPa
 overall). ``max_substep=1e-4`` halves that at twice the cost.
 
-Cost: scalar ``math`` only, locals in the loop, no allocation in :meth:`step`; bench/bench_plant.py
-prints the microseconds per 1 ms step.
+Cost: scalar ``math`` only, locals in the loop, no numpy and no containers in :meth:`step`;
+bench/bench_plant.py prints the microseconds per 1 ms step.
 """
 
 from __future__ import annotations
