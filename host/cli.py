@@ -46,8 +46,14 @@ def _stderr_console():
 
 
 def _progress_bar(label: str):
-    """A rich progress bar on stderr; returns (context manager, callback(frac, text))."""
+    """A rich progress bar on stderr; returns (context manager, callback(frac, text)). Shown only
+    when stderr is a terminal (in a pipe or a log it would only add lines to the error output)."""
+    import contextlib
+
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    if not sys.stderr.isatty():
+        return contextlib.nullcontext(), lambda frac, text: None
 
     prog = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f} %"),
                     TimeElapsedColumn(), console=_stderr_console(), transient=False)
@@ -279,7 +285,7 @@ def cmd_demo(args) -> int:
     prog, cb = _progress_bar("demo")
     def log(text: str) -> None:
         if args.json:
-            prog.console.print(text, markup=False, highlight=False)  # stderr: stdout is the JSON
+            print(text, file=sys.stderr, flush=True)  # stdout is the JSON
         else:
             print(text, flush=True)
 
@@ -392,8 +398,8 @@ def main(argv: list[str] | None = None) -> int:
     except RigUnreachable as exc:
         print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
         return 3
-    except CommandRefused as exc:
-        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+    except CommandRefused as exc:  # "<verb> refused: <code>: <message>"
+        print(f"hsa-host: {exc}", file=sys.stderr)
         return 4
     except (RigFault, WaitTimeout) as exc:
         print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)

@@ -86,6 +86,10 @@ def zenoh_config(connect: str | None = None, listen: str | None = None, mode: st
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("connect/endpoints", f'["{connect}"]' if connect else "[]")
     c.insert_json5("listen/endpoints", f'["{listen}"]' if listen else "[]")
+    # as configs/zenoh/host.json5: a 1 s lease (keep-alive every 250 ms) bounds how long the target
+    # takes to notice a hung host; a killed one closes its TCP link and is noticed at once
+    c.insert_json5("transport/link/tx/lease", "1000")
+    c.insert_json5("transport/link/tx/keep_alive", "4")
     return c
 
 

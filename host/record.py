@@ -10,8 +10,8 @@ File layout (JSON message encoding, one jsonschema per channel, so Foxglove open
 - metadata record ``hsa-run`` (written first, so even a cut file has it): rig id, rig name,
   controller, gains, trajectory, fade-in, host version, time base; ``hsa-run-end`` at a clean close.
 
-Time stamps: ``log_time = publish_time = round((wall0 + t) * 1e9)`` ns, where ``t`` is the sample's
-target cycle time and ``wall0`` the target's wall clock at ``t = 0`` (``status.wall - status.t``
+Time stamps: ``log_time = publish_time = round(wall0 * 1e9) + round(t * 1e9)`` ns, where ``t`` is
+the sample's target cycle time and ``wall0`` the target's wall clock at ``t = 0`` (``status.wall - status.t``
 when the recording starts). Without a status (``wall0`` unknown), ``wall0 = 0``: the time stamps are
 then ``t`` itself. Either way the ``time_base`` metadata key says which ("target_wall" or
 "target_t"), and ``t`` is in every telemetry message.
@@ -132,6 +132,7 @@ class Recorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rig = rig
         self.wall0 = float(wall0) if wall0 is not None else 0.0
+        self._wall0_ns = round(self.wall0 * 1e9)  # integer ns: (wall0 + t) * 1e9 in float loses ~300 ns
         self.time_base = "target_wall" if wall0 is not None else "target_t"
         self.flush_interval = float(flush_interval)
         self._lock = threading.Lock()
@@ -168,7 +169,7 @@ class Recorder:
         self.closed = False
 
     def _ns(self, t: float) -> int:
-        return max(0, round((self.wall0 + t) * 1e9))
+        return max(0, self._wall0_ns + round(t * 1e9))
 
     def _maybe_flush(self) -> None:
         now = time.monotonic()

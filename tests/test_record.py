@@ -65,7 +65,7 @@ def test_complete_file_read_by_mcap_reader_and_ours(tmp_path):
     assert len(msgs) == 1000
     assert [s for _, s, _ in msgs] == list(range(1000))
     # log_time = wall0 + t (ns)
-    assert msgs[10][0] == round((1.7e9 + 0.010) * 1e9)
+    assert msgs[10][0] == round(1.7e9 * 1e9) + 10_000_000
     assert msgs[0][2]["x1_hat"] is None
     rec = read_recording(p)
     assert rec.complete and not rec.truncated_reason
