@@ -1,0 +1,155 @@
+"""ESO (Eq. 8, gains Eq. 11 corrected): poles, exact discretisation, convergence on the plant."""
+
+from __future__ import annotations
+
+import math
+from math import comb
+
+import numpy as np
+import pytest
+
+from drivers.config import load_rig
+from target.control.eso import ESO, discrete_gain, discretise, eso_gains, expm, matched_gains, model_matrices
+from target.control.model import NominalModel
+
+RIG = load_rig("bench")
+MODEL = NominalModel(RIG.plant)
+CHAIN = np.diag([1.0, 1.0, 1.0], k=1)  # Eq. 9's A: chain of integrators
+C = np.array([[1.0, 0.0, 0.0, 0.0]])
+
+
+def _binomial(w0: float) -> np.ndarray:
+    return np.array([comb(4, k) * w0 ** k for k in range(5)])  # (s + w0)^4
+
+
+@pytest.mark.parametrize("w0", [50.0, 800.0, 3000.0])
+def test_eq11_gains_give_s_plus_w0_to_the_fourth(w0: float) -> None:
+    lg = np.array(eso_gains(w0))
+    assert np.allclose(lg, [4 * w0, 6 * w0 ** 2, 4 * w0 ** 3, w0 ** 4])  # all positive (Eq. 11 fixed)
+    f = CHAIN - lg[:, None] @ C
+    assert np.allclose(np.poly(f), _binomial(w0), rtol=1e-9)
+    # a defective quadruple root: eigenvalues are computed to ~eps^(1/4)
+    assert np.allclose(np.linalg.eigvals(f), -w0, rtol=1e-3)
+
+
+def test_printed_eq11_signs_would_be_unstable() -> None:
+    w0 = 1000.0
+    printed = np.array([4 * w0, -6 * w0 ** 2, 4 * w0 ** 3, -4 * w0 ** 4])
+    f = CHAIN - printed[:, None] @ C
+    assert np.max(np.linalg.eigvals(f).real) > 0.0
+
+
+@pytest.mark.parametrize("w0", [1000.0, 3000.0])
+def test_matched_gains_place_model_observer_poles(w0: float) -> None:
+    a_m, _ = model_matrices(MODEL)
+    lg = np.array(matched_gains(MODEL, w0))
+    assert np.allclose(np.poly(a_m - lg[:, None] @ C), _binomial(w0), rtol=1e-9)
+    # with Eq. 11's gains the model observer's poles move (as the docstring says)
+    lp = np.array(eso_gains(2000.0))
+    ev = np.linalg.eigvals(a_m - lp[:, None] @ C)
+    assert np.max(ev.real) > -0.5 * 2000.0
+
+
+def test_expm_matches_eigendecomposition() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        m = rng.normal(size=(5, 5)) * rng.uniform(0.1, 6.0)
+        w, v = np.linalg.eig(m)
+        ref = (v @ np.diag(np.exp(w)) @ np.linalg.inv(v)).real
+        assert np.allclose(expm(m), ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)))
+
+
+@pytest.mark.parametrize("matched", [False, True])
+@pytest.mark.parametrize("w0", [300.0, 3000.0, 30000.0])
+def test_discrete_poles_are_exp_of_minus_w0_dt(matched: bool, w0: float) -> None:
+    dt = 1e-3
+    z0 = math.exp(-w0 * dt)
+    lg = discrete_gain(MODEL, w0, dt, matched)
+    a_m, b = model_matrices(MODEL)
+    a_g = a_m if matched else CHAIN
+    phi = expm(np.block([[a_g * dt, np.zeros((4, 1))], [np.zeros((1, 5))]]))[:4, :4]
+    err = (np.eye(4) - lg[:, None] @ C) @ phi
+    coef = np.poly(err)
+    assert np.allclose(coef, np.poly([z0] * 4), atol=1e-9)
+    m, _, _ = discretise(MODEL, w0, dt, matched)
+    assert np.max(np.abs(np.linalg.eigvals(m))) < 1.0  # stable for any w0 dt (w0 dt = 30 here)
+
+
+def test_discrete_gain_tends_to_eq11_as_dt_goes_to_zero() -> None:
+    w0, dt = 2000.0, 1e-6
+    ratio = discrete_gain(MODEL, w0, dt, False) / dt / np.array(eso_gains(w0))
+    assert np.allclose(ratio, 1.0, atol=0.01)
+
+
+def _plant_run(d: float, u_of_t, dt: float, t_end: float, nonlinear_f1: bool, w0: float = 2000.0):
+    """Integrate Eq. 6/7 with a constant lumped disturbance d (RK4, 20 substeps); feed the ESO."""
+    p = RIG.plant
+    ps = p.supply_pressure
+    m_ = MODEL
+    eso = ESO(m_, w0, dt, matched=True)
+    eso.reset(0.0)
+    x = [0.0, 0.0, 0.0]
+    w = 0.0
+    sub = 20
+    h = dt / sub
+    out = []
+
+    def p_load(x2: float, x3: float) -> float:  # Eq. 1 with f = 0
+        return (p.mass * x3 + p.viscous_friction * x2) / p.piston_area
+
+    for k in range(int(round(t_end / dt))):
+        t = k * dt
+        eso.update(x[0], w)
+        out.append((t, x[0], x[1], x[2], *eso.x_hat))
+        u = u_of_t(t)
+        sg = 1.0 if u >= 0.0 else -1.0
+        pl = p_load(x[1], x[2]) if nonlinear_f1 else 0.0
+        w = m_.f1(pl, ps, sg) * u  # the ESO's input: f1 at the sample, held
+
+        def f(s, u=u, sg=sg):
+            f1 = m_.f1(p_load(s[1], s[2]), ps, sg) if nonlinear_f1 else m_.f1(0.0, ps, sg)
+            return [s[1], s[2], f1 * u - m_.f2(s[1]) - m_.f3(s[2]) + d]
+
+        for _ in range(sub):
+            k1 = f(x)
+            k2 = f([x[i] + h / 2 * k1[i] for i in range(3)])
+            k3 = f([x[i] + h / 2 * k2[i] for i in range(3)])
+            k4 = f([x[i] + h * k3[i] for i in range(3)])
+            x = [x[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]) for i in range(3)]
+    return np.array(out)
+
+
+def test_eso_is_exact_for_the_sampled_linear_plant() -> None:
+    # f1 frozen (p_L = 0 in plant and observer): the plant is linear with u held, so the exact
+    # discretisation must reproduce it to integration accuracy after the observer transient.
+    d = 3.0e4
+    r = _plant_run(d, lambda t: 1.5 * math.sin(2 * math.pi * 7 * t), 1e-3, 0.4, nonlinear_f1=False)
+    late = r[r[:, 0] > 0.05]
+    assert np.max(np.abs(late[:, 7] - d)) < 1e-6 * d  # measured 1.8e-8
+    assert np.max(np.abs(late[:, 5] - late[:, 2])) < 1e-8 * np.max(np.abs(late[:, 2]))
+    assert np.max(np.abs(late[:, 6] - late[:, 3])) < 1e-6 * np.max(np.abs(late[:, 3]))
+
+
+def test_eso_converges_with_constant_disturbance_on_the_nonlinear_plant() -> None:
+    # Eq. 6 with f1 = f1(p_L) and a constant d = 3e4 m/s^3 (about 150 N of load rate on 5 kg, or a
+    # 0.9 L/min flow offset). Tolerance: x4_hat within 1 % of d after 0.1 s (measured 0.37 %). What
+    # remains is f1's change with p_L inside a period, which the held input cannot see.
+    d = 3.0e4
+    r = _plant_run(d, lambda t: 0.5 * math.sin(2 * math.pi * 5 * t), 1e-3, 0.5, nonlinear_f1=True)
+    late = r[r[:, 0] > 0.1]
+    assert np.max(np.abs(late[:, 7] - d)) < 0.01 * d
+    assert np.max(np.abs(late[:, 4] - late[:, 1])) < 1e-6  # m
+
+
+def test_set_bandwidth_keeps_estimates_and_refuses_bad_w0() -> None:
+    eso = ESO(MODEL, 2000.0, 1e-3)
+    eso.reset(0.01)
+    eso.update(0.011, 1e4)
+    before = eso.x_hat
+    eso.set_bandwidth(2500.0)
+    assert eso.x_hat == before and eso.w0 == 2500.0
+    c = eso._c
+    for bad in (0.0, -5.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="w0"):
+            eso.set_bandwidth(bad)
+        assert eso._c == c and eso.w0 == 2500.0
