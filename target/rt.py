@@ -1,0 +1,150 @@
+"""Real-time helpers for the target loop: an absolute-deadline sleeper and the RT setup steps.
+
+Every setup step returns ``"ok"`` or the reason it was not done (not permitted, not available), so
+the daemon can log and report each one (status ``rt``); none of them is fatal: a rig PC without RT
+rights still runs, with worse timing, and says so.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import sys
+import time
+
+CLOCK_MONOTONIC = 1  # linux/time.h; time.monotonic_ns() reads the same clock
+TIMER_ABSTIME = 1
+MCL_CURRENT, MCL_FUTURE = 1, 2
+PR_SET_TIMERSLACK = 29
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+try:
+    _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    _clock_nanosleep = _libc.clock_nanosleep
+    _clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
+    _clock_nanosleep.restype = ctypes.c_int
+except (OSError, AttributeError):  # not Linux / no libc: fall back to time.sleep
+    _libc = None
+    _clock_nanosleep = None
+
+now_ns = time.monotonic_ns
+
+
+class Sleeper:
+    """Sleep until an absolute CLOCK_MONOTONIC deadline (ns): ``clock_nanosleep(TIMER_ABSTIME)``.
+
+    An absolute deadline does not drift: the time spent computing a cycle is not added to the period.
+    ctypes releases the GIL during the call, so other threads run while the loop sleeps.
+    """
+
+    def __init__(self) -> None:
+        self._ts = _Timespec()
+        self._ref = ctypes.byref(self._ts)
+        self.kind = "clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)" if _clock_nanosleep else "time.sleep"
+
+    def until(self, deadline_ns: int) -> None:
+        if _clock_nanosleep is None:
+            d = deadline_ns - now_ns()
+            if d > 0:
+                time.sleep(d * 1e-9)
+            return
+        ts = self._ts
+        ts.tv_sec, ts.tv_nsec = divmod(deadline_ns, 1_000_000_000)
+        while _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, self._ref, None) == 4:  # EINTR: again
+            pass
+
+
+# --- setup steps (each -> "ok" or a reason) ------------------------------------------------------
+
+
+def set_switch_interval(seconds: float) -> str:
+    """Shorten CPython's GIL hand-over interval (default 5 ms): a thread holding the GIL when the
+    loop wakes is asked to drop it after this long, which bounds GIL-induced lateness."""
+    sys.setswitchinterval(seconds)
+    return "ok"
+
+
+def mlockall() -> str:
+    """Lock current and future pages in RAM (no page faults in the loop)."""
+    if _libc is None:
+        return "no libc"
+    if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        return f"not permitted ({os.strerror(ctypes.get_errno())})"
+    return "ok"
+
+
+def sched_fifo(priority: int) -> str:
+    """SCHED_FIFO at ``priority`` for the CALLING thread (Linux applies pid 0 to the thread)."""
+    if priority <= 0:
+        return "skipped (priority 0: normal scheduling)"
+    if not hasattr(os, "sched_setscheduler"):
+        return "not available"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return f"not permitted ({exc.strerror})"
+    return "ok"
+
+
+def pin_cpu(cpu: int | None) -> str:
+    """Pin the calling thread to one CPU (None: leave it)."""
+    if cpu is None:
+        return "skipped"
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (OSError, ValueError) as exc:
+        return f"not permitted ({exc})"
+    return "ok"
+
+
+def keep_off_cpu(cpu: int | None) -> str:
+    """Move the calling thread (and the threads it starts later) off ``cpu``, leaving it to the loop."""
+    if cpu is None:
+        return "skipped"
+    try:
+        allowed = os.sched_getaffinity(0) - {cpu}
+        if not allowed:
+            return "skipped (only one CPU)"
+        os.sched_setaffinity(0, allowed)
+    except (OSError, ValueError) as exc:
+        return f"not permitted ({exc})"
+    return "ok"
+
+
+def timer_slack(ns: int = 1) -> str:
+    """Timer slack of the calling thread (default 50 us on Linux for non-RT threads)."""
+    if _libc is None:
+        return "no libc"
+    if _libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+        return f"failed ({os.strerror(ctypes.get_errno())})"
+    return "ok"
+
+
+def freeze_gc() -> str:
+    """Collect once, move every object to the permanent generation and stop the cyclic collector, so
+    no collection pause lands in a cycle. Reference counting still frees acyclic garbage; the daemon
+    runs a young-generation collection off the loop (status thread) for what remains."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    return "ok"
+
+
+def thaw_gc() -> None:
+    gc.enable()
+    gc.unfreeze()
+
+
+def default_cpu() -> int | None:
+    """The last CPU this process may use, or None on a single-CPU machine."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None
+    return cpus[-1] if len(cpus) > 1 else None
