@@ -215,7 +215,7 @@ def cmd_monitor(args) -> int:
 
     with _client(args) as c:
         c.status()  # fail fast, with the unreachable message, before the live view starts
-        res = monitor(c, duration=args.duration)
+        res = monitor(c, duration=args.duration, console=_stderr_console() if args.json else None)
     if args.json:
         print(json.dumps(res))
     return 0

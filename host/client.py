@@ -380,12 +380,13 @@ class RigClient:
                metadata: Mapping[str, Any] | None = None,
                progress: Callable[[float, str], None] | None = None,
                stall: float = 2.0, started: threading.Event | None = None,
-               max_duration: float | None = None) -> dict[str, Any]:
+               max_duration: float | None = None, after_state: str | None = None) -> dict[str, Any]:
         """Record telemetry, status and events to an MCAP file until the first of:
 
         - ``duration`` seconds of samples (target time) have been recorded;
-        - ``until_state``: a sample in that state follows a sample in another state (e.g. "ARMED"
-          after RUNNING: the trajectory's end), or any FAULT sample;
+        - ``until_state``: a sample in that state follows a sample in another state (or, with
+          ``after_state``, in that state: "ARMED" after "RUNNING" is the trajectory's end); and in
+          any case a FAULT sample after a sample in another state;
         - the target's liveliness token goes (target gone) or no telemetry for ``stall`` s;
         - ``max_duration`` wall seconds.
 
@@ -411,6 +412,9 @@ class RigClient:
         done = threading.Event()
         end: dict[str, str] = {}
         want = STATE_NAMES.index(until_state) if until_state else None
+        if after_state is not None and after_state not in STATE_NAMES:
+            raise ValueError(f"after_state {after_state!r}: one of {', '.join(STATE_NAMES)}")
+        after = STATE_NAMES.index(after_state) if after_state else None
         info = {"t0": None, "last_rx": time.monotonic(), "prev_state": None}
 
         def finish(kind: str, message: str) -> None:
@@ -432,7 +436,8 @@ class RigClient:
                 if s == 3 and info["prev_state"] is not None and info["prev_state"] != 3:
                     finish("fault", "the rig went to FAULT")
                 prev = info["prev_state"]
-                if want is not None and s == want and prev is not None and prev != want:
+                if want is not None and s == want and prev is not None and prev != want \
+                        and (after is None or prev == after):
                     finish("state", f"state {until_state} reached")
                 info["prev_state"] = s
             if duration is not None and ts[-1] - info["t0"] >= duration:
@@ -514,7 +519,8 @@ class RigClient:
 
         def recorder() -> None:
             try:
-                result.update(self.record(out_mcap, until_state="ARMED", metadata=meta, started=started,
+                result.update(self.record(out_mcap, until_state="ARMED", after_state="RUNNING",
+                                          metadata=meta, started=started,
                                           max_duration=duration + settle + 30.0))
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 errors.append(exc)

@@ -78,7 +78,7 @@ class _View:
                 return f"{'-':>10}"
             return format(v * scale, spec)
 
-        sig = Table(title=f"hsa rig {where}", expand=False)
+        sig = Table(title=f"hsa-host monitor: {where}", expand=False)
         sig.add_column("signal")
         sig.add_column("value", justify="right")
         sig.add_column("unit")

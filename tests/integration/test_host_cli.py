@@ -1,0 +1,180 @@
+"""The hsa-host CLI as a separate process driving a real hsa-target process over zenoh on loopback:
+commands, refusals with exit codes, a full experiment (run) with indices, record + analyze."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from host.client import RigClient
+from host.demo import TargetProcess, free_port
+from host.record import read_recording
+
+pytestmark = pytest.mark.integration
+
+HOST = [str(Path(sys.executable).parent / "hsa-host")]
+ROOT = Path(__file__).resolve().parents[2]
+ROW_KEYS = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error", "std_error", "std_abs_error",
+            "paper"}
+
+
+def tolerant_rig(tmp: Path) -> Path:
+    """The bench rig with a lenient overrun policy. Each hsa-host process this file starts costs
+    ~0.2 s of CPU on a 2-core VM, and the target's loop has been seen to start 15 ms late then
+    (another target thread holding the GIL is preempted): with the bench policy (50 missed in 1000
+    cycles) that trips `overrun` even in IDLE. These tests are about the host; the loop's timing is
+    measured in bench/."""
+    src = (Path(ROOT) / "configs" / "rig" / "bench.toml").read_text()
+    assert "overrun_max = 50" in src
+    p = tmp / "bench-tolerant.toml"
+    p.write_text(src.replace("overrun_max = 50", "overrun_max = 900"))
+    return p
+
+
+@pytest.fixture(scope="module")
+def target(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("target")
+    log = tmp / "target.log"
+    with TargetProcess(log_path=log, args=["--rig-config", str(tolerant_rig(tmp)), "--gains", "bench"]) as tp:
+        yield tp
+        rc = tp.stop()
+    assert rc == 0, f"hsa-target exit status {rc} after SIGTERM (log {log})"
+
+
+def host(target, *args, timeout: float = 60.0, check: int | None = 0) -> subprocess.CompletedProcess:
+    cmd = [*HOST, "--connect", target.endpoint, "--rig", target.rig, "--timeout", "3", *args]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if check is not None:
+        assert r.returncode == check, f"{args}: exit {r.returncode}\nstdout: {r.stdout}\nstderr: {r.stderr}"
+    return r
+
+
+def test_help_of_every_command():
+    r = subprocess.run([*HOST, "--help"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0 and "exit status" in r.stdout
+    for cmd in ("status", "config", "gains", "controller", "trajectory", "arm", "start", "stop", "disarm",
+                "estop", "reset", "monitor", "record", "run", "analyze", "demo"):
+        r = subprocess.run([*HOST, cmd, "--help"], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0 and "usage: hsa-host" in r.stdout, cmd
+
+
+def test_unreachable_target_exit_3_one_line():
+    port = free_port()
+    t0 = time.monotonic()
+    r = subprocess.run([*HOST, "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1", "status"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 3
+    assert r.stderr.count("\n") == 1 and f"127.0.0.1:{port}" in r.stderr and "Traceback" not in r.stderr
+    assert time.monotonic() - t0 < 10
+
+
+def test_wrong_rig_id_no_reply_exit_3(target):
+    r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", "not-this-rig", "--timeout", "0.5",
+                        "status"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 3 and "no reply" in r.stderr and "not-this-rig" in r.stderr
+
+
+def test_commands_and_refusals(target, tmp_path):
+    st = json.loads(host(target, "status", "--json").stdout)
+    assert st["state"] == "IDLE" and st["rig"] == target.rig
+    cf = json.loads(host(target, "config", "--json").stdout)
+    assert cf["backend"] == "sim"
+    r = host(target, "start", check=4)  # IDLE: refused with the target's code and message
+    assert "bad_state" in r.stderr and r.stderr.count("\n") == 1
+    r = host(target, "trajectory", "set", "no-such-trajectory", check=4)
+    assert "refused" in r.stderr
+    r = host(target, "gains", "set", "k1=abc", check=2)
+    assert "not a number" in r.stderr
+    r = host(target, "gains", "set", "k1=-5", check=4)
+    assert "bad_value" in r.stderr and "k1" in r.stderr
+    g0 = json.loads(host(target, "gains", "get", "--json").stdout)
+    r = json.loads(host(target, "gains", "set", f"k1={g0['gains']['k1'] * 1.01!r}", "--json").stdout)
+    assert r["gains_version"] == g0["gains_version"] + 1 and "applied_at_seq" in r
+    host(target, "controller", "set", "pid", "--json")
+    assert json.loads(host(target, "gains", "get", "--json").stdout)["controller"] == "pid"
+    host(target, "controller", "set", "astsmc")
+    csv = tmp_path / "pts.csv"
+    t = np.linspace(0, 1.0, 101)
+    csv.write_text("t,x\n" + "\n".join(f"{a},{0.005 * np.sin(2 * np.pi * a) ** 2}" for a in t))
+    r = json.loads(host(target, "trajectory", "set", str(csv), "--json").stdout)
+    assert r["trajectory"]["duration"] == pytest.approx(1.0, abs=0.05)
+    # Each hsa-host command is its own zenoh session with its own operator token; the rig stays
+    # ARMED/RUNNING only while some operator session is held open (here: this test's, as an
+    # operator's `hsa-host monitor` in another terminal would).
+    with RigClient(target.endpoint, rig=target.rig):
+        host(target, "arm")
+        host(target, "start")
+        assert json.loads(host(target, "status", "--json").stdout)["state"] == "RUNNING"
+        host(target, "stop")
+        assert json.loads(host(target, "status", "--json").stdout)["state"] == "ARMED"
+        host(target, "disarm")
+    host(target, "estop")
+    st = json.loads(host(target, "status", "--json").stdout)
+    assert st["state"] == "FAULT" and st["fault"] == "estop"
+    host(target, "arm", check=4)
+    host(target, "reset")
+    assert json.loads(host(target, "status", "--json").stdout)["state"] == "IDLE"
+    # without a held operator session, the arm command's own session ends with the command: the
+    # target then trips operator_lost (dead-man behaviour, by design)
+    host(target, "arm")
+    time.sleep(0.2)
+    st = json.loads(host(target, "status", "--json").stdout)
+    assert st["state"] == "FAULT" and st["fault"] == "operator_lost"
+    host(target, "reset")
+
+
+def test_run_full_experiment_then_analyze(target, tmp_path):
+    out = tmp_path / "run.mcap"
+    plots = tmp_path / "plots"
+    r = host(target, "run", "--controller", "astsmc", "--trajectory", "exp-40mm-5hz", "--out", str(out),
+             "--plot", str(plots), "--json", timeout=90)
+    row = json.loads(r.stdout)
+    assert set(row) >= ROW_KEYS and row["paper"] is None
+    assert row["controller"] == "astsmc" and row["reference"] == "exp-40mm-5hz" and row["rig"] == "bench"
+    assert row["end"] == "state" and row["lost"] == 0
+    # sane: a 40 mm, 5 Hz sine tracked to well under 10 % of its amplitude, a consistent set of indices
+    assert 0 < row["mean_abs_error"] <= row["max_abs_error"] < 4e-3
+    assert 0 < row["std_abs_error"] < row["max_abs_error"] and 0 < row["std_error"] < row["max_abs_error"]
+    assert row["evaluated"] == pytest.approx(1750, abs=5)  # 2 s RUNNING minus the 0.25 s fade-in
+    assert {Path(p).name for p in row["plots"]} >= {"run-tracking.png", "run-error.png", "run-control.png"}
+    assert all(Path(p).stat().st_size > 1000 for p in row["plots"])
+    st = json.loads(host(target, "status", "--json").stdout)
+    assert st["state"] == "IDLE"  # disarmed at the end: valve at null
+    # the recording: contiguous seq, RUNNING from start to the trajectory's end, schema present
+    rec = read_recording(out)
+    assert rec.complete and rec.gaps == []
+    assert np.all(np.diff(rec.data["seq"]) == 1)
+    assert (rec.data["state"] == 2).sum() == pytest.approx(2000, abs=2)
+    with open(out, "rb") as f:
+        summ = make_reader(f).get_summary()
+    assert all(s.encoding == "jsonschema" for s in summ.schemas.values())
+    # analyze gives the same indices from the file
+    a = json.loads(host(target, "analyze", str(out), "--json").stdout)
+    for k in ("max_abs_error", "mean_abs_error", "std_error", "std_abs_error"):
+        assert a[k] == pytest.approx(row[k], rel=1e-12)
+    assert set(a) >= ROW_KEYS
+    human = host(target, "analyze", str(out)).stdout
+    assert "astsmc" in human and "[mm]" in human
+
+
+def test_record_duration(target, tmp_path):
+    out = tmp_path / "r.mcap"
+    r = host(target, "record", str(out), "--duration", "0.5", "--json")
+    res = json.loads(r.stdout)
+    assert res["end"] == "duration" and res["lost"] == 0 and res["samples"] >= 500
+    rec = read_recording(out)
+    assert rec.samples == res["samples"] and np.all(np.diff(rec.data["seq"]) == 1)
+
+
+def test_monitor_runs_for_its_duration(target):
+    r = host(target, "monitor", "--duration", "1", "--json", timeout=30)
+    res = json.loads(r.stdout)  # with --json the live view goes to stderr
+    assert res["samples"] >= 500 and res["lost"] == 0 and res["state"] == "IDLE"
+    assert "x_d" in r.stderr and "lateness" in r.stderr
