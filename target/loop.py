@@ -258,9 +258,13 @@ class Loop:
                 deadline += m * period
                 self.missed += m
                 self._miss(k, int(min(m, len(self._miss_at))))
-        # last act: valve to null, state IDLE (a FAULT stays latched)
+        # last act: valve to null, state IDLE (a FAULT stays latched), and one final IDLE/FAULT cycle
+        # so that the D/A is written with 0 V and the telemetry's last row shows it
         if cycle.mode in (Mode.ARMED, Mode.RUNNING):
             cycle.disarm()
+        cycle.hal.null()
+        self._drain_refuse()
+        ring.write(cycle.step(0.0, tet_prev))
         cycle.hal.null()
         for e in events:
             self.events.put(e)

@@ -2,10 +2,11 @@
 
 - :func:`free_port`: a TCP port on 127.0.0.1 that was free a moment ago (bind to port 0).
 - :func:`zenoh_session`: a raw zenoh session that connects to a loopback endpoint, scouting off.
-- fixture ``start_target``: a factory; ``start_target(*args)`` launches the real ``hsa-target`` on a
-  free loopback port with a unique rig id, waits for its ``ready`` line, and returns a
-  :class:`TargetProc` (``.endpoint``, ``.rig``, ``.proc``, ``.log_path``, ``.stop() -> exit code``).
-  Every process it started is killed at teardown.
+- fixture ``start_target`` (``start_target_module`` for one per test module): a factory;
+  ``start_target(*args)`` launches the real ``hsa-target`` on a free loopback port with a unique rig
+  id, waits for its ``ready`` line, and returns a :class:`TargetProc` (``.endpoint``, ``.rig``,
+  ``.proc``, ``.log_path``, ``.stop() -> exit code``). Every process it started is killed at teardown.
+- fixture ``zenoh_connect``: a factory of raw sessions (:func:`zenoh_session`), closed at teardown.
 """
 
 from __future__ import annotations
@@ -78,19 +79,51 @@ class TargetProc:
         return self.proc.returncode
 
 
-@pytest.fixture
-def start_target(tmp_path):
+def _starter(directory: Path):
     started: list[TargetProc] = []
 
     def start(*args: str, ready: bool = True) -> TargetProc:
-        t = TargetProc(list(args), tmp_path / f"target-{len(started)}.log")
+        t = TargetProc(list(args), directory / f"target-{len(started)}-{uuid.uuid4().hex[:6]}.log")
         started.append(t)
         return t.wait_ready() if ready else t
 
+    def cleanup() -> None:
+        for t in started:
+            if t.proc.poll() is None:
+                t.proc.kill()
+                t.proc.wait(5)
+            if not t._log.closed:
+                t._log.close()
+
+    return start, cleanup
+
+
+@pytest.fixture
+def start_target(tmp_path):
+    start, cleanup = _starter(tmp_path)
     yield start
-    for t in started:
-        if t.proc.poll() is None:
-            t.proc.kill()
-            t.proc.wait(5)
-        if not t._log.closed:
-            t._log.close()
+    cleanup()
+
+
+@pytest.fixture(scope="module")
+def start_target_module(tmp_path_factory):
+    """As ``start_target``, for a target shared by the tests of one module."""
+    start, cleanup = _starter(tmp_path_factory.mktemp("target"))
+    yield start
+    cleanup()
+
+
+@pytest.fixture
+def zenoh_connect():
+    """Factory: ``zenoh_connect(endpoint)`` -> session (see :func:`zenoh_session`), closed at teardown."""
+    sessions = []
+
+    def connect(endpoint: str):
+        s = zenoh_session(endpoint)
+        sessions.append(s)
+        return s
+
+    yield connect
+    for s in sessions:
+        if not s.is_closed():
+            s.close()

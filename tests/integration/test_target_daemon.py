@@ -1,0 +1,309 @@
+"""The real ``hsa-target`` process driven by raw zenoh sessions from the test (no host code):
+every verb, every malformed command class answered with its error while the loop keeps its period
+and telemetry stays contiguous, operator loss (closed and hung host) -> operator_lost, SIGTERM -> 0.
+
+The targets run a copy of the bench rig with a looser overrun policy (900 missed deadlines in 1000
+cycles) so that this VM's multi-millisecond scheduling stalls, which cyclictest sees too, do not trip
+an overrun fault in the middle of a test; the policy itself is tested in tests/test_target_loop.py.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+import protocol as P
+from drivers.config import CONFIG_DIR
+from protocol import keys
+
+pytestmark = pytest.mark.integration
+
+ENDLESS = {"type": "sine", "amplitude": "5 mm", "frequency": 1.0, "duration": "inf"}
+
+
+@pytest.fixture(scope="module")
+def rig_file(tmp_path_factory):
+    text = (CONFIG_DIR / "rig" / "bench.toml").read_text()
+    assert "overrun_max = 50" in text
+    p = tmp_path_factory.mktemp("rig") / "bench-loose.toml"
+    p.write_text(text.replace("overrun_max = 50", "overrun_max = 900"))
+    return str(p)
+
+
+class Raw:
+    """A raw protocol client over one zenoh session."""
+
+    def __init__(self, session, rig: str) -> None:
+        self.s, self.rig = session, rig
+
+    def q(self, verb: str, payload=None, timeout: float = 5.0, raw: bool = False) -> tuple[bool, dict]:
+        body = payload if raw else P.encode({"v": 1, **(payload or {})})
+        kw = {} if body is None else {"payload": body}
+        replies = list(self.s.get(keys.cmd(self.rig, verb), timeout=timeout, **kw))
+        assert len(replies) == 1, f"{verb}: {len(replies)} replies"
+        r = replies[0]
+        if r.ok is not None:
+            return True, P.decode(r.ok.payload.to_bytes())
+        return False, P.decode(r.err.payload.to_bytes())
+
+    def ok(self, verb: str, **args) -> dict:
+        ok, r = self.q(verb, args)
+        assert ok, f"{verb}: {r}"
+        return r
+
+
+class Telemetry:
+    def __init__(self, session, rig: str) -> None:
+        self.lock = threading.Lock()
+        self.batches: list[P.TelemetryBatch] = []
+        self.sub = session.declare_subscriber(keys.telemetry(rig), self._on)
+
+    def _on(self, sample) -> None:
+        b = P.decode_telemetry(sample.payload.to_bytes())
+        with self.lock:
+            self.batches.append(b)
+
+    def column(self, name: str) -> np.ndarray:
+        with self.lock:
+            return np.concatenate([np.asarray(b.fields[name], dtype=float) for b in self.batches])
+
+    def wait_seq(self, seq: int, timeout: float = 5.0) -> None:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            with self.lock:
+                if self.batches and self.batches[-1].seq0 + self.batches[-1].n > seq:
+                    return
+            time.sleep(0.01)
+        raise AssertionError(f"telemetry seq {seq} not received within {timeout} s")
+
+    def contiguous(self) -> bool:
+        with self.lock:
+            return all(b.seq0 == a.seq0 + a.n for a, b in zip(self.batches, self.batches[1:], strict=False))
+
+
+@pytest.fixture(scope="module")
+def target(start_target_module, rig_file):
+    return start_target_module("--rig-config", rig_file)
+
+
+@pytest.fixture
+def client(target, zenoh_connect):
+    s = zenoh_connect(target.endpoint)
+    token = s.liveliness().declare_token(keys.operator(target.rig, f"test{time.monotonic_ns()}"))
+    c = Raw(s, target.rig)
+    t_end = time.monotonic() + 3
+    while c.ok("status")["operators"] < 1 and time.monotonic() < t_end:
+        time.sleep(0.02)
+    yield c
+    # leave the shared target IDLE for the next test
+    st = c.ok("status")["state"]
+    if st == "FAULT":
+        c.q("reset")
+    elif st in ("ARMED", "RUNNING"):
+        c.q("disarm")
+    token.undeclare()
+
+
+def test_every_verb(target, client):
+    c = client
+    st = c.ok("status")
+    assert st["state"] == "IDLE" and st["rig"] == target.rig and st["loop"]["rate_hz"] == 1000.0
+    assert set(P.messages.STATUS_KEYS) <= set(st)
+    assert all(v == "ok" or isinstance(v, str) for v in st["rt"].values())
+    cfg = c.ok("config")
+    assert cfg["backend"] == "sim" and cfg["rig_id"] == target.rig and cfg["rig"]["rate_hz"] == 1000.0
+    g = c.ok("gains")
+    assert g["controller"] == "astsmc" and "k1" in g["gains"]
+    ctrl = c.ok("controller", name="pid")
+    assert ctrl["controller"] == "pid" and ctrl["gains_version"] == g["gains_version"] + 1
+    ctrl = c.ok("controller", name="astsmc")
+    tr = c.ok("trajectory", preset="exp-40mm-5hz")
+    assert tr["feasibility"]["ok"] and tr["trajectory"]["duration"] == pytest.approx(2.0)
+    assert c.ok("arm")["state"] == "ARMED"
+    tel = Telemetry(c.s, target.rig)
+    assert c.ok("start")["state"] == "RUNNING"
+    time.sleep(0.2)
+    k1 = c.ok("gains")["gains"]["k1"]
+    r = c.ok("gains", gains={"k1": k1 * 0.9})
+    seq = r["applied_at_seq"]
+    tel.wait_seq(seq + 10)
+    s_col, gv = tel.column("seq"), tel.column("gains_version")
+    i = int(np.searchsorted(s_col, seq))
+    assert s_col[i] == seq and gv[i] == r["gains_version"] and gv[i - 1] == r["gains_version"] - 1
+    assert c.ok("stop")["state"] == "ARMED"
+    assert c.ok("disarm")["state"] == "IDLE"
+    e = c.ok("estop", reason="integration test")
+    assert e["state"] == "FAULT" and e["fault"] == "estop"
+    assert c.ok("reset")["state"] == "IDLE"
+    assert tel.contiguous()
+
+
+def test_every_malformed_command_is_answered_and_the_loop_keeps_its_period(target, client):
+    c = client
+    tel = Telemetry(c.s, target.rig)
+    time.sleep(0.2)
+    before = c.ok("status")
+    g_before = c.ok("gains")
+    huge = {"type": "sine", "amplitude": "100 mm", "frequency": 20.0, "duration": "1 s"}
+    cases = [
+        ("status", b"\xc1", "bad_payload"), ("gains", None, "bad_payload"),
+        ("gains", msgpack.packb([1, 2]), "bad_payload"), ("gains", b"", "bad_payload"),
+        ("gains", msgpack.packb({1: 2}), "bad_payload"),
+        ("arm", P.encode({"v": 2}), "bad_version"), ("arm", P.encode({}), "bad_version"),
+        ("gains", P.encode({"v": 1, "gainz": {}}), "unknown_key"),
+        ("gains", P.encode({"v": 1, "gains": {"k1": math.nan}}), "bad_value"),
+        ("gains", P.encode({"v": 1, "gains": {"k1": math.inf}}), "bad_value"),
+        ("gains", P.encode({"v": 1, "gains": {"k1": "fast"}}), "bad_value"),
+        ("gains", P.encode({"v": 1, "gains": {"k1": -1.0}}), "bad_value"),
+        ("gains", P.encode({"v": 1, "gains": {"kp": 1.0}}), "bad_value"),
+        ("controller", P.encode({"v": 1, "name": "lqr"}), "bad_value"),
+        ("trajectory", P.encode({"v": 1, "preset": "../../etc/passwd"}), "bad_value"),
+        ("trajectory", P.encode({"v": 1, "preset": "no-such"}), "bad_value"),
+        ("trajectory", P.encode({"v": 1, "spec": huge}), "infeasible"),
+        ("start", P.encode({"v": 1}), "bad_state"), ("stop", P.encode({"v": 1}), "bad_state"),
+        ("reset", P.encode({"v": 1}), "bad_state"),
+        ("fly", P.encode({"v": 1}), "unknown_verb"),
+    ]
+    for verb, payload, code in cases:
+        ok, r = c.q(verb, payload, raw=True)
+        assert not ok, (verb, payload)
+        assert r["v"] == 1 and r["ok"] is False and r["error"] == code, (verb, payload, r)
+        assert r["message"]
+    after = c.ok("status")
+    assert after["state"] == before["state"] == "IDLE"
+    assert c.ok("gains") == g_before
+    tel.wait_seq(after["seq"])
+    seqs = tel.column("seq")
+    assert tel.contiguous() and np.all(np.diff(seqs) == 1) and len(seqs) > 100
+    lat = tel.column("lateness_us")
+    assert np.percentile(lat, 99) < 1000.0, f"lateness p99 {np.percentile(lat, 99):.0f} us"
+
+
+def _wait_fault(c: Raw, timeout: float) -> tuple[str | None, float]:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        st = c.ok("status")
+        if st["state"] == "FAULT":
+            return st["fault"], time.monotonic() - t0
+        time.sleep(0.01)
+    return None, timeout
+
+
+def test_one_operator_leaving_while_another_remains_trips_nothing(target, zenoh_connect, client):
+    watcher = client  # holds its own token (fixture)
+    op = zenoh_connect(target.endpoint)
+    tok = op.liveliness().declare_token(keys.operator(target.rig, "leaving"))
+    c = Raw(op, target.rig)
+    c.ok("trajectory", spec=ENDLESS)
+    c.ok("arm")
+    c.ok("start")
+    t_end = time.monotonic() + 3
+    while watcher.ok("status")["operators"] < 2 and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert watcher.ok("status")["operators"] >= 2
+    tok.undeclare()
+    op.close()
+    time.sleep(0.5)
+    st = watcher.ok("status")
+    assert st["state"] == "RUNNING" and st["operators"] == 1
+
+
+def test_last_operator_closing_trips_operator_lost_within_2s(target, zenoh_connect):
+    obs = Raw(zenoh_connect(target.endpoint), target.rig)  # observer without a token
+    op = zenoh_connect(target.endpoint)
+    tok = op.liveliness().declare_token(keys.operator(target.rig, "only"))
+    c = Raw(op, target.rig)
+    t_end = time.monotonic() + 3
+    while obs.ok("status")["operators"] != 1 and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert obs.ok("status")["operators"] == 1
+    c.ok("trajectory", spec=ENDLESS)
+    c.ok("arm")
+    c.ok("start")
+    tel = Telemetry(obs.s, target.rig)
+    time.sleep(0.1)
+    del tok
+    op.close()  # the session ends: its token goes with it
+    fault, dt = _wait_fault(obs, 3.0)
+    assert fault == "operator_lost", fault
+    print(f"operator_lost {dt * 1e3:.0f} ms after the last operator session closed")
+    assert dt < 2.0, f"operator_lost after {dt:.2f} s"
+    st = obs.ok("status")
+    time.sleep(0.1)
+    tel.wait_seq(st["seq"])
+    u, state = tel.column("u"), tel.column("state")
+    assert state[-1] == 3 and u[-1] == 0.0
+    ok, r = obs.q("reset")
+    assert ok
+
+
+HUNG_HOST = textwrap.dedent("""
+    import json, sys, time, zenoh
+    conf = zenoh.Config.from_file(sys.argv[1])
+    conf.insert_json5("connect/endpoints", json.dumps([sys.argv[2]]))
+    s = zenoh.open(conf)
+    tok = s.liveliness().declare_token(sys.argv[3])
+    print("token", flush=True)
+    time.sleep(60)
+""")
+
+
+def test_hung_operator_host_trips_operator_lost_within_the_lease(target, zenoh_connect, tmp_path):
+    obs = Raw(zenoh_connect(target.endpoint), target.rig)
+    script = tmp_path / "hung.py"
+    script.write_text(HUNG_HOST)
+    proc = subprocess.Popen([sys.executable, str(script), str(CONFIG_DIR / "zenoh" / "host.json5"),
+                             target.endpoint, keys.operator(target.rig, "hung")], stdout=subprocess.PIPE)
+    try:
+        assert proc.stdout.readline().strip() == b"token"
+        t_end = time.monotonic() + 3
+        while obs.ok("status")["operators"] != 1 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        # commands may come from any session while an operator token is present
+        obs.ok("trajectory", spec=ENDLESS)
+        obs.ok("arm")
+        obs.ok("start")
+        proc.send_signal(signal.SIGSTOP)  # hung: the TCP link stays open, keep-alives stop
+        fault, dt = _wait_fault(obs, 5.0)
+        assert fault == "operator_lost", fault
+        # lease 1 s (configs/zenoh/host.json5) + liveliness propagation + one cycle
+        print(f"operator_lost {dt * 1e3:.0f} ms after the operator host hung (SIGSTOP)")
+        assert dt < 2.0, f"operator_lost {dt:.2f} s after the host hung"
+        obs.q("reset")
+    finally:
+        proc.kill()
+        proc.wait(5)
+
+
+def test_sigterm_stops_with_valve_at_null_and_exits_0(start_target, zenoh_connect, rig_file):
+    t = start_target("--rig-config", rig_file)
+    s = zenoh_connect(t.endpoint)
+    tok = s.liveliness().declare_token(keys.operator(t.rig, "op"))  # noqa: F841 - held until the end
+    c = Raw(s, t.rig)
+    t_end = time.monotonic() + 3
+    while c.ok("status")["operators"] < 1 and time.monotonic() < t_end:
+        time.sleep(0.02)
+    alive = list(s.liveliness().get(keys.alive(t.rig), timeout=2))
+    assert len(alive) == 1
+    tel = Telemetry(s, t.rig)
+    c.ok("trajectory", spec=ENDLESS)
+    c.ok("arm")
+    c.ok("start")
+    time.sleep(0.3)
+    assert tel.column("u")[-50:].any()  # the valve is moving
+    assert t.stop(signal.SIGTERM) == 0
+    time.sleep(0.3)
+    u, state = tel.column("u"), tel.column("state")
+    assert state[-1] == 0 and u[-1] == 0.0  # last row: IDLE, 0 V written
+    assert tel.contiguous()
+    assert "valve at null" in t.log()
+    assert list(s.liveliness().get(keys.alive(t.rig), timeout=1)) == []
