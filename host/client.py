@@ -385,8 +385,8 @@ class RigClient:
 
         - ``duration`` seconds of samples (target time) have been recorded;
         - ``until_state``: a sample in that state follows a sample in another state (or, with
-          ``after_state``, in that state: "ARMED" after "RUNNING" is the trajectory's end); and in
-          any case a FAULT sample after a sample in another state;
+          ``after_state``, in that state: "ARMED" after "RUNNING" is the trajectory's end); with
+          ``until_state`` given, also a FAULT sample after a sample in another state;
         - the target's liveliness token goes (target gone) or no telemetry for ``stall`` s;
         - ``max_duration`` wall seconds.
 
@@ -433,7 +433,7 @@ class RigClient:
             if progress is not None and duration:
                 progress(min(1.0, (ts[-1] - info["t0"]) / duration), "recording")
             for s in states:
-                if s == 3 and info["prev_state"] is not None and info["prev_state"] != 3:
+                if want is not None and s == 3 and info["prev_state"] is not None and info["prev_state"] != 3:
                     finish("fault", "the rig went to FAULT")
                 prev = info["prev_state"]
                 if want is not None and s == want and prev is not None and prev != want \
