@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from drivers.config import load_rig
-from target.control.eso import ESO, discrete_gain, discretise, eso_gains, expm, matched_gains, model_matrices
+from target.control.eso import (
+    ESO,
+    discrete_gain,
+    discretise,
+    eso_gains,
+    expm,
+    matched_gains,
+    model_matrices,
+    observer_matrices,
+)
 from target.control.model import NominalModel
 
 RIG = load_rig("bench")
@@ -44,6 +53,9 @@ def test_matched_gains_place_model_observer_poles(w0: float) -> None:
     a_m, _ = model_matrices(MODEL)
     lg = np.array(matched_gains(MODEL, w0))
     assert np.allclose(np.poly(a_m - lg[:, None] @ C), _binomial(w0), rtol=1e-9)
+    f, g_w, g_y = observer_matrices(MODEL, w0, matched=True)  # the continuous Eq. 8 as written
+    assert np.allclose(np.poly(f), _binomial(w0), rtol=1e-9)
+    assert np.allclose(g_y, lg) and np.allclose(g_w, [0, 0, 1, 0])
     # with Eq. 11's gains the model observer's poles move (as the docstring says)
     lp = np.array(eso_gains(2000.0))
     ev = np.linalg.eigvals(a_m - lp[:, None] @ C)

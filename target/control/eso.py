@@ -31,7 +31,8 @@ Discretisation (not in the paper, which is continuous-time). f2 and f3 are linea
 so Eq. 7 is a linear system in x driven by w = f1(p_L, p_s, sign u) u, and the D/A holds u over the
 period. The continuous observer cannot be discretised exactly from samples of y: its high-gain
 injection (beta4 = w0^4 = 1.6e13 at w0 = 2000 rad/s) multiplies whatever shape one assumes for y
-between samples; at 1 kHz that alone gives x4_hat errors of ~2e4 m/s^3 on an exact plant. So the
+between samples; at 1 kHz, with y linear between samples, that alone gave x4_hat errors of 2e4 m/s^3
+on an exact linear plant driven by 2 V at 10 Hz (this form: 0.5 m/s^3, see tests). So the
 MODEL is discretised exactly (zero-order hold on w: Phi = exp(A_m dt), Gamma = int exp(A_m t) dt B,
 matrix exponential computed once with numpy at init and on a w0 change) and the observer is its
 discrete "current" form, which uses the sample y[k] in the estimate of the same cycle:
