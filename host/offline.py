@@ -6,7 +6,9 @@ They need no target: the closed loop runs in this process on a virtual clock (ho
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import shlex
 import sys
 from pathlib import Path
@@ -21,7 +23,7 @@ from target.control.trajectory import load_trajectory
 
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
 TABLE2_CONTROLLERS = ("pid", "smc", "astsmc")
-TABLE2_SEED = 1  # tuning uses seed 0: the evaluation sees other noise than the training did
+TABLE2_SEED = 1  # tuning uses seeds 100..102: the evaluation sees other disturbances than training did
 
 
 class CliError(Exception):
@@ -134,11 +136,13 @@ def cmd_tune(args) -> int:
         print(f"\r[{i}/{args.budget}] best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="",
               file=sys.stderr, flush=True)
 
-    res = tune(rig, args.controller, start, traj, args.budget, seed=args.seed, progress=progress)
+    res = tune(rig, args.controller, start, traj, args.budget, seed=args.seed, n_seeds=args.seeds,
+               progress=progress)
     print(file=sys.stderr)
     command = "hsa-host " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     out = {"controller": args.controller, "rig": rig.name, "trajectory": _ref_name(args.trajectory),
-           "budget": args.budget, "seed": args.seed, "start_cost": res.start_cost, "cost": res.cost,
+           "budget": args.budget, "seed": args.seed, "seeds": args.seeds, "start_cost": res.start_cost,
+           "cost": res.cost,
            "gains": res.gains, "command": command}
     if args.out:
         path = Path(args.out)
@@ -156,7 +160,9 @@ def cmd_check(args) -> int:
     traj = load_trajectory(args.trajectory)
     rep = feasibility_check(traj, rig)
     if args.json:
-        print(json.dumps(rep.as_dict() if hasattr(rep, "as_dict") else {"ok": rep.ok, "message": rep.message()}))
+        d = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)  # strict JSON: no Infinity
+             for k, v in dataclasses.asdict(rep).items()}
+        print(json.dumps(d | {"ok": rep.ok, "message": rep.message()}))
     else:
         print(f"{_ref_name(args.trajectory)} on rig {rig.name}: {'feasible' if rep.ok else 'INFEASIBLE'}")
         print(rep.message())
@@ -164,7 +170,7 @@ def cmd_check(args) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rig", default="bench", help="rig preset (configs/rig/NAME.toml) or file (default: bench)")
+    p.add_argument("--rig", default="bench", help="rig preset or file (default bench)")
     p.add_argument("--json", action="store_true", help="print JSON on stdout")
 
 
@@ -184,15 +190,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="run even if the feasibility check refuses")
     p.set_defaults(func=_sim_entry)
 
-    p = sub.add_parser("tune", help="tune a controller's gains on a training trajectory (same procedure for all)",
-                       description=(__import__("host.tune").tune.__doc__ or ""),
+    import host.tune
+
+    p = sub.add_parser("tune", help="tune gains on a training trajectory (one procedure for all)",
+                       description=host.tune.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.add_argument("--controller", required=True, choices=ctrl_names)
     p.add_argument("--gains", help="start gain set (default: the rig's)")
     p.add_argument("--trajectory", required=True, help="training trajectory (not an evaluated reference)")
-    p.add_argument("--budget", type=int, default=100, help="closed-loop evaluations (default 100)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--budget", type=int, default=100, help="candidates evaluated (default 100)")
+    p.add_argument("--seed", type=int, default=100, help="search seed = first disturbance seed (default 100)")
+    p.add_argument("--seeds", type=int, default=3, help="disturbance seeds per candidate; the worst counts")
     p.add_argument("--out", help="write the tuned [controller] table into this gain-set TOML")
     p.set_defaults(func=_guard(cmd_tune))
 

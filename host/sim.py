@@ -25,7 +25,8 @@ from target.safety import Safety
 
 # The paper's Table 2 (mm): (Me, mu_e, sigma_e) per reference and controller.
 PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {
-    "paper-sine": {"pid": (6.147, 1.682, 1.225), "smc": (5.023, 1.459, 1.111), "astsmc": (3.145, 0.881, 0.595)},
+    "paper-sine": {"pid": (6.147, 1.682, 1.225), "smc": (5.023, 1.459, 1.111),
+                   "astsmc": (3.145, 0.881, 0.595)},
     "paper-multisine": {"pid": (20.471, 3.909, 3.825), "smc": (14.237, 2.267, 2.463),
                         "astsmc": (8.690, 1.556, 1.435)},
 }

@@ -7,12 +7,16 @@ Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
    candidate multiplies each gain by ``exp(sigma * N(0, 1))`` (clipped to the gain's admissible
    range); it replaces the incumbent if its cost is lower. Step size by the 1/5 success rule
    (x1.5 on success, x0.904 on failure), sigma0 = 0.5, seeded.
-3. Cost of a candidate: one closed-loop simulation (host.sim.simulate, the rig's stated
-   disturbances and mismatch) on a *training* trajectory that is not an evaluated reference:
-   ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples after the fade-in, in metres. A run that
-   faults, or keeps the valve saturated (|u| >= 0.99 u_max) on more than 2 % of its samples, costs
-   infinity: a gain set that only works by bang-bang control is not one a lab would run.
-4. ``--budget N`` closed-loop evaluations in all, the start point included.
+3. Cost of a candidate: closed-loop simulations (host.sim.simulate, the rig's stated disturbances
+   and mismatch) on a *training* trajectory that is not an evaluated reference, one per seed of
+   ``--seeds K`` (seeds base .. base+K-1; a seed other than 0 draws other phases of the load force,
+   flow disturbance and bulk-modulus drift, and other sensor noise). Per run
+   ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples after the fade-in, in metres; the
+   candidate's cost is the worst run (a gain set tuned on one disturbance phase alone proved
+   fragile on others). A run that faults, or keeps the valve saturated (|u| >= 0.99 u_max) on more
+   than 2 % of its samples, costs infinity: a gain set that only works by bang-bang control is not
+   one a lab would run.
+4. ``--budget N`` candidates in all (the start point included), each costing K simulations.
 """
 
 from __future__ import annotations
@@ -33,8 +37,8 @@ from target.control import CONTROLLERS
 # Gains the search moves; the others (filter constants, saturation widths, bounds) stay as set.
 TUNABLE: dict[str, tuple[str, ...]] = {
     "pid": ("kp", "ki", "kd"),
-    "smc": ("k1", "k2", "k3", "w0"),
-    "astsmc": ("k1", "k2", "w0", "alpha0", "epsilon", "omega1"),
+    "smc": ("k1", "k2", "k3", "phi", "w0"),
+    "astsmc": ("k1", "k2", "w0", "alpha0", "epsilon", "omega1", "mu", "phi"),
 }
 SIGMA0 = 0.5
 SAT_LIMIT = 0.02
@@ -50,7 +54,12 @@ class TuneResult:
     history: list[float]
 
 
-def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seed: int) -> float:
+def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seeds: range) -> float:
+    """Worst J over ``seeds`` (inf for a fault or a saturated valve)."""
+    return max(_cost_one(rig, controller, gains, traj, s) for s in seeds)
+
+
+def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seed: int) -> float:
     try:
         r = simulate(rig, controller, gains, traj, seed=seed)
     except (ValueError, ArithmeticError):
@@ -64,15 +73,16 @@ def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, s
     return r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
 
 
-def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budget: int, seed: int = 0,
-         progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
+def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budget: int, seed: int = 100,
+         n_seeds: int = 3, progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
     if budget < 1:
         raise ValueError("budget must be >= 1 evaluation")
     cls = CONTROLLERS[controller]
     names = [g for g in TUNABLE[controller] if g in cls.GAINS]
     rng = random.Random(seed)
+    seeds = range(seed, seed + n_seeds)
     best = dict(start)
-    best_cost = cost_of(rig, controller, best, traj, seed)
+    best_cost = cost_of(rig, controller, best, traj, seeds)
     start_cost = best_cost
     history = [best_cost]
     sigma = SIGMA0
@@ -82,7 +92,7 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budg
             spec = cls.GAINS[g]
             x = best[g] * math.exp(sigma * rng.gauss(0.0, 1.0)) if best[g] > 0 else spec.lo
             cand[g] = min(max(x, spec.lo if spec.lo > 0 else 1e-12), spec.hi)
-        c = cost_of(rig, controller, cand, traj, seed)
+        c = cost_of(rig, controller, cand, traj, seeds)
         if c < best_cost:
             best, best_cost = cand, c
             sigma *= 1.5
@@ -105,7 +115,7 @@ def write_gain_section(path: Path, controller: str, gains: Mapping[str, float], 
             skip = s == f"[{controller}]"
             if skip:
                 # drop the comment block that introduced the old table
-                while out and out[-1].startswith("#") and out[-1].startswith(f"# {controller}:"):
+                while out and out[-1].startswith(f"# {controller}:"):
                     out.pop()
                 continue
         if not skip:

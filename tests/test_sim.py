@@ -1,0 +1,113 @@
+"""Offline closed loop through the target's cycle, and the paper's comparison (issue 2, items 8-9)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from drivers.config import load_rig
+from host import offline
+from host.sim import simulate, simulate_named
+from host.tune import cost_of, tune, write_gain_section
+from target.control import load_gains
+from target.control.trajectory import Sine, load_trajectory
+from target.cycle import Mode
+
+
+def test_offline_run_goes_through_the_state_machine() -> None:
+    r = simulate_named("bench", "astsmc", "exp-40mm-5hz", seed=0)
+    state = r.data["state"]
+    # IDLE first sample, ARMED while settling, RUNNING, then ARMED again at the trajectory's end
+    assert state[0] == Mode.IDLE and state[1] == Mode.ARMED
+    assert (state == Mode.RUNNING).sum() >= 1999
+    assert np.all(np.diff(r.data["seq"]) == 1)
+    assert r.fault is None
+    assert r.indices["max_abs_error"] < 5e-3  # 40 mm at 5 Hz tracked within 5 mm
+    # telemetry carries the ESO estimates and the plant truth they estimate
+    run = state == Mode.RUNNING
+    v_err = np.abs(r.data["x2_hat"][run] - r.data["v_true"][run])
+    assert np.median(v_err) < 0.05 * np.abs(r.data["v_true"][run]).max()
+
+
+def test_same_seed_same_result_other_seed_differs() -> None:
+    a = simulate_named("bench", "pid", "exp-40mm-5hz", seed=3)
+    b = simulate_named("bench", "pid", "exp-40mm-5hz", seed=3)
+    c = simulate_named("bench", "pid", "exp-40mm-5hz", seed=4)
+    assert a.indices == b.indices
+    assert a.indices != c.indices
+
+
+def _table2(capsys, *args: str) -> tuple[int, str, str]:
+    code = offline.main(["sim", "paper-table2", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_paper_table2_on_bench_holds_the_papers_claims(capsys) -> None:
+    code, out, _ = _table2(capsys, "--rig", "bench", "--json")
+    assert code == 0
+    rows = json.loads(out)
+    assert len(rows) == 6
+    keys = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error", "std_error", "std_abs_error",
+            "paper"}
+    for r in rows:
+        assert keys <= set(r)
+        assert len(r["paper"]) == 3
+    paper_reduction = {"paper-sine": (0.183, 0.488), "paper-multisine": (0.305, 0.575)}
+    for ref, (smc_red, ast_red) in paper_reduction.items():
+        by = {r["controller"]: r for r in rows if r["reference"] == ref}
+        for k in ("max_abs_error", "mean_abs_error"):
+            assert by["astsmc"][k] < by["smc"][k] < by["pid"][k], (ref, k)
+        pid = by["pid"]["max_abs_error"]
+        assert 1 - by["smc"]["max_abs_error"] / pid >= smc_red, ref
+        assert 1 - by["astsmc"]["max_abs_error"] / pid >= ast_red, ref
+
+
+def test_paper_rig_references_are_infeasible_with_numbers(capsys) -> None:
+    code, out, err = _table2(capsys, "--rig", "paper")
+    assert code == 3
+    assert "paper-sine" in err and "paper-multisine" in err
+    assert "MPa" in err  # the load pressure the reference would need
+
+
+def test_sim_json_row(capsys) -> None:
+    code = offline.main(["sim", "--rig", "bench", "--controller", "smc", "--trajectory", "exp-40mm-5hz",
+                         "--duration", "0.5", "--json"])
+    row = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert row["samples"] > 500 and row["wall_s"] > 0 and row["paper"] is None
+    assert row["reference"] == "exp-40mm-5hz" and row["controller"] == "smc"
+
+
+def test_bad_input_is_a_clear_error(capsys) -> None:
+    assert offline.main(["sim", "--rig", "nope", "--controller", "pid", "--trajectory", "paper-sine"]) == 2
+    assert "no preset named 'nope'" in capsys.readouterr().err
+    assert offline.main(["tune", "--controller", "pid", "--trajectory", "paper-sine", "--budget", "2"]) == 2
+    assert "evaluated reference" in capsys.readouterr().err
+
+
+def test_tune_never_worsens_and_writes_a_loadable_set(tmp_path) -> None:
+    rig = load_rig("bench")
+    traj = load_trajectory("train-multisine")
+    start = load_gains("bench", "pid")
+    res = tune(rig, "pid", start, traj, budget=4, seed=100, n_seeds=1)
+    assert res.cost <= res.start_cost and len(res.history) == 4
+    assert res.cost == pytest.approx(cost_of(rig, "pid", res.gains, traj, range(100, 101)))
+    out = tmp_path / "g.toml"
+    write_gain_section(out, "pid", res.gains, "test")
+    write_gain_section(out, "pid", res.gains, "again")  # replaces, does not duplicate
+    assert out.read_text().count("[pid]") == 1
+    assert load_gains(str(out), "pid") == pytest.approx(res.gains)
+
+
+def test_fault_ends_a_run_with_infinite_indices() -> None:
+    # a reference beyond the 140 mm safety limit: the piston follows it into the limit and trips
+    rig = load_rig("bench")
+    traj = Sine(0.145, 1.0, duration=2.0)
+    r = simulate(rig, "astsmc", load_gains("bench", "astsmc"), traj, seed=0)
+    assert r.fault == "position_limit"
+    assert r.data["state"][-1] == Mode.FAULT and r.data["u"][-1] == 0.0
+    assert math.isinf(r.indices["max_abs_error"])
