@@ -3,12 +3,13 @@ tracking on an exact nominal plant (Eqs. 1-3, integrated here), gain changes and
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from drivers.config import load_rig
+from drivers.config import ConfigError, load_rig
 from target.control import CONTROLLERS, make_controller
 from target.control.astsmc import ASTSMC
 from target.control.base import SIGNALS, GainError, Measurement, Reference
@@ -339,8 +340,11 @@ def test_eso_controller_gain_change_is_bumpless() -> None:
     x_hat, v, alpha = c.eso.x_hat, c.v, c.alpha
     c.set_gains({"w0": 2000.0, "k1": 1e5, "alpha_max": 1e4})
     assert c.eso.x_hat == x_hat and c.v == v and c.alpha == min(alpha, 1e4) and c.eso.w0 == 2000.0
-    c.set_gains({"alpha_min": 5000.0, "alpha0": 6000.0})
-    assert c.alpha == 5000.0 or c.alpha >= 5000.0
+    kept = c.alpha
+    c.set_gains({"alpha_min": 5000.0, "alpha0": 6000.0})  # alpha0 only matters at reset
+    assert c.alpha == max(5000.0, kept)
+    c.reset(meas())
+    assert c.alpha == 6000.0 and c.v == 0.0 and c.eso.x_hat == (0.0, 0.0, 0.0, 0.0)
 
 
 def test_signals_follow_base_order() -> None:
@@ -364,3 +368,5 @@ def test_make_controller() -> None:
     assert isinstance(make_controller("smc", RIG), SMC)  # gains named like the rig: bench.toml
     with pytest.raises(ValueError, match="pid, smc, astsmc"):
         make_controller("lqr", RIG, PID_G)
+    with pytest.raises(ConfigError, match="no gain set named like rig 'elsewhere'"):
+        make_controller("pid", dataclasses.replace(RIG, name="elsewhere"))
