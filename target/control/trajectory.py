@@ -160,9 +160,9 @@ class RampHold:
         tt = [float(v) for v in t]
         xx = [float(v) for v in x]
         if len(tt) != len(xx) or len(tt) < 2:
-            raise ValueError("RampHold needs >= 2 waypoints with as many times as positions")
+            raise ValueError("RampHold: t and x need the same length, >= 2 waypoints")
         if any(b <= a for a, b in zip(tt, tt[1:], strict=False)):
-            raise ValueError("RampHold: waypoint times must increase strictly")
+            raise ValueError("RampHold: t (waypoint times) must increase strictly")
         c = float(corner)
         gaps = [b - a for a, b in zip(tt, tt[1:], strict=False)]
         if not (c > 0.0 and c <= min(gaps)):
@@ -204,11 +204,11 @@ class Points:
         tt = np.asarray(t, dtype=float).ravel()
         xx = np.asarray(x, dtype=float).ravel()
         if tt.shape != xx.shape or tt.size < 2:
-            raise ValueError("Points needs >= 2 samples with as many times as positions")
+            raise ValueError("Points: t and x need the same length, >= 2 samples")
         if not (np.all(np.isfinite(tt)) and np.all(np.isfinite(xx))):
             raise ValueError("Points: samples must be finite")
         if np.any(np.diff(tt) <= 0.0):
-            raise ValueError("Points: sample times must increase strictly")
+            raise ValueError("Points: t (sample times) must increase strictly")
         self.t, self.x = tt, xx
         m = _clamped_spline_second_derivatives(tt, xx)
         h = np.diff(tt)
@@ -346,15 +346,15 @@ _TYPE_KEYS = {
 def _q(raw: Mapping[str, Any], key: str, dim: str, where: str, default: float | None = None) -> float:
     if key not in raw:
         if default is None:
-            raise ConfigError(f"{where}.{key}: missing required key ({dim})")
+            raise ConfigError(f"{where}{key}: missing required key ({dim})")
         return default
-    return parse_quantity(raw[key], dim, f"{where}.{key}")
+    return parse_quantity(raw[key], dim, f"{where}{key}")
 
 
 def _phase(raw: Mapping[str, Any], where: str) -> float:
     p = raw.get("phase", 0.0)
     if isinstance(p, bool) or not isinstance(p, int | float) or not math.isfinite(p):
-        raise ConfigError(f"{where}.phase: expected a finite number in radians, got {p!r}")
+        raise ConfigError(f"{where}phase: expected a finite number in radians, got {p!r}")
     return float(p)
 
 
@@ -364,23 +364,24 @@ def _duration(raw: Mapping[str, Any], where: str, default: float) -> float:
         return default
     if isinstance(d, str) and d.strip().lower() == "inf":
         return math.inf
-    x = parse_quantity(d, "time", f"{where}.duration")
+    x = parse_quantity(d, "time", f"{where}duration")
     if not x > 0.0:
-        raise ConfigError(f"{where}.duration: must be > 0, got {x:g} s")
+        raise ConfigError(f"{where}duration: must be > 0, got {x:g} s")
     return x
 
 
 def _qlist(raw: Mapping[str, Any], key: str, dim: str, where: str) -> list[float]:
     v = raw.get(key)
     if not isinstance(v, list) or not v:
-        raise ConfigError(f"{where}.{key}: expected a non-empty list ({dim})")
-    return [parse_quantity(e, dim, f"{where}.{key}[{i}]") for i, e in enumerate(v)]
+        raise ConfigError(f"{where}{key}: expected a non-empty list ({dim})")
+    return [parse_quantity(e, dim, f"{where}{key}[{i}]") for i, e in enumerate(v)]
 
 
 def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_dir: Path | None = None
                          ) -> Trajectory:
     """Build a trajectory from a preset table (see :func:`load_trajectory`). ConfigError names the key."""
     where = f"{source}:"
+    w = f"{source}: "  # prefix of every key in messages
     kind = raw.get("type")
     if kind not in _TYPE_KEYS:
         raise ConfigError(f"{where} type: expected one of {', '.join(_TYPE_KEYS)}, got {kind!r}")
@@ -388,10 +389,9 @@ def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_di
     if unknown:
         raise ConfigError(f"{where} {unknown[0]}: unknown key for type {kind!r} "
                           f"(known: {', '.join(sorted(_COMMON_KEYS | _TYPE_KEYS[kind]))})")
-    w = f"{source}"
     fade = _q(raw, "fade_in", "time", w, 0.0)
     if fade < 0.0:
-        raise ConfigError(f"{w}.fade_in: must be >= 0, got {fade:g} s")
+        raise ConfigError(f"{w}fade_in: must be >= 0, got {fade:g} s")
     try:
         traj: Any
         if kind == "sine":
@@ -400,22 +400,22 @@ def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_di
         elif kind == "multisine":
             comps = raw.get("components")
             if not isinstance(comps, list) or not comps:
-                raise ConfigError(f"{w}.components: expected a non-empty array of tables")
+                raise ConfigError(f"{w}components: expected a non-empty array of tables")
             cs = []
             for i, c in enumerate(comps):
-                wc = f"{w}.components[{i}]"
+                wc = f"{w}components[{i}]."
                 if not isinstance(c, dict):
-                    raise ConfigError(f"{wc}: expected a table")
+                    raise ConfigError(f"{wc[:-1]}: expected a table")
                 bad = sorted(set(c) - {"amplitude", "frequency", "phase"})
                 if bad:
-                    raise ConfigError(f"{wc}.{bad[0]}: unknown key (known: amplitude, frequency, phase)")
+                    raise ConfigError(f"{wc}{bad[0]}: unknown key (known: amplitude, frequency, phase)")
                 cs.append((_q(c, "amplitude", "length", wc), _q(c, "frequency", "frequency", wc),
                            _phase(c, wc)))
             traj = MultiSine(cs, _q(raw, "offset", "length", w, 0.0), _duration(raw, w, math.inf))
         elif kind == "smoothstep":
             rise = _q(raw, "rise", "time", w)
             if not rise > 0.0:
-                raise ConfigError(f"{w}.rise: must be > 0, got {rise:g} s")
+                raise ConfigError(f"{w}rise: must be > 0, got {rise:g} s")
             start = _q(raw, "start", "time", w, 0.0)
             traj = SmoothStep(_q(raw, "from", "length", w, 0.0), _q(raw, "to", "length", w), rise, start,
                               _duration(raw, w, start + rise))
@@ -427,12 +427,12 @@ def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_di
         else:  # points
             if "file" in raw:
                 if "t" in raw or "x" in raw:
-                    raise ConfigError(f"{w}.file: give either file or t/x arrays, not both")
+                    raise ConfigError(f"{w}file: give either file or t/x arrays, not both")
                 f = Path(str(raw["file"]))
                 if not f.is_absolute() and base_dir is not None:
                     f = base_dir / f
                 if not f.is_file():
-                    raise ConfigError(f"{w}.file: not found: {f}")
+                    raise ConfigError(f"{w}file: not found: {f}")
                 traj = Points.from_csv(f)
             else:
                 traj = Points(_qlist(raw, "t", "time", w), _qlist(raw, "x", "length", w))
@@ -441,7 +441,7 @@ def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_di
     except ValueError as exc:
         if isinstance(exc, ConfigError):
             raise
-        raise ConfigError(f"{w}: {exc}") from None
+        raise ConfigError(f"{source}: {exc}") from None
     traj.fade_in = fade
     traj.name = str(raw.get("name", Path(source).stem))
     return traj
