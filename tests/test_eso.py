@@ -116,7 +116,8 @@ def _plant_run(d: float, u_of_t, dt: float, t_end: float, nonlinear_f1: bool, w0
         u = u_of_t(t)
         sg = 1.0 if u >= 0.0 else -1.0
         pl = p_load(x[1], x[2]) if nonlinear_f1 else 0.0
-        w = m_.f1(pl, ps, sg) * u  # the ESO's input: f1 at the sample, held
+        w = eso.input_of(pl, ps, u)  # the ESO's input: f1 at the sample, held
+        assert w == m_.f1(pl, ps, sg) * u
 
         def f(s, u=u, sg=sg):
             f1 = m_.f1(p_load(s[1], s[2]), ps, sg) if nonlinear_f1 else m_.f1(0.0, ps, sg)

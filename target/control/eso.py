@@ -163,8 +163,9 @@ class ESO:
     """The observer of Eq. 8 (gains Eq. 11 corrected), exactly discretised, one step per cycle.
 
     Use: ``reset(y)`` at rest, then each cycle ``update(y, w_prev)`` with ``w_prev = f1 * u`` of the
-    command applied over the last period (the controller computes it in ``applied``). ``x_hat`` is
-    (x1..x4) in m, m/s, m/s^2, m/s^3.
+    command applied over the last period (:meth:`input_of`; the controllers compute it inline in
+    ``applied``). Inputs are thus the measured y, p_L, p_s and the applied u. ``x_hat`` is (x1..x4) in
+    m, m/s, m/s^2, m/s^3.
     """
 
     __slots__ = ("model", "dt", "w0", "matched", "x1", "x2", "x3", "x4", "_c")
@@ -199,6 +200,10 @@ class ESO:
     @property
     def x_hat(self) -> tuple[float, float, float, float]:
         return (self.x1, self.x2, self.x3, self.x4)
+
+    def input_of(self, p_L: float, p_s: float, u: float) -> float:
+        """w = f1(p_L, p_s, sign u) u (m/s^3), the observer input for a command u applied at p_L, p_s."""
+        return self.model.f1(p_L, p_s, 1.0 if u >= 0.0 else -1.0) * u
 
     def update(self, y: float, w: float) -> None:
         """Advance one period to the current sample y; ``w = f1 u`` held over the period (m/s^3)."""
