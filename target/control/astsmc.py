@@ -36,6 +36,8 @@ the applied u was clamped (differs from the computed u by more than 1e-3 u_max),
 push u further into the limit is skipped, and alpha does not grow.
 
 f1 depends on sign(u) (Eq. 4); f1 > 0, so sign(u) = sign of the bracket, which is what f1 uses.
+States come from the controller's own ESO (Eq. 8, :mod:`target.control.eso`), z1 from the measured
+y; ``half_step`` evaluates the law at t + dt/2 as described in :mod:`target.control.smc`.
 """
 
 from __future__ import annotations
