@@ -22,9 +22,10 @@ Discrete time (not in the paper; gain ``half_step``, shared with the ASTSMC). Th
 period, so a law computed from the states at t acts, on average, on the states at t + dt/2. On the
 bench rig the model term f2 = a2 x2 alone moves by a2 x3 dt/2 ~ 7e4 m/s^3 in half a period at
 paper-sine, which the sampled continuous law leaves as a tracking error (10 mm at 1 kHz on the exact
-nominal plant, 0.3 mm with the shift). With ``half_step = 1`` the law is evaluated at t + dt/2 by a
-first-order prediction: y + x2_hat h, x2_hat + x3_hat h (x3_hat kept), and the reference x_d + v h,
-v + a h, a + j h, j (h = dt/2). ``half_step = 0`` is the continuous law sampled at t.
+nominal plant with lambda = 300 rad/s, w0 = 2000 rad/s; 0.3 mm with the shift). With
+``half_step = 1`` the law is evaluated at t + dt/2 by a first-order prediction: y + x2_hat h,
+x2_hat + x3_hat h (x3_hat kept), and the reference x_d + v h, v + a h, a + j h, j (h = dt/2).
+``half_step = 0`` is the continuous law sampled at t.
 """
 
 from __future__ import annotations
