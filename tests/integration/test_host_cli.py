@@ -143,6 +143,13 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     assert 0 < row["mean_abs_error"] <= row["max_abs_error"] < 4e-3
     assert 0 < row["std_abs_error"] < row["max_abs_error"] and 0 < row["std_error"] < row["max_abs_error"]
     assert row["evaluated"] == pytest.approx(1750, abs=5)  # 2 s RUNNING minus the 0.25 s fade-in
+    # the same experiment offline (same cycle code, virtual clock): the rig run differs only by the
+    # time spent ARMED before the start and so the noise/disturbance phase, not by much
+    from host.sim import simulate_named
+
+    off = simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench").row()
+    for k in ("max_abs_error", "mean_abs_error"):
+        assert row[k] == pytest.approx(off[k], rel=0.3), (k, row[k], off[k])
     assert {Path(p).name for p in row["plots"]} >= {"run-tracking.png", "run-error.png", "run-control.png"}
     assert all(Path(p).stat().st_size > 1000 for p in row["plots"])
     st = json.loads(host(target, "status", "--json").stdout)

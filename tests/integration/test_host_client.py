@@ -254,3 +254,40 @@ def test_recording_read_back_with_mcap_reader(rig, tmp_path):
     assert np.all(np.diff(times) == 1_000_000)
     assert abs(times[-1] / 1e9 - time.time()) < 10
     assert meta["hsa-run"]["rig_id"] == rig.rig and meta["hsa-run"]["time_base"] == "target_wall"
+
+
+def test_run_experiment_through_the_api(rig, tmp_path):
+    seen: list[tuple[float, str]] = []
+    res = rig.run_experiment("pid", "bench", "exp-40mm-5hz", tmp_path / "pid.mcap",
+                             progress=lambda f, s: seen.append((f, s)))
+    assert res["end"] == "state" and res["lost"] == 0 and res["controller"] == "pid"
+    assert res["reference"] == "exp-40mm-5hz" and res["skip_s"] == pytest.approx(0.25)
+    assert 0 < res["mean_abs_error"] < res["max_abs_error"] < 20e-3  # PID: worst of the three, < A/2
+    assert res["evaluated"] == pytest.approx(1750, abs=5)
+    assert rig.status()["state"] == "IDLE"
+    stages = [s for _, s in seen]
+    assert stages.index("arm") < stages.index("start") < stages.index("running") < stages.index("analysis")
+    fr = [f for f, s in seen if s == "running"]
+    assert fr == sorted(fr) and fr[-1] > 0.9
+
+
+def test_iter_telemetry_and_events(rig):
+    got = []
+    for b in rig.iter_telemetry(timeout=2.0):
+        got.append(b)
+        if len(got) == 5:
+            break
+    assert len(got) == 5 and all(g.n > 0 for g in got)
+    assert all(b.seq0 == a.seq0 + a.n for a, b in zip(got, got[1:], strict=False))
+    events: list[dict] = []
+    with rig.subscribe_events(events.append):
+        time.sleep(0.1)
+        rig.arm()
+        rig.disarm()
+        with pytest.raises(CommandRefused):
+            rig.reset()
+        time.sleep(0.3)
+    texts = [e["text"] for e in events]
+    assert any(e["kind"] == "state" and e["text"].startswith("ARMED") for e in events), texts
+    assert any(e["kind"] == "command" and e.get("verb") == "reset" and e.get("ok") is False
+               for e in events), texts
