@@ -62,7 +62,7 @@ class ASTSMC(ESOController):
         "alpha_max": GainSpec(0.0, 1e9, _ALPHA_UNIT, "upper clamp of alpha (not in the paper)"),
         "gamma1": GainSpec(0.0, 1e12, "", "adaptation constant gamma1 (Eq. 22); paper 2"),
         "omega1": GainSpec(0.0, 1e9, _ALPHA_UNIT + "/s", "adaptation constant omega1 (Eq. 22); paper 6"),
-        "epsilon": GainSpec(0.0, 1e6, "1/s", "beta = 2 epsilon alpha (Eq. 22); paper theta = 5"),
+        "epsilon": GainSpec(0.0, 1e6, "m^0.5/s^2", "beta = 2 epsilon alpha (Eq. 22); paper theta = 5"),
         "mu": GainSpec(0.0, 1e9, "m/s^2", "adaptation band |s| < mu (Eq. 22); paper v = 2"),
         "eta": GainSpec(0.0, 1e12, _ALPHA_UNIT + "/s", "alpha rate when alpha <= alpha_min (Shtessel 2012)"),
         "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)"),
