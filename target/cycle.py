@@ -6,8 +6,12 @@ virtual clock as fast as it can (host/sim.py), the target daemon steps it on the
 run arms and starts exactly as the rig does.
 
 States: IDLE (valve at null) -> ARMED (closed loop, holding the position captured at arm) ->
-RUNNING (tracking the trajectory) -> ARMED again at the trajectory's end, holding its last point.
+RUNNING (tracking the trajectory) -> ARMED again at the trajectory's end (or on ``stop``).
 FAULT latches with the valve at null until ``reset`` (back to IDLE).
+
+Neither end of a run has a velocity jump: ``start`` blends the trajectory in from the hold position
+(fade-in), and at its end or on ``stop`` the ARMED hold lands on a fixed point over a C3 blend
+(:class:`Landing`) instead of holding still at once (a 60 mm, 10 Hz sine ends at 3.8 m/s).
 """
 
 from __future__ import annotations
@@ -33,6 +37,35 @@ class Trajectory(Protocol):
     duration: float  # s; math.inf for an endless reference
 
     def eval(self, t: float) -> Reference: ...
+
+
+class Landing:
+    """From the end of a run: r(tau) = (1 - S) traj(t_end + tau) + S x_end, S = S7(tau / T) the C3
+    smoothstep of target.control.trajectory; x, v, a, j continuous at tau = 0, at rest at
+    x_end = traj(t_end).x from tau = T on."""
+
+    __slots__ = ("traj", "t_end", "T", "x_end", "duration")
+
+    def __init__(self, traj: Trajectory, t_end: float, T: float) -> None:
+        self.traj, self.t_end, self.T = traj, float(t_end), float(T)
+        self.x_end = traj.eval(self.t_end).x
+        self.duration = self.T
+
+    def eval(self, tau: float) -> Reference:
+        if tau >= self.T:
+            return Reference(self.x_end, 0.0, 0.0, 0.0)
+        from target.control.trajectory import smoothstep7
+
+        T = self.T
+        w, w1, w2, w3 = smoothstep7(tau / T)
+        g, g1, g2, g3 = 1.0 - w, -w1 / T, -w2 / (T * T), -w3 / (T * T * T)
+        r = self.traj.eval(self.t_end + tau)
+        dx = r.x - self.x_end
+        return Reference(self.x_end + g * dx, g1 * dx + g * r.v, g2 * dx + 2.0 * g1 * r.v + g * r.a,
+                         g3 * dx + 3.0 * g2 * r.v + 3.0 * g1 * r.a + g * r.j)
+
+
+LANDING_S = 0.2  # landing time when the trajectory has no fade-in of its own
 
 
 class StateError(RuntimeError):
@@ -64,6 +97,8 @@ class Cycle:
         self.trajectory: Trajectory | None = None
         self._t0 = 0.0  # trajectory start time on the cycle clock
         self._hold = Reference(0.0, 0.0, 0.0, 0.0)
+        self._landing: Landing | None = None
+        self._t_land = 0.0
         self._last = Reading(0.0, 0.0, 0.0, 0.0, ok=False, fault="no reading yet")
         self._good = Measurement(0.0, 0.0, 0.0, 0.0)
         self._ref = self._hold
@@ -82,6 +117,7 @@ class Cycle:
             raise StateError("arm: no valid sensor reading yet")
         self.controller.reset(self._good)
         self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
+        self._landing = None
         self._ref = self._hold
         self.mode = Mode.ARMED
         self._event("state", f"ARMED, holding y = {self._good.y * 1e3:.3f} mm")
@@ -97,14 +133,20 @@ class Cycle:
         self._event("state", "RUNNING")
 
     def stop(self) -> None:
-        """RUNNING -> ARMED, holding the reference position reached (valve stays in closed loop)."""
+        """RUNNING -> ARMED, landing near the reference reached (valve stays in closed loop)."""
         if self.mode != Mode.RUNNING:
             raise StateError(f"stop: only from RUNNING (state is {self.mode.name})")
-        self._hold = Reference(self._ref.x, 0.0, 0.0, 0.0)
-        self._ref = self._hold
-        self.trajectory = None
+        self._land(self.t - self._t0)
         self.mode = Mode.ARMED
         self._event("state", "ARMED (stopped)")
+
+    def _land(self, tau: float) -> None:
+        """Leave the trajectory at its time ``tau``: the ARMED hold lands smoothly (:class:`Landing`)."""
+        traj = self.trajectory
+        self._landing = Landing(traj, tau, self.fade_in if self.fade_in > 0 else LANDING_S)
+        self._t_land = self.t
+        self._hold = Reference(self._landing.x_end, 0.0, 0.0, 0.0)
+        self.trajectory = None
 
     def disarm(self) -> None:
         if self.mode == Mode.FAULT:
@@ -171,19 +213,24 @@ class Cycle:
 
         u = 0.0
         if active:
-            ref = self._hold
             if mode == Mode.RUNNING:
                 traj = self.trajectory
                 tau = t - self._t0
                 if tau >= traj.duration:
-                    end = traj.eval(traj.duration)
-                    self._hold = Reference(end.x, 0.0, 0.0, 0.0)
-                    ref = self._hold
-                    self.trajectory = None
+                    self._land(traj.duration)
                     self.mode = mode = Mode.ARMED
                     self._event("state", "ARMED (trajectory done)")
                 else:
                     ref = traj.eval(tau)
+            if mode == Mode.ARMED:
+                landing = self._landing
+                if landing is None:
+                    ref = self._hold
+                else:
+                    tau = t - self._t_land
+                    ref = landing.eval(tau)
+                    if tau >= landing.duration:
+                        self._landing = None
             self._ref = ref
             u = self.controller.step(self._good, ref)
             if self.safety.check_command(u) is not None:

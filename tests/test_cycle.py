@@ -1,0 +1,66 @@
+"""The cycle's state machine ends a run without a velocity jump (Landing), on the offline clock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.config import load_rig
+from drivers.sim.backend import SimBackend
+from target.control import load_gains, make_controller
+from target.control.trajectory import Sine
+from target.cycle import Cycle, Landing, Mode, StateError
+from target.safety import Safety
+
+
+def test_landing_is_continuous_and_comes_to_rest() -> None:
+    traj = Sine(0.06, 10.0, duration=2.0)
+    land = Landing(traj, 2.0, 0.25)
+    r0, s0 = land.eval(0.0), traj.eval(2.0)
+    for k in ("x", "v", "a", "j"):
+        assert getattr(r0, k) == pytest.approx(getattr(s0, k), abs=1e-9)
+    end = land.eval(0.25)
+    assert (end.v, end.a, end.j) == (0.0, 0.0, 0.0)
+    assert end.x == pytest.approx(traj.eval(2.0).x)
+    # derivatives are those of x (central differences)
+    h = 1e-6
+    for tau in np.linspace(0.01, 0.24, 7):
+        r = land.eval(tau)
+        xp, xm = land.eval(tau + h), land.eval(tau - h)
+        assert r.v == pytest.approx((xp.x - xm.x) / (2 * h), rel=1e-4, abs=1e-6)
+        assert r.a == pytest.approx((xp.v - xm.v) / (2 * h), rel=1e-4, abs=1e-4)
+        assert r.j == pytest.approx((xp.a - xm.a) / (2 * h), rel=1e-4, abs=1e-2)
+
+
+def _cycle() -> Cycle:
+    rig = load_rig("bench")
+    ctrl = make_controller("astsmc", rig, load_gains("bench", "astsmc"))
+    return Cycle(SimBackend(rig, seed=0), ctrl, Safety(rig), rig.dt, fade_in=0.25)
+
+
+def test_run_end_and_stop_land_without_velocity_jump() -> None:
+    c = _cycle()
+    with pytest.raises(StateError, match="only from ARMED"):
+        c.start(Sine(0.04, 5.0, duration=0.5))
+    c.step()
+    c.arm()
+    c.start(Sine(0.04, 5.0, duration=0.8))  # ends at x = 0 with v = 1.26 m/s
+    rows = [c.step() for _ in range(1200)]
+    xd = np.array([r[3] for r in rows])
+    state = np.array([r[2] for r in rows])
+    assert state[0] == Mode.RUNNING and state[-1] == Mode.ARMED
+    v = np.diff(xd) / c.dt
+    assert np.max(np.abs(np.diff(v))) * 1 / c.dt < 2 * 4 * np.pi**2 * 25 * 0.04 + 50  # no jump
+    assert abs(v[-1]) < 1e-9  # at rest once landed
+    y = np.array([r[4] for r in rows])
+    assert abs(y[-1] - xd[-1]) < 1e-3
+    # stop mid-run lands too
+    c.start(Sine(0.04, 5.0, duration=5.0))
+    for _ in range(330):
+        c.step()
+    c.stop()
+    rows = [c.step() for _ in range(400)]
+    xd = np.array([r[3] for r in rows])
+    assert np.all(np.array([r[2] for r in rows]) == Mode.ARMED)
+    assert np.max(np.abs(np.diff(xd))) / c.dt < 1.5  # m/s: bounded by the sine's 1.26 m/s
+    assert abs(np.diff(xd)[-1]) < 1e-12
