@@ -17,13 +17,16 @@ of a skip; vcan stays optional (the kernel may simply not have it).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import itertools
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -62,6 +65,11 @@ def _setns(path: str) -> None:
         os.close(fd)
 
 
+def _pump(p: subprocess.Popen) -> None:
+    for line in p.stdout:
+        p.lines.append(line)
+
+
 class Transport:
     """One CAN transport in its own network namespace. Use as a context manager (or call close)."""
 
@@ -72,7 +80,9 @@ class Transport:
             raise Unavailable("network namespaces need root")
         self.ns = f"hsa-{os.getpid()}-{next(_counter)}"
         self.procs: list[subprocess.Popen] = []
+        self._closed = False
         _run(["ip", "netns", "add", self.ns])
+        atexit.register(self.close)  # a script that dies early still leaves nothing behind
         try:
             self._ns_cmd("ip", "link", "set", "lo", "up")
             self._setup()
@@ -108,6 +118,27 @@ class Transport:
                       for k, v in self.options.items()]
         return "\n".join(lines) + "\n"
 
+    def write_config(self, path: str | os.PathLike | None = None) -> str:
+        """Write :meth:`toml` to ``path`` (default: a file in the namespace's temp dir); return it."""
+        if path is None:
+            self._tmp = getattr(self, "_tmp", None) or tempfile.mkdtemp(prefix=f"{self.ns}-")
+            path = Path(self._tmp) / "can.toml"
+        Path(path).write_text(self.toml())
+        return str(path)
+
+    def rig_config(self, base: str = "bench", path: str | os.PathLike | None = None) -> str:
+        """A rig config file: preset ``base`` plus this transport's [can] section; return its path."""
+        from drivers.config import resolve_preset
+
+        if path is None:
+            self._tmp = getattr(self, "_tmp", None) or tempfile.mkdtemp(prefix=f"{self.ns}-")
+            path = Path(self._tmp) / f"{base}-{self.kind}.toml"
+        text = resolve_preset("rig", base).read_text()
+        if "\n[can]" in "\n" + text:
+            raise ValueError(f"rig preset {base} already has a [can] section")
+        Path(path).write_text(text + "\n" + self.toml())
+        return str(path)
+
     # --- processes -------------------------------------------------------------------------------
 
     def wrap(self, argv: list[str]) -> list[str]:
@@ -120,6 +151,9 @@ class Transport:
         kw.setdefault("text", True)
         kw.setdefault("cwd", str(REPO))
         p = subprocess.Popen(self.wrap(argv), **kw)
+        p.lines = []  # every output line, appended by a reader thread (the pipe never fills)
+        p.reader = threading.Thread(target=_pump, args=(p,), daemon=True)
+        p.reader.start()
         self.procs.append(p)
         return p
 
@@ -145,23 +179,32 @@ class Transport:
             os.close(back)
 
     def stop(self, p: subprocess.Popen, timeout: float = 10.0) -> str:
-        """SIGTERM ``p``, wait, SIGKILL if needed; return its output (if piped)."""
+        """SIGTERM ``p``, wait, SIGKILL if needed; return its whole output."""
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
         try:
-            out, _ = p.communicate(timeout=timeout)
+            p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             p.kill()
-            out, _ = p.communicate(timeout=5)
-        return out or ""
+            p.wait(timeout=5)
+        reader = getattr(p, "reader", None)
+        if reader is not None:
+            reader.join(5)
+        return "".join(getattr(p, "lines", []))
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         for p in self.procs:
             if p.poll() is None:
                 with contextlib.suppress(Exception):
                     self.stop(p, timeout=5)
         self.procs.clear()
         _run(["ip", "netns", "del", self.ns], check=False)
+        tmp = getattr(self, "_tmp", None)
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     def __enter__(self) -> Transport:
         return self
@@ -215,29 +258,21 @@ def pytest_transport(kind: str):
         pytest.skip(f"{kind} unavailable: {exc}")
 
 
-def wait_for_line(p: subprocess.Popen, needle: str, timeout: float, sink: list[str] | None = None) -> str:
-    """Read ``p``'s stdout until a line containing ``needle``; returns it. Lines go to ``sink``."""
-    import selectors
-
-    sel = selectors.DefaultSelector()
-    sel.register(p.stdout, selectors.EVENT_READ)
+def wait_for_line(p: subprocess.Popen, needle: str, timeout: float, start: int = 0) -> str:
+    """Wait until a line containing ``needle`` appears in ``p.lines`` (from index ``start``) of a
+    process started with :meth:`Transport.popen`; return it. TimeoutError shows the output so far."""
     end = time.monotonic() + timeout
-    try:
-        while time.monotonic() < end:
-            if not sel.select(timeout=max(0.0, min(0.5, end - time.monotonic()))):
-                if p.poll() is not None:
-                    break
-                continue
-            line = p.stdout.readline()
-            if not line:
-                if p.poll() is not None:
-                    break
-                continue
-            if sink is not None:
-                sink.append(line)
-            if needle in line:
-                return line
-    finally:
-        sel.unregister(p.stdout)
+    i = start
+    while True:
+        lines = p.lines
+        while i < len(lines):
+            if needle in lines[i]:
+                return lines[i]
+            i += 1
+        if p.poll() is not None and not p.reader.is_alive():
+            break
+        if time.monotonic() > end:
+            break
+        time.sleep(0.02)
     raise TimeoutError(f"no line with {needle!r} within {timeout:g} s (exit {p.poll()}); "
-                       f"output so far: {''.join(sink or [])[-2000:]}")
+                       f"output so far: {''.join(p.lines)[-3000:]}")

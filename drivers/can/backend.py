@@ -8,7 +8,8 @@ and configs/rig.dbc.
 One control cycle (drivers/hal.py contract):
 
 1. ``read(t)`` sends SYNC with the next counter (mod 256), then collects the position and pressure
-   TPDOs that answer *this* SYNC until ``deadline`` after it (default 400 us, inside the 1 ms cycle).
+   TPDOs that answer *this* SYNC until ``deadline`` after it (default 500 us, inside the 1 ms cycle;
+   bench/bench_can.py measures the latency it has to cover).
    The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
    of this cycle, a rolling counter that moved, A/D status ok and values inside the rig's converter
    ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.

@@ -5,7 +5,7 @@ Schema (rig config ``[can]``, or a file given to ``hsa-rig-emulator --config``; 
     [can]
     interface = "socketcan"      # any python-can interface: socketcan, udp_multicast, virtual, ...
     channel = "vcan0"            # its channel: vcan0 / can0, a multicast group such as 239.74.163.2, ...
-    deadline = "400 us"          # after SYNC, how long read() waits for the A/D frames (inside the cycle)
+    deadline = "500 us"          # after SYNC, how long read() waits for the A/D frames (inside the cycle)
     bus_error_max = 10           # error frames within 1 s that the backend turns into a HAL error
     command_timeout = "20 ms"    # D/A node (emulator): no valid command for this long -> 0 V
     heartbeat_period = "50 ms"   # I/O node heartbeats (emulator)
@@ -33,7 +33,7 @@ from drivers.hal import HALError
 DEFAULTS: dict[str, Any] = {
     "interface": "socketcan",
     "channel": "vcan0",
-    "deadline": 400e-6,
+    "deadline": 500e-6,
     "bus_error_max": 10,
     "command_timeout": 20e-3,
     "heartbeat_period": 50e-3,

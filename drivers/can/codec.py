@@ -24,11 +24,19 @@ Integrity of each cyclic frame (SYNC excepted): the SYNC counter it answers (``*
 rolling counter (+1 per frame, mod 16) and a CRC-8 in byte 7: SAE J1850 (poly 0x1D, init 0xFF, xorout
 0xFF) over the CAN id as two little-endian bytes, then data bytes 0..6. Binding the id into the CRC
 (as AUTOSAR E2E does with its data id) makes a well-formed frame on the wrong id fail.
+
+Speed: cantools' generic encode costs ~10-30 us per frame in this VM, a large part of a 1 ms cycle
+spent twice per frame (A/D node and target). So for the three cyclic frames the codec checks, when
+it loads the DBC, that every signal sits where the fixed little-endian layout below expects it
+(start bit, length, sign, scale); if so, those frames are packed and unpacked with ``struct`` (~1 us),
+otherwise (an edited DBC) it falls back to cantools. tests/test_can_codec.py checks both paths give
+the same bytes and values. Heartbeats and EMCY always go through cantools.
 """
 
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,12 +93,24 @@ def _crc8_table() -> list[int]:
 _CRC_TABLE = _crc8_table()
 
 
+def crc8_j1850(data: bytes | bytearray) -> int:
+    """Plain CRC-8 SAE J1850 of ``data`` (check value of b"123456789": 0x4B)."""
+    c = 0xFF
+    for b in data:
+        c = _CRC_TABLE[c ^ b]
+    return c ^ 0xFF
+
+
+_CRC_ID: dict[int, int] = {}  # CRC state after the two id bytes, per id
+
+
 def crc8(frame_id: int, data: bytes | bytearray) -> int:
     """CRC-8 SAE J1850 over ``frame_id`` (2 bytes, little-endian) and ``data[0:7]``."""
     t = _CRC_TABLE
-    c = 0xFF
-    c = t[c ^ (frame_id & 0xFF)]
-    c = t[c ^ ((frame_id >> 8) & 0xFF)]
+    c = _CRC_ID.get(frame_id)
+    if c is None:
+        c = t[t[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
+        _CRC_ID[frame_id] = c
     for b in data[:7]:
         c = t[c ^ b]
     return c ^ 0xFF
@@ -173,11 +193,13 @@ class RigCodec:
         self._pl_raw = _raw_range(self.m_pres.get_signal_by_name("LoadPressure"))
         self._ps_raw = _raw_range(self.m_pres.get_signal_by_name("SupplyPressure"))
         self._u_raw = _raw_range(self.m_cmd.get_signal_by_name("ValveVoltage"))
+        self.layout_diffs = layout_matches(self.db)
+        self.fast = not self.layout_diffs
 
     # --- helpers ---------------------------------------------------------------------------------
 
     @staticmethod
-    def _seal(frame_id: int, data: bytes) -> bytes:
+    def _seal(frame_id: int, data: bytes | bytearray) -> bytes:
         b = bytearray(data)
         b[7] = crc8(frame_id, b)
         return bytes(b)
@@ -213,12 +235,18 @@ class RigCodec:
     def encode_command(self, u: float, sync: int, mode: int, counter: int) -> bytes:
         """``u`` in volts, quantised to 1 mV (the caller has clamped it to the valve's range)."""
         raw = self._raw(u, VOLTAGE_LSB, self._u_raw, "valve voltage")
+        if self.fast:
+            mc = (mode & 0xF) | (counter & 0xF) << 4
+            return self._seal(self.cmd_id, _CMD.pack(raw, sync & 0xFF, mc, 0))
         d = self.m_cmd.encode({"ValveVoltage": raw, "CmdSync": sync & 0xFF, "CmdMode": mode,
                                "CmdCounter": counter & 0xF, "CmdCrc": 0}, scaling=False, strict=False)
         return self._seal(self.cmd_id, d)
 
     def decode_command(self, data: bytes | bytearray) -> Command:
         self._check(self.cmd_id, data, 8, "valve command")
+        if self.fast:
+            raw, sync, mc, _ = _CMD.unpack(data)
+            return Command(raw * VOLTAGE_LSB, sync, mc & 0xF, mc >> 4)
         s = self.m_cmd.decode(data, decode_choices=False)
         return Command(s["ValveVoltage"], s["CmdSync"], s["CmdMode"], s["CmdCounter"])
 
@@ -226,18 +254,29 @@ class RigCodec:
 
     def encode_position(self, y: float, sync: int, status: int, counter: int) -> bytes:
         raw = self._raw(y, POSITION_LSB, self._pos_raw, "position")
+        if self.fast:
+            b = bytearray(raw.to_bytes(3, "little", signed=True))
+            b += bytes((sync & 0xFF, (status & 0xF) | (counter & 0xF) << 4, 0, 0, 0))
+            return self._seal(self.pos_id, b)
         d = self.m_pos.encode({"Position": raw, "PosSync": sync & 0xFF, "PosStatus": status,
                                "PosCounter": counter & 0xF, "PosCrc": 0}, scaling=False, strict=False)
         return self._seal(self.pos_id, d)
 
     def decode_position(self, data: bytes | bytearray) -> Sample:
         self._check(self.pos_id, data, 8, "position")
+        if self.fast:
+            raw = int.from_bytes(data[0:3], "little", signed=True)
+            sc = data[4]
+            return Sample((raw * POSITION_LSB,), data[3], sc & 0xF, sc >> 4)
         s = self.m_pos.decode(data, decode_choices=False)
         return Sample((s["Position"],), s["PosSync"], s["PosStatus"], s["PosCounter"])
 
     def encode_pressure(self, p_L: float, p_s: float, sync: int, status: int, counter: int) -> bytes:
         rl = self._raw(p_L, PRESSURE_LSB, self._pl_raw, "load pressure")
         rs = self._raw(p_s, PRESSURE_LSB, self._ps_raw, "supply pressure")
+        if self.fast:
+            return self._seal(self.pres_id, _PRES.pack(rl, rs, sync & 0xFF,
+                                                       (status & 0xF) | (counter & 0xF) << 4, 0))
         d = self.m_pres.encode({"LoadPressure": rl, "SupplyPressure": rs, "PresSync": sync & 0xFF,
                                 "PresStatus": status, "PresCounter": counter & 0xF, "PresCrc": 0},
                                scaling=False, strict=False)
@@ -245,6 +284,9 @@ class RigCodec:
 
     def decode_pressure(self, data: bytes | bytearray) -> Sample:
         self._check(self.pres_id, data, 8, "pressure")
+        if self.fast:
+            rl, rs, sync, sc, _ = _PRES.unpack(data)
+            return Sample((rl * PRESSURE_LSB, rs * PRESSURE_LSB), sync, sc & 0xF, sc >> 4)
         s = self.m_pres.decode(data, decode_choices=False)
         return Sample((s["LoadPressure"], s["SupplyPressure"]), s["PresSync"], s["PresStatus"],
                       s["PresCounter"])
@@ -294,6 +336,41 @@ class RigCodec:
         if node == "valve":
             out["detail"] = s["ValveErrorDetail"]
         return out
+
+
+# The fast path's layout: message -> {signal: (start bit, length, signed, scale)}; all little-endian.
+FAST_LAYOUT = {
+    "VALVE_CMD": {"ValveVoltage": (0, 16, True, VOLTAGE_LSB), "CmdSync": (16, 8, False, 1),
+                  "CmdMode": (24, 4, False, 1), "CmdCounter": (28, 4, False, 1),
+                  "CmdCrc": (56, 8, False, 1)},
+    "POSITION": {"Position": (0, 24, True, POSITION_LSB), "PosSync": (24, 8, False, 1),
+                 "PosStatus": (32, 4, False, 1), "PosCounter": (36, 4, False, 1),
+                 "PosCrc": (56, 8, False, 1)},
+    "PRESSURE": {"LoadPressure": (0, 16, True, PRESSURE_LSB),
+                 "SupplyPressure": (16, 16, False, PRESSURE_LSB),
+                 "PresSync": (32, 8, False, 1), "PresStatus": (40, 4, False, 1),
+                 "PresCounter": (44, 4, False, 1), "PresCrc": (56, 8, False, 1)},
+}
+_CMD = struct.Struct("<hBB3xB")
+_PRES = struct.Struct("<hHBB1xB")
+
+
+def layout_matches(db) -> list[str]:
+    """Differences between the DBC's cyclic frames and :data:`FAST_LAYOUT` (empty list = match)."""
+    diffs = []
+    for mname, sigs in FAST_LAYOUT.items():
+        m = db.get_message_by_name(mname)
+        if m.length != 8:
+            diffs.append(f"{mname}: length {m.length}")
+        if {s.name for s in m.signals} != set(sigs):
+            diffs.append(f"{mname}: signals {sorted(s.name for s in m.signals)}")
+            continue
+        for name, (start, length, signed, scale) in sigs.items():
+            g = m.get_signal_by_name(name)
+            if (g.start, g.length, g.is_signed, g.byte_order) != (start, length, signed, "little_endian") \
+                    or abs(g.scale - scale) > 1e-12 * scale or g.offset != 0:
+                diffs.append(f"{mname}.{name}")
+    return diffs
 
 
 def _raw_range(sig) -> tuple[int, int]:

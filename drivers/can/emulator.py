@@ -3,10 +3,12 @@
 A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
 
 * **Plant clock.** The true plant (drivers/sim/plant.py, paper Eqs. 1-3) runs on the emulator's own
-  wall clock from the first SYNC on: at every event (SYNC, command, idle tick of at most 5 ms) it is
-  advanced to *now* in fixed substeps of ``--substep-us`` (default 200 us, the plant's own integration
-  step), ``round(elapsed / h)`` of them, so plant time follows wall time within half a substep and a
-  late target does not slow the physics. Before the first SYNC the plant rests, valve null.
+  wall clock from the first SYNC on: at every event (SYNC, command, a tick 0.6 periods after each
+  SYNC, idle ticks of at most 5 ms) it is advanced to *now* in fixed substeps of ``--substep-us``
+  (default 200 us, the plant's own integration step), ``round(elapsed / h)`` of them, so plant time
+  follows wall time within half a substep and a late target does not slow the physics. The mid-cycle
+  tick does most of the stepping off the SYNC's critical path, so a SYNC finds ~2 substeps to do.
+  Before the first SYNC the plant rests, valve null.
 * **A/D nodes** (position 2, pressure 3): on each SYNC they sample the plant through the sensor model
   (drivers/sim/sensors.py: noise, quantisation 1 um / 10 kPa, range) and answer with their TPDOs,
   echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
@@ -172,8 +174,10 @@ class Emulator:
         self.n_sent = 0
         self.n_dropped = 0
         self.n_garbage = 0
+        self.n_stalls = 0  # loop iterations that woke > 3 ms later than asked (scheduling stalls)
         self._next_hb = 0.0
         self._next_status = 0.0
+        self._tick_at = math.inf  # mid-cycle plant tick
         self._request: str | None = None
 
     # --- control ---------------------------------------------------------------------------------
@@ -264,6 +268,7 @@ class Emulator:
             self._next_hb = now
             log.info("first SYNC: plant clock started")
         self.advance_to(now)
+        self._tick_at = now + 0.6 * self.rig.dt
         self.n_sync += 1
         if self.actuation == "sync" and self._pending_u is not None:
             self.applied = self._pending_u
@@ -364,21 +369,30 @@ class Emulator:
             if self._queue:
                 wait = min(wait, self._queue[0][0] - t)
             if self._t0 is not None:
-                wait = min(wait, self._next_hb - t)
+                wait = min(wait, self._next_hb - t, self._tick_at - t)
             try:
-                msg = self.bus.recv(max(wait, 0.0))
+                wait = max(wait, 0.0)
+                msg = self.bus.recv(wait)
             except (can.CanError, OSError) as exc:
                 raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
                                f"{describe_error(exc)}") from None
-            t = now()
-            if msg is not None and not msg.is_error_frame:
-                if msg.arbitration_id == sync_id:
-                    try:
-                        self.on_sync(c.decode_sync(msg.data), t)
-                    except FrameError:
-                        self.n_rejected += 1
-                elif msg.arbitration_id == cmd_id:
-                    self.on_command(bytes(msg.data), t)
+            t_prev, t = t, now()
+            if t - t_prev > wait + 0.003:
+                self.n_stalls += 1
+                log.debug("stalled: woke %.1f ms after a %.1f ms wait", (t - t_prev) * 1e3, wait * 1e3)
+            # everything already queued is handled before the timeout check: after a stall of this
+            # process, commands waiting in the socket must not count as missing
+            while msg is not None:
+                if not msg.is_error_frame:
+                    if msg.arbitration_id == sync_id:
+                        try:
+                            self.on_sync(c.decode_sync(msg.data), t)
+                        except FrameError:
+                            self.n_rejected += 1
+                    elif msg.arbitration_id == cmd_id:
+                        self.on_command(bytes(msg.data), t)
+                msg = self._recv_nowait()
+                t = now()
             q = self._queue
             while q and q[0][0] <= t:
                 _, _, arb_id, data = heapq.heappop(q)
@@ -386,6 +400,8 @@ class Emulator:
             self._check_timeout(t)
             if self._t0 is not None:
                 self.advance_to(t)
+                if t >= self._tick_at:
+                    self._tick_at = math.inf
                 if t >= self._next_hb:
                     self._heartbeats(t)
                     self._next_hb += self.cfg.heartbeat_period
@@ -401,10 +417,18 @@ class Emulator:
 
     status_period = 5.0
 
+    def _recv_nowait(self) -> can.Message | None:
+        try:
+            return self.bus.recv(0.0)
+        except (can.CanError, OSError) as exc:
+            raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
+                           f"{describe_error(exc)}") from None
+
     def log_status(self) -> None:
         log.info("status: syncs %d, commands %d (rejected %d), frames sent %d (dropped %d, garbage %d), "
-                 "plant t %.3f s y %.6f m, D/A applied %.3f V%s", self.n_sync, self.n_cmd, self.n_rejected,
-                 self.n_sent, self.n_dropped, self.n_garbage, self.plant.t, self.plant.y, self.applied,
+                 "stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s", self.n_sync, self.n_cmd,
+                 self.n_rejected, self.n_sent, self.n_dropped, self.n_garbage, self.n_stalls, self.plant.t,
+                 self.plant.y, self.applied,
                  " (command timeout)" if self._timed_out else "")
 
     def shutdown(self) -> None:
@@ -417,6 +441,32 @@ class Emulator:
         if self._own_bus:
             with contextlib.suppress(can.CanError, OSError):
                 self.bus.shutdown()
+
+
+def _rt_setup(priority: int, cpu: int | None) -> None:
+    """Optional real-time scheduling; each step logged as done or not permitted (never fatal).
+
+    Always: the garbage collector's existing objects are frozen (gc.freeze), so a full collection no
+    longer walks the ~10^5 objects of numpy/cantools/python-can and cannot stall a SYNC answer for
+    milliseconds; the steady state allocates nothing cyclic."""
+    import gc
+    import os
+
+    gc.collect()
+    gc.freeze()
+
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            log.info("rt: pinned to CPU %d", cpu)
+        except (OSError, ValueError) as exc:
+            log.warning("rt: cannot pin to CPU %d: %s", cpu, exc)
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            log.info("rt: SCHED_FIFO priority %d", priority)
+        except (OSError, ValueError) as exc:
+            log.warning("rt: SCHED_FIFO %d not permitted: %s", priority, exc)
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -453,6 +503,10 @@ def _build_parser() -> argparse.ArgumentParser:
     g.add_argument("--fault-after", type=float, default=0.0, metavar="S",
                    help="open the fault window S s after the first SYNC (default 0)")
     g.add_argument("--fault-on-signal", action="store_true", help="open the fault window on SIGUSR1 only")
+    p.add_argument("--priority", type=int, default=0,
+                   help="SCHED_FIFO priority of the emulator (real I/O nodes answer in microseconds; "
+                        "0 = normal scheduling, default)")
+    p.add_argument("--cpu", type=int, help="pin the emulator to this CPU")
     p.add_argument("--status-period", type=float, default=5.0, metavar="S", help="INFO status line period")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
@@ -482,6 +536,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 2
     emu.status_period = args.status_period
+    _rt_setup(args.priority, args.cpu)
     signal.signal(signal.SIGTERM, emu.stop)
     signal.signal(signal.SIGINT, emu.stop)
     signal.signal(signal.SIGUSR1, emu.request)
