@@ -25,7 +25,9 @@ paper-sine, which the sampled continuous law leaves as a tracking error (10 mm a
 nominal plant with lambda = 300 rad/s, w0 = 2000 rad/s; 0.3 mm with the shift). With
 ``half_step = 1`` the law is evaluated at t + dt/2 by a first-order prediction: y + x2_hat h,
 x2_hat + x3_hat h (x3_hat kept), and the reference x_d + v h, v + a h, a + j h, j (h = dt/2).
-``half_step = 0`` is the continuous law sampled at t.
+``half_step = 0`` is the continuous law sampled at t. (Advancing x3_hat by j h as well was tried:
+better on the exact nominal plant with the bench gains, worse on the bench plant with its stated
+disturbances and 250 Hz valve, e.g. ASTSMC mean error on paper-multisine 3.5 mm against 2.6 mm.)
 """
 
 from __future__ import annotations
