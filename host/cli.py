@@ -311,8 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "own --rig (a rig config preset)")
     ap.add_argument("--timeout", type=float, default=3.0, metavar="S",
                     help="seconds to wait for a reply (default 3)")
-    ap.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
-                    help="zenoh session mode (default client)")
+    ap.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                    help="zenoh session mode (default peer: a dead target is noticed at once)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, func: Callable, help: str, json_flag: bool = True, **kw) -> argparse.ArgumentParser:

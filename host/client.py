@@ -6,11 +6,11 @@
 ...     result = rig.run_experiment("astsmc", "bench", "exp-40mm-5hz", "out/run.mcap", plot_dir="out")
 ...     result["max_abs_error"]
 
-The session is a zenoh *client* (or peer) that connects to the one endpoint given, with multicast
-scouting and gossip off, and declares the operator liveliness token ``hsa/<rig>/operator/<host_id>``
-for as long as it is open: the target trips ``operator_lost`` (valve to null) when the last operator
-goes away while the rig is ARMED or RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>``
-(protocol/__init__.py has the contract).
+The session is a zenoh *peer* (or client) that connects to the one endpoint given and listens on
+none, with multicast scouting and gossip off, and declares the operator liveliness token
+``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target trips ``operator_lost``
+(valve to null) when the last operator goes away while the rig is ARMED or RUNNING. Commands are
+zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
 
 Errors: :class:`RigUnreachable` (no session, or no reply within ``timeout``: the message names the
 endpoint and rig), :class:`CommandRefused` (the target's error reply: ``code`` and ``message``),
@@ -76,8 +76,12 @@ class RigFault(RigError):
         self.detail = detail
 
 
-def zenoh_config(connect: str | None = None, listen: str | None = None, mode: str = "client") -> zenoh.Config:
-    """A loopback-only zenoh config: the given endpoints only, no multicast scouting, no gossip."""
+def zenoh_config(connect: str | None = None, listen: str | None = None, mode: str = "peer") -> zenoh.Config:
+    """A zenoh config with the given endpoints only, no multicast scouting, no gossip.
+
+    Peer mode is the default (as configs/zenoh/host.json5): when the target dies, its liveliness
+    token is dropped with the link at once, so a recording ends with "target went away" within
+    milliseconds; in client mode the session only notices a stall."""
     if mode not in ("client", "peer"):
         raise ValueError(f"zenoh mode {mode!r}: use 'client' or 'peer'")
     c = zenoh.Config()
@@ -167,18 +171,28 @@ class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
     def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
-                 mode: str = "client", host_id: str | None = None, operator: bool = True) -> None:
+                 mode: str = "peer", host_id: str | None = None, operator: bool = True) -> None:
         self.connect = connect
         self.rig = keys.check_id(rig)
         self.timeout = float(timeout)
         if not (self.timeout > 0 and math.isfinite(self.timeout)):
             raise ValueError(f"timeout {timeout!r}: must be a positive number of seconds")
         self.host_id = keys.check_id(host_id or _host_id(), "host id")
+        self.session = None
         try:
             self.session = zenoh.open(zenoh_config(connect=connect, mode=mode))
         except zenoh.ZError as exc:
             raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}): {str(exc).split(' at ')[0]}") \
                 from None
+        # a peer session opens even when nobody listens (it keeps retrying): wait for the link
+        deadline = time.monotonic() + self.timeout
+        while not (list(self.session.info.peers_zid()) or list(self.session.info.routers_zid())):
+            if time.monotonic() > deadline:
+                self.session.close()
+                self.session = None
+                raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}) within {self.timeout:g} s "
+                                     "(is hsa-target running and listening there?)")
+            time.sleep(0.01)
         self._token = self.session.liveliness().declare_token(keys.operator(self.rig, self.host_id)) \
             if operator else None
 

@@ -72,7 +72,8 @@ class TargetProcess:
                 raise RigError(f"hsa-target exited with status {self.proc.returncode} before it was up "
                                f"({' '.join(self.cmd)}){self._tail()}")
             try:
-                with RigClient(self.endpoint, rig=self.rig, timeout=1.0, operator=False) as c:
+                # client mode: fails at once while nothing listens yet (a peer would retry)
+                with RigClient(self.endpoint, rig=self.rig, timeout=1.0, operator=False, mode="client") as c:
                     if c.wait_alive(timeout=0.5):
                         return self
             except RigUnreachable:

@@ -59,11 +59,11 @@ def test_target_killed_mid_recording(tmp_path):
         tp.kill()
     assert rec.returncode == 1, stderr
     msg = stderr.strip()
-    assert msg.count("\n") == 0 and ("went away" in msg or "no telemetry" in msg), msg
+    assert msg.count("\n") == 0 and "went away" in msg and tp.endpoint in msg, msg
     assert "Traceback" not in stderr
-    assert t_end < 5.0  # liveliness loss is seen at once; the stall timeout (2 s) is the fallback
+    assert t_end < 1.5  # the peer link drops with the process: the target's token goes at once
     res = json.loads(stdout)
-    assert res["end"] in ("target_lost", "stalled") and res["lost"] == 0
+    assert res["end"] == "target_lost" and res["lost"] == 0
     r = read_recording(out)
     assert r.complete  # the host closed the file properly after the target died
     assert r.samples == res["samples"] and np.all(np.diff(r.data["seq"]) == 1)
