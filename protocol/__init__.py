@@ -14,7 +14,7 @@ Keys (``<rig>`` is the rig id, default ``rig1``; 1-64 of ``[A-Za-z0-9_.-]``)
 key                            kind                         payload
 =============================  ===========================  =========================================
 ``hsa/<rig>/cmd/<verb>``       queryable (target)           request map -> one reply (below)
-``hsa/<rig>/telemetry``        publication (target, ~50/s)  telemetry batch (below)
+``hsa/<rig>/telemetry``        publication (target, ~100/s) telemetry batch (below)
 ``hsa/<rig>/status``           publication (target, ~5 Hz)  status map (below)
 ``hsa/<rig>/events``           publication (target)         event map (below)
 ``hsa/<rig>/alive``            liveliness token (target)    (none) present while the target runs
@@ -79,7 +79,10 @@ Telemetry batch (``hsa/<rig>/telemetry``)
 are exactly :data:`protocol.fields.TELEMETRY_FIELDS` (``seq``, ``state``, ``gains_version`` are ints,
 the rest floats, NaN where a signal does not exist). ``fields["seq"]`` is ``seq0 .. seq0+n-1`` and
 ``seq`` is contiguous across batches from target start: a gap is lost samples. ``state`` is 0 IDLE,
-1 ARMED, 2 RUNNING, 3 FAULT. ``t`` is the target's cycle clock (s, = seq / rate_hz).
+1 ARMED, 2 RUNNING, 3 FAULT. ``t`` is the target's cycle clock (s, = seq / rate_hz). Optional
+top-level ``"t_mono": [n floats]``: the target's CLOCK_MONOTONIC time (s) at which each sample's cycle
+started; comparable only on the same machine (used to measure sample-to-host latency); ignore it
+otherwise. The target sends a batch every ~10 ms.
 
 Status map (``hsa/<rig>/status`` and the ``status`` reply)
 ----------------------------------------------------------

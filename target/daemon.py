@@ -6,7 +6,7 @@ Threads and why (GIL contention is the main threat to lateness in CPython):
 - ``hsa-loop``: the control loop, SCHED_FIFO and pinned to its own CPU where permitted. It sleeps in
   ``clock_nanosleep`` with the GIL released and on waking needs the GIL back; the switch interval is
   set to 0.5 ms (CPython's default is 5 ms) so another thread holding it must hand over within that.
-- ``hsa-publisher``: every 20 ms packs the rows the loop wrote into one telemetry batch; status at
+- ``hsa-publisher``: every 10 ms packs the rows the loop wrote into one telemetry batch; status at
   5 Hz; events. ~0.2 ms of Python per batch.
 - ``hsa-commands``: decodes, validates and prepares commands; only the final change crosses into the
   loop (as a closure run at a cycle boundary). zenoh's own callbacks just enqueue (microseconds).
@@ -47,7 +47,8 @@ log = logging.getLogger("hsa.target")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_PRIORITY = 80
-SWITCH_INTERVAL_S = 0.0005
+SWITCH_INTERVAL_US = 500  # measured (bench_loop.py): 100 us gave a worse p99 than 500 us
+OTHERS_PRIORITY_BELOW = 20  # the daemon's other threads run SCHED_FIFO at (priority - this)
 ZENOH_DEFAULTS: dict[str, Any] = {  # = configs/zenoh/target.json5, so the daemon needs no file
     "mode": "peer",
     "listen": {"endpoints": [DEFAULT_LISTEN]},
@@ -70,6 +71,7 @@ CONFIG_KEYS = {
     "can_interface",
     "can_channel",
     "no_operator_check",
+    "switch_interval_us",
 }
 
 
@@ -223,12 +225,17 @@ class Daemon:
 
         o = self.o
         rig_id = o.rig
-        self.rt_steps["switch_interval"] = rt.set_switch_interval(SWITCH_INTERVAL_S)
+        self.rt_steps["switch_interval"] = rt.set_switch_interval(o.switch_interval_us * 1e-6)
         threading.stack_size(1 << 20)  # 1 MiB stacks for our threads: less to lock and populate
         self.rt_steps["mlockall"] = rt.mlockall()
         # this thread and every thread started from it (zenoh's runtime, publisher, commands) stay
         # off the loop's CPU; the loop thread pins itself onto it
         self.rt_steps["others_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
+        # ... and run at a real-time priority below the loop's: a thread holding the GIL must not be
+        # preempted by ordinary processes (a host recorder on the same machine) while the loop waits
+        # for that GIL (priority inversion through the GIL; measured: 87 ms stalls without this)
+        self.rt_steps["others_fifo"] = rt.sched_fifo(max(1, o.priority - OTHERS_PRIORITY_BELOW)) \
+            if o.priority > 0 else "skipped (priority 0)"
         conf = zenoh_config(o.listen, o.zenoh_config)
         try:
             self.session = session = zenoh.open(conf)
@@ -351,6 +358,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--cpu", type=int, help="CPU to pin the loop to, -1 = none (default: the last CPU)")
     p.add_argument(
+        "--switch-interval-us",
+        type=int,
+        metavar="N",
+        help=f"CPython's GIL switch interval (default {SWITCH_INTERVAL_US} us; CPython's own is 5000 us)",
+    )
+    p.add_argument(
         "--no-operator-check",
         action="store_true",
         default=None,
@@ -400,6 +413,7 @@ DEFAULTS = {
     "can_interface": None,
     "can_channel": None,
     "no_operator_check": False,
+    "switch_interval_us": SWITCH_INTERVAL_US,
 }
 
 

@@ -40,16 +40,17 @@ STATS_WINDOW = 4096  # cycles in the lateness/TET percentile window (~4 s at 1 k
 
 
 class TelemetryRing:
-    """Preallocated ring of telemetry rows (float64, TELEMETRY_FIELDS order), one writer (the loop),
-    one reader (the publisher). ``head`` counts rows ever written; the reader keeps its own tail."""
+    """Preallocated ring of telemetry rows (float64, TELEMETRY_FIELDS order, plus one last column: the
+    CLOCK_MONOTONIC time in s at which the sample's cycle started), one writer (the loop), one reader
+    (the publisher). ``head`` counts rows ever written; the reader keeps its own tail."""
 
     def __init__(self, capacity: int = 1 << 14) -> None:
         self.capacity = int(capacity)
-        self.buf = np.zeros((self.capacity, len(TELEMETRY_FIELDS)), dtype=np.float64)
+        self.buf = np.zeros((self.capacity, len(TELEMETRY_FIELDS) + 1), dtype=np.float64)
         self.head = 0
 
-    def write(self, row: tuple) -> None:
-        self.buf[self.head % self.capacity] = row
+    def write(self, row: tuple, t_mono: float = math.nan) -> None:
+        self.buf[self.head % self.capacity] = (*row, t_mono)
         self.head += 1  # published after the row is complete (a single int store under the GIL)
 
     def read(self, tail: int, max_rows: int | None = None) -> tuple[np.ndarray, int, int]:
@@ -228,7 +229,7 @@ class Loop:
             if self.before_step is not None:
                 self.before_step(cycle)
             row = cycle.step(late, tet_prev)
-            ring.write(row)
+            ring.write(row, start * 1e-9)
             if events:
                 for e in events:
                     self.events.put(e)
@@ -264,7 +265,7 @@ class Loop:
             cycle.disarm()
         cycle.hal.null()
         self._drain_refuse()
-        ring.write(cycle.step(0.0, tet_prev))
+        ring.write(cycle.step(0.0, tet_prev), now() * 1e-9)
         cycle.hal.null()
         for e in events:
             self.events.put(e)

@@ -1,6 +1,7 @@
 """Off-loop publishing: telemetry batches from the loop's ring, status at ~5 Hz, events.
 
-One thread (:class:`Publisher`) wakes every ``batch_s`` (20 ms), copies the rows the loop wrote since
+One thread (:class:`Publisher`) wakes every ``batch_s`` (10 ms: a sample waits at most that long
+for its batch, which keeps sample-to-host latency under the 20 ms goal), copies the rows the loop wrote since
 its last visit out of the preallocated ring, packs them as one columnar batch (protocol v1) and hands
 the bytes to ``put_telemetry``. The loop never waits for it: if the publisher falls behind by more
 than the ring (16 s at 1 kHz) the oldest rows are lost, counted in ``lost`` and visible as a seq gap.
@@ -27,13 +28,17 @@ _INT_COLS = [i for i, f in enumerate(TELEMETRY_FIELDS) if f in INT_FIELDS]
 
 
 def batch_payload(rig_id: str, block) -> bytes:
-    """Pack a (n, len(TELEMETRY_FIELDS)) float block into a protocol v1 telemetry batch."""
+    """Pack a (n, len(TELEMETRY_FIELDS) [+ 1]) float block into a protocol v1 telemetry batch; an extra
+    last column becomes the optional top-level ``t_mono`` list."""
     cols = {}
     for i, f in enumerate(TELEMETRY_FIELDS):
         col = block[:, i]
         cols[f] = col.astype("int64").tolist() if i in _INT_COLS else col.tolist()
     seq0 = int(block[0, 0]) if len(block) else 0
-    return encode({"v": SCHEMA_VERSION, "rig": rig_id, "seq0": seq0, "n": len(block), "fields": cols})
+    msg = {"v": SCHEMA_VERSION, "rig": rig_id, "seq0": seq0, "n": len(block), "fields": cols}
+    if block.shape[1] > len(TELEMETRY_FIELDS):  # the ring's cycle-start times (see protocol: t_mono)
+        msg["t_mono"] = block[:, len(TELEMETRY_FIELDS)].tolist()
+    return encode(msg)
 
 
 class Publisher:
@@ -41,7 +46,7 @@ class Publisher:
 
     def __init__(self, loop: Loop, rig_id: str, put_telemetry: Callable[[bytes], None],
                  put_status: Callable[[bytes], None], put_event: Callable[[bytes], None],
-                 status: Callable[[], dict], batch_s: float = 0.02, status_s: float = 0.2,
+                 status: Callable[[], dict], batch_s: float = 0.01, status_s: float = 0.2,
                  gc_every_s: float = 1.0) -> None:
         self.loop = loop
         self.rig_id = rig_id
@@ -52,13 +57,13 @@ class Publisher:
         self.lost = 0
         self.batches = 0
         self.event_seq = 0
-        self.extra_events: queue.SimpleQueue[tuple[str, str, dict]] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     # events from any thread (commands, liveliness); loop events come through loop.events
     def emit(self, kind: str, text: str, **extra) -> None:
-        self.extra_events.put((kind, text, extra))
+        # the loop's own queue, so that events keep the order in which they happened
+        self.loop.events.put((self.loop.cycle.t, kind, text, extra))
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="hsa-publisher", daemon=True)
@@ -90,8 +95,8 @@ class Publisher:
             if len(block) < 1000:
                 return
 
-    def _event(self, kind: str, text: str, **extra) -> None:
-        t = self.loop.cycle.t
+    def _event(self, t: float, kind: str, text: str, **extra) -> None:
+        """Publish one event; ``t`` is when it happened on the cycle clock."""
         msg = make_event(self.event_seq, t, kind, text, **extra)
         self.event_seq += 1
         log.info("event %s: %s", kind, text)
@@ -104,18 +109,12 @@ class Publisher:
         q = self.loop.events
         while True:
             try:
-                t, kind, text = q.get_nowait()
+                e = q.get_nowait()
             except queue.Empty:
                 break
-            extra = {"fault": text.split(":", 1)[0]} if kind == "fault" else {}
-            self._event(kind, text, **extra)
-        q2 = self.extra_events
-        while True:
-            try:
-                kind, text, extra = q2.get_nowait()
-            except queue.Empty:
-                break
-            self._event(kind, text, **extra)
+            kind, text = e[1], e[2]
+            extra = e[3] if len(e) > 3 else ({"fault": text.split(":", 1)[0]} if kind == "fault" else {})
+            self._event(e[0], kind, text, **extra)
 
     def publish_status(self) -> None:
         try:

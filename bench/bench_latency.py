@@ -1,0 +1,272 @@
+#!/usr/bin/env python3
+"""Telemetry delivery from a real hsa-target to a subscriber process: samples lost and
+sample-to-subscriber latency, plus the ``gains set`` command round trip.
+
+Latency of a sample = subscriber receive time - the target's CLOCK_MONOTONIC time at which that
+sample's cycle started (the batch's optional ``t_mono`` column; same machine, same clock). Every
+sample counts, not only a batch's newest, so the figure includes the wait for the batch (<= 10 ms).
+Lost = gaps in ``seq`` between the first and the last sample received.
+
+Two modes:
+
+    .venv/bin/python bench/bench_latency.py [--duration 600] [--commands 500] [--json OUT]
+        starts hsa-target (sim, ASTSMC tracking an endless 40 mm / 5 Hz sine), a subscriber process,
+        sends the commands midway, prints the figures. Goals (issue 3): 0 lost over 10 minutes,
+        latency p99 < 20 ms, gains-set p99 < 5 ms.
+    .venv/bin/python bench/bench_latency.py --subscribe ENDPOINT RIG OUT.json
+        the subscriber process alone (used by bench_loop.py): runs until SIGINT/SIGTERM, then writes
+        its summary JSON (also the per-sample lateness/TET percentiles over everything received).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+import protocol as P  # noqa: E402
+from protocol import keys  # noqa: E402
+
+ENDLESS = {"type": "sine", "amplitude": "40 mm", "frequency": 5.0, "duration": "inf", "fade_in": "0.25 s"}
+
+
+def pcts(x, qs=(50, 99, 99.9)) -> dict[str, float]:
+    a = np.asarray(x, dtype=float)
+    if a.size == 0:
+        return {"n": 0}
+    p = np.percentile(a, qs)
+    out = {"n": int(a.size)}
+    for q, v in zip(qs, p, strict=True):
+        out[f"p{str(q).replace('.', '')}"] = float(v)
+    out["max"] = float(a.max())
+    return out
+
+
+def zenoh_session(endpoint: str):
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(REPO / "configs" / "zenoh" / "host.json5"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
+# --- subscriber process --------------------------------------------------------------------------
+
+
+def subscribe(endpoint: str, rig: str, out: str) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    lock = threading.Lock()
+    seq0s, ns, lat_ms, late_us, tet_us, states = [], [], [], [], [], []
+    bad = [0]
+
+    def on(sample) -> None:
+        now = time.monotonic()
+        try:
+            b = P.decode_telemetry(sample.payload.to_bytes())
+            tm = P.decode(sample.payload.to_bytes()).get("t_mono")
+        except P.ProtocolError:
+            bad[0] += 1
+            return
+        with lock:
+            seq0s.append(b.seq0)
+            ns.append(b.n)
+            if tm:
+                lat_ms.extend((now - t) * 1e3 for t in tm if math.isfinite(t))
+            late_us.extend(b.fields["lateness_us"])
+            tet_us.extend(b.fields["tet_us"])
+            states.extend(b.fields["state"])
+
+    s = zenoh_session(endpoint)
+    sub = s.declare_subscriber(keys.telemetry(rig), on)
+    print("subscribed", flush=True)
+    while not stop.wait(0.1):
+        pass
+    sub.undeclare()
+    s.close()
+    with lock:
+        received = int(sum(ns))
+        if seq0s:
+            first, last = seq0s[0], seq0s[-1] + ns[-1] - 1
+            gaps = sum(max(0, seq0s[i + 1] - (seq0s[i] + ns[i])) for i in range(len(seq0s) - 1))
+            out_of_order = sum(1 for i in range(len(seq0s) - 1) if seq0s[i + 1] < seq0s[i] + ns[i])
+        else:
+            first = last = -1
+            gaps = out_of_order = 0
+        late = np.asarray(late_us)
+        summary = {
+            "batches": len(seq0s), "received": received, "first_seq": first, "last_seq": last,
+            "lost": int(gaps), "out_of_order": out_of_order, "undecodable": bad[0],
+            "latency_ms": pcts(lat_ms), "lateness_us": pcts(late_us), "tet_us": pcts(tet_us),
+            "late_over_1ms": int((late > 1000.0).sum()),
+            "running_samples": int(sum(1 for x in states if x == 2)),
+        }
+    Path(out).write_text(json.dumps(summary))
+    return 0
+
+
+# --- helpers shared with bench_loop.py -----------------------------------------------------------
+
+
+class Target:
+    """hsa-target on a free loopback port with a unique rig id."""
+
+    def __init__(self, args: list[str], log: Path) -> None:
+        import socket
+
+        with socket.socket() as so:
+            so.bind(("127.0.0.1", 0))
+            self.port = so.getsockname()[1]
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.rig = f"bench{uuid.uuid4().hex[:8]}"
+        self.log = log
+        self._f = open(log, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen([sys.executable, "-m", "target.daemon", "--listen", self.endpoint,
+                                      "--rig", self.rig, *args], stdout=self._f, stderr=subprocess.STDOUT,
+                                     cwd=REPO)
+        t_end = time.monotonic() + 20
+        while "hsa-target ready" not in log.read_text(errors="replace"):
+            if self.proc.poll() is not None or time.monotonic() > t_end:
+                self.stop()
+                raise RuntimeError(f"hsa-target did not start:\n{log.read_text()[-2000:]}")
+            time.sleep(0.05)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._f.close()
+        return self.proc.returncode
+
+
+class Operator:
+    """A raw protocol client holding an operator token."""
+
+    def __init__(self, endpoint: str, rig: str) -> None:
+        self.s = zenoh_session(endpoint)
+        self.rig = rig
+        self.token = self.s.liveliness().declare_token(keys.operator(rig, f"bench{os.getpid()}"))
+        t_end = time.monotonic() + 5
+        while self.q("status")["operators"] < 1 and time.monotonic() < t_end:
+            time.sleep(0.02)
+
+    def q(self, verb: str, **args) -> dict:
+        body = P.make_request(verb, **args)
+        for r in self.s.get(keys.cmd(self.rig, verb), payload=body, timeout=5):
+            if r.ok is not None:
+                return P.parse_reply(r.ok.payload.to_bytes())
+            return P.parse_reply(r.err.payload.to_bytes(), is_error=True)
+        raise TimeoutError(f"{verb}: no reply")
+
+    def start_tracking(self) -> None:
+        self.q("trajectory", spec=ENDLESS)
+        self.q("arm")
+        self.q("start")
+
+    def gains_round_trips(self, n: int) -> dict:
+        g = self.q("gains")["gains"]
+        name = "k1" if "k1" in g else next(iter(g))
+        base = g[name]
+        rtt_ms, seqs = [], []
+        for i in range(n):
+            val = base * (1.0 + (0.01 if i % 2 == 0 else 0.0))
+            t0 = time.perf_counter()
+            r = self.q("gains", gains={name: val})
+            rtt_ms.append((time.perf_counter() - t0) * 1e3)
+            seqs.append(r["applied_at_seq"])
+        self.q("gains", gains={name: base})
+        return {"gain": name, **pcts(rtt_ms), "monotonic_seq": all(b >= a for a, b in zip(seqs, seqs[1:],
+                                                                                              strict=False))}
+
+    def close(self) -> None:
+        self.token.undeclare()
+        self.s.close()
+
+
+def start_subscriber(endpoint: str, rig: str, out: Path) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--subscribe", endpoint, rig,
+                          str(out)], stdout=subprocess.PIPE, cwd=REPO)
+    assert p.stdout.readline().strip() == b"subscribed"
+    return p
+
+
+def stop_subscriber(p: subprocess.Popen, out: Path) -> dict:
+    p.send_signal(signal.SIGINT)
+    p.wait(20)
+    return json.loads(out.read_text())
+
+
+def loose_rig(tmp: Path) -> Path:
+    """The bench rig with an overrun policy that cannot trip (1000 misses in 1000 cycles), so that a
+    benchmark measures the loop's timing for its whole duration; the counts are reported."""
+    text = (REPO / "configs" / "rig" / "bench.toml").read_text()
+    text = text.replace("overrun_max = 50", "overrun_max = 1000")
+    p = tmp / "bench-bench.toml"
+    p.write_text(text)
+    return p
+
+
+# --- standalone benchmark ------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--subscribe", nargs=3, metavar=("ENDPOINT", "RIG", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--duration", type=float, default=600.0, help="seconds of telemetry (default 600)")
+    ap.add_argument("--commands", type=int, default=500, help="gains-set round trips (default 500)")
+    ap.add_argument("--priority", type=int, default=80)
+    ap.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    a = ap.parse_args(argv)
+    if a.subscribe:
+        return subscribe(*a.subscribe)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        tgt = Target(["--rig-config", str(loose_rig(tmp)), "--priority", str(a.priority)], tmp / "target.log")
+        try:
+            sub = start_subscriber(tgt.endpoint, tgt.rig, tmp / "sub.json")
+            op = Operator(tgt.endpoint, tgt.rig)
+            op.start_tracking()
+            t0 = time.monotonic()
+            time.sleep(a.duration / 2)
+            rtt = op.gains_round_trips(a.commands)
+            time.sleep(max(0.0, a.duration - (time.monotonic() - t0)))
+            st = op.q("status")
+            op.close()
+            tel = stop_subscriber(sub, tmp / "sub.json")
+        finally:
+            rc = tgt.stop()
+    res = {"duration_s": a.duration, "telemetry": tel, "gains_set_rtt_ms": rtt, "target_exit": rc,
+           "final_state": st["state"], "fault": st["fault"]}
+    print(f"telemetry over {a.duration:g} s: received {tel['received']}, lost {tel['lost']}, "
+          f"latency p50 {tel['latency_ms']['p50']:.2f} ms p99 {tel['latency_ms']['p99']:.2f} ms "
+          f"max {tel['latency_ms']['max']:.2f} ms (goal: 0 lost, p99 < 20 ms)")
+    print(f"gains set round trip (N={rtt['n']}): p50 {rtt['p50']:.2f} ms p99 {rtt['p99']:.2f} ms "
+          f"max {rtt['max']:.2f} ms (goal p99 < 5 ms)")
+    print(f"target: state {st['state']} fault {st['fault']}, exit {rc}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
