@@ -328,7 +328,8 @@ def resolve_preset(kind: str, name_or_path: str | os.PathLike, suffix: str = ".t
     p = Path(s)
     if p.is_file():
         return p
-    if p.suffix or os.sep in s:
+    # a name like "exp-40mm-7.5hz" has a dot but is a preset: only a file suffix or a slash means a path
+    if p.suffix.lower() in (".toml", ".csv", ".json") or os.sep in s:
         raise ConfigError(f"{kind}: file not found: {s}")
     cand = CONFIG_DIR / kind / f"{s}{suffix}"
     if cand.is_file():

@@ -10,13 +10,15 @@ Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
 3. Cost of a candidate: closed-loop simulations (host.sim.simulate, the rig's stated disturbances
    and mismatch) on a *training* trajectory that is not an evaluated reference, one per seed of
    ``--seeds K`` (seeds base .. base+K-1; a seed other than 0 draws other phases of the load force,
-   flow disturbance and bulk-modulus drift, and other sensor noise). Per run
-   ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples after the fade-in, in metres; the
-   candidate's cost is the worst run (a gain set tuned on one disturbance phase alone proved
-   fragile on others). A run that faults, or keeps the valve saturated (|u| >= 0.99 u_max) on more
-   than 2 % of its samples, costs infinity: a gain set that only works by bang-bang control is not
-   one a lab would run.
-4. ``--budget N`` candidates in all (the start point included), each costing K simulations.
+   flow disturbance and bulk-modulus drift, and other sensor noise). Each run holds ARMED for
+   0.5 s, then runs the trajectory. Per run ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples
+   after the fade-in, in metres; the candidate's cost is its worst run (a gain set tuned on one
+   disturbance phase alone proved fragile on others). A run costs infinity if it faults, keeps the
+   valve saturated (|u| >= 0.99 u_max) on more than 2 % of its samples, or chatters while holding
+   still (rms of the step-to-step change of u over the hold above 0.1 V, 1 % of the range): gains
+   that track only by bang-bang control or hum at rest are not gains a lab would run.
+4. ``--budget N`` candidates in all (the start point included), each costing K simulations. When
+   the step size has collapsed (sigma < 0.02) the search restarts around the incumbent with sigma0.
 """
 
 from __future__ import annotations
@@ -41,7 +43,10 @@ TUNABLE: dict[str, tuple[str, ...]] = {
     "astsmc": ("k1", "k2", "w0", "alpha0", "epsilon", "omega1", "mu", "phi"),
 }
 SIGMA0 = 0.5
-SAT_LIMIT = 0.02
+SIGMA_MIN = 0.02
+SAT_LIMIT = 0.02  # fraction of RUNNING samples with a saturated valve
+HOLD_S = 0.5  # ARMED hold before the trajectory starts
+HOLD_CHATTER_V = 0.1  # rms step-to-step change of u while holding
 
 
 @dataclass
@@ -61,7 +66,7 @@ def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, s
 
 def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seed: int) -> float:
     try:
-        r = simulate(rig, controller, gains, traj, seed=seed)
+        r = simulate(rig, controller, gains, traj, seed=seed, settle=HOLD_S)
     except (ValueError, ArithmeticError):
         return math.inf
     if r.fault is not None:
@@ -69,6 +74,9 @@ def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj,
     m = evaluation_mask(r.data, r.skip_s)
     u = r.data["u"][m]
     if np.mean(np.abs(u) >= 0.99 * rig.valve.u_max) > SAT_LIMIT:
+        return math.inf
+    hold = np.diff(r.data["u"][r.data["state"] == 1][: round(HOLD_S / rig.dt)])
+    if hold.size and math.sqrt(float(np.mean(hold * hold))) > HOLD_CHATTER_V:
         return math.inf
     return r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
 
@@ -98,6 +106,8 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budg
             sigma *= 1.5
         else:
             sigma *= 1.5 ** -0.25
+        if sigma < SIGMA_MIN:
+            sigma = SIGMA0
         history.append(best_cost)
         if progress:
             progress(i + 1, best_cost, sigma)

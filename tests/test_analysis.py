@@ -43,6 +43,7 @@ def test_evaluation_window_skips_fade_and_non_running() -> None:
 
 def test_table_prints_mm() -> None:
     row = {"rig": "bench", "reference": "paper-sine", "controller": "pid", "max_abs_error": 6.147e-3,
-           "mean_abs_error": 1e-3, "std_error": 1e-3, "std_abs_error": 5e-4, "paper": [6.147e-3, 1.682e-3, 1.225e-3]}
+           "mean_abs_error": 1e-3, "std_error": 1e-3, "std_abs_error": 5e-4,
+           "paper": [6.147e-3, 1.682e-3, 1.225e-3]}
     s = format_table([row])
     assert "6.147" in s and "1.682" in s and "[mm]" in s

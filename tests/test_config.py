@@ -7,7 +7,15 @@ import math
 
 import pytest
 
-from drivers.config import CONFIG_DIR, ConfigError, load_rig, load_toml, parse_quantity, resolve_preset, rig_from_dict
+from drivers.config import (
+    CONFIG_DIR,
+    ConfigError,
+    load_rig,
+    load_toml,
+    parse_quantity,
+    resolve_preset,
+    rig_from_dict,
+)
 
 
 @pytest.fixture(scope="module")

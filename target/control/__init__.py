@@ -11,13 +11,12 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from drivers.config import CONFIG_DIR, ConfigError, RigConfig, load_toml
+from drivers.config import CONFIG_DIR, ConfigError, RigConfig, load_toml, resolve_preset
 from target.control.astsmc import ASTSMC
 from target.control.base import Controller, GainError
 from target.control.model import NominalModel
 from target.control.pid import PID
 from target.control.smc import SMC
-from target.control.trajectory import resolve_named
 
 CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "smc": SMC, "astsmc": ASTSMC}
 
@@ -40,7 +39,7 @@ def load_gains(name_or_path: str | os.PathLike, controller: str) -> dict[str, fl
     range), ValueError for an unknown controller, ConfigError for a missing or unreadable file.
     """
     cls = controller_class(controller)
-    path = resolve_named("gains", name_or_path)
+    path = resolve_preset("gains", name_or_path)
     raw = load_toml(path)
     for key, val in raw.items():
         if key in CONTROLLERS:

@@ -29,7 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from drivers.config import CONFIG_DIR, ConfigError, load_toml, parse_quantity, resolve_preset
+from drivers.config import ConfigError, load_toml, parse_quantity, resolve_preset
 from target.control.base import Reference
 
 TWO_PI = 2.0 * math.pi
@@ -447,16 +447,6 @@ def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_di
     return traj
 
 
-def resolve_named(kind: str, name_or_path: str | os.PathLike) -> Path:
-    """resolve_preset, but a preset name containing a dot ("exp-40mm-7.5hz") is tried as a preset
-    first (resolve_preset takes anything with a suffix for a path)."""
-    s = str(name_or_path)
-    cand = CONFIG_DIR / kind / f"{s}.toml"
-    if os.sep not in s and not Path(s).is_file() and cand.is_file():
-        return cand
-    return resolve_preset(kind, name_or_path)
-
-
 def load_trajectory(name_or_path: str | os.PathLike) -> Trajectory:
     """A preset ``configs/trajectories/<name>.toml``, a TOML path, or a CSV path (``t,x`` in s, m).
 
@@ -475,5 +465,5 @@ def load_trajectory(name_or_path: str | os.PathLike) -> Trajectory:
         traj = Points.from_csv(p)
         traj.name = p.stem
         return traj
-    path = resolve_named("trajectories", name_or_path)
+    path = resolve_preset("trajectories", name_or_path)
     return trajectory_from_dict(load_toml(path), str(path), path.parent)
