@@ -262,7 +262,10 @@ def cmd_run(args) -> int:
             row = c.run_experiment(args.controller, args.gains, args.trajectory, out, plot_dir=args.plot,
                                    progress=cb, force=args.force, settle=args.settle)
     _out(args, _finite(row), lambda: _row_human(row))
-    return 0 if row.get("end") == "state" else 1
+    if row.get("end") != "state":
+        print(f"hsa-host: run: {row.get('warning') or row.get('end_message')}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def cmd_analyze(args) -> int:

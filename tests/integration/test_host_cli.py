@@ -171,6 +171,45 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     assert "astsmc" in human and "[mm]" in human
 
 
+def test_infeasible_trajectory_refused_with_numbers_then_forced(target, tmp_path):
+    f = tmp_path / "too-fast.toml"
+    f.write_text('type = "sine"\namplitude = "130 mm"\nfrequency = "20 Hz"\nduration = "1 s"\n'
+                 'fade_in = "0.25 s"\n')
+    r = host(target, "trajectory", "set", str(f), check=4)
+    assert "infeasible" in r.stderr and any(ch.isdigit() for ch in r.stderr)
+    assert "Traceback" not in r.stderr
+    r = json.loads(host(target, "trajectory", "set", str(f), "--force", "--json").stdout)
+    assert r["trajectory"]["duration"] == pytest.approx(1.0)
+    host(target, "trajectory", "set", "exp-40mm-5hz")  # leave a feasible one loaded
+
+
+def test_record_until_state(target, tmp_path):
+    out = tmp_path / "until.mcap"
+    with RigClient(target.endpoint, rig=target.rig) as c:
+        c.set_trajectory("exp-40mm-5hz")
+        rec = subprocess.Popen([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
+                                "--until", "RUNNING", "--json"], stdout=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 10
+            while not out.exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            c.arm()
+            c.start()
+            stdout, _ = rec.communicate(timeout=20)
+        finally:
+            if rec.poll() is None:
+                rec.kill()
+        c.stop()
+        c.disarm()
+    assert rec.returncode == 0
+    res = json.loads(stdout)
+    assert res["end"] == "state" and res["lost"] == 0
+    r = read_recording(out)
+    st = r.data["state"]
+    assert st[0] == 0 and 1 in set(st.tolist()) and st[-1] == 2  # IDLE, ARMED, ends in the RUNNING batch
+
+
 def test_record_duration(target, tmp_path):
     out = tmp_path / "r.mcap"
     r = host(target, "record", str(out), "--duration", "0.5", "--json")
