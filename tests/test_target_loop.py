@@ -189,7 +189,9 @@ def test_infeasible_has_numbers_and_force_accepts():
 
 
 def test_overrun_policy_trips_on_forced_slow_cycles():
-    lp = make_loop(overrun_window=200, overrun_max=5)
+    # threshold well above what this VM's own stalls produce in normal scheduling (a 10 ms stall skips
+    # ~10 deadlines); 40 forced slow cycles of 2.5 periods produce ~2 misses each
+    lp = make_loop(overrun_window=2000, overrun_max=30)
     slow = {"n": 0}
 
     def hook(c):
@@ -205,8 +207,8 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
         time.sleep(0.3)
         assert lp.cycle.mode == Mode.ARMED
         assert lp.overruns + lp.missed >= 1
-        slow["n"] = 10
-        time.sleep(0.3)
+        slow["n"] = 40
+        time.sleep(0.5)
         assert lp.cycle.mode == Mode.FAULT and lp.cycle.fault == "overrun"
         assert lp.cycle.hal.u == 0.0
         b, _, _ = lp.ring.read(max(0, lp.ring.head - 5))
