@@ -477,6 +477,11 @@ class RigClient:
         finally:
             for s in subs:
                 s.close()
+            if end.get("end") == "fault":
+                with contextlib.suppress(RigError):
+                    st = self.status()
+                    end["message"] += f": {st.get('fault')}: {st.get('fault_detail')}"
+                    rec.add_status(st)
             rec.close(end.get("end", "interrupted"))
         return {"path": str(rec.path), "samples": rec.samples, "lost": rec.lost, "gaps": rec.gaps,
                 "end": end.get("end", "interrupted"), "message": end.get("message", ""),

@@ -291,3 +291,27 @@ def test_iter_telemetry_and_events(rig):
     assert any(e["kind"] == "state" and e["text"].startswith("ARMED") for e in events), texts
     assert any(e["kind"] == "command" and e.get("verb") == "reset" and e.get("ok") is False
                for e in events), texts
+
+
+def test_run_interrupted_by_estop_from_another_session(target, rig, tmp_path):
+    res: dict = {}
+    out = tmp_path / "estop.mcap"
+    th = threading.Thread(target=lambda: res.update(
+        rig.run_experiment("astsmc", "bench", "exp-40mm-5hz", out)))
+    th.start()
+    with RigClient(target.endpoint, rig=target.rig) as other:
+        other.wait_state("RUNNING", timeout=5.0)
+        time.sleep(0.5)
+        other.estop("integration test")
+    th.join(20)
+    assert not th.is_alive()
+    assert res["end"] == "fault" and "estop" in res["end_message"]
+    assert "recording ended early" in res["warning"]
+    assert res["evaluated"] > 100 and math.isfinite(res["max_abs_error"])
+    assert rig.status()["state"] == "FAULT"
+    from host.record import read_recording
+
+    d = read_recording(out).data
+    i = int(np.nonzero(d["state"] == 3)[0][0])
+    assert d["state"][i - 1] == 2 and np.all(d["u"][i:] == 0.0)
+    rig.reset()
