@@ -414,6 +414,8 @@ class RigClient:
             raise ValueError("record: give duration, until_state or max_duration")
         if until_state is not None and until_state not in STATE_NAMES:
             raise ValueError(f"until_state {until_state!r}: one of {', '.join(STATE_NAMES)}")
+        if after_state is not None and after_state not in STATE_NAMES:
+            raise ValueError(f"after_state {after_state!r}: one of {', '.join(STATE_NAMES)}")
         st = self.status()
         wall0 = float(st["wall"]) - float(st["t"])
         meta = {"rig_id": self.rig, "endpoint": self.connect, "controller": st.get("controller"),
@@ -426,8 +428,6 @@ class RigClient:
         done = threading.Event()
         end: dict[str, str] = {}
         want = STATE_NAMES.index(until_state) if until_state else None
-        if after_state is not None and after_state not in STATE_NAMES:
-            raise ValueError(f"after_state {after_state!r}: one of {', '.join(STATE_NAMES)}")
         after = STATE_NAMES.index(after_state) if after_state else None
         info = {"t0": None, "last_rx": time.monotonic(), "prev_state": None}
 

@@ -224,3 +224,18 @@ def test_monitor_runs_for_its_duration(target):
     res = json.loads(r.stdout)  # with --json the live view goes to stderr
     assert res["samples"] >= 500 and res["lost"] == 0 and res["state"] == "IDLE"
     assert "x_d" in r.stderr and "lateness" in r.stderr
+
+
+def test_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = subprocess.run([*HOST, "demo", "--out", str(out), "--json"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["target_exit"] == 0 and res["end"] == "state" and res["lost"] == 0
+    assert res["controller"] == "astsmc" and res["reference"] == "exp-40mm-5hz"
+    assert 0 < res["max_abs_error"] < 4e-3
+    assert (out / "demo.mcap").stat().st_size > 10_000
+    assert {p.name for p in out.glob("*.png")} >= {"run-tracking.png", "run-error.png", "run-control.png",
+                                                    "run-eso.png"}
+    assert "exit status 0" in r.stderr and "[mm]" in r.stderr  # the human log goes to stderr with --json
