@@ -2,9 +2,11 @@
 
 File layout (JSON message encoding, one jsonschema per channel, so Foxglove opens it as is):
 
-- ``/hsa/<rig>/telemetry``: one message per 1 kHz sample, an object with every
-  :data:`protocol.fields.TELEMETRY_FIELDS` column (SI units; NaN is written as ``null``, JSON having
-  no NaN). ``sequence`` = the sample's ``seq``.
+- ``/hsa/<rig>/telemetry``: one message per 1 kHz sample, an object with the
+  :data:`protocol.fields.TELEMETRY_FIELDS` columns (SI units). JSON has no NaN: a float that is NaN
+  (a signal this controller or backend does not have, x_d while IDLE) is left out of the message,
+  so every present value matches its plain ``"type": "number"`` schema and plots show a gap.
+  ``seq``, ``t``, ``state``, ``gains_version`` are always present. ``sequence`` = the sample's ``seq``.
 - ``/hsa/<rig>/status``: the target's status map (~5 Hz), as received.
 - ``/hsa/<rig>/events``: the target's events (state changes, faults, command outcomes).
 - metadata record ``hsa-run`` (written first, so even a cut file has it): rig id, rig name,
@@ -41,6 +43,7 @@ from mcap.writer import CompressionType, Writer
 from protocol.fields import TELEMETRY_FIELDS
 
 INT_FIELDS = frozenset({"seq", "state", "gains_version"})
+REQUIRED_FIELDS = ("seq", "t", "state", "gains_version")
 PROFILE = ""  # no ROS profile: plain JSON channels
 TIME_BASES = ("target_wall", "target_t")
 
@@ -58,14 +61,15 @@ def telemetry_schema() -> dict:
     """jsonschema (draft 2020-12) of one telemetry message."""
     props: dict[str, Any] = {}
     for name in TELEMETRY_FIELDS:
-        props[name] = {"type": "integer"} if name in INT_FIELDS else {"type": ["number", "null"]}
+        props[name] = {"type": "integer"} if name in INT_FIELDS else {"type": "number"}
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "hsa.Telemetry",
-        "description": "one 1 kHz sample of the hsa-rig target, SI units (m, Pa, V, s; us for timing)",
+        "description": "one 1 kHz sample of the hsa-rig target, SI units (m, Pa, V, s; us for timing); "
+                       "a float field is absent when its value is NaN (not available)",
         "type": "object",
         "properties": props,
-        "required": list(TELEMETRY_FIELDS),
+        "required": list(REQUIRED_FIELDS),
     }
 
 
@@ -208,7 +212,8 @@ class Recorder:
                         row[name] = int(v)
                     else:
                         v = float(v)
-                        row[name] = v if math.isfinite(v) else None
+                        if math.isfinite(v):  # NaN/inf: left out (JSON has no NaN)
+                            row[name] = v
                 ns = self._ns(float(tcol[i]))
                 self._w.add_message(self._ch["telemetry"], log_time=ns, publish_time=ns,
                                     data=json.dumps(row, separators=(",", ":")).encode(), sequence=seq)

@@ -63,10 +63,19 @@ def test_complete_file_read_by_mcap_reader_and_ours(tmp_path):
         msgs = [(m.log_time, m.sequence, json.loads(m.data))
                 for _, c, m in reader.iter_messages(topics=["/hsa/r/telemetry"])]
     assert len(msgs) == 1000
+    # every message matches its schema (checked by hand: no jsonschema package here)
+    sch = telemetry_schema()
+    for _, _, row in msgs:
+        assert set(sch["required"]) <= set(row) <= set(sch["properties"])
+        for k, v in row.items():
+            if sch["properties"][k]["type"] == "integer":
+                assert isinstance(v, int) and not isinstance(v, bool)
+            else:
+                assert isinstance(v, int | float) and math.isfinite(v)
     assert [s for _, s, _ in msgs] == list(range(1000))
     # log_time = wall0 + t (ns)
     assert msgs[10][0] == round(1.7e9 * 1e9) + 10_000_000
-    assert msgs[0][2]["x1_hat"] is None
+    assert "x1_hat" not in msgs[0][2] and set(msgs[0][2]) == set(TELEMETRY_FIELDS) - {"x1_hat"}
     rec = read_recording(p)
     assert rec.complete and not rec.truncated_reason
     assert rec.samples == 1000 and rec.gaps == [] and rec.lost == 0

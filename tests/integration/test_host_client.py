@@ -244,7 +244,8 @@ def test_recording_read_back_with_mcap_reader(rig, tmp_path):
         seqs, times = [], []
         for _, _, m in reader.iter_messages(topics=[tel.topic]):
             row = json.loads(m.data)
-            assert set(row) == set(TELEMETRY_FIELDS)
+            assert {"seq", "t", "state", "gains_version"} <= set(row) <= set(TELEMETRY_FIELDS)
+            assert all(isinstance(v, int | float) for v in row.values())
             seqs.append(row["seq"])
             times.append(m.log_time)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
