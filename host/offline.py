@@ -127,27 +127,30 @@ def cmd_tune(args) -> int:
     from host.tune import tune, write_gain_section
 
     rig, start = _load(args, args.controller)
-    traj = load_trajectory(args.trajectory)
-    _feasible_or_raise(traj, rig, False, _ref_name(args.trajectory))
-    if _ref_name(args.trajectory) in TABLE2_REFERENCES:
-        raise CliError(f"tune: {args.trajectory} is an evaluated reference; tune on a training trajectory")
+    names = [_ref_name(t) for t in args.trajectory]
+    for t, name in zip(args.trajectory, names, strict=True):
+        if name in TABLE2_REFERENCES:
+            raise CliError(f"tune: {t} is an evaluated reference; tune on training trajectories")
+    trajs = [load_trajectory(t) for t in args.trajectory]
+    for traj, name in zip(trajs, names, strict=True):
+        _feasible_or_raise(traj, rig, False, name)
 
     def progress(i, best, sigma):
         print(f"\r[{i}/{args.budget}] best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="",
               file=sys.stderr, flush=True)
 
-    res = tune(rig, args.controller, start, traj, args.budget, seed=args.seed, n_seeds=args.seeds,
+    res = tune(rig, args.controller, start, trajs, args.budget, seed=args.seed, n_seeds=args.seeds,
                progress=progress)
     print(file=sys.stderr)
     command = "hsa-host " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    out = {"controller": args.controller, "rig": rig.name, "trajectory": _ref_name(args.trajectory),
+    out = {"controller": args.controller, "rig": rig.name, "trajectories": names,
            "budget": args.budget, "seed": args.seed, "seeds": args.seeds, "start_cost": res.start_cost,
-           "cost": res.cost,
-           "gains": res.gains, "command": command}
+           "cost": res.cost, "gains": res.gains, "command": command}
     if args.out:
         path = Path(args.out)
         write_gain_section(path, args.controller, res.gains,
-                           f"tuned by `{command}`\ncost J = mean|e| + 0.2 max|e| on {out['trajectory']}: "
+                           f"tuned by `{command}`\ncost (mean over {', '.join(names)} of the worst "
+                           f"J = mean|e| + 0.2 max|e| over {args.seeds} seeds): "
                            f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
     print(json.dumps(out) if args.json else
           f"{args.controller}: J {res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm after "
@@ -198,7 +201,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(p)
     p.add_argument("--controller", required=True, choices=ctrl_names)
     p.add_argument("--gains", help="start gain set (default: the rig's)")
-    p.add_argument("--trajectory", required=True, help="training trajectory (not an evaluated reference)")
+    p.add_argument("--trajectory", required=True, action="append",
+                   help="training trajectory, not an evaluated reference (repeat for several)")
     p.add_argument("--budget", type=int, default=100, help="candidates evaluated (default 100)")
     p.add_argument("--seed", type=int, default=100, help="search seed = first disturbance seed (default 100)")
     p.add_argument("--seeds", type=int, default=3, help="disturbance seeds per candidate; the worst counts")

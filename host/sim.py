@@ -32,6 +32,9 @@ PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {
 }
 
 
+HOLD_S = 0.5  # s ARMED at rest before the trajectory starts (observer and adaptation settle)
+
+
 @dataclass
 class SimResult:
     rig: str
@@ -58,7 +61,7 @@ class SimResult:
 
 def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajectory, *,
              reference_name: str = "", duration: float | None = None, seed: int = 0,
-             settle: float = 0.05) -> SimResult:
+             settle: float = HOLD_S) -> SimResult:
     """Run one closed loop: ``settle`` s ARMED at rest, then the trajectory to its end.
 
     The indices are taken over RUNNING samples after the trajectory's fade-in. A fault ends the

@@ -8,11 +8,13 @@ Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
    range); it replaces the incumbent if its cost is lower. Step size by the 1/5 success rule
    (x1.5 on success, x0.904 on failure), sigma0 = 0.5, seeded.
 3. Cost of a candidate: closed-loop simulations (host.sim.simulate, the rig's stated disturbances
-   and mismatch) on a *training* trajectory that is not an evaluated reference, one per seed of
-   ``--seeds K`` (seeds base .. base+K-1; a seed other than 0 draws other phases of the load force,
-   flow disturbance and bulk-modulus drift, and other sensor noise). Each run holds ARMED for
-   0.5 s, then runs the trajectory. Per run ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples
-   after the fade-in, in metres; the candidate's cost is its worst run (a gain set tuned on one
+   and mismatch) on *training* trajectories that are not evaluated references (``--trajectory``
+   repeated; one alone let the search fit gains to its spectrum that failed on another), each
+   under the seeds of ``--seeds K`` (base .. base+K-1; a seed other than 0 draws other phases of the
+   load force, flow disturbance and bulk-modulus drift, and other sensor noise). Each run holds
+   ARMED for 0.5 s (host.sim.HOLD_S, as every offline run), then runs the trajectory. Per run
+   ``J = mean|e| + 0.2 max|e|`` over the RUNNING samples after the fade-in, in metres. The cost is
+   the mean over the trajectories of the worst run over the seeds (a gain set tuned on one
    disturbance phase alone proved fragile on others). A run costs infinity if it faults, keeps the
    valve saturated (|u| >= 0.99 u_max) on more than 2 % of its samples, or chatters while holding
    still (rms of the step-to-step change of u over the hold above 0.1 V, 1 % of the range): gains
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +35,7 @@ import numpy as np
 
 from drivers.config import RigConfig
 from host.analysis import evaluation_mask
-from host.sim import simulate
+from host.sim import HOLD_S, simulate
 from target.control import CONTROLLERS
 
 # Gains the search moves; the others (filter constants, saturation widths, bounds) stay as set.
@@ -45,7 +47,6 @@ TUNABLE: dict[str, tuple[str, ...]] = {
 SIGMA0 = 0.5
 SIGMA_MIN = 0.02
 SAT_LIMIT = 0.02  # fraction of RUNNING samples with a saturated valve
-HOLD_S = 0.5  # ARMED hold before the trajectory starts
 HOLD_CHATTER_V = 0.1  # rms step-to-step change of u while holding
 
 
@@ -59,9 +60,18 @@ class TuneResult:
     history: list[float]
 
 
-def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seeds: range) -> float:
-    """Worst J over ``seeds`` (inf for a fault or a saturated valve)."""
-    return max(_cost_one(rig, controller, gains, traj, s) for s in seeds)
+def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], trajs: Sequence,
+            seeds: range) -> float:
+    """Mean over ``trajs`` of the worst J over ``seeds`` (inf for a fault, saturation or chatter)."""
+    total = 0.0
+    for traj in trajs:
+        worst = 0.0
+        for s in seeds:
+            worst = max(worst, _cost_one(rig, controller, gains, traj, s))
+            if worst == math.inf:
+                return math.inf
+        total += worst
+    return total / len(trajs)
 
 
 def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seed: int) -> float:
@@ -81,8 +91,9 @@ def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj,
     return r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
 
 
-def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budget: int, seed: int = 100,
-         n_seeds: int = 3, progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
+def tune(rig: RigConfig, controller: str, start: Mapping[str, float], trajs: Sequence, budget: int,
+         seed: int = 100, n_seeds: int = 3,
+         progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
     if budget < 1:
         raise ValueError("budget must be >= 1 evaluation")
     cls = CONTROLLERS[controller]
@@ -90,7 +101,7 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budg
     rng = random.Random(seed)
     seeds = range(seed, seed + n_seeds)
     best = dict(start)
-    best_cost = cost_of(rig, controller, best, traj, seeds)
+    best_cost = cost_of(rig, controller, best, trajs, seeds)
     start_cost = best_cost
     history = [best_cost]
     sigma = SIGMA0
@@ -100,7 +111,7 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], traj, budg
             spec = cls.GAINS[g]
             x = best[g] * math.exp(sigma * rng.gauss(0.0, 1.0)) if best[g] > 0 else spec.lo
             cand[g] = min(max(x, spec.lo if spec.lo > 0 else 1e-12), spec.hi)
-        c = cost_of(rig, controller, cand, traj, seeds)
+        c = cost_of(rig, controller, cand, trajs, seeds)
         if c < best_cost:
             best, best_cost = cand, c
             sigma *= 1.5

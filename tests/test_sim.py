@@ -93,9 +93,9 @@ def test_tune_never_worsens_and_writes_a_loadable_set(tmp_path) -> None:
     rig = load_rig("bench")
     traj = load_trajectory("train-multisine")
     start = load_gains("bench", "pid")
-    res = tune(rig, "pid", start, traj, budget=4, seed=100, n_seeds=1)
+    res = tune(rig, "pid", start, [traj], budget=4, seed=100, n_seeds=1)
     assert res.cost <= res.start_cost and len(res.history) == 4
-    assert res.cost == pytest.approx(cost_of(rig, "pid", res.gains, traj, range(100, 101)))
+    assert res.cost == pytest.approx(cost_of(rig, "pid", res.gains, [traj], range(100, 101)))
     out = tmp_path / "g.toml"
     write_gain_section(out, "pid", res.gains, "test")
     write_gain_section(out, "pid", res.gains, "again")  # replaces, does not duplicate
