@@ -73,6 +73,8 @@ CONFIG_KEYS = {
     "no_operator_check",
     "switch_interval_us",
 }
+CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "switch_interval_us": int,
+                "no_operator_check": bool}
 
 
 class StartupError(RuntimeError):
@@ -114,7 +116,10 @@ def make_backend(name: str, rig: RigConfig, seed: int, can_interface: str | None
             section["interface"] = can_interface
         if can_channel:
             section["channel"] = can_channel
-        return CanBackend(rig, section)
+        try:
+            return CanBackend(rig, section)
+        except Exception as exc:  # no such interface, bus error, bad [can] section: say which
+            raise StartupError(f"--backend can: {type(exc).__name__}: {exc}") from None
     raise StartupError(f"--backend {name!r}: use sim or can")
 
 
@@ -435,6 +440,10 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
                 f"--config {args.config}: unknown key {unknown[0]!r} "
                 f"(known: {', '.join(sorted(CONFIG_KEYS))})"
             )
+        for k, v in table.items():
+            want = CONFIG_TYPES.get(k, str)
+            if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
+                raise StartupError(f"--config {args.config}: {k} must be a {want.__name__}, got {v!r}")
         merged.update(table)
     for k in DEFAULTS:
         v = getattr(args, k, None)

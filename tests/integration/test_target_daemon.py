@@ -307,3 +307,28 @@ def test_sigterm_stops_with_valve_at_null_and_exits_0(start_target, zenoh_connec
     assert tel.contiguous()
     assert "valve at null" in t.log()
     assert list(s.liveliness().get(keys.alive(t.rig), timeout=1)) == []
+
+
+def test_latency_test_json():
+    out = subprocess.run([sys.executable, "-m", "target.daemon", "latency-test", "--duration", "1", "--json",
+                          "--priority", "0"], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    import json
+
+    r = json.loads(out.stdout)
+    assert r["samples"] == 1000 and r["interval_us"] == 1000
+    assert sum(r["histogram_us"]["counts"]) == 1000
+    lat = r["lateness_us"]
+    assert 0 <= lat["p50"] <= lat["p99"] <= lat["p999"] <= lat["max"]
+    assert r["over_1ms"] == sum(r["histogram_us"]["counts"][7:])  # buckets from 1000 us up
+    assert r["rt"]["sched_fifo"].startswith("skipped")
+
+
+def test_bad_options_exit_2_with_the_reason(tmp_path):
+    cfg = tmp_path / "t.toml"
+    cfg.write_text('[target]\npriority = "high"\n')
+    for args, words in ((["--config", str(cfg)], "priority"), (["--rig-config", "nosuch"], "nosuch"),
+                        (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch")):
+        out = subprocess.run([sys.executable, "-m", "target.daemon", *args], capture_output=True, text=True,
+                             timeout=30)
+        assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
