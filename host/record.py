@@ -77,14 +77,15 @@ def status_schema() -> dict:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "hsa.Status",
-        "description": "target status map (protocol v1), as published on hsa/<rig>/status",
+        "description": "target status map (protocol v1), as published on hsa/<rig>/status; "
+                       "keys whose value is null (no fault, no trajectory) are left out",
         "type": "object",
         "properties": {
             "v": {"type": "integer"}, "rig": {"type": "string"}, "t": {"type": "number"},
             "wall": {"type": "number"}, "state": {"type": "string"},
-            "fault": {"type": ["string", "null"]}, "fault_detail": {"type": "string"},
+            "fault": {"type": "string"}, "fault_detail": {"type": "string"},
             "controller": {"type": "string"}, "gains": {"type": "object"},
-            "gains_version": {"type": "integer"}, "trajectory": {"type": ["object", "null"]},
+            "gains_version": {"type": "integer"}, "trajectory": {"type": "object"},
             "seq": {"type": "integer"}, "loop": {"type": "object"}, "hal": {"type": "object"},
             "operators": {"type": "integer"}, "rt": {"type": "object"},
         },
@@ -106,11 +107,17 @@ def event_schema() -> dict:
 
 
 def _clean(obj: Any) -> Any:
-    """JSON-safe copy: non-finite floats -> None, bytes -> hex, tuples -> lists."""
+    """JSON-safe copy: non-finite floats -> None, bytes -> hex, tuples -> lists; in a map, a key
+    whose value is None is left out (absent = null, so the schemas need no type unions)."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, Mapping):
-        return {str(k): _clean(v) for k, v in obj.items()}
+        out = {}
+        for k, v in obj.items():
+            c = _clean(v)
+            if c is not None:
+                out[str(k)] = c
+        return out
     if isinstance(obj, list | tuple):
         return [_clean(v) for v in obj]
     if isinstance(obj, bytes | bytearray):

@@ -84,7 +84,8 @@ def test_complete_file_read_by_mcap_reader_and_ours(tmp_path):
     assert rec.run["controller"] == "astsmc" and rec.run["gains"] == {"k1": 1.5}
     assert rec.run["time_base"] == "target_wall"
     assert rec.metadata["hsa-run-end"]["samples"] == "1000"
-    assert len(rec.status) == 1 and rec.status[0]["loop"]["lateness_us"]["p99"] is None
+    assert len(rec.status) == 1 and rec.status[0]["loop"]["lateness_us"] == {}  # NaN p99: left out
+    assert "fault" not in rec.status[0] and rec.status[0]["state"] == "ARMED"  # None: left out
     assert rec.events[0]["text"].startswith("ARMED")
 
 
