@@ -30,6 +30,23 @@ LONG_SINE = {"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 8.
 OPERATOR_LOST_BOUND_S = 0.5
 
 
+def tolerant_rig(tmp: Path) -> Path:
+    """The bench rig with a lenient overrun policy (as in test_host_cli.py): on this 2-core VM,
+    with other processes busy, the target's loop has been seen to start 5-15 ms late a few times a
+    second (another target thread holding the GIL is preempted), which trips the bench policy (50
+    missed in 1000 cycles) even in IDLE. These tests are about the host; loop timing is measured
+    in bench/."""
+    src = (Path(__file__).resolve().parents[2] / "configs" / "rig" / "bench.toml").read_text()
+    assert "overrun_max = 50" in src
+    p = tmp / "bench-tolerant.toml"
+    p.write_text(src.replace("overrun_max = 50", "overrun_max = 900"))
+    return p
+
+
+def target_process(tmp: Path) -> TargetProcess:
+    return TargetProcess(log_path=tmp / "target.log", args=["--rig-config", str(tolerant_rig(tmp))])
+
+
 def wait_samples(path: Path, n: int, timeout: float = 10.0) -> None:
     """Wait until the recording on disk has at least ``n`` samples (flushed chunks)."""
     deadline = time.monotonic() + timeout
@@ -45,7 +62,7 @@ def wait_samples(path: Path, n: int, timeout: float = 10.0) -> None:
 
 def test_target_killed_mid_recording(tmp_path):
     out = tmp_path / "cut-by-target.mcap"
-    tp = TargetProcess(log_path=tmp_path / "target.log").start()
+    tp = target_process(tmp_path).start()
     try:
         rec = subprocess.Popen([*HOST, "--connect", tp.endpoint, "--rig", tp.rig, "record", str(out),
                                 "--duration", "60", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -74,7 +91,7 @@ def test_target_killed_mid_recording(tmp_path):
 
 def test_recorder_killed_mid_run_file_still_analysable(tmp_path):
     out = tmp_path / "cut-by-host.mcap"
-    with TargetProcess(log_path=tmp_path / "target.log") as tp, \
+    with target_process(tmp_path) as tp, \
             RigClient(tp.endpoint, rig=tp.rig, timeout=3.0) as c:
         c.set_trajectory(spec=LONG_SINE)
         c.arm()
@@ -115,7 +132,7 @@ time.sleep(120)
 
 
 def test_host_gone_while_running_target_stops_safely(tmp_path):
-    with TargetProcess(log_path=tmp_path / "target.log") as tp:
+    with target_process(tmp_path) as tp:
         # the observer holds NO operator token: it must not keep the rig alive
         with RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator=False) as obs:
             rows: list = []
