@@ -323,10 +323,19 @@ class CanBackend:
         return None
 
     def null(self) -> None:
-        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null."""
+        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null.
+
+        Never raises: it is what the cycle calls while tripping a fault, including the fault of a
+        bus that is gone. A failed send is counted (``null_failed``, ``last_error``); the D/A node
+        then goes to 0 V by itself when its command timeout expires."""
         self._nulled = True
-        if not self._closed:
+        if self._closed:
+            return
+        try:
             self._send_command(0.0, MODE_NULL)
+        except HALError as exc:
+            self._x["null_failed"] = self._x.get("null_failed", 0) + 1
+            self._x["last_error"] = str(exc)
 
     def close(self) -> None:
         if self._closed:

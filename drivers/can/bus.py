@@ -129,9 +129,15 @@ def with_overrides(raw: dict | None, interface: str | None = None, channel: str 
 
 
 def open_bus(cfg: CanConfig, receive_ids: list[int], who: str) -> can.BusABC:
-    """Open the python-can bus of ``cfg``, receiving only the standard ids ``receive_ids``
-    (kernel filters on SocketCAN, user-space filters elsewhere). Failure -> HALError naming the bus."""
-    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive_ids]
+    """Open the python-can bus of ``cfg``. Failure -> HALError naming the bus.
+
+    On SocketCAN the kernel filters to the standard ids ``receive_ids`` (error frames still pass:
+    python-can sets the raw socket's error filter). Elsewhere python-can would filter in user space
+    after unpacking every frame anyway, and its filters would also drop error frames, so the caller
+    gets everything and ignores ids it does not know."""
+    filters = None
+    if cfg.interface == "socketcan":
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive_ids]
     try:
         return can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters, **cfg.options)
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:

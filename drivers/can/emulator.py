@@ -14,9 +14,12 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
   is beyond the converter range.
 * **D/A node** (valve, 1): applies each valid command clamped to +-u_max and quantised to the D/A's
-  ``rig.valve.resolution`` (after the frame's 1 mV), and holds it. ``--actuation sync`` (default,
-  CANopen synchronous RPDO) applies the last command received at the next SYNC, jitter-free, one
-  cycle after the sim backend would; ``--actuation arrival`` applies it when the frame arrives. No
+  ``rig.valve.resolution`` (after the frame's 1 mV), and holds it. ``--actuation arrival`` (default,
+  an event-driven RPDO) applies it when the frame arrives, ~0.3-0.5 ms after the SYNC here;
+  ``--actuation sync`` (CANopen synchronous RPDO) applies the last command received at the next
+  SYNC: jitter-free but a whole cycle late, which the bench gains do not tolerate together with the
+  loop's timing jitter (the plant runs on wall time: a late SYNC means a longer step than the
+  controller assumes). No
   valid command for ``command_timeout`` (default 20 ms, [can] section or ``--command-timeout-ms``) ->
   output 0 V, EMCY 0x8250 once; the next valid command clears it (EMCY 0x0000). A frame that fails
   its length or CRC check is ignored (EMCY 0x8210, at most once per 100 ms).
@@ -130,7 +133,7 @@ class Emulator:
     """The three I/O nodes. :meth:`run` loops until :meth:`stop` (or SIGTERM in :func:`main`)."""
 
     def __init__(self, rig: RigConfig, cfg: CanConfig, seed: int = 0, faults: Faults | None = None,
-                 actuation: str = "sync", substep: float = 200e-6, bus: can.BusABC | None = None) -> None:
+                 actuation: str = "arrival", substep: float = 200e-6, bus: can.BusABC | None = None) -> None:
         if actuation not in ("sync", "arrival"):
             raise ValueError(f"actuation must be sync or arrival, got {actuation!r}")
         if not (math.isfinite(substep) and 10e-6 <= substep <= 1e-3):
@@ -174,11 +177,14 @@ class Emulator:
         self.n_sent = 0
         self.n_dropped = 0
         self.n_garbage = 0
+        self.n_cmd_stale = 0  # commands that arrived after the SYNC following theirs
+        self._sync_seen = -1
         self.n_stalls = 0  # loop iterations that woke > 3 ms later than asked (scheduling stalls)
         self._next_hb = 0.0
         self._next_status = 0.0
         self._tick_at = math.inf  # mid-cycle plant tick
         self._request: str | None = None
+        self.trace: list[tuple] | None = None  # per SYNC: (sync, wall s, plant t, y, y measured, p_L, u)
 
     # --- control ---------------------------------------------------------------------------------
 
@@ -270,12 +276,15 @@ class Emulator:
         self.advance_to(now)
         self._tick_at = now + 0.6 * self.rig.dt
         self.n_sync += 1
+        self._sync_seen = sync
         if self.actuation == "sync" and self._pending_u is not None:
             self.applied = self._pending_u
             self._pending_u = None
         pl = self.plant
         y, p_L, p_s = pl.y, pl.p_L, pl.p_s
         ym, plm, psm = self.sensors.measure(y, p_L, p_s)
+        if self.trace is not None:
+            self.trace.append((sync, now, pl.t, y, ym, p_L, self.applied))
         s = self.rig.sensors
         st_y = STATUS_OVER_RANGE if abs(y) > s.position_range else STATUS_OK
         st_p = STATUS_OVER_RANGE if (abs(p_L) > s.pressure_range or p_s > s.pressure_range) else STATUS_OK
@@ -316,6 +325,8 @@ class Emulator:
                     "valve", EMCY_PDO_REJECTED, 0x11, self.applied))
             return
         self.n_cmd += 1
+        if cmd.sync != self._sync_seen:
+            self.n_cmd_stale += 1  # computed for an older SYNC: arrived after the next one
         u = 0.0 if cmd.mode == MODE_NULL else max(-self.u_max, min(self.u_max, cmd.u))
         if self.da_res > 0.0:
             u = max(-self.u_max, min(self.u_max, round(u / self.da_res) * self.da_res))
@@ -425,11 +436,17 @@ class Emulator:
                            f"{describe_error(exc)}") from None
 
     def log_status(self) -> None:
-        log.info("status: syncs %d, commands %d (rejected %d), frames sent %d (dropped %d, garbage %d), "
-                 "stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s", self.n_sync, self.n_cmd,
-                 self.n_rejected, self.n_sent, self.n_dropped, self.n_garbage, self.n_stalls, self.plant.t,
-                 self.plant.y, self.applied,
+        log.info("status: syncs %d, commands %d (rejected %d, late %d), frames sent %d (dropped %d, "
+                 "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s", self.n_sync,
+                 self.n_cmd, self.n_rejected, self.n_cmd_stale, self.n_sent, self.n_dropped, self.n_garbage,
+                 self.n_stalls, self.plant.t, self.plant.y, self.applied,
                  " (command timeout)" if self._timed_out else "")
+
+    def write_trace(self, path: str) -> None:
+        with open(path, "w") as f:
+            f.write("sync,wall_s,plant_t_s,y_m,y_measured_m,p_L_Pa,u_applied_V\n")
+            for r in self.trace or ():
+                f.write(",".join(f"{v:.9g}" for v in r) + "\n")
 
     def shutdown(self) -> None:
         self.applied = 0.0
@@ -484,9 +501,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="plant disturbance phases and sensor noise (default 0)")
     p.add_argument("--node-ids", type=int, nargs=3, metavar=("VALVE", "POSITION", "PRESSURE"),
                    help="CANopen node ids (default from config, else 1 2 3)")
-    p.add_argument("--actuation", choices=("sync", "arrival"), default="sync",
-                   help="D/A applies a command at the next SYNC (CANopen synchronous RPDO, default) "
-                        "or when it arrives")
+    p.add_argument("--actuation", choices=("sync", "arrival"), default="arrival",
+                   help="D/A applies a command when it arrives (default) or at the next SYNC "
+                        "(CANopen synchronous RPDO: one cycle later)")
     p.add_argument("--substep-us", type=float, default=200.0, help="plant substep (default 200 us)")
     p.add_argument("--command-timeout-ms", type=float,
                    help="D/A goes to 0 V after this long without a valid command (default [can] "
@@ -507,6 +524,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="SCHED_FIFO priority of the emulator (real I/O nodes answer in microseconds; "
                         "0 = normal scheduling, default)")
     p.add_argument("--cpu", type=int, help="pin the emulator to this CPU")
+    p.add_argument("--trace", metavar="FILE",
+                   help="write a CSV row per SYNC (time, true and measured position, p_L, applied "
+                        "voltage) to FILE at exit")
     p.add_argument("--status-period", type=float, default=5.0, metavar="S", help="INFO status line period")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
@@ -536,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 2
     emu.status_period = args.status_period
+    if args.trace:
+        emu.trace = []
     _rt_setup(args.priority, args.cpu)
     signal.signal(signal.SIGTERM, emu.stop)
     signal.signal(signal.SIGINT, emu.stop)
@@ -546,6 +568,9 @@ def main(argv: list[str] | None = None) -> int:
     except HALError as exc:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if args.trace:
+            emu.write_trace(args.trace)
     return 0
 
 

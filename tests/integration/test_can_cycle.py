@@ -1,0 +1,305 @@
+"""CanBackend + target.cycle.Cycle in this process, ``hsa-rig-emulator`` as a separate process, on a
+real python-can bus in a private network namespace (tests/canenv.py): udp_multicast always, SocketCAN
+vcan0 where the kernel has it (skipped here; HSA_REQUIRE_CAN=1 makes a missing udp path a failure).
+
+The cycle runs at 1 kHz in the target's own loop (target.loop.Loop) in this process, with the bench
+rig's own safety settings: stale_max = 5. Stated fault behaviour checked per injected fault:
+``stale_sensor`` trips in the very cycle of the 5th bad reading in a row (stale_max), the bad
+readings carry the fault's own reason, the D/A node then reports 0 V in its heartbeat, and after the
+injection ends a reset and arm recover.
+
+This VM stalls processes for up to ~10 ms now and then (cyclictest at SCHED_FIFO 90 sees it), which
+can trip stale_sensor before a fault is injected. Such a trip is reset and the arm retried (at most
+3 times, counted in the assertion message); it is never taken for the injected fault, because the
+injected run of bad readings must begin after the signal.
+
+The emulator's plant runs on wall time, so the loop's timing jitter is real physics here (a late
+SYNC is a longer plant step than the controller assumes): these tests use the real RT loop, not a
+Python spin loop, for that reason.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import canenv
+import numpy as np
+import pytest
+
+from drivers.can import codec as C
+from drivers.can.backend import CanBackend
+from drivers.config import load_rig, load_toml, resolve_preset, rig_from_dict
+from protocol.fields import FIELD_INDEX
+from target import rt
+from target.control import make_controller
+from target.cycle import Cycle, Mode, StateError
+from target.loop import Loop, TelemetryRing
+from target.safety import Safety
+
+pytestmark = [pytest.mark.integration, pytest.mark.can]
+
+EMU = str(canenv.VENV_BIN / "hsa-rig-emulator")
+# Real I/O nodes answer a SYNC in microseconds; the emulator plays them at SCHED_FIFO so that the
+# test measures the bus and the backend, not the VM's scheduler.
+EMU_PRIORITY = 70
+CTRL = "astsmc"
+STATE = FIELD_INDEX["state"]
+
+
+@pytest.fixture(scope="module", params=["udp_multicast", "socketcan"])
+def transport(request):
+    tr = canenv.pytest_transport(request.param)
+    yield tr
+    tr.close()
+
+
+class Runner:
+    """The target's own loop (target.loop.Loop: absolute deadlines, SCHED_FIFO 80 and CPU pinning
+    where permitted, gc frozen) stepping a Cycle on a CanBackend in this process; the emulator in
+    its process. Every read is logged as (cycle k, ok, fault) and the state of every cycle comes
+    from the telemetry ring. The overrun policy is relaxed to 900 missed in 1000 cycles: the loop's
+    timing is measured in bench/bench_can.py, not asserted here."""
+
+    def __init__(self, tr: canenv.Transport, emu_args: list[str], stale_max: int | None = None) -> None:
+        self.tr = tr
+        raw = load_toml(resolve_preset("rig", "bench"))
+        if stale_max is not None:
+            raw["loop"]["stale_max"] = stale_max
+        self.rig = rig_from_dict(raw, f"bench (stale_max {raw['loop']['stale_max']})")
+        self.emu = tr.popen([EMU, "--config", tr.write_config(), "--status-period", "1",
+                             "--priority", str(EMU_PRIORITY), *emu_args])
+        canenv.wait_for_line(self.emu, "emulator ready", 15)
+        with tr.inside():
+            self.be = CanBackend(self.rig, tr.can_cfg())
+        self.cycle = Cycle(self.be, make_controller(CTRL, self.rig, "bench", self.rig.dt),
+                           Safety(self.rig), self.rig.dt)
+        self.reads: list[tuple[int, bool, str | None]] = []
+        read = self.be.read
+        cyc = self.cycle
+
+        def logged_read(t: float):
+            r = read(t)
+            self.reads.append((cyc.k, r.ok, r.fault))
+            return r
+
+        self.be.read = logged_read
+        self.ring = TelemetryRing(1 << 16)
+        self.loop = Loop(self.cycle, self.rig.loop.rate_hz, 1000, 900, self.ring, priority=80,
+                         cpu=rt.default_cpu())
+        self.loop.start()
+        self.spurious: list[str] = []
+
+    def state(self, k: int) -> int:
+        return int(self.ring.buf[k % self.ring.capacity, STATE])
+
+    def wait(self, pred, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if pred(self.cycle):
+                return True
+            time.sleep(0.005)
+        return pred(self.cycle)
+
+    def arm(self, hold: float = 0.3) -> None:
+        """Arm and hold for ``hold`` s; a spurious trip (VM stall) is reset and retried."""
+        for _attempt in range(4):
+            if self.cycle.mode == Mode.FAULT:
+                self.spurious.append(f"{self.cycle.fault}: {self.cycle.fault_detail}")
+                self.loop.call(lambda c: c.reset())
+            if not self.wait(lambda c: c._last.ok, 1.0):
+                continue
+            try:
+                self.loop.call(lambda c: c.arm())
+            except StateError:
+                continue
+            if not self.wait(lambda c: c.mode == Mode.FAULT, hold):
+                return
+        raise AssertionError(f"could not hold ARMED; spurious trips: {self.spurious}")
+
+    def close(self) -> str:
+        self.loop.stop()
+        self.be.close()
+        return self.tr.stop(self.emu)
+
+
+def test_closed_loop_over_can(transport):
+    """ARMED hold and a 1 s 20 mm / 2 Hz sine through CAN: the loop tracks, A/D frames arrive in time,
+    the D/A applies the target's commands (heartbeat). stale_max is 20 here, not the bench's 5: this
+    test is about tracking, and a ~10 ms VM stall must not end it (the fault tests use 5)."""
+    from target.control.trajectory import trajectory_from_dict
+
+    r = Runner(transport, [], stale_max=20)
+    try:
+        r.arm()
+        traj = trajectory_from_dict({"type": "sine", "amplitude": "20 mm", "frequency": "2 Hz",
+                                     "duration": "1 s"}, "test")
+        k0 = r.loop.call(lambda c: (c.start(traj), c.k)[1])
+        applied = set()
+        end = time.monotonic() + 3.0
+        while r.cycle.mode == Mode.RUNNING and time.monotonic() < end:
+            applied.add(r.be.stats.extra["da_applied"])
+            time.sleep(0.01)
+        assert r.cycle.mode == Mode.ARMED, (r.cycle.fault, r.cycle.fault_detail, r.spurious)
+        k1 = r.cycle.k
+        rows = r.ring.buf[k0 % r.ring.capacity:k1 % r.ring.capacity]
+        run = rows[rows[:, STATE] == int(Mode.RUNNING)]
+        e = np.abs(run[:, FIELD_INDEX["e"]])
+        x = r.be.stats.as_dict()
+        assert len(run) > 900 and np.max(e) < 2e-3, f"max |e| = {np.max(e) * 1e3:.2f} mm"
+        assert x["frames"] > 2 * 1200 and x["bad_reads"] < 0.05 * x["reads"], x
+        assert len(applied) > 5  # the D/A heartbeat follows the commands
+    finally:
+        out = r.close()
+    assert "emulator stopped: D/A at 0 V" in out
+
+
+FAULTS = {
+    # fault: (emulator flags, reason each bad reading must carry)
+    "drop": (["--drop-rate", "1.0"], ("missing",)),
+    "delay": (["--delay-us", "3000"], ("late", "missing")),
+    "freeze": (["--freeze-sensor", "position"], ("out of sequence",)),
+    "stop": (["--stop-after", "0"], ("missing",)),
+    "garbage": (["--garbage-rate", "1.0"], ("CRC", "data bytes", "outside", "out of sequence", "missing")),
+}
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_injected_fault_trips_within_stale_max_and_recovers(transport, fault):
+    flags, reasons = FAULTS[fault]
+    r = Runner(transport, ["--fault-on-signal", *flags])
+    stale_max = int(r.rig.loop.stale_max)
+    try:
+        r.arm()
+        seen_applied = set()
+        for _ in range(20):
+            seen_applied.add(r.be.stats.extra["da_applied"])
+            time.sleep(0.01)
+        assert r.cycle.mode == Mode.ARMED, (r.cycle.fault_detail, r.spurious)
+        assert any(v not in (None, 0.0) for v in seen_applied), "the D/A never reported a non-zero command"
+        k_sig = r.cycle.k
+        r.emu.send_signal(signal.SIGUSR1)
+        assert r.wait(lambda c: c.mode == Mode.FAULT, 3.0), "no fault within 3 s of the injection"
+        c = r.cycle
+        assert c.fault == "stale_sensor", (c.fault, c.fault_detail)
+        k_trip = c.k - 1
+        while r.state(k_trip - 1) == int(Mode.FAULT):  # the first FAULT row
+            k_trip -= 1
+        # the run of bad readings ending at the trip: began after the signal, exactly stale_max long
+        log = {k: (ok, why) for k, ok, why in r.reads}
+        run = []
+        k = k_trip
+        while not log[k][0]:
+            run.append(k)
+            k -= 1
+        assert len(run) == stale_max, f"tripped after {len(run)} bad readings, stale_max {stale_max}"
+        assert min(run) >= k_sig  # k_sig: the cycle about to run when the signal went
+        for k in run:
+            assert any(s in log[k][1] for s in reasons), f"{fault}: unexpected reason {log[k][1]!r}"
+        # valve at null: the D/A reports applying 0 V (heartbeat every 50 ms)
+        time.sleep(0.15)
+        assert r.be.stats.extra["da_applied"] == 0.0
+        # injection ends -> reset -> arm recovers
+        r.emu.send_signal(signal.SIGUSR2)
+        time.sleep(0.05)
+        r.arm(hold=0.3)
+        assert r.cycle.mode == Mode.ARMED
+        k_armed = r.cycle.k
+        time.sleep(0.2)
+        after = [ok for k, ok, _ in r.reads if k > k_armed]
+        assert len(after) > 100 and sum(after) > 0.9 * len(after), f"{sum(after)} of {len(after)} readings ok"
+    finally:
+        out = r.close()
+    assert "fault injection ON" in out and "fault injection OFF" in out
+
+
+def test_interface_gone_is_hal_error(transport):
+    """The namespace's interface goes down under the running loop: HALError -> FAULT hal_error with
+    the reason; the backend does not raise out of the cycle and the loop keeps running."""
+    r = Runner(transport, [])
+    dev = "lo" if transport.kind == "udp_multicast" else "vcan0"
+    try:
+        r.arm(hold=0.1)
+        transport.run(["ip", "link", "set", dev, "down"], timeout=10).check_returncode()
+        assert r.wait(lambda c: c.mode == Mode.FAULT, 2.0)
+        assert r.cycle.fault == "hal_error", (r.cycle.fault, r.cycle.fault_detail)
+        assert "failed" in r.cycle.fault_detail and transport.interface in r.cycle.fault_detail
+        k = r.cycle.k
+        time.sleep(0.05)
+        assert r.cycle.k > k + 10 and not r.loop.finished.is_set()  # the loop goes on, in FAULT
+        assert r.be.stats.extra["null_failed"] >= 1  # null was tried, and could not be sent
+    finally:
+        transport.run(["ip", "link", "set", dev, "up"], timeout=10).check_returncode()
+        if transport.kind == "udp_multicast":  # the route went with the link
+            transport.run(["ip", "route", "replace", "224.0.0.0/4", "dev", "lo"], timeout=10)
+        r.close()
+
+
+def test_emulator_applies_d_a_rules(transport):
+    """The D/A node alone: clamp to +-u_max, hold, and 0 V with EMCY 0x8250 when commands stop
+    (command timeout 20 ms); the next command clears it with EMCY 0x0000."""
+    import threading
+
+    import can
+
+    rig = load_rig("bench")
+    emu = transport.popen([EMU, "--config", transport.write_config(), "--actuation", "arrival"])
+    canenv.wait_for_line(emu, "emulator ready", 15)
+    codec = C.RigCodec()
+    with transport.inside():
+        bus = can.Bus(interface=transport.interface, channel=transport.channel, **transport.options)
+    frames: list[tuple[float, int, bytes]] = []
+    stop = threading.Event()
+
+    def collect() -> None:
+        while not stop.is_set():
+            m = bus.recv(0.05)
+            if m is not None:
+                frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+
+    th = threading.Thread(target=collect, daemon=True)
+    th.start()
+    ctr = [0]
+
+    def send(u: float) -> None:
+        ctr[0] += 1
+        bus.send(can.Message(arbitration_id=codec.sync_id, data=codec.encode_sync(ctr[0]),
+                             is_extended_id=False))
+        bus.send(can.Message(arbitration_id=codec.cmd_id, is_extended_id=False,
+                             data=codec.encode_command(u, ctr[0], C.MODE_CLOSED_LOOP, ctr[0])))
+
+    def wait_for(arb_id: int, after: float, timeout: float = 1.0) -> bytes:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for t, i, d in list(frames):
+                if i == arb_id and t > after:
+                    return d
+            time.sleep(0.01)
+        raise AssertionError(f"no frame 0x{arb_id:03X} within {timeout} s")
+
+    hb_id, emcy_id = codec.hb_id["valve"], codec.emcy_id["valve"]
+    try:
+        for _ in range(20):
+            send(12.0)  # beyond u_max = 10 V
+            time.sleep(0.002)
+        t_last = time.monotonic()
+        e = codec.decode_emcy("valve", wait_for(emcy_id, t_last))  # commands stopped
+        assert e["code"] == C.EMCY_RPDO_TIMEOUT and e["detail"] == pytest.approx(rig.valve.u_max)
+        before = [codec.decode_heartbeat("valve", d) for t, i, d in frames if i == hb_id and t < t_last]
+        assert before and before[-1]["applied"] == pytest.approx(rig.valve.u_max)
+        assert not before[-1]["timeout"]
+        hb = codec.decode_heartbeat("valve", wait_for(hb_id, time.monotonic()))
+        assert hb["applied"] == 0.0 and hb["timeout"]
+        t1 = time.monotonic()
+        for _ in range(60):  # commands flowing again for 120 ms: more than two heartbeat periods
+            send(-2.5)
+            time.sleep(0.002)
+        assert codec.decode_emcy("valve", wait_for(emcy_id, t1))["code"] == C.EMCY_NO_ERROR
+        hbs = [codec.decode_heartbeat("valve", d) for t, i, d in frames if i == hb_id and t > t1 + 0.01]
+        assert hbs and hbs[-1]["applied"] == pytest.approx(-2.5, abs=1e-3) and not hbs[-1]["timeout"]
+    finally:
+        stop.set()
+        th.join(2)
+        bus.shutdown()
+        out = transport.stop(emu)
+    assert "no command for" in out and "commands back after timeout" in out

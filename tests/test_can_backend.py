@@ -1,0 +1,242 @@
+"""CanBackend on python-can's in-process ``virtual`` bus, against I/O nodes scripted by the test:
+every classification of a frame (good, missing, late, out of sequence, out of range, malformed), the
+D/A command (clamp, 1 mV, non-finite -> 0 V, null), the HAL errors (EMCY, bus-off, lost heartbeat,
+closed bus) and the stale-reading fault through the real Cycle and Safety.
+
+The rig runs at 20 Hz here so the deadline (40 ms) leaves the scripted node thread plenty of time
+under the GIL; the 1 kHz timing is the job of tests/integration/test_can_*.py and bench/bench_can.py.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+from drivers.can import codec as C
+from drivers.can.backend import CanBackend
+from drivers.can.codec import RigCodec
+from drivers.config import ConfigError, load_toml, resolve_preset, rig_from_dict
+from drivers.hal import HAL, HALError
+from target.control import make_controller
+from target.cycle import Cycle, Mode
+from target.safety import Safety
+
+DEADLINE = 0.04
+
+
+def slow_rig():
+    raw = load_toml(resolve_preset("rig", "bench"))
+    raw["loop"]["rate_hz"] = 20
+    return rig_from_dict(raw, "bench@20Hz")
+
+
+class Node:
+    """A scripted I/O node on a virtual channel: ``script(sync) -> [(id, data, delay_s)]``."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.codec = RigCodec()
+        self.script = self.good
+        self.commands: list[C.Command] = []
+        self.ctr = 0
+        self.stop = False
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def good(self, sync: int, y: float = 0.01, pl: float = 1e6, ps: float = 28e6) -> list:
+        self.ctr += 1
+        c = self.codec
+        return [(c.pos_id, c.encode_position(y, sync, 0, self.ctr), 0.0),
+                (c.pres_id, c.encode_pressure(pl, ps, sync, 0, self.ctr), 0.0)]
+
+    def send(self, arb_id: int, data: bytes, **kw) -> None:
+        self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False, **kw))
+
+    def _run(self) -> None:
+        while not self.stop:
+            m = self.bus.recv(0.01)
+            if m is None:
+                continue
+            if m.arbitration_id == C.SYNC_ID:
+                for arb_id, data, delay in self.script(m.data[0]):
+                    if delay:
+                        threading.Timer(delay, self.send, (arb_id, data)).start()
+                    else:
+                        self.send(arb_id, data)
+            elif m.arbitration_id == self.codec.cmd_id:
+                self.commands.append(self.codec.decode_command(m.data))
+
+    def close(self) -> None:
+        self.stop = True
+        self.t.join(2)
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def rig_node():
+    ch = f"hsa-{uuid.uuid4().hex[:8]}"
+    rig = slow_rig()
+    node = Node(ch)
+    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE})
+    yield rig, node, be
+    be.close()
+    node.close()
+
+
+def test_is_a_hal_and_reads_good_frames(rig_node) -> None:
+    rig, node, be = rig_node
+    assert isinstance(be, HAL)
+    r = be.read(0.0)
+    assert r.ok and r.fault is None
+    assert (r.position, r.p_load, r.p_supply) == pytest.approx((0.01, 1e6, 28e6))
+    x = be.stats.as_dict()
+    assert x["frames"] == 2 and x["missing"] == 0 and x["latency_us"]["n"] == 1
+    assert 0 < x["latency_us"]["p50"] < DEADLINE * 1e6
+
+
+def test_missing_then_late(rig_node) -> None:
+    rig, node, be = rig_node
+    be.read(0.0)  # one good reading: values to hold
+    node.script = lambda s: [(i, d, DEADLINE + 0.02) for i, d, _ in node.good(s, y=0.02)]
+    t0 = time.perf_counter()
+    r = be.read(0.05)
+    assert time.perf_counter() - t0 >= DEADLINE * 0.9  # waited for the deadline
+    assert not r.ok and "missing" in r.fault and r.position == pytest.approx(0.01)  # last good held
+    assert be.stats.extra["missing"] == 2 and be.stats.bad_reads == 1
+    time.sleep(0.05)
+    node.script = node.good
+    r = be.read(0.1)  # the late answers of the previous SYNC arrive first, then this one's
+    assert r.ok
+    assert be.stats.extra["late"] == 2 and be.stats.extra["out_of_sequence"] == 0
+
+
+def test_frozen_node_is_out_of_sequence(rig_node) -> None:
+    rig, node, be = rig_node
+    frames = node.good(1)
+    node.script = lambda s: [(i, d, 0.0) for i, d, _ in frames]  # the same bytes every time
+    be.read(0.0)  # SYNC 1: accepted
+    r = be.read(0.05)
+    assert not r.ok and "out of sequence" in r.fault
+    assert be.stats.extra["out_of_sequence"] == 2
+
+
+def test_repeated_rolling_counter_is_refused(rig_node) -> None:
+    rig, node, be = rig_node
+    c = node.codec
+    node.script = lambda s: [(c.pos_id, c.encode_position(0.0, s, 0, 7), 0.0),
+                             (c.pres_id, c.encode_pressure(0.0, 2e7, s, 0, 7), 0.0)]
+    assert be.read(0.0).ok
+    r = be.read(0.05)  # right SYNC echo, same counter: a node that does not update its buffer
+    assert not r.ok and "rolling counter" in r.fault
+
+
+@pytest.mark.parametrize("kind", ["value", "status"])
+def test_out_of_range(rig_node, kind: str) -> None:
+    rig, node, be = rig_node
+    c = node.codec
+    if kind == "value":  # 250 mm is representable in the frame but beyond the rig's 200 mm sensor
+        node.script = lambda s: node.good(s, y=0.25)
+    else:
+        node.script = lambda s: [(c.pos_id, c.encode_position(0.0, s, C.STATUS_OVER_RANGE, s), 0.0),
+                                 node.good(s)[1]]
+    r = be.read(0.0)
+    assert not r.ok and be.stats.extra["out_of_range"] == 1
+    assert ("outside the converter range" if kind == "value" else "A/D status 1") in r.fault
+
+
+def test_malformed(rig_node) -> None:
+    rig, node, be = rig_node
+
+    def script(s):
+        (i, d, _), pres = node.good(s)
+        return [(i, d[:7] + bytes(((d[7] + 1) & 0xFF,)), 0.0), pres]
+
+    node.script = script
+    r = be.read(0.0)
+    assert not r.ok and "CRC" in r.fault and be.stats.extra["malformed"] == 1
+
+
+def test_write_quantises_clamps_and_nulls(rig_node) -> None:
+    rig, node, be = rig_node
+    be.read(0.0)
+    assert be.write(1.23456, 0.0) == pytest.approx(1.235)
+    assert be.write(25.0, 0.0) == rig.valve.u_max
+    assert be.write(math.nan, 0.0) == 0.0
+    be.null()
+    time.sleep(0.1)
+    cmds = node.commands
+    assert [round(c.u, 3) for c in cmds] == [1.235, 10.0, 0.0, 0.0]
+    assert [c.mode for c in cmds] == [C.MODE_CLOSED_LOOP, C.MODE_CLOSED_LOOP, C.MODE_CLOSED_LOOP, C.MODE_NULL]
+    assert all(c.sync == 1 for c in cmds)  # the SYNC of the cycle that computed them
+    assert len({c.counter for c in cmds}) == 4
+    assert be.stats.clamped_writes == 1 and be.stats.nonfinite_writes == 1
+
+
+def test_hal_errors(rig_node) -> None:
+    rig, node, be = rig_node
+    c = node.codec
+    node.send(c.hb_id["valve"], c.encode_heartbeat("valve", applied=0.5))
+    be.read(0.0)
+    assert be.stats.extra["da_applied"] == pytest.approx(0.5)
+    node.send(c.emcy_id["valve"], c.encode_emcy("valve", C.EMCY_RPDO_TIMEOUT))
+    node.script = lambda s: []
+    with pytest.raises(HALError, match="D/A node EMCY 0x8250"):
+        be.read(0.05)
+    # heartbeat of the D/A gone for 4 periods (4 x 50 ms)
+    time.sleep(0.25)
+    with pytest.raises(HALError, match="heartbeat lost"):
+        be.read(0.1)
+
+
+def test_bus_off_error_frame(rig_node) -> None:
+    rig, node, be = rig_node
+    node.script = lambda s: []
+    node.bus.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)))
+    with pytest.raises(HALError, match="bus-off"):
+        be.read(0.0)
+
+
+def test_closed_bus_is_a_hal_error(rig_node) -> None:
+    rig, node, be = rig_node
+    be.bus.shutdown()  # what an interface that vanished looks like to python-can
+    with pytest.raises(HALError, match="sending SYNC failed"):
+        be.read(0.0)
+
+
+def test_cannot_open_bus_names_it() -> None:
+    with pytest.raises(HALError, match="cannot open CAN bus nosuchinterface:x"):
+        CanBackend(slow_rig(), {"interface": "nosuchinterface", "channel": "x"})
+    with pytest.raises(ConfigError, match="deadline"):
+        CanBackend(slow_rig(), {"interface": "virtual", "channel": "x", "deadline": "60 ms"})
+
+
+def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
+    """Through the real Cycle: rig.loop.stale_max (5) bad readings in a row -> FAULT stale_sensor in
+    that very cycle, valve command 0 V mode Null on the bus; reset recovers."""
+    rig, node, be = rig_node
+    cyc = Cycle(be, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
+    cyc.step()
+    cyc.arm()
+    for _ in range(3):
+        cyc.step()
+    assert cyc.mode == Mode.ARMED
+    node.script = lambda s: []
+    n = 0
+    while cyc.mode != Mode.FAULT:
+        cyc.step()
+        n += 1
+        assert n <= 10
+    assert n == int(rig.loop.stale_max) == 5 and cyc.fault == "stale_sensor"
+    time.sleep(0.1)
+    assert node.commands[-1].u == 0.0 and node.commands[-1].mode == C.MODE_NULL
+    node.script = node.good
+    cyc.reset()
+    cyc.step()
+    cyc.arm()
+    cyc.step()
+    assert cyc.mode == Mode.ARMED
