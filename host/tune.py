@@ -126,8 +126,14 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], trajs: Seq
 
 
 def write_gain_section(path: Path, controller: str, gains: Mapping[str, float], comment: str) -> None:
-    """Replace (or add) the ``[controller]`` table of a gain-set TOML, keeping the other tables."""
+    """Replace (or add) the ``[controller]`` table of a gain-set TOML, keeping the other tables.
+
+    Comment lines ``# <name>: ...`` belong to the table ``<name>`` they introduce: the old ones of
+    ``controller`` go with its old table, the others stay where they are.
+    """
     lines = path.read_text().splitlines() if path.exists() else []
+    own = f"# {controller}:"
+    others = tuple(f"# {c}:" for c in CONTROLLERS if c != controller)
     out: list[str] = []
     skip = False
     for ln in lines:
@@ -135,17 +141,16 @@ def write_gain_section(path: Path, controller: str, gains: Mapping[str, float], 
         if s.startswith("[") and s.endswith("]"):
             skip = s == f"[{controller}]"
             if skip:
-                # drop the comment block that introduced the old table
-                while out and out[-1].startswith(f"# {controller}:"):
-                    out.pop()
                 continue
-        if not skip:
+        elif s.startswith(others):
+            skip = False  # the next table's introduction
+        if not skip and not s.startswith(own):
             out.append(ln)
     while out and not out[-1].strip():
         out.pop()
     if out:
         out.append("")
-    out.extend(f"# {controller}: {c}" for c in comment.splitlines())
+    out.extend(f"{own} {c}" for c in comment.splitlines())
     out.append(f"[{controller}]")
     out.extend(f"{k} = {float(v)!r}" for k, v in gains.items())
     path.write_text("\n".join(out) + "\n")

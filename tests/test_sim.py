@@ -98,9 +98,13 @@ def test_tune_never_worsens_and_writes_a_loadable_set(tmp_path) -> None:
     assert res.cost == pytest.approx(cost_of(rig, "pid", res.gains, [traj], range(100, 101)))
     out = tmp_path / "g.toml"
     write_gain_section(out, "pid", res.gains, "test")
+    write_gain_section(out, "smc", load_gains("bench", "smc"), "smc note")
     write_gain_section(out, "pid", res.gains, "again")  # replaces, does not duplicate
-    assert out.read_text().count("[pid]") == 1
+    text = out.read_text()
+    assert text.count("[pid]") == 1 and "# pid: test" not in text and "# pid: again" in text
+    assert "# smc: smc note\n[smc]" in text  # the other table keeps its introduction
     assert load_gains(str(out), "pid") == pytest.approx(res.gains)
+    assert load_gains(str(out), "smc") == load_gains("bench", "smc")
 
 
 def test_fault_ends_a_run_with_infinite_indices() -> None:
