@@ -79,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         with c.subscribe_telemetry(on_tel), c.subscribe_status(on_status):
             time.sleep(args.telemetry_s)
         end = c.status()
-        c.disarm()
+        if end["state"] in ("ARMED", "RUNNING"):
+            c.disarm()
         rc = tp.stop()
     seqs.sort()
     lost = sum(max(0, s1 - (s0 + n0)) for (s0, n0), (s1, _) in zip(seqs, seqs[1:], strict=False))
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         "telemetry": {"seconds": args.telemetry_s, "batches": len(seqs), "samples": samples, "lost": lost,
                       "sample_to_host_ms": pcts(lat_ms)},
         "target_loop": {k: end["loop"].get(k) for k in ("cycles", "overruns", "missed")},
-        "target_state_end": end["state"], "target_exit": rc,
+        "target_state_end": end["state"], "target_fault": end.get("fault"), "target_exit": rc,
     }
     if args.json:
         print(json.dumps(res))
@@ -103,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{t['lost']} lost; "
               f"sample-to-host p50 {lt['p50']:.2f}  p99 {lt['p99']:.2f}  max {lt['max']:.2f} ms "
               "(age of each batch's newest sample)")
-        print(f"target loop: {res['target_loop']}, state at end {res['target_state_end']}, exit {rc}")
+        print(f"target loop: {res['target_loop']}, state at end {res['target_state_end']}"
+              f"{' (fault ' + str(end.get('fault')) + ')' if end.get('fault') else ''}, exit {rc}")
     return 0
 
 
