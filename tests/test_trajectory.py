@@ -56,12 +56,21 @@ TRAJS = {
     "fade(sine)": fade_in(Sine(0.06, 10.0), 0.25, 0.0),
 }
 SCALES = {k: _scales(v, 1.0) for k, v in TRAJS.items()}
+# where a piecewise trajectory's 4th derivative jumps: a central difference of a across such a knot
+# misses j by ~h |jump of j'| / 2 (C3 only), so the check steps off them
+KNOTS = {"smoothstep": [0.1, 0.15], "ramphold": [0.0, 0.1, 0.3, 0.5, 0.7], "fade(multisine)": [0.25],
+         "fade(sine)": [0.25]}
 
 
 @pytest.mark.parametrize("name", [k for k in TRAJS if k != "points"])
 @settings(max_examples=60, deadline=None)
 @given(t=st.floats(0.0, 1.0))
 def test_derivatives_match_finite_differences(name: str, t: float) -> None:
+    knots = np.array(KNOTS.get(name, [math.inf]))
+    if name == "ramphold":  # the corners are blended over +-corner/2 around each waypoint
+        knots = np.concatenate([knots - 0.01, knots + 0.01])
+    if np.min(np.abs(knots - t)) < 1e-4:
+        t += 2e-4
     _fd_check(TRAJS[name], t, 1e-6, rtol=2e-5, scale=SCALES[name])
 
 
