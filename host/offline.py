@@ -49,7 +49,7 @@ def _load(args, controller: str | None = None):
 def _feasible_or_raise(traj, rig, force: bool, name: str) -> None:
     rep = feasibility_check(traj, rig)
     if not rep.ok:
-        msg = f"{name} on rig {rig.name}: {rep.message()}"
+        msg = rep.message()
         if not force:
             raise CliError(msg + "\n(use --force to run anyway)", code=3)
         print(f"warning: {msg}", file=sys.stderr)
@@ -88,7 +88,7 @@ def cmd_table2(args) -> int:
         trajs[ref] = load_trajectory(ref)
         rep = feasibility_check(trajs[ref], rig)
         if not rep.ok:
-            problems.append(f"{ref} on rig {rig.name}: {rep.message()}")
+            problems.append(rep.message())
     if problems and not args.force:
         raise CliError("infeasible references:\n" + "\n".join(problems) + "\n(use --force to run anyway)", 3)
     for p in problems:
@@ -167,7 +167,6 @@ def cmd_check(args) -> int:
              for k, v in dataclasses.asdict(rep).items()}
         print(json.dumps(d | {"ok": rep.ok, "message": rep.message()}))
     else:
-        print(f"{_ref_name(args.trajectory)} on rig {rig.name}: {'feasible' if rep.ok else 'INFEASIBLE'}")
         print(rep.message())
     return 0 if rep.ok else 3
 

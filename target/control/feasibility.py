@@ -75,9 +75,11 @@ class FeasibilityReport:
                        f"({self.pressure_limit / self.supply_pressure * 100:.0f} % of p_s "
                        f"{self.supply_pressure / 1e6:.1f} MPa)")
         if self.valve_margin < 0.0:
-            vf = ("no pressure drop left" if math.isinf(self.peak_valve_fraction)
-                  else f"{self.peak_valve_fraction * 100:.0f} %")
-            out.append(f"valve flow {vf} of capacity > {self.valve_limit * 100:.0f} % allowed")
+            if math.isinf(self.peak_valve_fraction):
+                out.append("valve flow: no pressure drop left to drive it (p_L reaches p_s)")
+            else:
+                out.append(f"valve flow {self.peak_valve_fraction * 100:.0f} % of capacity > "
+                           f"{self.valve_limit * 100:.0f} % allowed")
         return out
 
     def message(self) -> str:
