@@ -9,7 +9,7 @@ ASTSMC, the bench rig) against ``drivers.can.backend.CanBackend`` for ``--second
 against the sim backend for the same time. Every cycle's lateness and TET are collected from the
 telemetry ring (not a window), every cycle's SYNC-to-last-frame latency from the backend.
 
-    .venv/bin/python bench/bench_can.py [--seconds 60] [--deadline-us 400] [--emulator-priority 70]
+    .venv/bin/python bench/bench_can.py [--seconds 60] [--deadline-us 500] [--emulator-priority 70]
                                         [--transport udp_multicast|socketcan|all] [--json]
 
 Needs root (network namespaces). Prints a table; ``--json`` prints the figures as JSON.
@@ -157,7 +157,7 @@ def fmt(d: dict, key: str) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--deadline-us", type=float, default=400.0)
+    ap.add_argument("--deadline-us", type=float, default=500.0, help="read deadline after SYNC (backend default 500)")
     ap.add_argument("--emulator-priority", type=int, default=70, help="SCHED_FIFO of the emulator (0 = off)")
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO of the loop thread (as hsa-target)")
     ap.add_argument("--transport", default="all", choices=("all", "udp_multicast", "socketcan"))

@@ -15,14 +15,16 @@ import time
 import uuid
 
 import can
+import numpy as np
 import pytest
 
 from drivers.can import codec as C
 from drivers.can.backend import CanBackend
 from drivers.can.codec import RigCodec
-from drivers.config import ConfigError, load_toml, resolve_preset, rig_from_dict
+from drivers.config import ConfigError, load_rig, load_toml, resolve_preset, rig_from_dict
 from drivers.hal import HAL, HALError
 from target.control import make_controller
+from target.control.trajectory import load_trajectory
 from target.cycle import Cycle, Mode
 from target.safety import Safety
 
@@ -240,3 +242,74 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     cyc.arm()
     cyc.step()
     assert cyc.mode == Mode.ARMED
+
+
+def _run_experiment(hal, rig, step_hook=None) -> np.ndarray:
+    """ASTSMC on exp-40mm-5hz through the real Cycle; returns the tracking error after the fade-in."""
+    traj = load_trajectory("exp-40mm-5hz")
+    c = Cycle(hal, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt, fade_in=traj.fade_in)
+    step = step_hook or (lambda: c.step())
+
+    def one():
+        step(c)
+
+    for _ in range(50):
+        one()
+    c.arm()
+    for _ in range(200):
+        one()
+    c.start(traj)
+    es = []
+    while c.mode == Mode.RUNNING:
+        one()
+        es.append(c._ref.x - c._last.position)
+    assert c.fault is None, c.fault_detail
+    return np.asarray(es[500:])
+
+
+def test_can_path_in_virtual_time_matches_sim() -> None:
+    """The whole CAN path (SYNC, codec, 1 um / 10 kPa / 1 mV frames, counters and CRC, the backend's
+    checks, the emulator's plant, sensor model and D/A) on a clock the test owns: each SYNC reaches
+    the emulator at the cycle's time and each command at the same instant (no transport delay, no
+    jitter, no missed frame). The indices then equal the sim backend's (same rig, gains, trajectory,
+    seed) within 10 %; the remaining difference is the 1 mV command LSB (the sim's D/A has 0.3 mV).
+    What real time adds on top (transport delay, loop jitter, missed frames) is measured by
+    tests/integration/test_can_e2e.py and bench/bench_can.py."""
+    from drivers.can.bus import parse_can_config
+    from drivers.can.emulator import Emulator
+    from drivers.sim.backend import SimBackend
+
+    rig = load_rig("bench")
+    sim = _run_experiment(SimBackend(rig, seed=0), rig, lambda c: c.step())
+    ch = f"det-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch, "deadline": "0.9 ms"}, period=rig.dt)
+    emu = Emulator(rig, cfg, seed=0, actuation="arrival")
+    be = CanBackend(rig, cfg)
+    clock = [1000.0]
+    send = be.bus.send
+
+    def send_and_deliver(msg, timeout=None):
+        send(msg, timeout)
+        if msg.arbitration_id == C.SYNC_ID:
+            emu.on_sync(msg.data[0], clock[0])
+        elif msg.arbitration_id == emu.codec.cmd_id:
+            emu.on_command(bytes(msg.data), clock[0])
+
+    be.bus.send = send_and_deliver
+
+    def step(c):
+        c.step()
+        clock[0] += rig.dt
+        while emu.bus.recv(0) is not None:  # the emulator's own frames, echoed by the virtual bus
+            pass
+
+    try:
+        can_e = _run_experiment(be, rig, step)
+    finally:
+        be.close()
+        emu.bus.shutdown()
+    for name, f in (("Me", lambda e: np.max(np.abs(e))), ("mu_e", lambda e: np.mean(np.abs(e))),
+                    ("sigma_e", np.std)):
+        a, b = f(can_e), f(sim)
+        assert abs(a - b) <= 0.10 * b, f"{name}: CAN {a * 1e3:.4f} mm vs sim {b * 1e3:.4f} mm"
+    assert be.stats.extra["frames"] > 2 * 2000

@@ -2,13 +2,19 @@
 
 A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
 
-* **Plant clock.** The true plant (drivers/sim/plant.py, paper Eqs. 1-3) runs on the emulator's own
-  wall clock from the first SYNC on: at every event (SYNC, command, a tick 0.6 periods after each
-  SYNC, idle ticks of at most 5 ms) it is advanced to *now* in fixed substeps of ``--substep-us``
-  (default 200 us, the plant's own integration step), ``round(elapsed / h)`` of them, so plant time
-  follows wall time within half a substep and a late target does not slow the physics. The mid-cycle
-  tick does most of the stepping off the SYNC's critical path, so a SYNC finds ~2 substeps to do.
-  Before the first SYNC the plant rests, valve null.
+* **Plant clock** (``--plant-clock``). ``wall`` (default): the true plant (drivers/sim/plant.py,
+  paper Eqs. 1-3) runs on the emulator's own wall clock from the first SYNC on: at every event
+  (SYNC, command, a tick 0.6 periods after each SYNC, idle ticks of at most 5 ms) it is advanced to
+  *now* in fixed substeps of ``--substep-us`` (default 200 us, the plant's own integration step),
+  ``round(elapsed / h)`` of them, so plant time follows wall time within half a substep and a late
+  target does not slow the physics. The mid-cycle tick does most of the stepping off the SYNC's
+  critical path. Before the first SYNC the plant rests, valve null. This is the physics of a rig
+  whose SYNC comes from the target's software loop: the loop's timing jitter is real (a SYNC 0.3 ms
+  late is a plant step 0.3 ms longer than the controller assumes). ``sync``: each SYNC advances the
+  plant by exactly one period (rig.dt), as if a hardware timer produced the SYNC, and the D/A
+  applies a command at the next SYNC (synchronous RPDO). Deterministic: a run differs from the sim
+  backend's only by the one-cycle actuation delay, the 1 mV command LSB and readings missed on the
+  bus (the sensor noise sequence is the same for the same seed).
 * **A/D nodes** (position 2, pressure 3): on each SYNC they sample the plant through the sensor model
   (drivers/sim/sensors.py: noise, quantisation 1 um / 10 kPa, range) and answer with their TPDOs,
   echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
@@ -17,10 +23,8 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   ``rig.valve.resolution`` (after the frame's 1 mV), and holds it. ``--actuation arrival`` (default,
   an event-driven RPDO) applies it when the frame arrives, ~0.3-0.5 ms after the SYNC here;
   ``--actuation sync`` (CANopen synchronous RPDO) applies the last command received at the next
-  SYNC: jitter-free but a whole cycle late, which the bench gains do not tolerate together with the
-  loop's timing jitter (the plant runs on wall time: a late SYNC means a longer step than the
-  controller assumes). No
-  valid command for ``command_timeout`` (default 20 ms, [can] section or ``--command-timeout-ms``) ->
+  SYNC: jitter-free but a whole cycle late. No valid command for ``command_timeout`` (default
+  20 ms, [can] section or ``--command-timeout-ms``) ->
   output 0 V, EMCY 0x8250 once; the next valid command clears it (EMCY 0x0000). A frame that fails
   its length or CRC check is ignored (EMCY 0x8210, at most once per 100 ms).
 * **Heartbeats** every ``heartbeat_period`` (50 ms) from all three nodes; the D/A's carries the
@@ -133,16 +137,25 @@ class Emulator:
     """The three I/O nodes. :meth:`run` loops until :meth:`stop` (or SIGTERM in :func:`main`)."""
 
     def __init__(self, rig: RigConfig, cfg: CanConfig, seed: int = 0, faults: Faults | None = None,
-                 actuation: str = "arrival", substep: float = 200e-6, bus: can.BusABC | None = None) -> None:
+                 actuation: str = "arrival", substep: float = 200e-6, bus: can.BusABC | None = None,
+                 plant_clock: str = "wall") -> None:
         if actuation not in ("sync", "arrival"):
             raise ValueError(f"actuation must be sync or arrival, got {actuation!r}")
+        if plant_clock not in ("wall", "sync"):
+            raise ValueError(f"plant clock must be wall or sync, got {plant_clock!r}")
+        if plant_clock == "sync":
+            actuation = "sync"  # no wall time to place an arrival on: the next SYNC applies it
         if not (math.isfinite(substep) and 10e-6 <= substep <= 1e-3):
             raise ValueError(f"substep must be in [10, 1000] us, got {substep * 1e6:g} us")
         self.rig = rig
         self.cfg = cfg
         self.faults = faults or Faults()
         self.actuation = actuation
+        self.plant_clock = plant_clock
         self.h = substep
+        self.steps_per_sync = max(1, round(rig.dt / substep))
+        if plant_clock == "sync" and abs(self.steps_per_sync * substep - rig.dt) > 1e-9:
+            raise ValueError(f"with --plant-clock sync the substep must divide the period {rig.dt:g} s")
         self.codec = c = RigCodec(cfg.nodes)
         self.plant = Plant(rig, seed)
         self.sensors = SensorModel(rig, seed)
@@ -220,7 +233,7 @@ class Emulator:
     # --- plant -----------------------------------------------------------------------------------
 
     def advance_to(self, now: float) -> None:
-        if self._t0 is None:
+        if self._t0 is None or self.plant_clock == "sync":
             return
         target = round((now - self._t0) / self.h)
         n = target - self._steps
@@ -273,6 +286,11 @@ class Emulator:
             self._t0 = now
             self._next_hb = now
             log.info("first SYNC: plant clock started")
+        elif self.plant_clock == "sync":
+            step, u, h = self.plant.step, self.applied, self.h
+            for _ in range(self.steps_per_sync):
+                step(u, h)
+            self._steps += self.steps_per_sync
         self.advance_to(now)
         self._tick_at = now + 0.6 * self.rig.dt
         self.n_sync += 1
@@ -369,9 +387,9 @@ class Emulator:
         c = self.codec
         now = time.perf_counter
         sync_id, cmd_id = c.sync_id, c.cmd_id
-        log.info("emulator ready on %s: nodes valve=%d position=%d pressure=%d, actuation %s, "
-                 "faults: %s%s", self.cfg.label, c.nodes.valve, c.nodes.position, c.nodes.pressure,
-                 self.actuation, self.faults.describe(),
+        log.info("emulator ready on %s: nodes valve=%d position=%d pressure=%d, plant clock %s, "
+                 "actuation %s, faults: %s%s", self.cfg.label, c.nodes.valve, c.nodes.position,
+                 c.nodes.pressure, self.plant_clock, self.actuation, self.faults.describe(),
                  " (waiting for SIGUSR1)" if self.faults.on_signal and self.faults.any else "")
         self._next_status = now() + self.status_period
         while self._running:
@@ -504,6 +522,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actuation", choices=("sync", "arrival"), default="arrival",
                    help="D/A applies a command when it arrives (default) or at the next SYNC "
                         "(CANopen synchronous RPDO: one cycle later)")
+    p.add_argument("--plant-clock", choices=("wall", "sync"), default="wall",
+                   help="plant time follows the wall clock (default) or advances one period per SYNC "
+                        "(implies --actuation sync)")
     p.add_argument("--substep-us", type=float, default=200.0, help="plant substep (default 200 us)")
     p.add_argument("--command-timeout-ms", type=float,
                    help="D/A goes to 0 V after this long without a valid command (default [can] "
@@ -551,7 +572,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--status-period must be > 0 s, got {args.status_period!r}")
         if args.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {args.seed}")
-        emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6)
+        emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6,
+                       plant_clock=args.plant_clock)
     except (ConfigError, ValueError, HALError) as exc:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,149 @@
+"""End to end over CAN: ``hsa-rig-emulator``, ``hsa-target --backend can`` and the host (``hsa-host run``
+and host.client), each its own process, in a private network namespace on udp_multicast (SocketCAN
+vcan0 where the kernel has it). zenoh stays on 127.0.0.1 inside the namespace (a private loopback: no
+other run can collide on its port); the test's own client session is opened inside it too.
+
+The rig file is the bench rig plus the transport's [can] section, with two stated changes for this
+2-core VM, whose scheduler stalls processes for up to ~10 ms now and then (cyclictest at SCHED_FIFO
+90 sees it): overrun_max 900 (the loop's timing is measured in bench/, not asserted here) and, for
+the experiment only, stale_max 20 (a stall must not end the run). The fault test keeps the bench's
+stale_max = 5 and the D/A command timeout 20 ms.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import canenv
+import numpy as np
+import pytest
+
+from host.client import RigClient
+from host.record import read_recording
+
+pytestmark = [pytest.mark.integration, pytest.mark.can]
+
+B = canenv.VENV_BIN
+PORTS = {"can": 7447, "sim": 7448, "fault": 7449}  # inside the private namespace: nobody else listens there
+
+
+@pytest.fixture(scope="module", params=["udp_multicast", "socketcan"])
+def transport(request):
+    tr = canenv.pytest_transport(request.param)
+    yield tr
+    tr.close()
+
+
+def rig_file(tr: canenv.Transport, tmp, stale_max: int) -> str:
+    src = (canenv.REPO / "configs" / "rig" / "bench.toml").read_text()
+    assert "stale_max = 5" in src and "overrun_max = 50" in src
+    src = src.replace("stale_max = 5", f"stale_max = {stale_max}")
+    src = src.replace("overrun_max = 50", "overrun_max = 900")
+    p = tmp / f"bench-can-{stale_max}.toml"
+    p.write_text(src + "\n" + tr.toml())
+    return str(p)
+
+
+def start(tr, argv, ready, timeout=20.0):
+    p = tr.popen(argv)
+    canenv.wait_for_line(p, ready, timeout)
+    return p
+
+
+def test_experiment_on_can_vs_sim(transport, tmp_path):
+    """The same experiment (bench rig, bench gains, ASTSMC, exp-40mm-5hz, seed 0) on the CAN
+    backend against the emulator and on the sim backend; both complete without a fault, the CAN
+    recording is contiguous, and the CAN run tracks. Tolerance stated and checked: mu_e(CAN) below
+    15 mm and sigma_e(CAN) below 20 mm, i.e. it tracks a 40 mm sine, but NOT yet within a tight band
+    of the sim's (~0.03 mm): see the report in the test output and the CAN notes for why."""
+    rig = rig_file(transport, tmp_path, stale_max=20)
+    emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70"],
+                "emulator ready")
+    out = {}
+    try:
+        for backend in ("can", "sim"):
+            ep = f"tcp/127.0.0.1:{PORTS[backend]}"
+            tgt = start(transport, [str(B / "hsa-target"), "--backend", backend, "--rig-config", rig,
+                                    "--listen", ep], "hsa-target ready")
+            try:
+                mcap = tmp_path / f"run-{backend}.mcap"
+                r = transport.run([str(B / "hsa-host"), "--connect", ep, "run", "--json", "--controller",
+                                   "astsmc", "--trajectory", "exp-40mm-5hz", "--out", str(mcap)], timeout=90)
+                st = json.loads(transport.run([str(B / "hsa-host"), "--connect", ep, "status", "--json"]).stdout)
+                assert r.returncode == 0, (f"{backend}: exit {r.returncode}: {r.stderr[-1000:]}; "
+                                           f"fault {st['fault']}: {st['fault_detail']}")
+                assert st["fault"] is None, (backend, st["fault"], st["fault_detail"])
+                out[backend] = (json.loads(r.stdout), st["hal"], mcap)
+            finally:
+                transport.stop(tgt)
+    finally:
+        transport.stop(emu)
+    (can_row, hal, mcap), (sim_row, _, _) = out["can"], out["sim"]
+    keys = ("max_abs_error", "mean_abs_error", "std_error")
+    report = {k: {"can_mm": can_row[k] * 1e3, "sim_mm": sim_row[k] * 1e3} for k in keys}
+    report["can_bus"] = {k: hal.get(k) for k in ("reads", "bad_reads", "missing", "late", "latency_us")}
+    print("CAN vs sim:", json.dumps(report))
+    rec = read_recording(str(mcap))
+    assert rec.complete and rec.lost == 0 and not rec.gaps
+    seq = np.asarray(rec.data["seq"])
+    assert np.all(np.diff(seq) == 1)
+    assert hal["frames"] > 2 * 2000 and hal["bad_reads"] < 0.05 * hal["reads"], hal
+    for k in keys:
+        assert np.isfinite(can_row[k]) and np.isfinite(sim_row[k])
+    assert sim_row["mean_abs_error"] < 1e-3  # the sim baseline itself tracks to well under 1 mm
+    assert can_row["mean_abs_error"] < 15e-3 and can_row["std_error"] < 20e-3, report
+
+
+def test_fault_end_to_end_and_reset(transport, tmp_path):
+    """Target + emulator + host client: the A/D nodes stop answering while ARMED -> FAULT stale_sensor
+    (stale_max 5), the valve at null (the D/A's own heartbeat, relayed in status, reports 0 V),
+    events name the fault; answers back -> reset -> arm works again."""
+    rig = rig_file(transport, tmp_path, stale_max=5)
+    emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
+                            "--fault-on-signal", "--stop-after", "0"], "emulator ready")
+    ep = f"tcp/127.0.0.1:{PORTS['fault']}"
+    tgt = start(transport, [str(B / "hsa-target"), "--backend", "can", "--rig-config", rig, "--listen", ep],
+                "hsa-target ready")
+    with transport.inside():
+        client = RigClient(connect=ep, timeout=3.0)
+    try:
+        for _attempt in range(4):  # a VM stall can trip stale_sensor before the injection: reset, retry
+            st = client.status()
+            if st["state"] == "FAULT":
+                client.reset()
+            try:
+                client.arm()
+            except Exception:
+                time.sleep(0.2)
+                continue
+            time.sleep(0.3)
+            st = client.status()
+            if st["state"] == "ARMED" and st["hal"]["da_applied"] not in (None, 0.0):
+                break
+        else:
+            raise AssertionError(f"could not hold ARMED: {st['fault']} {st['fault_detail']}")
+        t_sig = time.monotonic()
+        emu.send_signal(signal.SIGUSR1)
+        while client.status()["state"] != "FAULT":
+            assert time.monotonic() - t_sig < 2.0, "no fault within 2 s"
+            time.sleep(0.01)
+        st = client.status()
+        assert st["fault"] == "stale_sensor", (st["fault"], st["fault_detail"])
+        assert "missing" in st["fault_detail"]
+        time.sleep(0.2)  # > 2 heartbeat periods
+        assert client.status()["hal"]["da_applied"] == 0.0
+        emu.send_signal(signal.SIGUSR2)
+        time.sleep(0.1)
+        client.reset()
+        client.arm()
+        time.sleep(0.3)
+        st = client.status()
+        assert st["state"] == "ARMED", (st["fault"], st["fault_detail"])
+        client.disarm()
+    finally:
+        client.close()
+        transport.stop(tgt)
+        log = transport.stop(emu)
+    assert "fault injection ON" in log and "fault injection OFF" in log
