@@ -157,7 +157,8 @@ def fmt(d: dict, key: str) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--deadline-us", type=float, default=500.0, help="read deadline after SYNC (backend default 500)")
+    ap.add_argument("--deadline-us", type=float, default=500.0,
+                    help="read deadline after SYNC (backend default 500)")
     ap.add_argument("--emulator-priority", type=int, default=70, help="SCHED_FIFO of the emulator (0 = off)")
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO of the loop thread (as hsa-target)")
     ap.add_argument("--transport", default="all", choices=("all", "udp_multicast", "socketcan"))

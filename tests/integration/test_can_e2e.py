@@ -71,7 +71,8 @@ def test_experiment_on_can_vs_sim(transport, tmp_path):
                 mcap = tmp_path / f"run-{backend}.mcap"
                 r = transport.run([str(B / "hsa-host"), "--connect", ep, "run", "--json", "--controller",
                                    "astsmc", "--trajectory", "exp-40mm-5hz", "--out", str(mcap)], timeout=90)
-                st = json.loads(transport.run([str(B / "hsa-host"), "--connect", ep, "status", "--json"]).stdout)
+                st = transport.run([str(B / "hsa-host"), "--connect", ep, "status", "--json"])
+                st = json.loads(st.stdout)
                 assert r.returncode == 0, (f"{backend}: exit {r.returncode}: {r.stderr[-1000:]}; "
                                            f"fault {st['fault']}: {st['fault_detail']}")
                 assert st["fault"] is None, (backend, st["fault"], st["fault_detail"])
