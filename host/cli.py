@@ -200,9 +200,23 @@ def cmd_trajectory(args) -> int:
     return 0
 
 
+# verbs that leave the rig under closed-loop control, which the target keeps only while an operator
+# liveliness token exists: this command's own session ends with it
+_NEEDS_OPERATOR = {"arm": "IDLE", "start": "ARMED"}  # verb -> the state it is accepted in
+
+
 def _simple(verb: str) -> Callable:
     def run(args) -> int:
         with _client(args) as c:
+            if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False):
+                st = c.status()
+                # only where the target would accept it; otherwise its own refusal (bad_state) says why
+                if st.get("state") == _NEEDS_OPERATOR[verb] and int(st.get("operators", 0)) <= 1:
+                    raise CliError(
+                        f"{verb}: no other operator session is open, so the target would trip "
+                        f"operator_lost as soon as this command exits. Keep `hsa-host monitor` open in "
+                        f"another terminal (or use `hsa-host run`); --lone sends it anyway (a target "
+                        f"started with --no-operator-check)", code=4)
             r = getattr(c, verb)()
         _out(args, r, lambda: f"{verb}: state {r.get('state')}")
         return 0
@@ -346,7 +360,10 @@ def build_parser() -> argparse.ArgumentParser:
                        ("disarm", "ARMED/RUNNING -> IDLE: valve to null"),
                        ("estop", "emergency stop: FAULT estop, valve to null"),
                        ("reset", "FAULT -> IDLE")):
-        add(verb, _simple(verb), text)
+        p = add(verb, _simple(verb), text)
+        if verb in _NEEDS_OPERATOR:
+            p.add_argument("--lone", action="store_true",
+                           help="send although no other operator session holds the rig")
     p = add("monitor", cmd_monitor, "live terminal view of the main signals and loop timing (Ctrl-C ends)")
     p.add_argument("--duration", type=float, metavar="S", help="end after S seconds")
     p = add("record", cmd_record, "record telemetry, status and events to an MCAP file")

@@ -121,9 +121,12 @@ def test_commands_and_refusals(target, tmp_path):
     host(target, "arm", check=4)
     host(target, "reset")
     assert json.loads(host(target, "status", "--json").stdout)["state"] == "IDLE"
-    # without a held operator session, the arm command's own session ends with the command: the
-    # target then trips operator_lost (dead-man behaviour, by design)
-    host(target, "arm")
+    # without a held operator session, the arm command's own session ends with the command: the CLI
+    # refuses to send it, saying why; sent anyway (--lone) the target trips operator_lost (dead-man)
+    r = host(target, "arm", check=4)
+    assert "no other operator session" in r.stderr and "hsa-host monitor" in r.stderr
+    assert json.loads(host(target, "status", "--json").stdout)["state"] == "IDLE"
+    host(target, "arm", "--lone")
     time.sleep(0.2)
     st = json.loads(host(target, "status", "--json").stdout)
     assert st["state"] == "FAULT" and st["fault"] == "operator_lost"
