@@ -14,8 +14,9 @@ DESIGN.md principle 2, "the loop owns time":
   and publishes it. The loop never touches the network.
 - Overrun policy (rig ``[loop]``): a cycle that starts more than one period late, and every deadline
   skipped to realign, is a missed deadline; ``overrun_max`` of them within ``overrun_window`` cycles
-  trip fault ``overrun``. When the loop falls more than one whole period behind it skips the lost
-  deadlines (counted as ``missed``) instead of running a burst of catch-up cycles.
+  trip fault ``overrun`` while ARMED or RUNNING (in IDLE they are counted only). When the loop falls
+  more than one whole period behind it skips the lost deadlines (counted as ``missed``) instead of
+  running a burst of catch-up cycles.
 """
 
 from __future__ import annotations
@@ -172,13 +173,20 @@ class Loop:
             self._thread.join(timeout)
 
     def _miss(self, k: int, n: int = 1) -> None:
-        """Record ``n`` missed deadlines at cycle ``k``; trip ``overrun`` per the policy."""
+        """Record ``n`` missed deadlines at cycle ``k``; trip ``overrun`` per the policy.
+
+        The policy window holds misses of a rig under control only: in IDLE the valve is at null
+        already, and a latched fault (or a history that trips the first cycle after arm) would only
+        make the operator reset after a VM stall. The ``missed``/``overruns`` counters count all.
+        """
+        if self.cycle.mode not in (Mode.ARMED, Mode.RUNNING):
+            return
         for _ in range(n):
             i = self._miss_i
             oldest = int(self._miss_at[i])  # the miss overrun_max misses ago
             self._miss_at[i] = k
             self._miss_i = (i + 1) % len(self._miss_at)
-            if k - oldest < self.overrun_window and self.cycle.mode != Mode.FAULT:
+            if k - oldest < self.overrun_window:
                 self.cycle.trip("overrun", f"{self.overrun_max} missed deadlines within "
                                            f"{self.overrun_window} cycles")
 

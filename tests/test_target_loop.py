@@ -202,6 +202,9 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
     lp.before_step = hook
     lp.start()
     try:
+        slow["n"] = 40  # a storm while IDLE is counted, not a fault: the valve is at null already
+        time.sleep(0.5)
+        assert lp.cycle.mode == Mode.IDLE and lp.missed + lp.overruns >= 30
         assert lp.call(lambda c: c.arm() or c.mode) == Mode.ARMED
         slow["n"] = 1  # one slow cycle: below the policy
         time.sleep(0.3)
