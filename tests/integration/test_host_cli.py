@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from rigfiles import tolerant_rig  # tests/rigfiles.py
 
 from host.client import RigClient
 from host.demo import TargetProcess, free_port
@@ -25,17 +26,6 @@ ROW_KEYS = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error",
             "paper"}
 
 
-def tolerant_rig(tmp: Path) -> Path:
-    """The bench rig with a lenient overrun policy. Each hsa-host process this file starts costs
-    ~0.2 s of CPU on a 2-core VM, and the target's loop has been seen to start 15 ms late then
-    (another target thread holding the GIL is preempted): with the bench policy (50 missed in 1000
-    cycles) that trips `overrun` even in IDLE. These tests are about the host; the loop's timing is
-    measured in bench/."""
-    src = (Path(ROOT) / "configs" / "rig" / "bench.toml").read_text()
-    assert "overrun_max = 50" in src
-    p = tmp / "bench-tolerant.toml"
-    p.write_text(src.replace("overrun_max = 50", "overrun_max = 900"))
-    return p
 
 
 @pytest.fixture(scope="module")

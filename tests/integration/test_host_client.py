@@ -8,13 +8,13 @@ import json
 import math
 import threading
 import time
-from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from rigfiles import tolerant_rig  # tests/rigfiles.py
 
 from host.client import CommandRefused, RigClient, RigUnreachable, zenoh_config
 from host.demo import TargetProcess, free_port
@@ -28,17 +28,6 @@ pytestmark = pytest.mark.integration
 LONG_SINE = {"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 8.0, "fade_in": 0.25}
 
 
-def tolerant_rig(tmp: Path) -> Path:
-    """The bench rig with a lenient overrun policy (as in test_host_cli.py): on this 2-core VM,
-    with other processes busy, the target's loop has been seen to start 5-15 ms late a few times a
-    second (another target thread holding the GIL is preempted), which trips the bench policy (50
-    missed in 1000 cycles) even in IDLE. These tests are about the host; loop timing is measured
-    in bench/."""
-    src = (Path(__file__).resolve().parents[2] / "configs" / "rig" / "bench.toml").read_text()
-    assert "overrun_max = 50" in src
-    p = tmp / "bench-tolerant.toml"
-    p.write_text(src.replace("overrun_max = 50", "overrun_max = 900"))
-    return p
 
 
 @pytest.fixture(scope="module")
