@@ -70,7 +70,7 @@ class ASTSMC(ESOController):
     }
 
     __slots__ = ("k1", "k2", "alpha0", "alpha_min", "alpha_max", "rate", "two_eps_dt", "mu", "eta_dt",
-                 "inv_phi", "alpha", "v", "_s", "_sat")
+                 "inv_phi", "alpha", "v", "_sat")
 
     def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
         super().__init__(model, gains, dt, u_max)
@@ -114,30 +114,13 @@ class ASTSMC(ESOController):
         self.alpha = self.alpha0
 
     def step(self, m: Measurement, r: Reference) -> float:
-        eso = self.eso
-        eso.update(m.y, self._w)
-        x2, x3, x4 = eso.x2, eso.x3, eso.x4
-        self._pL, self._ps = m.p_L, m.p_s
-        h = self.h  # dt/2 with half_step, else 0: states and reference taken at t + h (first order)
-        j = r.j
-        z1 = m.y - r.x + h * (x2 - r.v)
-        x2 += h * x3
-        z2 = x2 - r.v - h * r.a
-        z3 = x3 - r.a - h * j
-        k1 = self.k1
-        k2 = self.k2
-        s = k1 * z1 + k2 * z2 + z3  # Eq. 19
-        self._s = s
+        x2, x3, z2, z3, s = self._surface(m, r)
         q = s * self.inv_phi
         sat = 1.0 if q > 1.0 else -1.0 if q < -1.0 else q
         self._sat = sat
-        n = (self.a2 * x2 + self.a3 * x3 + j - k1 * z2 - k2 * z3 - x4
-             - self.alpha * math.sqrt(abs(s)) * sat + self.v)  # Eq. 21 corrected
-        drop = m.p_s - m.p_L if n >= 0.0 else m.p_s + m.p_L  # sign(u) = sign(n) since f1 > 0
-        md = self.min_drop
-        u = n / (self.c1 * math.sqrt(drop if drop > md else md))
-        self._u_raw = u
-        return u
+        k1, k2 = self.k1, self.k2
+        return self._command(m, self.a2 * x2 + self.a3 * x3 + r.j - k1 * z2 - k2 * z3 - self.eso.x4
+                             - self.alpha * math.sqrt(abs(s)) * sat + self.v)  # Eq. 21 corrected
 
     def applied(self, u: float) -> None:
         self._observer_input(u)

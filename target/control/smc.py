@@ -52,7 +52,8 @@ _FLAGS = ("eso_matched", "half_step")
 class ESOController(Controller):
     """Common part of the model-based controllers: own ESO, f1 of the applied command as its input."""
 
-    __slots__ = ("model", "eso", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw", "_tol")
+    __slots__ = ("model", "eso", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw", "_tol",
+                 "_s")
 
     def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
         super().__init__(gains, dt, u_max)
@@ -87,6 +88,33 @@ class ESOController(Controller):
         self._pL, self._ps = m.p_L, m.p_s
         self._u_raw = 0.0
 
+    def _surface(self, m: Measurement, r: Reference) -> tuple[float, float, float, float, float]:
+        """ESO update, tracking errors (Eq. 18) and sliding variable (Eq. 19) of this period.
+
+        Returns (x2, x3, z2, z3, s) with the states and the reference taken at t + h (h = dt/2 with
+        half_step, else 0; first-order prediction). Sets ``_s`` for the telemetry.
+        """
+        eso = self.eso
+        eso.update(m.y, self._w)
+        x2, x3 = eso.x2, eso.x3
+        self._pL, self._ps = m.p_L, m.p_s
+        h = self.h
+        z1 = m.y - r.x + h * (x2 - r.v)
+        x2 += h * x3
+        z2 = x2 - r.v - h * r.a
+        z3 = x3 - r.a - h * r.j
+        s = self.k1 * z1 + self.k2 * z2 + z3  # Eq. 19
+        self._s = s
+        return x2, x3, z2, z3, s
+
+    def _command(self, m: Measurement, n: float) -> float:
+        """u = n / f1(p_L, p_s, sign u) (Eqs. 21, 37); sign(u) = sign(n) since f1 > 0."""
+        drop = m.p_s - m.p_L if n >= 0.0 else m.p_s + m.p_L
+        md = self.min_drop
+        u = n / (self.c1 * math.sqrt(drop if drop > md else md))
+        self._u_raw = u
+        return u
+
     def _observer_input(self, u: float) -> None:
         """ESO input of the next period: f1(p_L, p_s, sign u) u with the applied u (Eq. 8)."""
         drop = self._ps - self._pL if u >= 0.0 else self._ps + self._pL
@@ -104,7 +132,7 @@ class SMC(ESOController):
         **ESO_GAINS,
     }
 
-    __slots__ = ("k1", "k2", "k3", "inv_phi", "_s")
+    __slots__ = ("k1", "k2", "k3", "inv_phi")
 
     def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
         super().__init__(model, gains, dt, u_max)
@@ -121,28 +149,12 @@ class SMC(ESOController):
         self._s = 0.0
 
     def step(self, m: Measurement, r: Reference) -> float:
-        eso = self.eso
-        eso.update(m.y, self._w)
-        x2, x3 = eso.x2, eso.x3
-        self._pL, self._ps = m.p_L, m.p_s
-        h = self.h  # dt/2 with half_step, else 0: states and reference taken at t + h (first order)
-        j = r.j
-        z1 = m.y - r.x + h * (x2 - r.v)
-        x2 += h * x3
-        z2 = x2 - r.v - h * r.a
-        z3 = x3 - r.a - h * j
-        k1 = self.k1
-        k2 = self.k2
-        s = k1 * z1 + k2 * z2 + z3  # Eq. 19
-        self._s = s
+        x2, x3, z2, z3, s = self._surface(m, r)
         q = s * self.inv_phi
         sat = 1.0 if q > 1.0 else -1.0 if q < -1.0 else q
-        n = self.a2 * x2 + self.a3 * x3 + j - k1 * z2 - k2 * z3 - self.k3 * sat  # Eq. 37 corrected
-        drop = m.p_s - m.p_L if n >= 0.0 else m.p_s + m.p_L  # sign(u) = sign(n) since f1 > 0
-        md = self.min_drop
-        u = n / (self.c1 * math.sqrt(drop if drop > md else md))
-        self._u_raw = u
-        return u
+        k1, k2 = self.k1, self.k2
+        return self._command(m, self.a2 * x2 + self.a3 * x3 + r.j - k1 * z2 - k2 * z3
+                             - self.k3 * sat)  # Eq. 37 corrected
 
     def applied(self, u: float) -> None:
         self._observer_input(u)
