@@ -243,7 +243,8 @@ def test_emulator_applies_d_a_rules(transport):
     import can
 
     rig = load_rig("bench")
-    emu = transport.popen([EMU, "--config", transport.write_config(), "--actuation", "arrival"])
+    emu = transport.popen([EMU, "--config", transport.write_config(), "--actuation", "arrival",
+                           "--priority", str(EMU_PRIORITY)])
     canenv.wait_for_line(emu, "emulator ready", 15)
     codec = C.RigCodec()
     with transport.inside():
@@ -279,13 +280,15 @@ def test_emulator_applies_d_a_rules(transport):
 
     hb_id, emcy_id = codec.hb_id["valve"], codec.emcy_id["valve"]
     try:
-        for _ in range(20):
+        t_first = time.monotonic()
+        for _ in range(60):  # 120 ms of commands: more than two heartbeat periods
             send(12.0)  # beyond u_max = 10 V
             time.sleep(0.002)
         t_last = time.monotonic()
         e = codec.decode_emcy("valve", wait_for(emcy_id, t_last))  # commands stopped
         assert e["code"] == C.EMCY_RPDO_TIMEOUT and e["detail"] == pytest.approx(rig.valve.u_max)
-        before = [codec.decode_heartbeat("valve", d) for t, i, d in frames if i == hb_id and t < t_last]
+        before = [codec.decode_heartbeat("valve", d) for t, i, d in frames
+                  if i == hb_id and t_first + 0.01 < t < t_last]
         assert before and before[-1]["applied"] == pytest.approx(rig.valve.u_max)
         assert not before[-1]["timeout"]
         hb = codec.decode_heartbeat("valve", wait_for(hb_id, time.monotonic()))
