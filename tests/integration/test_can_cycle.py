@@ -43,7 +43,10 @@ EMU = str(canenv.VENV_BIN / "hsa-rig-emulator")
 # Real I/O nodes answer a SYNC in microseconds; the emulator plays them at SCHED_FIFO so that the
 # test measures the bus and the backend, not the VM's scheduler.
 EMU_PRIORITY = 70
-CTRL = "astsmc"
+# PID, not ASTSMC: these tests are about the bus, the backend and the faults, not control quality,
+# and the bench ASTSMC gains (tuned on the sim's zero-delay loop) chatter with the CAN loop's
+# 0.3-0.5 ms command delay and timing jitter on this VM (see test_can_e2e.py for that comparison).
+CTRL = "pid"
 STATE = FIELD_INDEX["state"]
 
 
@@ -123,17 +126,35 @@ class Runner:
         return self.tr.stop(self.emu)
 
 
+def _sim_errors(rig, traj) -> np.ndarray:
+    """The same controller and reference on the sim backend (virtual clock): |e| while RUNNING."""
+    from drivers.sim.backend import SimBackend
+
+    c = Cycle(SimBackend(rig, seed=0), make_controller(CTRL, rig, "bench", rig.dt), Safety(rig), rig.dt)
+    c.step()
+    c.arm()
+    for _ in range(300):
+        c.step()
+    c.start(traj)
+    es = []
+    while c.mode == Mode.RUNNING:
+        es.append(abs(c.step()[FIELD_INDEX["e"]]))
+    return np.asarray(es)
+
+
 def test_closed_loop_over_can(transport):
-    """ARMED hold and a 1 s 20 mm / 2 Hz sine through CAN: the loop tracks, A/D frames arrive in time,
-    the D/A applies the target's commands (heartbeat). stale_max is 20 here, not the bench's 5: this
-    test is about tracking, and a ~10 ms VM stall must not end it (the fault tests use 5)."""
+    """ARMED hold, then a 1 s 20 mm / 2 Hz sine through CAN: the loop tracks like the same loop on the
+    sim backend (max and mean |e| within 25 %: the CAN loop adds a 0.3-0.5 ms command delay, the loop's
+    timing jitter and the 1 mV command LSB), A/D frames arrive in time, the D/A heartbeat follows the
+    commands. stale_max is 20 here, not the bench's 5: this test is about tracking, and a ~10 ms VM
+    stall must not end it (the fault tests use 5)."""
     from target.control.trajectory import trajectory_from_dict
 
+    traj = trajectory_from_dict({"type": "sine", "amplitude": "20 mm", "frequency": "2 Hz",
+                                 "duration": "1 s"}, "test")
     r = Runner(transport, [], stale_max=20)
     try:
         r.arm()
-        traj = trajectory_from_dict({"type": "sine", "amplitude": "20 mm", "frequency": "2 Hz",
-                                     "duration": "1 s"}, "test")
         k0 = r.loop.call(lambda c: (c.start(traj), c.k)[1])
         applied = set()
         end = time.monotonic() + 3.0
@@ -146,11 +167,15 @@ def test_closed_loop_over_can(transport):
         run = rows[rows[:, STATE] == int(Mode.RUNNING)]
         e = np.abs(run[:, FIELD_INDEX["e"]])
         x = r.be.stats.as_dict()
-        assert len(run) > 900 and np.max(e) < 2e-3, f"max |e| = {np.max(e) * 1e3:.2f} mm"
-        assert x["frames"] > 2 * 1200 and x["bad_reads"] < 0.05 * x["reads"], x
-        assert len(applied) > 5  # the D/A heartbeat follows the commands
     finally:
         out = r.close()
+    sim = _sim_errors(r.rig, traj)
+    assert len(run) > 900
+    for name, f in (("max", np.max), ("mean", np.mean)):
+        a, b = f(e), f(sim)
+        assert abs(a - b) <= 0.25 * b, f"{name} |e|: CAN {a * 1e3:.2f} mm vs sim {b * 1e3:.2f} mm"
+    assert x["frames"] > 2 * 1200 and x["bad_reads"] < 0.05 * x["reads"], x
+    assert len(applied) > 5  # the D/A heartbeat follows the commands
     assert "emulator stopped: D/A at 0 V" in out
 
 

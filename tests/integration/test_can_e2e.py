@@ -6,8 +6,8 @@ other run can collide on its port); the test's own client session is opened insi
 The rig file is the bench rig plus the transport's [can] section, with two stated changes for this
 2-core VM, whose scheduler stalls processes for up to ~10 ms now and then (cyclictest at SCHED_FIFO
 90 sees it): overrun_max 900 (the loop's timing is measured in bench/, not asserted here) and, for
-the experiment only, stale_max 20 (a stall must not end the run). The fault test keeps the bench's
-stale_max = 5 and the D/A command timeout 20 ms.
+the experiment only, stale_max 20 and the D/A command timeout 50 ms (a stall must not end the run).
+The fault test keeps the bench's stale_max = 5 and the D/A command timeout 20 ms.
 """
 
 from __future__ import annotations
@@ -42,7 +42,10 @@ def rig_file(tr: canenv.Transport, tmp, stale_max: int) -> str:
     src = src.replace("stale_max = 5", f"stale_max = {stale_max}")
     src = src.replace("overrun_max = 50", "overrun_max = 900")
     p = tmp / f"bench-can-{stale_max}.toml"
-    p.write_text(src + "\n" + tr.toml())
+    can = tr.toml()
+    if stale_max > 5:  # the experiment: a stalled target must not trip the D/A's 20 ms timeout either
+        can = can.replace("[can]\n", '[can]\ncommand_timeout = "50 ms"\n', 1)
+    p.write_text(src + "\n" + can)
     return str(p)
 
 
