@@ -55,12 +55,9 @@ def start(tr, argv, ready, timeout=20.0):
     return p
 
 
-def test_experiment_on_can_vs_sim(transport, tmp_path):
-    """The same experiment (bench rig, bench gains, ASTSMC, exp-40mm-5hz, seed 0) on the CAN
-    backend against the emulator and on the sim backend; both complete without a fault, the CAN
-    recording is contiguous, and the CAN run tracks. Tolerance stated and checked: mu_e(CAN) below
-    15 mm and sigma_e(CAN) below 20 mm, i.e. it tracks a 40 mm sine, but NOT yet within a tight band
-    of the sim's (~0.03 mm): see the report in the test output and the CAN notes for why."""
+def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, str]:
+    """The same experiment on the CAN backend (emulator) and on the sim backend, each with its own
+    hsa-target; returns (can indices, sim indices, the CAN target's hal status, CAN mcap path)."""
     rig = rig_file(transport, tmp_path, stale_max=20)
     emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70"],
                 "emulator ready")
@@ -71,33 +68,56 @@ def test_experiment_on_can_vs_sim(transport, tmp_path):
             tgt = start(transport, [str(B / "hsa-target"), "--backend", backend, "--rig-config", rig,
                                     "--listen", ep], "hsa-target ready")
             try:
-                mcap = tmp_path / f"run-{backend}.mcap"
+                mcap = tmp_path / f"run-{controller}-{backend}.mcap"
                 r = transport.run([str(B / "hsa-host"), "--connect", ep, "run", "--json", "--controller",
-                                   "astsmc", "--trajectory", "exp-40mm-5hz", "--out", str(mcap)], timeout=90)
+                                   controller, "--trajectory", "exp-40mm-5hz", "--out", str(mcap)],
+                                  timeout=90)
                 st = transport.run([str(B / "hsa-host"), "--connect", ep, "status", "--json"])
                 st = json.loads(st.stdout)
                 assert r.returncode == 0, (f"{backend}: exit {r.returncode}: {r.stderr[-1000:]}; "
                                            f"fault {st['fault']}: {st['fault_detail']}")
                 assert st["fault"] is None, (backend, st["fault"], st["fault_detail"])
-                out[backend] = (json.loads(r.stdout), st["hal"], mcap)
+                out[backend] = (json.loads(r.stdout), st["hal"], str(mcap))
             finally:
                 transport.stop(tgt)
     finally:
         transport.stop(emu)
     (can_row, hal, mcap), (sim_row, _, _) = out["can"], out["sim"]
-    keys = ("max_abs_error", "mean_abs_error", "std_error")
-    report = {k: {"can_mm": can_row[k] * 1e3, "sim_mm": sim_row[k] * 1e3} for k in keys}
+    report = {k: {"can_mm": can_row[k] * 1e3, "sim_mm": sim_row[k] * 1e3} for k in KEYS}
     report["can_bus"] = {k: hal.get(k) for k in ("reads", "bad_reads", "missing", "late", "latency_us")}
-    print("CAN vs sim:", json.dumps(report))
-    rec = read_recording(str(mcap))
+    print(f"CAN vs sim, {controller}:", json.dumps(report))
+    rec = read_recording(mcap)
     assert rec.complete and rec.lost == 0 and not rec.gaps
-    seq = np.asarray(rec.data["seq"])
-    assert np.all(np.diff(seq) == 1)
+    assert np.all(np.diff(np.asarray(rec.data["seq"])) == 1)
     assert hal["frames"] > 2 * 2000 and hal["bad_reads"] < 0.05 * hal["reads"], hal
-    for k in keys:
+    for k in KEYS:
         assert np.isfinite(can_row[k]) and np.isfinite(sim_row[k])
-    assert sim_row["mean_abs_error"] < 1e-3  # the sim baseline itself tracks to well under 1 mm
-    assert can_row["mean_abs_error"] < 15e-3 and can_row["std_error"] < 20e-3, report
+    return can_row, sim_row, hal, mcap
+
+
+KEYS = ("max_abs_error", "mean_abs_error", "std_error")
+
+
+def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
+    """PID on exp-40mm-5hz: the CAN experiment's three indices within 25 % of the sim experiment's
+    (same rig, gains, trajectory, seed). The difference: the CAN loop's command delay (SYNC -> A/D
+    frames -> compute -> command, ~0.3-0.5 ms here), the loop's timing jitter (the emulator's plant
+    runs on wall time), the 1 mV command LSB (sim D/A 0.3 mV) and the ~1 % readings missed on the bus
+    (the cycle holds the last good one); the sensor noise is the same sequence for the same seed."""
+    can_row, sim_row, _, _ = run_both(transport, tmp_path, "pid")
+    for k in KEYS:
+        assert abs(can_row[k] - sim_row[k]) <= 0.25 * sim_row[k], (k, can_row[k], sim_row[k])
+
+
+def test_experiment_astsmc_on_can_tracks(transport, tmp_path):
+    """ASTSMC on exp-40mm-5hz over CAN completes without a fault and tracks (mu_e below 15 mm,
+    sigma_e below 20 mm), but NOT within a tight band of the sim's (~0.03 mm): the bench ASTSMC gains
+    (ESO w0 ~4200 rad/s, half-step law) are tuned for the sim's zero-delay loop and chatter with the
+    CAN loop's 0.3-0.5 ms command delay, timing jitter and missed readings. The same CAN path in
+    virtual time (no delay) matches the sim within 10 % (tests/test_can_backend.py)."""
+    can_row, sim_row, _, _ = run_both(transport, tmp_path, "astsmc")
+    assert sim_row["mean_abs_error"] < 1e-3
+    assert can_row["mean_abs_error"] < 15e-3 and can_row["std_error"] < 20e-3, can_row
 
 
 def test_fault_end_to_end_and_reset(transport, tmp_path):
