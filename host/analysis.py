@@ -41,7 +41,8 @@ def compute_indices(e: np.ndarray) -> dict[str, float]:
 
 
 def evaluation_mask(data: Mapping[str, np.ndarray], skip: float = 0.0) -> np.ndarray:
-    """Samples that count: RUNNING (state 2), from ``skip`` seconds after the first RUNNING sample.
+    """Samples that count: RUNNING (state 2), from ``skip`` seconds after the first RUNNING sample,
+    with a measured error (``e`` is NaN where the cycle's A/D sample was lost or invalid).
 
     ``skip`` is the trajectory's fade-in: the indices judge tracking of the reference, not the
     blend from the hold position into it.
@@ -52,7 +53,7 @@ def evaluation_mask(data: Mapping[str, np.ndarray], skip: float = 0.0) -> np.nda
     if not run.any():
         return run
     t0 = t[run][0]
-    return run & (t >= t0 + skip - 1e-9)
+    return run & (t >= t0 + skip - 1e-9) & np.isfinite(np.asarray(data["e"], dtype=float))
 
 
 def indices_of_run(data: Mapping[str, np.ndarray], skip: float = 0.0) -> dict[str, float]:

@@ -203,9 +203,12 @@ class Cycle:
         self._last = rd
         active = mode == Mode.ARMED or mode == Mode.RUNNING
         fault = self.safety.check_reading(rd, active)
+        g = self._good
         if rd.ok and rd.finite():
-            g = self._good
             g.t, g.y, g.p_L, g.p_s = t, rd.position, rd.p_load, rd.p_supply
+            g.fresh = True
+        else:
+            g.fresh = False  # the controller gets the last good values, marked as held
         if fault is not None and mode != Mode.FAULT:
             self.trip(fault, self.safety.last_detail)
             mode = self.mode
@@ -249,7 +252,9 @@ class Cycle:
             sig = (math.nan,) * _NSIG
         xd = self._ref.x if active else math.nan
         truth = self._truth() if self._truth is not None else _NAN4
-        row = (self.k, t, int(self.mode), xd, rd.position, xd - rd.position, u_w, rd.p_load, rd.p_supply,
+        # a lost or invalid sample has no measured error: e is NaN there (y keeps what was read)
+        e = xd - rd.position if g.fresh else math.nan
+        row = (self.k, t, int(self.mode), xd, rd.position, e, u_w, rd.p_load, rd.p_supply,
                *sig, *truth, self.gains_version, lateness_us, tet_us)
         self.hal.advance(self.dt)
         self.k += 1

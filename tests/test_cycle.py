@@ -64,3 +64,48 @@ def test_run_end_and_stop_land_without_velocity_jump() -> None:
     assert np.all(np.array([r[2] for r in rows]) == Mode.ARMED)
     assert np.max(np.abs(np.diff(xd))) / c.dt < 1.5  # m/s: bounded by the sine's 1.26 m/s
     assert abs(np.diff(xd)[-1]) < 1e-12
+
+
+class _DroppingBackend(SimBackend):
+    """The sim backend with every n-th A/D sample lost (as a late CAN frame is): ok=False, values
+    stale. The plant itself runs on."""
+
+    def __init__(self, rig, n: int) -> None:
+        super().__init__(rig, seed=0)
+        self.n, self.k, self.held = n, 0, None
+
+    def read(self, t):
+        r = super().read(t)
+        self.k += 1
+        if self.held is not None and self.k % self.n == 0:
+            h = self.held
+            return type(r)(t, h.position, h.p_load, h.p_supply, ok=False, fault="frame missing")
+        self.held = r
+        return r
+
+
+@pytest.mark.parametrize("n", [100, 20])
+def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
+    """A lost sample makes the ESO predict (Measurement.fresh = False) instead of correcting with
+    the held stale position; tracking stays close to the run without losses."""
+    rig = load_rig("bench")
+    traj = Sine(0.04, 5.0, duration=1.0)
+
+    def run(hal) -> float:
+        c = Cycle(hal, make_controller("astsmc", rig, load_gains("bench", "astsmc")), Safety(rig), rig.dt,
+                  fade_in=0.25)
+        c.step()
+        c.arm()
+        for _ in range(300):
+            c.step()
+        c.start(traj)
+        e = [c.step()[5] for _ in range(1000)]
+        assert c.fault is None
+        e = np.array(e[300:])
+        lost = int(np.isnan(e).sum())  # a lost sample has no measured error
+        assert lost == (len(e) // n if isinstance(hal, _DroppingBackend) else 0), lost
+        return float(np.nanmax(np.abs(e)))
+
+    clean = run(SimBackend(rig, seed=0))
+    lossy = run(_DroppingBackend(rig, n))
+    assert lossy < 3 * clean + 0.2e-3, (clean, lossy)

@@ -20,6 +20,9 @@ class Measurement:
     y: float  # m, piston position
     p_L: float  # Pa, load pressure
     p_s: float  # Pa, supply pressure
+    # False when this cycle's A/D sample was missing or invalid and the values are the last good
+    # ones held: an observer then predicts instead of correcting with a stale sample
+    fresh: bool = True
 
 
 @dataclass(slots=True)

@@ -168,7 +168,7 @@ class ESO:
     m, m/s, m/s^2, m/s^3.
     """
 
-    __slots__ = ("model", "dt", "w0", "matched", "x1", "x2", "x3", "x4", "_c")
+    __slots__ = ("model", "dt", "w0", "matched", "x1", "x2", "x3", "x4", "_c", "_p")
 
     def __init__(self, model: NominalModel, w0: float, dt: float, matched: bool = False) -> None:
         self.model = model
@@ -177,6 +177,9 @@ class ESO:
         self.w0 = 0.0
         self.x1 = self.x2 = self.x3 = self.x4 = 0.0
         self._c: tuple[float, ...] = ()
+        a_m, b = model_matrices(model)
+        phi, gam = _zoh(a_m, b, self.dt)
+        self._p = tuple(float(v) for v in (*phi.ravel(), *gam))  # model step without correction
         self.set_bandwidth(w0)
 
     def set_bandwidth(self, w0: float, matched: bool | None = None) -> None:
@@ -204,6 +207,17 @@ class ESO:
     def input_of(self, p_L: float, p_s: float, u: float) -> float:
         """w = f1(p_L, p_s, sign u) u (m/s^3), the observer input for a command u applied at p_L, p_s."""
         return self.model.f1(p_L, p_s, 1.0 if u >= 0.0 else -1.0) * u
+
+    def predict(self, w: float) -> None:
+        """Advance one period on the model alone (Eq. 7, ZOH), without a measurement: for a cycle whose
+        sample is missing or invalid, so that a held stale y is not taken for a fresh one."""
+        (p11, p12, p13, p14, p21, p22, p23, p24, p31, p32, p33, p34, p41, p42, p43, p44,
+         g1, g2, g3, g4) = self._p
+        x1, x2, x3, x4 = self.x1, self.x2, self.x3, self.x4
+        self.x1 = p11 * x1 + p12 * x2 + p13 * x3 + p14 * x4 + g1 * w
+        self.x2 = p21 * x1 + p22 * x2 + p23 * x3 + p24 * x4 + g2 * w
+        self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + g3 * w
+        self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + g4 * w
 
     def update(self, y: float, w: float) -> None:
         """Advance one period to the current sample y; ``w = f1 u`` held over the period (m/s^3)."""

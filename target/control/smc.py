@@ -95,11 +95,16 @@ class ESOController(Controller):
         half_step, else 0; first-order prediction). Sets ``_s`` for the telemetry.
         """
         eso = self.eso
-        eso.update(m.y, self._w)
+        if m.fresh:
+            eso.update(m.y, self._w)
+            y = m.y
+        else:  # held sample: predict, and take the position from the prediction too
+            eso.predict(self._w)
+            y = eso.x1
         x2, x3 = eso.x2, eso.x3
         self._pL, self._ps = m.p_L, m.p_s
         h = self.h
-        z1 = m.y - r.x + h * (x2 - r.v)
+        z1 = y - r.x + h * (x2 - r.v)
         x2 += h * x3
         z2 = x2 - r.v - h * r.a
         z3 = x3 - r.a - h * r.j
