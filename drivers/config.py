@@ -156,6 +156,7 @@ class ValveParams:
     resolution: float  # V per LSB of the D/A
     spool_bandwidth_hz: float  # 0 = ideal valve (Eq. 3 as printed)
     spool_damping: float
+    command_delay: float  # s from the cycle's A/D sample to the D/A applying its command (sim backend)
 
 
 VALVE_SCHEMA = {
@@ -163,6 +164,7 @@ VALVE_SCHEMA = {
     "resolution": Spec("voltage", lo=0.0, default=0.0),
     "spool_bandwidth_hz": Spec("frequency", lo=0.0, default=0.0),
     "spool_damping": Spec("ratio", positive=True, default=0.7),
+    "command_delay": Spec("time", lo=0.0, default=0.0),
 }
 
 
@@ -313,6 +315,10 @@ def rig_from_dict(raw: dict, source: str = "<dict>") -> RigConfig:
     if lim.position >= p.half_stroke:
         raise ConfigError(f"{source}: limits.position: {lim.position:g} m must be inside plant.half_stroke "
                           f"{p.half_stroke:g} m")
+    delay, period = parts["valve"].command_delay, 1.0 / parts["loop"].rate_hz
+    if delay >= period:
+        raise ConfigError(f"{source}: valve.command_delay: {delay:g} s must be shorter than one period "
+                          f"({period:g} s)")
     return RigConfig(
         name=str(meta.get("name", Path(source).stem)),
         description=str(meta.get("description", "")),

@@ -37,11 +37,13 @@ class Safety:
         """Check one A/D sample. ``active``: the valve is under closed-loop control (ARMED/RUNNING).
 
         A single invalid reading is tolerated (the controller keeps the last good one); ``stale_max``
-        in a row is a fault.
+        in a row is a fault while the loop is closed. In IDLE (valve at null) they are counted only:
+        ``arm`` needs a valid reading anyway, and a latched fault from a bus's first cycles would
+        only make the operator reset.
         """
         if not r.ok or not r.finite():
             self.bad_in_row += 1
-            if self.bad_in_row >= self.stale_max:
+            if active and self.bad_in_row >= self.stale_max:
                 self.last_detail = f"{self.bad_in_row} bad readings in a row ({r.fault or 'non-finite'})"
                 return "stale_sensor" if r.finite() or not r.ok else "nonfinite_sensor"
             return None

@@ -9,6 +9,7 @@ under the GIL; the 1 kHz timing is the job of tests/integration/test_can_*.py an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -279,7 +280,9 @@ def test_can_path_in_virtual_time_matches_sim() -> None:
     from drivers.can.emulator import Emulator
     from drivers.sim.backend import SimBackend
 
-    rig = load_rig("bench")
+    # no transport delay on this clock: compare with the sim backend without its command_delay
+    bench = load_rig("bench")
+    rig = dataclasses.replace(bench, valve=dataclasses.replace(bench.valve, command_delay=0.0))
     sim = _run_experiment(SimBackend(rig, seed=0), rig, lambda c: c.step())
     ch = f"det-{uuid.uuid4().hex[:8]}"
     cfg = parse_can_config({"interface": "virtual", "channel": ch, "deadline": "0.9 ms"}, period=rig.dt)

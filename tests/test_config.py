@@ -61,6 +61,8 @@ def test_path_and_preset_resolve_to_same(tmp_path) -> None:
         ("sim", "bulk_modulus_drift", 2.0, r"sim\.bulk_modulus_drift: 2 is outside"),
         ("loop", "overrun_max", 2.5, r"loop\.overrun_max: must be a whole number"),
         ("limits", "position", "0.2 m", r"limits\.position: 0\.2 m must be inside plant\.half_stroke"),
+        ("valve", "command_delay", "1 ms", r"valve\.command_delay: 0\.001 s must be shorter than one period"),
+        ("valve", "command_delay", "-1 ms", r"valve\.command_delay: -0\.001 is outside"),
     ],
 )
 def test_invalid_configs_name_the_key(bench_raw, section, key, value, match) -> None:

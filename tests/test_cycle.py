@@ -109,3 +109,22 @@ def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
     clean = run(SimBackend(rig, seed=0))
     lossy = run(_DroppingBackend(rig, n))
     assert lossy < 3 * clean + 0.2e-3, (clean, lossy)
+
+
+def test_command_delay_holds_the_last_command_until_it_lands() -> None:
+    """valve.command_delay: the D/A takes a new command that long after the sample (sim backend)."""
+    import dataclasses
+
+    rig = load_rig("bench")
+    ideal = dataclasses.replace(rig, valve=dataclasses.replace(rig.valve, spool_bandwidth_hz=0.0))
+    moved = {}
+    for d in (0.0, 0.4e-3):
+        r = dataclasses.replace(ideal, valve=dataclasses.replace(ideal.valve, command_delay=d))
+        hal = SimBackend(r, seed=0)
+        y0 = hal.plant.y
+        hal.write(5.0, 0.0)
+        hal.advance(r.dt)
+        moved[d] = hal.plant.v
+        assert hal.plant.y != y0
+    # the flow acts for 0.6 of the period instead of all of it: the piston has less speed
+    assert 0.3 * moved[0.0] < moved[0.4e-3] < 0.8 * moved[0.0]

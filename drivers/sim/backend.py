@@ -35,6 +35,8 @@ class SimBackend:
         self.p_supply = ChannelSpec("p_supply", "Pa", 0.0, s.pressure_range, s.pressure_resolution)
         self.stats = HALStats()
         self._u = 0.0
+        self._u_prev = 0.0  # the command still applied during the first command_delay of a period
+        self._delay = rig.valve.command_delay
         self._closed = False
 
     @property
@@ -73,7 +75,15 @@ class SimBackend:
     def advance(self, dt: float) -> None:
         if self._closed:
             raise HALError("sim backend is closed")
-        self.plant.step(self._u, dt)
+        d = self._delay
+        if 0.0 < d < dt:
+            # the D/A takes the new command command_delay after the sample (computation + transport,
+            # as on a rig's I/O bus): the last period's command holds until then
+            self.plant.step(self._u_prev, d)
+            self.plant.step(self._u, dt - d)
+        else:
+            self.plant.step(self._u, dt)
+        self._u_prev = self._u
 
     def null(self) -> None:
         self._u = 0.0
