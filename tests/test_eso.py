@@ -83,7 +83,7 @@ def test_discrete_poles_are_exp_of_minus_w0_dt(matched: bool, w0: float) -> None
     err = (np.eye(4) - lg[:, None] @ C) @ phi
     coef = np.poly(err)
     assert np.allclose(coef, np.poly([z0] * 4), atol=1e-9)
-    m, _, _ = discretise(MODEL, w0, dt, matched)
+    m, _, _, _ = discretise(MODEL, w0, dt, matched)
     assert np.max(np.abs(np.linalg.eigvals(m))) < 1.0  # stable for any w0 dt (w0 dt = 30 here)
 
 
@@ -166,3 +166,46 @@ def test_set_bandwidth_keeps_estimates_and_refuses_bad_w0() -> None:
         with pytest.raises(ValueError, match="w0"):
             eso.set_bandwidth(bad)
         assert eso._c == c and eso.w0 == 2500.0
+
+
+def test_delayed_input_model_is_exact_and_estimates_converge() -> None:
+    """With a command delay d, each period's input switches from the previous command to the new one
+    d into it (delayed_inputs): exact against a fine integration of the linear Eq. 7 model, and the
+    ESO that knows d estimates a constant disturbance of the delayed plant."""
+    from target.control.eso import delayed_inputs, model_matrices
+
+    dt, d = 1e-3, 0.4e-3
+    phi, g_new, g_old = delayed_inputs(MODEL, dt, d)
+    a_m, b = model_matrices(MODEL)
+    x0 = np.array([1e-3, 0.05, 2.0, 30.0])
+    w_old, w_new = 2.0e3, -1.0e3
+    n = 4000
+    x = x0.copy()
+    for i in range(n):  # RK4 on x' = A x + B w(t), w switching at d
+        h = dt / n
+        t = i * h
+        w = w_old if t < d - 1e-15 else w_new
+        f = lambda s, w=w: a_m @ s + b * w  # noqa: E731
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    exact = phi @ x0 + g_new * w_new + g_old * w_old
+    assert np.allclose(x, exact, rtol=1e-6, atol=1e-9 * np.abs(exact).max())
+    with pytest.raises(ValueError, match="shorter than the period"):
+        delayed_inputs(MODEL, dt, dt)
+
+    # closed on the sampled linear model with the delay and a constant disturbance
+    dist = 5.0e3
+    eso = ESO(MODEL, 2000.0, dt, matched=True, delay=d)
+    eso.reset(0.0)
+    xs = np.zeros(4)
+    xs[3] = dist
+    w_prev = 0.0
+    for k in range(3000):
+        w = 1.0e3 * np.sin(2 * np.pi * 3 * k * dt)
+        eso.update(xs[0], w_prev)  # the sample, then the command of this cycle
+        xs = phi @ xs + g_new * w + g_old * w_prev
+        w_prev = w
+    assert eso.x4 == pytest.approx(dist, rel=1e-6)

@@ -16,7 +16,7 @@ from target.control.astsmc import ASTSMC
 from target.control.base import Controller, GainError
 from target.control.model import NominalModel
 from target.control.pid import PID
-from target.control.smc import SMC
+from target.control.smc import SMC, ESOController
 
 CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "smc": SMC, "astsmc": ASTSMC}
 
@@ -78,6 +78,8 @@ def make_controller(name: str, rig: RigConfig, gains: Mapping[str, float] | str 
     elif isinstance(gains, str | Path | os.PathLike):
         gains = load_gains(gains, name)
     step = rig.dt if dt is None else float(dt)
+    if issubclass(cls, ESOController):  # the observer's model knows the rig's command delay
+        return cls(NominalModel(rig.plant), gains, step, rig.valve.u_max, delay=rig.valve.command_delay)
     return cls(NominalModel(rig.plant), gains, step, rig.valve.u_max)
 
 

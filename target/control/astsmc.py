@@ -72,8 +72,9 @@ class ASTSMC(ESOController):
     __slots__ = ("k1", "k2", "alpha0", "alpha_min", "alpha_max", "rate", "two_eps_dt", "mu", "eta_dt",
                  "inv_phi", "alpha", "v", "_sat")
 
-    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
-        super().__init__(model, gains, dt, u_max)
+    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float,
+                 delay: float = 0.0) -> None:
+        super().__init__(model, gains, dt, u_max, delay)
         self._s = 0.0
         self._sat = 0.0
         self.v = 0.0

@@ -148,15 +148,34 @@ def discrete_gain(model: NominalModel, w0: float, dt: float, matched: bool = Fal
     return l_bal * d
 
 
-def discretise(model: NominalModel, w0: float, dt: float, matched: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """x_hat[k] = M x_hat[k-1] + N w[k-1] + L y[k], M = (I - L C) Phi, N = (I - L C) Gamma."""
+def delayed_inputs(model: NominalModel, dt: float, delay: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One period of Eq. 7 whose input switches from the previous command to the new one ``delay``
+    s into the period (the rig's I/O delay): x[k] = Phi x[k-1] + G_new w[k-1] + G_old w[k-2].
+
+    With delay 0 this is the plain ZOH (G_old = 0). Exact: x(dt) = e^{A (dt - d)} (e^{A d} x +
+    Gamma_d w_old) + Gamma_{dt - d} w_new.
+    """
     a_m, b = model_matrices(model)
     phi, gam = _zoh(a_m, b, dt)
+    if delay <= 0.0:
+        return phi, gam, np.zeros(4)
+    if not delay < dt:
+        raise ValueError(f"ESO: command delay {delay:g} s must be shorter than the period {dt:g} s")
+    phi_rest, g_rest = _zoh(a_m, b, dt - delay)
+    _, g_first = _zoh(a_m, b, delay)
+    return phi, g_rest, phi_rest @ g_first
+
+
+def discretise(model: NominalModel, w0: float, dt: float, matched: bool = False, delay: float = 0.0
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """x_hat[k] = M x_hat[k-1] + N w[k-1] + N_old w[k-2] + L y[k], M = (I - L C) Phi,
+    N = (I - L C) G_new, N_old = (I - L C) G_old (:func:`delayed_inputs`; N_old = 0 without delay)."""
+    phi, g_new, g_old = delayed_inputs(model, dt, delay)
     lg = discrete_gain(model, w0, dt, matched)
     ilc = np.eye(4)
     ilc[:, 0] -= lg
-    return ilc @ phi, ilc @ gam, lg
+    return ilc @ phi, ilc @ g_new, ilc @ g_old, lg
 
 
 class ESO:
@@ -168,18 +187,20 @@ class ESO:
     m, m/s, m/s^2, m/s^3.
     """
 
-    __slots__ = ("model", "dt", "w0", "matched", "x1", "x2", "x3", "x4", "_c", "_p")
+    __slots__ = ("model", "dt", "delay", "w0", "matched", "x1", "x2", "x3", "x4", "_c", "_p", "_wold")
 
-    def __init__(self, model: NominalModel, w0: float, dt: float, matched: bool = False) -> None:
+    def __init__(self, model: NominalModel, w0: float, dt: float, matched: bool = False,
+                 delay: float = 0.0) -> None:
         self.model = model
         self.dt = float(dt)
+        self.delay = float(delay)  # s: the rig's command delay (valve.command_delay), known to the model
         self.matched = bool(matched)
         self.w0 = 0.0
         self.x1 = self.x2 = self.x3 = self.x4 = 0.0
+        self._wold = 0.0  # w of the command before the last: still acting for `delay` into a period
         self._c: tuple[float, ...] = ()
-        a_m, b = model_matrices(model)
-        phi, gam = _zoh(a_m, b, self.dt)
-        self._p = tuple(float(v) for v in (*phi.ravel(), *gam))  # model step without correction
+        phi, g_new, g_old = delayed_inputs(model, self.dt, self.delay)
+        self._p = tuple(float(v) for v in (*phi.ravel(), *g_new, *g_old))  # model step, no correction
         self.set_bandwidth(w0)
 
     def set_bandwidth(self, w0: float, matched: bool | None = None) -> None:
@@ -188,8 +209,8 @@ class ESO:
         if not (math.isfinite(w0) and w0 > 0.0):
             raise ValueError(f"ESO bandwidth w0 must be finite and > 0, got {w0!r}")
         matched = self.matched if matched is None else bool(matched)
-        mm, nn, ll = discretise(self.model, w0, self.dt, matched)
-        c = tuple(float(v) for v in (*mm.ravel(), *nn, *ll))
+        mm, nn, no, ll = discretise(self.model, w0, self.dt, matched, self.delay)
+        c = tuple(float(v) for v in (*mm.ravel(), *nn, *no, *ll))
         if not all(math.isfinite(v) for v in c):
             raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
         self._c = c
@@ -199,6 +220,7 @@ class ESO:
     def reset(self, y: float) -> None:
         """At rest at position y: x_hat = (y, 0, 0, 0)."""
         self.x1, self.x2, self.x3, self.x4 = float(y), 0.0, 0.0, 0.0
+        self._wold = 0.0
 
     @property
     def x_hat(self) -> tuple[float, float, float, float]:
@@ -212,19 +234,24 @@ class ESO:
         """Advance one period on the model alone (Eq. 7, ZOH), without a measurement: for a cycle whose
         sample is missing or invalid, so that a held stale y is not taken for a fresh one."""
         (p11, p12, p13, p14, p21, p22, p23, p24, p31, p32, p33, p34, p41, p42, p43, p44,
-         g1, g2, g3, g4) = self._p
+         g1, g2, g3, g4, o1, o2, o3, o4) = self._p
         x1, x2, x3, x4 = self.x1, self.x2, self.x3, self.x4
-        self.x1 = p11 * x1 + p12 * x2 + p13 * x3 + p14 * x4 + g1 * w
-        self.x2 = p21 * x1 + p22 * x2 + p23 * x3 + p24 * x4 + g2 * w
-        self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + g3 * w
-        self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + g4 * w
+        wo = self._wold
+        self.x1 = p11 * x1 + p12 * x2 + p13 * x3 + p14 * x4 + g1 * w + o1 * wo
+        self.x2 = p21 * x1 + p22 * x2 + p23 * x3 + p24 * x4 + g2 * w + o2 * wo
+        self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + g3 * w + o3 * wo
+        self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + g4 * w + o4 * wo
+        self._wold = w
 
     def update(self, y: float, w: float) -> None:
-        """Advance one period to the current sample y; ``w = f1 u`` held over the period (m/s^3)."""
+        """Advance one period to the current sample y. ``w = f1 u`` of the last command (m/s^3); with
+        a command delay d, the command before it still acted for the first d of the period."""
         (p11, p12, p13, p14, p21, p22, p23, p24, p31, p32, p33, p34, p41, p42, p43, p44,
-         w1, w2, w3, w4, l1, l2, l3, l4) = self._c
+         w1, w2, w3, w4, o1, o2, o3, o4, l1, l2, l3, l4) = self._c
         x1, x2, x3, x4 = self.x1, self.x2, self.x3, self.x4
-        self.x1 = p11 * x1 + p12 * x2 + p13 * x3 + p14 * x4 + w1 * w + l1 * y
-        self.x2 = p21 * x1 + p22 * x2 + p23 * x3 + p24 * x4 + w2 * w + l2 * y
-        self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + w3 * w + l3 * y
-        self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + w4 * w + l4 * y
+        wo = self._wold
+        self.x1 = p11 * x1 + p12 * x2 + p13 * x3 + p14 * x4 + w1 * w + o1 * wo + l1 * y
+        self.x2 = p21 * x1 + p22 * x2 + p23 * x3 + p24 * x4 + w2 * w + o2 * wo + l2 * y
+        self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + w3 * w + o3 * wo + l3 * y
+        self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + w4 * w + o4 * wo + l4 * y
+        self._wold = w

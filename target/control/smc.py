@@ -52,14 +52,17 @@ _FLAGS = ("eso_matched", "half_step")
 class ESOController(Controller):
     """Common part of the model-based controllers: own ESO, f1 of the applied command as its input."""
 
-    __slots__ = ("model", "eso", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw", "_tol",
-                 "_s")
+    __slots__ = ("model", "eso", "delay", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw",
+                 "_tol", "_s")
 
-    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
+    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float,
+                 delay: float = 0.0) -> None:
+        self.delay = float(delay)  # the rig's command delay (valve.command_delay), s
         super().__init__(gains, dt, u_max)
         self.model = model
         self.c1, self.a2, self.a3, self.min_drop = model.c1, model.a2, model.a3, model.min_drop
-        self.eso = ESO(model, self.gains["w0"], self.dt, matched=self.gains["eso_matched"] >= 0.5)
+        self.eso = ESO(model, self.gains["w0"], self.dt, matched=self.gains["eso_matched"] >= 0.5,
+                       delay=self.delay)
         self._w = 0.0  # f1 u of the command applied over the last period (ESO input, m/s^3)
         self._pL = 0.0
         self._ps = 0.0
@@ -80,7 +83,8 @@ class ESOController(Controller):
         if hasattr(self, "eso") and (new["w0"] != old["w0"] or new["eso_matched"] != old["eso_matched"]):
             self.eso.set_bandwidth(new["w0"], new["eso_matched"] >= 0.5)  # estimates kept: bumpless
         self.gains = dict(new)
-        self.h = 0.5 * self.dt if new["half_step"] >= 0.5 else 0.0
+        # the command acts over [t + d, t + d + dt]: evaluate the law at its middle
+        self.h = self.delay + 0.5 * self.dt if new["half_step"] >= 0.5 else 0.0
 
     def _reset_common(self, m: Measurement) -> None:
         self.eso.reset(m.y)
@@ -139,8 +143,9 @@ class SMC(ESOController):
 
     __slots__ = ("k1", "k2", "k3", "inv_phi")
 
-    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float) -> None:
-        super().__init__(model, gains, dt, u_max)
+    def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float,
+                 delay: float = 0.0) -> None:
+        super().__init__(model, gains, dt, u_max, delay)
         self._s = 0.0
         self._apply_gains(self.gains)
 
