@@ -10,11 +10,14 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   target does not slow the physics. The mid-cycle tick does most of the stepping off the SYNC's
   critical path. Before the first SYNC the plant rests, valve null. This is the physics of a rig
   whose SYNC comes from the target's software loop: the loop's timing jitter is real (a SYNC 0.3 ms
-  late is a plant step 0.3 ms longer than the controller assumes). ``sync``: each SYNC advances the
-  plant by exactly one period (rig.dt), as if a hardware timer produced the SYNC, and the D/A
-  applies a command at the next SYNC (synchronous RPDO). Deterministic: a run differs from the sim
-  backend's only by the one-cycle actuation delay, the 1 mV command LSB and readings missed on the
-  bus (the sensor noise sequence is the same for the same seed).
+  late is a plant step 0.3 ms longer than the controller assumes), and so is a stall of this process
+  (the plant runs on with the held command, as a rig's does when its controller stops). ``sync``:
+  each SYNC period advances the plant by exactly one period (rig.dt), as if a hardware timer
+  produced the SYNC; a command arriving d after its SYNC (emulator clock) takes effect d into that
+  period (``--actuation arrival``, rounded to the substep, at most one period) or at the next SYNC
+  (``--actuation sync``). A stall of either process then delays the physics instead of running it
+  with a stale command: a run differs from the sim backend's by the real actuation delay, the 1 mV
+  command LSB and readings missed on the bus (the sensor noise sequence is the same per seed).
 * **A/D nodes** (position 2, pressure 3): on each SYNC they sample the plant through the sensor model
   (drivers/sim/sensors.py: noise, quantisation 1 um / 10 kPa, range) and answer with their TPDOs,
   echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
@@ -143,8 +146,6 @@ class Emulator:
             raise ValueError(f"actuation must be sync or arrival, got {actuation!r}")
         if plant_clock not in ("wall", "sync"):
             raise ValueError(f"plant clock must be wall or sync, got {plant_clock!r}")
-        if plant_clock == "sync":
-            actuation = "sync"  # no wall time to place an arrival on: the next SYNC applies it
         if not (math.isfinite(substep) and 10e-6 <= substep <= 1e-3):
             raise ValueError(f"substep must be in [10, 1000] us, got {substep * 1e6:g} us")
         self.rig = rig
@@ -168,6 +169,8 @@ class Emulator:
         # plant clock
         self._t0: float | None = None  # perf_counter of the first SYNC
         self._steps = 0
+        self._sync_wall = 0.0  # sync clock: perf_counter of the last SYNC
+        self._done = 0  # sync clock: substeps of the current period already stepped
         # D/A
         self.applied = 0.0  # V on the valve now
         self._pending_u: float | None = None  # sync actuation: applied at the next SYNC
@@ -286,11 +289,14 @@ class Emulator:
             self._t0 = now
             self._next_hb = now
             log.info("first SYNC: plant clock started")
-        elif self.plant_clock == "sync":
+        elif self.plant_clock == "sync":  # the rest of the period that this SYNC ends
             step, u, h = self.plant.step, self.applied, self.h
-            for _ in range(self.steps_per_sync):
+            n = self.steps_per_sync - self._done
+            for _ in range(n):
                 step(u, h)
-            self._steps += self.steps_per_sync
+            self._steps += n
+            self._done = 0
+        self._sync_wall = now
         self.advance_to(now)
         self._tick_at = now + 0.6 * self.rig.dt
         self.n_sync += 1
@@ -354,7 +360,15 @@ class Emulator:
             log.info("D/A: commands back after timeout")
             self._send(self.codec.emcy_id["valve"], self.codec.encode_emcy("valve", EMCY_NO_ERROR))
         if self.actuation == "arrival":
-            self.advance_to(now)
+            if self.plant_clock == "sync":  # the command lands d into the period: step up to there
+                k = min(self.steps_per_sync, round((now - self._sync_wall) / self.h))
+                step, held, h = self.plant.step, self.applied, self.h
+                for _ in range(k - self._done):
+                    step(held, h)
+                self._steps += max(0, k - self._done)
+                self._done = max(self._done, k)
+            else:
+                self.advance_to(now)
             self.applied = u
         else:
             self._pending_u = u

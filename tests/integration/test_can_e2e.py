@@ -59,8 +59,11 @@ def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, st
     """The same experiment on the CAN backend (emulator) and on the sim backend, each with its own
     hsa-target; returns (can indices, sim indices, the CAN target's hal status, CAN mcap path)."""
     rig = rig_file(transport, tmp_path, stale_max=20)
-    emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70"],
-                "emulator ready")
+    # plant clock "sync": one plant period per SYNC, the command landing when it arrives within it.
+    # On the wall clock a stall of this VM (tens of ms, now and then) runs the plant on with a held
+    # command, which a rig's hardware-timed I/O would not do, and that, not the CAN path, then sets Me
+    emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
+                            "--plant-clock", "sync"], "emulator ready")
     out = {}
     try:
         for backend in ("can", "sim"):
@@ -112,15 +115,20 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
         assert abs(can_row[k] - sim_row[k]) <= tol * sim_row[k], (k, can_row[k], sim_row[k])
 
 
-def test_experiment_astsmc_on_can_tracks(transport, tmp_path):
-    """ASTSMC on exp-40mm-5hz over CAN completes without a fault and tracks (mu_e below 15 mm,
-    sigma_e below 20 mm), but NOT within a tight band of the sim's (~0.03 mm): the bench ASTSMC gains
-    (ESO w0 ~4200 rad/s, half-step law) are tuned for the sim's zero-delay loop and chatter with the
-    CAN loop's 0.3-0.5 ms command delay, timing jitter and missed readings. The same CAN path in
-    virtual time (no delay) matches the sim within 10 % (tests/test_can_backend.py)."""
+def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
+    """ASTSMC on exp-40mm-5hz: CAN experiment against the sim experiment (same rig, gains,
+    trajectory, seed), stated tolerance: mu_e within 75 %, sigma_e within 100 %, Me within 1.5 mm of
+    the sim's (measured here: mu_e +8..47 %, sigma_e +11..74 %, Me +0.05..0.5 mm on ~0.2 mm). The
+    sim's rig carries the CAN path's 0.4 ms command delay (valve.command_delay) and the controller's
+    model knows it; what remains is the real delay's spread (commands land 0.25-0.5 ms after SYNC),
+    the 1 mV command LSB and the 1-4 % of readings missed on this VM's bus (the ESO predicts through
+    them, and those samples carry no error value), which move the maximum most."""
     can_row, sim_row, _, _ = run_both(transport, tmp_path, "astsmc")
     assert sim_row["mean_abs_error"] < 1e-3
-    assert can_row["mean_abs_error"] < 15e-3 and can_row["std_error"] < 20e-3, can_row
+    assert abs(can_row["mean_abs_error"] - sim_row["mean_abs_error"]) <= 0.75 * sim_row["mean_abs_error"], \
+        (can_row, sim_row)
+    assert abs(can_row["std_error"] - sim_row["std_error"]) <= 1.0 * sim_row["std_error"], (can_row, sim_row)
+    assert can_row["max_abs_error"] <= sim_row["max_abs_error"] + 1.5e-3, (can_row, sim_row)
 
 
 def test_fault_end_to_end_and_reset(transport, tmp_path):
