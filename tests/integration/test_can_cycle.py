@@ -169,6 +169,7 @@ def test_closed_loop_over_can(transport):
         rows = r.ring.buf[k0 % r.ring.capacity:k1 % r.ring.capacity]
         run = rows[rows[:, STATE] == int(Mode.RUNNING)]
         e = np.abs(run[:, FIELD_INDEX["e"]])
+        e = e[np.isfinite(e)]  # a cycle whose reading was lost has no error value (NaN)
         x = r.be.stats.as_dict()
     finally:
         out = r.close()
