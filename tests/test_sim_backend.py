@@ -57,13 +57,19 @@ def test_nonfinite_command_writes_null(bad):
 
 
 def test_advance_steps_plant_with_held_command():
+    # the bench rig's valve.command_delay d: the last command holds for d, the new one for dt - d
+    d = BENCH.valve.command_delay
+    assert 0.0 < d < DT
     b = SimBackend(BENCH, seed=0, y0=0.02)
     ref = Plant(BENCH, seed=0)
     ref.reset(0.02)
+    u_prev = 0.0
     for k in range(200):
         u = b.write(0.3 * math.sin(k * 0.05), k * DT)
         b.advance(DT)
-        ref.step(u, DT)
+        ref.step(u_prev, d)
+        ref.step(u, DT - d)
+        u_prev = u
     assert (b.plant.y, b.plant.v, b.plant.p_L) == (ref.y, ref.v, ref.p_L)
     y, v, a, d = b.truth()
     assert (y, v) == (ref.y, ref.v)

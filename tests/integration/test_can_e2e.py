@@ -13,14 +13,11 @@ The fault test keeps the bench's stale_max = 5 and the D/A command timeout 20 ms
 from __future__ import annotations
 
 import json
-import signal
-import time
 
 import canenv
 import numpy as np
 import pytest
 
-from host.client import RigClient
 from host.record import read_recording
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
@@ -131,6 +128,53 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     assert can_row["max_abs_error"] <= sim_row["max_abs_error"] + 1.5e-3, (can_row, sim_row)
 
 
+# The host side of the fault test, run as its own process inside the namespace: a zenoh session opened
+# by a thread moved into the namespace would start zenoh's runtime threads there for the whole pytest
+# process, and every later test's sessions would then connect inside it.
+FAULT_DRIVER = r"""
+import json, signal, os, sys, time
+from host.client import RigClient
+ep, emu_pid = sys.argv[1], int(sys.argv[2])
+out = {}
+with RigClient(connect=ep, timeout=3.0) as client:
+    for _attempt in range(4):  # a VM stall can trip stale_sensor before the injection: reset, retry
+        st = client.status()
+        if st["state"] == "FAULT":
+            client.reset()
+        try:
+            client.arm()
+        except Exception:
+            time.sleep(0.2)
+            continue
+        time.sleep(0.3)
+        st = client.status()
+        if st["state"] == "ARMED" and st["hal"]["da_applied"] not in (None, 0.0):
+            break
+    else:
+        print(json.dumps({"armed": False, "fault": st["fault"], "detail": st["fault_detail"]}))
+        sys.exit(0)
+    out["armed"] = True
+    t_sig = time.monotonic()
+    os.kill(emu_pid, signal.SIGUSR1)
+    while client.status()["state"] != "FAULT" and time.monotonic() - t_sig < 5.0:
+        time.sleep(0.01)
+    out["fault_after_s"] = time.monotonic() - t_sig
+    st = client.status()
+    out["fault"], out["detail"] = st["fault"], st["fault_detail"]
+    time.sleep(0.2)  # > 2 heartbeat periods
+    out["da_applied"] = client.status()["hal"]["da_applied"]
+    os.kill(emu_pid, signal.SIGUSR2)
+    time.sleep(0.1)
+    client.reset()
+    client.arm()
+    time.sleep(0.3)
+    st = client.status()
+    out["rearmed"], out["rearm_fault"] = st["state"], st["fault"]
+    client.disarm()
+print(json.dumps(out))
+"""
+
+
 def test_fault_end_to_end_and_reset(transport, tmp_path):
     """Target + emulator + host client: the A/D nodes stop answering while ARMED -> FAULT stale_sensor
     (stale_max 5), the valve at null (the D/A's own heartbeat, relayed in status, reports 0 V),
@@ -141,44 +185,17 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     ep = f"tcp/127.0.0.1:{PORTS['fault']}"
     tgt = start(transport, [str(B / "hsa-target"), "--backend", "can", "--rig-config", rig, "--listen", ep],
                 "hsa-target ready")
-    with transport.inside():
-        client = RigClient(connect=ep, timeout=3.0)
     try:
-        for _attempt in range(4):  # a VM stall can trip stale_sensor before the injection: reset, retry
-            st = client.status()
-            if st["state"] == "FAULT":
-                client.reset()
-            try:
-                client.arm()
-            except Exception:
-                time.sleep(0.2)
-                continue
-            time.sleep(0.3)
-            st = client.status()
-            if st["state"] == "ARMED" and st["hal"]["da_applied"] not in (None, 0.0):
-                break
-        else:
-            raise AssertionError(f"could not hold ARMED: {st['fault']} {st['fault_detail']}")
-        t_sig = time.monotonic()
-        emu.send_signal(signal.SIGUSR1)
-        while client.status()["state"] != "FAULT":
-            assert time.monotonic() - t_sig < 2.0, "no fault within 2 s"
-            time.sleep(0.01)
-        st = client.status()
-        assert st["fault"] == "stale_sensor", (st["fault"], st["fault_detail"])
-        assert "missing" in st["fault_detail"]
-        time.sleep(0.2)  # > 2 heartbeat periods
-        assert client.status()["hal"]["da_applied"] == 0.0
-        emu.send_signal(signal.SIGUSR2)
-        time.sleep(0.1)
-        client.reset()
-        client.arm()
-        time.sleep(0.3)
-        st = client.status()
-        assert st["state"] == "ARMED", (st["fault"], st["fault_detail"])
-        client.disarm()
+        r = transport.run([str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid)], timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out = json.loads(r.stdout.strip().splitlines()[-1])
     finally:
-        client.close()
         transport.stop(tgt)
         log = transport.stop(emu)
+    assert out["armed"], f"could not hold ARMED: {out}"
+    assert out["fault_after_s"] < 2.0, f"no fault within 2 s: {out}"
+    assert out["fault"] == "stale_sensor", out
+    assert "missing" in out["detail"]
+    assert out["da_applied"] == 0.0, out
+    assert out["rearmed"] == "ARMED", out
     assert "fault injection ON" in log and "fault injection OFF" in log
