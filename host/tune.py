@@ -17,8 +17,10 @@ Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
    the mean over the trajectories of the worst run over the seeds (a gain set tuned on one
    disturbance phase alone proved fragile on others). A run costs infinity if it faults, keeps the
    valve saturated (|u| >= 0.99 u_max) on more than 2 % of its samples, or chatters while holding
-   still (rms of the step-to-step change of u over the hold above 0.1 V, 1 % of the range): gains
-   that track only by bang-bang control or hum at rest are not gains a lab would run.
+   still (rms of the step-to-step change of u over the hold above 0.1 V, 1 % of the range), or has
+   an adaptive gain that grows over the hold by more than 2 % (ASTSMC with mu below the noise of s:
+   alpha then climbs for as long as the rig runs, until the loop rings): gains that track only by
+   bang-bang control, hum at rest or drift to instability are not gains a lab would run.
 4. ``--budget N`` candidates in all (the start point included), each costing K simulations. When
    the step size has collapsed (sigma < 0.02) the search restarts around the incumbent with sigma0.
 """
@@ -48,6 +50,7 @@ SIGMA0 = 0.5
 SIGMA_MIN = 0.02
 SAT_LIMIT = 0.02  # fraction of RUNNING samples with a saturated valve
 HOLD_CHATTER_V = 0.1  # rms step-to-step change of u while holding
+ALPHA_HOLD_GROWTH = 1.02  # the most an adaptive gain may grow over the hold
 
 
 @dataclass
@@ -85,8 +88,14 @@ def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj,
     u = r.data["u"][m]
     if np.mean(np.abs(u) >= 0.99 * rig.valve.u_max) > SAT_LIMIT:
         return math.inf
-    hold = np.diff(r.data["u"][r.data["state"] == 1][: round(HOLD_S / rig.dt)])
+    held = r.data["state"] == 1
+    hold = np.diff(r.data["u"][held][: round(HOLD_S / rig.dt)])
     if hold.size and math.sqrt(float(np.mean(hold * hold))) > HOLD_CHATTER_V:
+        return math.inf
+    # an adaptive gain that grows while the rig holds still (|s| above mu on noise alone) grows
+    # without end over a long run, until the loop rings at the Nyquist rate: refuse it
+    alpha = r.data["alpha"][held][: round(HOLD_S / rig.dt)]
+    if alpha.size and np.isfinite(alpha).all() and alpha[-1] > ALPHA_HOLD_GROWTH * alpha[0]:
         return math.inf
     return r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
 
