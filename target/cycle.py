@@ -100,6 +100,8 @@ class Cycle:
         self._landing: Landing | None = None
         self._t_land = 0.0
         self._last = Reading(0.0, 0.0, 0.0, 0.0, ok=False, fault="no reading yet")
+        self._good_seen = False
+        self._hal_error = ""  # the last HAL error seen while IDLE (kept for arm's refusal)
         self._good = Measurement(0.0, 0.0, 0.0, 0.0)
         self._ref = self._hold
         self._truth = getattr(hal, "truth", None)
@@ -113,8 +115,11 @@ class Cycle:
     def arm(self) -> None:
         if self.mode != Mode.IDLE:
             raise StateError(f"arm: only from IDLE (state is {self.mode.name})")
-        if not self._last.ok:
-            raise StateError("arm: no valid sensor reading yet")
+        # a recent valid reading, not necessarily this cycle's: one missed frame must not refuse arm
+        if not self._good_seen or self.t - self._good.t > self.safety.stale_max * self.dt:
+            why = self._hal_error or self._last.fault or "no valid reading"
+            raise StateError(f"arm: no valid sensor reading in the last {self.safety.stale_max} cycles "
+                             f"({why})")
         self.controller.reset(self._good)
         self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
         self._landing = None
@@ -168,6 +173,15 @@ class Cycle:
         self.hal.null()
         self._event("fault", f"{fault}: {self.fault_detail}")
 
+    def _hal_fault(self, text: str) -> None:
+        """A HAL error faults a rig under control; in IDLE (valve at null) it is an event, once per
+        distinct message, and ``arm`` refuses, naming it, until readings are valid again."""
+        if self.mode in (Mode.ARMED, Mode.RUNNING):
+            self.trip("hal_error", text)
+        elif self.mode == Mode.IDLE and text != self._hal_error:
+            self._hal_error = text
+            self._event("info", f"I/O error while IDLE: {text}")
+
     def reset(self) -> None:
         if self.mode != Mode.FAULT:
             raise StateError(f"reset: only from FAULT (state is {self.mode.name})")
@@ -198,7 +212,7 @@ class Cycle:
             rd = self.hal.read(t)
         except HALError as exc:
             rd = Reading(t, math.nan, math.nan, math.nan, ok=False, fault=str(exc))
-            self.trip("hal_error", str(exc))
+            self._hal_fault(str(exc))
             mode = self.mode
         self._last = rd
         active = mode == Mode.ARMED or mode == Mode.RUNNING
@@ -207,6 +221,8 @@ class Cycle:
         if rd.ok and rd.finite():
             g.t, g.y, g.p_L, g.p_s = t, rd.position, rd.p_load, rd.p_supply
             g.fresh = True
+            self._good_seen = True
+            self._hal_error = ""
         else:
             g.fresh = False  # the controller gets the last good values, marked as held
         if fault is not None and mode != Mode.FAULT:
@@ -243,7 +259,7 @@ class Cycle:
         try:
             u_w = self.hal.write(u, t) if mode != Mode.FAULT else self.hal.write(0.0, t)
         except HALError as exc:
-            self.trip("hal_error", str(exc))
+            self._hal_fault(str(exc))
             u_w = 0.0
         if active:
             self.controller.applied(u_w)

@@ -170,9 +170,9 @@ with RigClient(connect=ep, timeout=3.0) as client:
     time.sleep(0.2)  # > 2 heartbeat periods
     out["da_applied"] = client.status()["hal"]["da_applied"]
     os.kill(emu_pid, signal.SIGUSR2)
-    time.sleep(0.1)
+    time.sleep(0.2)  # the A/D nodes answer again
     client.reset()
-    client.arm()
+    client.arm()  # needs a valid reading within stale_max cycles, as arm always does
     time.sleep(0.3)
     st = client.status()
     out["rearmed"], out["rearm_fault"] = st["state"], st["fault"]
