@@ -77,7 +77,8 @@ Telemetry batch (``hsa/<rig>/telemetry``)
 -----------------------------------------
 ``{"v": 1, "rig": <rig>, "seq0": int, "n": int, "fields": {name: [n values]}}``, columnar; the names
 are exactly :data:`protocol.fields.TELEMETRY_FIELDS` (``seq``, ``state``, ``gains_version`` are ints,
-the rest floats, NaN where a signal does not exist). ``fields["seq"]`` is ``seq0 .. seq0+n-1`` and
+the rest floats, NaN where a signal does not exist, and ``e`` NaN in a cycle whose A/D sample was
+lost or invalid). ``fields["seq"]`` is ``seq0 .. seq0+n-1`` and
 ``seq`` is contiguous across batches from target start: a gap is lost samples. ``state`` is 0 IDLE,
 1 ARMED, 2 RUNNING, 3 FAULT. ``t`` is the target's cycle clock (s, = seq / rate_hz). Optional
 top-level ``"t_mono": [n floats]``: the target's CLOCK_MONOTONIC time (s) at which each sample's cycle

@@ -12,7 +12,7 @@ TELEMETRY_FIELDS: tuple[str, ...] = (
     "state",  # 0 IDLE, 1 ARMED, 2 RUNNING, 3 FAULT (target.cycle.Mode)
     "x_d",  # m, reference position
     "y",  # m, measured position
-    "e",  # m, tracking error x_d - y (measured)
+    "e",  # m, tracking error x_d - y (measured); NaN where the A/D sample was lost or invalid
     "u",  # V, valve command actually written
     "p_L",  # Pa, measured load pressure
     "p_s",  # Pa, measured supply pressure
