@@ -13,7 +13,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from drivers.config import ConfigError, load_rig, resolve_preset
+from drivers.config import ConfigError, load_rig
 from host.analysis import format_table, plot_comparison, plot_run
 from host.sim import PAPER_TABLE2, simulate
 from target.control import CONTROLLERS, load_gains
@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     return args.func(args)
 
 
-__all__ = ["register", "main", "PAPER_TABLE2", "resolve_preset"]
+__all__ = ["register", "main", "PAPER_TABLE2"]
 
 if __name__ == "__main__":
     sys.exit(main())
