@@ -328,14 +328,25 @@ def rig_from_dict(raw: dict, source: str = "<dict>") -> RigConfig:
     )
 
 
+def _names_a_file(s: str) -> bool:
+    # a name like "exp-40mm-7.5hz" has a dot but is a preset: only a file suffix or a slash means a path
+    return Path(s).suffix.lower() in (".toml", ".csv", ".json") or os.sep in s
+
+
+def reference_name(name_or_path: str | os.PathLike) -> str:
+    """The name a run's rows carry for a preset-or-path argument: a preset name as given, a file's
+    stem (the same rule as :func:`resolve_preset`)."""
+    s = str(name_or_path)
+    return Path(s).stem if Path(s).is_file() or _names_a_file(s) else s
+
+
 def resolve_preset(kind: str, name_or_path: str | os.PathLike, suffix: str = ".toml") -> Path:
     """Map a preset name (``configs/<kind>/<name><suffix>``) or a file path to an existing path."""
     s = str(name_or_path)
     p = Path(s)
     if p.is_file():
         return p
-    # a name like "exp-40mm-7.5hz" has a dot but is a preset: only a file suffix or a slash means a path
-    if p.suffix.lower() in (".toml", ".csv", ".json") or os.sep in s:
+    if _names_a_file(s):
         raise ConfigError(f"{kind}: file not found: {s}")
     cand = CONFIG_DIR / kind / f"{s}{suffix}"
     if cand.is_file():

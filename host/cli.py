@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from drivers.config import reference_name
 from host.client import (
     DEFAULT_CONNECT,
     CommandRefused,
@@ -269,7 +270,7 @@ def _row_human(row: dict) -> str:
 
 def cmd_run(args) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = args.out or f"hsa-run-{args.controller}-{Path(args.trajectory).stem}-{stamp}.mcap"
+    out = args.out or f"hsa-run-{args.controller}-{reference_name(args.trajectory)}-{stamp}.mcap"
     with _client(args) as c:
         prog, cb = _progress_bar("run")
         with prog:

@@ -36,6 +36,7 @@ from typing import Any
 
 import zenoh
 
+from drivers.config import reference_name
 from protocol import keys
 from protocol.codec import decode
 from protocol.errors import ProtocolError
@@ -523,7 +524,7 @@ class RigClient:
             ref_name = str(tr["trajectory"].get("name", "spec"))
         else:
             tr = self.set_trajectory(str(trajectory), force=force)
-            ref_name = Path(str(trajectory)).stem if Path(str(trajectory)).suffix else str(trajectory)
+            ref_name = reference_name(trajectory)
         info = tr["trajectory"]
         duration = float(info["duration"])
         fade = fade_in_of(info, trajectory)

@@ -13,7 +13,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from drivers.config import ConfigError, load_rig
+from drivers.config import ConfigError, load_rig, reference_name
 from host.analysis import format_table, plot_comparison, plot_run
 from host.sim import PAPER_TABLE2, simulate
 from target.control import CONTROLLERS, load_gains
@@ -32,10 +32,6 @@ class CliError(Exception):
     def __init__(self, message: str, code: int = 2) -> None:
         super().__init__(message)
         self.code = code
-
-
-def _ref_name(p: str) -> str:
-    return Path(p).stem
 
 
 def _load(args, controller: str | None = None):
@@ -62,8 +58,8 @@ def cmd_sim(args) -> int:
         raise CliError("sim: --controller and --trajectory are required (or use 'sim paper-table2')")
     rig, gains = _load(args, args.controller)
     traj = load_trajectory(args.trajectory)
-    _feasible_or_raise(traj, rig, args.force, _ref_name(args.trajectory))
-    r = simulate(rig, args.controller, gains, traj, reference_name=_ref_name(args.trajectory),
+    _feasible_or_raise(traj, rig, args.force, reference_name(args.trajectory))
+    r = simulate(rig, args.controller, gains, traj, reference_name=reference_name(args.trajectory),
                  duration=args.duration, seed=args.seed)
     if args.plot:
         plot_run(r.data, args.plot, f"{r.controller} / {r.reference} / {r.rig}",
@@ -127,7 +123,7 @@ def cmd_tune(args) -> int:
     from host.tune import tune, write_gain_section
 
     rig, start = _load(args, args.controller)
-    names = [_ref_name(t) for t in args.trajectory]
+    names = [reference_name(t) for t in args.trajectory]
     for t, name in zip(args.trajectory, names, strict=True):
         if name in TABLE2_REFERENCES:
             raise CliError(f"tune: {t} is an evaluated reference; tune on training trajectories")

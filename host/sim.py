@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.config import RigConfig, load_rig
+from drivers.config import RigConfig, load_rig, reference_name
 from drivers.sim.backend import SimBackend
 from host.analysis import indices_of_run
 from protocol.fields import TELEMETRY_FIELDS
@@ -106,11 +106,5 @@ def simulate_named(rig: str, controller: str, trajectory: str, gains: str | None
     rc = load_rig(rig)
     g = load_gains(gains or rc.name, controller)
     traj = load_trajectory(trajectory)
-    return simulate(rc, controller, g, traj, reference_name=_ref_name(trajectory), duration=duration,
+    return simulate(rc, controller, g, traj, reference_name=reference_name(trajectory), duration=duration,
                     seed=seed)
-
-
-def _ref_name(name_or_path: str) -> str:
-    from pathlib import Path
-
-    return Path(name_or_path).stem

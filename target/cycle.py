@@ -23,6 +23,7 @@ from typing import Protocol
 from drivers.hal import HAL, HALError, Reading
 from protocol.fields import TELEMETRY_FIELDS
 from target.control.base import SIGNALS, Controller, Measurement, Reference
+from target.control.trajectory import fade_in, smoothstep7
 from target.safety import FAULTS, Safety
 
 
@@ -54,8 +55,6 @@ class Landing:
     def eval(self, tau: float) -> Reference:
         if tau >= self.T:
             return Reference(self.x_end, 0.0, 0.0, 0.0)
-        from target.control.trajectory import smoothstep7
-
         T = self.T
         w, w1, w2, w3 = smoothstep7(tau / T)
         g, g1, g2, g3 = 1.0 - w, -w1 / T, -w2 / (T * T), -w3 / (T * T * T)
@@ -130,8 +129,6 @@ class Cycle:
     def start(self, trajectory: Trajectory) -> None:
         if self.mode != Mode.ARMED:
             raise StateError(f"start: only from ARMED (state is {self.mode.name})")
-        from target.control.trajectory import fade_in
-
         self.trajectory = fade_in(trajectory, self.fade_in, self._ref.x) if self.fade_in > 0 else trajectory
         self._t0 = self.t
         self.mode = Mode.RUNNING

@@ -86,6 +86,15 @@ def test_missing_section_and_unknown_section(bench_raw) -> None:
         rig_from_dict(raw, "x.toml")
 
 
+def test_reference_name_keeps_dotted_presets(tmp_path) -> None:
+    from drivers.config import reference_name
+
+    assert reference_name("exp-40mm-7.5hz") == "exp-40mm-7.5hz"  # a preset, not a file ".5hz"
+    assert reference_name("configs/trajectories/paper-sine.toml") == "paper-sine"
+    assert reference_name(tmp_path / "pts.csv") == "pts"
+    assert resolve_preset("trajectories", "exp-40mm-7.5hz").stem == "exp-40mm-7.5hz"
+
+
 def test_units_convert() -> None:
     assert parse_quantity("21 MPa", "pressure", "k") == 21e6
     assert parse_quantity("210 bar", "pressure", "k") == pytest.approx(21e6)
