@@ -26,21 +26,19 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 import canenv  # noqa: E402
-
-from drivers.can.backend import CanBackend  # noqa: E402
-from drivers.config import load_rig  # noqa: E402
-from drivers.sim.backend import SimBackend  # noqa: E402
-from protocol.fields import FIELD_INDEX  # noqa: E402
-from target import rt  # noqa: E402
-from target.control import make_controller  # noqa: E402
-from target.control.trajectory import trajectory_from_dict  # noqa: E402
-from target.cycle import Cycle, Mode, StateError  # noqa: E402
-from target.loop import Loop, TelemetryRing  # noqa: E402
-from target.safety import Safety  # noqa: E402
+from hsa_rig.drivers.can.backend import CanBackend  # noqa: E402
+from hsa_rig.drivers.config import load_rig  # noqa: E402
+from hsa_rig.drivers.sim.backend import SimBackend  # noqa: E402
+from hsa_rig.protocol.fields import FIELD_INDEX  # noqa: E402
+from hsa_rig.target import rt  # noqa: E402
+from hsa_rig.target.control import make_controller  # noqa: E402
+from hsa_rig.target.control.trajectory import trajectory_from_dict  # noqa: E402
+from hsa_rig.target.cycle import Cycle, Mode, StateError  # noqa: E402
+from hsa_rig.target.loop import Loop, TelemetryRing  # noqa: E402
+from hsa_rig.target.safety import Safety  # noqa: E402
 
 LAT, TET, STATE = FIELD_INDEX["lateness_us"], FIELD_INDEX["tet_us"], FIELD_INDEX["state"]
 

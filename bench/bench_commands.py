@@ -26,9 +26,8 @@ import threading
 import time
 
 import numpy as np
-
-from host.client import RigClient
-from host.demo import TargetProcess
+from hsa_rig.host.client import RigClient
+from hsa_rig.host.demo import TargetProcess
 
 
 def pcts(x: list[float]) -> dict[str, float]:

@@ -15,12 +15,12 @@ import math
 import statistics
 import time
 
-from drivers.config import load_rig
-from target.control import CONTROLLERS, make_controller
-from target.control.base import Measurement
-from target.control.eso import ESO
-from target.control.model import NominalModel
-from target.control.trajectory import fade_in, load_trajectory
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.target.control import CONTROLLERS, make_controller
+from hsa_rig.target.control.base import Measurement
+from hsa_rig.target.control.eso import ESO
+from hsa_rig.target.control.model import NominalModel
+from hsa_rig.target.control.trajectory import fade_in, load_trajectory
 
 
 def record(name: str, gains: str, steps: int):

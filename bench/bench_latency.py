@@ -35,10 +35,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
 
-import protocol as P  # noqa: E402
-from protocol import keys  # noqa: E402
+from hsa_rig import protocol as P  # noqa: E402
+from hsa_rig.protocol import keys  # noqa: E402
 
 ENDLESS = {"type": "sine", "amplitude": "40 mm", "frequency": 5.0, "duration": "inf", "fade_in": "0.25 s"}
 

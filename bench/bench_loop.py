@@ -32,7 +32,6 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
-sys.path.insert(0, str(REPO))
 
 from bench_latency import (  # noqa: E402
     Operator,
@@ -41,8 +40,7 @@ from bench_latency import (  # noqa: E402
     start_subscriber,
     stop_subscriber,
 )
-
-from target import rt  # noqa: E402
+from hsa_rig.target import rt  # noqa: E402
 
 
 def run_cyclictest(duration: float, priority: int, cpu: int | None) -> dict:

@@ -17,10 +17,10 @@ import statistics
 import sys
 import time
 
-from drivers.config import load_rig
-from drivers.sim.backend import SimBackend
-from drivers.sim.plant import Plant
-from drivers.sim.sensors import SensorModel
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.drivers.sim.plant import Plant
+from hsa_rig.drivers.sim.sensors import SensorModel
 
 
 def _commands(n: int, dt: float) -> list[float]:

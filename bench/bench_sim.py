@@ -12,15 +12,12 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from drivers.config import load_rig  # noqa: E402
-from host.sim import simulate  # noqa: E402
-from target.control import load_gains  # noqa: E402
-from target.control.trajectory import MultiSine  # noqa: E402
+from hsa_rig.drivers.config import load_rig  # noqa: E402
+from hsa_rig.host.sim import simulate  # noqa: E402
+from hsa_rig.target.control import load_gains  # noqa: E402
+from hsa_rig.target.control.trajectory import MultiSine  # noqa: E402
 
 
 def main() -> None:

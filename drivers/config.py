@@ -16,11 +16,13 @@ import os
 import re
 import tomllib
 from dataclasses import dataclass, field, fields
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = Path(os.environ.get("HSA_CONFIG_DIR", REPO_ROOT / "configs"))
+# The presets are package data (hsa_rig.configs), installed as plain files by an editable and a
+# wheel install alike; HSA_CONFIG_DIR points at another tree of the same layout.
+CONFIG_DIR = Path(os.environ.get("HSA_CONFIG_DIR") or str(resources.files("hsa_rig.configs")))
 
 
 class ConfigError(ValueError):

@@ -16,8 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from drivers.config import reference_name
-from host.client import (
+from hsa_rig.drivers.config import reference_name
+from hsa_rig.host.client import (
     DEFAULT_CONNECT,
     CommandRefused,
     RigClient,
@@ -28,7 +28,7 @@ from host.client import (
     analyze_file,
     resolve_gains,
 )
-from protocol.keys import DEFAULT_RIG
+from hsa_rig.protocol.keys import DEFAULT_RIG
 
 EPILOG = ("exit status: 0 ok, 1 failure (fault, run ended early), 2 bad input, 3 target unreachable / "
           "no reply within --timeout, 4 command refused by the target")
@@ -226,7 +226,7 @@ def _simple(verb: str) -> Callable:
 
 
 def cmd_monitor(args) -> int:
-    from host.monitor import monitor
+    from hsa_rig.host.monitor import monitor
 
     with _client(args) as c:
         c.status()  # fail fast, with the unreachable message, before the live view starts
@@ -252,7 +252,7 @@ def cmd_record(args) -> int:
 
 
 def _row_human(row: dict) -> str:
-    from host.analysis import format_table
+    from hsa_rig.host.analysis import format_table
 
     r = {**row, "rig": str(row.get("rig")), "reference": str(row.get("reference")),
          "controller": str(row.get("controller"))}
@@ -284,7 +284,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from host.analysis import plot_run
+    from hsa_rig.host.analysis import plot_run
 
     if not Path(args.file).is_file():
         raise CliError(f"analyze: no such file: {args.file}")
@@ -298,7 +298,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from host.demo import run_demo
+    from hsa_rig.host.demo import run_demo
 
     prog, cb = _progress_bar("demo")
     def log(text: str) -> None:
@@ -392,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "stop the target")
     p.add_argument("--out", default="demo-out", metavar="DIR", help="output directory (default demo-out)")
     try:
-        from host import offline
+        from hsa_rig.host import offline
     except ImportError as exc:  # the offline commands are optional for the rig commands
         missing = str(exc)
 

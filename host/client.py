@@ -35,13 +35,12 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-from drivers.config import reference_name
-from protocol import keys
-from protocol.codec import decode
-from protocol.errors import ProtocolError
-from protocol.fields import STATE_NAMES
-from protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
+from hsa_rig.drivers.config import reference_name
+from hsa_rig.protocol import keys
+from hsa_rig.protocol.codec import decode
+from hsa_rig.protocol.errors import ProtocolError
+from hsa_rig.protocol.fields import STATE_NAMES
+from hsa_rig.protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
@@ -144,7 +143,7 @@ def resolve_gains(gains: str | Path | Mapping[str, float] | None, controller: st
     ``controller`` with the same loader as the offline simulation."""
     if gains is None or isinstance(gains, Mapping):
         return None if gains is None else {k: float(v) for k, v in gains.items()}
-    from target.control import load_gains
+    from hsa_rig.target.control import load_gains
 
     return dict(load_gains(str(gains), controller))
 
@@ -409,7 +408,7 @@ class RigClient:
         Returns ``{"path", "samples", "lost", "gaps", "end", "message", "first_seq", "last_seq"}``;
         ``end`` is "duration" | "state" | "fault" | "target_lost" | "stalled" | "max_duration".
         """
-        from host.record import Recorder
+        from hsa_rig.host.record import Recorder
 
         if duration is None and until_state is None and max_duration is None:
             raise ValueError("record: give duration, until_state or max_duration")
@@ -502,7 +501,7 @@ class RigClient:
         ARMED (disarmed first). Returns the ``analyze --json`` row plus ``samples``, ``lost``,
         ``mcap``, ``plots``, ``end``, ``trajectory`` (the target's reply), ``gains``.
         """
-        from host.analysis import plot_run
+        from hsa_rig.host.analysis import plot_run
 
         def step(frac: float, text: str) -> None:
             if progress is not None:
@@ -594,7 +593,7 @@ def fade_in_of(info: Mapping[str, Any], trajectory: Any) -> float:
         return float(v)
     if isinstance(trajectory, str | Path):
         try:
-            from target.control.trajectory import load_trajectory
+            from hsa_rig.target.control.trajectory import load_trajectory
 
             return float(getattr(load_trajectory(str(trajectory)), "fade_in", 0.0))
         except Exception:  # noqa: BLE001 - not loadable here: no fade-in known
@@ -609,8 +608,8 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     """The indices of a recording (``sim --json`` row keys) over its RUNNING samples after the
     fade-in (``skip``; default: the ``fade_in`` of the run metadata, else 0). The row also has
     ``samples``, ``evaluated``, ``lost``, ``complete``, ``skip_s`` and ``_data`` (the columns)."""
-    from host.analysis import evaluation_mask, indices_of_run
-    from host.record import read_recording
+    from hsa_rig.host.analysis import evaluation_mask, indices_of_run
+    from hsa_rig.host.record import read_recording
 
     rec = read_recording(path)
     run = rec.run

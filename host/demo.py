@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from host.client import RigClient, RigError, RigUnreachable
+from hsa_rig.host.client import RigClient, RigError, RigUnreachable
 
 DEMO_CONTROLLER = "astsmc"
 DEMO_TRAJECTORY = "exp-40mm-5hz"
@@ -126,7 +126,7 @@ class TargetProcess:
 
 def run_demo(out_dir: str | Path, progress=None, log=print, timeout: float = 3.0) -> dict[str, Any]:
     """The demo; returns the run's result row plus ``target_exit``. Raises RigError on failure."""
-    from host.analysis import format_table
+    from hsa_rig.host.analysis import format_table
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

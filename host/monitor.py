@@ -15,13 +15,12 @@ import time
 from collections import deque
 from typing import Any
 
+from hsa_rig.host.client import RigClient
+from hsa_rig.protocol.fields import STATE_NAMES
 from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
-
-from host.client import RigClient
-from protocol.fields import STATE_NAMES
 
 _STATE_STYLE = {"IDLE": "cyan", "ARMED": "yellow", "RUNNING": "green", "FAULT": "bold red"}
 

@@ -13,13 +13,13 @@ import shlex
 import sys
 from pathlib import Path
 
-from drivers.config import ConfigError, load_rig, reference_name
-from host.analysis import format_table, plot_comparison, plot_run
-from host.sim import PAPER_TABLE2, simulate
-from target.control import CONTROLLERS, load_gains
-from target.control.base import GainError
-from target.control.feasibility import check as feasibility_check
-from target.control.trajectory import load_trajectory
+from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
+from hsa_rig.host.analysis import format_table, plot_comparison, plot_run
+from hsa_rig.host.sim import PAPER_TABLE2, simulate
+from hsa_rig.target.control import CONTROLLERS, load_gains
+from hsa_rig.target.control.base import GainError
+from hsa_rig.target.control.feasibility import check as feasibility_check
+from hsa_rig.target.control.trajectory import load_trajectory
 
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
 TABLE2_CONTROLLERS = ("pid", "smc", "astsmc")
@@ -120,7 +120,7 @@ def cmd_table2(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from host.tune import tune, write_gain_section
+    from hsa_rig.host.tune import tune, write_gain_section
 
     rig, start = _load(args, args.controller)
     names = [reference_name(t) for t in args.trajectory]
@@ -188,10 +188,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--force", action="store_true", help="run even if the feasibility check refuses")
     p.set_defaults(func=_sim_entry)
 
-    import host.tune
+    from hsa_rig.host import tune as host_tune
 
     p = sub.add_parser("tune", help="tune gains on a training trajectory (one procedure for all)",
-                       description=host.tune.__doc__,
+                       description=host_tune.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     p.add_argument("--controller", required=True, choices=ctrl_names)

@@ -36,11 +36,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
-
-from protocol.fields import TELEMETRY_FIELDS
 
 INT_FIELDS = frozenset({"seq", "state", "gains_version"})
 REQUIRED_FIELDS = ("seq", "t", "state", "gains_version")

@@ -13,15 +13,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from drivers.config import RigConfig, load_rig, reference_name
-from drivers.sim.backend import SimBackend
-from host.analysis import indices_of_run
-from protocol.fields import TELEMETRY_FIELDS
-from target.control import load_gains, make_controller
-from target.control.trajectory import load_trajectory
-from target.cycle import Cycle, Mode
-from target.safety import Safety
+from hsa_rig.drivers.config import RigConfig, load_rig, reference_name
+from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.host.analysis import indices_of_run
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.target.control import load_gains, make_controller
+from hsa_rig.target.control.trajectory import load_trajectory
+from hsa_rig.target.cycle import Cycle, Mode
+from hsa_rig.target.safety import Safety
 
 # The paper's Table 2 (mm): (Me, mu_e, sigma_e) per reference and controller.
 PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {

@@ -34,11 +34,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from drivers.config import RigConfig
-from host.analysis import evaluation_mask
-from host.sim import HOLD_S, simulate
-from target.control import CONTROLLERS
+from hsa_rig.drivers.config import RigConfig
+from hsa_rig.host.analysis import evaluation_mask
+from hsa_rig.host.sim import HOLD_S, simulate
+from hsa_rig.target.control import CONTROLLERS
 
 # Gains the search moves; the others (filter constants, saturation widths, bounds) stay as set.
 TUNABLE: dict[str, tuple[str, ...]] = {

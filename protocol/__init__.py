@@ -105,11 +105,11 @@ Python API: :mod:`protocol.keys` (key builders), :mod:`protocol.messages` (valid
 telemetry), :mod:`protocol.codec` (msgpack), :mod:`protocol.errors` (codes).
 """
 
-from protocol import keys
-from protocol.codec import decode, encode
-from protocol.errors import ERROR_CODES, ProtocolError
-from protocol.fields import FIELD_INDEX, STATE_NAMES, TELEMETRY_FIELDS
-from protocol.messages import (
+from hsa_rig.protocol import keys
+from hsa_rig.protocol.codec import decode, encode
+from hsa_rig.protocol.errors import ERROR_CODES, ProtocolError
+from hsa_rig.protocol.fields import FIELD_INDEX, STATE_NAMES, TELEMETRY_FIELDS
+from hsa_rig.protocol.messages import (
     CONTROLLERS,
     EVENT_KINDS,
     SCHEMA_VERSION,

@@ -11,8 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 import msgpack
-
-from protocol.errors import ProtocolError
+from hsa_rig.protocol.errors import ProtocolError
 
 MAX_PAYLOAD = 16 * 1024 * 1024  # bytes; a points trajectory of ~500k samples fits
 

@@ -15,9 +15,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.codec import decode, encode
-from protocol.errors import ERROR_CODES, ProtocolError
-from protocol.fields import STATE_NAMES, TELEMETRY_FIELDS
+from hsa_rig.protocol.codec import decode, encode
+from hsa_rig.protocol.errors import ERROR_CODES, ProtocolError
+from hsa_rig.protocol.fields import STATE_NAMES, TELEMETRY_FIELDS
 
 SCHEMA_VERSION = 1
 

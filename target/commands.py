@@ -18,13 +18,13 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from drivers.config import CONFIG_DIR, ConfigError, RigConfig
-from protocol.codec import encode
-from protocol.errors import ProtocolError
-from protocol.messages import SCHEMA_VERSION, error_reply, ok_reply, parse_request
-from target.control.base import GainError
-from target.cycle import Cycle, Mode, StateError
-from target.loop import Loop, LoopStopped
+from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig
+from hsa_rig.protocol.codec import encode
+from hsa_rig.protocol.errors import ProtocolError
+from hsa_rig.protocol.messages import SCHEMA_VERSION, error_reply, ok_reply, parse_request
+from hsa_rig.target.control.base import GainError
+from hsa_rig.target.cycle import Cycle, Mode, StateError
+from hsa_rig.target.loop import Loop, LoopStopped
 
 log = logging.getLogger("hsa.target.commands")
 
@@ -110,7 +110,7 @@ class Commands:
         return self.loop.call(apply)
 
     def _v_controller(self, name: str, gains: dict | None = None) -> dict:
-        from target.control import controller_class, load_gains, make_controller
+        from hsa_rig.target.control import controller_class, load_gains, make_controller
 
         cls = controller_class(name)
         try:
@@ -130,7 +130,7 @@ class Commands:
 
     def _v_trajectory(self, preset: str | None = None, spec: dict | None = None,
                       points: dict | None = None, force: bool = False) -> dict:
-        from target.control.trajectory import Points, trajectory_from_dict
+        from hsa_rig.target.control.trajectory import Points, trajectory_from_dict
 
         if preset is not None:
             path = CONFIG_DIR / "trajectories" / f"{preset}.toml"
@@ -138,7 +138,7 @@ class Commands:
                 names = sorted(p.stem for p in (CONFIG_DIR / "trajectories").glob("*.toml"))
                 raise ProtocolError("bad_value", f"'preset' = {preset!r}: no such trajectory preset "
                                                  f"(presets: {', '.join(names)})")
-            from drivers.config import load_toml
+            from hsa_rig.drivers.config import load_toml
 
             traj = trajectory_from_dict(load_toml(path), str(path), path.parent)
             name = preset
@@ -173,8 +173,8 @@ class Commands:
         there). Sampled at 2 kHz (>= the loop rate) to keep this GIL-holding work beside the loop short."""
         import dataclasses
 
-        from protocol.fields import FIELD_INDEX
-        from target.control.feasibility import check
+        from hsa_rig.protocol.fields import FIELD_INDEX
+        from hsa_rig.target.control.feasibility import check
 
         ring = self.loop.ring
         x0 = float(ring.buf[(ring.head - 1) % ring.capacity, FIELD_INDEX["y"]]) if ring.head else 0.0

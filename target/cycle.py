@@ -20,11 +20,11 @@ import math
 from enum import IntEnum
 from typing import Protocol
 
-from drivers.hal import HAL, HALError, Reading
-from protocol.fields import TELEMETRY_FIELDS
-from target.control.base import SIGNALS, Controller, Measurement, Reference
-from target.control.trajectory import fade_in, smoothstep7
-from target.safety import FAULTS, Safety
+from hsa_rig.drivers.hal import HAL, HALError, Reading
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.target.control.base import SIGNALS, Controller, Measurement, Reference
+from hsa_rig.target.control.trajectory import fade_in, smoothstep7
+from hsa_rig.target.safety import FAULTS, Safety
 
 
 class Mode(IntEnum):

@@ -35,13 +35,13 @@ import threading
 import tomllib
 from typing import Any
 
-from drivers.config import ConfigError, RigConfig, load_rig
-from protocol import keys
-from protocol.messages import VERBS, encode_error
-from target import rt
-from target.cycle import Cycle, Mode
-from target.loop import Loop, TelemetryRing
-from target.safety import Safety
+from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
+from hsa_rig.protocol import keys
+from hsa_rig.protocol.messages import VERBS, encode_error
+from hsa_rig.target import rt
+from hsa_rig.target.cycle import Cycle, Mode
+from hsa_rig.target.loop import Loop, TelemetryRing
+from hsa_rig.target.safety import Safety
 
 log = logging.getLogger("hsa.target")
 
@@ -103,12 +103,12 @@ def zenoh_config(listen: str, path: str | None = None):
 
 def make_backend(name: str, rig: RigConfig, seed: int, can_interface: str | None, can_channel: str | None):
     if name == "sim":
-        from drivers.sim.backend import SimBackend
+        from hsa_rig.drivers.sim.backend import SimBackend
 
         return SimBackend(rig, seed=seed)
     if name == "can":
         try:
-            from drivers.can.backend import CanBackend
+            from hsa_rig.drivers.can.backend import CanBackend
         except ImportError as exc:
             raise StartupError(f"--backend can: the CAN backend is not available ({exc})") from None
         section = dict(rig.extra.get("can", {}))
@@ -134,7 +134,7 @@ class Daemon:
             raise StartupError(f"--rig: {exc}") from None
         try:
             self.rig = load_rig(opts.rig_config)
-            from target.control import make_controller
+            from hsa_rig.target.control import make_controller
 
             self.gains_source = opts.gains or self.rig.name
             ctrl = make_controller(opts.controller, self.rig, self.gains_source, self.rig.dt)
@@ -224,9 +224,8 @@ class Daemon:
 
     def run(self) -> int:
         import zenoh
-
-        from target.commands import Commands
-        from target.telemetry import Publisher
+        from hsa_rig.target.commands import Commands
+        from hsa_rig.target.telemetry import Publisher
 
         o = self.o
         rig_id = o.rig
@@ -455,7 +454,7 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "latency-test":
-        from target import latency
+        from hsa_rig.target import latency
 
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         cpu = args.lt_cpu if args.lt_cpu is not None else rt.default_cpu()

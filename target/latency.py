@@ -11,8 +11,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-
-from target import rt
+from hsa_rig.target import rt
 
 EDGES_US = (0, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000)
 

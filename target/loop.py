@@ -30,10 +30,9 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-
-from protocol.fields import TELEMETRY_FIELDS
-from target import rt
-from target.cycle import Cycle, Mode
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.target import rt
+from hsa_rig.target.cycle import Cycle, Mode
 
 log = logging.getLogger("hsa.target.loop")
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from drivers.config import RigConfig
-from drivers.hal import Reading
+from hsa_rig.drivers.config import RigConfig
+from hsa_rig.drivers.hal import Reading
 
 # Fault codes, with the text an operator reads.
 FAULTS: dict[str, str] = {

@@ -17,10 +17,10 @@ import threading
 import time
 from collections.abc import Callable
 
-from protocol.codec import encode
-from protocol.fields import TELEMETRY_FIELDS
-from protocol.messages import INT_FIELDS, SCHEMA_VERSION, make_event
-from target.loop import Loop
+from hsa_rig.protocol.codec import encode
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.protocol.messages import INT_FIELDS, SCHEMA_VERSION, make_event
+from hsa_rig.target.loop import Loop
 
 log = logging.getLogger("hsa.target.telemetry")
 

@@ -128,7 +128,7 @@ class Transport:
 
     def rig_config(self, base: str = "bench", path: str | os.PathLike | None = None) -> str:
         """A rig config file: preset ``base`` plus this transport's [can] section; return its path."""
-        from drivers.config import resolve_preset
+        from hsa_rig.drivers.config import resolve_preset
 
         if path is None:
             self._tmp = getattr(self, "_tmp", None) or tempfile.mkdtemp(prefix=f"{self.ns}-")

@@ -6,8 +6,7 @@ import math
 
 import numpy as np
 import pytest
-
-from host.analysis import compute_indices, evaluation_mask, format_table, indices_of_run
+from hsa_rig.host.analysis import compute_indices, evaluation_mask, format_table, indices_of_run
 
 
 def test_indices_of_a_sine_error() -> None:

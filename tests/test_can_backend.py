@@ -18,16 +18,15 @@ import uuid
 import can
 import numpy as np
 import pytest
-
-from drivers.can import codec as C
-from drivers.can.backend import CanBackend
-from drivers.can.codec import RigCodec
-from drivers.config import ConfigError, load_rig, load_toml, resolve_preset, rig_from_dict
-from drivers.hal import HAL, HALError
-from target.control import make_controller
-from target.control.trajectory import load_trajectory
-from target.cycle import Cycle, Mode
-from target.safety import Safety
+from hsa_rig.drivers.can import codec as C
+from hsa_rig.drivers.can.backend import CanBackend
+from hsa_rig.drivers.can.codec import RigCodec
+from hsa_rig.drivers.config import ConfigError, load_rig, load_toml, resolve_preset, rig_from_dict
+from hsa_rig.drivers.hal import HAL, HALError
+from hsa_rig.target.control import make_controller
+from hsa_rig.target.control.trajectory import load_trajectory
+from hsa_rig.target.cycle import Cycle, Mode
+from hsa_rig.target.safety import Safety
 
 DEADLINE = 0.04
 
@@ -276,9 +275,9 @@ def test_can_path_in_virtual_time_matches_sim() -> None:
     seed) within 10 %; the remaining difference is the 1 mV command LSB (the sim's D/A has 0.3 mV).
     What real time adds on top (transport delay, loop jitter, missed frames) is measured by
     tests/integration/test_can_e2e.py and bench/bench_can.py."""
-    from drivers.can.bus import parse_can_config
-    from drivers.can.emulator import Emulator
-    from drivers.sim.backend import SimBackend
+    from hsa_rig.drivers.can.bus import parse_can_config
+    from hsa_rig.drivers.can.emulator import Emulator
+    from hsa_rig.drivers.sim.backend import SimBackend
 
     # no transport delay on this clock: compare with the sim backend without its command_delay
     bench = load_rig("bench")

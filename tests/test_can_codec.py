@@ -8,13 +8,12 @@ import random
 
 import cantools
 import pytest
+from hsa_rig.drivers.can import codec as C
+from hsa_rig.drivers.can.bus import parse_can_config, with_overrides
+from hsa_rig.drivers.can.codec import FrameError, Nodes, RigCodec, crc8, crc8_j1850
+from hsa_rig.drivers.config import ConfigError
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.can import codec as C
-from drivers.can.bus import parse_can_config, with_overrides
-from drivers.can.codec import FrameError, Nodes, RigCodec, crc8, crc8_j1850
-from drivers.config import ConfigError
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,7 @@ import copy
 import math
 
 import pytest
-
-from drivers.config import (
+from hsa_rig.drivers.config import (
     CONFIG_DIR,
     ConfigError,
     load_rig,
@@ -87,7 +86,7 @@ def test_missing_section_and_unknown_section(bench_raw) -> None:
 
 
 def test_reference_name_keeps_dotted_presets(tmp_path) -> None:
-    from drivers.config import reference_name
+    from hsa_rig.drivers.config import reference_name
 
     assert reference_name("exp-40mm-7.5hz") == "exp-40mm-7.5hz"  # a preset, not a file ".5hz"
     assert reference_name("configs/trajectories/paper-sine.toml") == "paper-sine"

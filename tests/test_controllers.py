@@ -8,15 +8,14 @@ import math
 
 import numpy as np
 import pytest
-
-from drivers.config import ConfigError, load_rig
-from target.control import CONTROLLERS, make_controller
-from target.control.astsmc import ASTSMC
-from target.control.base import SIGNALS, GainError, Measurement, Reference
-from target.control.model import NominalModel
-from target.control.pid import PID
-from target.control.smc import SMC
-from target.control.trajectory import Sine, fade_in
+from hsa_rig.drivers.config import ConfigError, load_rig
+from hsa_rig.target.control import CONTROLLERS, make_controller
+from hsa_rig.target.control.astsmc import ASTSMC
+from hsa_rig.target.control.base import SIGNALS, GainError, Measurement, Reference
+from hsa_rig.target.control.model import NominalModel
+from hsa_rig.target.control.pid import PID
+from hsa_rig.target.control.smc import SMC
+from hsa_rig.target.control.trajectory import Sine, fade_in
 
 RIG = load_rig("bench")
 P = RIG.plant

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from drivers.config import load_rig
-from drivers.sim.backend import SimBackend
-from target.control import load_gains, make_controller
-from target.control.trajectory import Sine
-from target.cycle import Cycle, Landing, Mode, StateError
-from target.safety import Safety
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.target.control import load_gains, make_controller
+from hsa_rig.target.control.trajectory import Sine
+from hsa_rig.target.cycle import Cycle, Landing, Mode, StateError
+from hsa_rig.target.safety import Safety
 
 
 def test_landing_is_continuous_and_comes_to_rest() -> None:

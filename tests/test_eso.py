@@ -7,9 +7,8 @@ from math import comb
 
 import numpy as np
 import pytest
-
-from drivers.config import load_rig
-from target.control.eso import (
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.target.control.eso import (
     ESO,
     discrete_gain,
     discretise,
@@ -19,7 +18,7 @@ from target.control.eso import (
     model_matrices,
     observer_matrices,
 )
-from target.control.model import NominalModel
+from hsa_rig.target.control.model import NominalModel
 
 RIG = load_rig("bench")
 MODEL = NominalModel(RIG.plant)
@@ -172,7 +171,7 @@ def test_delayed_input_model_is_exact_and_estimates_converge() -> None:
     """With a command delay d, each period's input switches from the previous command to the new one
     d into it (delayed_inputs): exact against a fine integration of the linear Eq. 7 model, and the
     ESO that knows d estimates a constant disturbance of the delayed plant."""
-    from target.control.eso import delayed_inputs, model_matrices
+    from hsa_rig.target.control.eso import delayed_inputs, model_matrices
 
     dt, d = 1e-3, 0.4e-3
     phi, g_new, g_old = delayed_inputs(MODEL, dt, d)

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from drivers.config import load_rig
-from target.control.feasibility import InfeasibleTrajectory, check
-from target.control.trajectory import Sine, load_trajectory
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.target.control.feasibility import InfeasibleTrajectory, check
+from hsa_rig.target.control.trajectory import Sine, load_trajectory
 
 PAPER = load_rig("paper")
 BENCH = load_rig("bench")

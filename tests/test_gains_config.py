@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from drivers.config import ConfigError
-from target.control import CONTROLLERS, default_gains_for, load_gains
-from target.control.base import GainError
+from hsa_rig.drivers.config import ConfigError
+from hsa_rig.target.control import CONTROLLERS, default_gains_for, load_gains
+from hsa_rig.target.control.base import GainError
 
 PAPER_PRINTED = {
     "pid": {"kp": 120.0, "ki": 10.0, "kd": 0.1},

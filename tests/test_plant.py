@@ -7,11 +7,10 @@ import math
 
 import numpy as np
 import pytest
+from hsa_rig.drivers.config import SIM_SCHEMA, SimParams, load_rig
+from hsa_rig.drivers.sim.plant import Plant
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers.config import SIM_SCHEMA, SimParams, load_rig
-from drivers.sim.plant import Plant
 
 DT = 1e-3
 BENCH = load_rig("bench")

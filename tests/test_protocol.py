@@ -7,12 +7,11 @@ import math
 
 import msgpack
 import pytest
+from hsa_rig import protocol as P
+from hsa_rig.protocol import keys
+from hsa_rig.protocol.errors import ERROR_CODES, ProtocolError
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-import protocol as P
-from protocol import keys
-from protocol.errors import ERROR_CODES, ProtocolError
 
 
 def code_of(verb: str, payload: bytes | None) -> str:

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hsa_rig.host.record import Recorder, read_recording, telemetry_schema
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from mcap.reader import make_reader
-
-from host.record import Recorder, read_recording, telemetry_schema
-from protocol.fields import TELEMETRY_FIELDS
 
 
 def batch(seq0: int, n: int, dt: float = 1e-3, state: int = 2) -> dict:
@@ -134,7 +133,7 @@ _WRITER = r"""
 import sys, time
 sys.path.insert(0, sys.argv[2])
 from tests.test_record import batch
-from host.record import Recorder
+from hsa_rig.host.record import Recorder
 rec = Recorder(sys.argv[1], "r", wall0=0.0, metadata={"controller": "pid"}, flush_interval=0.05)
 k = 0
 while True:

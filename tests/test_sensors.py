@@ -7,9 +7,8 @@ import math
 
 import numpy as np
 import pytest
-
-from drivers.config import load_rig
-from drivers.sim.sensors import SensorModel
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.drivers.sim.sensors import SensorModel
 
 BENCH = load_rig("bench")
 

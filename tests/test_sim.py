@@ -7,14 +7,13 @@ import math
 
 import numpy as np
 import pytest
-
-from drivers.config import load_rig
-from host import offline
-from host.sim import simulate, simulate_named
-from host.tune import cost_of, tune, write_gain_section
-from target.control import load_gains
-from target.control.trajectory import Sine, load_trajectory
-from target.cycle import Mode
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.host import offline
+from hsa_rig.host.sim import simulate, simulate_named
+from hsa_rig.host.tune import cost_of, tune, write_gain_section
+from hsa_rig.target.control import load_gains
+from hsa_rig.target.control.trajectory import Sine, load_trajectory
+from hsa_rig.target.cycle import Mode
 
 
 def test_offline_run_goes_through_the_state_machine() -> None:

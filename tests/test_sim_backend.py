@@ -6,15 +6,14 @@ import dataclasses
 import math
 
 import pytest
-
-from drivers.config import load_rig
-from drivers.hal import HAL, HALError, Reading
-from drivers.sim.backend import SimBackend
-from drivers.sim.plant import Plant
-from protocol.fields import FIELD_INDEX
-from target.control.base import Controller, GainSpec, Measurement, Reference
-from target.cycle import Cycle, Mode
-from target.safety import Safety
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.drivers.hal import HAL, HALError, Reading
+from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.drivers.sim.plant import Plant
+from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.target.control.base import Controller, GainSpec, Measurement, Reference
+from hsa_rig.target.cycle import Cycle, Mode
+from hsa_rig.target.safety import Safety
 
 BENCH = load_rig("bench")
 DT = BENCH.dt

@@ -10,17 +10,16 @@ import time
 
 import numpy as np
 import pytest
-
-import protocol as P
-from drivers.config import load_rig
-from drivers.sim.backend import SimBackend
-from protocol.fields import FIELD_INDEX
-from target.commands import Commands
-from target.control import make_controller
-from target.cycle import Cycle, Mode
-from target.loop import Loop, TelemetryRing
-from target.safety import Safety
-from target.telemetry import Publisher, batch_payload
+from hsa_rig import protocol as P
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.target.commands import Commands
+from hsa_rig.target.control import make_controller
+from hsa_rig.target.cycle import Cycle, Mode
+from hsa_rig.target.loop import Loop, TelemetryRing
+from hsa_rig.target.safety import Safety
+from hsa_rig.target.telemetry import Publisher, batch_payload
 
 SEQ, GV, STATE, U = FIELD_INDEX["seq"], FIELD_INDEX["gains_version"], FIELD_INDEX["state"], FIELD_INDEX["u"]
 
@@ -237,7 +236,7 @@ def test_sigterm_handler_path_stops_the_loop_with_valve_null(loop, cmds):
     import signal
     import threading
 
-    from target.daemon import Daemon
+    from hsa_rig.target.daemon import Daemon
 
     stop = threading.Event()
     fake = type("D", (), {"stop_event": stop, "request_stop": Daemon.request_stop})()

@@ -7,11 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from drivers.config import ConfigError
-from target.control.trajectory import (
+from hsa_rig.drivers.config import ConfigError
+from hsa_rig.target.control.trajectory import (
     MultiSine,
     Points,
     RampHold,
@@ -22,6 +19,8 @@ from target.control.trajectory import (
     smoothstep7,
     trajectory_from_dict,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 PRESETS = ["paper-sine", "paper-multisine", "exp-40mm-5hz", "exp-40mm-7.5hz", "exp-80mm-7.5hz",
            "exp-multisine"]

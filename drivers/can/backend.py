@@ -43,9 +43,8 @@ import time
 from array import array
 
 import can
-
-from drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
-from drivers.can.codec import (
+from hsa_rig.drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
+from hsa_rig.drivers.can.codec import (
     EMCY_NO_ERROR,
     MODE_CLOSED_LOOP,
     MODE_NULL,
@@ -55,8 +54,8 @@ from drivers.can.codec import (
     RigCodec,
     Sample,
 )
-from drivers.config import RigConfig
-from drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+from hsa_rig.drivers.config import RigConfig
+from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
 
 # socketcan error-frame classes (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x40

@@ -25,10 +25,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
-
-from drivers.can.codec import Nodes
-from drivers.config import ConfigError, load_toml, parse_quantity
-from drivers.hal import HALError
+from hsa_rig.drivers.can.codec import Nodes
+from hsa_rig.drivers.config import ConfigError, load_toml, parse_quantity
+from hsa_rig.drivers.hal import HALError
 
 DEFAULTS: dict[str, Any] = {
     "interface": "socketcan",

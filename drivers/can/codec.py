@@ -41,8 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cantools
-
-from drivers.config import CONFIG_DIR
+from hsa_rig.drivers.config import CONFIG_DIR
 
 DBC_PATH = Path(os.environ.get("HSA_CAN_DBC", CONFIG_DIR / "rig.dbc"))
 

@@ -61,8 +61,7 @@ import sys
 import time
 
 import can
-
-from drivers.can.bus import (
+from hsa_rig.drivers.can.bus import (
     CanConfig,
     describe_error,
     load_can_file,
@@ -70,7 +69,7 @@ from drivers.can.bus import (
     parse_can_config,
     with_overrides,
 )
-from drivers.can.codec import (
+from hsa_rig.drivers.can.codec import (
     EMCY_NO_ERROR,
     EMCY_PDO_REJECTED,
     EMCY_RPDO_TIMEOUT,
@@ -83,10 +82,10 @@ from drivers.can.codec import (
     Nodes,
     RigCodec,
 )
-from drivers.config import ConfigError, RigConfig, load_rig
-from drivers.hal import HALError
-from drivers.sim.plant import Plant
-from drivers.sim.sensors import SensorModel
+from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
+from hsa_rig.drivers.hal import HALError
+from hsa_rig.drivers.sim.plant import Plant
+from hsa_rig.drivers.sim.sensors import SensorModel
 
 log = logging.getLogger("hsa.emulator")
 

@@ -9,10 +9,10 @@ written command held (ZOH). ``truth()`` gives the simulation's ground truth for 
 
 from __future__ import annotations
 
-from drivers.config import RigConfig
-from drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
-from drivers.sim.plant import Plant
-from drivers.sim.sensors import SensorModel
+from hsa_rig.drivers.config import RigConfig
+from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+from hsa_rig.drivers.sim.plant import Plant
+from hsa_rig.drivers.sim.sensors import SensorModel
 
 
 class SimBackend:

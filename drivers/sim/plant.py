@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 import random
 
-from drivers.config import RigConfig
+from hsa_rig.drivers.config import RigConfig
 
 _TWO_PI = 2.0 * math.pi
 

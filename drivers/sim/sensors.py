@@ -14,8 +14,7 @@ a few list lookups, not a generator call.
 from __future__ import annotations
 
 import numpy as np
-
-from drivers.config import RigConfig
+from hsa_rig.drivers.config import RigConfig
 
 _BLOCK = 4096
 

@@ -11,12 +11,12 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from drivers.config import CONFIG_DIR, ConfigError, RigConfig, load_toml, resolve_preset
-from target.control.astsmc import ASTSMC
-from target.control.base import Controller, GainError
-from target.control.model import NominalModel
-from target.control.pid import PID
-from target.control.smc import SMC, ESOController
+from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig, load_toml, resolve_preset
+from hsa_rig.target.control.astsmc import ASTSMC
+from hsa_rig.target.control.base import Controller, GainError
+from hsa_rig.target.control.model import NominalModel
+from hsa_rig.target.control.pid import PID
+from hsa_rig.target.control.smc import SMC, ESOController
 
 CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "smc": SMC, "astsmc": ASTSMC}
 

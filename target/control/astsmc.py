@@ -45,9 +45,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-from target.control.base import GainError, GainSpec, Measurement, Reference
-from target.control.model import NominalModel
-from target.control.smc import ESO_GAINS, ESOController
+from hsa_rig.target.control.base import GainError, GainSpec, Measurement, Reference
+from hsa_rig.target.control.model import NominalModel
+from hsa_rig.target.control.smc import ESO_GAINS, ESOController
 
 _ALPHA_UNIT = "m^0.5/s^2"  # alpha |s|^(1/2) is m/s^3 with s in m/s^2
 

@@ -53,8 +53,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from target.control.model import NominalModel
+from hsa_rig.target.control.model import NominalModel
 
 
 def expm(m: np.ndarray) -> np.ndarray:

@@ -21,8 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drivers.config import RigConfig
-from target.control.trajectory import Trajectory, fade_in
+from hsa_rig.drivers.config import RigConfig
+from hsa_rig.target.control.trajectory import Trajectory, fade_in
 
 
 class InfeasibleTrajectory(ValueError):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 
-from drivers.config import PlantParams
+from hsa_rig.drivers.config import PlantParams
 
 # Lower bound on the valve pressure drop p_s - sign(u) p_L inside f1 (Pa). The drop can reach 0 at
 # |p_L| = p_s (the valve then passes no flow); 1 % of a bar keeps 1/f1 finite without mattering

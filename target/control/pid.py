@@ -23,8 +23,8 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-from target.control.base import Controller, GainSpec, Measurement, Reference
-from target.control.model import NominalModel
+from hsa_rig.target.control.base import Controller, GainSpec, Measurement, Reference
+from hsa_rig.target.control.model import NominalModel
 
 _NAN6 = (math.nan,) * 6
 

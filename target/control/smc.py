@@ -35,9 +35,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-from target.control.base import Controller, GainError, GainSpec, Measurement, Reference
-from target.control.eso import ESO
-from target.control.model import NominalModel
+from hsa_rig.target.control.base import Controller, GainError, GainSpec, Measurement, Reference
+from hsa_rig.target.control.eso import ESO
+from hsa_rig.target.control.model import NominalModel
 
 ESO_GAINS = {
     "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)"),

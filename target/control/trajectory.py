@@ -28,9 +28,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-
-from drivers.config import ConfigError, load_toml, parse_quantity, resolve_preset
-from target.control.base import Reference
+from hsa_rig.drivers.config import ConfigError, load_toml, parse_quantity, resolve_preset
+from hsa_rig.target.control.base import Reference
 
 TWO_PI = 2.0 * math.pi
 

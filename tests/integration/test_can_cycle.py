@@ -26,16 +26,15 @@ import time
 import canenv
 import numpy as np
 import pytest
-
-from drivers.can import codec as C
-from drivers.can.backend import CanBackend
-from drivers.config import load_rig, load_toml, resolve_preset, rig_from_dict
-from protocol.fields import FIELD_INDEX
-from target import rt
-from target.control import make_controller
-from target.cycle import Cycle, Mode, StateError
-from target.loop import Loop, TelemetryRing
-from target.safety import Safety
+from hsa_rig.drivers.can import codec as C
+from hsa_rig.drivers.can.backend import CanBackend
+from hsa_rig.drivers.config import load_rig, load_toml, resolve_preset, rig_from_dict
+from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.target import rt
+from hsa_rig.target.control import make_controller
+from hsa_rig.target.cycle import Cycle, Mode, StateError
+from hsa_rig.target.loop import Loop, TelemetryRing
+from hsa_rig.target.safety import Safety
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
 
@@ -128,7 +127,7 @@ class Runner:
 
 def _sim_errors(rig, traj) -> np.ndarray:
     """The same controller and reference on the sim backend (virtual clock): |e| while RUNNING."""
-    from drivers.sim.backend import SimBackend
+    from hsa_rig.drivers.sim.backend import SimBackend
 
     c = Cycle(SimBackend(rig, seed=0), make_controller(CTRL, rig, "bench", rig.dt), Safety(rig), rig.dt)
     c.step()
@@ -151,7 +150,7 @@ def test_closed_loop_over_can(transport):
     A/D frames arrive in time, the D/A heartbeat follows the commands. stale_max is 20 here, not the
     bench's 5: this test is about tracking, and a ~10 ms VM
     stall must not end it (the fault tests use 5)."""
-    from target.control.trajectory import trajectory_from_dict
+    from hsa_rig.target.control.trajectory import trajectory_from_dict
 
     traj = trajectory_from_dict({"type": "sine", "amplitude": "20 mm", "frequency": "2 Hz",
                                  "duration": "1 s"}, "test")

@@ -17,8 +17,7 @@ import json
 import canenv
 import numpy as np
 import pytest
-
-from host.record import read_recording
+from hsa_rig.host.record import read_recording
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
 
@@ -139,7 +138,7 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
 # process, and every later test's sessions would then connect inside it.
 FAULT_DRIVER = r"""
 import json, signal, os, sys, time
-from host.client import RigClient
+from hsa_rig.host.client import RigClient
 ep, emu_pid = sys.argv[1], int(sys.argv[2])
 out = {}
 with RigClient(connect=ep, timeout=3.0) as client:

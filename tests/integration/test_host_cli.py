@@ -11,12 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hsa_rig.host.client import RigClient
+from hsa_rig.host.demo import TargetProcess, free_port
+from hsa_rig.host.record import read_recording
 from mcap.reader import make_reader
 from rigfiles import tolerant_rig  # tests/rigfiles.py
-
-from host.client import RigClient
-from host.demo import TargetProcess, free_port
-from host.record import read_recording
 
 pytestmark = pytest.mark.integration
 
@@ -138,7 +137,7 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     assert row["evaluated"] == pytest.approx(1750, abs=5)  # 2 s RUNNING minus the 0.25 s fade-in
     # the same experiment offline (same cycle code, virtual clock): the rig run differs only by the
     # time spent ARMED before the start and so the noise/disturbance phase, not by much
-    from host.sim import simulate_named
+    from hsa_rig.host.sim import simulate_named
 
     off = simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench").row()
     for k in ("max_abs_error", "mean_abs_error"):

@@ -13,14 +13,13 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from hsa_rig.host.client import CommandRefused, RigClient, RigUnreachable, zenoh_config
+from hsa_rig.host.demo import TargetProcess, free_port
+from hsa_rig.host.record import telemetry_schema
+from hsa_rig.protocol import keys
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from mcap.reader import make_reader
 from rigfiles import tolerant_rig  # tests/rigfiles.py
-
-from host.client import CommandRefused, RigClient, RigUnreachable, zenoh_config
-from host.demo import TargetProcess, free_port
-from host.record import telemetry_schema
-from protocol import keys
-from protocol.fields import TELEMETRY_FIELDS
 
 pytestmark = pytest.mark.integration
 
@@ -314,7 +313,7 @@ def test_run_interrupted_by_estop_from_another_session(target, rig, tmp_path):
     assert "recording ended early" in res["warning"]
     assert res["evaluated"] > 100 and math.isfinite(res["max_abs_error"])
     assert rig.status()["state"] == "FAULT"
-    from host.record import read_recording
+    from hsa_rig.host.record import read_recording
 
     d = read_recording(out).data
     i = int(np.nonzero(d["state"] == 3)[0][0])

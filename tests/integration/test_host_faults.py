@@ -15,11 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hsa_rig.host.client import RigClient
+from hsa_rig.host.demo import TargetProcess
+from hsa_rig.host.record import read_recording
 from rigfiles import tolerant_rig  # tests/rigfiles.py
-
-from host.client import RigClient
-from host.demo import TargetProcess
-from host.record import read_recording
 
 pytestmark = pytest.mark.integration
 
@@ -109,7 +108,7 @@ def test_recorder_killed_mid_run_file_still_analysable(tmp_path):
 
 _HOST_SCRIPT = r"""
 import sys, time
-from host.client import RigClient
+from hsa_rig.host.client import RigClient
 c = RigClient(sys.argv[1], rig=sys.argv[2], timeout=3.0)
 c.set_trajectory(spec={"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 8.0,
                        "fade_in": 0.25})

@@ -20,10 +20,9 @@ import time
 import msgpack
 import numpy as np
 import pytest
-
-import protocol as P
-from drivers.config import CONFIG_DIR
-from protocol import keys
+from hsa_rig import protocol as P
+from hsa_rig.drivers.config import CONFIG_DIR
+from hsa_rig.protocol import keys
 
 pytestmark = pytest.mark.integration
 
