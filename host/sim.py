@@ -1,8 +1,9 @@
 """Offline closed-loop simulation: the target's cycle on a virtual clock, as fast as it runs.
 
-Same code as the rig (DESIGN.md principle 1): ``target.cycle.Cycle`` stepping the controller against
-the HAL's ``sim`` backend, armed and started through the same state machine. Only the clock differs:
-here the next cycle starts as soon as the last one is done.
+Same code as the rig (README.md, Architecture: one cycle, three clocks): ``target.cycle.Cycle``
+stepping the controller against the HAL's ``sim`` backend, driven by the same commands
+(target/commands.py) through the same ``Cycle.apply``. Only the clock differs: here the next cycle
+starts as soon as the last one is done.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from hsa_rig.drivers.config import RigConfig, load_rig, reference_name
 from hsa_rig.drivers.sim.backend import SimBackend
 from hsa_rig.host.analysis import indices_of_run
 from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.target.commands import Arm, Command, Result, SetTrajectory, Start
 from hsa_rig.target.control import load_gains, make_controller
 from hsa_rig.target.control.trajectory import load_trajectory
 from hsa_rig.target.cycle import Cycle, Mode
@@ -69,8 +71,8 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     dt = rig.dt
     fade = float(getattr(trajectory, "fade_in", 0.0))
     hal = SimBackend(rig, seed=seed)
-    ctrl = make_controller(controller, rig, gains, dt)
-    cycle = Cycle(hal, ctrl, Safety(rig), dt, fade_in=fade)
+    # the same commands, through the same Cycle.apply, as the rig gets them over the wire
+    cycle = Cycle(hal, make_controller(controller, rig, gains, dt), Safety(rig), dt)
     run_for = trajectory.duration if duration is None else duration
     if not math.isfinite(run_for):
         raise ValueError("an endless trajectory needs --duration")
@@ -79,10 +81,11 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     rows = []
     t0 = time.perf_counter()
     rows.append(cycle.step())
-    cycle.arm()
+    for cmd in (SetTrajectory(trajectory=trajectory, info={"name": reference_name}), Arm()):
+        _must(cycle.apply(cmd), cmd)
     for _ in range(n_settle):
         rows.append(cycle.step())
-    cycle.start(trajectory)
+    _must(cycle.apply(Start()), Start())
     step = cycle.step
     for _ in range(n_run):
         rows.append(step())
@@ -96,7 +99,12 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     else:
         indices = dict.fromkeys(("max_abs_error", "mean_abs_error", "std_error", "std_abs_error"), math.inf)
     return SimResult(rig.name, reference_name, controller, data, indices, wall, fade, cycle.fault,
-                     dict(ctrl.gains))
+                     dict(cycle.controller.gains))
+
+
+def _must(res: Result, cmd: Command) -> None:
+    if not res.ok:
+        raise RuntimeError(f"offline run: {cmd.verb} refused: {res.code}: {res.message}")
 
 
 def simulate_named(rig: str, controller: str, trajectory: str, gains: str | None = None,

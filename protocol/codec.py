@@ -13,7 +13,8 @@ from typing import Any
 import msgpack
 from hsa_rig.protocol.errors import ProtocolError
 
-MAX_PAYLOAD = 16 * 1024 * 1024  # bytes; a points trajectory of ~500k samples fits
+MAX_PAYLOAD = 8 << 20  # bytes of one payload, checked before decoding (100k points fit in 2 MB)
+MAX_NESTING = 16  # maps and lists inside each other
 
 
 def encode(obj: dict[str, Any]) -> bytes:
@@ -21,16 +22,18 @@ def encode(obj: dict[str, Any]) -> bytes:
     return msgpack.packb(obj, use_bin_type=True, strict_types=False)
 
 
-def _check_keys(obj: Any, path: str) -> None:
+def _check_keys(obj: Any, path: str, depth: int = 0) -> None:
+    if depth > MAX_NESTING:
+        raise ProtocolError("bad_value", f"{path or 'payload'}: nests deeper than {MAX_NESTING} levels")
     if isinstance(obj, dict):
         for k, v in obj.items():
             if not isinstance(k, str):
                 raise ProtocolError("bad_payload", f"{path or 'payload'}: map key {k!r} is not a string")
-            _check_keys(v, f"{path}.{k}" if path else k)
+            _check_keys(v, f"{path}.{k}" if path else k, depth + 1)
     elif isinstance(obj, list):
         for v in obj:
             if isinstance(v, dict | list):
-                _check_keys(v, path)
+                _check_keys(v, path, depth + 1)
 
 
 def decode(data: bytes | bytearray | memoryview | None) -> dict[str, Any]:
@@ -38,7 +41,8 @@ def decode(data: bytes | bytearray | memoryview | None) -> dict[str, Any]:
     if data is None or len(data) == 0:
         raise ProtocolError("bad_payload", "empty payload (expected a msgpack map, at least {\"v\": 1})")
     if len(data) > MAX_PAYLOAD:
-        raise ProtocolError("bad_payload", f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD}")
+        raise ProtocolError("bad_value",
+                            f"payload of {len(data)} bytes exceeds the limit of {MAX_PAYLOAD} bytes")
     try:
         obj = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False)
     except msgpack.ExtraData:

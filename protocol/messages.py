@@ -28,8 +28,12 @@ STATES: tuple[str, ...] = STATE_NAMES
 EVENT_KINDS: tuple[str, ...] = ("state", "fault", "command", "info")
 INT_FIELDS: frozenset[str] = frozenset({"seq", "state", "gains_version"})
 
+# Bounds on what one request may ask of the target's time and memory (refused with bad_value):
+MAX_DEPTH = 6  # nesting of a trajectory spec
 MAX_GAINS = 64
-MAX_POINTS = 1_000_000
+MAX_POINTS = 100_000  # points of a 'points' trajectory
+MAX_COMPONENTS = 64  # sine components of a multisine
+MAX_DURATION = 3600.0  # s, a finite trajectory; a periodic one (sine, multisine) may be endless
 MAX_TEXT = 256
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")  # preset names: no path, no leading dot
 
@@ -82,8 +86,8 @@ def _gains(key: str, v: Any) -> dict[str, float]:
 
 def _plain(key: str, v: Any, depth: int = 0) -> Any:
     """A TOML-like value tree (str, number, bool, list, map), finite numbers, bounded depth."""
-    if depth > 6:
-        raise ProtocolError("bad_value", f"{key!r} nests too deep")
+    if depth > MAX_DEPTH:
+        raise ProtocolError("bad_value", f"{key!r} nests deeper than {MAX_DEPTH} levels")
     if isinstance(v, bool | str):
         return v
     if isinstance(v, int | float):

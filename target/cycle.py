@@ -1,9 +1,10 @@
 """The control cycle: read -> estimate -> control -> safety -> write -> sample.
 
-One piece of code for all three clocks (DESIGN.md principle 1): the offline simulation steps it on a
-virtual clock as fast as it can (host/sim.py), the target daemon steps it on the real clock at 1 kHz
-(target/loop.py) against the sim or the CAN backend. The state machine lives here too, so an offline
-run arms and starts exactly as the rig does.
+One piece of code for all three clocks (README.md, Architecture): the offline simulation steps it
+on a virtual clock as fast as it can (host/sim.py), the target's real-time process steps it on the
+real clock at 1 kHz (target/loop.py) against the sim or the CAN backend. The state machine lives here
+too, and commands (target/commands.py) reach it only through :meth:`Cycle.apply`, so an offline run
+arms and starts exactly as the rig does.
 
 States: IDLE (valve at null) -> ARMED (closed loop, holding the position captured at arm) ->
 RUNNING (tracking the trajectory) -> ARMED again at the trajectory's end (or on ``stop``).
@@ -22,7 +23,22 @@ from typing import Protocol
 
 from hsa_rig.drivers.hal import HAL, HALError, Reading
 from hsa_rig.protocol.fields import TELEMETRY_FIELDS
-from hsa_rig.target.control.base import SIGNALS, Controller, Measurement, Reference
+from hsa_rig.target.commands import (
+    Arm,
+    Command,
+    Disarm,
+    Estop,
+    Event,
+    Reset,
+    Result,
+    SetController,
+    SetGains,
+    SetTrajectory,
+    Start,
+    Stop,
+    Trip,
+)
+from hsa_rig.target.control.base import SIGNALS, Controller, GainError, Measurement, Reference
 from hsa_rig.target.control.trajectory import fade_in, smoothstep7
 from hsa_rig.target.safety import FAULTS, Safety
 
@@ -77,24 +93,31 @@ assert TELEMETRY_FIELDS[9 : 9 + _NSIG] == SIGNALS, "telemetry columns and contro
 
 
 class Cycle:
-    """One control period per :meth:`step`. Not thread-safe: commands are applied by the owner of
-    the loop between two steps (the loop drains its command queue at the cycle boundary)."""
+    """One control period per :meth:`step`; commands between two steps through :meth:`apply`.
 
-    def __init__(self, hal: HAL, controller: Controller, safety: Safety, dt: float,
-                 fade_in: float = 0.0) -> None:
+    Not thread-safe: the owner of the loop applies commands at the cycle boundary (the real-time
+    process drains its mailbox there, target/loop.py; the offline simulation between two steps,
+    host/sim.py). The loaded trajectory, its fade-in and the run's state live here, so the state
+    rules are the same code on every clock.
+    """
+
+    def __init__(self, hal: HAL, controller: Controller, safety: Safety, dt: float) -> None:
         self.hal = hal
         self.controller = controller
         self.safety = safety
         self.dt = float(dt)
-        self.fade_in = float(fade_in)
         self.mode = Mode.IDLE
         self.fault: str | None = None
         self.fault_detail = ""
         self.k = 0  # cycle counter (= telemetry seq)
         self.t = 0.0
         self.gains_version = 0
-        self.trajectory: Trajectory | None = None
+        self.loaded: Trajectory | None = None  # accepted by SetTrajectory, started by Start
+        self.loaded_info: dict | None = None
+        self.trajectory: Trajectory | None = None  # the one running (fade-in applied)
+        self.run_k0 = 0  # cycle at which the running trajectory started
         self._t0 = 0.0  # trajectory start time on the cycle clock
+        self._fade = 0.0  # fade-in of the running trajectory (the landing takes as long)
         self._hold = Reference(0.0, 0.0, 0.0, 0.0)
         self._landing: Landing | None = None
         self._t_land = 0.0
@@ -104,14 +127,81 @@ class Cycle:
         self._good = Measurement(0.0, 0.0, 0.0, 0.0)
         self._ref = self._hold
         self._truth = getattr(hal, "truth", None)
-        self.events: list[tuple[float, str, str]] = []  # (t, kind, text), drained by the owner
+        self.events: list[Event] = []  # drained by the owner of the loop
 
     # --- commands (between cycles) ---------------------------------------------------------------
 
-    def _event(self, kind: str, text: str) -> None:
-        self.events.append((self.t, kind, text))
+    def apply(self, cmd: Command) -> Result:
+        """Apply one command at this cycle boundary; a refusal (``bad_state``, ``bad_value``) changes
+        nothing. The one place where the state rules live."""
+        handler = _HANDLERS.get(type(cmd))
+        if handler is None:
+            return Result.refused("bad_value", f"unknown command {type(cmd).__name__}")
+        try:
+            fields = handler(self, cmd)
+        except StateError as exc:
+            return Result.refused("bad_state", str(exc))
+        except GainError as exc:
+            return Result.refused("bad_value", str(exc))
+        return Result(True, fields if fields is not None else self._state_fields())
 
-    def arm(self) -> None:
+    def _state_fields(self) -> dict:
+        return {"state": self.mode.name, "seq": self.k}
+
+    def gains_fields(self) -> dict:
+        c = self.controller
+        return {"controller": c.name, "gains": dict(c.gains), "gains_version": self.gains_version}
+
+    def _event(self, kind: str, text: str, fault: str | None = None, **extra) -> None:
+        self.events.append(Event(self.t, kind, text, fault, extra))
+
+    def _cmd_gains(self, cmd: SetGains) -> dict:
+        self.controller.set_gains(cmd.gains)  # raises GainError, changing nothing
+        self.gains_version += 1
+        return {**self.gains_fields(), "applied_at_seq": self.k}
+
+    def _cmd_controller(self, cmd: SetController) -> dict:
+        if self.mode not in (Mode.IDLE, Mode.FAULT):
+            raise StateError(f"controller: change only while IDLE (state is {self.mode.name})")
+        self.controller = cmd.controller
+        self.gains_version += 1
+        return {**self.gains_fields(), "applied_at_seq": self.k}
+
+    def _cmd_trajectory(self, cmd: SetTrajectory) -> dict:
+        if self.mode == Mode.RUNNING:
+            raise StateError("trajectory: not while RUNNING (stop first)")
+        self.loaded, self.loaded_info = cmd.trajectory, dict(cmd.info)
+        return {"trajectory": dict(cmd.info)}
+
+    def _cmd_arm(self, cmd: Arm) -> None:
+        self._arm()
+
+    def _cmd_start(self, cmd: Start) -> None:
+        if self.mode != Mode.ARMED:
+            raise StateError(f"start: only from ARMED (state is {self.mode.name})")
+        if self.loaded is None:
+            raise StateError("start: no trajectory loaded (send cmd/trajectory first)")
+        self._start(self.loaded)
+
+    def _cmd_stop(self, cmd: Stop) -> None:
+        self._stop()
+
+    def _cmd_disarm(self, cmd: Disarm) -> None:
+        self._disarm()
+
+    def _cmd_reset(self, cmd: Reset) -> None:
+        self._reset()
+
+    def _cmd_estop(self, cmd: Estop) -> dict:
+        self.trip("estop", cmd.reason or "emergency stop commanded by the operator")
+        return {**self._state_fields(), "fault": self.fault}
+
+    def _cmd_trip(self, cmd: Trip) -> dict:
+        if self.mode in (Mode.ARMED, Mode.RUNNING):
+            self.trip(cmd.fault, cmd.detail)
+        return {**self._state_fields(), "fault": self.fault}
+
+    def _arm(self) -> None:
         if self.mode != Mode.IDLE:
             raise StateError(f"arm: only from IDLE (state is {self.mode.name})")
         # a recent valid reading, not necessarily this cycle's: one missed frame must not refuse arm
@@ -126,15 +216,18 @@ class Cycle:
         self.mode = Mode.ARMED
         self._event("state", f"ARMED, holding y = {self._good.y * 1e3:.3f} mm")
 
-    def start(self, trajectory: Trajectory) -> None:
+    def _start(self, trajectory: Trajectory) -> None:
+        """ARMED -> RUNNING on ``trajectory``, blended in from the hold over its own ``fade_in``."""
         if self.mode != Mode.ARMED:
             raise StateError(f"start: only from ARMED (state is {self.mode.name})")
-        self.trajectory = fade_in(trajectory, self.fade_in, self._ref.x) if self.fade_in > 0 else trajectory
+        self._fade = float(getattr(trajectory, "fade_in", 0.0))
+        self.trajectory = fade_in(trajectory, self._fade, self._ref.x) if self._fade > 0 else trajectory
         self._t0 = self.t
+        self.run_k0 = self.k
         self.mode = Mode.RUNNING
         self._event("state", "RUNNING")
 
-    def stop(self) -> None:
+    def _stop(self) -> None:
         """RUNNING -> ARMED, landing near the reference reached (valve stays in closed loop)."""
         if self.mode != Mode.RUNNING:
             raise StateError(f"stop: only from RUNNING (state is {self.mode.name})")
@@ -145,12 +238,12 @@ class Cycle:
     def _land(self, tau: float) -> None:
         """Leave the trajectory at its time ``tau``: the ARMED hold lands smoothly (:class:`Landing`)."""
         traj = self.trajectory
-        self._landing = Landing(traj, tau, self.fade_in if self.fade_in > 0 else LANDING_S)
+        self._landing = Landing(traj, tau, self._fade if self._fade > 0 else LANDING_S)
         self._t_land = self.t
         self._hold = Reference(self._landing.x_end, 0.0, 0.0, 0.0)
         self.trajectory = None
 
-    def disarm(self) -> None:
+    def _disarm(self) -> None:
         if self.mode == Mode.FAULT:
             raise StateError("disarm: state is FAULT, use reset")
         if self.mode == Mode.RUNNING:
@@ -168,7 +261,7 @@ class Cycle:
         self.fault_detail = detail or FAULTS.get(fault, fault)
         self.trajectory = None
         self.hal.null()
-        self._event("fault", f"{fault}: {self.fault_detail}")
+        self._event("fault", f"{fault}: {self.fault_detail}", fault)
 
     def _hal_fault(self, text: str) -> None:
         """A HAL error faults a rig under control; in IDLE (valve at null) it is an event, once per
@@ -179,7 +272,7 @@ class Cycle:
             self._hal_error = text
             self._event("info", f"I/O error while IDLE: {text}")
 
-    def reset(self) -> None:
+    def _reset(self) -> None:
         if self.mode != Mode.FAULT:
             raise StateError(f"reset: only from FAULT (state is {self.mode.name})")
         self.mode = Mode.IDLE
@@ -188,16 +281,12 @@ class Cycle:
         self.safety.bad_in_row = 0
         self._event("state", "IDLE (reset)")
 
-    def set_controller(self, controller: Controller) -> None:
-        if self.mode not in (Mode.IDLE, Mode.FAULT):
-            raise StateError(f"controller: change only while IDLE (state is {self.mode.name})")
-        self.controller = controller
-        self.gains_version += 1
-
-    def set_gains(self, gains: dict) -> dict:
-        applied = self.controller.set_gains(gains)  # raises GainError, changing nothing
-        self.gains_version += 1
-        return applied
+    def progress(self) -> float:
+        """Fraction of the running trajectory done (0 when not RUNNING)."""
+        tr = self.trajectory
+        if self.mode != Mode.RUNNING or tr is None or not tr.duration > 0:
+            return 0.0
+        return min(1.0, (self.k - self.run_k0) * self.dt / tr.duration)
 
     # --- the cycle -------------------------------------------------------------------------------
 
@@ -274,3 +363,9 @@ class Cycle:
         # k * dt, not t += dt: no drift of the cycle clock over long runs
         self.t = self.k * self.dt
         return row
+
+
+_HANDLERS = {SetGains: Cycle._cmd_gains, SetController: Cycle._cmd_controller,
+             SetTrajectory: Cycle._cmd_trajectory, Arm: Cycle._cmd_arm, Start: Cycle._cmd_start,
+             Stop: Cycle._cmd_stop, Disarm: Cycle._cmd_disarm, Reset: Cycle._cmd_reset,
+             Estop: Cycle._cmd_estop, Trip: Cycle._cmd_trip}

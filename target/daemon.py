@@ -1,25 +1,27 @@
-"""``hsa-target``: the rig daemon. Runs the 1 kHz loop (target/loop.py) and speaks protocol v1 over
-zenoh (keys and messages: protocol/__init__.py).
+"""``hsa-target``: the rig daemon, two processes (README.md, Architecture).
 
-Threads and why (GIL contention is the main threat to lateness in CPython):
+- **The communication process** (this one, normal scheduling, kept off the loop's CPU): zenoh
+  (queryables, publishers, liveliness), request decoding and validation, controller building,
+  trajectory loading and feasibility (target/comms.py), telemetry/status/event publishing
+  (target/telemetry.py), the black box on a fault (target/blackbox.py), supervision of the other
+  process (target/rtlink.py).
+- **The real-time process** (target/rtproc.py, SCHED_FIFO, pinned, memory locked): the Cycle, the
+  HAL and the shared memory (target/shm.py), nothing else.
 
-- ``hsa-loop``: the control loop, SCHED_FIFO and pinned to its own CPU where permitted. It sleeps in
-  ``clock_nanosleep`` with the GIL released and on waking needs the GIL back; the switch interval is
-  set to 0.5 ms (CPython's default is 5 ms) so another thread holding it must hand over within that.
-- ``hsa-publisher``: every 10 ms packs the rows the loop wrote into one telemetry batch; status at
-  5 Hz; events. ~0.2 ms of Python per batch.
-- ``hsa-commands``: decodes, validates and prepares commands; only the final change crosses into the
-  loop (as a closure run at a cycle boundary). zenoh's own callbacks just enqueue (microseconds).
-- zenoh's runtime threads (Rust, no GIL unless they call back into Python), kept off the loop's CPU.
-
-A separate loop process (shared-memory ring, command pipe) would remove the GIL from the loop's path
-entirely; bench/bench_loop.py measures the threaded design against cyclictest, and the figures (see
-the report in the README) decide whether that is needed.
+Requests: zenoh's callbacks only enqueue. ``status``, ``config`` and ``estop`` go to one worker,
+every other verb to another, so ``estop`` and ``status`` are answered while a long request (a large
+trajectory's feasibility check) is being processed; ``estop`` then takes the shared memory's urgent
+channel, never the command mailbox.
 
 Operator liveliness: the target watches ``hsa/<rig>/operator/**``. A killed host closes its TCP link
 and its token disappears at once; a hung host is dropped when its zenoh lease expires (1 s in
-configs/zenoh/host.json5, keep-alive every 250 ms). The loop then trips ``operator_lost`` (valve to
-null) at the next cycle boundary: within ~1.1 s of a host hanging, milliseconds of one dying.
+configs/zenoh/host.json5, keep-alive every 250 ms). The last token gone while ARMED or RUNNING trips
+``operator_lost`` (valve to null) at the next cycle boundary.
+
+Either death leaves the valve at null: the real-time process trips ``comms_lost`` when this process
+dies or stops serving the mailbox for ``--comms-timeout`` (and exits when it is gone); this process
+reports ``loop_died`` (status, events, exit code 1) when the real-time process exits or stops
+cycling, and kills a stalled one. On CAN the D/A's own command timeout is the last line.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ import argparse
 import contextlib
 import json
 import logging
+import math
+import os
 import queue
 import signal
 import sys
@@ -35,20 +39,23 @@ import threading
 import tomllib
 from typing import Any
 
-from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
+from hsa_rig.drivers.config import ConfigError, load_rig
 from hsa_rig.protocol import keys
 from hsa_rig.protocol.messages import VERBS, encode_error
-from hsa_rig.target import rt
-from hsa_rig.target.cycle import Cycle, Mode
-from hsa_rig.target.loop import Loop, TelemetryRing
-from hsa_rig.target.safety import Safety
+from hsa_rig.target import blackbox, rt
+from hsa_rig.target.commands import Event, Trip
+from hsa_rig.target.rtlink import EventQueue, RtLink
+from hsa_rig.target.rtproc import Startup
+from hsa_rig.target.shm import W
 
 log = logging.getLogger("hsa.target")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_PRIORITY = 80
-SWITCH_INTERVAL_US = 500  # measured (bench_loop.py): 100 us gave a worse p99 than 500 us
-OTHERS_PRIORITY_BELOW = 20  # the daemon's other threads run SCHED_FIFO at (priority - this)
+BACKENDS = ("sim", "can")
+FAST_VERBS = frozenset({"status", "config", "estop"})  # never wait behind another request
+COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
+BLACKBOX_S = 5.0  # s of cycles in a black-box file
 ZENOH_DEFAULTS: dict[str, Any] = {  # = configs/zenoh/target.json5, so the daemon needs no file
     "mode": "peer",
     "listen": {"endpoints": [DEFAULT_LISTEN]},
@@ -71,9 +78,11 @@ CONFIG_KEYS = {
     "can_interface",
     "can_channel",
     "no_operator_check",
-    "switch_interval_us",
+    "comms_timeout",
+    "blackbox_dir",
+    "blackbox_s",
 }
-CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "switch_interval_us": int,
+CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "blackbox_s": float,
                 "no_operator_check": bool}
 
 
@@ -101,30 +110,8 @@ def zenoh_config(listen: str, path: str | None = None):
     return conf
 
 
-def make_backend(name: str, rig: RigConfig, seed: int, can_interface: str | None, can_channel: str | None):
-    if name == "sim":
-        from hsa_rig.drivers.sim.backend import SimBackend
-
-        return SimBackend(rig, seed=seed)
-    if name == "can":
-        try:
-            from hsa_rig.drivers.can.backend import CanBackend
-        except ImportError as exc:
-            raise StartupError(f"--backend can: the CAN backend is not available ({exc})") from None
-        section = dict(rig.extra.get("can", {}))
-        if can_interface:
-            section["interface"] = can_interface
-        if can_channel:
-            section["channel"] = can_channel
-        try:
-            return CanBackend(rig, section)
-        except Exception as exc:  # no such interface, bus error, bad [can] section: say which
-            raise StartupError(f"--backend can: {type(exc).__name__}: {exc}") from None
-    raise StartupError(f"--backend {name!r}: use sim or can")
-
-
 class Daemon:
-    """Everything the process holds; :meth:`run` blocks until :meth:`request_stop` (signal)."""
+    """Everything the communication process holds; :meth:`run` blocks until :meth:`request_stop`."""
 
     def __init__(self, opts: argparse.Namespace) -> None:
         self.o = opts
@@ -132,43 +119,41 @@ class Daemon:
             keys.check_id(opts.rig)
         except ValueError as exc:
             raise StartupError(f"--rig: {exc}") from None
+        if not (math.isfinite(opts.comms_timeout) and 0.01 <= opts.comms_timeout <= 10.0):
+            raise StartupError(f"--comms-timeout: {opts.comms_timeout!r} s is not in [0.01, 10] s")
+        if not (math.isfinite(opts.blackbox_s) and 0.0 < opts.blackbox_s <= 16.0):
+            raise StartupError(f"--blackbox-s: {opts.blackbox_s!r} s is not in (0, 16] s (the shared ring)")
         try:
             self.rig = load_rig(opts.rig_config)
             from hsa_rig.target.control import make_controller
 
             self.gains_source = opts.gains or self.rig.name
-            ctrl = make_controller(opts.controller, self.rig, self.gains_source, self.rig.dt)
+            self.controller = make_controller(opts.controller, self.rig, self.gains_source, self.rig.dt)
         except (ConfigError, ValueError) as exc:
             raise StartupError(str(exc)) from None
-        self.hal = make_backend(opts.backend, self.rig, opts.seed, opts.can_interface, opts.can_channel)
-        self.cycle = Cycle(self.hal, ctrl, Safety(self.rig), self.rig.dt)
-        lp = self.rig.loop
+        if opts.backend not in BACKENDS:
+            raise StartupError(f"--backend {opts.backend!r}: use {' or '.join(BACKENDS)}")
         self.cpu = opts.cpu if opts.cpu is not None else rt.default_cpu()
         if opts.cpu is not None and opts.cpu < 0:
             self.cpu = None
-        self.loop = Loop(
-            self.cycle,
-            lp.rate_hz,
-            int(lp.overrun_window),
-            int(lp.overrun_max),
-            TelemetryRing(),
-            priority=opts.priority,
-            cpu=self.cpu,
-        )
         self.stop_event = threading.Event()
         self.operators: set[str] = set()
         self._op_lock = threading.Lock()
-        self.queries: queue.SimpleQueue = queue.SimpleQueue()
+        self.fast: queue.SimpleQueue = queue.SimpleQueue()
+        self.slow: queue.SimpleQueue = queue.SimpleQueue()
+        self.events = EventQueue()
         self.session = None
+        self.link: RtLink | None = None
         self.rt_steps: dict[str, str] = {}
 
     def request_stop(self, *_: Any) -> None:
         self.stop_event.set()
 
-    # --- zenoh callbacks (tiny: they run on zenoh threads and must not hold the GIL long) ---------
+    # --- zenoh callbacks (tiny: they run on zenoh threads) -----------------------------------------
 
     def _on_query(self, query) -> None:
-        self.queries.put(query)
+        verb = keys.verb_of(self.o.rig, str(query.key_expr))
+        (self.fast if verb in FAST_VERBS else self.slow).put(query)
 
     def _on_operator(self, sample) -> None:
         import zenoh
@@ -187,64 +172,77 @@ class Daemon:
             "info",
             f"operator {'joined' if sample.kind == zenoh.SampleKind.PUT else 'left'}: {key} ({n} present)",
         )
-        if gone:
-            self.loop.post(_trip_if_active)
+        if gone and self.link is not None and self.link.died is None:
+            self.link.post(Trip(fault="operator_lost", detail="no operator liveliness token remains"))
 
     def operator_count(self) -> int:
         return len(self.operators)
 
+    def _on_fault(self, e: Event) -> None:
+        """A fault latched: write the black box from the shared ring (valve already at null)."""
+        if not self.o.blackbox_dir or self.link is None:
+            return
+        rows = self.link.shm.last_rows(round(self.o.blackbox_s * self.rig.loop.rate_hz))
+        path = blackbox.write(self.o.blackbox_dir, self.o.rig, rows, e.fault or "fault", e.text)
+        self.publisher.emit("info", f"black box written: {path}", path=str(path))
+
     # --- threads -------------------------------------------------------------------------------
 
-    def _command_worker(self) -> None:
+    def _worker(self, q: queue.SimpleQueue) -> None:
         rig_id = self.o.rig
         while not self.stop_event.is_set():
             try:
-                q = self.queries.get(timeout=0.2)
+                query = q.get(timeout=0.2)
             except queue.Empty:
                 continue
             try:
-                verb = keys.verb_of(rig_id, str(q.key_expr))
+                verb = keys.verb_of(rig_id, str(query.key_expr))
                 if verb is None or verb not in VERBS:
                     ok, payload = (
                         False,
-                        encode_error("unknown_verb", f"no verb at {q.key_expr} (verbs: {', '.join(VERBS)})"),
+                        encode_error("unknown_verb",
+                                     f"no verb at {query.key_expr} (verbs: {', '.join(VERBS)})"),
                     )
                 else:
-                    p = q.payload
-                    ok, payload = self.commands.handle(verb, p.to_bytes() if p is not None else None)
+                    p = query.payload
+                    ok, payload = self.verbs.handle(verb, p.to_bytes() if p is not None else None)
                 if ok:
-                    q.reply(q.key_expr, payload)
+                    query.reply(query.key_expr, payload)
                 else:
-                    q.reply_err(payload)
+                    query.reply_err(payload)
             except Exception:
                 log.exception("reply failed")
             finally:
                 with contextlib.suppress(Exception):
-                    q.drop()
+                    query.drop()
 
     def run(self) -> int:
         import zenoh
-        from hsa_rig.target.commands import Commands
+        from hsa_rig.target.comms import Verbs
         from hsa_rig.target.telemetry import Publisher
 
         o = self.o
         rig_id = o.rig
-        self.rt_steps["switch_interval"] = rt.set_switch_interval(o.switch_interval_us * 1e-6)
-        threading.stack_size(1 << 20)  # 1 MiB stacks for our threads: less to lock and populate
-        self.rt_steps["mlockall"] = rt.mlockall()
-        # this thread and every thread started from it (zenoh's runtime, publisher, commands) stay
-        # off the loop's CPU; the loop thread pins itself onto it
-        self.rt_steps["others_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
-        # ... and run at a real-time priority below the loop's: a thread holding the GIL must not be
-        # preempted by ordinary processes (a host recorder on the same machine) while the loop waits
-        # for that GIL (priority inversion through the GIL; measured: 87 ms stalls without this)
-        self.rt_steps["others_fifo"] = rt.sched_fifo(max(1, o.priority - OTHERS_PRIORITY_BELOW)) \
-            if o.priority > 0 else "skipped (priority 0)"
+        # this process and its threads (zenoh's runtime, workers, publisher) stay off the loop's CPU
+        self.rt_steps["comms_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
         conf = zenoh_config(o.listen, o.zenoh_config)
         try:
             self.session = session = zenoh.open(conf)
         except Exception as exc:
             raise StartupError(f"zenoh: cannot listen on {o.listen}: {exc}") from None
+        startup = Startup(rig=self.rig, rig_id=rig_id, backend=o.backend,
+                          backend_options={"can_interface": o.can_interface, "can_channel": o.can_channel},
+                          seed=o.seed, controller=self.controller, priority=o.priority, cpu=self.cpu,
+                          comms_timeout=o.comms_timeout, blackbox_dir=o.blackbox_dir or "",
+                          blackbox_s=o.blackbox_s, ppid=os.getpid())
+        self.link = link = RtLink(startup, rig_id, on_event=self.events.put)
+        try:
+            link.start()
+        except RuntimeError as exc:
+            session.close()
+            link.release()
+            raise StartupError(str(exc)) from None
+        self.rt_steps.update(link.rt_steps)
         pub_t = session.declare_publisher(
             keys.telemetry(rig_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
         )
@@ -252,74 +250,57 @@ class Daemon:
         pub_e = session.declare_publisher(
             keys.events(rig_id), congestion_control=zenoh.CongestionControl.BLOCK
         )
-        self.commands = Commands(
-            self.loop,
-            self.rig,
-            rig_id,
-            o.backend,
-            self.gains_source,
-            operators=self.operator_count,
-            emit=lambda *a, **k: self.publisher.emit(*a, **k),
-            rt_steps=self.rt_steps,
+        self.verbs = Verbs(
+            link, self.rig, rig_id, o.backend, self.gains_source, operators=self.operator_count,
+            emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,
             require_operator=not o.no_operator_check,
         )
-        self.publisher = Publisher(self.loop, rig_id, pub_t.put, pub_s.put, pub_e.put, self.commands.status)
+        self.publisher = Publisher(link.shm, self.events, rig_id, pub_t.put, pub_s.put, pub_e.put,
+                                   self.verbs.status, on_fault=self._on_fault,
+                                   clock=lambda: (link.seq() + 1) * self.rig.dt)
         queryable = session.declare_queryable(keys.cmd_all(rig_id), self._on_query)
         op_sub = session.liveliness().declare_subscriber(
             keys.operator_all(rig_id), self._on_operator, history=True
         )
         token = session.liveliness().declare_token(keys.alive(rig_id))
-        # The loop starts last, when every declaration and thread exists: creating a Python thread
-        # holds the GIL while its stack is mapped (and, after mlockall(MCL_FUTURE), populated).
         self.publisher.start()
-        worker = threading.Thread(target=self._command_worker, name="hsa-commands", daemon=True)
-        worker.start()
-        self.loop.start()
-        self.rt_steps.update(self.loop.rt)
+        workers = [threading.Thread(target=self._worker, args=(q,), name=f"hsa-{n}", daemon=True)
+                   for n, q in (("fast", self.fast), ("commands", self.slow))]
+        for w in workers:
+            w.start()
         for k, v in self.rt_steps.items():
             log.info("rt %s: %s", k, v)
         self.publisher.emit(
             "info",
-            f"target up: rig {self.rig.name}, controller {self.cycle.controller.name}, backend {o.backend}",
+            f"target up: rig {self.rig.name}, controller {self.controller.name}, backend {o.backend}",
         )
-        log.info(
-            "ready: rig id %s, rig %s, listen %s, backend %s, controller %s, cpu %s, priority %d",
-            rig_id,
-            self.rig.name,
-            o.listen,
-            o.backend,
-            self.cycle.controller.name,
-            self.cpu,
-            o.priority,
-        )
+        log.info("ready: rig id %s, rig %s, listen %s, backend %s, controller %s, cpu %s, priority %d",
+                 rig_id, self.rig.name, o.listen, o.backend, self.controller.name, self.cpu, o.priority)
         print(f"hsa-target ready rig={rig_id} listen={o.listen}", flush=True)
         code = 0
         while not self.stop_event.wait(0.2):
-            if self.loop.finished.is_set():
-                log.error("control loop ended unexpectedly: %r", self.loop.error)
+            if link.died is not None and code == 0:
+                log.error("loop_died: %s (serving status until stopped)", link.died)
                 code = 1
-                break
-        log.info("stopping: valve to null, loop down, zenoh closed")
-        self.loop.stop()
+        log.info("stopping: valve to null, real-time process down, zenoh closed")
+        rt_code = link.close()
+        if link.died is None and rt_code not in (0, None):
+            log.error("the real-time process exited with %s", rt_code)
+            code = 1
         self.publisher.stop()
         for obj in (token, op_sub, queryable, pub_t, pub_s, pub_e):
             with contextlib.suppress(Exception):
                 obj.undeclare()
-        worker.join(1.0)
+        for w in workers:
+            w.join(1.0)
         session.close()
-        self.hal.close()
-        log.info(
-            "stopped: %d cycles, %d overruns, %d missed, valve at null",
-            self.loop.cycles,
-            self.loop.overruns,
-            self.loop.missed,
-        )
+        st = link.snapshot
+        log.info("stopped: %d cycles, %d overruns, %d missed, valve at null",
+                 int(link.shm.words[W.RT_BEAT]), int(link.shm.words[W.OVERRUNS]),
+                 int(link.shm.words[W.MISSED]))
+        del st
+        link.release()
         return code
-
-
-def _trip_if_active(c: Cycle) -> None:
-    if c.mode in (Mode.ARMED, Mode.RUNNING):
-        c.trip("operator_lost", "no operator liveliness token remains")
 
 
 # --- CLI -----------------------------------------------------------------------------------------
@@ -361,12 +342,14 @@ def _parser() -> argparse.ArgumentParser:
         help=f"SCHED_FIFO priority of the loop, 0 = normal scheduling (default {DEFAULT_PRIORITY})",
     )
     p.add_argument("--cpu", type=int, help="CPU to pin the loop to, -1 = none (default: the last CPU)")
-    p.add_argument(
-        "--switch-interval-us",
-        type=int,
-        metavar="N",
-        help=f"CPython's GIL switch interval (default {SWITCH_INTERVAL_US} us; CPython's own is 5000 us)",
-    )
+    p.add_argument("--comms-timeout", type=float, metavar="S",
+                   help=f"the loop trips comms_lost when the communication process gives no heartbeat for "
+                        f"this long while ARMED/RUNNING (default {COMMS_TIMEOUT:g} s)")
+    p.add_argument("--blackbox-dir", metavar="DIR",
+                   help="where a fault's black box (the last seconds of cycles, CSV) is written "
+                        "(default ./blackbox; '' = none)")
+    p.add_argument("--blackbox-s", type=float, metavar="S",
+                   help=f"seconds of cycles in a black box (default {BLACKBOX_S:g}, at most 16)")
     p.add_argument(
         "--no-operator-check",
         action="store_true",
@@ -417,7 +400,9 @@ DEFAULTS = {
     "can_interface": None,
     "can_channel": None,
     "no_operator_check": False,
-    "switch_interval_us": SWITCH_INTERVAL_US,
+    "comms_timeout": COMMS_TIMEOUT,
+    "blackbox_dir": "blackbox",
+    "blackbox_s": BLACKBOX_S,
 }
 
 
@@ -441,6 +426,8 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
             )
         for k, v in table.items():
             want = CONFIG_TYPES.get(k, str)
+            if want is float and isinstance(v, int) and not isinstance(v, bool):
+                v = table[k] = float(v)
             if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
                 raise StartupError(f"--config {args.config}: {k} must be a {want.__name__}, got {v!r}")
         merged.update(table)
@@ -472,13 +459,12 @@ def main(argv: list[str] | None = None) -> int:
     except StartupError as exc:
         print(f"hsa-target: {exc}", file=sys.stderr)
         return 2
-    signal.signal(signal.SIGTERM, d.request_stop)
-    signal.signal(signal.SIGINT, d.request_stop)
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, d.request_stop)
     try:
         return d.run()
     except StartupError as exc:
         print(f"hsa-target: {exc}", file=sys.stderr)
-        d.loop.stop()
         return 2
 
 

@@ -1,312 +1,297 @@
-"""The target's real-time loop: steps :class:`target.cycle.Cycle` on absolute deadlines.
+"""The real-time loop: steps :class:`hsa_rig.target.cycle.Cycle` on absolute deadlines, talking to
+the communication process only through shared memory (target/shm.py).
 
-DESIGN.md principle 2, "the loop owns time":
+It runs alone in the real-time process (target/rtproc.py): one thread, no zenoh, no msgpack, no
+logging I/O. Per period:
 
-- Each period starts at an absolute CLOCK_MONOTONIC deadline (``clock_nanosleep(TIMER_ABSTIME)``,
-  :class:`target.rt.Sleeper`), so computation time never accumulates into drift.
-- Lateness (start minus deadline) and task execution time (TET: command drain + cycle + telemetry
-  write) are measured every cycle, kept in preallocated windows for the status percentiles and put in
-  the telemetry row (``lateness_us`` of this cycle, ``tet_us`` of the previous one).
-- Commands reach the loop only through :meth:`Loop.call` / :meth:`Loop.post`: a closure queued and
-  run by the loop thread at the next cycle boundary, before the cycle's read. A gain change is thus
-  atomic: sample ``applied_at_seq`` is the first computed with the new gains.
-- Each telemetry row goes into a preallocated ring (:class:`TelemetryRing`); another thread batches
-  and publishes it. The loop never touches the network.
-- Overrun policy (rig ``[loop]``): a cycle that starts more than one period late, and every deadline
-  skipped to realign, is a missed deadline; ``overrun_max`` of them within ``overrun_window`` cycles
-  trip fault ``overrun`` while ARMED or RUNNING (in IDLE they are counted only). When the loop falls
-  more than one whole period behind it skips the lost deadlines (counted as ``missed``) instead of
-  running a burst of catch-up cycles.
+1. sleep to the absolute CLOCK_MONOTONIC deadline (``clock_nanosleep(TIMER_ABSTIME)``,
+   :class:`hsa_rig.target.rt.Sleeper`): computation time never accumulates into drift;
+2. the boundary: an ``estop`` request in the header (urgent channel, never queued behind anything)
+   trips first; then the commands decoded in the previous period's slack are applied in order by
+   ``Cycle.apply`` and their results queued to the outbox;
+3. ``Cycle.step``: read, control, safety, write; the row goes into the telemetry ring;
+4. the header is updated (mode, seq, heartbeat, timing), events go to the outbox;
+5. slack: at most one inbox record is decoded for the next boundary, a status snapshot every
+   ``snapshot_every`` cycles, and the communication process's heartbeat is checked.
+
+Lateness (start minus deadline) and TET (boundary + step + ring write) are measured every cycle, put
+in the shared windows (their percentiles are computed by the communication process) and in the row.
+
+Supervision. While ARMED or RUNNING: no heartbeat from the communication process for
+``comms_timeout`` trips fault ``comms_lost`` (valve to null); ``overrun_max`` missed deadlines within
+``overrun_window`` cycles trip ``overrun`` (a cycle starting more than one period late, and every
+deadline skipped to realign, is a miss; in IDLE they are counted only). A loop more than a whole
+period behind skips the lost deadlines instead of running a burst of catch-up cycles.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import queue
-import threading
-import time
+import pickle
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from hsa_rig.target import rt
+from hsa_rig.target.commands import Command, Disarm, Result
 from hsa_rig.target.cycle import Cycle, Mode
-
-log = logging.getLogger("hsa.target.loop")
-
-STATS_WINDOW = 4096  # cycles in the lateness/TET percentile window (~4 s at 1 kHz)
+from hsa_rig.target.shm import STATS_WINDOW, Shm, W
 
 
-class TelemetryRing:
-    """Preallocated ring of telemetry rows (float64, TELEMETRY_FIELDS order, plus one last column: the
-    CLOCK_MONOTONIC time in s at which the sample's cycle started), one writer (the loop), one reader
-    (the publisher). ``head`` counts rows ever written; the reader keeps its own tail."""
+class Envelope:
+    """What crosses the inbox: a command with the id its answer carries back."""
 
-    def __init__(self, capacity: int = 1 << 14) -> None:
-        self.capacity = int(capacity)
-        self.buf = np.zeros((self.capacity, len(TELEMETRY_FIELDS) + 1), dtype=np.float64)
-        self.head = 0
+    __slots__ = ("id", "cmd")
 
-    def write(self, row: tuple, t_mono: float = math.nan) -> None:
-        self.buf[self.head % self.capacity] = (*row, t_mono)
-        self.head += 1  # published after the row is complete (a single int store under the GIL)
+    def __init__(self, id: int, cmd: Command) -> None:
+        self.id, self.cmd = id, cmd
 
-    def read(self, tail: int, max_rows: int | None = None) -> tuple[np.ndarray, int, int]:
-        """Rows ``tail .. head-1`` (at most ``max_rows``) as a copy -> (block, new_tail, lost).
-
-        ``lost`` rows were overwritten before the reader got to them (the seq gap shows it too).
-        """
-        head = self.head
-        lost = 0
-        if head - tail > self.capacity - 64:  # keep a margin: the writer may be inside buf[head]
-            new_tail = head - (self.capacity - 64)
-            lost, tail = new_tail - tail, new_tail
-        if max_rows is not None:
-            head = min(head, tail + max_rows)
-        if head <= tail:
-            return self.buf[:0].copy(), tail, lost
-        idx = np.arange(tail, head) % self.capacity
-        return self.buf[idx], head, lost  # fancy indexing copies
+    def __reduce__(self):
+        return (Envelope, (self.id, self.cmd))
 
 
-class _Cmd:
-    __slots__ = ("fn", "done", "result", "error")
-
-    def __init__(self, fn: Callable[[Cycle], Any]) -> None:
-        self.fn = fn
-        self.done = threading.Event()
-        self.result: Any = None
-        self.error: BaseException | None = None
-
-
-class LoopStopped(RuntimeError):
-    """The loop is not running; the command was not applied."""
+# outbox record kinds: ("result", id, Result) | ("event", Event) | ("snapshot", dict)
 
 
 class Loop:
-    """Runs ``cycle`` at ``rate_hz`` in its own thread (:meth:`start`) or the caller's (:meth:`run`)."""
+    """Runs ``cycle`` at ``rate_hz`` against ``shm`` until the header's SHUTDOWN word is set or
+    :meth:`stop` is called. ``hal_stats``: what the status snapshot reports of the backend."""
 
-    def __init__(self, cycle: Cycle, rate_hz: float, overrun_window: int = 1000, overrun_max: int = 50,
-                 ring: TelemetryRing | None = None, priority: int = 0, cpu: int | None = None,
-                 freeze_gc: bool = True) -> None:
+    def __init__(self, cycle: Cycle, shm: Shm, rate_hz: float, overrun_window: int = 1000,
+                 overrun_max: int = 50, comms_timeout: float = 0.5, snapshot_every: int = 100,
+                 status_extra: Callable[[], dict] | None = None) -> None:
         self.cycle = cycle
+        self.shm = shm
         self.rate_hz = float(rate_hz)
         self.period_ns = round(1e9 / self.rate_hz)
         self.overrun_window = int(overrun_window)
         self.overrun_max = int(overrun_max)
-        self.ring = ring if ring is not None else TelemetryRing()
-        self.priority = int(priority)
-        self.cpu = cpu
-        self.freeze_gc = freeze_gc
-        self.commands: queue.SimpleQueue[_Cmd] = queue.SimpleQueue()
-        self.events: queue.SimpleQueue[tuple[float, str, str]] = queue.SimpleQueue()
-        # statistics (written by the loop thread only)
-        self.lateness_us = np.zeros(STATS_WINDOW)
-        self.tet_us = np.zeros(STATS_WINDOW)
+        self.comms_timeout_cycles = max(1, round(comms_timeout * self.rate_hz))
+        self.snapshot_every = int(snapshot_every)
+        self.status_extra = status_extra
         self.cycles = 0
-        self.overruns = 0  # cycles started more than one period late
-        self.missed = 0  # deadlines skipped to realign
-        self.max_lateness_us = 0.0
-        self.max_tet_us = 0.0
-        self._miss_at = np.full(max(1, self.overrun_max), -(1 << 62), dtype=np.int64)  # cycle of each miss
+        self.overruns = 0
+        self.missed = 0
+        self._miss_at = np.full(max(1, self.overrun_max), -(1 << 62), dtype=np.int64)
         self._miss_i = 0
         self._late_event_k = -(1 << 62)
-        self.rt: dict[str, str] = {}
-        self.running = threading.Event()
-        self.finished = threading.Event()
+        self._pending: list[Envelope] = []
+        self._estop_seen = int(shm.words[W.ESTOP_REQ])
+        self._comms_beat = int(shm.words[W.COMMS_BEAT])
+        self._comms_beat_k = 0
         self._stop = False
-        self._thread: threading.Thread | None = None
-        self.error: BaseException | None = None
         self.before_step: Callable[[Cycle], None] | None = None  # test hook (forced slow cycles)
+        self.outbox_full = 0  # records dropped because the outbox was full (comms not reading)
 
-    # --- commands ------------------------------------------------------------------------------
-
-    def call(self, fn: Callable[[Cycle], Any], timeout: float = 2.0) -> Any:
-        """Run ``fn(cycle)`` in the loop thread at the next cycle boundary; return its result or
-        re-raise its exception here. Raises LoopStopped if the loop is not running, TimeoutError if
-        it did not answer (the command may still be applied later: the caller says so)."""
-        if not self.running.is_set() or self._stop:
-            raise LoopStopped("the control loop is not running")
-        c = _Cmd(fn)
-        self.commands.put(c)
-        if not c.done.wait(timeout):
-            raise TimeoutError(f"the control loop did not take the command within {timeout:g} s")
-        if c.error is not None:
-            raise c.error
-        return c.result
-
-    def post(self, fn: Callable[[Cycle], Any]) -> None:
-        """Queue ``fn(cycle)`` for the next boundary without waiting (e.g. a trip from a callback)."""
-        self.commands.put(_Cmd(fn))
-
-    def _drain(self) -> None:
-        cq = self.commands
-        while True:
-            try:
-                c = cq.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                c.result = c.fn(self.cycle)
-            except BaseException as exc:  # handed back to the caller; the loop keeps its period
-                c.error = exc
-            c.done.set()
-
-    # --- the loop ------------------------------------------------------------------------------
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self.run, name="hsa-loop", daemon=True)
-        self._thread.start()
-        if not self.running.wait(5.0):
-            raise RuntimeError("the control loop did not start")
-        t_end = time.monotonic() + 1.0
-        while self.cycles < 1 and time.monotonic() < t_end:  # one reading exists before any command
-            time.sleep(0.001)
-
-    def stop(self, timeout: float = 5.0) -> None:
-        """Ask the loop to end; it disarms (valve to null) in its last cycle. Waits for it."""
+    def stop(self) -> None:
+        """Ask the loop to end (e.g. from a signal handler); it disarms in its last cycle."""
         self._stop = True
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout)
+
+    # --- outbox ----------------------------------------------------------------------------------
+
+    def _post(self, rec: tuple) -> None:
+        if not self.shm.outbox.put(pickle.dumps(rec, protocol=pickle.HIGHEST_PROTOCOL)):
+            self.outbox_full += 1
+
+    def snapshot(self) -> dict[str, Any]:
+        """What the status needs that is not in the header: posted every ``snapshot_every`` cycles."""
+        c = self.cycle
+        traj = None
+        if c.loaded_info is not None:
+            traj = {k: v for k, v in c.loaded_info.items() if k != "peaks"}
+            traj["progress"] = c.progress()
+        snap = {"k": c.k, "t": c.t, "state": c.mode.name, "fault": c.fault, "fault_detail": c.fault_detail,
+                **c.gains_fields(), "trajectory": traj, "hal": c.hal.stats.as_dict(),
+                "outbox_full": self.outbox_full}
+        if self.status_extra is not None:
+            snap.update(self.status_extra())
+        return snap
+
+    # --- supervision -----------------------------------------------------------------------------
 
     def _miss(self, k: int, n: int = 1) -> None:
-        """Record ``n`` missed deadlines at cycle ``k``; trip ``overrun`` per the policy.
-
-        The policy window holds misses of a rig under control only: in IDLE the valve is at null
-        already, and a latched fault (or a history that trips the first cycle after arm) would only
-        make the operator reset after a VM stall. The ``missed``/``overruns`` counters count all.
-        """
+        """Record ``n`` missed deadlines at cycle ``k``; trip ``overrun`` per the policy (only a rig
+        under control counts: in IDLE the valve is at null already)."""
         if self.cycle.mode not in (Mode.ARMED, Mode.RUNNING):
             return
         for _ in range(n):
             i = self._miss_i
-            oldest = int(self._miss_at[i])  # the miss overrun_max misses ago
+            oldest = int(self._miss_at[i])
             self._miss_at[i] = k
             self._miss_i = (i + 1) % len(self._miss_at)
             if k - oldest < self.overrun_window:
                 self.cycle.trip("overrun", f"{self.overrun_max} missed deadlines within "
                                            f"{self.overrun_window} cycles")
 
-    def setup_rt(self) -> dict[str, str]:
-        """RT steps for the calling (loop) thread, each logged as done or why not."""
-        steps = {
-            "sched_fifo": rt.sched_fifo(self.priority),
-            "cpu_affinity": rt.pin_cpu(self.cpu),
-            "timer_slack": rt.timer_slack(1),
-        }
-        if self.freeze_gc:
-            steps["gc_freeze"] = rt.freeze_gc()
-        return steps
+    def _boundary(self) -> None:
+        words, cycle = self.shm.words, self.cycle
+        req = int(words[W.ESTOP_REQ])
+        if req != self._estop_seen:
+            self._estop_seen = req
+            cycle.trip("estop", self.shm.reason() or "emergency stop commanded by the operator")
+            words[W.ESTOP_SEQ] = cycle.k
+            words[W.ESTOP_ACK] = req
+        if self._pending:
+            results = []
+            for env in self._pending:
+                try:
+                    res = cycle.apply(env.cmd)
+                except Exception as exc:  # a bug in a handler: refuse, keep the period
+                    res = Result.refused("internal", f"{type(exc).__name__}: {exc}")
+                if env.id:
+                    results.append(("result", env.id, res))
+            self._pending.clear()
+            # what the commands did, before their answers: a caller that reads the status or the
+            # events after its answer sees the change
+            for e in cycle.events:
+                self._post(("event", e))
+            cycle.events.clear()
+            self._post(("snapshot", self.snapshot()))
+            for r in results:
+                self._post(r)
+
+    def _slack(self, k: int) -> None:
+        shm = self.shm
+        if shm.inbox.pending():
+            raw = shm.inbox.get()
+            try:
+                env = pickle.loads(raw)
+                if not isinstance(env, Envelope):
+                    raise TypeError(f"inbox record is a {type(env).__name__}, not an Envelope")
+                self._pending.append(env)
+            except Exception as exc:  # never from the network: only the comms process writes here
+                self._post(("event", _bad_record(self.cycle.t, exc)))
+        beat = int(shm.words[W.COMMS_BEAT])
+        if beat != self._comms_beat:
+            self._comms_beat, self._comms_beat_k = beat, k
+        elif k - self._comms_beat_k > self.comms_timeout_cycles and \
+                self.cycle.mode in (Mode.ARMED, Mode.RUNNING):
+            self.cycle.trip("comms_lost", f"no heartbeat from the communication process for "
+                                          f"{self.comms_timeout_cycles / self.rate_hz:g} s")
+            self._comms_beat_k = k
+        if self.snapshot_every and k % self.snapshot_every == 0:
+            self._post(("snapshot", self.snapshot()))
+
+    # --- the loop ------------------------------------------------------------------------------
 
     def run(self) -> None:
-        try:
-            self.rt.update(self.setup_rt())
-            self._run()
-        except BaseException as exc:
-            self.error = exc
-            log.exception("control loop failed")
-            try:
-                self.cycle.hal.null()
-            except Exception:
-                log.exception("valve null failed")
-        finally:
-            if self.freeze_gc:
-                rt.thaw_gc()
-            self.running.clear()
-            self.finished.set()
-
-    def _run(self) -> None:
-        cycle, ring = self.cycle, self.ring
+        cycle, shm = self.cycle, self.shm
+        words, ring = shm.words, shm.ring
+        cap = shm.layout.ring_rows
+        lat_w, tet_w = shm.lateness_us, shm.tet_us
+        Wn = STATS_WINDOW
         period = self.period_ns
         sleeper = rt.Sleeper()
         now = rt.now_ns
-        lat_w, tet_w = self.lateness_us, self.tet_us
-        W = STATS_WINDOW
         events = cycle.events
         tet_prev = 0.0
+        max_late = max_tet = 0
+        self._comms_beat_k = 0
         deadline = now()
-        self.running.set()
-        while not self._stop:
+        self._post(("snapshot", self.snapshot()))
+        words[W.READY] = 1
+        while not self._stop and not words[W.SHUTDOWN]:
             sleeper.until(deadline)
             start = now()
-            late = (start - deadline) * 1e-3  # us
-            self._drain()
+            late_ns = start - deadline
+            late = late_ns * 1e-3  # us
+            self._boundary()
             if self.before_step is not None:
                 self.before_step(cycle)
             row = cycle.step(late, tet_prev)
-            ring.write(row, start * 1e-9)
+            head = int(words[W.TEL_HEAD])
+            ring[head % cap, :-1] = row
+            ring[head % cap, -1] = start * 1e-9
+            words[W.TEL_HEAD] = head + 1
+            k = cycle.k
+            words[W.MODE] = int(cycle.mode)
+            words[W.SEQ] = k - 1
             if events:
                 for e in events:
-                    self.events.put(e)
+                    self._post(("event", e))
                 events.clear()
+                self._post(("snapshot", self.snapshot()))
             end = now()
-            tet = (end - start) * 1e-3
-            i = self.cycles % W
+            tet_ns = end - start
+            tet = tet_ns * 1e-3
+            i = self.cycles % Wn
             lat_w[i] = late
             tet_w[i] = tet
             self.cycles += 1
-            if late > self.max_lateness_us:
-                self.max_lateness_us = late
-            if tet > self.max_tet_us:
-                self.max_tet_us = tet
+            words[W.RT_BEAT] = self.cycles
+            if late_ns > max_late:
+                max_late = late_ns
+                words[W.MAX_LATE_NS] = late_ns
+            if tet_ns > max_tet:
+                max_tet = tet_ns
+                words[W.MAX_TET_NS] = tet_ns
             tet_prev = tet
-            k = cycle.k
-            if late * 1e3 > period:
+            if late_ns > period:
                 self.overruns += 1
+                words[W.OVERRUNS] = self.overruns
                 self._miss(k)
                 if k - self._late_event_k >= 1000:  # at most one such event per 1000 cycles
                     self._late_event_k = k
-                    self.events.put((cycle.t, "info", f"cycle {k - 1} started {late:.0f} us late"))
+                    self._post(("event", _info(cycle.t, f"cycle {k - 1} started {late:.0f} us late")))
+            self._slack(k)
             deadline += period
-            behind = end - deadline
+            behind = now() - deadline
             if behind >= period:  # more than a whole period behind: skip the lost deadlines
                 m = behind // period
                 deadline += m * period
                 self.missed += m
+                words[W.MISSED] = self.missed
                 self._miss(k, int(min(m, len(self._miss_at))))
-        # last act: valve to null, state IDLE (a FAULT stays latched), and one final IDLE/FAULT cycle
-        # so that the D/A is written with 0 V and the telemetry's last row shows it
+        self._finish(tet_prev)
+
+    def _finish(self, tet_prev: float) -> None:
+        """Last act: valve to null, state IDLE (a FAULT stays latched), one final cycle so that the
+        D/A is written with 0 V and the telemetry's last row shows it; queued commands refused."""
+        cycle, shm = self.cycle, self.shm
         if cycle.mode in (Mode.ARMED, Mode.RUNNING):
-            cycle.disarm()
+            cycle.apply(Disarm())
         cycle.hal.null()
-        self._drain_refuse()
-        ring.write(cycle.step(0.0, tet_prev), now() * 1e-9)
+        self._refuse_pending()
+        row = cycle.step(0.0, tet_prev)
+        head = int(shm.words[W.TEL_HEAD])
+        cap = shm.layout.ring_rows
+        shm.ring[head % cap, :-1] = row
+        shm.ring[head % cap, -1] = rt.now_ns() * 1e-9
+        shm.words[W.TEL_HEAD] = head + 1
+        shm.words[W.MODE] = int(cycle.mode)
+        shm.words[W.SEQ] = cycle.k - 1
         cycle.hal.null()
-        for e in events:
-            self.events.put(e)
-        events.clear()
-        self._drain_refuse()
+        for e in cycle.events:
+            self._post(("event", e))
+        cycle.events.clear()
+        self._refuse_pending()
+        self._post(("snapshot", self.snapshot()))
 
-    def _drain_refuse(self) -> None:
-        while True:
+    def _refuse_pending(self) -> None:
+        while self.shm.inbox.pending():
+            raw = self.shm.inbox.get()
             try:
-                c = self.commands.get_nowait()
-            except queue.Empty:
-                return
-            c.error = LoopStopped("the control loop stopped before the command was applied")
-            c.done.set()
-
-    # --- statistics (any thread) ---------------------------------------------------------------
-
-    def stats(self) -> dict[str, Any]:
-        """Loop statistics for the status map: percentiles over the last STATS_WINDOW cycles."""
-        n = min(self.cycles, STATS_WINDOW)
-        lat = self.lateness_us[:n].copy()
-        tet = self.tet_us[:n].copy()
-        return {
-            "rate_hz": self.rate_hz,
-            "cycles": self.cycles,
-            "lateness_us": _pcts(lat, self.max_lateness_us),
-            "tet_us": _pcts(tet, self.max_tet_us),
-            "overruns": self.overruns,
-            "missed": self.missed,
-        }
+                self._pending.append(pickle.loads(raw))
+            except Exception:
+                continue
+        for env in self._pending:
+            self._post(("result", env.id, Result.refused(
+                "bad_state", "the control loop stopped before the command was applied")))
+        self._pending.clear()
 
 
-def _pcts(x: np.ndarray, overall_max: float) -> dict[str, float]:
-    """p50/p99/p999 of the window; ``max`` since start."""
+def _info(t: float, text: str):
+    from hsa_rig.target.commands import Event
+
+    return Event(t, "info", text)
+
+
+def _bad_record(t: float, exc: Exception):
+    return _info(t, f"inbox: a record could not be decoded ({type(exc).__name__}: {exc})")
+
+
+def pcts(x: np.ndarray, overall_max: float) -> dict[str, float]:
+    """p50/p99/p999 of a window; ``max`` since start (NaN for an empty window)."""
     if len(x) == 0:
         return {"p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan}
     p = np.percentile(x, [50, 99, 99.9])

@@ -1,18 +1,18 @@
-"""Off-loop publishing: telemetry batches from the loop's ring, status at ~5 Hz, events.
+"""Publishing in the communication process: telemetry batches from the shared ring, status at
+~5 Hz, events.
 
 One thread (:class:`Publisher`) wakes every ``batch_s`` (10 ms: a sample waits at most that long
-for its batch, which keeps sample-to-host latency under the 20 ms goal), copies the rows the loop wrote since
-its last visit out of the preallocated ring, packs them as one columnar batch (protocol v1) and hands
-the bytes to ``put_telemetry``. The loop never waits for it: if the publisher falls behind by more
-than the ring (16 s at 1 kHz) the oldest rows are lost, counted in ``lost`` and visible as a seq gap.
+for its batch, which keeps sample-to-host latency under the 20 ms goal), copies the rows the
+real-time process wrote since its last visit out of the shared ring (target/shm.py), packs them as
+one columnar batch (protocol v1) and hands the bytes to ``put_telemetry``. The loop never waits for
+it: if the publisher falls behind by more than the ring (16 s at 1 kHz) the oldest rows are lost,
+counted in ``lost`` and visible as a seq gap.
 The ``put_*`` callables are zenoh publishers' ``put`` in the daemon and plain functions in tests.
 """
 
 from __future__ import annotations
 
-import gc
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -20,7 +20,9 @@ from collections.abc import Callable
 from hsa_rig.protocol.codec import encode
 from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from hsa_rig.protocol.messages import INT_FIELDS, SCHEMA_VERSION, make_event
-from hsa_rig.target.loop import Loop
+from hsa_rig.target.commands import Event
+from hsa_rig.target.rtlink import EventQueue
+from hsa_rig.target.shm import Shm
 
 log = logging.getLogger("hsa.target.telemetry")
 
@@ -42,17 +44,24 @@ def batch_payload(rig_id: str, block) -> bytes:
 
 
 class Publisher:
-    """Batches telemetry, publishes status and events, off the loop's path."""
+    """Batches telemetry from the shared ring, publishes status and events, in the communication
+    process. ``events`` is the ordered event queue (target/rtlink.py) fed by the real-time process
+    and by this process's threads; ``on_fault(event)`` is called for every fault event (the daemon
+    writes the black box there)."""
 
-    def __init__(self, loop: Loop, rig_id: str, put_telemetry: Callable[[bytes], None],
+    def __init__(self, shm: Shm, events: EventQueue, rig_id: str, put_telemetry: Callable[[bytes], None],
                  put_status: Callable[[bytes], None], put_event: Callable[[bytes], None],
                  status: Callable[[], dict], batch_s: float = 0.01, status_s: float = 0.2,
-                 gc_every_s: float = 1.0) -> None:
-        self.loop = loop
+                 on_fault: Callable[[Event], None] | None = None, clock: Callable[[], float] | None = None
+                 ) -> None:
+        self.shm = shm
+        self.events = events
         self.rig_id = rig_id
         self.put_telemetry, self.put_status, self.put_event = put_telemetry, put_status, put_event
         self.status = status
-        self.batch_s, self.status_s, self.gc_every_s = batch_s, status_s, gc_every_s
+        self.batch_s, self.status_s = batch_s, status_s
+        self.on_fault = on_fault
+        self.clock = clock or (lambda: 0.0)
         self.tail = 0
         self.lost = 0
         self.batches = 0
@@ -60,10 +69,9 @@ class Publisher:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    # events from any thread (commands, liveliness); loop events come through loop.events
     def emit(self, kind: str, text: str, **extra) -> None:
-        # the loop's own queue, so that events keep the order in which they happened
-        self.loop.events.put((self.loop.cycle.t, kind, text, extra))
+        """An event of this process (commands, liveliness), in order with the loop's."""
+        self.events.put(Event(self.clock(), kind, text, extra.pop("fault", None), extra))
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="hsa-publisher", daemon=True)
@@ -81,7 +89,7 @@ class Publisher:
 
     def _flush_telemetry(self) -> None:
         while True:
-            block, self.tail, lost = self.loop.ring.read(self.tail, max_rows=1000)
+            block, self.tail, lost = self.shm.read_rows(self.tail, max_rows=1000)
             if lost:
                 self.lost += lost
                 log.warning("telemetry: %d samples overwritten before publication", lost)
@@ -95,26 +103,20 @@ class Publisher:
             if len(block) < 1000:
                 return
 
-    def _event(self, t: float, kind: str, text: str, **extra) -> None:
-        """Publish one event; ``t`` is when it happened on the cycle clock."""
-        msg = make_event(self.event_seq, t, kind, text, **extra)
-        self.event_seq += 1
-        log.info("event %s: %s", kind, text)
-        try:
-            self.put_event(encode(msg))
-        except Exception:
-            log.exception("event put failed")
-
     def _flush_events(self) -> None:
-        q = self.loop.events
-        while True:
+        for e in self.events.drain():
+            msg = make_event(self.event_seq, e.t, e.kind, e.text, **e.fields())
+            self.event_seq += 1
+            log.info("event %s: %s", e.kind, e.text)
             try:
-                e = q.get_nowait()
-            except queue.Empty:
-                break
-            kind, text = e[1], e[2]
-            extra = e[3] if len(e) > 3 else ({"fault": text.split(":", 1)[0]} if kind == "fault" else {})
-            self._event(e[0], kind, text, **extra)
+                self.put_event(encode(msg))
+            except Exception:
+                log.exception("event put failed")
+            if e.kind == "fault" and self.on_fault is not None:
+                try:
+                    self.on_fault(e)
+                except Exception:
+                    log.exception("fault handler failed")
 
     def publish_status(self) -> None:
         try:
@@ -125,7 +127,6 @@ class Publisher:
     def _run(self) -> None:
         next_t = time.monotonic()
         next_status = next_t
-        next_gc = next_t + self.gc_every_s
         while not self._stop.is_set():
             next_t += self.batch_s
             d = next_t - time.monotonic()
@@ -139,10 +140,5 @@ class Publisher:
             if now >= next_status:
                 next_status = now + self.status_s
                 self.publish_status()
-            if now >= next_gc and not gc.isenabled():
-                # the loop froze the collector; young garbage is collected here, off the loop (a
-                # gen-0 pass over a few hundred objects takes tens of microseconds)
-                next_gc = now + self.gc_every_s
-                gc.collect(0)
         self.flush()
         self.publish_status()

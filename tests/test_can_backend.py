@@ -16,6 +16,7 @@ import time
 import uuid
 
 import can
+import cycles
 import numpy as np
 import pytest
 from hsa_rig.drivers.can import codec as C
@@ -223,7 +224,7 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     rig, node, be = rig_node
     cyc = Cycle(be, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
     cyc.step()
-    cyc.arm()
+    cycles.arm(cyc)
     for _ in range(3):
         cyc.step()
     assert cyc.mode == Mode.ARMED
@@ -237,9 +238,9 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     time.sleep(0.1)
     assert node.commands[-1].u == 0.0 and node.commands[-1].mode == C.MODE_NULL
     node.script = node.good
-    cyc.reset()
+    cycles.reset(cyc)
     cyc.step()
-    cyc.arm()
+    cycles.arm(cyc)
     cyc.step()
     assert cyc.mode == Mode.ARMED
 
@@ -247,7 +248,7 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
 def _run_experiment(hal, rig, step_hook=None) -> np.ndarray:
     """ASTSMC on exp-40mm-5hz through the real Cycle; returns the tracking error after the fade-in."""
     traj = load_trajectory("exp-40mm-5hz")
-    c = Cycle(hal, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt, fade_in=traj.fade_in)
+    c = Cycle(hal, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
     step = step_hook or (lambda: c.step())
 
     def one():
@@ -255,10 +256,10 @@ def _run_experiment(hal, rig, step_hook=None) -> np.ndarray:
 
     for _ in range(50):
         one()
-    c.arm()
+    cycles.arm(c)
     for _ in range(200):
         one()
-    c.start(traj)
+    cycles.start(c, traj)
     es = []
     while c.mode == Mode.RUNNING:
         one()

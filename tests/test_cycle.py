@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import cycles
 import numpy as np
 import pytest
 from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.target.commands import SetTrajectory, Start
 from hsa_rig.target.control import load_gains, make_controller
 from hsa_rig.target.control.trajectory import Sine
-from hsa_rig.target.cycle import Cycle, Landing, Mode, StateError
+from hsa_rig.target.cycle import Cycle, Landing, Mode
 from hsa_rig.target.safety import Safety
 
 
@@ -34,16 +36,17 @@ def test_landing_is_continuous_and_comes_to_rest() -> None:
 def _cycle() -> Cycle:
     rig = load_rig("bench")
     ctrl = make_controller("astsmc", rig, load_gains("bench", "astsmc"))
-    return Cycle(SimBackend(rig, seed=0), ctrl, Safety(rig), rig.dt, fade_in=0.25)
+    return Cycle(SimBackend(rig, seed=0), ctrl, Safety(rig), rig.dt)
 
 
 def test_run_end_and_stop_land_without_velocity_jump() -> None:
     c = _cycle()
-    with pytest.raises(StateError, match="only from ARMED"):
-        c.start(Sine(0.04, 5.0, duration=0.5))
+    c.apply(SetTrajectory(trajectory=Sine(0.04, 5.0, duration=0.5)))
+    r = c.apply(Start())
+    assert not r.ok and r.code == "bad_state" and "only from ARMED" in r.message
     c.step()
-    c.arm()
-    c.start(Sine(0.04, 5.0, duration=0.8))  # ends at x = 0 with v = 1.26 m/s
+    cycles.arm(c)
+    cycles.start(c, Sine(0.04, 5.0, duration=0.8), fade_in=0.25)  # ends at x = 0 with v = 1.26 m/s
     rows = [c.step() for _ in range(1200)]
     xd = np.array([r[3] for r in rows])
     state = np.array([r[2] for r in rows])
@@ -54,10 +57,10 @@ def test_run_end_and_stop_land_without_velocity_jump() -> None:
     y = np.array([r[4] for r in rows])
     assert abs(y[-1] - xd[-1]) < 1e-3
     # stop mid-run lands too
-    c.start(Sine(0.04, 5.0, duration=5.0))
+    cycles.start(c, Sine(0.04, 5.0, duration=5.0), fade_in=0.25)
     for _ in range(330):
         c.step()
-    c.stop()
+    cycles.stop(c)
     rows = [c.step() for _ in range(400)]
     xd = np.array([r[3] for r in rows])
     assert np.all(np.array([r[2] for r in rows]) == Mode.ARMED)
@@ -91,13 +94,12 @@ def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
     traj = Sine(0.04, 5.0, duration=1.0)
 
     def run(hal) -> float:
-        c = Cycle(hal, make_controller("astsmc", rig, load_gains("bench", "astsmc")), Safety(rig), rig.dt,
-                  fade_in=0.25)
+        c = Cycle(hal, make_controller("astsmc", rig, load_gains("bench", "astsmc")), Safety(rig), rig.dt)
         c.step()
-        c.arm()
+        cycles.arm(c)
         for _ in range(300):
             c.step()
-        c.start(traj)
+        cycles.start(c, traj, fade_in=0.25)
         e = [c.step()[5] for _ in range(1000)]
         assert c.fault is None
         e = np.array(e[300:])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cycles
 import pytest
 from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.hal import HAL, HALError, Reading
@@ -141,8 +142,8 @@ def test_closed_loop_through_the_real_cycle():
     b = SimBackend(BENCH, seed=1)
     cyc = Cycle(b, _P({"kp": 100.0}, DT, BENCH.valve.u_max), Safety(BENCH), DT)
     cyc.step()
-    cyc.arm()
-    cyc.start(_Step())
+    cycles.arm(cyc)
+    cycles.start(cyc, _Step())
     rows = [cyc.step() for _ in range(400)]
     assert cyc.mode == Mode.RUNNING
     assert b.plant.y == pytest.approx(0.01, abs=1e-3)  # P loop + load force: a small offset remains

@@ -1,154 +1,145 @@
-"""The target loop in-process (no zenoh): commands drained at cycle boundaries, gains_version at the
-right seq, the state machine through the command layer (incl. FAULT latch and reset), the overrun
-policy on forced slow cycles, stop leaving the valve at null, refusals changing nothing, the
-telemetry ring and batches. Real Cycle, real controllers, real sim backend; normal scheduling."""
+"""The real-time loop on the real shared memory, driven through the communication side's own classes
+(tests/rtharness.py), without zenoh: commands applied at cycle boundaries, gains_version at the
+right seq, the state machine through the verbs (incl. FAULT latch and reset), the urgent estop
+channel, the overrun policy on forced slow cycles, comms_lost, stop leaving the valve at null,
+refusals changing nothing, bounded inputs, the ring and batches. Real Cycle, real controllers, real
+sim backend; normal scheduling."""
 
 from __future__ import annotations
 
 import math
+import pickle
 import time
 
+import msgpack
 import numpy as np
 import pytest
 from hsa_rig import protocol as P
-from hsa_rig.drivers.config import load_rig
-from hsa_rig.drivers.sim.backend import SimBackend
 from hsa_rig.protocol.fields import FIELD_INDEX
-from hsa_rig.target.commands import Commands
-from hsa_rig.target.control import make_controller
-from hsa_rig.target.cycle import Cycle, Mode
-from hsa_rig.target.loop import Loop, TelemetryRing
-from hsa_rig.target.safety import Safety
+from hsa_rig.target.commands import Arm, Estop, Event, Result, SetGains, Start
+from hsa_rig.target.cycle import Mode
+from hsa_rig.target.shm import Layout, Shm, W
 from hsa_rig.target.telemetry import Publisher, batch_payload
+from rtharness import Harness
 
 SEQ, GV, STATE, U = FIELD_INDEX["seq"], FIELD_INDEX["gains_version"], FIELD_INDEX["state"], FIELD_INDEX["u"]
 
 
-def make_loop(rig_name: str = "bench", overrun_window: int = 1000, overrun_max: int = 1000) -> Loop:
-    rig = load_rig(rig_name)
-    hal = SimBackend(rig, seed=1)
-    cycle = Cycle(hal, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
-    return Loop(cycle, rig.loop.rate_hz, overrun_window, overrun_max, TelemetryRing(1 << 14), priority=0,
-                cpu=None, freeze_gc=False)
-
-
 @pytest.fixture
-def loop():
-    lp = make_loop()
-    lp.start()
-    yield lp
-    lp.stop()
+def h():
+    hh = Harness(overrun_window=1000, overrun_max=1000)
+    yield hh
+    hh.close()
 
 
-@pytest.fixture
-def cmds(loop):
-    ops = {"n": 1}
-    c = Commands(loop, load_rig("bench"), "rig1", "sim", "bench", operators=lambda: ops["n"])
-    c.ops = ops
-    return c
-
-
-def req(c: Commands, verb: str, **args) -> tuple[bool, dict]:
-    ok, payload = c.handle(verb, P.encode({"v": 1, **args}))
-    return ok, P.decode(payload)
-
-
-def rows(loop: Loop, upto: int) -> np.ndarray:
-    """Telemetry rows 0..upto-1 out of the ring (waits for them)."""
-    t_end = time.monotonic() + 5
-    while loop.ring.head < upto and time.monotonic() < t_end:
-        time.sleep(0.01)
-    block, _, lost = loop.ring.read(0, max_rows=upto)
-    assert lost == 0
-    return block
-
-
-def test_gain_change_lands_between_two_cycles(loop, cmds):
-    ok, r = req(cmds, "gains", gains={"k1": 80000.0})
+def test_gain_change_lands_between_two_cycles(h):
+    ok, r = h.req("gains", gains={"k1": 80000.0})
     assert ok, r
     k = r["applied_at_seq"]
     assert r["gains_version"] == 1 and r["gains"]["k1"] == 80000.0
-    b = rows(loop, k + 5)
+    b = h.rows(k + 5)
     assert b[k - 1, SEQ] == k - 1 and b[k - 1, GV] == 0
     assert b[k, SEQ] == k and b[k, GV] == 1
-    assert np.all(b[: k, GV] == 0) and np.all(b[k:, GV] == 1)
-    ok, r2 = req(cmds, "gains", gains={"k2": 500.0})
+    assert np.all(b[:k, GV] == 0) and np.all(b[k:, GV] == 1)
+    ok, r2 = h.req("gains", gains={"k2": 500.0})
     assert r2["gains_version"] == 2 and r2["applied_at_seq"] > k and r2["gains"]["k1"] == 80000.0
 
 
-def test_commands_run_at_the_boundary_in_the_loop_thread(loop):
-    import threading
-
-    seen = []
-    for _ in range(5):
-        seen.append(loop.call(lambda c: (c.k, threading.current_thread().name, loop.ring.head)))
-    for k, name, head in seen:
-        assert name == "hsa-loop"
-        assert head == k  # every row before k is written, none after: between two cycles
-    ks = [s[0] for s in seen]
-    assert ks == sorted(ks)
+def test_commands_are_data_that_cross_the_mailbox_and_return_typed_results(h):
+    for cmd in (SetGains(gains={"k1": 70000.0}), Arm(), Estop(reason="x"), Start()):
+        assert pickle.loads(pickle.dumps(cmd)) == cmd
+    res = h.link.call(SetGains(gains={"k1": 70000.0}))
+    assert isinstance(res, Result) and res.ok and res.fields["gains"]["k1"] == 70000.0
+    res = h.link.call(Start())
+    assert not res.ok and res.code == "bad_state" and "ARMED" in res.message
+    res = h.link.call(SetGains(gains={"nope": 1.0}))
+    assert not res.ok and res.code == "bad_value"
 
 
-def test_state_machine_through_commands(loop, cmds):
-    c = loop.cycle
-    ok, r = req(cmds, "start")
+def test_state_machine_through_commands(h):
+    c = h.cycle
+    ok, r = h.req("start")
     assert not ok and r["error"] == "bad_state"
-    ok, r = req(cmds, "arm")
+    ok, r = h.req("arm")
     assert ok and r["state"] == "ARMED"
-    ok, r = req(cmds, "start")
+    ok, r = h.req("start")
     assert not ok and r["error"] == "bad_state" and "trajectory" in r["message"]
-    ok, r = req(cmds, "trajectory", preset="step-10mm")
+    ok, r = h.req("trajectory", preset="step-10mm")
     assert ok, r
     assert r["feasibility"]["ok"] and r["trajectory"]["name"] == "step-10mm"
-    ok, r = req(cmds, "controller", name="pid")
+    ok, r = h.req("controller", name="pid")
     assert not ok and r["error"] == "bad_state"  # only while IDLE
-    ok, r = req(cmds, "start")
+    ok, r = h.req("start")
     assert ok and r["state"] == "RUNNING"
-    ok, r = req(cmds, "trajectory", preset="step-10mm")
+    ok, r = h.req("trajectory", preset="step-10mm")
     assert not ok and r["error"] == "bad_state"  # not while RUNNING
-    time.sleep(0.05)
-    st = cmds.status()
+    assert h.wait(lambda: h.verbs.status()["trajectory"]["progress"] > 0)
+    st = h.verbs.status()
     assert st["state"] == "RUNNING" and 0 < st["trajectory"]["progress"] < 1
-    ok, r = req(cmds, "stop")
+    ok, r = h.req("stop")
     assert ok and r["state"] == "ARMED"
-    ok, r = req(cmds, "estop", reason="test")
+    ok, r = h.req("estop", reason="test")
     assert ok and r["state"] == "FAULT" and r["fault"] == "estop"
-    time.sleep(0.01)
-    assert c.mode == Mode.FAULT and loop.cycle.hal.u == 0.0
+    assert c.mode == Mode.FAULT and h.hal.u == 0.0
     for verb in ("arm", "start", "stop", "disarm"):
-        ok, r = req(cmds, verb)
+        ok, r = h.req(verb)
         assert not ok and r["error"] == "bad_state", verb  # FAULT latches
     assert c.mode == Mode.FAULT
-    ok, r = req(cmds, "reset")
+    ok, r = h.req("reset")
     assert ok and r["state"] == "IDLE" and c.fault is None
-    ok, r = req(cmds, "controller", name="pid")
+    ok, r = h.req("controller", name="pid")
     assert ok and r["controller"] == "pid" and r["gains_version"] == 1  # first change of this loop
-    ok, r = req(cmds, "arm")
+    ok, r = h.req("arm")
     assert ok
-    ok, r = req(cmds, "disarm")
+    ok, r = h.req("disarm")
     assert ok and r["state"] == "IDLE"
 
 
-def test_trajectory_runs_to_its_end_and_holds(loop, cmds):
-    assert req(cmds, "trajectory", points={"t": [0.0, 0.05, 0.1], "x": [0.0, 0.001, 0.0]})[0]
-    assert req(cmds, "arm")[0]
-    assert req(cmds, "start")[0]
-    t_end = time.monotonic() + 3
-    while loop.cycle.mode == Mode.RUNNING and time.monotonic() < t_end:
-        time.sleep(0.01)
-    assert loop.cycle.mode == Mode.ARMED
+def test_events_are_typed_with_the_fault_as_a_field(h):
+    assert h.req("arm")[0]
+    assert h.req("estop", reason="because")[0]
+    evs: list = []
+    assert h.wait(lambda: evs.extend(h.events.drain()) or any(e.kind == "fault" for e in evs))
+    assert all(isinstance(e, Event) for e in evs)
+    f = [e for e in evs if e.kind == "fault"][0]
+    assert f.fault == "estop" and "because" in f.text and f.fields()["fault"] == "estop"
 
 
-def test_operator_required_to_arm(loop, cmds):
-    cmds.ops["n"] = 0
-    ok, r = req(cmds, "arm")
+def test_estop_is_answered_while_the_mailbox_is_busy(h):
+    """The urgent channel: estop trips at the next boundary even with the inbox full of work."""
+    assert h.req("arm")[0]
+    blob = SetGains(gains={"k1": 80000.0})
+    n = 0
+    while h.link.post(blob) and n < 2000:  # one decoded per cycle: a 2 s backlog
+        n += 1
+    t0 = time.monotonic()
+    r = h.link.estop("under load")
+    dt = time.monotonic() - t0
+    assert r["fault"] == "estop" and h.cycle.mode == Mode.FAULT and h.hal.u == 0.0
+    assert dt < 0.1, f"estop took {dt * 1e3:.1f} ms behind {n} queued commands"
+
+
+def test_trajectory_runs_to_its_end_and_holds(h):
+    assert h.req("trajectory", points={"t": [0.0, 0.05, 0.1], "x": [0.0, 0.001, 0.0]})[0]
+    assert h.req("arm")[0]
+    assert h.req("start")[0]
+    assert h.wait(lambda: h.cycle.mode != Mode.RUNNING)
+    assert h.cycle.mode == Mode.ARMED
+
+
+def test_operator_required_to_arm(h):
+    h.ops["n"] = 0
+    ok, r = h.req("arm")
     assert not ok and r["error"] == "bad_state" and "operator" in r["message"]
-    assert loop.cycle.mode == Mode.IDLE
+    assert h.cycle.mode == Mode.IDLE
 
 
-def test_refusals_change_nothing(loop, cmds):
-    c = loop.cycle
-    before = (c.mode, dict(c.controller.gains), c.gains_version, cmds.trajectory)
+def test_refusals_change_nothing(h):
+    c = h.cycle
+    before = (c.mode, dict(c.controller.gains), c.gains_version, c.loaded)
+    deep: dict = {"v": 1}
+    for _ in range(999):
+        deep = {"a": deep}
     bad = [
         ("gains", b"\xc1"), ("gains", None), ("gains", P.encode({"v": 2, "gains": {"k1": 1.0}})),
         ("gains", P.encode({"v": 1, "gains": {"k1": math.nan}})),
@@ -161,36 +152,46 @@ def test_refusals_change_nothing(loop, cmds):
         ("trajectory", P.encode({"v": 1, "spec": {"type": "points", "file": "/etc/passwd"}})),
         ("trajectory", P.encode({"v": 1, "spec": {"type": "sine", "amplitude": "0.5 m", "frequency": 1}})),
         ("start", P.encode({"v": 1})), ("reset", P.encode({"v": 1})), ("stop", P.encode({"v": 1})),
+        # bounded inputs: each refused with bad_value, never internal
+        ("trajectory", msgpack.packb(deep)),
+        ("trajectory", P.encode({"v": 1, "spec": {"type": "sine", "amplitude": "1 mm",
+                                                  "frequency": 1e308, "duration": "1 s"}})),
+        ("trajectory", P.encode({"v": 1, "spec": {"type": "sine", "amplitude": "1 mm", "frequency": 1,
+                                                  "duration": "1e5 s"}})),
+        ("trajectory", P.encode({"v": 1, "spec": {"type": "multisine", "duration": "2 s", "components": [
+            {"amplitude": "0.01 mm", "frequency": 1.0 + i * 1e-3} for i in range(200)]}})),
+        ("trajectory", b"\x81\xa1v\x01" + b"\x00" * (9 << 20)),
+        ("controller", P.encode({"v": 1, "name": "nosuch"})),
     ]
     codes = []
     for verb, payload in bad:
-        ok, out = cmds.handle(verb, payload)
+        ok, out = h.verbs.handle(verb, payload)
         assert not ok, verb
-        codes.append(P.decode(out)["error"])
-    assert codes == ["bad_payload", "bad_payload", "bad_version", "bad_value", "bad_value", "bad_value",
-                     "unknown_key", "bad_value", "bad_value", "bad_value", "bad_value", "infeasible",
-                     "bad_state", "bad_state", "bad_state"]
-    assert (c.mode, dict(c.controller.gains), c.gains_version, cmds.trajectory) == before
+        codes.append((verb, P.decode(out)["error"]))
+    assert [c for _, c in codes] == [
+        "bad_payload", "bad_payload", "bad_version", "bad_value", "bad_value", "bad_value",
+        "unknown_key", "bad_value", "bad_value", "bad_value", "bad_value", "infeasible",
+        "bad_state", "bad_state", "bad_state",
+        "bad_value", "bad_value", "bad_value", "bad_value", "bad_value", "bad_value"], codes
+    assert (c.mode, dict(c.controller.gains), c.gains_version, c.loaded) == before
 
 
 def test_infeasible_has_numbers_and_force_accepts():
-    lp = make_loop("paper")
-    lp.start()
+    h = Harness("paper")
     try:
-        c = Commands(lp, load_rig("paper"), "r", "sim", "paper")
-        ok, r = req(c, "trajectory", preset="paper-sine")
+        ok, r = h.req("trajectory", preset="paper-sine")
         assert not ok and r["error"] == "infeasible"
         assert "MPa" in r["message"] and "force" in r["message"]
-        ok, r = req(c, "trajectory", preset="paper-sine", force=True)
+        ok, r = h.req("trajectory", preset="paper-sine", force=True)
         assert ok and r["forced"] and not r["feasibility"]["ok"]
     finally:
-        lp.stop()
+        h.close()
 
 
 def test_overrun_policy_trips_on_forced_slow_cycles():
     # threshold well above what this VM's own stalls produce in normal scheduling (a 10 ms stall skips
     # ~10 deadlines); 40 forced slow cycles of 2.5 periods produce ~2 misses each
-    lp = make_loop(overrun_window=2000, overrun_max=30)
+    h = Harness(overrun_window=2000, overrun_max=30)
     slow = {"n": 0}
 
     def hook(c):
@@ -198,75 +199,105 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
             slow["n"] -= 1
             time.sleep(0.0025)  # 2.5 periods: the next cycle starts > 1 period late
 
-    lp.before_step = hook
-    lp.start()
+    h.loop.before_step = hook
     try:
         slow["n"] = 40  # a storm while IDLE is counted, not a fault: the valve is at null already
-        time.sleep(0.5)
-        assert lp.cycle.mode == Mode.IDLE and lp.missed + lp.overruns >= 30
-        assert lp.call(lambda c: c.arm() or c.mode) == Mode.ARMED
+        assert h.wait(lambda: slow["n"] == 0)
+        assert h.cycle.mode == Mode.IDLE and h.loop.missed + h.loop.overruns >= 30
+        assert h.link.call(Arm()).ok
         slow["n"] = 1  # one slow cycle: below the policy
-        time.sleep(0.3)
-        assert lp.cycle.mode == Mode.ARMED
-        assert lp.overruns + lp.missed >= 1
+        assert h.wait(lambda: slow["n"] == 0)
+        time.sleep(0.05)
+        assert h.cycle.mode == Mode.ARMED
         slow["n"] = 40
-        time.sleep(0.5)
-        assert lp.cycle.mode == Mode.FAULT and lp.cycle.fault == "overrun"
-        assert lp.cycle.hal.u == 0.0
-        b, _, _ = lp.ring.read(max(0, lp.ring.head - 5))
+        assert h.wait(lambda: h.cycle.mode == Mode.FAULT)
+        assert h.cycle.fault == "overrun" and h.hal.u == 0.0
+        time.sleep(0.02)
+        shm = h.link.shm
+        b, _, _ = shm.read_rows(max(0, int(shm.words[W.TEL_HEAD]) - 5))
         assert np.all(b[:, STATE] == Mode.FAULT) and np.all(b[:, U] == 0.0)
     finally:
-        lp.stop()
+        h.close()
 
 
-def test_stop_leaves_valve_at_null_and_idle(loop, cmds):
-    assert req(cmds, "trajectory", preset="exp-40mm-5hz")[0]
-    assert req(cmds, "arm")[0] and req(cmds, "start")[0]
-    time.sleep(0.2)
-    assert loop.cycle.hal.u != 0.0
-    loop.stop()
-    assert loop.finished.is_set()
-    assert loop.cycle.mode == Mode.IDLE and loop.cycle.hal.u == 0.0
-    with pytest.raises(RuntimeError):
-        loop.call(lambda c: None)
-
-
-def test_sigterm_handler_path_stops_the_loop_with_valve_null(loop, cmds):
-    """The daemon's SIGTERM handler sets its stop event; the main thread then calls loop.stop()."""
-    import signal
-    import threading
-
-    from hsa_rig.target.daemon import Daemon
-
-    stop = threading.Event()
-    fake = type("D", (), {"stop_event": stop, "request_stop": Daemon.request_stop})()
-    old = signal.signal(signal.SIGTERM, fake.request_stop)
+def test_comms_silence_trips_comms_lost_while_armed():
+    """The loop watches the comms heartbeat: silence for comms_timeout while ARMED trips comms_lost,
+    valve to null; in IDLE it trips nothing."""
+    h = Harness(comms_timeout=0.1)
     try:
-        assert req(cmds, "trajectory", preset="exp-40mm-5hz")[0]
-        assert req(cmds, "arm")[0] and req(cmds, "start")[0]
-        signal.raise_signal(signal.SIGTERM)
-        assert stop.wait(1.0)
-        loop.stop()
-        assert loop.cycle.hal.u == 0.0 and loop.cycle.mode == Mode.IDLE
+        h.link._stop.set()  # the link thread stops serving the outbox and beating
+        h.link._thread.join(1.0)
+        time.sleep(0.3)
+        assert h.cycle.mode == Mode.IDLE  # nothing to protect while IDLE
+        h.link.shm.words[W.COMMS_BEAT] += 1
+        ok = h.link.shm.inbox.put(pickle.dumps(__import__("hsa_rig.target.loop", fromlist=["Envelope"])
+                                               .Envelope(1, Arm())))
+        assert ok and h.wait(lambda: h.cycle.mode == Mode.ARMED)
+        t0 = time.monotonic()
+        assert h.wait(lambda: h.cycle.mode == Mode.FAULT, timeout=2.0)
+        dt = time.monotonic() - t0
+        assert h.cycle.fault == "comms_lost" and h.hal.u == 0.0
+        assert 0.08 < dt < 1.0, dt
     finally:
-        signal.signal(signal.SIGTERM, old)
+        h.close()
 
 
-def test_ring_overflow_is_counted_and_visible():
-    ring = TelemetryRing(256)
-    for k in range(1000):
-        ring.write((k,) + (0.0,) * (len(P.TELEMETRY_FIELDS) - 1))
-    block, tail, lost = ring.read(0)
-    assert tail == 1000 and lost == 1000 - (256 - 64) and block[0, SEQ] == lost
-    assert np.all(np.diff(block[:, SEQ]) == 1)
+def test_stop_leaves_valve_at_null_and_idle(h):
+    assert h.req("trajectory", preset="exp-40mm-5hz")[0]
+    assert h.req("arm")[0] and h.req("start")[0]
+    assert h.wait(lambda: h.hal.u != 0.0)
+    assert h.link.close() == 0
+    assert h.cycle.mode == Mode.IDLE and h.hal.u == 0.0
+    shm = h.link.shm
+    last = shm.read_rows(int(shm.words[W.TEL_HEAD]) - 1)[0]
+    assert last[0, STATE] == Mode.IDLE and last[0, U] == 0.0
+    with pytest.raises(Exception, match="answer|taking"):
+        h.link.call(Arm(), timeout=0.2)
 
 
-def test_publisher_batches_are_contiguous_and_decode(loop, cmds):
+def test_ring_overflow_is_counted_and_visible(tmp_path):
+    shm = Shm.create(f"hsa-test-ring-{id(tmp_path)}", Layout(ring_rows=256, inbox=4096, outbox=4096))
+    try:
+        for k in range(1000):
+            shm.ring[k % 256, 0] = k
+            shm.words[W.TEL_HEAD] = k + 1
+        block, tail, lost = shm.read_rows(0)
+        assert tail == 1000 and lost == 1000 - (256 - 64) and block[0, SEQ] == lost
+        assert np.all(np.diff(block[:, SEQ]) == 1)
+    finally:
+        shm.close()
+
+
+def test_byte_rings_keep_order_across_the_wrap(tmp_path):
+    shm = Shm.create(f"hsa-test-bytes-{id(tmp_path)}", Layout(ring_rows=128, inbox=1000, outbox=1000))
+    try:
+        box = shm.inbox
+        got, sent = [], []
+        rng = np.random.default_rng(3)
+        for _ in range(500):
+            data = bytes(rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8))
+            if box.put(data):
+                sent.append(data)
+            if rng.random() < 0.5 or not box.put(b""):
+                while (r := box.get()) is not None:
+                    got.append(r)
+            else:
+                sent.append(b"")
+        while (r := box.get()) is not None:
+            got.append(r)
+        assert got == sent and len(sent) > 300
+        with pytest.raises(ValueError):
+            box.put(b"x" * 2000)
+    finally:
+        shm.close()
+
+
+def test_publisher_batches_are_contiguous_and_decode(h):
     got, status, events = [], [], []
-    pub = Publisher(loop, "rig1", got.append, status.append, events.append, cmds.status, batch_s=0.02,
-                    status_s=0.1)
+    pub = Publisher(h.link.shm, h.events, "rig1", got.append, status.append, events.append, h.verbs.status,
+                    batch_s=0.02, status_s=0.1)
     pub.start()
-    req(cmds, "arm")
+    h.req("arm")
     time.sleep(0.5)
     pub.stop()
     batches = [P.decode_telemetry(b) for b in got]

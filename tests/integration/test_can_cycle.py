@@ -2,7 +2,7 @@
 real python-can bus in a private network namespace (tests/canenv.py): udp_multicast always, SocketCAN
 vcan0 where the kernel has it (skipped here; HSA_REQUIRE_CAN=1 makes a missing udp path a failure).
 
-The cycle runs at 1 kHz in the target's own loop (target.loop.Loop) in this process, with the bench
+The cycle runs at 1 kHz in the target's own loop (target/loop.py) in a thread of this process, with the bench
 rig's own safety settings: stale_max = 5. Stated fault behaviour checked per injected fault:
 ``stale_sensor`` trips in the very cycle of the 5th bad reading in a row (stale_max), the bad
 readings carry the fault's own reason, the D/A node then reports 0 V in its heartbeat, and after the
@@ -24,6 +24,7 @@ import signal
 import time
 
 import canenv
+import cycles
 import numpy as np
 import pytest
 from hsa_rig.drivers.can import codec as C
@@ -31,10 +32,11 @@ from hsa_rig.drivers.can.backend import CanBackend
 from hsa_rig.drivers.config import load_rig, load_toml, resolve_preset, rig_from_dict
 from hsa_rig.protocol.fields import FIELD_INDEX
 from hsa_rig.target import rt
+from hsa_rig.target.commands import Arm, Reset, SetTrajectory, Start
 from hsa_rig.target.control import make_controller
-from hsa_rig.target.cycle import Cycle, Mode, StateError
-from hsa_rig.target.loop import Loop, TelemetryRing
+from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.safety import Safety
+from rtharness import Harness
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
 
@@ -57,11 +59,12 @@ def transport(request):
 
 
 class Runner:
-    """The target's own loop (target.loop.Loop: absolute deadlines, SCHED_FIFO 80 and CPU pinning
-    where permitted, gc frozen) stepping a Cycle on a CanBackend in this process; the emulator in
-    its process. Every read is logged as (cycle k, ok, fault) and the state of every cycle comes
-    from the telemetry ring. The overrun policy is relaxed to 900 missed in 1000 cycles: the loop's
-    timing is measured in bench/bench_can.py, not asserted here."""
+    """The target's own loop (target/loop.py: absolute deadlines, on the shared memory of
+    target/shm.py, driven through target/rtlink.py as the daemon does) in a thread of this process at
+    SCHED_FIFO 80, pinned where permitted, stepping a Cycle on a CanBackend; the emulator in its
+    process. Every read is logged as (cycle k, ok, fault) and the state of every cycle comes from the
+    telemetry ring. The overrun policy is relaxed to 900 missed in 1000 cycles: the loop's timing is
+    measured in bench/bench_can.py, not asserted here."""
 
     def __init__(self, tr: canenv.Transport, emu_args: list[str], stale_max: int | None = None) -> None:
         self.tr = tr
@@ -74,26 +77,26 @@ class Runner:
         canenv.wait_for_line(self.emu, "emulator ready", 15)
         with tr.inside():
             self.be = CanBackend(self.rig, tr.can_cfg())
-        self.cycle = Cycle(self.be, make_controller(CTRL, self.rig, "bench", self.rig.dt),
-                           Safety(self.rig), self.rig.dt)
         self.reads: list[tuple[int, bool, str | None]] = []
         read = self.be.read
-        cyc = self.cycle
+        holder: dict = {}
 
         def logged_read(t: float):
             r = read(t)
-            self.reads.append((cyc.k, r.ok, r.fault))
+            c = holder.get("cycle")
+            if c is not None:  # (the loop's first cycles run while the harness is being built)
+                self.reads.append((c.k, r.ok, r.fault))
             return r
 
         self.be.read = logged_read
-        self.ring = TelemetryRing(1 << 16)
-        self.loop = Loop(self.cycle, self.rig.loop.rate_hz, 1000, 900, self.ring, priority=80,
-                         cpu=rt.default_cpu())
-        self.loop.start()
+        self.h = Harness(rig=self.rig, controller=CTRL, hal=self.be, priority=80, cpu=rt.default_cpu(),
+                         overrun_window=1000, overrun_max=900)
+        self.cycle = holder["cycle"] = self.h.cycle
+        self.link = self.h.link
         self.spurious: list[str] = []
 
     def state(self, k: int) -> int:
-        return int(self.ring.buf[k % self.ring.capacity, STATE])
+        return self.h.state(k)
 
     def wait(self, pred, timeout: float) -> bool:
         end = time.monotonic() + timeout
@@ -108,20 +111,17 @@ class Runner:
         for _attempt in range(8):
             if self.cycle.mode == Mode.FAULT:
                 self.spurious.append(f"{self.cycle.fault}: {self.cycle.fault_detail}")
-                self.loop.call(lambda c: c.reset())
+                self.link.call(Reset())
             if not self.wait(lambda c: c._last.ok, 1.0):
                 continue
-            try:
-                self.loop.call(lambda c: c.arm())
-            except StateError:
+            if not self.link.call(Arm()).ok:
                 continue
             if not self.wait(lambda c: c.mode == Mode.FAULT, hold):
                 return
         raise AssertionError(f"could not hold ARMED; spurious trips: {self.spurious}")
 
     def close(self) -> str:
-        self.loop.stop()
-        self.be.close()
+        self.h.close()
         return self.tr.stop(self.emu)
 
 
@@ -131,10 +131,10 @@ def _sim_errors(rig, traj) -> np.ndarray:
 
     c = Cycle(SimBackend(rig, seed=0), make_controller(CTRL, rig, "bench", rig.dt), Safety(rig), rig.dt)
     c.step()
-    c.arm()
+    cycles.arm(c)
     for _ in range(300):
         c.step()
-    c.start(traj)
+    cycles.start(c, traj)
     es = []
     while c.mode == Mode.RUNNING:
         es.append(abs(c.step()[FIELD_INDEX["e"]]))
@@ -157,7 +157,8 @@ def test_closed_loop_over_can(transport):
     r = Runner(transport, [], stale_max=20)
     try:
         r.arm()
-        k0 = r.loop.call(lambda c: (c.start(traj), c.k)[1])
+        assert r.link.call(SetTrajectory(trajectory=traj)).ok
+        k0 = r.link.call(Start()).fields["seq"]
         applied = set()
         end = time.monotonic() + 3.0
         while r.cycle.mode == Mode.RUNNING and time.monotonic() < end:
@@ -165,7 +166,7 @@ def test_closed_loop_over_can(transport):
             time.sleep(0.01)
         assert r.cycle.mode == Mode.ARMED, (r.cycle.fault, r.cycle.fault_detail, r.spurious)
         k1 = r.cycle.k
-        rows = r.ring.buf[k0 % r.ring.capacity:k1 % r.ring.capacity]
+        rows = r.link.shm.read_rows(k0, max_rows=k1 - k0)[0]
         run = rows[rows[:, STATE] == int(Mode.RUNNING)]
         e = np.abs(run[:, FIELD_INDEX["e"]])
         e = e[np.isfinite(e)]  # a cycle whose reading was lost has no error value (NaN)
@@ -259,7 +260,7 @@ def test_interface_gone_is_hal_error(transport):
         assert "failed" in r.cycle.fault_detail and transport.interface in r.cycle.fault_detail
         k = r.cycle.k
         time.sleep(0.05)
-        assert r.cycle.k > k + 10 and not r.loop.finished.is_set()  # the loop goes on, in FAULT
+        assert r.cycle.k > k + 10 and r.link.proc.poll() is None  # the loop goes on, in FAULT
         assert r.be.stats.extra["null_failed"] >= 1  # null was tried, and could not be sent
     finally:
         transport.run(["ip", "link", "set", dev, "up"], timeout=10).check_returncode()

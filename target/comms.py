@@ -1,0 +1,332 @@
+"""The verbs of protocol v1 on the communication process, independent of zenoh.
+
+:meth:`Verbs.handle` takes a verb and the raw request payload and returns ``(ok, reply_bytes)``.
+Everything that parses, validates, builds or checks runs here, in the communication process, at
+normal priority: decoding (size-limited before msgpack sees it), validation, building a controller,
+loading and feasibility-checking a trajectory. What reaches the real-time process is one typed
+command (target/commands.py) applied at a cycle boundary by ``Cycle.apply``; ``estop`` takes the
+urgent channel of the shared memory instead (never queued behind another command).
+
+Bounds (stated in protocol/__init__.py, refused with ``bad_value`` beyond them): request payload
+``MAX_PAYLOAD`` bytes, nesting ``MAX_DEPTH``, ``MAX_POINTS`` points, ``MAX_COMPONENTS`` sine
+components, frequencies below half the loop rate, finite durations up to ``MAX_DURATION`` (a periodic
+reference may be endless), and the feasibility check samples at most ``FEAS_HORIZON`` s of a periodic
+reference. Inputs that made Python raise (RecursionError, OverflowError, a math domain error) are
+``bad_value`` naming the input, never ``internal``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import re
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig
+from hsa_rig.protocol.codec import MAX_PAYLOAD, encode
+from hsa_rig.protocol.errors import ProtocolError
+from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.protocol.messages import (
+    MAX_COMPONENTS,
+    MAX_DURATION,
+    SCHEMA_VERSION,
+    error_reply,
+    ok_reply,
+    parse_request,
+)
+from hsa_rig.target.commands import (
+    Arm,
+    Command,
+    Disarm,
+    Reset,
+    Result,
+    SetController,
+    SetGains,
+    SetTrajectory,
+    Start,
+    Stop,
+)
+from hsa_rig.target.control.base import GainError
+from hsa_rig.target.loop import pcts
+from hsa_rig.target.rtlink import LinkError, RtLink
+from hsa_rig.target.shm import STATS_WINDOW, W
+
+log = logging.getLogger("hsa.target.comms")
+
+_PRESET = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
+FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
+
+
+class Verbs:
+    """Every verb against one real-time process (:class:`RtLink`).
+
+    ``gains_source``: the gain-set preset/path the daemon started with (defaults for ``controller``
+    without full gains). ``operators``: callable returning the number of operator tokens present.
+    ``emit``: callable ``(kind, text, **extra)`` that publishes an event.
+    """
+
+    def __init__(self, link: RtLink, rig: RigConfig, rig_id: str, backend: str, gains_source: str,
+                 operators: Callable[[], int] = lambda: 1,
+                 emit: Callable[..., None] = lambda kind, text, **kw: None,
+                 rt_steps: dict[str, str] | None = None, require_operator: bool = True) -> None:
+        self.link = link
+        self.rig = rig
+        self.rig_id = rig_id
+        self.backend = backend
+        self.gains_source = gains_source
+        self.operators = operators
+        self.emit = emit
+        self.rt_steps = rt_steps if rt_steps is not None else {}
+        self.require_operator = require_operator
+
+    # --- entry point ---------------------------------------------------------------------------
+
+    def handle(self, verb: str, payload: bytes | None) -> tuple[bool, bytes]:
+        try:
+            if payload is not None and len(payload) > MAX_PAYLOAD:
+                raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
+                                                 f"{MAX_PAYLOAD} bytes")
+            args = parse_request(verb, payload)
+            reply = getattr(self, f"_v_{verb}")(**args)
+            ok, msg = True, ok_reply(**reply)
+        except ProtocolError as exc:
+            ok, msg = False, error_reply(exc.code, exc.message)
+        except (GainError, ConfigError) as exc:
+            ok, msg = False, error_reply("bad_value", str(exc))
+        except LinkError as exc:
+            ok, msg = False, error_reply("internal", str(exc))
+        except RecursionError:
+            ok, msg = False, error_reply("bad_value", f"{verb}: the request nests too deep")
+        except Exception as exc:  # a bug: answer, log, keep running
+            log.exception("command %s failed", verb)
+            ok, msg = False, error_reply("internal", f"{type(exc).__name__}: {exc}")
+        if verb not in ("status", "config") and not (verb == "gains" and ok and "applied_at_seq" not in msg):
+            extra = {"verb": verb, "ok": ok}
+            if not ok:
+                extra["error"] = msg["error"]
+            self.emit("command", f"{verb}: {'ok' if ok else msg['error'] + ': ' + msg['message']}", **extra)
+        return ok, encode(msg)
+
+    def _apply(self, cmd: Command) -> dict:
+        res: Result = self.link.call(cmd)
+        if not res.ok:
+            raise ProtocolError(res.code or "bad_state", res.message)
+        return res.fields
+
+    # --- verbs ---------------------------------------------------------------------------------
+
+    def _v_status(self) -> dict:
+        s = self.status()
+        del s["v"]
+        return s
+
+    def _v_config(self) -> dict:
+        return {"rig": rig_summary(self.rig), "backend": self.backend, "rig_id": self.rig_id}
+
+    def _gains_now(self) -> dict:
+        s = self.link.snapshot
+        return {"controller": s.get("controller"), "gains": dict(s.get("gains", {})),
+                "gains_version": s.get("gains_version", 0)}
+
+    def _v_gains(self, gains: dict | None = None) -> dict:
+        if gains is None:
+            return self._gains_now()
+        from hsa_rig.target.control import controller_class
+
+        now = self._gains_now()
+        controller_class(now["controller"]).validate_gains(gains, partial=True, base=now["gains"])
+        return self._apply(SetGains(gains=gains))  # validated again against the controller at the boundary
+
+    def _v_controller(self, name: str, gains: dict | None = None) -> dict:
+        from hsa_rig.target.control import controller_class, load_gains, make_controller
+
+        try:
+            cls = controller_class(name)
+        except ValueError as exc:
+            raise ProtocolError("bad_value", str(exc)) from None
+        try:
+            base = load_gains(self.gains_source, name)
+        except (GainError, ConfigError):
+            if gains is None:
+                raise
+            base = None
+        full = cls.validate_gains(gains or {}, partial=base is not None, base=base)
+        ctrl = make_controller(name, self.rig, full, self.rig.dt)
+        return self._apply(SetController(controller=ctrl))
+
+    def _v_trajectory(self, preset: str | None = None, spec: dict | None = None,
+                      points: dict | None = None, force: bool = False) -> dict:
+        from hsa_rig.target.control.trajectory import Points, trajectory_from_dict
+
+        try:
+            if preset is not None:
+                path = CONFIG_DIR / "trajectories" / f"{preset}.toml"
+                if not _PRESET.match(preset) or not path.is_file():
+                    names = sorted(p.stem for p in (CONFIG_DIR / "trajectories").glob("*.toml"))
+                    raise ProtocolError("bad_value", f"'preset' = {preset!r}: no such trajectory preset "
+                                                     f"(presets: {', '.join(names)})")
+                from hsa_rig.drivers.config import load_toml
+
+                traj = trajectory_from_dict(load_toml(path), str(path), path.parent)
+                name = preset
+            elif spec is not None:
+                if "file" in spec:  # the network never names files on the target
+                    raise ProtocolError("bad_value", "spec.file: not accepted over the wire (send 'points')")
+                traj = trajectory_from_dict(spec, "spec", None)
+                name = str(spec.get("name", "spec"))
+            else:
+                traj = Points(points["t"], points["x"])
+                traj.name = name = "points"
+            self._check_bounds(traj)
+            feas = self._feasibility(traj)
+        except (ValueError, ArithmeticError) as exc:  # ConfigError is a ValueError
+            if isinstance(exc, ProtocolError):
+                raise
+            raise ProtocolError("bad_value", f"trajectory: {exc}") from None
+        if not feas.get("ok", False) and not force:
+            raise ProtocolError("infeasible",
+                                f"{feas.get('message', '')}\n(send force: true to accept anyway)")
+        info = {"name": name, "duration": float(traj.duration),
+                "peaks": {k[5:]: v for k, v in feas.items() if k.startswith("peak_")}}
+        self._apply(SetTrajectory(trajectory=traj, info=info))
+        return {"trajectory": info, "feasibility": feas, "forced": bool(force and not feas.get("ok", False))}
+
+    def _check_bounds(self, traj: Any) -> None:
+        """The contract's limits on what a trajectory may ask of the rig's time and memory."""
+        nyq = 0.5 * self.rig.loop.rate_hz
+        comps = getattr(traj, "components", None)
+        freqs = [c[1] for c in comps] if comps is not None else \
+            [traj.frequency] if hasattr(traj, "frequency") else []
+        if comps is not None and len(comps) > MAX_COMPONENTS:
+            raise ProtocolError("bad_value",
+                                f"trajectory: {len(comps)} components (at most {MAX_COMPONENTS})")
+        for f in freqs:
+            if not (math.isfinite(f) and abs(f) < nyq):
+                raise ProtocolError("bad_value", f"trajectory: frequency {f:g} Hz is not below half the loop "
+                                                 f"rate ({nyq:g} Hz)")
+        d = float(traj.duration)
+        periodic = bool(freqs)
+        if not (d > 0) or (math.isinf(d) and not periodic) or (math.isfinite(d) and d > MAX_DURATION):
+            raise ProtocolError("bad_value", f"trajectory: duration {d:g} s (finite, > 0 and at most "
+                                             f"{MAX_DURATION:g} s; only a periodic reference may be endless)")
+
+    def _feasibility(self, traj: Any) -> dict:
+        """target.control.feasibility.check from the position the rig holds now (the fade-in starts
+        there); at most FEAS_HORIZON s of a periodic reference (its peaks repeat)."""
+        from hsa_rig.target.control.feasibility import check
+
+        shm = self.link.shm
+        head = int(shm.words[W.TEL_HEAD])
+        x0 = float(shm.ring[(head - 1) % shm.layout.ring_rows, FIELD_INDEX["y"]]) if head else 0.0
+        horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
+            hasattr(traj, "components") else None
+        probe = _Horizon(traj, horizon) if horizon is not None and horizon < traj.duration else traj
+        rep = check(probe, self.rig, x0=x0 if math.isfinite(x0) else 0.0, rate=2000.0)
+        d = dataclasses.asdict(rep) if dataclasses.is_dataclass(rep) else {}
+        d["ok"] = bool(rep.ok)
+        d["message"] = rep.message()
+        if hasattr(rep, "problems"):
+            d["problems"] = list(rep.problems())
+        return _plain(d)
+
+    def _need_operator(self, verb: str) -> None:
+        if self.require_operator and self.operators() < 1:
+            raise ProtocolError("bad_state", f"{verb}: no operator present (a host must hold a liveliness "
+                                             f"token on hsa/{self.rig_id}/operator/<id>)")
+
+    def _v_arm(self) -> dict:
+        self._need_operator("arm")
+        return self._apply(Arm())
+
+    def _v_start(self) -> dict:
+        self._need_operator("start")
+        return self._apply(Start())
+
+    def _v_stop(self) -> dict:
+        return self._apply(Stop())
+
+    def _v_disarm(self) -> dict:
+        return self._apply(Disarm())
+
+    def _v_reset(self) -> dict:
+        return self._apply(Reset())
+
+    def _v_estop(self, reason: str | None = None) -> dict:
+        return self.link.estop(reason or "emergency stop commanded by the operator")
+
+    # --- status --------------------------------------------------------------------------------
+
+    def loop_stats(self) -> dict[str, Any]:
+        """Loop statistics for the status map: percentiles over the last STATS_WINDOW cycles."""
+        shm = self.link.shm
+        w = shm.words
+        n = min(int(w[W.RT_BEAT]), STATS_WINDOW)
+        return {
+            "rate_hz": self.rig.loop.rate_hz,
+            "cycles": int(w[W.RT_BEAT]),
+            "lateness_us": pcts(shm.lateness_us[:n].copy(), int(w[W.MAX_LATE_NS]) * 1e-3),
+            "tet_us": pcts(shm.tet_us[:n].copy(), int(w[W.MAX_TET_NS]) * 1e-3),
+            "overruns": int(w[W.OVERRUNS]),
+            "missed": int(w[W.MISSED]),
+        }
+
+    def status(self) -> dict:
+        """The status map (protocol v1): the header words (this cycle) and the last snapshot."""
+        from hsa_rig.protocol.fields import STATE_NAMES
+
+        s = self.link.snapshot
+        link = self.link
+        state = STATE_NAMES[link.mode()]
+        fault, detail = s.get("fault"), s.get("fault_detail", "")
+        if link.died is not None:
+            state, fault, detail = "FAULT", "loop_died", link.died
+        return {
+            "v": SCHEMA_VERSION, "rig": self.rig_id, "t": (link.seq() + 1) * self.rig.dt, "wall": time.time(),
+            "state": state, "fault": fault, "fault_detail": detail,
+            "controller": s.get("controller"), "gains": dict(s.get("gains", {})),
+            "gains_version": s.get("gains_version", 0), "trajectory": s.get("trajectory"),
+            "seq": link.seq(), "loop": self.loop_stats(), "hal": _plain(s.get("hal", {})),
+            "operators": int(self.operators()), "rt": dict(self.rt_steps),
+        }
+
+
+class _Horizon:
+    """A periodic reference cut to ``duration`` s for the feasibility check."""
+
+    def __init__(self, traj: Any, duration: float) -> None:
+        self.inner, self.duration = traj, float(duration)
+        self.fade_in = getattr(traj, "fade_in", 0.0)
+        self.name = getattr(traj, "name", "")
+
+    def eval(self, t: float):
+        return self.inner.eval(t)
+
+
+def rig_summary(rig: RigConfig) -> dict:
+    return {
+        "name": rig.name, "description": rig.description, "rate_hz": rig.loop.rate_hz, "dt": rig.dt,
+        "u_max": rig.valve.u_max, "supply_pressure": rig.plant.supply_pressure,
+        "half_stroke": rig.plant.half_stroke, "piston_area": rig.plant.piston_area,
+        "limits": {"position": rig.limits.position, "min_supply_pressure": rig.limits.min_supply_pressure,
+                   "load_pressure_fraction": rig.limits.load_pressure_fraction,
+                   "valve_fraction": rig.limits.valve_fraction},
+        "overrun": {"window": int(rig.loop.overrun_window), "max": int(rig.loop.overrun_max)},
+        "stale_max": int(rig.loop.stale_max),
+    }
+
+
+def _plain(obj: Any) -> Any:
+    """Make a value msgpack-safe (tuples -> lists, numpy scalars -> floats, other -> str)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return str(obj)

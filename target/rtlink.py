@@ -1,0 +1,307 @@
+"""The communication process's side of the real-time process: start it, command it, watch it.
+
+:class:`RtLink` creates the shared memory (target/shm.py), starts ``python -m
+hsa_rig.target.rtproc`` on it with a :class:`hsa_rig.target.rtproc.Startup` record, and runs one
+thread (``hsa-rtlink``) that serves the outbox every millisecond: command results to the waiting
+callers, events and status snapshots to their consumers. Each pass also bumps the comms heartbeat
+that the loop watches, so a communication process that dies, is stopped or stops serving the mailbox
+is noticed by the real-time process within ``comms_timeout``.
+
+The same thread watches the other way: a real-time process that exits, or whose cycle counter stops
+for ``loop_timeout``, is fault ``loop_died`` (reported through :attr:`died` and an event); a stalled
+one is then killed, so that it cannot resume with a stale state (on CAN the D/A's own command
+timeout has nulled the valve meanwhile; that timeout is the last line).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import pickle
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from hsa_rig.target.commands import Command, Event, Result
+from hsa_rig.target.loop import Envelope
+from hsa_rig.target.rtproc import Startup
+from hsa_rig.target.shm import Shm, W
+
+log = logging.getLogger("hsa.target.rtlink")
+
+LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead
+
+
+class LinkError(RuntimeError):
+    """The real-time process did not take or answer a command (stopped, dead, or too slow)."""
+
+
+class RtLink:
+    def __init__(self, startup: Startup, rig_id: str, loop_timeout: float = LOOP_TIMEOUT,
+                 on_event: Callable[[Event], None] | None = None) -> None:
+        self.startup = startup
+        self.loop_timeout = float(loop_timeout)
+        self.shm = Shm.create(f"hsa-{rig_id}-{os.getpid()}")
+        self.on_event = on_event or (lambda e: None)
+        self.snapshot: dict[str, Any] = {}
+        self.rt_steps: dict[str, str] = {}
+        self.died: str | None = None  # why the real-time process is considered dead
+        self._ids = itertools.count(1)
+        self._waiting: dict[int, list] = {}
+        self._wlock = threading.Lock()
+        self._estop_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.proc: subprocess.Popen | None = None
+        self._startup_error: str | None = None
+        self.cycle: Any = None  # start_in_thread only (tests)
+        self.loop: Any = None
+
+    # --- lifecycle -------------------------------------------------------------------------------
+
+    def start(self, timeout: float = 20.0) -> None:
+        """Start the real-time process and wait until its loop runs; RuntimeError saying why not."""
+        self.shm.inbox.put_obj(self.startup)
+        self.proc = subprocess.Popen([sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path)],
+                                     stdin=subprocess.DEVNULL)
+        self._wait_ready(timeout)
+        self._thread_start()
+
+    def _thread_start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="hsa-rtlink", daemon=True)
+        self._thread.start()
+
+    def start_in_thread(self, hal: Any, timeout: float = 5.0) -> Any:
+        """Tests: the same Loop on the same shared memory, in a thread of this process on ``hal``
+        (no signals; SCHED_FIFO and pinning only if the Startup asks for a priority). Returns the
+        Loop (its ``before_step`` hook is for tests)."""
+        from hsa_rig.target.rtproc import build
+
+        self.cycle, self.loop = build(self.startup, hal, self.shm)
+        self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
+        self._wait_ready(timeout)
+        self._thread_start()
+        return self.loop
+
+    def _wait_ready(self, timeout: float) -> None:
+        words = self.shm.words
+        end = time.monotonic() + timeout
+        while int(words[W.READY]) == 0:
+            self._serve()
+            if self.proc.poll() is not None or time.monotonic() > end:
+                break
+            time.sleep(0.002)
+        self._serve()
+        if int(words[W.READY]) != 1:
+            gone = self.proc.poll() is not None
+            why = self._startup_error or (f"exited with {self.proc.returncode}" if gone
+                                          else f"did not start within {timeout:g} s")
+            self.close()
+            raise RuntimeError(f"the real-time process failed to start: {why}")
+
+    def close(self, timeout: float = 5.0) -> int | None:
+        """Orderly stop: SHUTDOWN word, wait for the process (it disarms, nulls the valve, exits);
+        SIGKILL after ``timeout``. Returns its exit code."""
+        words = self.shm.words
+        if words is not None:
+            words[W.SHUTDOWN] = 1
+        code = None
+        if self.proc is not None:
+            try:
+                code = self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                code = self.proc.wait(5)
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(2.0)
+        if words is not None:
+            self._serve()  # the last events and snapshot
+        return code
+
+    def release(self) -> None:
+        self.shm.close()
+
+    # --- the outbox ------------------------------------------------------------------------------
+
+    def _serve(self) -> int:
+        n = 0
+        box = self.shm.outbox
+        while True:
+            raw = box.get()
+            if raw is None:
+                break
+            n += 1
+            try:
+                rec = pickle.loads(raw)
+            except Exception:
+                log.exception("outbox record not decodable")
+                continue
+            kind = rec[0]
+            if kind == "result":
+                with self._wlock:
+                    w = self._waiting.get(rec[1])
+                if w is not None:
+                    w[1] = rec[2]
+                    w[0].set()
+            elif kind == "event":
+                self.on_event(rec[1])
+            elif kind == "snapshot":
+                self.snapshot = rec[1]
+            elif kind == "rt":
+                self.rt_steps = dict(rec[1])
+            elif kind == "startup_failed":
+                self._startup_error = rec[1]
+        return n
+
+    def _run(self) -> None:
+        words = self.shm.words
+        last_beat, last_change = int(words[W.RT_BEAT]), time.monotonic()
+        while not self._stop.is_set():
+            self._serve()
+            words[W.COMMS_BEAT] += 1
+            now = time.monotonic()
+            beat = int(words[W.RT_BEAT])
+            if beat != last_beat:
+                last_beat, last_change = beat, now
+            if self.died is None and not words[W.SHUTDOWN]:
+                if self.proc.poll() is not None:
+                    self._declare_dead(f"the real-time process exited with {self.proc.returncode}")
+                elif now - last_change > self.loop_timeout:
+                    self._declare_dead(f"the real-time process ran no cycle for {now - last_change:.2f} s "
+                                       "(stopped or hung); killed")
+                    self.proc.send_signal(signal.SIGKILL)
+            time.sleep(0.001)
+
+    def _declare_dead(self, why: str) -> None:
+        self.died = why
+        log.error("loop_died: %s", why)
+        self.on_event(Event(float(self.snapshot.get("t", 0.0)), "fault", f"loop_died: {why}", "loop_died"))
+        with self._wlock:
+            for w in self._waiting.values():
+                w[0].set()
+
+    # --- commands --------------------------------------------------------------------------------
+
+    def call(self, cmd: Command, timeout: float = 2.0) -> Result:
+        """Apply ``cmd`` at a cycle boundary of the real-time process; its Result. LinkError if it
+        is dead, the inbox stays full, or no answer came within ``timeout`` (the command may still be
+        applied later: the caller says so)."""
+        if self.died is not None:
+            raise LinkError(f"loop_died: {self.died}")
+        cid = next(self._ids)
+        data = pickle.dumps(Envelope(cid, cmd), protocol=pickle.HIGHEST_PROTOCOL)
+        w = [threading.Event(), None]
+        with self._wlock:
+            self._waiting[cid] = w
+        try:
+            end = time.monotonic() + timeout
+            while not self.shm.inbox.put(data):
+                if time.monotonic() > end or self.died is not None:
+                    raise LinkError("the real-time process is not taking commands (inbox full)")
+                time.sleep(0.001)
+            if not w[0].wait(max(0.0, end - time.monotonic())):
+                raise LinkError(f"the control loop did not answer within {timeout:g} s")
+            if w[1] is None:
+                raise LinkError(f"loop_died: {self.died}")
+            return w[1]
+        finally:
+            with self._wlock:
+                self._waiting.pop(cid, None)
+
+    def post(self, cmd: Command) -> bool:
+        """Queue ``cmd`` without waiting for its result (from a zenoh callback); False if the inbox
+        is full or the process dead."""
+        if self.died is not None:
+            return False
+        return self.shm.inbox.put(pickle.dumps(Envelope(0, cmd), protocol=pickle.HIGHEST_PROTOCOL))
+
+    def estop(self, reason: str, timeout: float = 0.5) -> dict[str, Any]:
+        """The urgent channel: never queued behind another command. Returns state, fault, seq."""
+        if self.died is not None:
+            raise LinkError(f"loop_died: {self.died}")
+        words = self.shm.words
+        with self._estop_lock:
+            self.shm.set_reason(reason)
+            req = int(words[W.ESTOP_REQ]) + 1
+            words[W.ESTOP_REQ] = req
+            end = time.monotonic() + timeout
+            while int(words[W.ESTOP_ACK]) < req:
+                if time.monotonic() > end or self.died is not None:
+                    raise LinkError(f"the control loop did not take the estop within {timeout:g} s")
+                time.sleep(0.0002)
+        return {"state": "FAULT", "fault": "estop", "seq": int(words[W.ESTOP_SEQ])}
+
+    # --- what the status reads -------------------------------------------------------------------
+
+    def mode(self) -> int:
+        return int(self.shm.words[W.MODE])
+
+    def seq(self) -> int:
+        return int(self.shm.words[W.SEQ])
+
+
+class _Thread:
+    """A loop in a thread, with the part of Popen's interface that RtLink uses."""
+
+    def __init__(self, loop: Any, hal: Any, priority: int = 0, cpu: int | None = None) -> None:
+        self.loop, self.hal, self.priority, self.cpu = loop, hal, priority, cpu
+        self.returncode: int | None = None
+        self.error: BaseException | None = None
+        self.t = threading.Thread(target=self._run, name="hsa-loop", daemon=True)
+        self.t.start()
+
+    def _run(self) -> None:
+        from hsa_rig.target import rt
+
+        if self.priority > 0:
+            rt.sched_fifo(self.priority)
+            rt.pin_cpu(self.cpu)
+        try:
+            self.loop.run()
+            self.returncode = 0
+        except BaseException as exc:  # the test sees it as a dead loop
+            self.error = exc
+            self.returncode = 1
+            log.exception("loop thread failed")
+        finally:
+            self.hal.close()
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int | None:
+        self.t.join(timeout)
+        if self.t.is_alive():
+            raise subprocess.TimeoutExpired("loop thread", timeout or 0.0)
+        return self.returncode
+
+    def kill(self) -> None:
+        self.loop.stop()
+
+    def send_signal(self, sig: int) -> None:
+        self.loop.stop()
+
+
+class EventQueue:
+    """Events in the order they happened, from the link's thread and the comms threads alike."""
+
+    def __init__(self) -> None:
+        self.q: queue.SimpleQueue[Event] = queue.SimpleQueue()
+
+    def put(self, e: Event) -> None:
+        self.q.put(e)
+
+    def drain(self) -> list[Event]:
+        out = []
+        while True:
+            try:
+                out.append(self.q.get_nowait())
+            except queue.Empty:
+                return out

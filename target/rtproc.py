@@ -1,0 +1,181 @@
+"""The real-time process: the Cycle, the HAL and the shared memory, nothing else.
+
+Started by ``hsa-target`` (target/daemon.py) as ``python -m hsa_rig.target.rtproc SHM_PATH``. It
+attaches the shared memory (target/shm.py), takes its :class:`Startup` record from the inbox, builds
+the backend (the HAL lives here: a CAN socket or the simulated plant cannot cross processes), takes
+its real-time steps (mlockall, SCHED_FIFO, CPU pinning, timer slack, gc freeze; each reported "ok"
+or why not) and runs :class:`hsa_rig.target.loop.Loop` until told to stop.
+
+What ends it, always with the valve at null (the loop's last cycle disarms and writes 0 V):
+
+- the header's SHUTDOWN word (the communication process's orderly stop);
+- SIGTERM, SIGINT or SIGHUP;
+- the death of the communication process: the kernel sends SIGTERM (``PR_SET_PDEATHSIG``); the
+  parent pid having changed tells it apart, and a rig under control then latches ``comms_lost``
+  first. A communication process that lives but stops serving the mailbox is caught by the loop's
+  heartbeat check (``comms_timeout``).
+
+When it ends with a fault latched and nobody left to read the shared memory, it writes the black box
+(target/blackbox.py) itself, after the valve is at null and the HAL closed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import gc
+import os
+import pickle
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from hsa_rig.target import rt
+from hsa_rig.target.shm import Shm, W
+
+PR_SET_PDEATHSIG = 1
+
+
+@dataclass
+class Startup:
+    """Everything the real-time process needs, built and validated by the communication process."""
+
+    rig: Any  # hsa_rig.drivers.config.RigConfig
+    rig_id: str
+    backend: str
+    backend_options: dict[str, Any]
+    seed: int
+    controller: Any  # a built Controller
+    priority: int
+    cpu: int | None
+    comms_timeout: float
+    blackbox_dir: str
+    blackbox_s: float
+    ppid: int
+    freeze_gc: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _pdeathsig(sig: int) -> str:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, ctypes.c_ulong(sig), 0, 0, 0) != 0:
+            return f"failed ({os.strerror(ctypes.get_errno())})"
+    except OSError as exc:
+        return f"not available ({exc})"
+    return "ok"
+
+
+def _wait_startup(shm: Shm, timeout: float = 30.0) -> Startup:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        raw = shm.inbox.get()
+        if raw is not None:
+            obj = pickle.loads(raw)
+            if not isinstance(obj, Startup):
+                raise TypeError(f"first inbox record is a {type(obj).__name__}, not Startup")
+            return obj
+        time.sleep(0.001)
+    raise TimeoutError("no Startup record in the inbox")
+
+
+def _post(shm: Shm, rec: tuple) -> None:
+    shm.outbox.put(pickle.dumps(rec, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def build(st: Startup, hal: Any, shm: Shm) -> tuple[Any, Any]:
+    """The Cycle and the Loop of a Startup record on ``hal`` and ``shm``."""
+    from hsa_rig.target.cycle import Cycle
+    from hsa_rig.target.loop import Loop
+    from hsa_rig.target.safety import Safety
+
+    rig = st.rig
+    cycle = Cycle(hal, st.controller, Safety(rig), rig.dt)
+    lp = rig.loop
+    x = st.extra  # overrides for tests and benchmarks: overrun_window, overrun_max
+    return cycle, Loop(cycle, shm, lp.rate_hz, int(x.get("overrun_window", lp.overrun_window)),
+                       int(x.get("overrun_max", lp.overrun_max)), comms_timeout=st.comms_timeout)
+
+
+def run(shm_path: str) -> int:
+    from hsa_rig.target import blackbox
+    from hsa_rig.target.commands import Trip
+    from hsa_rig.target.cycle import Mode
+
+    shm = Shm.attach(shm_path)
+    stop = {"sig": 0}
+    signal.signal(signal.SIGTERM, lambda s, f: stop.update(sig=s))
+    signal.signal(signal.SIGINT, lambda s, f: stop.update(sig=s))
+    signal.signal(signal.SIGHUP, lambda s, f: stop.update(sig=s))
+    steps = {"pdeathsig": _pdeathsig(signal.SIGTERM)}
+    try:
+        st = _wait_startup(shm)
+        if os.getppid() != st.ppid:  # died before prctl took effect
+            raise RuntimeError("the communication process is gone")
+        from hsa_rig.target.backends import make_backend
+
+        hal = make_backend(st.backend, st.rig, st.backend_options, st.seed)
+    except Exception as exc:
+        _post(shm, ("startup_failed", f"{exc}"))
+        shm.words[W.READY] = -1
+        shm.words[W.EXIT_CODE] = 2
+        return 2
+    cycle, loop = build(st, hal, shm)
+    def on_signal(sig: int, _frame: Any) -> None:
+        stop["sig"] = sig
+        loop.stop()
+
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, on_signal)
+    if stop["sig"]:
+        loop.stop()
+    shm.words[W.RT_PID] = os.getpid()
+    steps["mlockall"] = rt.mlockall()
+    steps["sched_fifo"] = rt.sched_fifo(st.priority) if st.priority > 0 else "skipped (priority 0)"
+    steps["cpu_affinity"] = rt.pin_cpu(st.cpu)
+    steps["timer_slack"] = rt.timer_slack(1)
+    steps["gc_freeze"] = rt.freeze_gc() if st.freeze_gc else "skipped"
+    _post(shm, ("rt", steps))
+    comms_gone = False
+    try:
+        loop.run()
+    finally:
+        comms_gone = os.getppid() != st.ppid
+        if comms_gone and cycle.mode in (Mode.ARMED, Mode.RUNNING):
+            # the loop ended on the kernel's SIGTERM for a dead parent: latch why (the valve went to
+            # null in _finish already; this records the fault for the black box)
+            cycle.apply(Trip(fault="comms_lost", detail="the communication process died"))
+        try:
+            hal.close()
+        except Exception as exc:  # the valve is at null already; say why close failed
+            _post(shm, ("event", _event(cycle.t, f"HAL close failed: {exc}")))
+    if comms_gone and st.blackbox_dir:
+        gc.enable()
+        with contextlib.suppress(OSError):
+            rows = shm.last_rows(round(st.blackbox_s * st.rig.loop.rate_hz))
+            blackbox.write(st.blackbox_dir, st.rig_id, rows, cycle.fault or "comms_lost",
+                           cycle.fault_detail or "the communication process died")
+    shm.words[W.EXIT_CODE] = 0
+    return 0
+
+
+def _event(t: float, text: str):
+    from hsa_rig.target.commands import Event
+
+    return Event(t, "info", text)
+
+
+def main() -> int:
+    if len(sys.argv) != 2:
+        print("usage: python -m hsa_rig.target.rtproc SHM_PATH (started by hsa-target)",
+              file=sys.stderr)
+        return 2
+    return run(sys.argv[1])
+
+
+if __name__ == "__main__":  # run as the module proper, so that pickled Startup records match its class
+    from hsa_rig.target import rtproc
+
+    sys.exit(rtproc.main())

@@ -1,0 +1,71 @@
+"""A real-time loop in a thread of the test process, on the real shared memory (target/shm.py),
+driven through the communication process's own classes (target/rtlink.py RtLink, target/comms.py
+Verbs): what the daemon runs, without zenoh and without a second process."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+from hsa_rig import protocol as P
+from hsa_rig.drivers.config import load_rig
+from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.target.comms import Verbs
+from hsa_rig.target.control import make_controller
+from hsa_rig.target.rtlink import EventQueue, RtLink
+from hsa_rig.target.rtproc import Startup
+from hsa_rig.target.shm import W
+
+
+class Harness:
+    def __init__(self, rig_name: str = "bench", controller: str = "astsmc", hal=None, seed: int = 1,
+                 comms_timeout: float = 0.5, rig=None, priority: int = 0, cpu: int | None = None,
+                 gains: str = "bench", **extra) -> None:
+        """``rig``: a RigConfig (else the preset ``rig_name``); ``priority``/``cpu``: SCHED_FIFO and
+        pinning of the loop thread (0: normal scheduling)."""
+        self.rig = rig = rig if rig is not None else load_rig(rig_name)
+        gains = rig_name if rig is None and gains == "bench" else gains
+        self.ops = {"n": 1}
+        self.events = EventQueue()
+        st = Startup(rig=rig, rig_id="rig1", backend="sim", backend_options={}, seed=seed,
+                     controller=make_controller(controller, rig, gains, rig.dt), priority=priority, cpu=cpu,
+                     comms_timeout=comms_timeout, blackbox_dir="", blackbox_s=5.0, ppid=os.getpid(),
+                     freeze_gc=False, extra=extra)
+        self.link = RtLink(st, f"test{os.getpid()}x{id(self) % 100000}", on_event=self.events.put)
+        self.hal = hal if hal is not None else SimBackend(rig, seed=seed)
+        self.loop = self.link.start_in_thread(self.hal)
+        self.cycle = self.link.cycle
+        self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, operators=lambda: self.ops["n"])
+
+    def req(self, verb: str, **args) -> tuple[bool, dict]:
+        ok, payload = self.verbs.handle(verb, P.encode({"v": 1, **args}))
+        return ok, P.decode(payload)
+
+    def rows(self, upto: int, timeout: float = 5.0) -> np.ndarray:
+        """Telemetry rows 0..upto-1 out of the shared ring (waits for them)."""
+        shm = self.link.shm
+        t_end = time.monotonic() + timeout
+        while int(shm.words[W.TEL_HEAD]) < upto and time.monotonic() < t_end:
+            time.sleep(0.01)
+        block, _, lost = shm.read_rows(0, max_rows=upto)
+        assert lost == 0
+        return block
+
+    def wait(self, pred, timeout: float = 3.0) -> bool:
+        end = time.monotonic() + timeout
+        while not pred():
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def state(self, k: int) -> int:
+        """The state column of telemetry row ``k`` (still in the shared ring)."""
+        shm = self.link.shm
+        return int(shm.ring[k % shm.layout.ring_rows, FIELD_INDEX["state"]])
+
+    def close(self) -> None:
+        self.link.close()
+        self.link.release()
