@@ -33,7 +33,7 @@ def setup() -> None:
     if not (BIN / "python").exists():
         run(sys.executable, "-m", "venv", VENV)
     run(BIN / "python", "-m", "pip", "install", "-q", "--upgrade", "pip")
-    run(BIN / "python", "-m", "pip", "install", "-q", "-e", ".[dev]")
+    run(BIN / "python", "-m", "pip", "install", "-q", "-e", ".[dev]")  # dev includes host: demo plots
     stamp.touch()
 
 

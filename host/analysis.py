@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+from hsa_rig.host.extras import require_plotting
 
 INDEX_KEYS = ("max_abs_error", "mean_abs_error", "std_error", "std_abs_error")
 
@@ -83,7 +84,9 @@ def format_table(rows: list[Mapping], with_paper: bool = True) -> str:
 def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, title: str,
              prefix: str = "run") -> list[Path]:
     """Write the paper's figures for one run as PNG: tracking (Figs. 2, 6), error (3, 7), control
-    input (4), ESO estimates vs truth (5). Returns the files written. Positions in mm."""
+    input (4), ESO estimates vs truth (5). Returns the files written. Positions in mm.
+    Needs the ``host`` extra (matplotlib; host/extras.py)."""
+    require_plotting()
     import matplotlib
 
     matplotlib.use("Agg")
@@ -138,7 +141,9 @@ def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, title: str,
 
 def plot_comparison(runs: Mapping[str, Mapping[str, np.ndarray]], out_dir: str | Path, title: str,
                     prefix: str) -> list[Path]:
-    """Overlay several controllers on one reference (the paper's Figs. 2-4, 6-7 style)."""
+    """Overlay several controllers on one reference (the paper's Figs. 2-4, 6-7 style). Needs the
+    ``host`` extra (matplotlib; host/extras.py)."""
+    require_plotting()
     import matplotlib
 
     matplotlib.use("Agg")

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from hsa_rig.drivers.config import reference_name
+from hsa_rig.host import extras
 from hsa_rig.host.client import (
     DEFAULT_CONNECT,
     CommandRefused,
@@ -48,13 +49,14 @@ def _stderr_console():
 
 def _progress_bar(label: str):
     """A rich progress bar on stderr; returns (context manager, callback(frac, text)). Shown only
-    when stderr is a terminal (in a pipe or a log it would only add lines to the error output)."""
+    when stderr is a terminal (in a pipe or a log it would only add lines to the error output) and
+    rich, of the ``host`` extra, is installed (a bar is no reason to refuse a command)."""
     import contextlib
 
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-    if not sys.stderr.isatty():
+    if not sys.stderr.isatty() or not extras.available("rich"):
         return contextlib.nullcontext(), lambda frac, text: None
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     prog = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f} %"),
                     TimeElapsedColumn(), console=_stderr_console(), transient=False)
@@ -226,6 +228,7 @@ def _simple(verb: str) -> Callable:
 
 
 def cmd_monitor(args) -> int:
+    extras.require("rich", "monitor (the live terminal view)")
     from hsa_rig.host.monitor import monitor
 
     with _client(args) as c:
@@ -269,6 +272,8 @@ def _row_human(row: dict) -> str:
 
 
 def cmd_run(args) -> int:
+    if args.plot:
+        extras.require_plotting("run --plot")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or f"hsa-run-{args.controller}-{reference_name(args.trajectory)}-{stamp}.mcap"
     with _client(args) as c:
@@ -288,6 +293,8 @@ def cmd_analyze(args) -> int:
 
     if not Path(args.file).is_file():
         raise CliError(f"analyze: no such file: {args.file}")
+    if args.plot:
+        extras.require_plotting("analyze --plot")
     row = analyze_file(args.file, skip=args.skip)
     data = row.pop("_data")
     if args.plot:
@@ -416,6 +423,9 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"hsa-host: {exc}", file=sys.stderr)
         return exc.code
+    except extras.MissingExtra as exc:
+        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
+        return 1
     except RigUnreachable as exc:
         print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
         return 3

@@ -36,6 +36,7 @@ from typing import Any
 
 import zenoh
 from hsa_rig.drivers.config import reference_name
+from hsa_rig.host.extras import require_plotting
 from hsa_rig.protocol import keys
 from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
@@ -502,6 +503,9 @@ class RigClient:
         ``mcap``, ``plots``, ``end``, ``trajectory`` (the target's reply), ``gains``.
         """
         from hsa_rig.host.analysis import plot_run
+
+        if plot_dir is not None:  # refused before the rig moves, not after the recording
+            require_plotting("run_experiment(plot_dir=...)")
 
         def step(frac: float, text: str) -> None:
             if progress is not None:

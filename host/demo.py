@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from hsa_rig.host.client import RigClient, RigError, RigUnreachable
+from hsa_rig.host.extras import require_plotting
 
 DEMO_CONTROLLER = "astsmc"
 DEMO_TRAJECTORY = "exp-40mm-5hz"
@@ -128,6 +129,7 @@ def run_demo(out_dir: str | Path, progress=None, log=print, timeout: float = 3.0
     """The demo; returns the run's result row plus ``target_exit``. Raises RigError on failure."""
     from hsa_rig.host.analysis import format_table
 
+    require_plotting("demo (it writes plots)")  # before the target starts
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tp = TargetProcess(log_path=out / "target.log")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
 from hsa_rig.host.analysis import format_table, plot_comparison, plot_run
+from hsa_rig.host.extras import require_plotting
 from hsa_rig.host.sim import PAPER_TABLE2, simulate
 from hsa_rig.target.control import CONTROLLERS, load_gains
 from hsa_rig.target.control.base import GainError
@@ -56,6 +57,8 @@ def cmd_sim(args) -> int:
         return cmd_table2(args)
     if not args.controller or not args.trajectory:
         raise CliError("sim: --controller and --trajectory are required (or use 'sim paper-table2')")
+    if args.plot:
+        require_plotting("sim --plot")
     rig, gains = _load(args, args.controller)
     traj = load_trajectory(args.trajectory)
     _feasible_or_raise(traj, rig, args.force, reference_name(args.trajectory))
@@ -77,6 +80,8 @@ def cmd_sim(args) -> int:
 
 
 def cmd_table2(args) -> int:
+    if args.plot:
+        require_plotting("sim paper-table2 --plot")
     rig = load_rig(args.rig)
     problems = []
     trajs = {}
