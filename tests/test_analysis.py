@@ -41,8 +41,15 @@ def test_evaluation_window_skips_fade_and_non_running() -> None:
 
 
 def test_table_prints_mm() -> None:
-    row = {"rig": "bench", "reference": "paper-sine", "controller": "pid", "max_abs_error": 6.147e-3,
-           "mean_abs_error": 1e-3, "std_error": 1e-3, "std_abs_error": 5e-4,
+    """Every number in its own column, in mm: the row's values (m) differ from each other and from
+    the paper's, so a column printed in metres, or a swapped one, shows."""
+    row = {"rig": "bench", "reference": "paper-sine", "controller": "pid", "max_abs_error": 2.345e-3,
+           "mean_abs_error": 1.234e-3, "std_error": 0.987e-3, "std_abs_error": 0.456e-3,
            "paper": [6.147e-3, 1.682e-3, 1.225e-3]}
-    s = format_table([row])
-    assert "6.147" in s and "1.682" in s and "[mm]" in s
+    head, _, line = format_table([row]).splitlines()
+    assert head.endswith("[mm]")
+    assert line.split() == ["bench", "paper-sine", "pid", "2.345", "1.234", "0.987", "0.456", "|",
+                            "6.147", "1.682", "1.225"]
+    head, _, line = format_table([row], with_paper=False).splitlines()
+    assert head.endswith("[mm]") and "paper" not in head
+    assert line.split() == ["bench", "paper-sine", "pid", "2.345", "1.234", "0.987", "0.456"]
