@@ -347,17 +347,27 @@ def test_eso_controller_gain_change_is_bumpless() -> None:
 
 
 def test_signals_follow_base_order() -> None:
+    """Each value of ``signals()`` sits under its own name of SIGNALS (the telemetry columns): the
+    ESO states and alpha are compared by name with the controller's own, and the values differ
+    pairwise, so any permutation of the tuple (s included) fails."""
     for name in CONTROLLERS:
         c = make_controller(name, RIG, "bench")
-        c.reset(meas())
-        c.applied(c.step(meas(), Reference(0.001, 0.0, 0.0, 0.0)))
-        sig = c.signals()
-        assert len(sig) == len(SIGNALS)
+        c.reset(meas(0.001))
+        for k in range(50):  # a moving measurement: every state leaves its rest value
+            y = 0.001 + 0.002 * math.sin(2 * math.pi * 5.0 * k * DT)
+            c.applied(c.step(meas(y, p_L=1e6 * y / 0.003, t=k * DT), Reference(0.003, 0.01, 0.2, 5.0)))
+        sig = dict(zip(SIGNALS, c.signals(), strict=True))
         if name == "pid":
-            assert all(math.isnan(x) for x in sig)
+            assert all(math.isnan(x) for x in sig.values())
+            continue
+        assert [sig[f"x{i}_hat"] for i in (1, 2, 3, 4)] == list(c.eso.x_hat), name
+        assert math.isfinite(sig["s"]), name
+        if name == "astsmc":
+            assert sig["alpha"] == c.alpha
         else:
-            assert all(math.isfinite(x) for x in sig[:5])
-            assert math.isfinite(sig[5]) == (name == "astsmc")
+            assert math.isnan(sig["alpha"])
+        finite = [v for v in sig.values() if math.isfinite(v)]
+        assert len(set(finite)) == len(finite), f"{name}: equal signals would hide a swap: {sig}"
 
 
 def test_make_controller() -> None:
