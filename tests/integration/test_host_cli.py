@@ -3,6 +3,7 @@ commands, refusals with exit codes, a full experiment (run) with indices, record
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -45,13 +46,31 @@ def host(target, *args, timeout: float = 60.0, check: int | None = 0) -> subproc
     return r
 
 
-def test_help_of_every_command():
+# every command and one option its help must show (the offline ones too: their fallback when
+# host.offline fails to import has no options, so it fails here)
+HELP_SHOWS = {"status": "--json", "config": "--json", "gains": "--controller", "controller": "--gains",
+              "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
+              "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",
+              "record": "--until", "run": "--settle", "analyze": "--skip", "demo": "--out",
+              "sim": "--seed", "tune": "--budget", "check": "--trajectory"}
+
+
+def test_help_of_every_command(capsys):
+    """``--help`` of every command, in-process through the parser ``hsa-host`` runs (argparse raises
+    on a bad help string only when it formats it); the console script itself once."""
+    from hsa_rig.host.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(HELP_SHOWS)  # a new command gets a line in HELP_SHOWS
+    for cmd, option in HELP_SHOWS.items():
+        with pytest.raises(SystemExit) as exc:
+            build_parser().parse_args([cmd, "--help"])
+        out = capsys.readouterr().out
+        assert exc.value.code == 0 and out.startswith(f"usage: hsa-host {cmd} "), cmd
+        assert option in out, f"{cmd} --help does not show {option}:\n{out}"
     r = subprocess.run([*HOST, "--help"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 0 and "exit status" in r.stdout
-    for cmd in ("status", "config", "gains", "controller", "trajectory", "arm", "start", "stop", "disarm",
-                "estop", "reset", "monitor", "record", "run", "analyze", "demo"):
-        r = subprocess.run([*HOST, cmd, "--help"], capture_output=True, text=True, timeout=30)
-        assert r.returncode == 0 and "usage: hsa-host" in r.stdout, cmd
+    assert all(cmd in r.stdout for cmd in HELP_SHOWS)
 
 
 def test_unreachable_target_exit_3_one_line():
