@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.protocol.fields import FIELD_INDEX
 from hsa_rig.target.control import load_gains, make_controller
 from hsa_rig.target.control.trajectory import Sine
 from hsa_rig.target.cycle import Cycle, Landing, Mode, StateError
 from hsa_rig.target.safety import Safety
+
+STATE, X_D, Y, E = (FIELD_INDEX[k] for k in ("state", "x_d", "y", "e"))  # columns of Cycle.step()'s row
 
 
 def test_landing_is_continuous_and_comes_to_rest() -> None:
@@ -45,13 +48,13 @@ def test_run_end_and_stop_land_without_velocity_jump() -> None:
     c.arm()
     c.start(Sine(0.04, 5.0, duration=0.8))  # ends at x = 0 with v = 1.26 m/s
     rows = [c.step() for _ in range(1200)]
-    xd = np.array([r[3] for r in rows])
-    state = np.array([r[2] for r in rows])
+    xd = np.array([r[X_D] for r in rows])
+    state = np.array([r[STATE] for r in rows])
     assert state[0] == Mode.RUNNING and state[-1] == Mode.ARMED
     v = np.diff(xd) / c.dt
     assert np.max(np.abs(np.diff(v))) * 1 / c.dt < 2 * 4 * np.pi**2 * 25 * 0.04 + 50  # no jump
     assert abs(v[-1]) < 1e-9  # at rest once landed
-    y = np.array([r[4] for r in rows])
+    y = np.array([r[Y] for r in rows])
     assert abs(y[-1] - xd[-1]) < 1e-3
     # stop mid-run lands too
     c.start(Sine(0.04, 5.0, duration=5.0))
@@ -59,8 +62,8 @@ def test_run_end_and_stop_land_without_velocity_jump() -> None:
         c.step()
     c.stop()
     rows = [c.step() for _ in range(400)]
-    xd = np.array([r[3] for r in rows])
-    assert np.all(np.array([r[2] for r in rows]) == Mode.ARMED)
+    xd = np.array([r[X_D] for r in rows])
+    assert np.all(np.array([r[STATE] for r in rows]) == Mode.ARMED)
     assert np.max(np.abs(np.diff(xd))) / c.dt < 1.5  # m/s: bounded by the sine's 1.26 m/s
     assert abs(np.diff(xd)[-1]) < 1e-12
 
@@ -98,7 +101,7 @@ def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
         for _ in range(300):
             c.step()
         c.start(traj)
-        e = [c.step()[5] for _ in range(1000)]
+        e = [c.step()[E] for _ in range(1000)]
         assert c.fault is None
         e = np.array(e[300:])
         lost = int(np.isnan(e).sum())  # a lost sample has no measured error
