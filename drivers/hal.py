@@ -3,7 +3,7 @@
 The loop talks to one D/A channel (servo-valve command, volts) and three A/D channels (piston
 position in metres, load pressure p_L = p_A - p_B and supply pressure p_s in pascals). Every
 backend (in-process simulated plant, CAN I/O nodes) implements :class:`HAL`; the cycle code is the
-same for all of them (DESIGN.md, principle 1).
+same for all of them (target/cycle.py; README.md, Architecture, "One cycle, three clocks").
 
 Timing contract of one cycle at time ``t`` (seconds, the cycle's own clock):
 

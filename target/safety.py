@@ -1,4 +1,5 @@
-"""Per-cycle safety checks (DESIGN.md principle 4: safe by default, faults latch).
+"""Per-cycle safety checks: safe by default, faults latch (README.md, Architecture, "One cycle, three
+clocks"; the trip and the latch are target/cycle.py's).
 
 Each check returns a fault code (a short snake_case string) or None. The cycle trips on the first
 fault: valve to null in the same cycle, state FAULT until ``reset``.

@@ -3,7 +3,7 @@
 Errors (Eq. 18) and surface (Eq. 19) as in :mod:`target.control.smc`: z1 = y - x_d,
 z2 = x2_hat - x_d', z3 = x3_hat - x_d'', s = k1 z1 + k2 z2 + z3 (m/s^2).
 
-Law, Eq. 21 CORRECTED (DESIGN.md, known slips):
+Law, Eq. 21 CORRECTED (README.md, "The paper, and where this code departs from it"):
 
     u  = (1/f1) [ f2(x2_hat) + f3(x3_hat) + x_d''' - k1 z2 - k2 z3 - x4_hat
                   - alpha |s|^(1/2) sat(s/phi) + v ]
