@@ -134,9 +134,9 @@ class Target:
         self.rig = f"bench{uuid.uuid4().hex[:8]}"
         self.log = log
         self._f = open(log, "wb")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "target.daemon", "--listen", self.endpoint,
-                                      "--rig", self.rig, *args], stdout=self._f, stderr=subprocess.STDOUT,
-                                     cwd=REPO)
+        self.proc = subprocess.Popen([sys.executable, "-m", "hsa_rig.target.daemon", "--listen",
+                                      self.endpoint, "--rig", self.rig, *args], stdout=self._f,
+                                     stderr=subprocess.STDOUT, cwd=REPO)
         t_end = time.monotonic() + 20
         while "hsa-target ready" not in log.read_text(errors="replace"):
             if self.proc.poll() is not None or time.monotonic() > t_end:

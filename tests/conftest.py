@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-HSA_TARGET = [sys.executable, "-m", "target.daemon"]
+HSA_TARGET = [sys.executable, "-m", "hsa_rig.target.daemon"]
 
 
 def free_port() -> int:

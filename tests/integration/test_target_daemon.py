@@ -20,6 +20,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from conftest import HSA_TARGET  # tests/conftest.py
 from hsa_rig import protocol as P
 from hsa_rig.drivers.config import CONFIG_DIR
 from hsa_rig.protocol import keys
@@ -309,7 +310,7 @@ def test_sigterm_stops_with_valve_at_null_and_exits_0(start_target, zenoh_connec
 
 
 def test_latency_test_json():
-    out = subprocess.run([sys.executable, "-m", "target.daemon", "latency-test", "--duration", "1", "--json",
+    out = subprocess.run([*HSA_TARGET, "latency-test", "--duration", "1", "--json",
                           "--priority", "0"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     import json
@@ -328,6 +329,5 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
     cfg.write_text('[target]\npriority = "high"\n')
     for args, words in ((["--config", str(cfg)], "priority"), (["--rig-config", "nosuch"], "nosuch"),
                         (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch")):
-        out = subprocess.run([sys.executable, "-m", "target.daemon", *args], capture_output=True, text=True,
-                             timeout=30)
+        out = subprocess.run([*HSA_TARGET, *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
