@@ -124,7 +124,8 @@ def run(venv: Path, work: Path, *cmd: str, timeout: float = 120) -> subprocess.C
 def test_wheel_has_one_top_level_name_and_the_configs(installed):
     _, wheel, _ = installed
     names = zipfile.ZipFile(wheel).namelist()
-    assert {n.split("/")[0] for n in names} == {"hsa_rig", "hsa_rig-0.1.0.dist-info"}
+    tops = {n.split("/")[0] for n in names}
+    assert tops == {"hsa_rig", f"{wheel.name.split('-py3')[0]}.dist-info"}, tops  # hsa_rig-<version>
     configs = {n.removeprefix("hsa_rig/configs/") for n in names if n.startswith("hsa_rig/configs/")}
     assert {"rig/bench.toml", "gains/bench.toml", "trajectories/paper-sine.toml", "rig.dbc",
             "zenoh/target.json5", "zenoh/host.json5"} <= configs
