@@ -38,7 +38,7 @@ def free_port() -> int:
 
 
 def target_command() -> list[str]:
-    """How to run hsa-target: the console script beside this interpreter, else ``-m hsa_rig.target.daemon``."""
+    """How to run hsa-target: the console script beside this interpreter, else ``-m`` the daemon."""
     exe = Path(sys.executable).parent / "hsa-target"
     if exe.is_file():
         return [str(exe)]
