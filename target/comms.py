@@ -275,12 +275,12 @@ class Verbs:
         }
 
     def status(self) -> dict:
-        """The status map (protocol v1): the header words (this cycle) and the last snapshot."""
-        from hsa_rig.protocol.fields import STATE_NAMES
-
+        """The status map (protocol v1): seq and timing from the header words (this cycle), the rest
+        from the last snapshot, which the real-time process posts with every change (so state and
+        fault always agree) and every 100 cycles."""
         s = self.link.snapshot
         link = self.link
-        state = STATE_NAMES[link.mode()]
+        state = s.get("state", "IDLE")
         fault, detail = s.get("fault"), s.get("fault_detail", "")
         if link.died is not None:
             state, fault, detail = "FAULT", "loop_died", link.died

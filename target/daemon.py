@@ -37,6 +37,7 @@ import signal
 import sys
 import threading
 import tomllib
+from pathlib import Path
 from typing import Any
 
 from hsa_rig.drivers.config import ConfigError, load_rig
@@ -276,12 +277,14 @@ class Daemon:
         )
         log.info("ready: rig id %s, rig %s, listen %s, backend %s, controller %s, cpu %s, priority %d",
                  rig_id, self.rig.name, o.listen, o.backend, self.controller.name, self.cpu, o.priority)
-        print(f"hsa-target ready rig={rig_id} listen={o.listen}", flush=True)
+        print(f"hsa-target ready rig={rig_id} listen={o.listen} rt_pid={link.proc.pid}", flush=True)
         code = 0
         while not self.stop_event.wait(0.2):
             if link.died is not None and code == 0:
                 log.error("loop_died: %s (serving status until stopped)", link.died)
                 code = 1
+        if link.died is not None:
+            code = 1
         log.info("stopping: valve to null, real-time process down, zenoh closed")
         rt_code = link.close()
         if link.died is None and rt_code not in (0, None):
@@ -347,7 +350,7 @@ def _parser() -> argparse.ArgumentParser:
                         f"this long while ARMED/RUNNING (default {COMMS_TIMEOUT:g} s)")
     p.add_argument("--blackbox-dir", metavar="DIR",
                    help="where a fault's black box (the last seconds of cycles, CSV) is written "
-                        "(default ./blackbox; '' = none)")
+                        "(default $XDG_STATE_HOME/hsa-rig/blackbox, i.e. ~/.local/state/...; '' = none)")
     p.add_argument("--blackbox-s", type=float, metavar="S",
                    help=f"seconds of cycles in a black box (default {BLACKBOX_S:g}, at most 16)")
     p.add_argument(
@@ -401,7 +404,8 @@ DEFAULTS = {
     "can_channel": None,
     "no_operator_check": False,
     "comms_timeout": COMMS_TIMEOUT,
-    "blackbox_dir": "blackbox",
+    "blackbox_dir": str(Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")
+                        / "hsa-rig" / "blackbox"),
     "blackbox_s": BLACKBOX_S,
 }
 

@@ -27,6 +27,7 @@ period behind skips the lost deadlines instead of running a burst of catch-up cy
 from __future__ import annotations
 
 import math
+import os
 import pickle
 from collections.abc import Callable
 from typing import Any
@@ -59,7 +60,7 @@ class Loop:
 
     def __init__(self, cycle: Cycle, shm: Shm, rate_hz: float, overrun_window: int = 1000,
                  overrun_max: int = 50, comms_timeout: float = 0.5, snapshot_every: int = 100,
-                 status_extra: Callable[[], dict] | None = None) -> None:
+                 status_extra: Callable[[], dict] | None = None, lifeline: int | None = None) -> None:
         self.cycle = cycle
         self.shm = shm
         self.rate_hz = float(rate_hz)
@@ -82,6 +83,8 @@ class Loop:
         self._stop = False
         self.before_step: Callable[[Cycle], None] | None = None  # test hook (forced slow cycles)
         self.outbox_full = 0  # records dropped because the outbox was full (comms not reading)
+        self.comms_died = False  # the communication process is gone (its lifeline pipe hit EOF)
+        self.lifeline = lifeline  # read end of a pipe only the communication process can write
 
     def stop(self) -> None:
         """Ask the loop to end (e.g. from a signal handler); it disarms in its last cycle."""
@@ -150,8 +153,24 @@ class Loop:
             for r in results:
                 self._post(r)
 
+    def _check_lifeline(self) -> None:
+        """EOF on the lifeline: every thread of the communication process has exited (one
+        non-blocking read(2), about a microsecond). Latch comms_lost if under control, then stop."""
+        try:
+            if os.read(self.lifeline, 1) != b"":
+                return  # nobody writes it; a byte would be a bug, not a death
+        except BlockingIOError:
+            return
+        self.comms_died = True
+        self.lifeline = None
+        if self.cycle.mode in (Mode.ARMED, Mode.RUNNING):
+            self.cycle.trip("comms_lost", "the communication process died")
+        self._stop = True
+
     def _slack(self, k: int) -> None:
         shm = self.shm
+        if self.lifeline is not None:
+            self._check_lifeline()
         if shm.inbox.pending():
             raw = shm.inbox.get()
             try:
@@ -248,6 +267,8 @@ class Loop:
         """Last act: valve to null, state IDLE (a FAULT stays latched), one final cycle so that the
         D/A is written with 0 V and the telemetry's last row shows it; queued commands refused."""
         cycle, shm = self.cycle, self.shm
+        if self.comms_died and cycle.mode in (Mode.ARMED, Mode.RUNNING):
+            cycle.trip("comms_lost", "the communication process died")  # latched, for the black box
         if cycle.mode in (Mode.ARMED, Mode.RUNNING):
             cycle.apply(Disarm())
         cycle.hal.null()

@@ -60,6 +60,7 @@ class RtLink:
         self._thread: threading.Thread | None = None
         self.proc: subprocess.Popen | None = None
         self._startup_error: str | None = None
+        self._lifeline: int | None = None  # write end of the pipe the real-time process watches
         self.cycle: Any = None  # start_in_thread only (tests)
         self.loop: Any = None
 
@@ -68,8 +69,14 @@ class RtLink:
     def start(self, timeout: float = 20.0) -> None:
         """Start the real-time process and wait until its loop runs; RuntimeError saying why not."""
         self.shm.inbox.put_obj(self.startup)
-        self.proc = subprocess.Popen([sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path)],
-                                     stdin=subprocess.DEVNULL)
+        # the real-time process holds the read end of a pipe whose write end only this process has:
+        # when this process is gone (all its threads, however it died) the read end sees EOF
+        r, self._lifeline = os.pipe()
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path),
+                                          str(r)], stdin=subprocess.DEVNULL, pass_fds=(r,))
+        finally:
+            os.close(r)
         self._wait_ready(timeout)
         self._thread_start()
 
@@ -126,6 +133,9 @@ class RtLink:
         return code
 
     def release(self) -> None:
+        if self._lifeline is not None:
+            os.close(self._lifeline)
+            self._lifeline = None
         self.shm.close()
 
     # --- the outbox ------------------------------------------------------------------------------
@@ -232,7 +242,8 @@ class RtLink:
             req = int(words[W.ESTOP_REQ]) + 1
             words[W.ESTOP_REQ] = req
             end = time.monotonic() + timeout
-            while int(words[W.ESTOP_ACK]) < req:
+            # acknowledged in the header at the trip; the snapshot saying so follows in that cycle
+            while int(words[W.ESTOP_ACK]) < req or self.snapshot.get("state") != "FAULT":
                 if time.monotonic() > end or self.died is not None:
                     raise LinkError(f"the control loop did not take the estop within {timeout:g} s")
                 time.sleep(0.0002)

@@ -10,10 +10,13 @@ What ends it, always with the valve at null (the loop's last cycle disarms and w
 
 - the header's SHUTDOWN word (the communication process's orderly stop);
 - SIGTERM, SIGINT or SIGHUP;
-- the death of the communication process: the kernel sends SIGTERM (``PR_SET_PDEATHSIG``); the
-  parent pid having changed tells it apart, and a rig under control then latches ``comms_lost``
-  first. A communication process that lives but stops serving the mailbox is caught by the loop's
-  heartbeat check (``comms_timeout``).
+- the death of the communication process: the read end of a pipe whose write end only that
+  process holds sees EOF once every one of its threads has exited, however it died (checked every
+  cycle with one non-blocking read); a rig under control latches ``comms_lost`` first. (The kernel's
+  ``PR_SET_PDEATHSIG`` is not used: it fires when the *thread* that started this process exits,
+  once per exiting thread, while the rest of that process may still run.) A communication process
+  that lives but stops serving the mailbox is caught by the loop's heartbeat check
+  (``comms_timeout``).
 
 When it ends with a fault latched and nobody left to read the shared memory, it writes the black box
 (target/blackbox.py) itself, after the valve is at null and the HAL closed.
@@ -21,8 +24,6 @@ When it ends with a fault latched and nobody left to read the shared memory, it 
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import gc
 import os
 import pickle
@@ -34,8 +35,6 @@ from typing import Any
 
 from hsa_rig.target import rt
 from hsa_rig.target.shm import Shm, W
-
-PR_SET_PDEATHSIG = 1
 
 
 @dataclass
@@ -53,19 +52,9 @@ class Startup:
     comms_timeout: float
     blackbox_dir: str
     blackbox_s: float
-    ppid: int
+    ppid: int  # the communication process (informational; its death is seen through the lifeline pipe)
     freeze_gc: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def _pdeathsig(sig: int) -> str:
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(PR_SET_PDEATHSIG, ctypes.c_ulong(sig), 0, 0, 0) != 0:
-            return f"failed ({os.strerror(ctypes.get_errno())})"
-    except OSError as exc:
-        return f"not available ({exc})"
-    return "ok"
 
 
 def _wait_startup(shm: Shm, timeout: float = 30.0) -> Startup:
@@ -99,21 +88,17 @@ def build(st: Startup, hal: Any, shm: Shm) -> tuple[Any, Any]:
                        int(x.get("overrun_max", lp.overrun_max)), comms_timeout=st.comms_timeout)
 
 
-def run(shm_path: str) -> int:
+def run(shm_path: str, lifeline: int | None = None) -> int:
     from hsa_rig.target import blackbox
-    from hsa_rig.target.commands import Trip
-    from hsa_rig.target.cycle import Mode
 
     shm = Shm.attach(shm_path)
     stop = {"sig": 0}
     signal.signal(signal.SIGTERM, lambda s, f: stop.update(sig=s))
     signal.signal(signal.SIGINT, lambda s, f: stop.update(sig=s))
     signal.signal(signal.SIGHUP, lambda s, f: stop.update(sig=s))
-    steps = {"pdeathsig": _pdeathsig(signal.SIGTERM)}
+    steps: dict[str, str] = {}
     try:
         st = _wait_startup(shm)
-        if os.getppid() != st.ppid:  # died before prctl took effect
-            raise RuntimeError("the communication process is gone")
         from hsa_rig.target.backends import make_backend
 
         hal = make_backend(st.backend, st.rig, st.backend_options, st.seed)
@@ -123,6 +108,10 @@ def run(shm_path: str) -> int:
         shm.words[W.EXIT_CODE] = 2
         return 2
     cycle, loop = build(st, hal, shm)
+    if lifeline is not None:
+        os.set_blocking(lifeline, False)
+        loop.lifeline = lifeline
+
     def on_signal(sig: int, _frame: Any) -> None:
         stop["sig"] = sig
         loop.stop()
@@ -142,21 +131,26 @@ def run(shm_path: str) -> int:
     try:
         loop.run()
     finally:
-        comms_gone = os.getppid() != st.ppid
-        if comms_gone and cycle.mode in (Mode.ARMED, Mode.RUNNING):
-            # the loop ended on the kernel's SIGTERM for a dead parent: latch why (the valve went to
-            # null in _finish already; this records the fault for the black box)
-            cycle.apply(Trip(fault="comms_lost", detail="the communication process died"))
+        comms_gone = loop.comms_died
         try:
             hal.close()
         except Exception as exc:  # the valve is at null already; say why close failed
             _post(shm, ("event", _event(cycle.t, f"HAL close failed: {exc}")))
+    if comms_gone:  # the owner cannot unlink it any more
+        shm.unlink()
+    where = ""
     if comms_gone and st.blackbox_dir:
         gc.enable()
-        with contextlib.suppress(OSError):
+        try:  # nobody is left to tell but stderr; the valve is at null already
             rows = shm.last_rows(round(st.blackbox_s * st.rig.loop.rate_hz))
-            blackbox.write(st.blackbox_dir, st.rig_id, rows, cycle.fault or "comms_lost",
-                           cycle.fault_detail or "the communication process died")
+            path = blackbox.write(st.blackbox_dir, st.rig_id, rows, cycle.fault or "comms_lost",
+                                  cycle.fault_detail or "the communication process died")
+            where = f"; black box {path}"
+        except OSError as exc:
+            where = f"; black box not written: {exc}"
+    if comms_gone:  # the communication process cannot report it any more
+        print(f"hsa-target real-time process: the communication process died; valve at null, "
+              f"fault {cycle.fault}{where}", file=sys.stderr, flush=True)
     shm.words[W.EXIT_CODE] = 0
     return 0
 
@@ -168,11 +162,11 @@ def _event(t: float, text: str):
 
 
 def main() -> int:
-    if len(sys.argv) != 2:
-        print("usage: python -m hsa_rig.target.rtproc SHM_PATH (started by hsa-target)",
+    if len(sys.argv) not in (2, 3):
+        print("usage: python -m hsa_rig.target.rtproc SHM_PATH [LIFELINE_FD] (started by hsa-target)",
               file=sys.stderr)
         return 2
-    return run(sys.argv[1])
+    return run(sys.argv[1], int(sys.argv[2]) if len(sys.argv) == 3 else None)
 
 
 if __name__ == "__main__":  # run as the module proper, so that pickled Startup records match its class

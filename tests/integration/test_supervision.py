@@ -1,0 +1,252 @@
+"""Each process of ``hsa-target`` killed or stopped while RUNNING, and the valve checked.
+
+The real-time process holds the HAL, so with the sim backend the valve is seen through what that
+process writes: the shared telemetry ring and the black box (target/blackbox.py), whose rows carry
+CLOCK_MONOTONIC cycle start times comparable with this test's ``time.monotonic()``. With the CAN
+backend the valve is seen from outside, in the D/A node's own heartbeat (tests/integration/
+test_can_e2e.py style: emulator, target and a driver script in a private network namespace).
+
+Stated bounds (target/daemon.py): comms_lost within ``--comms-timeout`` (0.5 s here) of a silent
+communication process, at once when it dies (PR_SET_PDEATHSIG); loop_died within the link's
+loop_timeout (0.3 s) of a dead or stalled real-time process."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+from pathlib import Path
+
+import canenv
+import numpy as np
+import pytest
+from hsa_rig.protocol import keys
+from hsa_rig.target import blackbox
+from rigfiles import tolerant_rig  # tests/rigfiles.py
+from test_target_daemon import ENDLESS, Raw, Telemetry
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def rig_file(tmp_path_factory):
+    return str(tolerant_rig(tmp_path_factory.mktemp("rig")))
+
+
+def _rt_pid(t) -> int:
+    m = re.search(r"rt_pid=(\d+)", t.log())
+    assert m, t.log()[-2000:]
+    return int(m.group(1))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1][0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _running(start_target, zenoh_connect, rig_file, tmp_path):
+    bb = tmp_path / "bb"
+    t = start_target("--rig-config", rig_file, "--blackbox-dir", str(bb))
+    s = zenoh_connect(t.endpoint)
+    tok = s.liveliness().declare_token(keys.operator(t.rig, "op"))
+    c = Raw(s, t.rig)
+    end = time.monotonic() + 3
+    while c.ok("status")["operators"] < 1 and time.monotonic() < end:
+        time.sleep(0.02)
+    tel = Telemetry(s, t.rig)
+    c.ok("trajectory", spec=ENDLESS)
+    c.ok("arm")
+    c.ok("start")
+    time.sleep(0.4)
+    assert np.any(tel.column("u")[-100:] != 0.0)  # the valve is moving
+    return t, c, tel, bb, tok
+
+
+def _box(bb: Path, fault: str, timeout: float = 5.0) -> dict:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        files = sorted(bb.glob(f"blackbox-*-{fault}*.csv")) if bb.is_dir() else []
+        if files:
+            return blackbox.read(files[-1])
+        time.sleep(0.05)
+    raise AssertionError(f"no black box for {fault} in {bb}: {list(bb.glob('*')) if bb.is_dir() else []}")
+
+
+def test_comms_killed_while_running_nulls_the_valve(start_target, zenoh_connect, rig_file, tmp_path):
+    t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
+    rt = _rt_pid(t)
+    t_kill = time.monotonic()
+    os.kill(t.proc.pid, signal.SIGKILL)
+    end = time.monotonic() + 5
+    while _alive(rt) and time.monotonic() < end:
+        time.sleep(0.01)
+    assert not _alive(rt), "the real-time process outlived the communication process"
+    box = _box(bb, "comms_lost")
+    st, u, tm = box["state"], box["u"], box["t_mono"]
+    trip = int(np.argmax(st == 3))
+    assert st[trip] == 3 and np.all(st[trip:] == 3) and np.all(u[trip:] == 0.0), (st[-5:], u[-5:])
+    assert np.any(u[:trip] != 0.0)
+    dt = tm[trip] - t_kill
+    assert -0.01 < dt < 0.2, f"comms_lost {dt * 1e3:.0f} ms after the kill"
+    assert not list(Path("/dev/shm").glob(f"hsa-{t.rig}-*"))  # the orphan unlinked the shared memory
+
+
+def test_comms_stopped_while_running_trips_comms_lost(start_target, zenoh_connect, rig_file, tmp_path):
+    t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
+    t_stop = time.monotonic()
+    os.kill(t.proc.pid, signal.SIGSTOP)
+    time.sleep(0.8)  # beyond the 0.5 s comms timeout, within zenoh's 1 s lease (the test's link stays)
+    os.kill(t.proc.pid, signal.SIGCONT)
+    end = time.monotonic() + 3
+    st = c.ok("status")
+    while st["state"] != "FAULT" and time.monotonic() < end:
+        st = c.ok("status")
+    assert st["state"] == "FAULT" and st["fault"] == "comms_lost", st
+    box = _box(bb, "comms_lost")
+    s, u, tm = box["state"], box["u"], box["t_mono"]
+    trip = int(np.argmax(s == 3))
+    assert np.all(u[trip:] == 0.0) and np.any(u[:trip] != 0.0)
+    dt = tm[trip] - t_stop
+    assert 0.45 < dt < 0.8, f"comms_lost {dt:.3f} s after SIGSTOP (timeout 0.5 s)"
+    assert c.ok("reset")["state"] == "IDLE"
+
+
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGSTOP])
+def test_real_time_process_dying_is_loop_died(start_target, zenoh_connect, rig_file, tmp_path, how):
+    t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
+    rt = _rt_pid(t)
+    t0 = time.monotonic()
+    os.kill(rt, how)
+    st = c.ok("status")
+    while st["fault"] != "loop_died" and time.monotonic() - t0 < 3:
+        st = c.ok("status")
+    dt = time.monotonic() - t0
+    assert st["state"] == "FAULT" and st["fault"] == "loop_died", st
+    assert dt < 1.0, f"loop_died after {dt:.2f} s"
+    ok, r = c.q("arm")
+    assert not ok and "loop_died" in r["message"]
+    end = time.monotonic() + 2
+    while _alive(rt) and time.monotonic() < end:  # a stopped one is killed: it must never resume
+        time.sleep(0.01)
+    assert not _alive(rt)
+    assert t.stop(signal.SIGTERM) == 1
+    assert "loop_died" in t.log()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
+def test_sigint_and_sighup_end_with_the_valve_at_null(start_target, zenoh_connect, rig_file, tmp_path, sig):
+    t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
+    assert t.stop(sig) == 0
+    time.sleep(0.3)
+    u, state = tel.column("u"), tel.column("state")
+    assert state[-1] == 0 and u[-1] == 0.0  # last row: IDLE, 0 V written
+    assert tel.contiguous()
+
+
+def test_estop_and_status_answered_while_a_long_request_runs(start_target, zenoh_connect, rig_file, tmp_path):
+    """A trajectory whose feasibility check takes seconds (an hour of points) ties up the command
+    worker; status and estop are served by their own worker and answered while it still runs (not
+    queued behind it). Their latency is a benchmark figure (bench/bench_loop.py), not asserted."""
+    import threading
+
+    t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
+    n = 50_000
+    pts = {"t": list(np.linspace(0.0, 3600.0, n)), "x": [0.0] * n}
+    long = {}
+    th = threading.Thread(target=lambda: long.update(r=c.q("trajectory", {"points": pts}, timeout=60)),
+                          daemon=True)
+    th.start()
+    time.sleep(0.5)  # the worker is inside the feasibility check now
+    times = []
+    for _ in range(10):
+        t0 = time.monotonic()
+        st = c.ok("status")
+        assert st["state"] == "RUNNING", (st["fault"], st["fault_detail"])
+        times.append(time.monotonic() - t0)
+    t0 = time.monotonic()
+    r = c.ok("estop", reason="while busy")
+    t_estop = time.monotonic() - t0
+    assert r["fault"] == "estop" and not long, ("the long request ended before status and estop were "
+                                                "answered", times, t_estop)
+    box = _box(bb, "estop")
+    assert box["u"][-1] == 0.0 and box["state"][-1] == 3
+
+
+DRIVER = r"""
+import json, os, signal, sys, time
+import can
+from hsa_rig.drivers.can import codec as C
+from hsa_rig.host.client import RigClient
+ep, rt_pid, iface, chan = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+codec = C.RigCodec()
+bus = can.Bus(interface=iface, channel=chan, hop_limit=0) if iface == "udp_multicast" else \
+    can.Bus(interface=iface, channel=chan)
+out = {}
+with RigClient(connect=ep, timeout=3.0) as client:
+    client.set_trajectory(spec={"type": "sine", "amplitude": "5 mm", "frequency": 1.0, "duration": "inf"})
+    for _ in range(4):
+        if client.status()["state"] == "FAULT":
+            client.reset()
+        try:
+            client.arm()
+            break
+        except Exception:
+            time.sleep(0.2)
+    client.start()
+    time.sleep(0.5)
+    out["before"] = client.status()["hal"]["da_applied"]
+    t_kill = time.monotonic()
+    os.kill(rt_pid, signal.SIGKILL)
+    hb = []
+    end = time.monotonic() + 0.4
+    while time.monotonic() < end:
+        m = bus.recv(0.05)
+        if m is not None and m.arbitration_id == codec.hb_id["valve"]:
+            hb.append((time.monotonic() - t_kill, codec.decode_heartbeat("valve", bytes(m.data))))
+    out["after"] = [(dt, h["applied"], h["timeout"]) for dt, h in hb]
+    st = client.status()
+    out["fault"] = st["fault"]
+print(json.dumps(out))
+bus.shutdown()
+"""
+
+
+@pytest.fixture(scope="module")
+def transport():
+    tr = canenv.pytest_transport("udp_multicast")
+    yield tr
+    tr.close()
+
+
+def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_path):
+    """The last line: the D/A node's own command timeout (20 ms) puts the valve at 0 V when the
+    process that commands it is killed; its heartbeat (every 50 ms) says so."""
+    B = canenv.VENV_BIN
+    rig = transport.rig_config("bench", tmp_path / "bench-can.toml")
+    emu = transport.popen([str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70"])
+    canenv.wait_for_line(emu, "emulator ready", 20)
+    ep = "tcp/127.0.0.1:7450"
+    tgt = transport.popen([str(B / "hsa-target"), "--backend", "can", "--rig-config", rig, "--listen", ep,
+                           "--blackbox-dir", str(tmp_path / "bb")])
+    line = canenv.wait_for_line(tgt, "hsa-target ready", 20)
+    rt = int(re.search(r"rt_pid=(\d+)", line).group(1))
+    try:
+        r = transport.run([str(B / "python"), "-c", DRIVER, ep, str(rt), transport.interface,
+                           transport.channel], timeout=60)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+    finally:
+        transport.stop(tgt)
+        transport.stop(emu)
+    assert out["before"] not in (None, 0.0), out
+    assert out["after"], out
+    dt, applied, timed_out = out["after"][-1]
+    assert applied == 0.0 and timed_out, out
+    first_zero = min(d for d, a, _ in out["after"] if a == 0.0)
+    assert first_zero < 0.02 + 0.05 + 0.02, out  # D/A timeout + one heartbeat period + margin
+    assert out["fault"] == "loop_died", out
