@@ -298,13 +298,20 @@ _SECTIONS: dict[str, tuple[type, dict[str, Spec], bool]] = {
     "limits": (LimitParams, LIMIT_SCHEMA, True),
     "loop": (LoopParams, LOOP_SCHEMA, False),
 }
-_FREE_SECTIONS = {"rig", "can", "notes"}
+_FREE_SECTIONS = {"rig", "notes"}
 
 
 def rig_from_dict(raw: dict, source: str = "<dict>") -> RigConfig:
-    unknown = sorted(set(raw) - set(_SECTIONS) - _FREE_SECTIONS)
+    """Check and build a RigConfig. Sections named like a registered backend (``[can]``) are kept
+    in ``extra`` for that backend to validate when it is built (drivers/registry.py)."""
+    from hsa_rig.drivers.registry import backend_sections
+
+    owned = set(backend_sections()) - set(_SECTIONS)
+    unknown = sorted(set(raw) - set(_SECTIONS) - _FREE_SECTIONS - owned)
     if unknown:
-        raise ConfigError(f"{source}: [{unknown[0]}]: unknown section")
+        raise ConfigError(f"{source}: [{unknown[0]}]: unknown section (sections: "
+                          f"{', '.join([*_SECTIONS, *sorted(_FREE_SECTIONS)])}; backends' own: "
+                          f"{', '.join(sorted(owned)) or 'none'})")
     parts: dict[str, Any] = {}
     for sec, (cls, schema, required) in _SECTIONS.items():
         if sec not in raw and required:
@@ -325,7 +332,7 @@ def rig_from_dict(raw: dict, source: str = "<dict>") -> RigConfig:
         name=str(meta.get("name", Path(source).stem)),
         description=str(meta.get("description", "")),
         source=source,
-        extra={k: raw[k] for k in ("can", "notes") if k in raw},
+        extra={k: raw[k] for k in sorted(owned | {"notes"}) if k in raw},
         **parts,
     )
 

@@ -30,6 +30,7 @@ from hsa_rig.host.client import (
     resolve_gains,
 )
 from hsa_rig.protocol.keys import DEFAULT_RIG
+from hsa_rig.target.control.registry import controller_names
 
 EPILOG = ("exit status: 0 ok, 1 failure (fault, run ended early), 2 bad input, 3 target unreachable / "
           "no reply within --timeout, 4 command refused by the target")
@@ -356,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", help="which section of the gain set to read (default: the active one)")
     p = add("controller", cmd_controller, "choose the controller (only while IDLE or FAULT)")
     p.add_argument("action", choices=("set",))
-    p.add_argument("name", choices=("pid", "smc", "astsmc"))
+    p.add_argument("name", choices=controller_names())
     p.add_argument("--gains", help="gain-set preset or TOML file to apply with it")
     p = add("trajectory", cmd_trajectory, "load a reference trajectory (feasibility-checked on the target)")
     p.add_argument("action", choices=("set",))
@@ -381,7 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="end when the rig enters this state (e.g. ARMED: the trajectory's end)")
     p = add("run", cmd_run, "one experiment: controller, gains, trajectory; arm; start; record to the end; "
                             "disarm; print the indices")
-    p.add_argument("--controller", required=True, choices=("pid", "smc", "astsmc"))
+    p.add_argument("--controller", required=True, choices=controller_names())
     p.add_argument("--gains", help="gain-set preset or TOML file (default: the target's defaults)")
     p.add_argument("--trajectory", required=True, help="preset or .toml/.csv file")
     p.add_argument("--out", metavar="OUT.mcap",

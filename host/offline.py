@@ -17,7 +17,7 @@ from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
 from hsa_rig.host.analysis import format_table, plot_comparison, plot_run
 from hsa_rig.host.extras import require_plotting
 from hsa_rig.host.sim import PAPER_TABLE2, simulate
-from hsa_rig.target.control import CONTROLLERS, load_gains
+from hsa_rig.target.control import controller_names, load_gains
 from hsa_rig.target.control.base import GainError
 from hsa_rig.target.control.feasibility import check as feasibility_check
 from hsa_rig.target.control.trajectory import load_trajectory
@@ -178,7 +178,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    ctrl_names = sorted(CONTROLLERS)
+    ctrl_names = controller_names()
     p = sub.add_parser("sim", help="offline closed-loop simulation (no target needed)",
                        description="Run one closed loop on a virtual clock with the target's cycle code, "
                                    "or 'sim paper-table2' for the paper's comparison.")

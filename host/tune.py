@@ -3,10 +3,11 @@
 Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
 
 1. Start from the controller's gains in a start set (default: the rig's own gain file).
-2. Search the tunable gains (:data:`TUNABLE`) in log space with a (1+1) evolution strategy: a
-   candidate multiplies each gain by ``exp(sigma * N(0, 1))`` (clipped to the gain's admissible
-   range); it replaces the incumbent if its cost is lower. Step size by the 1/5 success rule
-   (x1.5 on success, x0.904 on failure), sigma0 = 0.5, seeded.
+2. Search the tunable gains (those the controller's ``GAINS`` mark ``tunable``, in their order) in
+   log space with a (1+1) evolution strategy: a candidate multiplies each gain by
+   ``exp(sigma * N(0, 1))`` (clipped to the gain's admissible range); it replaces the incumbent if
+   its cost is lower. Step size by the 1/5 success rule (x1.5 on success, x0.904 on failure),
+   sigma0 = 0.5, seeded.
 3. Cost of a candidate: closed-loop simulations (host.sim.simulate, the rig's stated disturbances
    and mismatch) on *training* trajectories that are not evaluated references (``--trajectory``
    repeated; one alone let the search fit gains to its spectrum that failed on another), each
@@ -37,14 +38,8 @@ import numpy as np
 from hsa_rig.drivers.config import RigConfig
 from hsa_rig.host.analysis import evaluation_mask
 from hsa_rig.host.sim import HOLD_S, simulate
-from hsa_rig.target.control import CONTROLLERS
+from hsa_rig.target.control import CONTROLLERS, controller_class
 
-# Gains the search moves; the others (filter constants, saturation widths, bounds) stay as set.
-TUNABLE: dict[str, tuple[str, ...]] = {
-    "pid": ("kp", "ki", "kd"),
-    "smc": ("k1", "k2", "k3", "phi", "w0"),
-    "astsmc": ("k1", "k2", "w0", "alpha0", "epsilon", "omega1", "mu", "phi"),
-}
 SIGMA0 = 0.5
 SIGMA_MIN = 0.02
 SAT_LIMIT = 0.02  # fraction of RUNNING samples with a saturated valve
@@ -104,8 +99,11 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], trajs: Seq
          progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
     if budget < 1:
         raise ValueError("budget must be >= 1 evaluation")
-    cls = CONTROLLERS[controller]
-    names = [g for g in TUNABLE[controller] if g in cls.GAINS]
+    cls = controller_class(controller)
+    # the gains the search moves, in declaration order; the others (filter constants, bounds) stay
+    names = list(cls.tunable_gains())
+    if not names:
+        raise ValueError(f"tune: controller {controller!r} declares no tunable gain")
     rng = random.Random(seed)
     seeds = range(seed, seed + n_seeds)
     best = dict(start)

@@ -53,8 +53,9 @@ gains          (none)                                        ``controller``, ``g
                                                              ``gains_version``
 gains          ``gains``: {name: number} (subset allowed)    same plus ``applied_at_seq``: the first
                                                              telemetry seq computed with the new gains
-controller     ``name``: "pid"|"smc"|"astsmc", optional      as ``gains``; only in IDLE or FAULT
-               ``gains`` {name: number}
+controller     ``name``: a controller name (built-ins "pid",  as ``gains``; only in IDLE or FAULT;
+               "smc", "astsmc"; plug-ins add others),        a name the target has not registered
+               optional ``gains`` {name: number}             is ``bad_value`` listing its names
 trajectory     exactly one of ``preset``: name |             ``trajectory`` {name, duration (s),
                ``spec``: {table as in                        peaks {...}}, ``feasibility`` {...};
                configs/trajectories/*.toml} |                not while RUNNING
@@ -76,14 +77,15 @@ computed with the new gains and its ``gains_version`` telemetry value is the new
 Telemetry batch (``hsa/<rig>/telemetry``)
 -----------------------------------------
 ``{"v": 1, "rig": <rig>, "seq0": int, "n": int, "fields": {name: [n values]}}``, columnar; the names
-are exactly :data:`protocol.fields.TELEMETRY_FIELDS` (``seq``, ``state``, ``gains_version`` are ints,
-the rest floats, NaN where a signal does not exist, and ``e`` NaN in a cycle whose A/D sample was
-lost or invalid). ``fields["seq"]`` is ``seq0 .. seq0+n-1`` and
-``seq`` is contiguous across batches from target start: a gap is lost samples. ``state`` is 0 IDLE,
-1 ARMED, 2 RUNNING, 3 FAULT. ``t`` is the target's cycle clock (s, = seq / rate_hz). Optional
-top-level ``"t_mono": [n floats]``: the target's CLOCK_MONOTONIC time (s) at which each sample's cycle
-started; comparable only on the same machine (used to measure sample-to-host latency); ignore it
-otherwise. The target sends a batch every ~10 ms.
+are :data:`protocol.fields.TELEMETRY_FIELDS`, all of them (``seq``, ``state``, ``gains_version`` are
+ints, the rest floats, NaN where a signal does not exist, and ``e`` NaN in a cycle whose A/D sample was
+lost or invalid), plus a float column per signal a plug-in controller declares beyond those
+(:func:`protocol.fields.is_extra_field`; a reader may ignore them). ``fields["seq"]`` is
+``seq0 .. seq0+n-1`` and ``seq`` is contiguous across batches from target start: a gap is lost
+samples. ``state`` is 0 IDLE, 1 ARMED, 2 RUNNING, 3 FAULT. ``t`` is the target's cycle clock (s,
+= seq / rate_hz). Optional top-level ``"t_mono": [n floats]``: the target's CLOCK_MONOTONIC time (s)
+at which each sample's cycle started; comparable only on the same machine (used to measure
+sample-to-host latency); ignore it otherwise. The target sends a batch every ~10 ms.
 
 Status map (``hsa/<rig>/status`` and the ``status`` reply)
 ----------------------------------------------------------
@@ -110,7 +112,7 @@ from hsa_rig.protocol.codec import decode, encode
 from hsa_rig.protocol.errors import ERROR_CODES, ProtocolError
 from hsa_rig.protocol.fields import FIELD_INDEX, STATE_NAMES, TELEMETRY_FIELDS
 from hsa_rig.protocol.messages import (
-    CONTROLLERS,
+    CONTROLLER_NAME,
     EVENT_KINDS,
     SCHEMA_VERSION,
     VERBS,
@@ -131,7 +133,7 @@ from hsa_rig.protocol.messages import (
 )
 
 __all__ = [
-    "CONTROLLERS", "ERROR_CODES", "EVENT_KINDS", "FIELD_INDEX", "SCHEMA_VERSION", "STATE_NAMES",
+    "CONTROLLER_NAME", "ERROR_CODES", "EVENT_KINDS", "FIELD_INDEX", "SCHEMA_VERSION", "STATE_NAMES",
     "TELEMETRY_FIELDS", "VERBS", "ProtocolError", "TelemetryBatch", "decode", "decode_event",
     "decode_status", "decode_telemetry", "encode", "encode_error", "encode_ok", "encode_telemetry",
     "error_reply", "keys", "make_event", "make_request", "ok_reply", "parse_reply", "parse_request",

@@ -17,13 +17,15 @@ from typing import Any
 
 from hsa_rig.protocol.codec import decode, encode
 from hsa_rig.protocol.errors import ERROR_CODES, ProtocolError
-from hsa_rig.protocol.fields import STATE_NAMES, TELEMETRY_FIELDS
+from hsa_rig.protocol.fields import STATE_NAMES, TELEMETRY_FIELDS, is_extra_field
 
 SCHEMA_VERSION = 1
 
 VERBS: tuple[str, ...] = ("status", "config", "gains", "controller", "trajectory",
                           "arm", "disarm", "start", "stop", "estop", "reset")
-CONTROLLERS: tuple[str, ...] = ("pid", "smc", "astsmc")
+# a controller name as the target's registry spells them (drivers/registry.py NAME); which names
+# exist only the target knows: an unknown one is its ``bad_value``
+CONTROLLER_NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 STATES: tuple[str, ...] = STATE_NAMES
 EVENT_KINDS: tuple[str, ...] = ("state", "fault", "command", "info")
 INT_FIELDS: frozenset[str] = frozenset({"seq", "state", "gains_version"})
@@ -146,9 +148,9 @@ _ARGS: dict[str, dict[str, tuple[bool, Any]]] = {
 
 def _controller_name(key: str, v: Any) -> str:
     name = _text(key, v)
-    if name not in CONTROLLERS:
-        raise ProtocolError("bad_value",
-                            f"{key!r} = {name!r}: unknown controller (one of: {', '.join(CONTROLLERS)})")
+    if not CONTROLLER_NAME.match(name):
+        raise ProtocolError("bad_value", f"{key!r} = {name!r}: not a controller name (lower-case letters, "
+                                         "digits, '_', starting with a letter, at most 32)")
     return name
 
 
@@ -263,17 +265,23 @@ class TelemetryBatch:
     fields: dict[str, list]
 
     def rows(self) -> list[dict[str, Any]]:
-        """One map per sample (for a recorder)."""
-        cols = [self.fields[f] for f in TELEMETRY_FIELDS]
-        return [dict(zip(TELEMETRY_FIELDS, vals, strict=True)) for vals in zip(*cols, strict=True)]
+        """One map per sample (for a recorder): the contract's columns, then any extra ones."""
+        names = [*TELEMETRY_FIELDS, *(f for f in self.fields if f not in TELEMETRY_FIELDS)]
+        cols = [self.fields[f] for f in names]
+        return [dict(zip(names, vals, strict=True)) for vals in zip(*cols, strict=True)]
 
 
 def encode_telemetry(rig: str, seq0: int, columns: Mapping[str, Sequence]) -> bytes:
-    """Pack one batch. ``columns`` maps every name of TELEMETRY_FIELDS to a sequence of equal length
-    (plain lists of Python floats/ints: the target converts its numpy block with ``.tolist()``)."""
+    """Pack one batch. ``columns`` maps every name of TELEMETRY_FIELDS, and any extra signal column
+    (:func:`protocol.fields.is_extra_field`), to a sequence of equal length (plain lists of Python
+    floats/ints: the target converts its numpy block with ``.tolist()``)."""
     n = len(columns["seq"])
     cols: dict[str, list] = {}
-    for f in TELEMETRY_FIELDS:
+    extra = [f for f in columns if f not in TELEMETRY_FIELDS]
+    bad = [f for f in extra if not is_extra_field(f)]
+    if bad:
+        raise ValueError(f"telemetry column {bad[0]!r}: not a signal name")
+    for f in (*TELEMETRY_FIELDS, *extra):
         c = columns[f]
         if len(c) != n:
             raise ValueError(f"telemetry column {f!r} has {len(c)} values, 'seq' has {n}")
@@ -298,13 +306,16 @@ def decode_telemetry(payload: bytes | bytearray | memoryview | None) -> Telemetr
     missing = [f for f in TELEMETRY_FIELDS if f not in cols]
     if missing:
         raise ProtocolError("bad_payload", f"telemetry batch: missing field {missing[0]!r}")
-    extra = sorted(set(cols) - set(TELEMETRY_FIELDS))
-    if extra:
-        raise ProtocolError("unknown_key", f"telemetry batch: unknown field {extra[0]!r}")
-    for f in TELEMETRY_FIELDS:
+    extra = [f for f in cols if f not in TELEMETRY_FIELDS]  # a plug-in controller's signals
+    bad = sorted(str(f) for f in extra if not is_extra_field(f))
+    if bad:
+        raise ProtocolError("unknown_key", f"telemetry batch: unknown field {bad[0]!r}")
+    for f in (*TELEMETRY_FIELDS, *extra):
         c = cols[f]
         if not isinstance(c, list) or len(c) != n:
             raise ProtocolError("bad_payload", f"telemetry batch: field {f!r} must be a list of {n} values")
+        if f in extra and not all(isinstance(x, float | int) and not isinstance(x, bool) for x in c):
+            raise ProtocolError("bad_payload", f"telemetry batch: extra field {f!r} must hold numbers")
     if cols["seq"] != list(range(seq0, seq0 + n)):
         raise ProtocolError("bad_payload", "telemetry batch: 'seq' is not seq0, seq0+1, ...")
     return TelemetryBatch(rig=str(msg["rig"]), seq0=seq0, n=n, fields=cols)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 from hsa_rig.drivers.config import ConfigError, load_rig
-from hsa_rig.target.control import CONTROLLERS, make_controller
+from hsa_rig.target.control import CONTROLLERS, UnknownControllerError, make_controller
 from hsa_rig.target.control.astsmc import ASTSMC
 from hsa_rig.target.control.base import SIGNALS, GainError, Measurement, Reference
 from hsa_rig.target.control.model import NominalModel
@@ -370,12 +370,36 @@ def test_signals_follow_base_order() -> None:
         assert len(set(finite)) == len(finite), f"{name}: equal signals would hide a swap: {sig}"
 
 
+def test_signal_values_are_the_declared_ones() -> None:
+    """signal_values() follows SIGNALS by name (each value is the state it names: reversing a
+    controller's tuple fails here), and signals() places them in the contract's block."""
+    for name in CONTROLLERS:
+        c = make_controller(name, RIG, "bench")
+        c.reset(meas())
+        for k in range(5):
+            c.applied(c.step(meas(1e-5 * k), Reference(0.001, 0.01 * k, 0.0, 0.0)))
+        values = dict(zip(c.signal_names(), c.signal_values(), strict=True))
+        if name == "pid":
+            assert values == {}
+        else:
+            e = c.eso
+            want = {"x1_hat": e.x1, "x2_hat": e.x2, "x3_hat": e.x3, "x4_hat": e.x4, "s": c._s}
+            if name == "astsmc":
+                want["alpha"] = c.alpha
+            assert values == want
+            assert len(set(want.values())) == len(want)  # distinct: an order mix-up cannot hide
+        sig = c.signals()
+        assert len(sig) == len(SIGNALS)
+        for i, n in enumerate(SIGNALS):
+            assert sig[i] == values[n] if n in values else math.isnan(sig[i])
+
+
 def test_make_controller() -> None:
     c = make_controller("astsmc", RIG, "paper")
     assert isinstance(c, ASTSMC) and c.dt == RIG.dt and c.u_max == RIG.valve.u_max
     assert make_controller("pid", RIG, PID_G, dt=5e-4).dt == 5e-4
     assert isinstance(make_controller("smc", RIG), SMC)  # gains named like the rig: bench.toml
-    with pytest.raises(ValueError, match="pid, smc, astsmc"):
+    with pytest.raises(UnknownControllerError, match=r"'lqr' \(controllers: astsmc, pid, smc\)"):
         make_controller("lqr", RIG, PID_G)
     with pytest.raises(ConfigError, match="no gain set named like rig 'elsewhere'"):
         make_controller("pid", dataclasses.replace(RIG, name="elsewhere"))

@@ -127,7 +127,11 @@ def test_controller_requests():
     assert P.parse_request("controller", pk({"v": 1, "name": "pid"})) == {"name": "pid"}
     r = P.parse_request("controller", pk({"v": 1, "name": "smc", "gains": {"k": 1}}))
     assert r["gains"] == {"k": 1.0}
-    for b in [{}, {"name": "lqr"}, {"name": 3}, {"name": ""}, {"name": "pid", "gains": {"k": math.nan}}]:
+    # any well-formed name passes the wire: which controllers exist only the target's registry knows
+    # (an unknown one is its bad_value, tests/test_registry.py)
+    assert P.parse_request("controller", pk({"v": 1, "name": "lqr"})) == {"name": "lqr"}
+    for b in [{}, {"name": 3}, {"name": ""}, {"name": "PID"}, {"name": "../pid"}, {"name": "a" * 33},
+              {"name": "pid", "gains": {"k": math.nan}}]:
         assert code_of("controller", pk({"v": 1, **b})) == "bad_value", b
     assert code_of("controller", pk({"v": 1, "name": "pid", "x": 1})) == "unknown_key"
 
@@ -196,6 +200,16 @@ def test_telemetry_roundtrip():
     assert len(rows) == 20 and rows[5]["seq"] == 105 and set(rows[0]) == set(P.TELEMETRY_FIELDS)
 
 
+def test_telemetry_carries_a_plugin_signal_column():
+    """A plug-in controller's own signal is an extra float column: packed, accepted, in the rows."""
+    c = _cols(0, 4) | {"e_dot": [0.0, 1.0, math.nan, 3.0]}
+    b = P.decode_telemetry(P.encode_telemetry("rig1", 0, c))
+    assert b.fields["e_dot"][:2] == [0.0, 1.0] and math.isnan(b.fields["e_dot"][2])
+    assert list(b.rows()[3])[-1] == "e_dot" and b.rows()[3]["e_dot"] == 3.0
+    with pytest.raises(ValueError, match="'u-2'"):
+        P.encode_telemetry("rig1", 0, _cols(0, 4) | {"u-2": [0.0] * 4})
+
+
 def test_telemetry_malformed():
     good = P.decode(P.encode_telemetry("r", 0, _cols(0, 3)))
 
@@ -209,8 +223,11 @@ def test_telemetry_malformed():
                         variant(fields={k: v for k, v in good["fields"].items() if k != "y"}),
                         variant(fields={**good["fields"], "y": [1.0]}),
                         variant(fields={**good["fields"], "seq": [0, 2, 3]}),  # not contiguous
+                        variant(fields={**good["fields"], "e_dot": [1.0, 2.0]}),  # extra: length
+                        variant(fields={**good["fields"], "e_dot": [1.0, "a", 2.0]}),  # not numbers
                         P.encode({k: v for k, v in good.items() if k != "seq0"})],
-        "unknown_key": [variant(fields={**good["fields"], "extra": [1, 2, 3]})],
+        "unknown_key": [variant(fields={**good["fields"], "x-y": [1, 2, 3]}),
+                        variant(fields={**good["fields"], "_e": [1, 2, 3]})],
     }
     for code, payloads in cases.items():
         for p in payloads:

@@ -41,6 +41,8 @@ from __future__ import annotations
 import contextlib
 import time
 from array import array
+from collections.abc import Mapping
+from typing import Any
 
 import can
 from hsa_rig.drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
@@ -56,6 +58,7 @@ from hsa_rig.drivers.can.codec import (
 )
 from hsa_rig.drivers.config import RigConfig
 from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+from hsa_rig.drivers.registry import BackendOption
 
 # socketcan error-frame classes (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x40
@@ -99,6 +102,18 @@ class CanStats(HALStats):
 class CanBackend:
     """HAL over CAN. ``can_cfg`` is the raw ``[can]`` table (with command-line overrides applied) or
     a parsed :class:`CanConfig`. Opening the bus fails with HALError naming the bus."""
+
+    # registry declaration (drivers/registry.py): owns the rig file's [can] section; the options
+    # override its interface and channel
+    name = "can"
+    SECTION = "can"
+    OPTIONS = (BackendOption("interface", "python-can interface (e.g. socketcan, udp_multicast)"),
+               BackendOption("channel", "python-can channel (e.g. vcan0)"))
+
+    @classmethod
+    def from_config(cls, rig: RigConfig, section: Mapping[str, Any], options: Mapping[str, Any],
+                    seed: int) -> CanBackend:
+        return cls(rig, {**section, **options})
 
     def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None) -> None:
         self.rig = rig

@@ -9,6 +9,9 @@ written command held (ZOH). ``truth()`` gives the simulation's ground truth for 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from hsa_rig.drivers.config import RigConfig
 from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
 from hsa_rig.drivers.sim.plant import Plant
@@ -21,6 +24,16 @@ class SimBackend:
     ``seed`` seeds the sensor noise and the plant's disturbance phases (see Plant); ``y0`` is the
     initial piston position (m), at rest.
     """
+
+    # registry declaration (drivers/registry.py): the plant truth is the core [sim] section
+    name = "sim"
+    SECTION = None
+    OPTIONS = ()
+
+    @classmethod
+    def from_config(cls, rig: RigConfig, section: Mapping[str, Any], options: Mapping[str, Any],
+                    seed: int) -> SimBackend:
+        return cls(rig, seed=seed)
 
     def __init__(self, rig: RigConfig, seed: int = 0, y0: float = 0.0) -> None:
         self.rig = rig

@@ -1,4 +1,6 @@
-"""Controllers (PID, SMC, ESO + ASTSMC), gain sets and the factory the cycle and the host use.
+"""Controllers (PID, SMC, ESO + ASTSMC and plug-ins), gain sets and the factory the cycle and the
+host use. Controllers are found by name in the registry (target/control/registry.py, entry points
+``hsa_rig.controllers``).
 
 Gain sets are TOML files ``configs/gains/<set>.toml`` with one table per controller (``[pid]``,
 ``[smc]``, ``[astsmc]``), plain numbers in SI (units in each controller's ``GAINS``). A preset name or a
@@ -10,33 +12,37 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig, load_toml, resolve_preset
-from hsa_rig.target.control.astsmc import ASTSMC
 from hsa_rig.target.control.base import Controller, GainError
 from hsa_rig.target.control.model import NominalModel
-from hsa_rig.target.control.pid import PID
-from hsa_rig.target.control.smc import SMC, ESOController
-
-CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "smc": SMC, "astsmc": ASTSMC}
+from hsa_rig.target.control.registry import (
+    CONTROLLERS,
+    UnknownControllerError,
+    controller_class,
+    controller_names,
+    telemetry_layout,
+)
 
 # keys a gain file may carry besides the controller tables (free text)
 _META_KEYS = {"description", "notes", "rig", "source"}
 
+_BUILTIN = {"PID": "pid", "SMC": "smc", "ASTSMC": "astsmc"}
 
-def controller_class(name: str) -> type[Controller]:
-    """The class for a controller name; ValueError listing the names otherwise."""
-    try:
-        return CONTROLLERS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown controller {name!r} (controllers: {', '.join(CONTROLLERS)})") from None
+
+def __getattr__(attr: str) -> Any:  # PID, SMC, ASTSMC as before, imported only when asked for
+    if attr in _BUILTIN:
+        return controller_class(_BUILTIN[attr])
+    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")
 
 
 def load_gains(name_or_path: str | os.PathLike, controller: str) -> dict[str, float]:
     """The validated, complete gain set of ``controller`` from a gain-set preset name or TOML path.
 
     Raises GainError naming the gain and the file (unknown, missing, non-number, non-finite, out of
-    range), ValueError for an unknown controller, ConfigError for a missing or unreadable file.
+    range), UnknownControllerError (a ConfigError) for an unknown controller, ConfigError for a
+    missing or unreadable file. Tables are named like the registered controllers.
     """
     cls = controller_class(controller)
     path = resolve_preset("gains", name_or_path)
@@ -67,7 +73,8 @@ def make_controller(name: str, rig: RigConfig, gains: Mapping[str, float] | str 
                     dt: float | None = None) -> Controller:
     """Build controller ``name`` for ``rig``: nominal model from rig.plant, u_max from rig.valve,
     dt from rig.loop unless given. ``gains``: a mapping (complete set), a gain-set name/path, or None
-    for the set named like the rig (ConfigError if there is none)."""
+    for the set named like the rig (ConfigError if there is none). An unknown name is
+    UnknownControllerError (a ConfigError) listing the registered names."""
     cls = controller_class(name)
     if gains is None:
         preset = default_gains_for(rig.name)
@@ -77,11 +84,9 @@ def make_controller(name: str, rig: RigConfig, gains: Mapping[str, float] | str 
         gains = load_gains(preset, name)
     elif isinstance(gains, str | Path | os.PathLike):
         gains = load_gains(gains, name)
-    step = rig.dt if dt is None else float(dt)
-    if issubclass(cls, ESOController):  # the observer's model knows the rig's command delay
-        return cls(NominalModel(rig.plant), gains, step, rig.valve.u_max, delay=rig.valve.command_delay)
-    return cls(NominalModel(rig.plant), gains, step, rig.valve.u_max)
+    return cls.from_rig(rig, gains, rig.dt if dt is None else float(dt))
 
 
-__all__ = ["ASTSMC", "CONTROLLERS", "PID", "SMC", "Controller", "GainError", "NominalModel",
-           "controller_class", "default_gains_for", "load_gains", "make_controller"]
+__all__ = ["CONTROLLERS", "Controller", "GainError", "NominalModel", "UnknownControllerError",
+           "controller_class", "controller_names", "default_gains_for", "load_gains", "make_controller",
+           "telemetry_layout"]

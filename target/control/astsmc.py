@@ -45,29 +45,37 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-from hsa_rig.target.control.base import GainError, GainSpec, Measurement, Reference
+from hsa_rig.target.control.base import GainError, GainSpec, Measurement, Reference, Signal
 from hsa_rig.target.control.model import NominalModel
-from hsa_rig.target.control.smc import ESO_GAINS, ESOController
+from hsa_rig.target.control.smc import ESO_GAINS, ESO_SIGNALS, ESOController
 
 _ALPHA_UNIT = "m^0.5/s^2"  # alpha |s|^(1/2) is m/s^3 with s in m/s^2
 
 
 class ASTSMC(ESOController):
     name = "astsmc"
+    # The tunable gains come first, in the order the tuner has always searched them: the seeded
+    # search draws one number per tunable gain in this order, and configs/gains/bench.toml was made so.
     GAINS = {
-        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 2e3"),
-        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 6e2"),
-        "alpha0": GainSpec(0.0, 1e9, _ALPHA_UNIT, "initial alpha; paper k3 = 2e2 read as alpha0"),
+        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 2e3", tunable=True),
+        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 6e2", tunable=True),
+        "w0": ESO_GAINS["w0"],
+        "alpha0": GainSpec(0.0, 1e9, _ALPHA_UNIT, "initial alpha; paper k3 = 2e2 read as alpha0",
+                           tunable=True),
+        "epsilon": GainSpec(0.0, 1e6, "m^0.5/s^2", "beta = 2 epsilon alpha (Eq. 22); paper theta = 5",
+                            tunable=True),
+        "omega1": GainSpec(0.0, 1e9, _ALPHA_UNIT + "/s", "adaptation constant omega1 (Eq. 22); paper 6",
+                           tunable=True),
+        "mu": GainSpec(0.0, 1e9, "m/s^2", "adaptation band |s| < mu (Eq. 22); paper v = 2", tunable=True),
+        "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)",
+                        tunable=True),
         "alpha_min": GainSpec(0.0, 1e9, _ALPHA_UNIT, "lower bound alpha_m, Shtessel 2012 (not in the paper)"),
         "alpha_max": GainSpec(0.0, 1e9, _ALPHA_UNIT, "upper clamp of alpha (not in the paper)"),
         "gamma1": GainSpec(0.0, 1e12, "", "adaptation constant gamma1 (Eq. 22); paper 2"),
-        "omega1": GainSpec(0.0, 1e9, _ALPHA_UNIT + "/s", "adaptation constant omega1 (Eq. 22); paper 6"),
-        "epsilon": GainSpec(0.0, 1e6, "m^0.5/s^2", "beta = 2 epsilon alpha (Eq. 22); paper theta = 5"),
-        "mu": GainSpec(0.0, 1e9, "m/s^2", "adaptation band |s| < mu (Eq. 22); paper v = 2"),
         "eta": GainSpec(0.0, 1e12, _ALPHA_UNIT + "/s", "alpha rate when alpha <= alpha_min (Shtessel 2012)"),
-        "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)"),
-        **ESO_GAINS,
+        **{k: v for k, v in ESO_GAINS.items() if k != "w0"},
     }
+    SIGNALS = (*ESO_SIGNALS, Signal("alpha", _ALPHA_UNIT, "adaptive super-twisting gain (Eq. 22)"))
 
     __slots__ = ("k1", "k2", "alpha0", "alpha_min", "alpha_max", "rate", "two_eps_dt", "mu", "eta_dt",
                  "inv_phi", "alpha", "v", "_sat")
@@ -143,6 +151,6 @@ class ASTSMC(ESOController):
         lo, hi = self.alpha_min, self.alpha_max
         self.alpha = lo if a < lo else hi if a > hi else a
 
-    def signals(self) -> tuple[float, ...]:
+    def signal_values(self) -> tuple[float, ...]:
         e = self.eso
         return (e.x1, e.x2, e.x3, e.x4, self._s, self.alpha)

@@ -9,9 +9,15 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from operator import itemgetter
+from typing import TYPE_CHECKING, ClassVar
+
+from hsa_rig.protocol.fields import SIGNAL_FIELDS
+
+if TYPE_CHECKING:
+    from hsa_rig.drivers.config import RigConfig
 
 
 @dataclass(slots=True)
@@ -37,10 +43,21 @@ class Reference:
 
 @dataclass(frozen=True)
 class GainSpec:
-    """A gain's admissible range (inclusive) and unit, for validation and docs."""
+    """A gain's admissible range (inclusive) and unit, for validation and docs; ``tunable``: the
+    tuner (host/tune.py) searches it, in the order of the controller's ``GAINS``."""
 
     lo: float
     hi: float
+    unit: str
+    doc: str = ""
+    tunable: bool = False
+
+
+@dataclass(frozen=True)
+class Signal:
+    """A controller-internal signal published in telemetry: column name, SI unit, meaning."""
+
+    name: str
     unit: str
     doc: str = ""
 
@@ -49,15 +66,45 @@ class GainError(ValueError):
     """A gain set was refused; the message names the gain. Nothing was changed."""
 
 
-# Controller-internal signals published in telemetry; NaN where a controller has no such signal.
-SIGNALS: tuple[str, ...] = ("x1_hat", "x2_hat", "x3_hat", "x4_hat", "s", "alpha")
+# The telemetry block of controller signals the wire contract names (protocol/fields.py); the
+# layout of the registered controllers (target/control/registry.py) equals it for the built-ins.
+SIGNALS: tuple[str, ...] = SIGNAL_FIELDS
+
+_NAN1 = (math.nan,)
+
+
+def scatter(source: Sequence[str], target: Sequence[str]) -> Callable[[tuple[float, ...]], tuple[float, ...]]:
+    """``f(values in source order) -> values in target order``, NaN for a target name not in source
+    (one C-level itemgetter: cheap enough for every cycle). ``values`` must be a tuple."""
+    src = list(source)
+    idx = [src.index(n) if n in src else len(src) for n in target]
+    if not idx:
+        return lambda v: ()
+    get = itemgetter(*idx)
+    if len(idx) == 1:
+        return lambda v: (get(v + _NAN1),)
+    return lambda v: get(v + _NAN1)
 
 
 class Controller(ABC):
-    """Base class. Subclasses set ``name`` and ``GAINS`` and implement ``step``."""
+    """Base class. A subclass declares, in one place: ``name`` (its registered name), ``GAINS``
+    (name -> :class:`GainSpec`: unit, range, tunable, meaning) and ``SIGNALS`` (the
+    :class:`Signal` columns it publishes, in the order :meth:`signal_values` returns them); it
+    implements ``step``. Registered through entry point group ``hsa_rig.controllers``
+    (target/control/registry.py); the CLI choices, the wire check, the tuner and the telemetry
+    columns follow from these declarations."""
 
     name: ClassVar[str]
     GAINS: ClassVar[dict[str, GainSpec]]
+    SIGNALS: ClassVar[tuple[Signal, ...]] = ()
+
+    @classmethod
+    def from_rig(cls, rig: RigConfig, gains: Mapping[str, float], dt: float) -> Controller:
+        """Build for ``rig`` (target.control.make_controller): nominal model from rig.plant, u_max
+        from rig.valve. Subclasses whose constructor takes more override this."""
+        from hsa_rig.target.control.model import NominalModel
+
+        return cls(NominalModel(rig.plant), gains, dt, rig.valve.u_max)  # type: ignore[call-arg]
 
     def __init__(self, gains: Mapping[str, float], dt: float, u_max: float) -> None:
         self.dt = float(dt)
@@ -119,6 +166,27 @@ class Controller(ABC):
         """Told the voltage actually written (after clamping / safety), for observers and anti-windup."""
         return None  # noqa: B027 - optional hook, default does nothing
 
+    @classmethod
+    def signal_names(cls) -> tuple[str, ...]:
+        return tuple(s.name for s in cls.SIGNALS)
+
+    @classmethod
+    def tunable_gains(cls) -> tuple[str, ...]:
+        """The gains the tuner searches, in declaration order (the seeded search draws in it)."""
+        return tuple(k for k, spec in cls.GAINS.items() if spec.tunable)
+
+    def signal_values(self) -> tuple[float, ...]:
+        """This cycle's values of the declared ``SIGNALS``, in their order (a tuple)."""
+        return ()
+
     def signals(self) -> tuple[float, ...]:
-        """Values of :data:`SIGNALS` for telemetry, NaN where not applicable."""
-        return (math.nan,) * len(SIGNALS)
+        """The declared signals placed in the contract's block :data:`SIGNALS`, NaN elsewhere (what
+        target/cycle.py puts in its row until it builds rows from the registry's layout; signals
+        outside the block are left out here)."""
+        f = _CORE_SCATTER.get(type(self))
+        if f is None:
+            f = _CORE_SCATTER[type(self)] = scatter(self.signal_names(), SIGNALS)
+        return f(self.signal_values())
+
+
+_CORE_SCATTER: dict[type, Callable[[tuple[float, ...]], tuple[float, ...]]] = {}

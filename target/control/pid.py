@@ -20,23 +20,21 @@ integral allows.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 from hsa_rig.target.control.base import Controller, GainSpec, Measurement, Reference
 from hsa_rig.target.control.model import NominalModel
 
-_NAN6 = (math.nan,) * 6
-
 
 class PID(Controller):
     name = "pid"
     GAINS = {
-        "kp": GainSpec(0.0, 1e5, "V/m", "proportional gain (paper Kp = 120, read as V/m)"),
-        "ki": GainSpec(0.0, 1e7, "V/(m*s)", "integral gain (paper Ki = 10)"),
-        "kd": GainSpec(0.0, 1e3, "V*s/m", "derivative gain (paper Kd = 0.1)"),
+        "kp": GainSpec(0.0, 1e5, "V/m", "proportional gain (paper Kp = 120, read as V/m)", tunable=True),
+        "ki": GainSpec(0.0, 1e7, "V/(m*s)", "integral gain (paper Ki = 10)", tunable=True),
+        "kd": GainSpec(0.0, 1e3, "V*s/m", "derivative gain (paper Kd = 0.1)", tunable=True),
         "tf": GainSpec(0.0, 1.0, "s", "derivative filter time constant (not in the paper)"),
     }
+    SIGNALS = ()  # no observer, no surface: every signal column is NaN under the PID
 
     __slots__ = ("model", "kp", "ki", "kd", "tf", "_ci", "_cd_a", "_cd_b", "integ", "de", "e_prev",
                  "_e", "_u_raw", "_first", "_tol")
@@ -95,5 +93,5 @@ class PID(Controller):
         lim = self.u_max
         self.integ = lim if i > lim else -lim if i < -lim else i
 
-    def signals(self) -> tuple[float, ...]:
-        return _NAN6
+    def signal_values(self) -> tuple[float, ...]:
+        return ()

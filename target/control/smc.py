@@ -34,19 +34,31 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
-from hsa_rig.target.control.base import Controller, GainError, GainSpec, Measurement, Reference
+from hsa_rig.target.control.base import Controller, GainError, GainSpec, Measurement, Reference, Signal
 from hsa_rig.target.control.eso import ESO
 from hsa_rig.target.control.model import NominalModel
 
+if TYPE_CHECKING:
+    from hsa_rig.drivers.config import RigConfig
+
 ESO_GAINS = {
-    "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)"),
+    "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)", tunable=True),
     "eso_matched": GainSpec(0.0, 1.0, "", "0: Eq. 11 gains (corrected); 1: gains placing the poles of the "
                                          "observer with the model's f2, f3 at (s + w0)^4 (see eso.py)"),
     "half_step": GainSpec(0.0, 1.0, "", "1: evaluate the law at t + dt/2 (first-order prediction), "
                                        "compensating the zero-order hold's half-period lag; 0: at t"),
 }
 _FLAGS = ("eso_matched", "half_step")
+# the ESO's state estimates and the sliding variable, published by SMC and ASTSMC
+ESO_SIGNALS = (
+    Signal("x1_hat", "m", "ESO position estimate"),
+    Signal("x2_hat", "m/s", "ESO velocity estimate"),
+    Signal("x3_hat", "m/s^2", "ESO acceleration estimate"),
+    Signal("x4_hat", "m/s^3", "ESO estimate of the lumped disturbance (Eq. 7)"),
+    Signal("s", "m/s^2", "sliding variable (Eq. 19)"),
+)
 
 
 class ESOController(Controller):
@@ -68,6 +80,11 @@ class ESOController(Controller):
         self._ps = 0.0
         self._u_raw = 0.0
         self._tol = 1e-3 * self.u_max  # a written u further than this from the computed one was clamped
+
+    @classmethod
+    def from_rig(cls, rig: RigConfig, gains: Mapping[str, float], dt: float) -> ESOController:
+        # the observer's model knows the rig's command delay
+        return cls(NominalModel(rig.plant), gains, dt, rig.valve.u_max, delay=rig.valve.command_delay)
 
     @classmethod
     def validate_gains(cls, gains: Mapping[str, object], partial: bool = True,
@@ -134,12 +151,14 @@ class ESOController(Controller):
 class SMC(ESOController):
     name = "smc"
     GAINS = {
-        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 4e3"),
-        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 2e3"),
-        "k3": GainSpec(0.0, 1e9, "m/s^3", "switching gain (Eq. 37); paper k3 = 2e2"),
-        "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)"),
+        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 4e3", tunable=True),
+        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 2e3", tunable=True),
+        "k3": GainSpec(0.0, 1e9, "m/s^3", "switching gain (Eq. 37); paper k3 = 2e2", tunable=True),
+        "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)",
+                        tunable=True),
         **ESO_GAINS,
     }
+    SIGNALS = ESO_SIGNALS
 
     __slots__ = ("k1", "k2", "k3", "inv_phi")
 
@@ -169,6 +188,6 @@ class SMC(ESOController):
     def applied(self, u: float) -> None:
         self._observer_input(u)
 
-    def signals(self) -> tuple[float, ...]:
+    def signal_values(self) -> tuple[float, ...]:
         e = self.eso
-        return (e.x1, e.x2, e.x3, e.x4, self._s, math.nan)
+        return (e.x1, e.x2, e.x3, e.x4, self._s)
