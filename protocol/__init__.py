@@ -48,7 +48,8 @@ verb           arguments                                      reply
 status         (none)                                        the status map
 config         (none)                                        ``rig`` (summary map: name, rate_hz,
                                                              u_max, limits, ...), ``backend``
-                                                             ("sim"|"can"), ``rig_id``
+                                                             (a registered name: "sim", "can", a
+                                                             plug-in's), ``rig_id``
 gains          (none)                                        ``controller``, ``gains`` {name: float},
                                                              ``gains_version``
 gains          ``gains``: {name: number} (subset allowed)    same plus ``applied_at_seq``: the first

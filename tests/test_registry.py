@@ -139,6 +139,8 @@ def test_unknown_controller_over_the_wire_is_bad_value() -> None:
     reply = P.decode(payload)
     assert not ok and reply["error"] == "bad_value", reply
     assert "unknown controller 'lqr' (controllers: astsmc, pid, smc)" in reply["message"]
+    st = cmds.status()  # the status contract: the active controller's gains are its declared ones
+    assert st["controller"] in controller_names() and list(st["gains"]) == list(controller_class("pid").GAINS)
 
 
 def test_backend_errors_name_the_backend() -> None:
@@ -147,6 +149,20 @@ def test_backend_errors_name_the_backend() -> None:
         make_backend("can", RIG, {"bitrate": 500000}, 0)
     with pytest.raises(BackendError, match=r"backend 'can': .*nosuchinterface"):
         make_backend("can", RIG, {"interface": "nosuchinterface", "channel": "x"}, 0)
+
+
+def test_a_broken_plugin_stays_out_of_the_layout_until_chosen() -> None:
+    saved = CONTROLLERS._eps
+    try:
+        eps = dict(CONTROLLERS._entry_points())
+        eps["zz_broken"] = [metadata.EntryPoint("zz_broken", "hsa_rig_no_such_module:X", CONTROLLER_GROUP)]
+        CONTROLLERS._eps = eps
+        assert controller_names()[-1] == "zz_broken"
+        assert telemetry_layout().fields == TELEMETRY_FIELDS
+        with pytest.raises(PluginError, match="zz_broken"):
+            make_controller("zz_broken", RIG, {})
+    finally:
+        CONTROLLERS._eps = saved
 
 
 def test_broken_plugin_is_plugin_error() -> None:

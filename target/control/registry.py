@@ -160,14 +160,27 @@ def layout_of(classes: Iterable[type[Controller]]) -> TelemetryLayout:
 
 
 @functools.lru_cache(maxsize=8)
-def _layout(names: tuple[str, ...]) -> TelemetryLayout:
-    return layout_of(controller_class(n) for n in names)
+def _layout(names: tuple[str, ...], skip_broken: bool) -> TelemetryLayout:
+    classes = []
+    for n in names:
+        try:
+            classes.append(controller_class(n))
+        except PluginError:
+            if not skip_broken:
+                raise
+    return layout_of(classes)
 
 
 def telemetry_layout(names: Iterable[str] | None = None) -> TelemetryLayout:
     """The telemetry layout of the registered controllers (or of ``names``, in that order). For the
-    built-ins its ``fields`` equal protocol.fields.TELEMETRY_FIELDS (tests/test_registry.py)."""
-    return _layout(tuple(controller_names() if names is None else names))
+    built-ins its ``fields`` equal protocol.fields.TELEMETRY_FIELDS (tests/test_registry.py).
+
+    Every registered controller is imported here; one that cannot be loaded is left out (choosing it
+    reports why), so a broken plug-in does not stop a target that does not use it.
+    """
+    if names is None:
+        return _layout(controller_names(), True)
+    return _layout(tuple(names), False)
 
 
 __all__ = ["CONTROLLERS", "TelemetryLayout", "UnknownControllerError", "catalog", "controller_class",
