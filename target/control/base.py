@@ -76,10 +76,13 @@ _NAN1 = (math.nan,)
 def scatter(source: Sequence[str], target: Sequence[str]) -> Callable[[tuple[float, ...]], tuple[float, ...]]:
     """``f(values in source order) -> values in target order``, NaN for a target name not in source
     (one C-level itemgetter: cheap enough for every cycle). ``values`` must be a tuple."""
-    src = list(source)
-    idx = [src.index(n) if n in src else len(src) for n in target]
-    if not idx:
-        return lambda v: ()
+    src, dst = list(source), list(target)
+    if src == dst[: len(src)]:  # the common cases (no signals, a prefix, all of them): no reordering
+        pad = (math.nan,) * (len(dst) - len(src))
+        if not src:
+            return lambda v: pad
+        return (lambda v: v + pad) if pad else (lambda v: v)
+    idx = [src.index(n) if n in src else len(src) for n in dst]
     get = itemgetter(*idx)
     if len(idx) == 1:
         return lambda v: (get(v + _NAN1),)
