@@ -1,31 +1,28 @@
-"""Building the HAL backend of the real-time process by name (``sim``, ``can``)."""
+"""Building the HAL backend of the real-time process by name, through the backend registry
+(drivers/registry.py: entry points ``hsa_rig.backends``; built-ins ``sim``, ``can``)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
+from hsa_rig.drivers.registry import (
+    BackendError,
+    PluginError,
+    UnknownNameError,
+    backend_options_from,
+)
+from hsa_rig.drivers.registry import make_backend as _make_backend
 
-class BackendError(RuntimeError):
-    """A backend could not be built; the message says which and why."""
+
+def make_backend(name: str, rig: Any, options: Mapping[str, Any], seed: int) -> Any:
+    """Backend ``name`` for ``rig``. ``options``: the daemon's option keys (``can_interface``,
+    ``can_channel``, ...: ``<backend>_<option>``, None for unset; other backends' keys are ignored).
+    Every refusal is BackendError with one line saying which backend and why."""
+    try:
+        return _make_backend(name, rig, backend_options_from(options, name), seed)
+    except (UnknownNameError, PluginError) as exc:
+        raise BackendError(f"--backend {name}: {exc}") from None
 
 
-def make_backend(name: str, rig: Any, options: dict[str, Any], seed: int) -> Any:
-    if name == "sim":
-        from hsa_rig.drivers.sim.backend import SimBackend
-
-        return SimBackend(rig, seed=seed)
-    if name == "can":
-        try:
-            from hsa_rig.drivers.can.backend import CanBackend
-        except ImportError as exc:
-            raise BackendError(f"--backend can: the CAN backend is not available ({exc})") from None
-        section = dict(rig.extra.get("can", {}))
-        if options.get("can_interface"):
-            section["interface"] = options["can_interface"]
-        if options.get("can_channel"):
-            section["channel"] = options["can_channel"]
-        try:
-            return CanBackend(rig, section)
-        except Exception as exc:  # no such interface, bus error, bad [can] section: say which
-            raise BackendError(f"--backend can: {type(exc).__name__}: {exc}") from None
-    raise BackendError(f"--backend {name!r}: use sim or can")
+__all__ = ["BackendError", "make_backend"]

@@ -43,8 +43,9 @@ SCRIPT = textwrap.dedent('''
                                           backend_options_from, make_backend)
     from hsa_rig.protocol.fields import SIGNAL_FIELDS, TELEMETRY_FIELDS
     from hsa_rig.target.control import CONTROLLERS, controller_names, make_controller, telemetry_layout
+    from hsa_rig.target.commands import Arm, SetTrajectory, Start
     from hsa_rig.target.control.trajectory import Sine
-    from hsa_rig.target.cycle import Cycle, Mode
+    from hsa_rig.target.cycle import Cycle
     from hsa_rig.target.safety import Safety
 
     rig = load_rig(sys.argv[1])  # has a [loopback] section: the plug-in owns it
@@ -70,10 +71,11 @@ SCRIPT = textwrap.dedent('''
     layout = telemetry_layout()
     to_block = layout.signal_row(type(ctrl))
     rows, full = [cycle.step()], []
-    cycle.arm()
+    assert cycle.apply(Arm()).ok
     for _ in range(100):
         rows.append(cycle.step())
-    cycle.start(Sine(0.01, 1.0, duration=0.5))
+    assert cycle.apply(SetTrajectory(trajectory=Sine(0.01, 1.0, duration=0.5), info={"name": "sine"})).ok
+    assert cycle.apply(Start()).ok
     n0 = len(rows)
     for _ in range(700):
         row = cycle.step()

@@ -124,23 +124,21 @@ def test_unknown_names_list_the_known_ones() -> None:
 
 
 def test_unknown_controller_over_the_wire_is_bad_value() -> None:
-    """The protocol passes a well-formed name; the target's factory refuses it and target/commands.py
-    answers bad_value (not internal) listing the names."""
-    from hsa_rig.drivers.sim.backend import SimBackend
-    from hsa_rig.target.commands import Commands
-    from hsa_rig.target.cycle import Cycle
-    from hsa_rig.target.loop import Loop, TelemetryRing
-    from hsa_rig.target.safety import Safety
+    """The protocol passes a well-formed name; the target's factory refuses it and target/comms.py
+    answers bad_value (not internal) listing the names. The real communication classes against a
+    real-time loop on shared memory (tests/rtharness.py)."""
+    from rtharness import Harness
 
-    cycle = Cycle(SimBackend(RIG), make_controller("pid", RIG, "bench"), Safety(RIG), RIG.dt)
-    loop = Loop(cycle, RIG.loop.rate_hz, ring=TelemetryRing(64), freeze_gc=False)  # refused before it runs
-    cmds = Commands(loop, RIG, "rig1", "sim", "bench")
-    ok, payload = cmds.handle("controller", P.make_request("controller", name="lqr"))
-    reply = P.decode(payload)
-    assert not ok and reply["error"] == "bad_value", reply
-    assert "unknown controller 'lqr' (controllers: astsmc, pid, smc)" in reply["message"]
-    st = cmds.status()  # the status contract: the active controller's gains are its declared ones
-    assert st["controller"] in controller_names() and list(st["gains"]) == list(controller_class("pid").GAINS)
+    h = Harness(controller="pid")
+    try:
+        ok, reply = h.req("controller", name="lqr")
+        assert not ok and reply["error"] == "bad_value", reply
+        assert "unknown controller 'lqr' (controllers: astsmc, pid, smc)" in reply["message"]
+        ok, st = h.req("status")  # the status contract: the active controller's declared gains
+        assert ok and st["controller"] in controller_names()
+        assert list(st["gains"]) == list(controller_class(st["controller"]).GAINS)
+    finally:
+        h.close()
 
 
 def test_backend_errors_name_the_backend() -> None:
@@ -163,6 +161,19 @@ def test_a_broken_plugin_stays_out_of_the_layout_until_chosen() -> None:
             make_controller("zz_broken", RIG, {})
     finally:
         CONTROLLERS._eps = saved
+
+
+def test_the_real_time_process_builds_its_backend_through_the_registry() -> None:
+    """target/backends.py (what target/rtproc.py calls) takes the daemon's option keys."""
+    from hsa_rig.target.backends import make_backend as rt_make_backend
+
+    hal = rt_make_backend("can", RIG, {"can_interface": "virtual", "can_channel": "rt", "other_x": None}, 0)
+    try:
+        assert (hal.cfg.interface, hal.cfg.channel) == ("virtual", "rt")
+    finally:
+        hal.close()
+    with pytest.raises(BackendError, match=r"--backend ethercat: unknown backend .*\(backends: can, sim\)"):
+        rt_make_backend("ethercat", RIG, {}, 0)
 
 
 def test_broken_plugin_is_plugin_error() -> None:
