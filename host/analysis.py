@@ -81,66 +81,269 @@ def format_table(rows: list[Mapping], with_paper: bool = True) -> str:
     return "\n".join(lines)
 
 
-def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, title: str,
-             prefix: str = "run") -> list[Path]:
-    """Write the paper's figures for one run as PNG: tracking (Figs. 2, 6), error (3, 7), control
-    input (4), ESO estimates vs truth (5). Returns the files written. Positions in mm.
-    Needs the ``host`` extra (matplotlib; host/extras.py)."""
+# --- figures ---------------------------------------------------------------------------------------
+#
+# One look for every run, whichever command made it (``sim --plot``, ``run --plot``, ``analyze
+# --plot``): the same file names and titles (:func:`plot_names`), time from the trajectory's start,
+# the fade-in and the evaluation window shaded, the indices written beside the error, legends
+# outside the axes, SI units with a prefix a person reads (mm, MPa, V, km/s^3).
+
+FIGURES = ("run", "tracking", "error", "control", "eso", "pressure")  # file name suffixes
+_FADE_COLOUR = "#f4a259"
+_EVAL_COLOUR = "#8cc084"
+_Y_COLOUR = "#1f77b4"
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+_PREFIXES = ((1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"), (1e-6, "\u00b5"))
+
+
+def plot_names(rig: str | None, reference: str | None, controller: str | None) -> tuple[str, str]:
+    """(file prefix, title) of a run's figures: ``bench-paper-sine-astsmc`` and
+    ``astsmc on paper-sine, rig bench``, the same from ``sim``, ``run`` and ``analyze``."""
+    parts = [str(v) if v else "unknown" for v in (rig, reference, controller)]
+    prefix = "-".join("".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in p) for p in parts)
+    return prefix, f"{parts[2]} on {parts[1]}, rig {parts[0]}"
+
+
+def si_prefix(values: np.ndarray, unit: str, prefixable: bool = True) -> tuple[float, str]:
+    """(factor, unit) so that ``values * factor`` has its largest magnitude in [1, 1000):
+    3e5 m/s³ -> (1e-3, "km/s³"). A unit a prefix cannot go on (m^½/s²: "k" would read as (km)^½)
+    gets a power of ten instead: (1e-3, "10³ m^½/s²"). All NaN or all zero: (1, unit)."""
+    v = np.asarray(values, dtype=float)
+    v = np.abs(v[np.isfinite(v)])
+    peak = float(v.max()) if v.size else 0.0
+    if peak == 0.0:
+        return 1.0, unit
+    scale, p = next(((s, p) for s, p in _PREFIXES if peak >= s), _PREFIXES[-1])
+    if scale == 1.0:
+        return 1.0, unit
+    if prefixable:
+        return 1.0 / scale, p + unit
+    exp = round(math.log10(scale))
+    return 1.0 / scale, "10" + str(exp).translate(_SUPERSCRIPT) + " " + unit
+
+
+class _Run:
+    """The signals and windows of one run, prepared once for every panel."""
+
+    def __init__(self, data: Mapping[str, np.ndarray], skip: float) -> None:
+        self.d = {k: np.asarray(v, dtype=float) for k, v in data.items()}
+        t = self.d["t"]
+        state = self.d["state"]
+        running = np.nonzero(state == 2)[0]
+        self.t0 = float(t[running[0]]) if running.size else float(t[0])
+        self.t = t - self.t0
+        self.skip = float(skip)
+        self.fade = (0.0, self.skip) if running.size and self.skip > 0 else None
+        m = evaluation_mask(data, skip) if running.size else np.zeros(t.size, dtype=bool)
+        self.window = (float(self.t[m][0]), float(self.t[m][-1])) if m.any() else None
+        self.indices = compute_indices(self.d["e"][m]) if m.any() else None
+        faulted = np.nonzero(state == 3)[0]
+        self.fault_t = float(self.t[faulted[0]]) if faulted.size else None
+
+    def has(self, name: str) -> bool:
+        return name in self.d and bool(np.isfinite(self.d[name]).any())
+
+    def shade(self, ax, label: bool = True) -> None:
+        if self.fade is not None:
+            ax.axvspan(*self.fade, color=_FADE_COLOUR, alpha=0.18, lw=0, zorder=0,
+                       label=f"fade-in ({self.skip * 1e3:.0f} ms)" if label else None)
+        if self.window is not None:
+            ax.axvspan(*self.window, color=_EVAL_COLOUR, alpha=0.10, lw=0, zorder=0,
+                       label="evaluation window" if label else None)
+        if self.fault_t is not None:
+            ax.axvline(self.fault_t, color="#d62728", lw=1.2, zorder=5, label="FAULT" if label else None)
+
+
+def _legend(ax) -> None:
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, fontsize=8)
+
+
+def _panel_tracking(ax, r: _Run) -> None:
+    r.shade(ax)
+    ax.plot(r.t, r.d["y"] * 1e3, color=_Y_COLOUR, lw=2.0, label="y (measured)", zorder=2)
+    ax.plot(r.t, r.d["x_d"] * 1e3, color="k", ls="--", lw=0.9, label="x_d (reference)", zorder=3)
+    ax.set_ylabel("position [mm]")
+    _legend(ax)
+
+
+def _zoom(ax, az, r: _Run) -> None:
+    """``az``: x_d and y around the largest |e| of the window, scaled so that 1 M_e is a sixth of
+    the height (the full view cannot show a 0.5 mm error on a 120 mm stroke)."""
+    lo, hi = r.window
+    e, xd, y = r.d["e"], r.d["x_d"], r.d["y"]
+    m = (r.t >= lo) & (r.t <= hi) & np.isfinite(e)
+    k = int(np.flatnonzero(m)[np.argmax(np.abs(e[m]))])
+    me = abs(float(e[k]))
+    band = 3.0 * max(me, 1e-6)
+    a = b = k
+    cap = max(5, int(0.05 * m.sum()))
+    while a > 0 and k - a < cap and m[a - 1] and abs(xd[a - 1] - xd[k]) < band:
+        a -= 1
+    while b < len(xd) - 1 and b - k < cap and m[b + 1] and abs(xd[b + 1] - xd[k]) < band:
+        b += 1
+    a, b = min(a, k - 5), max(b, k + 5)
+    sel = slice(max(0, a), min(len(xd), b + 1))
+    tz = (r.t[sel] - r.t[k]) * 1e3
+    az.plot(tz, y[sel] * 1e3, color=_Y_COLOUR, lw=2.0, zorder=2)
+    az.plot(tz, xd[sel] * 1e3, color="k", ls="--", lw=0.9, zorder=3)
+    az.annotate("", xy=(0.0, y[k] * 1e3), xytext=(0.0, xd[k] * 1e3),
+                arrowprops={"arrowstyle": "<->", "lw": 1.0, "color": "#9467bd", "shrinkA": 0, "shrinkB": 0})
+    c = 0.5 * (xd[k] + y[k]) * 1e3
+    az.set_ylim(c - band * 1e3, c + band * 1e3)
+    az.set_title(f"zoom: largest |e| = {me * 1e3:.3f} mm", fontsize=9)
+    az.set_xlabel(f"t - {r.t[k]:.3f} s [ms]")
+    az.set_ylabel("position [mm]")
+    az.grid(True, lw=0.3, alpha=0.6)
+    ax.axvline(r.t[k], color="#9467bd", ls=":", lw=1.0, zorder=4)
+
+
+def _panel_error(ax, r: _Run) -> None:
+    r.shade(ax, label=False)
+    ax.plot(r.t, r.d["e"] * 1e3, color="#9467bd", lw=0.8, label="e = x_d - y", zorder=2)
+    ix = r.indices
+    if ix is not None:
+        me = ix["max_abs_error"] * 1e3
+        ax.hlines([me, -me], *r.window, colors="k", linestyles=":", lw=0.8, label="\u00b1M_e", zorder=3)
+        ax.text(1.01, 0.0, "over the window:\n"
+                f"M_e  = {me:.3f} mm\n"
+                f"\u03bc_e  = {ix['mean_abs_error'] * 1e3:.3f} mm\n"
+                f"\u03c3_e  = {ix['std_abs_error'] * 1e3:.3f} mm\n"
+                f"      (std |e|)\n"
+                f"std e = {ix['std_error'] * 1e3:.3f} mm",
+                transform=ax.transAxes, va="bottom", ha="left", fontsize=8, family="monospace")
+    ax.set_ylabel("e [mm]")
+    _legend(ax)
+
+
+def _panel_control(ax, r: _Run) -> None:
+    r.shade(ax, label=False)
+    ax.plot(r.t, r.d["u"], color="#2ca02c", lw=0.8, label="u (valve)", zorder=2)
+    ax.set_ylabel("u [V]")
+    _legend(ax)
+
+
+def _panel_signal(ax, r: _Run, est: str, true: str | None, what: str, unit: str) -> None:
+    """An ESO estimate (and the simulated truth, when there is one) in one prefixed unit."""
+    r.shade(ax, label=False)
+    both = np.concatenate([r.d[est], r.d[true]]) if true and r.has(true) else r.d[est]
+    k, u = si_prefix(both, unit)
+    if true and r.has(true):
+        ax.plot(r.t, r.d[true] * k, color="k", lw=0.8, label=f"x{what} (plant truth)", zorder=2)
+    ax.plot(r.t, r.d[est] * k, color="#ff7f0e", lw=0.9, alpha=0.9, label=f"x\u0302{what} (ESO)", zorder=3)
+    ax.set_ylabel(f"x\u0302{what} [{u}]")
+    _legend(ax)
+
+
+def _panel_alpha(ax, r: _Run) -> None:
+    r.shade(ax, label=False)
+    k, u = si_prefix(r.d["alpha"], "m^\u00bd/s\u00b2", prefixable=False)
+    ax.plot(r.t, r.d["alpha"] * k, color="#8c564b", lw=1.0, label="\u03b1 (adaptive gain)", zorder=2)
+    ax.set_ylabel(f"\u03b1 [{u}]")
+    _legend(ax)
+
+
+def _panel_pressure(ax, r: _Run) -> None:
+    r.shade(ax, label=False)
+    for name, colour in (("p_s", "#7f7f7f"), ("p_L", "#17becf")):
+        if r.has(name):
+            ax.plot(r.t, r.d[name] * 1e-6, color=colour, lw=0.8, label=name, zorder=2)
+    ax.set_ylabel("pressure [MPa]")
+    _legend(ax)
+
+
+def run_figure(data: Mapping[str, np.ndarray], title: str, skip: float = 0.0, source: str = ""):
+    """The one figure of a run, as the paper shows a run: tracking (Figs. 2, 9), error (3, 10), control
+    input (4, 18), observer (5: x4_hat) and the adaptive gain alpha; the last two only when the
+    controller has them. Returns the matplotlib Figure (the caller saves and closes it). Needs the
+    ``host`` extra (matplotlib; host/extras.py)."""
+    require_plotting()
+    import matplotlib.pyplot as plt
+
+    r = _Run(data, skip)
+    panels = [_panel_tracking, _panel_error, _panel_control]
+    if r.has("x4_hat"):
+        panels.append(lambda ax, r: _panel_signal(ax, r, "x4_hat", "d_true", "\u2084", "m/s\u00b3"))
+    if r.has("alpha"):
+        panels.append(_panel_alpha)
+    fig, axs = plt.subplots(len(panels), 1, figsize=(10, 1.9 * len(panels) + 0.9), sharex=True,
+                            layout="constrained")
+    for ax, panel in zip(axs, panels, strict=True):
+        panel(ax, r)
+        ax.grid(True, lw=0.3, alpha=0.6)
+    _finish(fig, axs, title, source)
+    return fig
+
+
+def _finish(fig, axs, title: str, source: str) -> None:
+    axs[0].set_title(title)
+    axs[-1].set_xlabel("t [s] from the trajectory's start")
+    if source:
+        fig.text(0.005, 0.002, source, fontsize=7, color="#555555", ha="left", va="bottom")
+
+
+def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, *, rig: str | None,
+             reference: str | None, controller: str | None, skip: float = 0.0,
+             source: str = "") -> list[Path]:
+    """Write a run's figures as PNG into ``out_dir``; returns the files written.
+
+    ``<prefix>-run.png`` is the one figure of the run (:func:`run_figure`); ``-tracking``, ``-error``,
+    ``-control``, ``-eso`` (x2, x3, x4 estimates against the plant's truth) and ``-pressure`` (p_L,
+    p_s) are its panels at full width, one paper figure each. ``prefix`` and the title come from
+    :func:`plot_names`; ``skip`` is the fade-in (s); ``source`` (the simulation or the recording) is
+    printed small at the foot, so the title stays the same for the same run made either way.
+    Needs the ``host`` extra (matplotlib; host/extras.py).
+    """
     require_plotting()
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    prefix, title = plot_names(rig, reference, controller)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    t = np.asarray(data["t"], dtype=float)
-    t = t - t[0]
     files: list[Path] = []
 
-    def save(fig, name: str) -> None:
+    def save(fig, name: str, what: str) -> None:
         p = out / f"{prefix}-{name}.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
+        fig.savefig(p, dpi=110, metadata={"Title": title, "Description": what, "Source": source})
         plt.close(fig)
         files.append(p)
 
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(t, np.asarray(data["x_d"]) * 1e3, "k--", lw=1, label="x_d")
-    ax.plot(t, np.asarray(data["y"]) * 1e3, lw=1, label="y")
-    ax.set(xlabel="t [s]", ylabel="position [mm]", title=f"{title}: position tracking")
-    ax.legend(loc="upper right")
-    save(fig, "tracking")
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(t, np.asarray(data["e"]) * 1e3, lw=1)
-    ax.set(xlabel="t [s]", ylabel="e = x_d - y [mm]", title=f"{title}: tracking error")
-    save(fig, "error")
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(t, np.asarray(data["u"]), lw=1)
-    ax.set(xlabel="t [s]", ylabel="u [V]", title=f"{title}: control input")
-    save(fig, "control")
-
-    x4 = np.asarray(data.get("x4_hat", np.full_like(t, math.nan)), dtype=float)
-    if np.isfinite(x4).any():
-        fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-        pairs = [("x2_hat", "v_true", "velocity [m/s]"), ("x3_hat", "a_true", "acceleration [m/s^2]"),
-                 ("x4_hat", "d_true", "lumped disturbance x4 [m/s^3]")]
-        for ax, (est, tru, lab) in zip(axs, pairs, strict=True):
-            if tru in data and np.isfinite(np.asarray(data[tru], dtype=float)).any():
-                ax.plot(t, np.asarray(data[tru]), "k", lw=1, label="truth")
-            ax.plot(t, np.asarray(data[est]), lw=1, alpha=0.8, label="ESO")
-            ax.set_ylabel(lab)
-            ax.legend(loc="upper right")
-        axs[0].set_title(f"{title}: ESO estimates")
-        axs[-1].set_xlabel("t [s]")
-        save(fig, "eso")
+    save(run_figure(data, title, skip, source), "run", "tracking, error, control, observer")
+    r = _Run(data, skip)
+    single = [("tracking", "position tracking", _panel_tracking), ("error", "tracking error", _panel_error),
+              ("control", "control input", _panel_control)]
+    if r.has("p_L"):
+        single.append(("pressure", "pressures", _panel_pressure))
+    for name, what, panel in single:
+        zoom = name == "tracking" and r.indices is not None
+        if zoom:  # beside it, where |e| is largest: x_d and y apart, which the full view cannot show
+            fig, (ax, az) = plt.subplots(1, 2, figsize=(12, 3.6), layout="constrained",
+                                         gridspec_kw={"width_ratios": (3, 1)})
+        else:
+            fig, ax = plt.subplots(figsize=(10, 3.4), layout="constrained")
+        panel(ax, r)
+        ax.grid(True, lw=0.3, alpha=0.6)
+        if zoom:
+            _zoom(ax, az, r)
+        _finish(fig, [ax], f"{title}: {what}", source)
+        save(fig, name, what)
+    if r.has("x4_hat"):
+        fig, axs = plt.subplots(3, 1, figsize=(10, 7), sharex=True, layout="constrained")
+        for ax, (est, true, what, unit) in zip(axs, (("x2_hat", "v_true", "\u2082", "m/s"),
+                                                      ("x3_hat", "a_true", "\u2083", "m/s\u00b2"),
+                                                      ("x4_hat", "d_true", "\u2084", "m/s\u00b3")),
+                                               strict=True):
+            _panel_signal(ax, r, est, true, what, unit)
+            ax.grid(True, lw=0.3, alpha=0.6)
+        _finish(fig, axs, f"{title}: ESO estimates", source)
+        save(fig, "eso", "ESO estimates")
     return files
 
 
 def plot_comparison(runs: Mapping[str, Mapping[str, np.ndarray]], out_dir: str | Path, title: str,
-                    prefix: str) -> list[Path]:
+                    prefix: str, skip: float = 0.0) -> list[Path]:
     """Overlay several controllers on one reference (the paper's Figs. 2-4, 6-7 style). Needs the
     ``host`` extra (matplotlib; host/extras.py)."""
     require_plotting()
@@ -154,19 +357,22 @@ def plot_comparison(runs: Mapping[str, Mapping[str, np.ndarray]], out_dir: str |
     files = []
     for key, lab, scale, name in (("y", "position [mm]", 1e3, "tracking"), ("e", "e [mm]", 1e3, "error"),
                                   ("u", "u [V]", 1.0, "control")):
-        fig, ax = plt.subplots(figsize=(8, 3.5))
+        fig, ax = plt.subplots(figsize=(10, 3.6), layout="constrained")
         first = True
         for ctrl, d in runs.items():
-            t = np.asarray(d["t"]) - d["t"][0]
+            r = _Run(d, skip)
+            if first:
+                r.shade(ax)
+            ax.plot(r.t, r.d[key] * scale, lw=1.4 if key == "y" else 0.8, label=ctrl, zorder=2)
             if key == "y" and first:
-                ax.plot(t, np.asarray(d["x_d"]) * scale, "k--", lw=1, label="x_d")
-            ax.plot(t, np.asarray(d[key]) * scale, lw=1, label=ctrl)
+                ax.plot(r.t, r.d["x_d"] * scale, "k--", lw=0.9, label="x_d (reference)", zorder=3)
             first = False
-        ax.set(xlabel="t [s]", ylabel=lab, title=f"{title}: {name}")
-        ax.legend(loc="upper right")
-        fig.tight_layout()
+        ax.set_ylabel(lab)
+        ax.grid(True, lw=0.3, alpha=0.6)
+        _legend(ax)
+        _finish(fig, [ax], f"{title}: {name}", "")
         p = out / f"{prefix}-{name}.png"
-        fig.savefig(p, dpi=110)
+        fig.savefig(p, dpi=110, metadata={"Title": f"{title}: {name}"})
         plt.close(fig)
         files.append(p)
     return files

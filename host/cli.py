@@ -298,8 +298,10 @@ def cmd_analyze(args) -> int:
     row = analyze_file(args.file, skip=args.skip)
     data = row.pop("_data")
     if args.plot:
-        row["plots"] = [str(p) for p in plot_run(data, args.plot, f"{row.get('controller')} on "
-                                                                   f"{row.get('reference')}")]
+        row["plots"] = [str(p) for p in plot_run(data, args.plot, rig=row.get("rig"),
+                                                 reference=row.get("reference"),
+                                                 controller=row.get("controller"), skip=row["skip_s"],
+                                                 source=f"recording {Path(args.file).name}")]
     _out(args, _finite(row), lambda: _row_human(row))
     return 0
 

@@ -579,7 +579,10 @@ class RigClient:
             raise errors[0]
         step(1.0, "analysis")
         row = analyze_file(out_mcap, skip=fade)
-        plots = [str(p) for p in plot_run(row.pop("_data"), plot_dir, f"{controller} on {ref_name}")] \
+        data = row.pop("_data")
+        plots = [str(p) for p in plot_run(data, plot_dir, rig=row["rig"], reference=row["reference"],
+                                          controller=row["controller"], skip=fade,
+                                          source=f"recording {Path(out_mcap).name}")] \
             if plot_dir is not None else []
         row.update({"samples": result["samples"], "lost": result["lost"], "end": result["end"],
                     "end_message": result["message"], "mcap": str(out_mcap), "plots": plots,

@@ -64,18 +64,20 @@ def cmd_sim(args) -> int:
     _feasible_or_raise(traj, rig, args.force, reference_name(args.trajectory))
     r = simulate(rig, args.controller, gains, traj, reference_name=reference_name(args.trajectory),
                  duration=args.duration, seed=args.seed)
-    if args.plot:
-        plot_run(r.data, args.plot, f"{r.controller} / {r.reference} / {r.rig}",
-                 prefix=f"{r.rig}-{r.reference}-{r.controller}")
+    plots = [str(p) for p in plot_run(r.data, args.plot, rig=r.rig, reference=r.reference,
+                                      controller=r.controller, skip=r.skip_s,
+                                      source=f"hsa-host sim, seed {args.seed}")] if args.plot else []
     row = r.row()
     if args.json:
-        row.update(samples=int(len(r.data["t"])), wall_s=r.wall_s, fault=r.fault)
+        row.update(samples=int(len(r.data["t"])), wall_s=r.wall_s, fault=r.fault, plots=plots)
         print(json.dumps(row))
     else:
         print(format_table([row], with_paper=row["paper"] is not None))
         sim_s = len(r.data["t"]) * rig.dt
         print(f"{len(r.data['t'])} cycles, {sim_s:.2f} s simulated in {r.wall_s:.2f} s wall "
               f"({sim_s / r.wall_s:.1f}x real time)" + (f"; FAULT {r.fault}" if r.fault else ""))
+        for p in plots:
+            print(f"plot: {p}")
     return 1 if r.fault else 0
 
 
@@ -103,9 +105,11 @@ def cmd_table2(args) -> int:
             runs[c] = r.data
             rows.append(r.row() | ({"fault": r.fault} if r.fault else {}))
             if args.plot and c == "astsmc":
-                plot_run(r.data, args.plot, f"{c} / {ref} / {rig.name}", prefix=f"{rig.name}-{ref}-{c}")
+                plot_run(r.data, args.plot, rig=rig.name, reference=ref, controller=c, skip=r.skip_s,
+                         source=f"hsa-host sim paper-table2, seed {args.seed}")
         if args.plot:
-            plot_comparison(runs, args.plot, f"{ref} / {rig.name}", prefix=f"{rig.name}-{ref}")
+            plot_comparison(runs, args.plot, f"{ref}, rig {rig.name}", prefix=f"{rig.name}-{ref}",
+                            skip=float(getattr(trajs[ref], "fade_in", 0.0)))
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0

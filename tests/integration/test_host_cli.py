@@ -24,6 +24,7 @@ HOST = [str(Path(sys.executable).parent / "hsa-host")]
 ROOT = Path(__file__).resolve().parents[2]
 ROW_KEYS = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error", "std_error", "std_abs_error",
             "paper"}
+PLOTS = ("run", "tracking", "error", "control", "pressure", "eso")  # host/analysis.py plot_run
 
 
 
@@ -161,7 +162,7 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     off = simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench").row()
     for k in ("max_abs_error", "mean_abs_error"):
         assert row[k] == pytest.approx(off[k], rel=0.3), (k, row[k], off[k])
-    assert {Path(p).name for p in row["plots"]} >= {"run-tracking.png", "run-error.png", "run-control.png"}
+    assert {Path(p).name for p in row["plots"]} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert all(Path(p).stat().st_size > 1000 for p in row["plots"])
     st = json.loads(host(target, "status", "--json").stdout)
     assert st["state"] == "IDLE"  # disarmed at the end: valve at null
@@ -247,6 +248,5 @@ def test_demo_end_to_end(tmp_path):
     assert res["controller"] == "astsmc" and res["reference"] == "exp-40mm-5hz"
     assert 0 < res["max_abs_error"] < 4e-3
     assert (out / "demo.mcap").stat().st_size > 10_000
-    assert {p.name for p in out.glob("*.png")} >= {"run-tracking.png", "run-error.png", "run-control.png",
-                                                    "run-eso.png"}
+    assert {p.name for p in out.glob("*.png")} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert "exit status 0" in r.stderr and "[mm]" in r.stderr  # the human log goes to stderr with --json
