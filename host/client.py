@@ -395,7 +395,8 @@ class RigClient:
                metadata: Mapping[str, Any] | None = None,
                progress: Callable[[float, str], None] | None = None,
                stall: float = 2.0, started: threading.Event | None = None,
-               max_duration: float | None = None, after_state: str | None = None) -> dict[str, Any]:
+               max_duration: float | None = None, after_state: str | None = None,
+               overwrite: bool = False) -> dict[str, Any]:
         """Record telemetry, status and events to an MCAP file until the first of:
 
         - ``duration`` seconds of samples (target time) have been recorded;
@@ -403,16 +404,25 @@ class RigClient:
           ``after_state``, in that state: "ARMED" after "RUNNING" is the trajectory's end); with
           ``until_state`` given, also a FAULT sample after a sample in another state;
         - the target's liveliness token goes (target gone) or no telemetry for ``stall`` s;
-        - ``max_duration`` wall seconds.
+        - ``max_duration`` wall seconds;
+        - a write to the file fails (a full disk): within 0.05 s, the file readable up to its last
+          flushed chunk.
 
-        ``started`` is set once the recorder is subscribed (so a caller can then start the rig).
+        An existing ``path`` is refused (FileExistsError) unless ``overwrite``. ``started`` is set
+        once the recorder is subscribed (so a caller can then start the rig).
         Returns ``{"path", "samples", "lost", "gaps", "end", "message", "first_seq", "last_seq"}``;
-        ``end`` is "duration" | "state" | "fault" | "target_lost" | "stalled" | "max_duration".
+        ``end`` is "duration" | "state" | "fault" | "target_lost" | "stalled" | "max_duration" |
+        "write_error"; after "fault" also ``fault`` and ``fault_detail``.
         """
         from hsa_rig.host.record import Recorder
 
         if duration is None and until_state is None and max_duration is None:
             raise ValueError("record: give duration, until_state or max_duration")
+        for name, v in (("duration", duration), ("max_duration", max_duration)):
+            if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"record: {name} {v!r}: must be a positive, finite number of seconds")
+        if Path(path).exists() and not overwrite:
+            raise FileExistsError(f"{path} exists (not overwritten)")
         if until_state is not None and until_state not in STATE_NAMES:
             raise ValueError(f"until_state {until_state!r}: one of {', '.join(STATE_NAMES)}")
         if after_state is not None and after_state not in STATE_NAMES:
@@ -425,7 +435,7 @@ class RigClient:
         with contextlib.suppress(RigError):
             meta["rig_config"] = self.config().get("rig")
         meta.update(metadata or {})
-        rec = Recorder(path, self.rig, wall0=wall0, metadata=meta)
+        rec = Recorder(path, self.rig, wall0=wall0, metadata=meta, overwrite=overwrite)
         done = threading.Event()
         end: dict[str, str] = {}
         want = STATE_NAMES.index(until_state) if until_state else None
@@ -442,6 +452,8 @@ class RigClient:
                 return
             info["last_rx"] = time.monotonic()
             rec.add_telemetry({"n": b.n, "fields": b.fields})
+            if rec.error is not None:
+                return  # the main loop ends the recording, saying why
             ts, states = b.fields["t"], b.fields["state"]
             if info["t0"] is None:
                 info["t0"] = ts[0]
@@ -471,7 +483,11 @@ class RigClient:
         try:
             while not done.wait(0.05):
                 now = time.monotonic()
-                if now - info["last_rx"] > stall:
+                if rec.error is not None:
+                    finish("write_error", f"writing {rec.path} failed ({rec.error.strerror or rec.error}): "
+                                          f"recording stopped; the file is readable up to its last complete "
+                                          f"chunk (at least {rec.flushed_samples} samples)")
+                elif now - info["last_rx"] > stall:
                     finish("stalled", f"no telemetry from {self.where()} for {stall:g} s")
                 elif max_duration is not None and now - t_start > max_duration:
                     finish("max_duration", f"stopped after {max_duration:g} s wall time")
@@ -481,12 +497,16 @@ class RigClient:
             if end.get("end") == "fault":
                 with contextlib.suppress(RigError):
                     st = self.status()
+                    end["fault"], end["fault_detail"] = st.get("fault"), st.get("fault_detail")
                     end["message"] += f": {st.get('fault')}: {st.get('fault_detail')}"
                     rec.add_status(st)
             rec.close(end.get("end", "interrupted"))
-        return {"path": str(rec.path), "samples": rec.samples, "lost": rec.lost, "gaps": rec.gaps,
-                "end": end.get("end", "interrupted"), "message": end.get("message", ""),
-                "first_seq": rec.first_seq, "last_seq": rec.last_seq}
+        res = {"path": str(rec.path), "samples": rec.samples, "lost": rec.lost, "gaps": rec.gaps,
+               "end": end.get("end", "interrupted"), "message": end.get("message", ""),
+               "first_seq": rec.first_seq, "last_seq": rec.last_seq}
+        if end.get("end") == "fault":
+            res["fault"], res["fault_detail"] = end.get("fault"), end.get("fault_detail")
+        return res
 
     # --- experiment ------------------------------------------------------------------------------
 
@@ -494,18 +514,22 @@ class RigClient:
                        trajectory: str | Mapping,
                        out_mcap: str | Path, plot_dir: str | Path | None = None,
                        progress: Callable[[float, str], None] | None = None, force: bool = False,
-                       settle: float = 0.2) -> dict[str, Any]:
+                       settle: float = 0.2, overwrite: bool = False) -> dict[str, Any]:
         """One experiment: controller (+ gains) and trajectory pushed, arm, ``settle`` s holding,
         start, record until the trajectory ends, disarm (valve to null), indices of the recording.
 
         ``trajectory``: preset name, .toml/.csv path, or a spec mapping. The rig must be IDLE or
         ARMED (disarmed first). Returns the ``analyze --json`` row plus ``samples``, ``lost``,
-        ``mcap``, ``plots``, ``end``, ``trajectory`` (the target's reply), ``gains``.
+        ``mcap``, ``plots``, ``end``, ``trajectory`` (the target's reply), ``gains``; a run that
+        faulted has ``fault`` and ``fault_detail`` set (the :func:`analyze_file` keys). An existing
+        ``out_mcap`` is refused (FileExistsError) before anything is sent, unless ``overwrite``.
         """
         from hsa_rig.host.analysis import plot_run
 
         if plot_dir is not None:  # refused before the rig moves, not after the recording
             require_plotting("run_experiment(plot_dir=...)")
+        if Path(out_mcap).exists() and not overwrite:
+            raise FileExistsError(f"{out_mcap} exists (not overwritten)")
 
         def step(frac: float, text: str) -> None:
             if progress is not None:
@@ -543,7 +567,7 @@ class RigClient:
         def recorder() -> None:
             try:
                 result.update(self.record(out_mcap, until_state="ARMED", after_state="RUNNING",
-                                          metadata=meta, started=started,
+                                          metadata=meta, started=started, overwrite=overwrite,
                                           max_duration=duration + settle + 30.0))
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 errors.append(exc)
@@ -559,7 +583,13 @@ class RigClient:
             self.arm()
             time.sleep(settle)
             step(0.0, "start")
-            self.start()
+            try:
+                self.start()
+            except CommandRefused:  # faulted while holding: name the fault, not the refused start
+                st = self.status()
+                if st.get("state") == "FAULT":
+                    raise RigFault(st.get("fault"), st.get("fault_detail", "")) from None
+                raise
             running["t0"] = time.monotonic()
             while th.is_alive():
                 th.join(0.1)
@@ -587,6 +617,9 @@ class RigClient:
         row.update({"samples": result["samples"], "lost": result["lost"], "end": result["end"],
                     "end_message": result["message"], "mcap": str(out_mcap), "plots": plots,
                     "trajectory": info, "gains": ctl.get("gains")})
+        if result["end"] == "fault" and row.get("fault") is None:  # the file shows none: say the status's
+            row["fault"], row["fault_detail"] = result.get("fault") or "unknown", result.get("fault_detail")
+            row["complete"] = False
         if result["end"] != "state":
             row["warning"] = f"recording ended early: {result['message']}"
         return row
@@ -614,8 +647,11 @@ def fade_in_of(info: Mapping[str, Any], trajectory: Any) -> float:
 def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     """The indices of a recording (``sim --json`` row keys) over its RUNNING samples after the
     fade-in (``skip``; default: the ``fade_in`` of the run metadata, else 0). The row also has
-    ``samples``, ``evaluated``, ``lost``, ``complete``, ``skip_s`` and ``_data`` (the columns)."""
-    from hsa_rig.host.analysis import evaluation_mask, indices_of_run
+    ``samples``, ``evaluated``, ``lost``, ``skip_s``, ``_data`` (the columns), ``fault`` and
+    ``fault_detail`` (None unless the recording shows a fault; the indices are NaN if it came before
+    the evaluation window), ``file_complete`` (the file has its footer) and ``complete`` (that, and
+    no fault)."""
+    from hsa_rig.host.analysis import INDEX_KEYS, evaluation_mask, indices_of_run
     from hsa_rig.host.record import read_recording
 
     rec = read_recording(path)
@@ -625,14 +661,21 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
         skip = float(f) if isinstance(f, int | float) else 0.0
     if rec.samples == 0:
         raise ValueError(f"{path}: no telemetry samples")
-    idx = indices_of_run(rec.data, skip=skip)
+    fault, fault_detail = rec.fault()
+    try:
+        idx = indices_of_run(rec.data, skip=skip)
+    except ValueError:
+        if fault is None:
+            raise
+        idx = dict.fromkeys(INDEX_KEYS, math.nan)  # faulted before the window: no indices (null)
     rig_cfg = run.get("rig_config")
     rig_name = rig_cfg.get("name") if isinstance(rig_cfg, Mapping) else run.get("rig")
     return {"rig": rig_name, "reference": run.get("reference") or _traj_name(run.get("trajectory")),
             "controller": run.get("controller"), **idx, "paper": None,
             "rig_id": run.get("rig_id", run.get("rig")), "samples": rec.samples,
             "evaluated": int(evaluation_mask(rec.data, skip).sum()), "skip_s": skip, "lost": rec.lost,
-            "gaps": len(rec.gaps), "complete": rec.complete, "truncated_reason": rec.truncated_reason,
+            "gaps": len(rec.gaps), "complete": rec.complete and fault is None, "file_complete": rec.complete,
+            "truncated_reason": rec.truncated_reason, "fault": fault, "fault_detail": fault_detail,
             "_data": rec.data}
 
 

@@ -139,7 +139,7 @@ def run_demo(out_dir: str | Path, progress=None, log=print, timeout: float = 3.0
         with RigClient(tp.endpoint, rig=tp.rig, timeout=timeout) as rig:
             log(f"running {DEMO_CONTROLLER} on {DEMO_TRAJECTORY} (gains: configs/gains/{DEMO_GAINS}.toml)")
             res = rig.run_experiment(DEMO_CONTROLLER, DEMO_GAINS, DEMO_TRAJECTORY, out / "demo.mcap",
-                                     plot_dir=out, progress=progress)
+                                     plot_dir=out, progress=progress, overwrite=True)
     finally:
         rc = tp.stop()
     res["target_exit"] = rc

@@ -19,7 +19,9 @@ then ``t`` itself. Either way the ``time_base`` metadata key says which ("target
 "target_t"), and ``t`` is in every telemetry message.
 
 Crash safety: chunks are small and the writer flushes (closes the chunk in progress and writes it to
-the file) every ``flush_interval`` seconds, so a killed recorder loses at most that much.
+the file) every ``flush_interval`` seconds, so a killed recorder loses at most that much. A write that
+fails (a full disk: ENOSPC) stops the recording at once: :attr:`Recorder.error` holds the error, the
+``add_*`` methods write nothing more, and the file stays readable up to the last flushed chunk.
 :func:`read_recording` reads the file sequentially with mcap's stream reader and stops cleanly at
 the first record that is cut or damaged, so a file without a footer is still analysable.
 """
@@ -133,20 +135,26 @@ class Recorder:
     """Write one recording. Thread-safe: zenoh callbacks may call the ``add_*`` methods concurrently.
 
     ``wall0``: the target's wall clock (unix s) at its ``t = 0``, or None (time stamps = ``t``).
+    An existing file is refused (FileExistsError, nothing written) unless ``overwrite``.
     """
 
     def __init__(self, path: str | Path, rig: str, *, wall0: float | None = None,
                  metadata: Mapping[str, Any] | None = None, flush_interval: float = 0.2,
-                 chunk_size: int = 64 * 1024) -> None:
+                 chunk_size: int = 64 * 1024, overwrite: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.error: OSError | None = None  # the write that failed; the recording stopped there
+        self.flushed_samples = 0  # telemetry samples on disk at the last successful flush (a lower bound)
         self.rig = rig
         self.wall0 = float(wall0) if wall0 is not None else 0.0
         self._wall0_ns = round(self.wall0 * 1e9)  # integer ns: (wall0 + t) * 1e9 in float loses ~300 ns
         self.time_base = "target_wall" if wall0 is not None else "target_t"
         self.flush_interval = float(flush_interval)
         self._lock = threading.Lock()
-        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        try:  # "xb": refused atomically if the file exists
+            self._f = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
+        except FileExistsError:
+            raise FileExistsError(f"{self.path} exists (not overwritten)") from None
         try:
             import zstandard  # noqa: F401
 
@@ -166,9 +174,12 @@ class Recorder:
                 "wall0": repr(self.wall0), "started_unix": repr(time.time())}
         for k, v in (metadata or {}).items():
             meta[k] = v if isinstance(v, str) else json.dumps(_clean(v))
-        self._w.add_metadata("hsa-run", meta)
-        self._w.flush()
-        self._f.flush()
+        try:
+            self._w.add_metadata("hsa-run", meta)
+            self._w.flush()
+        except OSError:
+            self._f.close()
+            raise
         self._last_flush = time.monotonic()
         self.samples = 0
         self.first_seq: int | None = None
@@ -186,6 +197,12 @@ class Recorder:
         if now - self._last_flush >= self.flush_interval:
             self._w.flush()
             self._last_flush = now
+            self.flushed_samples = self.samples
+
+    def _failed(self, exc: OSError) -> None:
+        """A write failed: stop writing; close() then closes the file without a footer."""
+        if self.error is None:
+            self.error = exc
 
     def add_telemetry(self, batch: Mapping[str, Any]) -> int:
         """Write one telemetry batch (protocol v1 columnar map); returns samples written."""
@@ -197,8 +214,15 @@ class Recorder:
                 raise ValueError(f"telemetry batch: field {name!r} has {len(c)} values, n = {n}")
         seqs = cols[0]
         tcol = cols[1]
+        try:
+            return self._write_telemetry(n, seqs, tcol, cols)
+        except OSError as exc:
+            self._failed(exc)
+            return 0
+
+    def _write_telemetry(self, n: int, seqs, tcol, cols) -> int:
         with self._lock:
-            if self.closed:
+            if self.closed or self.error is not None:
                 return 0
             for i in range(n):
                 seq = int(seqs[i])
@@ -234,12 +258,15 @@ class Recorder:
             max(0, round(time.time() * 1e9)) if self.time_base == "target_wall" else 0
         seq = msg.get("seq", 0)
         with self._lock:
-            if self.closed:
+            if self.closed or self.error is not None:
                 return
-            self._w.add_message(self._ch[kind], log_time=ns, publish_time=ns,
-                                data=json.dumps(_clean(msg), separators=(",", ":")).encode(),
-                                sequence=int(seq) if isinstance(seq, int) else 0)
-            self._maybe_flush()
+            try:
+                self._w.add_message(self._ch[kind], log_time=ns, publish_time=ns,
+                                    data=json.dumps(_clean(msg), separators=(",", ":")).encode(),
+                                    sequence=int(seq) if isinstance(seq, int) else 0)
+                self._maybe_flush()
+            except OSError as exc:
+                self._failed(exc)
 
     def add_status(self, status: Mapping[str, Any]) -> None:
         self._add("status", status)
@@ -249,21 +276,33 @@ class Recorder:
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         with self._lock:
-            if not self.closed:
-                self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(_clean(v))
-                                            for k, v in data.items()})
+            if not self.closed and self.error is None:
+                try:
+                    self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(_clean(v))
+                                                for k, v in data.items()})
+                except OSError as exc:
+                    self._failed(exc)
 
     def close(self, reason: str = "done") -> None:
-        """Finish the file (summary and footer). Idempotent."""
+        """Finish the file (summary and footer). Idempotent. After a failed write the file is only
+        closed (what reached the disk stays readable); a failure while finishing sets :attr:`error`."""
         with self._lock:
             if self.closed:
                 return
-            self._w.add_metadata("hsa-run-end", {
-                "reason": reason, "samples": str(self.samples), "lost": str(self.lost),
-                "first_seq": str(self.first_seq), "last_seq": str(self.last_seq)})
-            self._w.finish()
-            self._f.close()
             self.closed = True
+            try:
+                if self.error is None:
+                    self._w.add_metadata("hsa-run-end", {
+                        "reason": reason, "samples": str(self.samples), "lost": str(self.lost),
+                        "first_seq": str(self.first_seq), "last_seq": str(self.last_seq)})
+                    self._w.finish()
+                    self.flushed_samples = self.samples
+            except OSError as exc:
+                self._failed(exc)
+            try:
+                self._f.close()
+            except OSError as exc:  # the buffered tail could not be written either
+                self._failed(exc)
 
     def __enter__(self) -> Recorder:
         return self
@@ -295,6 +334,21 @@ class Recording:
     @property
     def samples(self) -> int:
         return int(self.data["seq"].size)
+
+    def fault(self) -> tuple[str | None, str | None]:
+        """(fault, detail) of the first fault this recording shows, else (None, None): from the
+        target's status (state FAULT), else its fault event ("<fault>: <detail>"), else a FAULT
+        telemetry sample that nothing names."""
+        for st in self.status:
+            if st.get("state") == "FAULT" and st.get("fault"):
+                return str(st["fault"]), str(st.get("fault_detail") or "")
+        for ev in self.events:
+            if ev.get("kind") == "fault":
+                name, _, detail = str(ev.get("text", "")).partition(": ")
+                return str(ev.get("fault") or name), detail
+        if self.samples and bool((self.data["state"] == 3).any()):
+            return "unknown", "the telemetry shows FAULT; no status or event in the file names it"
+        return None, None
 
     @property
     def run(self) -> dict[str, Any]:
