@@ -1,8 +1,8 @@
 """``hsa-host``: the operator's command line (a thin layer over :class:`host.client.RigClient`).
 
-Exit status: 0 ok; 1 the rig faulted / a run ended early / other failure; 2 bad input (usage, file,
-gains); 3 target unreachable or no reply within ``--timeout``; 4 command refused by the target (its
-error code and message are printed). Errors are one line on stderr, ``hsa-host: ...``.
+Exit status: :data:`EXIT_CODES`, printed in every ``--help``. A target refusal counts by its cause:
+bad input (``bad_value``, ``infeasible``, ...) is 2 like the same mistake caught here; 4 is what the
+target's state or operator rules refuse. Errors are one line on stderr, ``hsa-host: ...``.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import sys
+import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,8 +32,21 @@ from hsa_rig.host.client import (
 )
 from hsa_rig.protocol.keys import DEFAULT_RIG
 
-EPILOG = ("exit status: 0 ok, 1 failure (fault, run ended early), 2 bad input, 3 target unreachable / "
-          "no reply within --timeout, 4 command refused by the target")
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_UNREACHABLE, EXIT_REFUSED = 0, 1, 2, 3, 4
+EXIT_CODES: dict[int, str] = {
+    EXIT_OK: "ok",
+    EXIT_FAILED: "the run ended badly or the rig faulted (the fault and its detail are printed); also a "
+                 "feature whose host extra is not installed",
+    EXIT_BAD_INPUT: "bad input or infeasible: usage, a file, a value, a preset name, a trajectory the rig "
+                    "cannot follow (whichever side finds it)",
+    EXIT_UNREACHABLE: "target unreachable or no reply within --timeout",
+    EXIT_REFUSED: "refused by the target in its state or for this operator (its code and message printed)",
+}
+EPILOG = "exit status:\n" + "\n".join(textwrap.fill(v, 96, initial_indent=f"  {k}  ",
+                                                   subsequent_indent="     ") for k, v in EXIT_CODES.items())
+# target refusal codes (protocol/errors.py) that mean bad input, not a refusal by state
+INPUT_ERRORS = frozenset({"bad_payload", "bad_version", "unknown_key", "bad_value", "infeasible",
+                          "unknown_verb"})
 
 
 class CliError(Exception):
@@ -227,10 +241,23 @@ def _simple(verb: str) -> Callable:
     return run
 
 
+def _seconds(name: str, v: float | None, zero_ok: bool = False) -> None:
+    """Refuse a duration that is not a finite number of seconds > 0 (>= 0 with ``zero_ok``)."""
+    if v is not None and not (math.isfinite(v) and (v >= 0 if zero_ok else v > 0)):
+        raise CliError(f"{name} {v:g}: must be a {'non-negative' if zero_ok else 'positive'}, finite "
+                       "number of seconds")
+
+
+def _new_file(path: str, overwrite: bool) -> None:
+    if Path(path).exists() and not overwrite:
+        raise CliError(f"{path} exists; give --overwrite to replace it")
+
+
 def cmd_monitor(args) -> int:
     extras.require("rich", "monitor (the live terminal view)")
     from hsa_rig.host.monitor import monitor
 
+    _seconds("monitor: --duration", args.duration)
     with _client(args) as c:
         c.status()  # fail fast, with the unreachable message, before the live view starts
         res = monitor(c, duration=args.duration, console=_stderr_console() if args.json else None)
@@ -240,18 +267,20 @@ def cmd_monitor(args) -> int:
 
 
 def cmd_record(args) -> int:
+    _seconds("record: --duration", args.duration)
+    _new_file(args.out, args.overwrite)
     with _client(args) as c:
         prog, cb = _progress_bar("record")
         with prog:
             r = c.record(args.out, duration=args.duration, until_state=args.until,
-                         progress=cb if args.duration else None,
+                         progress=cb if args.duration else None, overwrite=args.overwrite,
                          max_duration=None if (args.duration or args.until) else 3600.0)
     _out(args, r, lambda: f"{r['samples']} samples to {r['path']} ({r['lost']} lost in {len(r['gaps'])} "
                           f"gap(s)); ended: {r['message']}")
-    if r["end"] in ("target_lost", "stalled"):
+    if r["end"] in ("target_lost", "stalled", "write_error"):
         print(f"hsa-host: record: {r['message']}", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 def _row_human(row: dict) -> str:
@@ -262,7 +291,9 @@ def _row_human(row: dict) -> str:
     s = format_table([r], with_paper=False)
     s += (f"\n{row.get('evaluated')} of {row.get('samples')} samples evaluated (RUNNING, after the "
           f"{row.get('skip_s', 0):g} s fade-in); {row.get('lost')} lost")
-    if row.get("complete") is False:
+    if row.get("fault"):
+        s += f"\nFAULT {row['fault']}: {row.get('fault_detail') or ''}"
+    if row.get("file_complete") is False:
         s += f"\nfile is TRUNCATED: {row.get('truncated_reason') or 'no footer'}"
     for p in row.get("plots", []):
         s += f"\nplot: {p}"
@@ -271,17 +302,32 @@ def _row_human(row: dict) -> str:
     return s
 
 
+def _faulted(command: str, row: dict) -> bool:
+    """Say so (one line) if the run in ``row`` faulted."""
+    if not row.get("fault"):
+        return False
+    where = row.get("mcap") or row.get("file")
+    print(f"hsa-host: {command}: the rig faulted: {row['fault']}: {row.get('fault_detail') or ''}"
+          + (f" (recording {where})" if where else ""), file=sys.stderr)
+    return True
+
+
 def cmd_run(args) -> int:
     if args.plot:
         extras.require_plotting("run --plot")
+    _seconds("run: --settle", args.settle, zero_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or f"hsa-run-{args.controller}-{reference_name(args.trajectory)}-{stamp}.mcap"
+    _new_file(out, args.overwrite)
     with _client(args) as c:
         prog, cb = _progress_bar("run")
         with prog:
             row = c.run_experiment(args.controller, args.gains, args.trajectory, out, plot_dir=args.plot,
-                                   progress=cb, force=args.force, settle=args.settle)
+                                   progress=cb, force=args.force, settle=args.settle,
+                                   overwrite=args.overwrite)
     _out(args, _finite(row), lambda: _row_human(row))
+    if _faulted("run", row):
+        return EXIT_FAILED
     if row.get("end") != "state":
         print(f"hsa-host: run: {row.get('warning') or row.get('end_message')}", file=sys.stderr)
         return 1
@@ -303,7 +349,7 @@ def cmd_analyze(args) -> int:
                                                  controller=row.get("controller"), skip=row["skip_s"],
                                                  source=f"recording {Path(args.file).name}")]
     _out(args, _finite(row), lambda: _row_human(row))
-    return 0
+    return EXIT_FAILED if _faulted("analyze", {**row, "file": args.file}) else EXIT_OK
 
 
 def cmd_demo(args) -> int:
@@ -330,7 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="hsa-host", description="Operate an hsa-rig target over zenoh: commands, live view, MCAP "
                                      "recording, experiments, analysis; and offline sim/tune/check.",
-        epilog=EPILOG)
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--version", action="version", version=f"hsa-host {_version()}")
     ap.add_argument("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT",
                     help=f"zenoh endpoint of the target (default {DEFAULT_CONNECT})")
     ap.add_argument("--rig", dest="rig_id", default=DEFAULT_RIG, metavar="ID",
@@ -343,7 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, func: Callable, help: str, json_flag: bool = True, **kw) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help, description=help, epilog=EPILOG, **kw)
+        p = sub.add_parser(name, help=help, description=help, epilog=EPILOG,
+                           formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
         if json_flag:
             p.add_argument("--json", action="store_true", help="print JSON on stdout")
         p.set_defaults(func=func)
@@ -381,6 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="seconds of samples to record")
     p.add_argument("--until", choices=("IDLE", "ARMED", "RUNNING", "FAULT"),
                    help="end when the rig enters this state (e.g. ARMED: the trajectory's end)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT.mcap if it exists")
     p = add("run", cmd_run, "one experiment: controller, gains, trajectory; arm; start; record to the end; "
                             "disarm; print the indices")
     p.add_argument("--controller", required=True, choices=("pid", "smc", "astsmc"))
@@ -391,6 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
     p.add_argument("--force", action="store_true", help="accept an infeasible trajectory")
     p.add_argument("--settle", type=float, default=0.2, metavar="S", help="seconds ARMED before start (0.2)")
+    p.add_argument("--overwrite", action="store_true", help="replace the --out recording if it exists")
     p = add("analyze", cmd_analyze, "indices of a recording (RUNNING samples after the fade-in), same JSON "
                                     "row keys as 'sim --json'; reads truncated files too")
     p.add_argument("file", metavar="FILE.mcap")
@@ -409,10 +459,28 @@ def build_parser() -> argparse.ArgumentParser:
             raise CliError(f"offline commands unavailable: {missing}", 1)
 
         for name in ("sim", "tune", "check"):
-            sub.add_parser(name, help="offline command (unavailable here)").set_defaults(func=unavailable)
+            sub.add_parser(name, help="offline command (unavailable here)", epilog=EPILOG,
+                           formatter_class=argparse.RawDescriptionHelpFormatter).set_defaults(func=unavailable)
     else:
-        offline.register(sub)
+        offline.register(sub, epilog=EPILOG)
     return ap
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hsa-rig")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _line(command: str, exc: BaseException) -> str:
+    """``hsa-host: <command>: <message>``, the command named once (messages that start with it, as
+    ConfigError's "gains: no preset named ..." for ``gains``, are not prefixed again)."""
+    msg = str(exc)
+    return f"hsa-host: {msg}" if msg.startswith(f"{command}:") or msg.startswith(f"{command} ") \
+        else f"hsa-host: {command}: {msg}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -426,23 +494,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsa-host: {exc}", file=sys.stderr)
         return exc.code
     except extras.MissingExtra as exc:
-        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
-        return 1
+        print(_line(args.command, exc), file=sys.stderr)
+        return EXIT_FAILED
     except RigUnreachable as exc:
-        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
-        return 3
+        print(_line(args.command, exc), file=sys.stderr)
+        return EXIT_UNREACHABLE
     except CommandRefused as exc:  # "<verb> refused: <code>: <message>"
         print(f"hsa-host: {exc}", file=sys.stderr)
-        return 4
-    except (RigFault, WaitTimeout) as exc:
-        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
-        return 1
-    except RigError as exc:
-        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_BAD_INPUT if exc.code in INPUT_ERRORS else EXIT_REFUSED
+    except (RigFault, WaitTimeout, RigError) as exc:
+        print(_line(args.command, exc), file=sys.stderr)
+        return EXIT_FAILED
+    except FileExistsError as exc:
+        print(_line(args.command, f"{exc}; give --overwrite to replace it"), file=sys.stderr)
+        return EXIT_BAD_INPUT
     except (ValueError, OSError) as exc:  # bad file, bad gain set, config errors (ValueError subclasses)
-        print(f"hsa-host: {args.command}: {exc}", file=sys.stderr)
-        return 2
+        print(_line(args.command, exc), file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("hsa-host: interrupted", file=sys.stderr)
         return 130

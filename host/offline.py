@@ -28,7 +28,7 @@ TABLE2_SEED = 1  # tuning uses seeds 100..102: the evaluation sees other disturb
 
 
 class CliError(Exception):
-    """A refused request: printed as one line, exit code 2 (3 for infeasible)."""
+    """A refused request (bad input or an infeasible trajectory): printed as one line, exit code 2."""
 
     def __init__(self, message: str, code: int = 2) -> None:
         super().__init__(message)
@@ -48,7 +48,7 @@ def _feasible_or_raise(traj, rig, force: bool, name: str) -> None:
     if not rep.ok:
         msg = rep.message()
         if not force:
-            raise CliError(msg + "\n(use --force to run anyway)", code=3)
+            raise CliError(msg + "\n(use --force to run anyway)", code=2)
         print(f"warning: {msg}", file=sys.stderr)
 
 
@@ -93,7 +93,7 @@ def cmd_table2(args) -> int:
         if not rep.ok:
             problems.append(rep.message())
     if problems and not args.force:
-        raise CliError("infeasible references:\n" + "\n".join(problems) + "\n(use --force to run anyway)", 3)
+        raise CliError("infeasible references:\n" + "\n".join(problems) + "\n(use --force to run anyway)", 2)
     for p in problems:
         print(f"warning: {p}", file=sys.stderr)
     rows = []
@@ -173,7 +173,7 @@ def cmd_check(args) -> int:
         print(json.dumps(d | {"ok": rep.ok, "message": rep.message()}))
     else:
         print(rep.message())
-    return 0 if rep.ok else 3
+    return 0 if rep.ok else 2  # infeasible: exit 2, as host/cli.py's EXIT_CODES says
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -181,9 +181,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print JSON on stdout")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
+    """Add ``sim``, ``tune`` and ``check`` to ``sub``; ``epilog`` (the exit-code table) ends each help."""
     ctrl_names = sorted(CONTROLLERS)
-    p = sub.add_parser("sim", help="offline closed-loop simulation (no target needed)",
+    raw = argparse.RawDescriptionHelpFormatter
+    p = sub.add_parser("sim", help="offline closed-loop simulation (no target needed)", epilog=epilog,
+                       formatter_class=raw,
                        description="Run one closed loop on a virtual clock with the target's cycle code, "
                                    "or 'sim paper-table2' for the paper's comparison.")
     p.add_argument("scenario", nargs="?", choices=["paper-table2"], help="run the paper's Table 2 comparison")
@@ -200,8 +203,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     from hsa_rig.host import tune as host_tune
 
     p = sub.add_parser("tune", help="tune gains on a training trajectory (one procedure for all)",
-                       description=host_tune.__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=host_tune.__doc__, epilog=epilog, formatter_class=raw)
     _common(p)
     p.add_argument("--controller", required=True, choices=ctrl_names)
     p.add_argument("--gains", help="start gain set (default: the rig's)")
@@ -213,7 +215,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="write the tuned [controller] table into this gain-set TOML")
     p.set_defaults(func=_guard(cmd_tune))
 
-    p = sub.add_parser("check", help="feasibility of a trajectory on a rig (force, flow, stroke)")
+    p = sub.add_parser("check", help="feasibility of a trajectory on a rig (force, flow, stroke)",
+                       epilog=epilog, formatter_class=raw,
+                       description="Feasibility of a trajectory on a rig: the force, flow and stroke it "
+                                   "needs against what the rig has (the target's check).")
     _common(p)
     p.add_argument("--trajectory", required=True)
     p.set_defaults(func=_guard(cmd_check))

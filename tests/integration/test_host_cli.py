@@ -97,11 +97,11 @@ def test_commands_and_refusals(target, tmp_path):
     assert cf["backend"] == "sim"
     r = host(target, "start", check=4)  # IDLE: refused with the target's code and message
     assert "bad_state" in r.stderr and r.stderr.count("\n") == 1
-    r = host(target, "trajectory", "set", "no-such-trajectory", check=4)
-    assert "refused" in r.stderr
+    r = host(target, "trajectory", "set", "no-such-trajectory", check=2)  # bad input, found by the target
+    assert "refused" in r.stderr and "bad_value" in r.stderr
     r = host(target, "gains", "set", "k1=abc", check=2)
     assert "not a number" in r.stderr
-    r = host(target, "gains", "set", "k1=-5", check=4)
+    r = host(target, "gains", "set", "k1=-5", check=2)
     assert "bad_value" in r.stderr and "k1" in r.stderr
     g0 = json.loads(host(target, "gains", "get", "--json").stdout)
     r = json.loads(host(target, "gains", "set", f"k1={g0['gains']['k1'] * 1.01!r}", "--json").stdout)
@@ -187,7 +187,7 @@ def test_infeasible_trajectory_refused_with_numbers_then_forced(target, tmp_path
     f = tmp_path / "too-fast.toml"
     f.write_text('type = "sine"\namplitude = "130 mm"\nfrequency = "20 Hz"\nduration = "1 s"\n'
                  'fade_in = "0.25 s"\n')
-    r = host(target, "trajectory", "set", str(f), check=4)
+    r = host(target, "trajectory", "set", str(f), check=2)
     assert "infeasible" in r.stderr and any(ch.isdigit() for ch in r.stderr)
     assert "Traceback" not in r.stderr
     r = json.loads(host(target, "trajectory", "set", str(f), "--force", "--json").stdout)
