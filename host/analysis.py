@@ -125,7 +125,8 @@ def si_prefix(values: np.ndarray, unit: str, prefixable: bool = True) -> tuple[f
 class _Run:
     """The signals and windows of one run, prepared once for every panel."""
 
-    def __init__(self, data: Mapping[str, np.ndarray], skip: float) -> None:
+    def __init__(self, data: Mapping[str, np.ndarray], skip: float, fault: str | None = None) -> None:
+        self.fault = fault
         self.d = {k: np.asarray(v, dtype=float) for k, v in data.items()}
         t = self.d["t"]
         state = self.d["state"]
@@ -151,7 +152,8 @@ class _Run:
             ax.axvspan(*self.window, color=_EVAL_COLOUR, alpha=0.10, lw=0, zorder=0,
                        label="evaluation window" if label else None)
         if self.fault_t is not None:
-            ax.axvline(self.fault_t, color="#d62728", lw=1.2, zorder=5, label="FAULT" if label else None)
+            ax.axvline(self.fault_t, color="#d62728", lw=1.2, zorder=5,
+                       label=f"FAULT {self.fault or ''}".strip() if label else None)
 
 
 def _legend(ax) -> None:
@@ -167,12 +169,17 @@ def _panel_tracking(ax, r: _Run) -> None:
 
 
 def _zoom(ax, az, r: _Run) -> None:
-    """``az``: x_d and y around the largest |e| of the window, scaled so that 1 M_e is a sixth of
-    the height (the full view cannot show a 0.5 mm error on a 120 mm stroke)."""
+    """``az``: x_d and y at a reversal of the reference (where the paper sees the error chatter),
+    the one with the largest |e|, scaled so that |e| there is a sixth of the height: the full view
+    cannot show a 0.1 mm error on an 80 mm stroke, nor can a zoom where the reference is steep (a
+    fraction of a sample's travel)."""
     lo, hi = r.window
     e, xd, y = r.d["e"], r.d["x_d"], r.d["y"]
     m = (r.t >= lo) & (r.t <= hi) & np.isfinite(e)
-    k = int(np.flatnonzero(m)[np.argmax(np.abs(e[m]))])
+    v = np.abs(np.gradient(np.where(np.isfinite(xd), xd, 0.0), r.t))
+    slow = m & (v <= 0.1 * float(v[m].max()))
+    m_k = slow if slow.any() else m
+    k = int(np.flatnonzero(m_k)[np.argmax(np.abs(e[m_k]))])
     me = abs(float(e[k]))
     band = 3.0 * max(me, 1e-6)
     a = b = k
@@ -190,7 +197,7 @@ def _zoom(ax, az, r: _Run) -> None:
                 arrowprops={"arrowstyle": "<->", "lw": 1.0, "color": "#9467bd", "shrinkA": 0, "shrinkB": 0})
     c = 0.5 * (xd[k] + y[k]) * 1e3
     az.set_ylim(c - band * 1e3, c + band * 1e3)
-    az.set_title(f"zoom: largest |e| = {me * 1e3:.3f} mm", fontsize=9)
+    az.set_title(f"zoom at a reversal: |e| = {me * 1e3:.3f} mm", fontsize=9)
     az.set_xlabel(f"t - {r.t[k]:.3f} s [ms]")
     az.set_ylabel("position [mm]")
     az.grid(True, lw=0.3, alpha=0.6)
@@ -223,20 +230,32 @@ def _panel_control(ax, r: _Run) -> None:
 
 
 def _panel_signal(ax, r: _Run, est: str, true: str | None, what: str, unit: str) -> None:
-    """An ESO estimate (and the simulated truth, when there is one) in one prefixed unit."""
+    """An ESO estimate (and the simulated truth, when there is one) in one prefixed unit. The axis
+    spans the estimate and the truth's 99.8th percentile: the plant's few single-sample spikes (the
+    friction step at a velocity reversal) would otherwise flatten the estimate; the legend then says
+    how far they reach."""
     r.shade(ax, label=False)
     both = np.concatenate([r.d[est], r.d[true]]) if true and r.has(true) else r.d[est]
     k, u = si_prefix(both, unit)
+    e = np.abs(r.d[est][np.isfinite(r.d[est])])
+    span = float(e.max()) if e.size else 0.0
+    label = f"x{what} (plant truth)"
     if true and r.has(true):
-        ax.plot(r.t, r.d[true] * k, color="k", lw=0.8, label=f"x{what} (plant truth)", zorder=2)
+        a = np.abs(r.d[true][np.isfinite(r.d[true])])
+        span = max(span, float(np.percentile(a, 99.8)))
+        if a.max() > 1.15 * span > 0:
+            label = f"x{what} (truth; clipped, |max| {a.max() * k:.3g} {u})"
+        ax.plot(r.t, r.d[true] * k, color="k", lw=0.8, label=label, zorder=2)
     ax.plot(r.t, r.d[est] * k, color="#ff7f0e", lw=0.9, alpha=0.9, label=f"x\u0302{what} (ESO)", zorder=3)
+    if span > 0:
+        ax.set_ylim(-1.15 * span * k, 1.15 * span * k)
     ax.set_ylabel(f"x\u0302{what} [{u}]")
     _legend(ax)
 
 
 def _panel_alpha(ax, r: _Run) -> None:
     r.shade(ax, label=False)
-    k, u = si_prefix(r.d["alpha"], "m^\u00bd/s\u00b2", prefixable=False)
+    k, u = si_prefix(r.d["alpha"], "\u221am/s\u00b2", prefixable=False)
     ax.plot(r.t, r.d["alpha"] * k, color="#8c564b", lw=1.0, label="\u03b1 (adaptive gain)", zorder=2)
     ax.set_ylabel(f"\u03b1 [{u}]")
     _legend(ax)
@@ -251,7 +270,8 @@ def _panel_pressure(ax, r: _Run) -> None:
     _legend(ax)
 
 
-def run_figure(data: Mapping[str, np.ndarray], title: str, skip: float = 0.0, source: str = ""):
+def run_figure(data: Mapping[str, np.ndarray], title: str, skip: float = 0.0, source: str = "",
+               fault: str | None = None):
     """The one figure of a run, as the paper shows a run: tracking (Figs. 2, 9), error (3, 10), control
     input (4, 18), observer (5: x4_hat) and the adaptive gain alpha; the last two only when the
     controller has them. Returns the matplotlib Figure (the caller saves and closes it). Needs the
@@ -259,7 +279,7 @@ def run_figure(data: Mapping[str, np.ndarray], title: str, skip: float = 0.0, so
     require_plotting()
     import matplotlib.pyplot as plt
 
-    r = _Run(data, skip)
+    r = _Run(data, skip, fault)
     panels = [_panel_tracking, _panel_error, _panel_control]
     if r.has("x4_hat"):
         panels.append(lambda ax, r: _panel_signal(ax, r, "x4_hat", "d_true", "\u2084", "m/s\u00b3"))
@@ -283,13 +303,14 @@ def _finish(fig, axs, title: str, source: str) -> None:
 
 def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, *, rig: str | None,
              reference: str | None, controller: str | None, skip: float = 0.0,
-             source: str = "") -> list[Path]:
+             source: str = "", fault: str | None = None) -> list[Path]:
     """Write a run's figures as PNG into ``out_dir``; returns the files written.
 
     ``<prefix>-run.png`` is the one figure of the run (:func:`run_figure`); ``-tracking``, ``-error``,
     ``-control``, ``-eso`` (x2, x3, x4 estimates against the plant's truth) and ``-pressure`` (p_L,
     p_s) are its panels at full width, one paper figure each. ``prefix`` and the title come from
-    :func:`plot_names`; ``skip`` is the fade-in (s); ``source`` (the simulation or the recording) is
+    :func:`plot_names`; ``skip`` is the fade-in (s); ``fault`` names the red line where the telemetry
+    turns FAULT; ``source`` (the simulation or the recording) is
     printed small at the foot, so the title stays the same for the same run made either way.
     Needs the ``host`` extra (matplotlib; host/extras.py).
     """
@@ -310,8 +331,8 @@ def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, *, rig: str | 
         plt.close(fig)
         files.append(p)
 
-    save(run_figure(data, title, skip, source), "run", "tracking, error, control, observer")
-    r = _Run(data, skip)
+    save(run_figure(data, title, skip, source, fault), "run", "tracking, error, control, observer")
+    r = _Run(data, skip, fault)
     single = [("tracking", "position tracking", _panel_tracking), ("error", "tracking error", _panel_error),
               ("control", "control input", _panel_control)]
     if r.has("p_L"):

@@ -347,7 +347,8 @@ def cmd_analyze(args) -> int:
         row["plots"] = [str(p) for p in plot_run(data, args.plot, rig=row.get("rig"),
                                                  reference=row.get("reference"),
                                                  controller=row.get("controller"), skip=row["skip_s"],
-                                                 source=f"recording {Path(args.file).name}")]
+                                                 source=f"recording {Path(args.file).name}",
+                                                 fault=row.get("fault"))]
     _out(args, _finite(row), lambda: _row_human(row))
     return EXIT_FAILED if _faulted("analyze", {**row, "file": args.file}) else EXIT_OK
 

@@ -612,7 +612,8 @@ class RigClient:
         data = row.pop("_data")
         plots = [str(p) for p in plot_run(data, plot_dir, rig=row["rig"], reference=row["reference"],
                                           controller=row["controller"], skip=fade,
-                                          source=f"recording {Path(out_mcap).name}")] \
+                                          source=f"recording {Path(out_mcap).name}",
+                                          fault=row.get("fault") or result.get("fault"))] \
             if plot_dir is not None else []
         row.update({"samples": result["samples"], "lost": result["lost"], "end": result["end"],
                     "end_message": result["message"], "mcap": str(out_mcap), "plots": plots,

@@ -71,7 +71,7 @@ def test_run_figure_has_the_papers_panels_shading_and_indices():
     fig = run_figure(r.data, "t", skip=r.skip_s)
     try:
         assert _ylabels(fig) == ["position [mm]", "e [mm]", "u [V]", "x\u0302\u2084 [km/s\u00b3]",
-                                 "\u03b1 [10\u00b3 m^\u00bd/s\u00b2]"]
+                                 "\u03b1 [10\u00b3 \u221am/s\u00b2]"]
         track, err = fig.axes[0], fig.axes[1]
         labels = [t.get_text() for t in track.get_legend().get_texts()]
         assert labels[:2] == ["fade-in (250 ms)", "evaluation window"]
