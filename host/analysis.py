@@ -379,15 +379,15 @@ def plot_comparison(runs: Mapping[str, Mapping[str, np.ndarray]], out_dir: str |
     for key, lab, scale, name in (("y", "position [mm]", 1e3, "tracking"), ("e", "e [mm]", 1e3, "error"),
                                   ("u", "u [V]", 1.0, "control")):
         fig, ax = plt.subplots(figsize=(10, 3.6), layout="constrained")
-        first = True
-        for ctrl, d in runs.items():
+        for i, (ctrl, d) in enumerate(runs.items()):
             r = _Run(d, skip)
-            if first:
+            if i == 0:
                 r.shade(ax)
-            ax.plot(r.t, r.d[key] * scale, lw=1.4 if key == "y" else 0.8, label=ctrl, zorder=2)
-            if key == "y" and first:
-                ax.plot(r.t, r.d["x_d"] * scale, "k--", lw=0.9, label="x_d (reference)", zorder=3)
-            first = False
+                if key == "y":  # first in the legend, drawn over every controller's y
+                    ax.plot(r.t, r.d["x_d"] * scale, "k--", lw=0.9, label="x_d (reference)", zorder=5)
+            name_ix = ctrl if key != "e" or r.indices is None else \
+                f"{ctrl} (M_e {r.indices['max_abs_error'] * 1e3:.3f} mm)"
+            ax.plot(r.t, r.d[key] * scale, lw=1.4 if key == "y" else 0.8, label=name_ix, zorder=2 + 0.1 * i)
         ax.set_ylabel(lab)
         ax.grid(True, lw=0.3, alpha=0.6)
         _legend(ax)

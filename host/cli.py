@@ -248,9 +248,9 @@ def _seconds(name: str, v: float | None, zero_ok: bool = False) -> None:
                        "number of seconds")
 
 
-def _new_file(path: str, overwrite: bool) -> None:
+def _new_file(command: str, path: str, overwrite: bool) -> None:
     if Path(path).exists() and not overwrite:
-        raise CliError(f"{path} exists; give --overwrite to replace it")
+        raise CliError(f"{command}: {path} exists; give --overwrite to replace it")
 
 
 def cmd_monitor(args) -> int:
@@ -268,7 +268,7 @@ def cmd_monitor(args) -> int:
 
 def cmd_record(args) -> int:
     _seconds("record: --duration", args.duration)
-    _new_file(args.out, args.overwrite)
+    _new_file("record", args.out, args.overwrite)
     with _client(args) as c:
         prog, cb = _progress_bar("record")
         with prog:
@@ -318,7 +318,7 @@ def cmd_run(args) -> int:
     _seconds("run: --settle", args.settle, zero_ok=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or f"hsa-run-{args.controller}-{reference_name(args.trajectory)}-{stamp}.mcap"
-    _new_file(out, args.overwrite)
+    _new_file("run", out, args.overwrite)
     with _client(args) as c:
         prog, cb = _progress_bar("run")
         with prog:
