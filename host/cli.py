@@ -295,6 +295,8 @@ def _row_human(row: dict) -> str:
         s += f"\nFAULT {row['fault']}: {row.get('fault_detail') or ''}"
     if row.get("file_complete") is False:
         s += f"\nfile is TRUNCATED: {row.get('truncated_reason') or 'no footer'}"
+    if row.get("mcap"):
+        s += f"\nrecording: {row['mcap']}"
     for p in row.get("plots", []):
         s += f"\nplot: {p}"
     if row.get("warning"):
