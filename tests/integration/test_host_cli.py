@@ -24,6 +24,7 @@ HOST = [str(Path(sys.executable).parent / "hsa-host")]
 ROOT = Path(__file__).resolve().parents[2]
 ROW_KEYS = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error", "std_error", "std_abs_error",
             "paper"}
+PLOTS = ("run", "tracking", "error", "control", "pressure", "eso")  # host/analysis.py plot_run
 
 
 
@@ -96,11 +97,11 @@ def test_commands_and_refusals(target, tmp_path):
     assert cf["backend"] == "sim"
     r = host(target, "start", check=4)  # IDLE: refused with the target's code and message
     assert "bad_state" in r.stderr and r.stderr.count("\n") == 1
-    r = host(target, "trajectory", "set", "no-such-trajectory", check=4)
-    assert "refused" in r.stderr
+    r = host(target, "trajectory", "set", "no-such-trajectory", check=2)  # bad input, found by the target
+    assert "refused" in r.stderr and "bad_value" in r.stderr
     r = host(target, "gains", "set", "k1=abc", check=2)
     assert "not a number" in r.stderr
-    r = host(target, "gains", "set", "k1=-5", check=4)
+    r = host(target, "gains", "set", "k1=-5", check=2)
     assert "bad_value" in r.stderr and "k1" in r.stderr
     g0 = json.loads(host(target, "gains", "get", "--json").stdout)
     r = json.loads(host(target, "gains", "set", f"k1={g0['gains']['k1'] * 1.01!r}", "--json").stdout)
@@ -161,7 +162,7 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     off = simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench").row()
     for k in ("max_abs_error", "mean_abs_error"):
         assert row[k] == pytest.approx(off[k], rel=0.3), (k, row[k], off[k])
-    assert {Path(p).name for p in row["plots"]} >= {"run-tracking.png", "run-error.png", "run-control.png"}
+    assert {Path(p).name for p in row["plots"]} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert all(Path(p).stat().st_size > 1000 for p in row["plots"])
     st = json.loads(host(target, "status", "--json").stdout)
     assert st["state"] == "IDLE"  # disarmed at the end: valve at null
@@ -186,7 +187,7 @@ def test_infeasible_trajectory_refused_with_numbers_then_forced(target, tmp_path
     f = tmp_path / "too-fast.toml"
     f.write_text('type = "sine"\namplitude = "130 mm"\nfrequency = "20 Hz"\nduration = "1 s"\n'
                  'fade_in = "0.25 s"\n')
-    r = host(target, "trajectory", "set", str(f), check=4)
+    r = host(target, "trajectory", "set", str(f), check=2)
     assert "infeasible" in r.stderr and any(ch.isdigit() for ch in r.stderr)
     assert "Traceback" not in r.stderr
     r = json.loads(host(target, "trajectory", "set", str(f), "--force", "--json").stdout)
@@ -247,6 +248,5 @@ def test_demo_end_to_end(tmp_path):
     assert res["controller"] == "astsmc" and res["reference"] == "exp-40mm-5hz"
     assert 0 < res["max_abs_error"] < 4e-3
     assert (out / "demo.mcap").stat().st_size > 10_000
-    assert {p.name for p in out.glob("*.png")} >= {"run-tracking.png", "run-error.png", "run-control.png",
-                                                    "run-eso.png"}
+    assert {p.name for p in out.glob("*.png")} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert "exit status 0" in r.stderr and "[mm]" in r.stderr  # the human log goes to stderr with --json
