@@ -15,9 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from hsa_rig.drivers.config import RigConfig, load_rig, reference_name
-from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.drivers.registry import make_backend
 from hsa_rig.host.analysis import indices_of_run
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from hsa_rig.target.commands import Arm, Command, Result, SetTrajectory, Start
 from hsa_rig.target.control import load_gains, make_controller
 from hsa_rig.target.control.trajectory import load_trajectory
@@ -62,7 +61,8 @@ class SimResult:
 
 def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajectory, *,
              reference_name: str = "", duration: float | None = None, seed: int = 0,
-             settle: float = HOLD_S) -> SimResult:
+             settle: float = HOLD_S, backend: str = "sim",
+             backend_options: Mapping[str, object] | None = None) -> SimResult:
     """Run one closed loop: ``settle`` s ARMED at rest, then the trajectory to its end.
 
     The indices are taken over RUNNING samples after the trajectory's fade-in. A fault ends the
@@ -70,7 +70,7 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     """
     dt = rig.dt
     fade = float(getattr(trajectory, "fade_in", 0.0))
-    hal = SimBackend(rig, seed=seed)
+    hal = make_backend(backend, rig, backend_options or {}, seed)
     # the same commands, through the same Cycle.apply, as the rig gets them over the wire
     cycle = Cycle(hal, make_controller(controller, rig, gains, dt), Safety(rig), dt)
     run_for = trajectory.duration if duration is None else duration
@@ -93,7 +93,7 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
             break
     wall = time.perf_counter() - t0
     arr = np.array(rows, dtype=float)
-    data = {name: arr[:, i] for i, name in enumerate(TELEMETRY_FIELDS)}
+    data = {name: arr[:, i] for i, name in enumerate(cycle.layout.fields)}
     if cycle.fault is None:
         indices = indices_of_run(data, skip=fade)
     else:

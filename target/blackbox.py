@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.target.control.registry import telemetry_layout
 
 
 def write(directory: str | os.PathLike, rig_id: str, rows: np.ndarray, fault: str, detail: str) -> Path:
@@ -31,7 +31,7 @@ def write(directory: str | os.PathLike, rig_id: str, rows: np.ndarray, fault: st
     with open(tmp, "w") as f:
         f.write(f"# hsa-rig black box: rig {rig_id}, fault {fault}: {detail}\n")
         f.write(f"# {len(rows)} cycles, SI units (protocol/fields.py), t_mono = CLOCK_MONOTONIC s\n")
-        f.write(",".join((*TELEMETRY_FIELDS, "t_mono")) + "\n")
+        f.write(",".join((*telemetry_layout().fields, "t_mono")) + "\n")
         np.savetxt(f, rows, delimiter=",", fmt="%.9g")
     os.replace(tmp, path)
     return path

@@ -22,7 +22,6 @@ from enum import IntEnum
 from typing import Protocol
 
 from hsa_rig.drivers.hal import HAL, HALError, Reading
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from hsa_rig.target.commands import (
     Arm,
     Command,
@@ -38,7 +37,8 @@ from hsa_rig.target.commands import (
     Stop,
     Trip,
 )
-from hsa_rig.target.control.base import SIGNALS, Controller, GainError, Measurement, Reference
+from hsa_rig.target.control.base import Controller, GainError, Measurement, Reference
+from hsa_rig.target.control.registry import TelemetryLayout, telemetry_layout
 from hsa_rig.target.control.trajectory import fade_in, smoothstep7
 from hsa_rig.target.safety import FAULTS, Safety
 
@@ -88,8 +88,6 @@ class StateError(RuntimeError):
 
 
 _NAN4 = (math.nan,) * 4
-_NSIG = len(SIGNALS)
-assert TELEMETRY_FIELDS[9 : 9 + _NSIG] == SIGNALS, "telemetry columns and controller signals out of step"
 
 
 class Cycle:
@@ -101,8 +99,13 @@ class Cycle:
     rules are the same code on every clock.
     """
 
-    def __init__(self, hal: HAL, controller: Controller, safety: Safety, dt: float) -> None:
+    def __init__(self, hal: HAL, controller: Controller, safety: Safety, dt: float,
+                 layout: TelemetryLayout | None = None) -> None:
         self.hal = hal
+        # the row's columns are layout.fields: base, the registered controllers' signals, tail
+        self.layout = layout if layout is not None else telemetry_layout()
+        self._nan_sig = self.layout.nan_signals
+        self._sig = self.layout.signal_row(type(controller))
         self.controller = controller
         self.safety = safety
         self.dt = float(dt)
@@ -163,7 +166,9 @@ class Cycle:
     def _cmd_controller(self, cmd: SetController) -> dict:
         if self.mode not in (Mode.IDLE, Mode.FAULT):
             raise StateError(f"controller: change only while IDLE (state is {self.mode.name})")
+        sig = self.layout.signal_row(type(cmd.controller))  # before anything changes
         self.controller = cmd.controller
+        self._sig = sig
         self.gains_version += 1
         return {**self.gains_fields(), "applied_at_seq": self.k}
 
@@ -349,9 +354,9 @@ class Cycle:
             u_w = 0.0
         if active:
             self.controller.applied(u_w)
-            sig = self.controller.signals()
+            sig = self._sig(self.controller.signal_values())
         else:
-            sig = (math.nan,) * _NSIG
+            sig = self._nan_sig
         xd = self._ref.x if active else math.nan
         truth = self._truth() if self._truth is not None else _NAN4
         # a lost or invalid sample has no measured error: e is NaN there (y keeps what was read)

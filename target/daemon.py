@@ -41,10 +41,13 @@ from pathlib import Path
 from typing import Any
 
 from hsa_rig.drivers.config import ConfigError, load_rig
+from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
+from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
 from hsa_rig.protocol import keys
 from hsa_rig.protocol.messages import VERBS, encode_error
 from hsa_rig.target import blackbox, rt
 from hsa_rig.target.commands import Event, Trip
+from hsa_rig.target.control.registry import controller_names
 from hsa_rig.target.rtlink import EventQueue, RtLink
 from hsa_rig.target.rtproc import Startup
 from hsa_rig.target.shm import W
@@ -53,7 +56,6 @@ log = logging.getLogger("hsa.target")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_PRIORITY = 80
-BACKENDS = ("sim", "can")
 FAST_VERBS = frozenset({"status", "config", "estop"})  # never wait behind another request
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
@@ -76,13 +78,12 @@ CONFIG_KEYS = {
     "priority",
     "cpu",
     "zenoh_config",
-    "can_interface",
-    "can_channel",
     "no_operator_check",
     "comms_timeout",
     "blackbox_dir",
     "blackbox_s",
 }
+CONFIG_KEYS |= set(backend_option_keys())  # each backend's options: can_interface, can_channel, ...
 CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "blackbox_s": float,
                 "no_operator_check": bool}
 
@@ -132,8 +133,8 @@ class Daemon:
             self.controller = make_controller(opts.controller, self.rig, self.gains_source, self.rig.dt)
         except (ConfigError, ValueError) as exc:
             raise StartupError(str(exc)) from None
-        if opts.backend not in BACKENDS:
-            raise StartupError(f"--backend {opts.backend!r}: use {' or '.join(BACKENDS)}")
+        if opts.backend not in BACKEND_REGISTRY:
+            raise StartupError(f"--backend: {BACKEND_REGISTRY.unknown(opts.backend)}")
         self.cpu = opts.cpu if opts.cpu is not None else rt.default_cpu()
         if opts.cpu is not None and opts.cpu < 0:
             self.cpu = None
@@ -232,7 +233,7 @@ class Daemon:
         except Exception as exc:
             raise StartupError(f"zenoh: cannot listen on {o.listen}: {exc}") from None
         startup = Startup(rig=self.rig, rig_id=rig_id, backend=o.backend,
-                          backend_options={"can_interface": o.can_interface, "can_channel": o.can_channel},
+                          backend_options={k: getattr(o, k) for k in backend_option_keys([o.backend])},
                           seed=o.seed, controller=self.controller, priority=o.priority, cpu=self.cpu,
                           comms_timeout=o.comms_timeout, blackbox_dir=o.blackbox_dir or "",
                           blackbox_s=o.blackbox_s, ppid=os.getpid())
@@ -329,11 +330,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--zenoh-config", metavar="FILE", help="zenoh json5 config (e.g. configs/zenoh/target.json5)"
     )
-    p.add_argument("--backend", choices=("sim", "can"), help="I/O backend (default sim)")
-    p.add_argument("--can-interface", help="python-can interface for --backend can (e.g. socketcan)")
-    p.add_argument("--can-channel", help="python-can channel for --backend can (e.g. vcan0)")
+    p.add_argument("--backend", choices=backend_names(), help="I/O backend (default sim)")
+    add_backend_arguments(p)  # each backend's own options: --can-interface, --can-channel, ...
     p.add_argument(
-        "--controller", choices=("pid", "smc", "astsmc"), help="initial controller (default astsmc)"
+        "--controller", choices=controller_names(), help="initial controller (default astsmc)"
     )
     p.add_argument(
         "--gains", metavar="NAME|FILE", help="gain set preset or file (default: named like the rig)"
@@ -400,8 +400,7 @@ DEFAULTS = {
     "priority": DEFAULT_PRIORITY,
     "cpu": None,
     "zenoh_config": None,
-    "can_interface": None,
-    "can_channel": None,
+    **dict.fromkeys(backend_option_keys()),
     "no_operator_check": False,
     "comms_timeout": COMMS_TIMEOUT,
     "blackbox_dir": str(Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")

@@ -40,7 +40,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 
 MAGIC = 0x4853415249473031  # "HSARIG01"
 STATS_WINDOW = 4096  # cycles in the lateness/TET percentile window (~4 s at 1 kHz)
@@ -82,7 +81,11 @@ class Layout:
     """Byte offsets of the regions, from the sizes (both processes compute the same)."""
 
     def __init__(self, ring_rows: int = RING_ROWS, inbox: int = INBOX_BYTES, outbox: int = OUTBOX_BYTES,
-                 ncols: int = len(TELEMETRY_FIELDS) + 1) -> None:
+                 ncols: int | None = None) -> None:
+        if ncols is None:  # the registered controllers' telemetry layout, plus t_mono
+            from hsa_rig.target.control.registry import telemetry_layout
+
+            ncols = len(telemetry_layout().fields) + 1
         self.ring_rows, self.inbox, self.outbox, self.ncols = ring_rows, inbox, outbox, ncols
         off = HEADER_WORDS * 8
         self.reason = off

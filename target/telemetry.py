@@ -18,7 +18,6 @@ import time
 from collections.abc import Callable
 
 from hsa_rig.protocol.codec import encode
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
 from hsa_rig.protocol.messages import INT_FIELDS, SCHEMA_VERSION, make_event
 from hsa_rig.target.commands import Event
 from hsa_rig.target.rtlink import EventQueue
@@ -26,20 +25,23 @@ from hsa_rig.target.shm import Shm
 
 log = logging.getLogger("hsa.target.telemetry")
 
-_INT_COLS = [i for i, f in enumerate(TELEMETRY_FIELDS) if f in INT_FIELDS]
 
 
-def batch_payload(rig_id: str, block) -> bytes:
+def batch_payload(rig_id: str, block, fields: tuple[str, ...] | None = None) -> bytes:
     """Pack a (n, len(TELEMETRY_FIELDS) [+ 1]) float block into a protocol v1 telemetry batch; an extra
     last column becomes the optional top-level ``t_mono`` list."""
+    if fields is None:
+        from hsa_rig.target.control.registry import telemetry_layout
+
+        fields = telemetry_layout().fields
     cols = {}
-    for i, f in enumerate(TELEMETRY_FIELDS):
+    for i, f in enumerate(fields):
         col = block[:, i]
-        cols[f] = col.astype("int64").tolist() if i in _INT_COLS else col.tolist()
+        cols[f] = col.astype("int64").tolist() if f in INT_FIELDS else col.tolist()
     seq0 = int(block[0, 0]) if len(block) else 0
     msg = {"v": SCHEMA_VERSION, "rig": rig_id, "seq0": seq0, "n": len(block), "fields": cols}
-    if block.shape[1] > len(TELEMETRY_FIELDS):  # the ring's cycle-start times (see protocol: t_mono)
-        msg["t_mono"] = block[:, len(TELEMETRY_FIELDS)].tolist()
+    if block.shape[1] > len(fields):  # the ring's cycle-start times (see protocol: t_mono)
+        msg["t_mono"] = block[:, len(fields)].tolist()
     return encode(msg)
 
 
