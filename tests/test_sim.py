@@ -70,7 +70,7 @@ def test_paper_table2_on_bench(capsys) -> None:
 
 def test_paper_rig_references_are_infeasible_with_numbers(capsys) -> None:
     code, out, err = _table2(capsys, "--rig", "paper")
-    assert code == 3
+    assert code == 2  # infeasible is bad input (host/cli.py EXIT_CODES)
     assert "paper-sine" in err and "paper-multisine" in err
     assert "MPa" in err  # the load pressure the reference would need
 
