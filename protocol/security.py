@@ -1,0 +1,278 @@
+"""A secured lab network: who may do what, as zenoh's own TLS and access control settings.
+
+Zenoh authenticates and authorises; this module only says how. A security directory (made by
+``hsa-host pki``, see host/pki.py) holds the CA certificate ``ca.crt``, one ``NAME.crt`` /
+``NAME.key`` pair per identity, and ``roles.toml`` mapping each certificate common name to a role:
+
+- ``operator``: queries every ``hsa/<rig>/cmd/*`` verb, holds operator liveliness tokens, watches
+  telemetry, status, events and the rig's liveliness;
+- ``viewer``: watches telemetry, status, events and liveliness, queries ``cmd/status`` and
+  ``cmd/config`` only, holds no operator token (it must not keep a rig's loop alive);
+- ``target``: publishes what a target publishes and answers ``cmd/*`` for its own rig;
+- ``router``: a zenoh router that relays for the others (it enforces the roles of the nodes
+  connected to it, so a node behind it sees only the router's name).
+
+Everything else is denied (``default_permission: deny``): a certificate of our CA whose name is not
+in roles.toml gets nothing, a certificate of another CA or none at all gets no link (mutual TLS).
+
+The functions return plain json5-able dicts; a session config takes them with
+``conf.insert_json5("access_control", json.dumps(acl))`` and
+``conf.insert_json5("transport/link/tls", json.dumps(tls))``. A denied query gets no reply at all,
+so a client on a secured link says so with :func:`no_reply_message`.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import re
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from hsa_rig.protocol import keys
+
+ROLES = ("target", "operator", "viewer", "router")
+ROLES_FILE = "roles.toml"
+CA_CERT = "ca.crt"
+CA_KEY = "ca.key"
+
+# a certificate common name and DNS subject alternative name: letters, digits, '-', '.'
+_NAME = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,62}[A-Za-z0-9])?$")
+
+# zenoh 1.x ACL message kinds (zenoh-config AclMessage)
+_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
+
+
+class SecurityError(ValueError):
+    """A security directory, identity or role that cannot be used; the message names it."""
+
+
+def check_name(name: str) -> str:
+    """Return ``name`` if it can be a certificate common name and a DNS name, else raise."""
+    if not isinstance(name, str) or not _NAME.match(name) or ".." in name:
+        raise SecurityError(f"identity {name!r}: use 1-64 of letters, digits, '-', '.' "
+                            "(starting and ending with a letter or digit)")
+    return name
+
+
+def cert_path(directory: str | Path, name: str) -> Path:
+    return Path(directory) / f"{check_name(name)}.crt"
+
+
+def key_path(directory: str | Path, name: str) -> Path:
+    return Path(directory) / f"{check_name(name)}.key"
+
+
+def load_roles(directory: str | Path) -> dict[str, dict[str, Any]]:
+    """``roles.toml`` of a security directory: ``{name: {"role": ..., "rig": ...?, ...}}``.
+
+    Raises SecurityError naming the file and the entry when it is missing or malformed."""
+    path = Path(directory) / ROLES_FILE
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SecurityError(f"{path}: no roles file (make the directory with 'hsa-host pki init')") from None
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise SecurityError(f"{path}: {exc}") from None
+    table = raw.get("identities", {})
+    if not isinstance(table, dict) or set(raw) - {"identities"}:
+        raise SecurityError(f"{path}: expected only an [identities.NAME] table per identity")
+    out: dict[str, dict[str, Any]] = {}
+    for name, entry in table.items():
+        try:
+            check_name(name)
+        except SecurityError as exc:
+            raise SecurityError(f"{path}: {exc}") from None
+        if not isinstance(entry, dict) or entry.get("role") not in ROLES:
+            raise SecurityError(f"{path}: identities.{name}: role must be one of {', '.join(ROLES)}")
+        if "rig" in entry:
+            try:
+                keys.check_id(entry["rig"])
+            except ValueError as exc:
+                raise SecurityError(f"{path}: identities.{name}: {exc}") from None
+        out[name] = dict(entry)
+    return out
+
+
+def identity_role(directory: str | Path, name: str) -> str:
+    """The role of ``name`` in the directory's roles.toml, after checking its certificate and key
+    files are there. Raises SecurityError naming what is missing."""
+    roles = load_roles(directory)
+    if check_name(name) not in roles:
+        raise SecurityError(f"identity {name!r} is not in {Path(directory) / ROLES_FILE} "
+                            f"(issue it with 'hsa-host pki issue {directory} {name} --role ROLE')")
+    for p in (Path(directory) / CA_CERT, cert_path(directory, name), key_path(directory, name)):
+        if not p.is_file():
+            raise SecurityError(f"identity {name!r}: {p} is missing")
+    return str(roles[name]["role"])
+
+
+# --- TLS -------------------------------------------------------------------------------------------
+
+
+def tls_settings(directory: str | Path, identity: str) -> dict[str, Any]:
+    """zenoh's ``transport/link/tls`` block for ``identity``: our CA as the only root, the identity's
+    certificate and key on both the listening and the connecting side, mutual TLS, and the server
+    name checked against the listener's certificate (SAN) when connecting.
+
+    The same block serves a listener (target, router) and a connecting client (host): zenoh reads
+    ``listen_*`` when it accepts and ``connect_*`` when it opens a link. Raises SecurityError when
+    the identity is unknown or a file is missing."""
+    identity_role(directory, identity)
+    d = Path(directory).resolve()
+    crt, key = str(cert_path(d, identity)), str(key_path(d, identity))
+    return {
+        "root_ca_certificate": str(d / CA_CERT),
+        "listen_certificate": crt,
+        "listen_private_key": key,
+        "connect_certificate": crt,
+        "connect_private_key": key,
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+        # a certificate past its date ends the link (not only new ones): the lab's re-issue bites
+        "close_link_on_expiration": True,
+    }
+
+
+def secured_config(directory: str | Path, identity: str, rig: str | None = None,
+                   acl: bool = True) -> dict[str, Any]:
+    """The security part of a session config as one json5-able dict to merge into it: TLS as the
+    only link protocol (a plain TCP endpoint fails to open), :func:`tls_settings`, and, for a node
+    that others connect to (target, router: ``acl=True``), :func:`access_control` from roles.toml
+    for ``rig`` (None: every rig, for a router)."""
+    tls = tls_settings(directory, identity)
+    out: dict[str, Any] = {"transport": {"link": {"protocols": ["tls"], "tls": tls}}}
+    if acl:
+        out["access_control"] = access_control(load_roles(directory), rig)
+    return out
+
+
+# --- access control --------------------------------------------------------------------------------
+
+
+def _rule(rid: str, flow: str, messages: tuple[str, ...], key_exprs: list[str]) -> dict[str, Any]:
+    assert all(m in _MESSAGES for m in messages), messages
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": key_exprs}
+
+
+def _watch_rules(role: str, r: str) -> list[dict[str, Any]]:
+    """What an operator and a viewer both get: telemetry, status, events and the liveliness of the
+    rig and its operators (seen from the node that applies the rules: ingress = from them)."""
+    streams = [f"{r}/telemetry", f"{r}/status", f"{r}/events"]
+    lively = [f"{r}/alive", f"{r}/operator/**"]
+    return [
+        _rule(f"{role}-subscribe", "ingress", ("declare_subscriber",), streams),
+        _rule(f"{role}-streams", "egress", ("put",), streams),
+        _rule(f"{role}-watch-liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"),
+              lively),
+        _rule(f"{role}-liveliness", "egress", ("liveliness_token",), [f"{r}/alive", f"{r}/operator/*"]),
+        _rule(f"{role}-cmd-routes", "egress", ("declare_queryable",), [f"{r}/cmd/*"]),
+        _rule(f"{role}-operator-watch", "egress", ("declare_liveliness_subscriber",), [f"{r}/operator/**"]),
+    ]
+
+
+def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
+    """The allow rules of one role for ``rig`` (None: every rig, ``hsa/*``), as seen by the node
+    that applies them (a target or a router): ``ingress`` is what the remote sends, ``egress`` what
+    it receives."""
+    r = keys.root(rig) if rig is not None else f"{keys.PREFIX}/*"
+    if role == "operator":
+        return [
+            _rule("operator-cmd", "ingress", ("query",), [f"{r}/cmd/*"]),
+            _rule("operator-cmd-reply", "egress", ("reply",), [f"{r}/cmd/*"]),
+            _rule("operator-token", "ingress", ("liveliness_token",), [f"{r}/operator/*"]),
+            *_watch_rules("operator", r),
+        ]
+    if role == "viewer":
+        read = [f"{r}/cmd/status", f"{r}/cmd/config"]
+        return [
+            _rule("viewer-cmd", "ingress", ("query",), read),
+            _rule("viewer-cmd-reply", "egress", ("reply",), read),
+            *_watch_rules("viewer", r),
+        ]
+    if role == "target":
+        streams = [f"{r}/telemetry", f"{r}/status", f"{r}/events"]
+        return [
+            _rule("target-publish", "ingress", ("put",), streams),
+            _rule("target-serve", "ingress", ("declare_queryable", "reply"), [f"{r}/cmd/*"]),
+            _rule("target-alive", "ingress", ("liveliness_token",), [f"{r}/alive"]),
+            _rule("target-watch-operators", "ingress", ("declare_liveliness_subscriber", "liveliness_query"),
+                  [f"{r}/operator/**"]),
+            _rule("target-commands", "egress", ("query",), [f"{r}/cmd/*"]),
+            _rule("target-subscribers", "egress", ("declare_subscriber",), streams),
+            _rule("target-operators", "egress", ("liveliness_token",), [f"{r}/operator/*"]),
+            _rule("target-alive-watch", "egress", ("declare_liveliness_subscriber",), [f"{r}/alive"]),
+        ]
+    if role == "router":
+        everything = [f"{keys.PREFIX}/**"]
+        return [_rule(f"router-{flow}", flow, _MESSAGES, everything) for flow in ("ingress", "egress")]
+    raise SecurityError(f"role {role!r}: use one of {', '.join(ROLES)}")
+
+
+def access_control(roles: Mapping[str, Mapping[str, Any] | str], rig: str | None = None) -> dict[str, Any]:
+    """zenoh's ``access_control`` block from roles.toml entries (:func:`load_roles`), default deny.
+
+    ``rig``: the rig this node serves (a target: only its own keys are open), or None for a router
+    (every rig; a target identity is then confined to ``hsa/<its rig>/...``, its ``rig`` entry or,
+    without one, its own name). Subjects match by certificate common name. A role with no identity
+    gets no subject (zenoh refuses an empty list)."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    by_role: dict[str, list[str]] = {}
+    for name, entry in sorted(roles.items()):
+        role = entry if isinstance(entry, str) else entry.get("role")
+        if role not in ROLES:
+            raise SecurityError(f"identity {name!r}: role {role!r}: use one of {', '.join(ROLES)}")
+        by_role.setdefault(str(role), []).append(check_name(name))
+    for role in ("operator", "viewer", "router"):
+        if role not in by_role:
+            continue
+        role_r = role_rules(role, rig)
+        rules += role_r
+        subjects.append({"id": f"{role}s", "cert_common_names": by_role[role]})
+        policies.append({"id": f"{role}s", "rules": [x["id"] for x in role_r], "subjects": [f"{role}s"]})
+    for name in by_role.get("target", []):
+        entry = roles[name]
+        own = entry.get("rig", name) if isinstance(entry, Mapping) else name
+        if rig is not None and own != rig:
+            continue  # another rig's target: nothing to do with this one
+        tr = role_rules("target", rig if rig is not None else keys.check_id(own))
+        for x in tr:
+            x["id"] = f"{x['id']}:{name}"
+        rules += tr
+        subjects.append({"id": f"target:{name}", "cert_common_names": [name]})
+        policies.append({"id": f"target:{name}", "rules": [x["id"] for x in tr],
+                         "subjects": [f"target:{name}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# --- refusals --------------------------------------------------------------------------------------
+
+
+def no_reply_message(identity: str) -> str:
+    """What a host says when a query on a secured link gets no reply: zenoh drops a denied query
+    without a word, so silence may mean either."""
+    return f"no reply: not permitted for {identity}, or the rig is unreachable"
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True if a zenoh endpoint (``proto/host:port``, optional ``#...``/``?...``) only reaches this
+    machine: ``127.0.0.0/8``, ``::1`` or ``localhost``. ``0.0.0.0`` and ``[::]`` are not."""
+    addr = str(endpoint).split("#", 1)[0].split("?", 1)[0]
+    proto, _, rest = addr.partition("/")
+    if not rest:
+        raise ValueError(f"endpoint {endpoint!r}: expected PROTOCOL/HOST:PORT")
+    if proto in ("unixsock-stream", "unixpipe", "vsock"):
+        return True
+    host = rest.rsplit(":", 1)[0] if not rest.startswith("[") else rest[1:].split("]", 1)[0]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a name other than localhost: may resolve anywhere
