@@ -467,6 +467,9 @@ def build_parser() -> argparse.ArgumentParser:
                            formatter_class=argparse.RawDescriptionHelpFormatter).set_defaults(func=unavailable)
     else:
         offline.register(sub, epilog=EPILOG)
+    from hsa_rig.host import pki  # cryptography is imported only when a pki command runs
+
+    pki.register(sub, epilog=EPILOG)
     return ap
 
 
