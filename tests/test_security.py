@@ -1,0 +1,329 @@
+"""Secured lab network: the PKI (host/pki.py) and zenoh's mutual TLS + access control built by
+protocol/security.py, with real zenoh sessions on 127.0.0.1 (no daemon: a peer stands in for the
+target with a queryable on ``hsa/rig1/cmd/*``, a telemetry publisher and the alive token).
+
+Never skipped: a security property that is not checked does not hold. A denied query gets no reply
+at all, so "denied" is asserted as no reply within 1 s beside a positive control in the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import stat
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from conftest import free_port  # tests/conftest.py
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from hsa_rig.host import pki
+from hsa_rig.host.cli import main as host_main
+from hsa_rig.protocol import security
+
+RIG = "rig1"
+DENIED_WAIT = 1.0  # s: a denied query or sample never comes; a granted one comes within ms
+
+
+# --- PKI round trip --------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    """A CA with one identity per role, made through the CLI as an operator would."""
+    d = tmp_path_factory.mktemp("lab") / "sec"
+    assert host_main(["pki", "init", str(d)]) == 0
+    for name, role in (("rig1", "target"), ("alice", "operator"), ("vic", "viewer"), ("mallory", "operator")):
+        assert host_main(["pki", "issue", str(d), name, "--role", role]) == 0
+    return d
+
+
+def test_pki_files_modes_and_roles(lab: Path, capsys) -> None:
+    assert stat.S_IMODE(lab.stat().st_mode) == 0o700
+    for key in ("ca.key", "rig1.key", "alice.key", "vic.key"):
+        assert stat.S_IMODE((lab / key).stat().st_mode) == 0o600, key
+    assert stat.S_IMODE((lab / "alice.crt").stat().st_mode) & 0o077 == 0o044  # certificates are public
+    roles = security.load_roles(lab)
+    assert {n: e["role"] for n, e in roles.items()} == {
+        "rig1": "target", "alice": "operator", "vic": "viewer", "mallory": "operator"}
+    capsys.readouterr()
+    assert host_main(["pki", "list", str(lab), "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert set(rows) == set(roles) and rows["vic"]["role"] == "viewer" and rows["vic"]["key"]
+    assert host_main(["pki", "list", str(lab)]) == 0
+    assert "alice" in capsys.readouterr().out
+
+
+def test_certificates_are_v3_with_san_and_chain_to_the_ca(lab: Path) -> None:
+    ca = x509.load_pem_x509_certificate((lab / "ca.crt").read_bytes())
+    assert ca.version == x509.Version.v3
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for name, want in (("rig1", {"DNS:rig1", "DNS:localhost", "IP:127.0.0.1"}), ("alice", {"DNS:alice"})):
+        cert = x509.load_pem_x509_certificate((lab / f"{name}.crt").read_bytes())
+        assert cert.version == x509.Version.v3
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        got = {f"DNS:{v}" for v in san.get_values_for_type(x509.DNSName)} | \
+              {f"IP:{v}" for v in san.get_values_for_type(x509.IPAddress)}
+        assert got == want
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        assert {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH} <= set(eku)
+        cert.verify_directly_issued_by(ca)  # raises if not signed by our CA
+
+
+def test_pki_refusals_change_nothing(lab: Path, tmp_path: Path, capsys) -> None:
+    before = (lab / "roles.toml").read_text()
+    assert host_main(["pki", "issue", str(lab), "alice", "--role", "viewer"]) == 2  # exists
+    assert host_main(["pki", "issue", str(lab), "bad_name!", "--role", "viewer"]) == 2
+    assert host_main(["pki", "issue", str(lab), "eve", "--role", "viewer", "--san", "URI:x"]) == 2
+    assert host_main(["pki", "init", str(lab)]) == 2  # a CA is there already
+    err = capsys.readouterr().err
+    assert "exists" in err and "bad_name!" in err and "URI:x" in err
+    assert (lab / "roles.toml").read_text() == before
+    assert not (lab / "eve.key").exists() and not (lab / "eve.crt").exists()
+
+
+def test_ca_key_kept_elsewhere(tmp_path: Path) -> None:
+    d, offline = tmp_path / "sec", tmp_path / "usb" / "ca.key"
+    offline.parent.mkdir()
+    pki.init_ca(d, ca_key=offline)
+    assert not (d / "ca.key").exists() and stat.S_IMODE(offline.stat().st_mode) == 0o600
+    with pytest.raises(security.SecurityError, match="pass --ca-key"):
+        pki.issue(d, "bob", "operator")
+    assert not (d / "bob.key").exists() and "bob" not in security.load_roles(d)
+    assert host_main(["pki", "issue", str(d), "bob", "--role", "operator", "--ca-key", str(offline)]) == 0
+    assert security.identity_role(d, "bob") == "operator"
+
+
+# --- the access control block ----------------------------------------------------------------------
+
+
+def test_acl_is_default_deny_and_names_every_identity(lab: Path) -> None:
+    acl = security.access_control(security.load_roles(lab), RIG)
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert all(r["permission"] == "allow" for r in acl["rules"])
+    cns = {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
+    assert cns == {"rig1", "alice", "vic", "mallory"}
+    ids = {r["id"] for r in acl["rules"]}
+    assert all(set(p["rules"]) <= ids for p in acl["policies"])
+    viewer_queries = {k for r in acl["rules"] if r["id"] == "viewer-cmd" for k in r["key_exprs"]}
+    assert viewer_queries == {"hsa/rig1/cmd/status", "hsa/rig1/cmd/config"}
+    with pytest.raises(security.SecurityError, match="role 'admin'"):
+        security.access_control({"x": "admin"}, RIG)
+
+
+def test_loopback_endpoints() -> None:
+    for ep in ("tcp/127.0.0.1:7447", "tls/localhost:7447", "tcp/[::1]:7447", "tls/127.0.0.2:1#iface=lo"):
+        assert security.is_loopback_endpoint(ep), ep
+    for ep in ("tcp/0.0.0.0:7447", "tcp/[::]:7447", "tls/10.0.0.5:7447", "tls/rig1.lab:7447"):
+        assert not security.is_loopback_endpoint(ep), ep
+
+
+# --- real zenoh sessions ---------------------------------------------------------------------------
+
+
+def _conf(mode: str = "peer", listen: str | None = None, connect: str | None = None) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps([listen] if listen else []))
+    c.insert_json5("connect/endpoints", json.dumps([connect] if connect else []))
+    return c
+
+
+def _secured(directory: Path, identity: str, acl_rig: str | None = None, **kw) -> zenoh.Config:
+    """A session config secured the way the target (``acl_rig`` given) or a host will be."""
+    c = _conf(**kw)
+    sec = security.secured_config(directory, identity, rig=acl_rig, acl=acl_rig is not None)
+    c.insert_json5("transport/link/protocols", json.dumps(sec["transport"]["link"]["protocols"]))
+    c.insert_json5("transport/link/tls", json.dumps(sec["transport"]["link"]["tls"]))
+    if "access_control" in sec:
+        c.insert_json5("access_control", json.dumps(sec["access_control"]))
+    return c
+
+
+class FakeTarget:
+    """A peer doing what a target does on the wire: answers ``cmd/*``, publishes telemetry, holds
+    ``alive`` and watches operator tokens; secured with the lab's ACL minus ``mallory``."""
+
+    def __init__(self, lab: Path, host: str = "127.0.0.1") -> None:
+        self.endpoint = f"tls/{host}:{free_port()}"
+        roles = {n: e for n, e in security.load_roles(lab).items() if n != "mallory"}  # ours, not listed
+        c = _conf(listen=self.endpoint)
+        sec = security.secured_config(lab, "rig1", acl=False)
+        c.insert_json5("transport", json.dumps(sec["transport"]))
+        c.insert_json5("access_control", json.dumps(security.access_control(roles, RIG)))
+        self.session = zenoh.open(c)
+        self.verbs: list[str] = []
+        self.operators: set[str] = set()
+        self._q = self.session.declare_queryable(f"hsa/{RIG}/cmd/*", self._on_query)
+        self.pub = self.session.declare_publisher(f"hsa/{RIG}/telemetry")
+        self._token = self.session.liveliness().declare_token(f"hsa/{RIG}/alive")
+        self._ops = self.session.liveliness().declare_subscriber(f"hsa/{RIG}/operator/**", self._on_op)
+
+    def _on_query(self, q: zenoh.Query) -> None:
+        verb = str(q.key_expr).rsplit("/", 1)[1]
+        self.verbs.append(verb)
+        q.reply(q.key_expr, f"ok {verb}".encode())
+
+    def _on_op(self, s: zenoh.Sample) -> None:
+        (self.operators.add if s.kind == zenoh.SampleKind.PUT else self.operators.discard)(str(s.key_expr))
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def target(lab: Path):
+    t = FakeTarget(lab)
+    yield t
+    t.close()
+
+
+def _open_linked(conf: zenoh.Config, within: float = 3.0) -> zenoh.Session:
+    s = zenoh.open(conf)
+    deadline = time.monotonic() + within
+    while not list(s.info.peers_zid()):
+        if time.monotonic() > deadline:
+            s.close()
+            raise AssertionError("no link within 3 s")
+        time.sleep(0.01)
+    return s
+
+
+def _ask(s: zenoh.Session, verb: str) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in s.get(f"hsa/{RIG}/cmd/{verb}", timeout=DENIED_WAIT) if r.ok]
+
+
+def _telemetry(s: zenoh.Session, target: FakeTarget) -> list[bytes]:
+    got: list[bytes] = []
+    sub = s.declare_subscriber(f"hsa/{RIG}/telemetry", lambda x: got.append(x.payload.to_bytes()))
+    time.sleep(0.3)  # the subscription reaches the target
+    for i in range(5):
+        target.pub.put(b"t%d" % i)
+    deadline = time.monotonic() + DENIED_WAIT
+    while len(got) < 5 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.undeclare()
+    return got
+
+
+def test_operator_is_answered_and_holds_a_token(lab: Path, target: FakeTarget) -> None:
+    s = _open_linked(_secured(lab, "alice", connect=target.endpoint))
+    try:
+        assert _ask(s, "arm") == [b"ok arm"]
+        assert _ask(s, "status") == [b"ok status"]
+        assert _telemetry(s, target) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
+        tok = s.liveliness().declare_token(f"hsa/{RIG}/operator/alice-1")
+        deadline = time.monotonic() + DENIED_WAIT
+        while f"hsa/{RIG}/operator/alice-1" not in target.operators and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert f"hsa/{RIG}/operator/alice-1" in target.operators
+        replies = s.liveliness().get(f"hsa/{RIG}/alive", timeout=DENIED_WAIT)
+        alive = [str(r.ok.key_expr) for r in replies if r.ok]
+        assert alive == [f"hsa/{RIG}/alive"]
+        tok.undeclare()
+    finally:
+        s.close()
+
+
+def test_viewer_watches_but_cannot_arm(lab: Path, target: FakeTarget) -> None:
+    s = _open_linked(_secured(lab, "vic", connect=target.endpoint))
+    try:
+        assert _ask(s, "status") == [b"ok status"]
+        assert _ask(s, "config") == [b"ok config"]
+        assert _telemetry(s, target) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
+        n = len(target.verbs)
+        t0 = time.monotonic()
+        for verb in ("arm", "start", "gains", "estop"):
+            assert _ask(s, verb) == [], verb
+        assert time.monotonic() - t0 < 4 * DENIED_WAIT + 1.0  # no hang: each within its timeout
+        assert target.verbs[n:] == []  # the target never saw them
+        s.liveliness().declare_token(f"hsa/{RIG}/operator/vic-1")  # a viewer cannot hold the rig
+        time.sleep(DENIED_WAIT)
+        assert f"hsa/{RIG}/operator/vic-1" not in target.operators
+    finally:
+        s.close()
+
+
+def test_our_ca_but_no_role_gets_nothing(lab: Path, target: FakeTarget) -> None:
+    s = _open_linked(_secured(lab, "mallory", connect=target.endpoint))  # TLS accepts it: same CA
+    try:
+        assert _ask(s, "status") == [] and _ask(s, "arm") == []
+        assert _telemetry(s, target) == []
+    finally:
+        s.close()
+
+
+def _refused(conf: zenoh.Config, target: FakeTarget) -> None:
+    """No link: a client-mode session fails to open, a peer-mode one opens alone and gets nothing."""
+    conf.insert_json5("mode", '"client"')
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf).close()
+    conf.insert_json5("mode", '"peer"')
+    s = zenoh.open(conf)
+    try:
+        time.sleep(0.5)
+        assert list(s.info.peers_zid()) == []
+        assert _ask(s, "status") == []
+    finally:
+        s.close()
+
+
+def test_client_without_certificate_is_refused(lab: Path, target: FakeTarget) -> None:
+    c = _conf(connect=target.endpoint)
+    c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(lab / "ca.crt")))
+    _refused(c, target)
+    _open_linked(_secured(lab, "alice", connect=target.endpoint)).close()  # same target, with one
+
+
+def test_plain_tcp_to_the_tls_port_is_refused(lab: Path, target: FakeTarget) -> None:
+    _refused(_conf(connect=target.endpoint.replace("tls/", "tcp/")), target)
+
+
+def test_certificate_of_another_ca_is_refused(lab: Path, target: FakeTarget, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    pki.init_ca(other)
+    pki.issue(other, "alice", "operator")  # same name, other CA
+    tls = security.tls_settings(other, "alice")
+    tls["root_ca_certificate"] = str(lab / "ca.crt")  # it even trusts our CA: the target must refuse it
+    c = _conf(connect=target.endpoint)
+    c.insert_json5("transport/link/tls", json.dumps(tls))
+    _refused(c, target)
+
+
+def test_server_name_is_checked_and_localhost_works(lab: Path) -> None:
+    """A listener must hold a certificate for the address it is reached at: the target's has
+    localhost and 127.0.0.1; alice's (no loopback SAN) listening on 127.0.0.1 is refused."""
+    t = FakeTarget(lab, host="localhost")
+    try:
+        s = _open_linked(_secured(lab, "alice", connect=t.endpoint))
+        assert _ask(s, "arm") == [b"ok arm"]
+        s.close()
+    finally:
+        t.close()
+    ep = f"tls/127.0.0.1:{free_port()}"
+    impostor = zenoh.open(_secured(lab, "alice", acl_rig=RIG, listen=ep))
+    try:
+        c = _secured(lab, "vic", connect=ep)
+        c.insert_json5("mode", '"client"')
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(c).close()
+    finally:
+        impostor.close()
+
+
+def test_secured_session_opens_no_plain_tcp(lab: Path) -> None:
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(_secured(lab, "rig1", acl_rig=RIG, listen=f"tcp/127.0.0.1:{free_port()}")).close()
+
+
+def test_identity_errors_name_the_problem(lab: Path) -> None:
+    with pytest.raises(security.SecurityError, match="'nobody' is not in"):
+        security.tls_settings(lab, "nobody")
+    with pytest.raises(security.SecurityError, match="no roles file"):
+        security.load_roles(lab.parent)
+    assert security.no_reply_message("vic") == "no reply: not permitted for vic, or the rig is unreachable"
