@@ -17,13 +17,15 @@ in roles.toml gets nothing, a certificate of another CA or none at all gets no l
 
 The functions return plain json5-able dicts; a session config takes them with
 ``conf.insert_json5("access_control", json.dumps(acl))`` and
-``conf.insert_json5("transport/link/tls", json.dumps(tls))``. A denied query gets no reply at all,
-so a client on a secured link says so with :func:`no_reply_message`.
+``conf.insert_json5("transport/link/tls", json.dumps(tls))`` (:func:`json5_inserts` lists them).
+A denied query gets no reply at all, so a client on a secured link says so with
+:func:`no_reply_message`.
 """
 
 from __future__ import annotations
 
 import ipaddress
+import json
 import re
 import tomllib
 from collections.abc import Mapping
@@ -146,6 +148,19 @@ def secured_config(directory: str | Path, identity: str, rig: str | None = None,
     out: dict[str, Any] = {"transport": {"link": {"protocols": ["tls"], "tls": tls}}}
     if acl:
         out["access_control"] = access_control(load_roles(directory), rig)
+    return out
+
+
+def json5_inserts(directory: str | Path, identity: str, rig: str | None = None,
+                  acl: bool = True) -> list[tuple[str, str]]:
+    """:func:`secured_config` as ``(path, json)`` pairs for ``zenoh.Config.insert_json5``, one per
+    leaf section, so the rest of ``transport`` (lease, keep-alive) keeps what the config had."""
+    sec = secured_config(directory, identity, rig, acl)
+    link = sec["transport"]["link"]
+    out = [("transport/link/protocols", json.dumps(link["protocols"])),
+           ("transport/link/tls", json.dumps(link["tls"]))]
+    if "access_control" in sec:
+        out.append(("access_control", json.dumps(sec["access_control"])))
     return out
 
 

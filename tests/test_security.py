@@ -137,11 +137,8 @@ def _conf(mode: str = "peer", listen: str | None = None, connect: str | None = N
 def _secured(directory: Path, identity: str, acl_rig: str | None = None, **kw) -> zenoh.Config:
     """A session config secured the way the target (``acl_rig`` given) or a host will be."""
     c = _conf(**kw)
-    sec = security.secured_config(directory, identity, rig=acl_rig, acl=acl_rig is not None)
-    c.insert_json5("transport/link/protocols", json.dumps(sec["transport"]["link"]["protocols"]))
-    c.insert_json5("transport/link/tls", json.dumps(sec["transport"]["link"]["tls"]))
-    if "access_control" in sec:
-        c.insert_json5("access_control", json.dumps(sec["access_control"]))
+    for path, value in security.json5_inserts(directory, identity, rig=acl_rig, acl=acl_rig is not None):
+        c.insert_json5(path, value)
     return c
 
 
@@ -153,8 +150,8 @@ class FakeTarget:
         self.endpoint = f"tls/{host}:{free_port()}"
         roles = {n: e for n, e in security.load_roles(lab).items() if n != "mallory"}  # ours, not listed
         c = _conf(listen=self.endpoint)
-        sec = security.secured_config(lab, "rig1", acl=False)
-        c.insert_json5("transport", json.dumps(sec["transport"]))
+        for path, value in security.json5_inserts(lab, "rig1", acl=False):
+            c.insert_json5(path, value)
         c.insert_json5("access_control", json.dumps(security.access_control(roles, RIG)))
         self.session = zenoh.open(c)
         self.verbs: list[str] = []
