@@ -4,8 +4,9 @@ Zenoh authenticates and authorises; this module only says how. A security direct
 ``hsa-host pki``, see host/pki.py) holds the CA certificate ``ca.crt``, one ``NAME.crt`` /
 ``NAME.key`` pair per identity, and ``roles.toml`` mapping each certificate common name to a role:
 
-- ``operator``: queries every ``hsa/<rig>/cmd/*`` verb, holds operator liveliness tokens, watches
-  telemetry, status, events and the rig's liveliness;
+- ``operator``: queries every ``hsa/<rig>/cmd/*`` verb, holds operator liveliness tokens (only
+  ``operator/NAME_...``, its own name in front: :func:`operator_host_id`), watches telemetry,
+  status, events and the rig's liveliness;
 - ``viewer``: watches telemetry, status, events and liveliness, queries ``cmd/status`` and
   ``cmd/config`` only, holds no operator token (it must not keep a rig's loop alive);
 - ``target``: publishes what a target publishes and answers ``cmd/*`` for its own rig;
@@ -198,7 +199,6 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
         return [
             _rule("operator-cmd", "ingress", ("query",), [f"{r}/cmd/*"]),
             _rule("operator-cmd-reply", "egress", ("reply",), [f"{r}/cmd/*"]),
-            _rule("operator-token", "ingress", ("liveliness_token",), [f"{r}/operator/*"]),
             *_watch_rules("operator", r),
         ]
     if role == "viewer":
@@ -227,6 +227,26 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
     raise SecurityError(f"role {role!r}: use one of {', '.join(ROLES)}")
 
 
+def operator_host_id(identity: str, session: str) -> str:
+    """The operator liveliness token's host id on a secured link: ``IDENTITY_SESSION`` (an identity
+    has no ``_``, so the prefix is unambiguous). The ACL lets an operator declare only tokens with
+    its own certificate's name in front, so the target can trust :func:`token_identity`."""
+    return keys.check_id(f"{check_name(identity)}_{session}", "host id")
+
+
+def token_identity(host_id: str) -> str | None:
+    """The identity in front of an operator token's host id (``alice_pc-1-ab`` -> ``alice``), or
+    None for a token without one (an unsecured host)."""
+    name, sep, _ = str(host_id).partition("_")
+    return name if sep and _NAME.match(name) else None
+
+
+def token_key_expr(identity: str, rig: str | None = None) -> str:
+    """The operator tokens ``identity`` may declare: ``hsa/<rig>/operator/IDENTITY_$*``."""
+    r = keys.root(rig) if rig is not None else f"{keys.PREFIX}/*"
+    return f"{r}/operator/{check_name(identity)}_$*"
+
+
 def access_control(roles: Mapping[str, Mapping[str, Any] | str], rig: str | None = None) -> dict[str, Any]:
     """zenoh's ``access_control`` block from roles.toml entries (:func:`load_roles`), default deny.
 
@@ -250,6 +270,11 @@ def access_control(roles: Mapping[str, Mapping[str, Any] | str], rig: str | None
         rules += role_r
         subjects.append({"id": f"{role}s", "cert_common_names": by_role[role]})
         policies.append({"id": f"{role}s", "rules": [x["id"] for x in role_r], "subjects": [f"{role}s"]})
+    for name in by_role.get("operator", []):  # each holds tokens under its own name only
+        rid = f"operator-token:{name}"
+        rules.append(_rule(rid, "ingress", ("liveliness_token",), [token_key_expr(name, rig)]))
+        subjects.append({"id": f"operator:{name}", "cert_common_names": [name]})
+        policies.append({"id": rid, "rules": [rid], "subjects": [f"operator:{name}"]})
     for name in by_role.get("target", []):
         entry = roles[name]
         own = entry.get("rig", name) if isinstance(entry, Mapping) else name

@@ -214,11 +214,19 @@ def test_operator_is_answered_and_holds_a_token(lab: Path, target: FakeTarget) -
         assert _ask(s, "arm") == [b"ok arm"]
         assert _ask(s, "status") == [b"ok status"]
         assert _telemetry(s, target) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
-        tok = s.liveliness().declare_token(f"hsa/{RIG}/operator/alice-1")
+        mine = f"hsa/{RIG}/operator/{security.operator_host_id('alice', 'pc-1-ab')}"
+        tok = s.liveliness().declare_token(mine)
+        forged = s.liveliness().declare_token(f"hsa/{RIG}/operator/vic_pc-1-ab")  # another's name
+        bare = s.liveliness().declare_token(f"hsa/{RIG}/operator/pc-1-ab")  # no name at all
         deadline = time.monotonic() + DENIED_WAIT
-        while f"hsa/{RIG}/operator/alice-1" not in target.operators and time.monotonic() < deadline:
+        while mine not in target.operators and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert f"hsa/{RIG}/operator/alice-1" in target.operators
+        assert mine in target.operators
+        time.sleep(0.2)
+        assert target.operators == {mine}
+        assert security.token_identity(mine.rsplit("/", 1)[1]) == "alice"
+        forged.undeclare()
+        bare.undeclare()
         replies = s.liveliness().get(f"hsa/{RIG}/alive", timeout=DENIED_WAIT)
         alive = [str(r.ok.key_expr) for r in replies if r.ok]
         assert alive == [f"hsa/{RIG}/alive"]
@@ -239,9 +247,9 @@ def test_viewer_watches_but_cannot_arm(lab: Path, target: FakeTarget) -> None:
             assert _ask(s, verb) == [], verb
         assert time.monotonic() - t0 < 4 * DENIED_WAIT + 1.0  # no hang: each within its timeout
         assert target.verbs[n:] == []  # the target never saw them
-        s.liveliness().declare_token(f"hsa/{RIG}/operator/vic-1")  # a viewer cannot hold the rig
-        time.sleep(DENIED_WAIT)
-        assert f"hsa/{RIG}/operator/vic-1" not in target.operators
+        s.liveliness().declare_token(f"hsa/{RIG}/operator/{security.operator_host_id('vic', 'pc-2')}")
+        time.sleep(DENIED_WAIT)  # a viewer cannot hold the rig
+        assert not any("vic" in k for k in target.operators)
     finally:
         s.close()
 
