@@ -300,6 +300,41 @@ def no_reply_message(identity: str) -> str:
     return f"no reply: not permitted for {identity}, or the rig is unreachable"
 
 
+def listen_refusal(endpoints: list[str], secured: bool, insecure: bool = False) -> str | None:
+    """Why a target must not listen on ``endpoints``, as its one line (exit 2), or None if it may.
+
+    Secured: every endpoint must be ``tls/...`` (the link protocols are TLS only). Unsecured: only
+    loopback endpoints, unless ``insecure`` (then :func:`insecure_warning` is to be logged at start
+    and shown in status)."""
+    for ep in endpoints:
+        wide = not is_loopback_endpoint(ep)
+        if secured and not str(ep).startswith("tls/"):
+            return f"--listen {ep}: a secured target listens on tls/HOST:PORT only"
+        if not secured and wide and not insecure:
+            return (f"--listen {ep} is reachable beyond this machine and nothing authenticates it "
+                    "(anyone there could arm the rig): give --security DIR --identity NAME, or "
+                    "--insecure to accept that")
+    return None
+
+
+def insecure_warning(endpoints: list[str]) -> str | None:
+    """The warning of an unsecured target reachable beyond this machine, or None when it is not."""
+    wide = [ep for ep in endpoints if not is_loopback_endpoint(ep)]
+    if not wide:
+        return None
+    return f"INSECURE: {', '.join(wide)} accepts commands from anyone who reaches it (--insecure)"
+
+
+def attribute_command(claim: str | None, host_ids: list[str] | set[str]) -> str | None:
+    """The identity to record for a command on a secured link. Zenoh tells a queryable nothing of
+    the querier, so the host names itself (``attachment=identity.encode()``) and the claim is kept
+    only if that identity holds an operator token now, which the ACL lets only its own certificate
+    declare (:func:`token_key_expr`). None: no claim, or a claim no present token backs."""
+    if not claim:
+        return None
+    return claim if any(token_identity(h) == claim for h in host_ids) else None
+
+
 def is_loopback_endpoint(endpoint: str) -> bool:
     """True if a zenoh endpoint (``proto/host:port``, optional ``#...``/``?...``) only reaches this
     machine: ``127.0.0.0/8``, ``::1`` or ``localhost``. ``0.0.0.0`` and ``[::]`` are not."""

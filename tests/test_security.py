@@ -114,6 +114,22 @@ def test_acl_is_default_deny_and_names_every_identity(lab: Path) -> None:
         security.access_control({"x": "admin"}, RIG)
 
 
+def test_listen_refusals_and_attribution() -> None:
+    assert security.listen_refusal(["tcp/127.0.0.1:7447"], secured=False) is None
+    line = security.listen_refusal(["tcp/0.0.0.0:7447"], secured=False)
+    assert line and "--security DIR" in line and "--insecure" in line and "\n" not in line
+    assert security.listen_refusal(["tcp/0.0.0.0:7447"], secured=False, insecure=True) is None
+    assert "tcp/0.0.0.0:7447" in security.insecure_warning(["tcp/0.0.0.0:7447"])
+    assert security.insecure_warning(["tcp/127.0.0.1:7447"]) is None
+    assert security.listen_refusal(["tls/0.0.0.0:7447"], secured=True) is None
+    assert "tls/HOST:PORT" in security.listen_refusal(["tcp/127.0.0.1:7447"], secured=True)
+    held = {security.operator_host_id("alice", "pc-1-ab"), "pc-2-cd"}
+    assert security.attribute_command("alice", held) == "alice"
+    assert security.attribute_command("bob", held) is None and security.attribute_command(None, held) is None
+    with pytest.raises(ValueError):
+        security.operator_host_id("al_ice", "x")
+
+
 def test_loopback_endpoints() -> None:
     for ep in ("tcp/127.0.0.1:7447", "tls/localhost:7447", "tcp/[::1]:7447", "tls/127.0.0.2:1#iface=lo"):
         assert security.is_loopback_endpoint(ep), ep
@@ -155,6 +171,7 @@ class FakeTarget:
         c.insert_json5("access_control", json.dumps(security.access_control(roles, RIG)))
         self.session = zenoh.open(c)
         self.verbs: list[str] = []
+        self.claims: list[str | None] = []
         self.operators: set[str] = set()
         self._q = self.session.declare_queryable(f"hsa/{RIG}/cmd/*", self._on_query)
         self.pub = self.session.declare_publisher(f"hsa/{RIG}/telemetry")
@@ -164,6 +181,7 @@ class FakeTarget:
     def _on_query(self, q: zenoh.Query) -> None:
         verb = str(q.key_expr).rsplit("/", 1)[1]
         self.verbs.append(verb)
+        self.claims.append(q.attachment.to_bytes().decode() if q.attachment is not None else None)
         q.reply(q.key_expr, f"ok {verb}".encode())
 
     def _on_op(self, s: zenoh.Sample) -> None:
@@ -225,6 +243,10 @@ def test_operator_is_answered_and_holds_a_token(lab: Path, target: FakeTarget) -
         time.sleep(0.2)
         assert target.operators == {mine}
         assert security.token_identity(mine.rsplit("/", 1)[1]) == "alice"
+        ops = [k.rsplit("/", 1)[1] for k in target.operators]
+        assert [r.ok for r in s.get(f"hsa/{RIG}/cmd/start", attachment=b"alice", timeout=DENIED_WAIT)]
+        assert security.attribute_command(target.claims[-1], ops) == "alice"
+        assert security.attribute_command("bob", ops) is None  # a claim no token of bob backs
         forged.undeclare()
         bare.undeclare()
         replies = s.liveliness().get(f"hsa/{RIG}/alive", timeout=DENIED_WAIT)
