@@ -34,7 +34,8 @@ def lab(tmp_path_factory) -> Path:
     """A CA with one identity per role, made through the CLI as an operator would."""
     d = tmp_path_factory.mktemp("lab") / "sec"
     assert host_main(["pki", "init", str(d)]) == 0
-    for name, role in (("rig1", "target"), ("alice", "operator"), ("vic", "viewer"), ("mallory", "operator")):
+    for name, role in (("rig1", "target"), ("alice", "operator"), ("vic", "viewer"), ("mallory", "operator"),
+                       ("hub", "router")):
         assert host_main(["pki", "issue", str(d), name, "--role", role]) == 0
     return d
 
@@ -46,7 +47,7 @@ def test_pki_files_modes_and_roles(lab: Path, capsys) -> None:
     assert stat.S_IMODE((lab / "alice.crt").stat().st_mode) & 0o077 == 0o044  # certificates are public
     roles = security.load_roles(lab)
     assert {n: e["role"] for n, e in roles.items()} == {
-        "rig1": "target", "alice": "operator", "vic": "viewer", "mallory": "operator"}
+        "rig1": "target", "alice": "operator", "vic": "viewer", "mallory": "operator", "hub": "router"}
     capsys.readouterr()
     assert host_main(["pki", "list", str(lab), "--json"]) == 0
     rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
@@ -105,7 +106,7 @@ def test_acl_is_default_deny_and_names_every_identity(lab: Path) -> None:
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     assert all(r["permission"] == "allow" for r in acl["rules"])
     cns = {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
-    assert cns == {"rig1", "alice", "vic", "mallory"}
+    assert cns == {"rig1", "alice", "vic", "mallory", "hub"}
     ids = {r["id"] for r in acl["rules"]}
     assert all(set(p["rules"]) <= ids for p in acl["policies"])
     viewer_queries = {k for r in acl["rules"] if r["id"] == "viewer-cmd" for k in r["key_exprs"]}
@@ -162,10 +163,10 @@ class FakeTarget:
     """A peer doing what a target does on the wire: answers ``cmd/*``, publishes telemetry, holds
     ``alive`` and watches operator tokens; secured with the lab's ACL minus ``mallory``."""
 
-    def __init__(self, lab: Path, host: str = "127.0.0.1") -> None:
+    def __init__(self, lab: Path, host: str = "127.0.0.1", router: str | None = None) -> None:
         self.endpoint = f"tls/{host}:{free_port()}"
         roles = {n: e for n, e in security.load_roles(lab).items() if n != "mallory"}  # ours, not listed
-        c = _conf(listen=self.endpoint)
+        c = _conf(listen=self.endpoint, connect=router)
         for path, value in security.json5_inserts(lab, "rig1", acl=False):
             c.insert_json5(path, value)
         c.insert_json5("access_control", json.dumps(security.access_control(roles, RIG)))
@@ -269,9 +270,11 @@ def test_viewer_watches_but_cannot_arm(lab: Path, target: FakeTarget) -> None:
             assert _ask(s, verb) == [], verb
         assert time.monotonic() - t0 < 4 * DENIED_WAIT + 1.0  # no hang: each within its timeout
         assert target.verbs[n:] == []  # the target never saw them
-        s.liveliness().declare_token(f"hsa/{RIG}/operator/{security.operator_host_id('vic', 'pc-2')}")
+        # kept in a name: a dropped token object is undeclared at once
+        tok = s.liveliness().declare_token(f"hsa/{RIG}/operator/{security.operator_host_id('vic', 'pc-2')}")
         time.sleep(DENIED_WAIT)  # a viewer cannot hold the rig
         assert not any("vic" in k for k in target.operators)
+        tok.undeclare()
     finally:
         s.close()
 
@@ -341,6 +344,52 @@ def test_server_name_is_checked_and_localhost_works(lab: Path) -> None:
             zenoh.open(c).close()
     finally:
         impostor.close()
+
+
+def test_through_a_router_the_roles_hold(lab: Path) -> None:
+    """A zenoh router applies the same roles (access_control for every rig) to the nodes connected
+    to it; the target behind it trusts the router's certificate and sees only the router."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    c = _conf(mode="router", listen=ep)
+    for path, value in security.json5_inserts(lab, "hub", rig=None):
+        c.insert_json5(path, value)
+    router = zenoh.open(c)
+    t = FakeTarget(lab, router=ep)
+    try:
+        time.sleep(0.3)  # the target's declarations reach the router
+        alice = _open_linked_router(_secured(lab, "alice", connect=ep, mode="client"))
+        vic = _open_linked_router(_secured(lab, "vic", connect=ep, mode="client"))
+        assert _ask(alice, "arm") == [b"ok arm"]
+        assert _ask(vic, "status") == [b"ok status"]
+        assert _ask(vic, "arm") == [] and t.verbs == ["arm", "status"]
+        assert _telemetry(vic, t) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
+        mine = f"hsa/{RIG}/operator/{security.operator_host_id('alice', 'pc-9')}"
+        theirs = f"hsa/{RIG}/operator/{security.operator_host_id('vic', 'pc-9')}"
+        held = [alice.liveliness().declare_token(mine), vic.liveliness().declare_token(theirs)]  # kept:
+        # a dropped token object is undeclared at once
+        deadline = time.monotonic() + DENIED_WAIT
+        while mine not in t.operators and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        assert t.operators == {mine}
+        for tok in held:
+            tok.undeclare()
+        alice.close()
+        vic.close()
+    finally:
+        t.close()
+        router.close()
+
+
+def _open_linked_router(conf: zenoh.Config, within: float = 3.0) -> zenoh.Session:
+    s = zenoh.open(conf)
+    deadline = time.monotonic() + within
+    while not list(s.info.routers_zid()):
+        if time.monotonic() > deadline:
+            s.close()
+            raise AssertionError("no router within 3 s")
+        time.sleep(0.01)
+    return s
 
 
 def test_secured_session_opens_no_plain_tcp(lab: Path) -> None:
