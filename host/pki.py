@@ -68,7 +68,7 @@ def _crypto() -> tuple:
     the ``host`` extra (host/extras.py); a rig PC only needs the files pki writes, not the package."""
     from hsa_rig.host import extras
 
-    extras.require("cryptography", "hsa-host pki")
+    extras.require("cryptography", "issuing certificates")
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -119,6 +119,7 @@ def init_ca(directory: str | Path, name: str = "hsa-rig-lab-ca", ca_key: str | P
             days: int = CA_DAYS) -> Path:
     """Make a CA in ``directory`` (created 0700): ``ca.crt``, the key ``ca.key`` (or at ``ca_key``,
     e.g. removable media) and an empty roles.toml. Refuses a directory that already has a CA."""
+    x509, hashes, serialization, ec, EKU, NameOID = _crypto()  # a missing package: before any file
     d = Path(directory)
     keyfile = Path(ca_key) if ca_key is not None else d / CA_KEY
     check_name(name)
@@ -128,7 +129,6 @@ def init_ca(directory: str | Path, name: str = "hsa-rig-lab-ca", ca_key: str | P
         if p.exists():
             raise SecurityError(f"{p} exists: {d} already holds a CA (nothing changed)")
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
-    x509, hashes, serialization, ec, EKU, NameOID = _crypto()
     key = ec.generate_private_key(ec.SECP256R1())
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
     now = _now()
@@ -173,6 +173,7 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
     """Issue ``NAME.crt`` / ``NAME.key`` (0600) signed by the directory's CA and record
     ``[identities.NAME] role = ROLE`` (and ``rig``, the rig a target serves when it is not NAME) in
     roles.toml. Refuses an existing name, an unknown role, a bad SAN; nothing is written then."""
+    x509, hashes, serialization, ec, EKU, NameOID = _crypto()
     d = Path(directory)
     check_name(name)
     if role not in ROLES:
@@ -195,7 +196,6 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
     for t in dict.fromkeys(san_texts):
         general.append(parse_san(t))
     ca_cert, ca_priv = _load_ca(d, ca_key)
-    x509, hashes, serialization, ec, EKU, NameOID = _crypto()
     key = ec.generate_private_key(ec.SECP256R1())
     now = _now()
     not_after = min(now + dt.timedelta(days=days), ca_cert.not_valid_after_utc)
