@@ -230,8 +230,12 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
 def operator_host_id(identity: str, session: str) -> str:
     """The operator liveliness token's host id on a secured link: ``IDENTITY_SESSION`` (an identity
     has no ``_``, so the prefix is unambiguous). The ACL lets an operator declare only tokens with
-    its own certificate's name in front, so the target can trust :func:`token_identity`."""
-    return keys.check_id(f"{check_name(identity)}_{session}", "host id")
+    its own certificate's name in front, so the target can trust :func:`token_identity`. The session
+    part is cut to fit a key chunk (64 characters); keep its unique part (pid, random) in front."""
+    room = 64 - len(check_name(identity)) - 1
+    if room < 4:
+        raise SecurityError(f"identity {identity!r}: too long to name an operator session (at most 59)")
+    return keys.check_id(f"{identity}_{session[:room]}", "host id")
 
 
 def token_identity(host_id: str) -> str | None:

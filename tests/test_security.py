@@ -129,6 +129,8 @@ def test_listen_refusals_and_attribution() -> None:
     assert security.attribute_command("bob", held) is None and security.attribute_command(None, held) is None
     with pytest.raises(ValueError):
         security.operator_host_id("al_ice", "x")
+    long = security.operator_host_id("a" * 50, "1234-abcdef12-workstation")
+    assert len(long) == 64 and security.token_identity(long) == "a" * 50
 
 
 def test_loopback_endpoints() -> None:
