@@ -56,6 +56,13 @@ log = logging.getLogger("hsa.target")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_PRIORITY = 80
+RT_COST = {  # what a failed real-time step costs, said when it fails
+    "sched_fifo": "the loop runs at normal priority: any busy process delays it by milliseconds",
+    "mlockall": "pages are not locked: a page fault can stall a cycle",
+    "cpu_affinity": "the loop is not pinned: it shares its CPU with everything else",
+    "comms_off_loop_cpu": "the communication process may run on the loop's CPU",
+    "timer_slack": "wake-ups may be up to 50 us later",
+}
 FAST_VERBS = frozenset({"status", "config", "estop"})  # never wait behind another request
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
@@ -135,6 +142,14 @@ class Daemon:
             raise StartupError(str(exc)) from None
         if opts.backend not in BACKEND_REGISTRY:
             raise StartupError(f"--backend: {BACKEND_REGISTRY.unknown(opts.backend)}")
+        pmax = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "sched_get_priority_max") else 99
+        if not 0 <= opts.priority <= pmax:
+            raise StartupError(f"--priority {opts.priority}: SCHED_FIFO priorities are 1..{pmax} "
+                               f"(0 = normal scheduling)")
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        if opts.cpu is not None and opts.cpu != -1 and cpus and opts.cpu not in cpus:
+            raise StartupError(f"--cpu {opts.cpu}: this process may use CPUs {', '.join(map(str, cpus))} "
+                               f"(-1 = no pinning)")
         self.cpu = opts.cpu if opts.cpu is not None else rt.default_cpu()
         if opts.cpu is not None and opts.cpu < 0:
             self.cpu = None
@@ -271,7 +286,10 @@ class Daemon:
         for w in workers:
             w.start()
         for k, v in self.rt_steps.items():
-            log.info("rt %s: %s", k, v)
+            if v == "ok" or v.startswith("skipped"):
+                log.info("rt %s: %s", k, v)
+            else:
+                log.warning("rt %s: %s: %s", k, v, RT_COST.get(k, "the loop's timing is not as specified"))
         self.publisher.emit(
             "info",
             f"target up: rig {self.rig.name}, controller {self.controller.name}, backend {o.backend}",

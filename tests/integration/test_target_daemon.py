@@ -328,6 +328,8 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
     cfg = tmp_path / "t.toml"
     cfg.write_text('[target]\npriority = "high"\n')
     for args, words in ((["--config", str(cfg)], "priority"), (["--rig-config", "nosuch"], "nosuch"),
-                        (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch")):
+                        (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch"),
+                        (["--priority", "200"], "1..99"), (["--cpu", "99"], "--cpu 99"),
+                        (["--comms-timeout", "0"], "--comms-timeout"), (["--blackbox-s", "60"], "16")):
         out = subprocess.run([*HSA_TARGET, *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
