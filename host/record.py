@@ -3,14 +3,20 @@
 File layout (JSON message encoding, one jsonschema per channel, so Foxglove opens it as is):
 
 - ``/hsa/<rig>/telemetry``: one message per 1 kHz sample, an object with the
-  :data:`protocol.fields.TELEMETRY_FIELDS` columns (SI units). JSON has no NaN: a float that is NaN
-  (a signal this controller or backend does not have, x_d while IDLE) is left out of the message,
-  so every present value matches its plain ``"type": "number"`` schema and plots show a gap.
+  :data:`protocol.fields.TELEMETRY_FIELDS` columns (SI units; each property's schema
+  ``description`` names its meaning and unit, :func:`protocol.fields.describe_field`). JSON has
+  no NaN: a float that is NaN (a signal this controller or backend does not have, x_d while IDLE)
+  is left out of the message, so every present value matches its ``"type": "number"`` schema and
+  plots show a gap.
   ``seq``, ``t``, ``state``, ``gains_version`` are always present. ``sequence`` = the sample's ``seq``.
 - ``/hsa/<rig>/status``: the target's status map (~5 Hz), as received.
 - ``/hsa/<rig>/events``: the target's events (state changes, faults, command outcomes).
 - metadata record ``hsa-run`` (written first, so even a cut file has it): rig id, rig name,
   controller, gains, trajectory, fade-in, host version, time base; ``hsa-run-end`` at a clean close.
+
+The live Foxglove bridge (host/foxglove_bridge.py) advertises the same channels (:func:`channels`),
+messages (:func:`telemetry_columns`, :func:`telemetry_row`, :func:`clean`) and time stamps
+(:class:`TargetClock`), so a layout works on both.
 
 Time stamps: ``log_time = publish_time = round(wall0 * 1e9) + round(t * 1e9)`` ns, where ``t`` is
 the sample's target cycle time and ``wall0`` the target's wall clock at ``t = 0`` (``status.wall - status.t``
@@ -38,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.protocol.fields import TELEMETRY_FIELDS, describe_field
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -62,7 +68,8 @@ def telemetry_schema() -> dict:
     """jsonschema (draft 2020-12) of one telemetry message."""
     props: dict[str, Any] = {}
     for name in TELEMETRY_FIELDS:
-        props[name] = {"type": "integer"} if name in INT_FIELDS else {"type": "number"}
+        props[name] = {"type": "integer" if name in INT_FIELDS else "number",
+                       "description": describe_field(name)}
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "hsa.Telemetry",
@@ -107,7 +114,7 @@ def event_schema() -> dict:
     }
 
 
-def _clean(obj: Any) -> Any:
+def clean(obj: Any) -> Any:
     """JSON-safe copy: non-finite floats -> None, bytes -> hex, tuples -> lists; in a map, a key
     whose value is None is left out (absent = null, so the schemas need no type unions)."""
     if isinstance(obj, float):
@@ -115,12 +122,12 @@ def _clean(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         out = {}
         for k, v in obj.items():
-            c = _clean(v)
+            c = clean(v)
             if c is not None:
                 out[str(k)] = c
         return out
     if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
+        return [clean(v) for v in obj]
     if isinstance(obj, bytes | bytearray):
         return bytes(obj).hex()
     return obj
@@ -129,6 +136,63 @@ def _clean(obj: Any) -> Any:
 def topics(rig: str) -> dict[str, str]:
     return {"telemetry": f"/hsa/{rig}/telemetry", "status": f"/hsa/{rig}/status",
             "events": f"/hsa/{rig}/events"}
+
+
+def channels(rig: str) -> list[tuple[str, str, dict]]:
+    """``(kind, topic, jsonschema)`` of each channel, in the order a recording registers them."""
+    tp = topics(rig)
+    return [("telemetry", tp["telemetry"], telemetry_schema()), ("status", tp["status"], status_schema()),
+            ("events", tp["events"], event_schema())]
+
+
+def telemetry_columns(batch: Mapping[str, Any]) -> tuple[int, list]:
+    """``(n, columns)`` of a telemetry batch (protocol v1 columnar map: ``n``, ``fields``), the
+    columns in :data:`TELEMETRY_FIELDS` order (a plug-in controller's extra columns are left out).
+    ValueError if a column's length is not ``n``."""
+    fields = batch["fields"]
+    n = int(batch["n"])
+    cols = [fields[name] for name in TELEMETRY_FIELDS]
+    for c, name in zip(cols, TELEMETRY_FIELDS, strict=True):
+        if len(c) != n:
+            raise ValueError(f"telemetry batch: field {name!r} has {len(c)} values, n = {n}")
+    return n, cols
+
+
+def telemetry_row(cols: list, i: int) -> dict[str, Any]:
+    """Sample ``i`` of :func:`telemetry_columns` as one telemetry message: ints as ints, a NaN or
+    infinite float left out (JSON has no NaN)."""
+    row = {}
+    for name, c in zip(TELEMETRY_FIELDS, cols, strict=True):
+        v = c[i]
+        if name in INT_FIELDS:
+            row[name] = int(v)
+        else:
+            v = float(v)
+            if math.isfinite(v):
+                row[name] = v
+    return row
+
+
+class TargetClock:
+    """Target time ``t`` (s) to a log time (integer ns): ``round(wall0 * 1e9) + round(t * 1e9)``.
+
+    ``wall0``: the target's wall clock (unix s) at its ``t = 0`` (``status.wall - status.t``), or
+    None: the time stamps are then ``t`` itself (:attr:`time_base` says which)."""
+
+    def __init__(self, wall0: float | None) -> None:
+        self.wall0 = float(wall0) if wall0 is not None else 0.0
+        self.wall0_ns = round(self.wall0 * 1e9)  # integer ns: (wall0 + t) * 1e9 in float loses ~300 ns
+        self.time_base = "target_wall" if wall0 is not None else "target_t"
+
+    def ns(self, t: float) -> int:
+        return max(0, self.wall0_ns + round(t * 1e9))
+
+    def message_ns(self, msg: Mapping[str, Any]) -> int:
+        """Log time of a status or event: from its ``t``; without one, now (or 0 on a ``t`` base)."""
+        t = msg.get("t")
+        if isinstance(t, int | float) and math.isfinite(t):
+            return self.ns(float(t))
+        return max(0, round(time.time() * 1e9)) if self.time_base == "target_wall" else 0
 
 
 class Recorder:
@@ -146,9 +210,9 @@ class Recorder:
         self.error: OSError | None = None  # the write that failed; the recording stopped there
         self.flushed_samples = 0  # telemetry samples on disk at the last successful flush (a lower bound)
         self.rig = rig
-        self.wall0 = float(wall0) if wall0 is not None else 0.0
-        self._wall0_ns = round(self.wall0 * 1e9)  # integer ns: (wall0 + t) * 1e9 in float loses ~300 ns
-        self.time_base = "target_wall" if wall0 is not None else "target_t"
+        self.clock = TargetClock(wall0)
+        self.wall0 = self.clock.wall0
+        self.time_base = self.clock.time_base
         self.flush_interval = float(flush_interval)
         self._lock = threading.Lock()
         try:  # "xb": refused atomically if the file exists
@@ -163,17 +227,15 @@ class Recorder:
             comp = CompressionType.NONE
         self._w = Writer(self._f, chunk_size=chunk_size, compression=comp)
         self._w.start(profile=PROFILE, library=f"hsa-rig host {_host_version()}")
-        tp = topics(rig)
         self._ch: dict[str, int] = {}
-        for kind, schema in (("telemetry", telemetry_schema()), ("status", status_schema()),
-                             ("events", event_schema())):
+        for kind, topic, schema in channels(rig):
             sid = self._w.register_schema(name=schema["title"], encoding="jsonschema",
                                           data=json.dumps(schema).encode())
-            self._ch[kind] = self._w.register_channel(topic=tp[kind], message_encoding="json", schema_id=sid)
+            self._ch[kind] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         meta = {"rig": rig, "host_version": _host_version(), "time_base": self.time_base,
                 "wall0": repr(self.wall0), "started_unix": repr(time.time())}
         for k, v in (metadata or {}).items():
-            meta[k] = v if isinstance(v, str) else json.dumps(_clean(v))
+            meta[k] = v if isinstance(v, str) else json.dumps(clean(v))
         try:
             self._w.add_metadata("hsa-run", meta)
             self._w.flush()
@@ -190,7 +252,7 @@ class Recorder:
         self.closed = False
 
     def _ns(self, t: float) -> int:
-        return max(0, self._wall0_ns + round(t * 1e9))
+        return self.clock.ns(t)
 
     def _maybe_flush(self) -> None:
         now = time.monotonic()
@@ -206,12 +268,7 @@ class Recorder:
 
     def add_telemetry(self, batch: Mapping[str, Any]) -> int:
         """Write one telemetry batch (protocol v1 columnar map); returns samples written."""
-        fields = batch["fields"]
-        n = int(batch["n"])
-        cols = [fields[name] for name in TELEMETRY_FIELDS]
-        for c, name in zip(cols, TELEMETRY_FIELDS, strict=True):
-            if len(c) != n:
-                raise ValueError(f"telemetry batch: field {name!r} has {len(c)} values, n = {n}")
+        n, cols = telemetry_columns(batch)
         seqs = cols[0]
         tcol = cols[1]
         try:
@@ -235,15 +292,7 @@ class Recorder:
                 if self.first_seq is None:
                     self.first_seq = seq
                 self.last_seq = seq
-                row = {}
-                for name, c in zip(TELEMETRY_FIELDS, cols, strict=True):
-                    v = c[i]
-                    if name in INT_FIELDS:
-                        row[name] = int(v)
-                    else:
-                        v = float(v)
-                        if math.isfinite(v):  # NaN/inf: left out (JSON has no NaN)
-                            row[name] = v
+                row = telemetry_row(cols, i)
                 ns = self._ns(float(tcol[i]))
                 self._w.add_message(self._ch["telemetry"], log_time=ns, publish_time=ns,
                                     data=json.dumps(row, separators=(",", ":")).encode(), sequence=seq)
@@ -253,16 +302,14 @@ class Recorder:
         return n
 
     def _add(self, kind: str, msg: Mapping[str, Any]) -> None:
-        t = msg.get("t")
-        ns = self._ns(float(t)) if isinstance(t, int | float) and math.isfinite(t) else \
-            max(0, round(time.time() * 1e9)) if self.time_base == "target_wall" else 0
+        ns = self.clock.message_ns(msg)
         seq = msg.get("seq", 0)
         with self._lock:
             if self.closed or self.error is not None:
                 return
             try:
                 self._w.add_message(self._ch[kind], log_time=ns, publish_time=ns,
-                                    data=json.dumps(_clean(msg), separators=(",", ":")).encode(),
+                                    data=json.dumps(clean(msg), separators=(",", ":")).encode(),
                                     sequence=int(seq) if isinstance(seq, int) else 0)
                 self._maybe_flush()
             except OSError as exc:
@@ -278,7 +325,7 @@ class Recorder:
         with self._lock:
             if not self.closed and self.error is None:
                 try:
-                    self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(_clean(v))
+                    self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(clean(v))
                                                 for k, v in data.items()})
                 except OSError as exc:
                     self._failed(exc)

@@ -88,6 +88,26 @@ def test_complete_file_read_by_mcap_reader_and_ours(tmp_path):
     assert rec.events[0]["text"].startswith("ARMED")
 
 
+def test_every_telemetry_property_has_its_meaning_and_unit():
+    """The schema's per-field descriptions (protocol/fields.py's table), units as the built-in
+    controllers declare their signals (target/control/), and only keywords a strict validator (Ajv
+    strict mode) knows."""
+    from hsa_rig.protocol.fields import FIELD_UNITS, SIGNAL_FIELDS
+    from hsa_rig.target.control.registry import controller_class
+
+    props = telemetry_schema()["properties"]
+    assert list(props) == list(TELEMETRY_FIELDS) == list(FIELD_UNITS)
+    for name, prop in props.items():
+        assert set(prop) == {"type", "description"} and prop["description"], name
+        unit = FIELD_UNITS[name]
+        assert prop["description"].endswith(f" [{unit}]") if unit else "[" not in prop["description"], name
+    assert props["p_L"]["description"] == "measured load pressure [Pa]"
+    assert props["lateness_us"]["description"].endswith("[us]")
+    declared = {s.name: s.unit for c in ("pid", "smc", "astsmc") for s in controller_class(c).SIGNALS}
+    assert set(declared) == set(SIGNAL_FIELDS)
+    assert {name: FIELD_UNITS[name] for name in SIGNAL_FIELDS} == declared
+
+
 def test_gap_in_seq_is_reported(tmp_path):
     p = tmp_path / "g.mcap"
     r = write(p, skip={3, 7})
