@@ -454,6 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("demo", cmd_demo, "start a sim target, run ASTSMC on exp-40mm-5hz, record, print indices, plot, "
                               "stop the target")
     p.add_argument("--out", default="demo-out", metavar="DIR", help="output directory (default demo-out)")
+    from hsa_rig.host import foxglove_bridge  # the live Foxglove bridge (its options are its own)
+
+    foxglove_bridge.register(add)
     try:
         from hsa_rig.host import offline
     except ImportError as exc:  # the offline commands are optional for the rig commands

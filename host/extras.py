@@ -2,7 +2,8 @@
 
 The core install (``pip install hsa-rig``, what a rig PC runs) has the target, the wire protocol, the
 drivers and every ``hsa-host`` command that prints text or JSON. Plotting (matplotlib: ``--plot``,
-``demo``) and the live terminal view (rich: ``monitor``) come with ``pip install 'hsa-rig[host]'``.
+``demo``), the live terminal view (rich: ``monitor``) and the live Foxglove bridge (foxglove-sdk,
+module ``foxglove``: ``foxglove``) come with ``pip install 'hsa-rig[host]'``.
 Their imports are lazy; :func:`require` turns a missing one into one clear error before any work.
 """
 
