@@ -41,6 +41,7 @@ class BridgeProc:
     def __init__(self, target, *extra: str) -> None:
         self.cmd = [*HOST, "--timeout", "5", "foxglove", "--connect", target.endpoint, "--rig", target.rig,
                     "--port", "0", *extra]
+        self.started_wall = time.time()
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      stdin=subprocess.DEVNULL)
         self.lines: list[str] = []
@@ -114,6 +115,8 @@ def test_live_channels_schemas_and_contiguous_telemetry(target, bridge):
     t0 = time.monotonic()
     url = bridge.wait_ready()
     t_ready = time.monotonic() - t0
+    with RigClient(target.endpoint, rig=target.rig, timeout=5, operator=False) as rig:
+        st0 = rig.status()  # after the bridge took its anchor from its own status request
     with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=10, max_size=None) as ws:
         assert ws.subprotocol == SUBPROTOCOL
         info = json.loads(ws.recv(timeout=10))
@@ -159,7 +162,6 @@ def test_live_channels_schemas_and_contiguous_telemetry(target, bridge):
                     evented = True
                 if len(got[tel_topic]) >= 2000 and got[st_topic] and len(got[ev_topic]) >= 2:
                     break
-            st_now = rig.status()
     tel = got[tel_topic]
     assert len(tel) >= 2000, {k: len(v) for k, v in got.items()}
     seqs = [msg["seq"] for _, msg in tel]
@@ -167,12 +169,20 @@ def test_live_channels_schemas_and_contiguous_telemetry(target, bridge):
     for _, msg in tel[:50] + tel[-50:]:
         assert not _conforms(msg, telemetry_schema()), _conforms(msg, telemetry_schema())
         assert set(msg) <= set(TELEMETRY_FIELDS)
-    # log time = the target's clock: wall0 + t in integer ns, one anchor for every sample
+    # log time = the target's clock: wall0 + t in integer ns, one anchor for every sample, taken
+    # from a status as wall - t. A missed deadline is skipped (target/loop.py: t falls behind wall by
+    # a period), so wall - t - missed * dt is the target's start time, and the anchor lies between it
+    # and it plus the periods missed until st0.
     offsets = {log_ns - round(msg["t"] * 1e9) for log_ns, msg in tel}
     assert len(offsets) == 1, f"{len(offsets)} different wall0 anchors"
     wall0 = offsets.pop() / 1e9
-    assert abs(wall0 - (st_now["wall"] - st_now["t"])) < 0.5
-    assert abs(tel[-1][0] / 1e9 - time.time()) < 5
+    dt = 1.0 / st0["loop"]["rate_hz"]
+    start = st0["wall"] - st0["t"] - st0["loop"]["missed"] * dt
+    assert start - 0.05 <= wall0 <= start + st0["loop"]["missed"] * dt + 0.05, (wall0, start, st0["loop"])
+    # unix time: the samples are from after the bridge started (less the periods missed since the
+    # anchor), none from the future
+    missed = max(m["loop"]["missed"] for _, m in got[st_topic]) * dt
+    assert bridge.started_wall - missed - 0.05 <= tel[0][0] / 1e9 <= tel[-1][0] / 1e9 <= time.time() + 0.05
     # status and events: as the target published them, stamped by their t on the same clock
     for topic, schema in ((st_topic, status_schema()), (ev_topic, event_schema())):
         for log_ns, msg in got[topic]:
@@ -248,3 +258,67 @@ def test_layout_plots_the_paper_signals_from_the_recordings_topics():
     assert {"x_d", "y", "e", "u", "p_L", "x4_hat", "alpha", "lateness_us"} <= plotted
     pos = lay["configById"]["Plot!position"]["paths"]
     assert [p["value"].rsplit(".", 1)[1] for p in pos] == ["x_d", "y"]  # reference and measurement together
+
+
+def _runs(msgs: list[tuple[int, dict]]) -> list[list[tuple[int, dict]]]:
+    """``msgs`` split where seq is not the previous seq + 1."""
+    runs: list[list[tuple[int, dict]]] = []
+    for item in msgs:
+        if runs and item[1]["seq"] == runs[-1][-1][1]["seq"] + 1:
+            runs[-1].append(item)
+        else:
+            runs.append([item])
+    return runs
+
+
+def test_restarted_target_gets_its_own_clock_and_no_sample_the_old_one(tmp_path):
+    """The target stopped and a new one started on the same endpoint: the bridge carries on; the
+    new target's samples (its seq and t start again) are stamped wall0' + t with its own anchor,
+    after the old target's last sample, one anchor per target."""
+    from hsa_rig.host.demo import TargetProcess
+
+    first = TargetProcess(log_path=tmp_path / "target-1.log").start(timeout=30)
+    second = None
+    try:
+        br = BridgeProc(first)
+        url = br.wait_ready()
+        with connect(url, subprotocols=[SUBPROTOCOL], open_timeout=10, max_size=None) as ws:
+            ws.recv(timeout=10)  # serverInfo
+            adv = json.loads(ws.recv(timeout=10))
+            tel = next(c["id"] for c in adv["channels"] if c["topic"] == f"/hsa/{first.rig}/telemetry")
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": tel}]}))
+
+            def collect(until) -> list[tuple[int, dict]]:
+                out: list[tuple[int, dict]] = []
+                deadline = time.monotonic() + 40
+                while time.monotonic() < deadline and not until(out):
+                    try:
+                        m = ws.recv(timeout=1)
+                    except TimeoutError:
+                        continue
+                    if isinstance(m, bytes):
+                        out.append((struct.unpack_from("<BIQ", m)[2], json.loads(m[13:])))
+                return out
+
+            before = collect(lambda out: len(out) >= 300)
+            assert first.stop() == 0
+            second = TargetProcess(rig=first.rig, port=first.port, log_path=tmp_path / "target-2.log")
+            second.start(timeout=30)
+            after = collect(lambda out: len(runs := _runs(before + out)) >= 2 and len(runs[-1]) >= 300)
+            with RigClient(second.endpoint, rig=second.rig, timeout=5, operator=False) as rig:
+                st = rig.status()
+        rc, err = br.stop()
+    finally:
+        for tp in (first, second):
+            if tp is not None:
+                tp.stop()
+    runs = _runs(before + after)  # the old target's samples, the new one's: two contiguous runs
+    assert len(runs) == 2, [(r[0][1]["seq"], r[-1][1]["seq"]) for r in runs]
+    old, new = runs
+    assert len(old) >= 300 and len(new) >= 300
+    anchors_old = {ns - round(m["t"] * 1e9) for ns, m in old}
+    anchors_new = {ns - round(m["t"] * 1e9) for ns, m in new}
+    assert len(anchors_old) == 1 and len(anchors_new) == 1, (len(anchors_old), len(anchors_new))
+    assert new[0][0] > old[-1][0], "a new target's sample is stamped before the old one's last"
+    assert abs(anchors_new.pop() / 1e9 - (st["wall"] - st["t"])) < 0.5
+    assert rc == 0 and "re-anchored" in err, err
