@@ -257,6 +257,8 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
     extras.require("foxglove", "foxglove (the live Foxglove bridge)")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration {args.duration:g}: must be a positive, finite number of seconds")
+    if not 0 <= args.port <= 65535:  # refused before connecting (Bridge checks it too)
+        raise ValueError(f"--port {args.port}: use 0..65535 (0: any free port)")
     with RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
                    operator=False) as c:
         summary = run(c, host=args.host, port=args.port, duration=args.duration)
