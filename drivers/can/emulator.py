@@ -15,9 +15,12 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   each SYNC period advances the plant by exactly one period (rig.dt), as if a hardware timer
   produced the SYNC; a command arriving d after its SYNC (emulator clock) takes effect d into that
   period (``--actuation arrival``, rounded to the substep, at most one period) or at the next SYNC
-  (``--actuation sync``). A stall of either process then delays the physics instead of running it
-  with a stale command: a run differs from the sim backend's by the real actuation delay, the 1 mV
-  command LSB and readings missed on the bus (the sensor noise sequence is the same per seed).
+  (``--actuation sync``); the rest of the period is stepped at the mid-cycle tick once that
+  command has landed, so the next SYNC is answered without stepping the plant first (a command
+  arriving after that lands at the period's end). A stall of either process then delays the
+  physics instead of running it with a stale command: a run differs from the sim backend's by the
+  real actuation delay, the 1 mV command LSB and readings missed on the bus (the sensor noise
+  sequence is the same per seed).
 * **A/D nodes** (position 2, pressure 3): on each SYNC they sample the plant through the sensor model
   (drivers/sim/sensors.py: noise, quantisation 1 um / 10 kPa, range) and answer with their TPDOs,
   echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
@@ -45,7 +48,16 @@ SIGUSR1 opens it again):
                             or a well-framed frame with a random value, or a wrong SYNC echo
 
 SIGTERM / SIGINT: the D/A goes to 0 V, a last heartbeat (state Stopped) is sent, the bus is closed,
-exit 0. Every 5 s (``--status-period``) an INFO line reports SYNCs, commands and the applied voltage.
+exit 0. Every 5 s (``--status-period``) an INFO line reports SYNCs, commands, the applied voltage and
+the CAN path's timing as the nodes see it: how long after its SYNC each command arrived (the real
+command delay: from the A/D sample to the D/A, on the emulator's clock) and how long the nodes took
+to answer a SYNC, p50/p99/max over the last 65536; ``--stats-json FILE`` writes them at exit.
+
+Scheduling (real I/O nodes answer a SYNC in microseconds; at normal priority this process's answers
+miss the target's 500 us read deadline often enough to trip ``stale_sensor``): by default SCHED_FIFO
+70 (``--priority``; below the target's loop at 80), falling back to normal scheduling with a WARNING
+when not permitted, and pinned off the CPU the target's loop takes by default (``--cpu auto``: every
+allowed CPU but the last; ``none`` leaves the affinity alone).
 """
 
 from __future__ import annotations
@@ -53,12 +65,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import heapq
+import json
 import logging
 import math
+import os
 import random
 import signal
 import sys
 import time
+from array import array
 
 import can
 from hsa_rig.drivers.can.bus import (
@@ -88,6 +103,38 @@ from hsa_rig.drivers.sim.plant import Plant
 from hsa_rig.drivers.sim.sensors import SensorModel
 
 log = logging.getLogger("hsa.emulator")
+
+DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
+CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
+
+
+class Timings:
+    """The last 65536 values of one interval (s), for percentiles in the status line and the stats file."""
+
+    SIZE = 65536
+
+    def __init__(self) -> None:
+        self.buf = array("d", bytes(8 * self.SIZE))
+        self.n = 0
+
+    def add(self, v: float) -> None:
+        self.buf[self.n % self.SIZE] = v
+        self.n += 1
+
+    def summary(self) -> dict:
+        """n (all values seen), p50, p99, max (us) over the kept window; None when empty."""
+        m = min(self.n, self.SIZE)
+        if m == 0:
+            return {"n": 0, "p50": None, "p99": None, "max": None}
+        v = sorted(self.buf[:m])
+        return {"n": self.n, "p50": v[m // 2] * 1e6, "p99": v[min(m - 1, int(m * 0.99))] * 1e6,
+                "max": v[-1] * 1e6}
+
+    def text(self) -> str:
+        d = self.summary()
+        if not d["n"]:
+            return "-"
+        return f"p50 {d['p50']:.0f} p99 {d['p99']:.0f} max {d['max']:.0f} us"
 
 
 class Faults:
@@ -195,10 +242,18 @@ class Emulator:
         self.n_cmd_stale = 0  # commands that arrived after the SYNC following theirs
         self._sync_seen = -1
         self.n_stalls = 0  # loop iterations that woke > 3 ms later than asked (scheduling stalls)
+        # the CAN path's timing as the nodes see it (emulator clock): a command answering the current
+        # SYNC arrived this long after that SYNC was handled (= after the A/D sample); with the sync
+        # plant clock and arrival actuation it takes effect at that offset rounded to the substep
+        self.cmd_offset = Timings()
+        self.cmd_applied = Timings()
+        self.answer = Timings()  # SYNC handled -> both A/D frames handed to the bus (this process's share)
         self._next_hb = 0.0
         self._next_status = 0.0
         self._tick_at = math.inf  # mid-cycle plant tick
+        self._cmd_in_period = False  # sync clock: this SYNC's command has arrived (and landed)
         self._request: str | None = None
+        self.rt: dict = {}  # what _rt_setup applied (main)
         self.trace: list[tuple] | None = None  # per SYNC: (sync, wall s, plant t, y, y measured, p_L, u)
 
     # --- control ---------------------------------------------------------------------------------
@@ -284,6 +339,7 @@ class Emulator:
         return c._seal(c.pos_id if k == 0 else c.pres_id, bytes(b))
 
     def on_sync(self, sync: int, now: float) -> None:
+        t_in = time.perf_counter()
         if self._t0 is None:
             self._t0 = now
             self._next_hb = now
@@ -298,6 +354,7 @@ class Emulator:
         self._sync_wall = now
         self.advance_to(now)
         self._tick_at = now + 0.6 * self.rig.dt
+        self._cmd_in_period = False
         self.n_sync += 1
         self._sync_seen = sync
         if self.actuation == "sync" and self._pending_u is not None:
@@ -335,6 +392,7 @@ class Emulator:
                     continue
             self._last_frame[k] = data
             self._emit(now, arb_id, out)
+        self.answer.add(time.perf_counter() - t_in)
 
     def on_command(self, data: bytes, now: float) -> None:
         try:
@@ -350,6 +408,8 @@ class Emulator:
         self.n_cmd += 1
         if cmd.sync != self._sync_seen:
             self.n_cmd_stale += 1  # computed for an older SYNC: arrived after the next one
+        elif self._t0 is not None:
+            self.cmd_offset.add(now - self._sync_wall)
         u = 0.0 if cmd.mode == MODE_NULL else max(-self.u_max, min(self.u_max, cmd.u))
         if self.da_res > 0.0:
             u = max(-self.u_max, min(self.u_max, round(u / self.da_res) * self.da_res))
@@ -361,6 +421,9 @@ class Emulator:
         if self.actuation == "arrival":
             if self.plant_clock == "sync":  # the command lands d into the period: step up to there
                 k = min(self.steps_per_sync, round((now - self._sync_wall) / self.h))
+                if cmd.sync == self._sync_seen:
+                    self.cmd_applied.add(max(k, self._done) * self.h)
+                    self._cmd_in_period = True
                 step, held, h = self.plant.step, self.applied, self.h
                 for _ in range(k - self._done):
                     step(held, h)
@@ -371,6 +434,23 @@ class Emulator:
             self.applied = u
         else:
             self._pending_u = u
+
+    def _pre_step(self) -> None:
+        """Sync plant clock, at the mid-cycle tick: once nothing can change the rest of the period's
+        valve voltage (actuation sync: it holds until the next SYNC; arrival: this SYNC's command has
+        landed), step the rest of the period now, off the next SYNC's critical path, so that SYNC is
+        answered without first stepping the plant (~4 substeps of ~10-25 us each). A later command in
+        the same period then lands at the period's end, as it does when it arrives after the SYNC."""
+        if self.plant_clock != "sync" or self._t0 is None:
+            return
+        if self.actuation == "arrival" and not self._cmd_in_period:
+            return
+        step, u, h = self.plant.step, self.applied, self.h
+        n = self.steps_per_sync - self._done
+        for _ in range(n):
+            step(u, h)
+        self._steps += max(0, n)
+        self._done = self.steps_per_sync
 
     def _check_timeout(self, now: float) -> None:
         if self._last_cmd is None or self._timed_out:
@@ -444,6 +524,7 @@ class Emulator:
                 self.advance_to(t)
                 if t >= self._tick_at:
                     self._tick_at = math.inf
+                    self._pre_step()
                 if t >= self._next_hb:
                     self._heartbeats(t)
                     self._next_hb += self.cfg.heartbeat_period
@@ -468,10 +549,25 @@ class Emulator:
 
     def log_status(self) -> None:
         log.info("status: syncs %d, commands %d (rejected %d, late %d), frames sent %d (dropped %d, "
-                 "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s", self.n_sync,
+                 "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s; command after "
+                 "SYNC %s; SYNC answered in %s", self.n_sync,
                  self.n_cmd, self.n_rejected, self.n_cmd_stale, self.n_sent, self.n_dropped, self.n_garbage,
                  self.n_stalls, self.plant.t, self.plant.y, self.applied,
-                 " (command timeout)" if self._timed_out else "")
+                 " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.answer.text())
+
+    def stats(self) -> dict:
+        """Counters and timings (us) for ``--stats-json``."""
+        return {"syncs": self.n_sync, "commands": self.n_cmd, "rejected": self.n_rejected,
+                "commands_late": self.n_cmd_stale, "frames_sent": self.n_sent, "dropped": self.n_dropped,
+                "garbage": self.n_garbage, "stalls": self.n_stalls, "plant_clock": self.plant_clock,
+                "actuation": self.actuation, "substep_us": self.h * 1e6,
+                "command_after_sync_us": self.cmd_offset.summary(),
+                "command_applied_after_sync_us": self.cmd_applied.summary(),
+                "sync_answer_us": self.answer.summary(), "rt": dict(getattr(self, "rt", {}))}
+
+    def write_stats(self, path: str) -> None:
+        with open(path, "w") as f:
+            json.dump(self.stats(), f, indent=1)
 
     def write_trace(self, path: str) -> None:
         with open(path, "w") as f:
@@ -491,30 +587,68 @@ class Emulator:
                 self.bus.shutdown()
 
 
-def _rt_setup(priority: int, cpu: int | None) -> None:
-    """Optional real-time scheduling; each step logged as done or not permitted (never fatal).
+def loop_cpu() -> int | None:
+    """The CPU hsa-target pins its real-time process to by default (target/rt.py default_cpu: the
+    last CPU this process may use), or None on a single-CPU machine."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None
+    return cpus[-1] if len(cpus) > 1 else None
+
+
+def parse_cpu(text: str) -> set[int] | None:
+    """``--cpu``: ``auto`` (every allowed CPU but the loop's: :func:`loop_cpu`; no pinning on one
+    CPU), ``none`` (no pinning) or a CPU number."""
+    t = text.strip().lower()
+    if t == "none":
+        return None
+    if t == "auto":
+        lc = loop_cpu()
+        if lc is None:
+            return None
+        return set(os.sched_getaffinity(0)) - {lc}
+    try:
+        n = int(t)
+    except ValueError:
+        raise ValueError(f"--cpu must be auto, none or a CPU number, got {text!r}") from None
+    if n < 0 or n >= (os.cpu_count() or 1):
+        raise ValueError(f"--cpu {n}: no such CPU (this machine has {os.cpu_count()})")
+    return {n}
+
+
+def _rt_setup(priority: int, cpus: set[int] | None) -> dict:
+    """Real-time scheduling for the I/O nodes; each step logged, a refused one as a WARNING that says
+    what it costs (never fatal: a desk without the capability still gets an emulator). Returns what
+    was applied, for the stats file.
 
     Always: the garbage collector's existing objects are frozen (gc.freeze), so a full collection no
     longer walks the ~10^5 objects of numpy/cantools/python-can and cannot stall a SYNC answer for
     milliseconds; the steady state allocates nothing cyclic."""
     import gc
-    import os
 
     gc.collect()
     gc.freeze()
-
-    if cpu is not None:
+    done: dict = {"priority": 0, "cpus": None}
+    if cpus:
         try:
-            os.sched_setaffinity(0, {cpu})
-            log.info("rt: pinned to CPU %d", cpu)
+            os.sched_setaffinity(0, cpus)
+            done["cpus"] = sorted(cpus)
+            log.info("rt: pinned to CPU %s", ",".join(map(str, sorted(cpus))))
         except (OSError, ValueError) as exc:
-            log.warning("rt: cannot pin to CPU %d: %s", cpu, exc)
+            log.warning("rt: cannot pin to CPU %s: %s", ",".join(map(str, sorted(cpus))), exc)
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            done["priority"] = priority
             log.info("rt: SCHED_FIFO priority %d", priority)
         except (OSError, ValueError) as exc:
-            log.warning("rt: SCHED_FIFO %d not permitted: %s", priority, exc)
+            log.warning("rt: SCHED_FIFO %d not permitted (%s): running at normal priority, where the "
+                        "A/D answers can miss the target's read deadline and trip stale_sensor; give "
+                        "the process CAP_SYS_NICE (or run as root) for a usable CAN path", priority, exc)
+    else:
+        log.info("rt: normal scheduling (--priority 0)")
+    return done
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -554,10 +688,16 @@ def _build_parser() -> argparse.ArgumentParser:
     g.add_argument("--fault-after", type=float, default=0.0, metavar="S",
                    help="open the fault window S s after the first SYNC (default 0)")
     g.add_argument("--fault-on-signal", action="store_true", help="open the fault window on SIGUSR1 only")
-    p.add_argument("--priority", type=int, default=0,
-                   help="SCHED_FIFO priority of the emulator (real I/O nodes answer in microseconds; "
-                        "0 = normal scheduling, default)")
-    p.add_argument("--cpu", type=int, help="pin the emulator to this CPU")
+    p.add_argument("--priority", type=int, default=DEFAULT_PRIORITY,
+                   help=f"SCHED_FIFO priority of the emulator (real I/O nodes answer in microseconds; "
+                        f"default {DEFAULT_PRIORITY}, below the target's loop at 80; falls back to normal "
+                        f"scheduling with a warning when not permitted; 0 = normal scheduling)")
+    p.add_argument("--cpu", default=CPU_DEFAULT, metavar="auto|none|N",
+                   help="CPU affinity: auto = every CPU but the one hsa-target's loop takes by default "
+                        f"(the last), none = no pinning, N = that CPU (default {CPU_DEFAULT})")
+    p.add_argument("--stats-json", metavar="FILE",
+                   help="write the counters and the timings (command arrival after SYNC, SYNC answer "
+                        "time) as JSON to FILE at exit")
     p.add_argument("--trace", metavar="FILE",
                    help="write a CSV row per SYNC (time, true and measured position, p_L, applied "
                         "voltage) to FILE at exit")
@@ -585,6 +725,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--status-period must be > 0 s, got {args.status_period!r}")
         if args.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {args.seed}")
+        if not 0 <= args.priority <= 99:
+            raise ValueError(f"--priority must be 0 (normal scheduling) or a SCHED_FIFO priority 1-99, "
+                             f"got {args.priority}")
+        cpus = parse_cpu(args.cpu)
         emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6,
                        plant_clock=args.plant_clock)
     except (ConfigError, ValueError, HALError) as exc:
@@ -593,7 +737,7 @@ def main(argv: list[str] | None = None) -> int:
     emu.status_period = args.status_period
     if args.trace:
         emu.trace = []
-    _rt_setup(args.priority, args.cpu)
+    emu.rt = _rt_setup(args.priority, cpus)
     signal.signal(signal.SIGTERM, emu.stop)
     signal.signal(signal.SIGINT, emu.stop)
     signal.signal(signal.SIGUSR1, emu.request)
@@ -606,6 +750,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if args.trace:
             emu.write_trace(args.trace)
+        if args.stats_json:
+            emu.write_stats(args.stats_json)
     return 0
 
 
