@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import statistics
 import subprocess
 import sys
@@ -397,14 +398,21 @@ def report_compare(rows: list[dict], a: argparse.Namespace, controllers: list[st
         rs = [r for r in rows if r["controller"] == c]
         line = [f"{c}:"]
         v = {"controller": c}
+        # a run that faulted, failed or broke has no comparable indices (those of a partial run)
+        whole = [not r.get("error") and not r["can"].get("fault") and not r["sim"].get("fault")
+                 and r["can"].get("exit") == 0 and r["sim"].get("exit") == 0 for r in rs]
+        v["complete_runs"] = sum(whole)
         for key, name in (("me_mm", "Me"), ("mu_mm", "mu_e")):
-            can = [r["can"][key] for r in rs]
-            sim = [r["sim"][key] for r in rs]
+            can = [r["can"][key] if w else None for r, w in zip(rs, whole, strict=True)]
+            sim = [r["sim"][key] if w else None for r, w in zip(rs, whole, strict=True)]
             ratios = [x / y if (x is not None and y) else None for x, y in zip(can, sim, strict=True)]
-            ok = all(q is not None and abs(q - 1.0) <= INDEX_GOAL for q in ratios)
+            ok = bool(ratios) and all(q is not None and abs(q - 1.0) <= INDEX_GOAL for q in ratios)
             v[name] = {"can": can, "sim": sim, "ratio": ratios, "met": ok}
             line.append(f"  {name} CAN {_mr(can)} sim {_mr(sim)} ratio {_mr(ratios, '{:.2f}')} "
                         f"-> {'met' if ok else 'MISSED'}")
+        if not all(whole):
+            line.append(f"  {len(rs) - sum(whole)} of {len(rs)} run(s) faulted or failed (indices below are "
+                        f"of the partial run, not compared): a miss")
         print("\n".join(line))
         for r in rs:
             cr = r["can"]
@@ -414,8 +422,9 @@ def report_compare(rows: list[dict], a: argparse.Namespace, controllers: list[st
                 fault += f" ERROR {r['error'][:300]}"
             sfault = f" (sim FAULT {r['sim']['fault']})" if r["sim"].get("fault") else ""
             sr = r["sim"]
-            print(f"    run {r['run']}: CAN Me {_f(cr['me_mm'], '{:.3f}')} mu {_f(cr['mu_mm'], '{:.3f}')}; "
-                  f"sim Me {_f(sr['me_mm'], '{:.3f}')} mu {_f(sr['mu_mm'], '{:.3f}')}{fault}{sfault}")
+            print(f"    run {r['run']}: CAN Me {_f(cr.get('me_mm'), '{:.3f}')} "
+                  f"mu {_f(cr.get('mu_mm'), '{:.3f}')}; "
+                  f"sim Me {_f(sr.get('me_mm'), '{:.3f}')} mu {_f(sr.get('mu_mm'), '{:.3f}')}{fault}{sfault}")
             if h:
                 print(f"      bad readings {h['bad_pct']:.2f} % ({h['bad_reads']}), command after SYNC "
                       f"p50/p99/max {_p(em.get('command_after_sync_us'))} us (applied "
@@ -460,6 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.runs < 1 or not (a.seconds >= 5.0):
         ap.error("--runs must be >= 1 and --seconds >= 5")
     controllers = [c.strip() for c in a.controllers.split(",") if c.strip()]
+    # SIGTERM (a timeout, a Ctrl-C'd wrapper) ends through the finally blocks: processes stopped,
+    # namespaces deleted, the JSON written with what was measured
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out: dict = {"args": vars(a)}
     try:
         if not a.no_long:
