@@ -135,6 +135,7 @@ class Loop:
             words[W.ESTOP_SEQ] = cycle.k
             words[W.ESTOP_ACK] = req
         if self._pending:
+            was = cycle.mode
             results = []
             for env in self._pending:
                 try:
@@ -144,6 +145,10 @@ class Loop:
                 if env.id:
                     results.append(("result", env.id, res))
             self._pending.clear()
+            if was == Mode.IDLE and cycle.mode == Mode.ARMED:
+                # a new closed-loop session: misses from before (the ones that tripped the last
+                # overrun, say) are not held against it, or one late cycle would trip it again
+                self._miss_at.fill(-(1 << 62))
             # what the commands did, before their answers: a caller that reads the status or the
             # events after its answer sees the change
             for e in cycle.events:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hsa_rig import protocol as P
 from hsa_rig.protocol.fields import FIELD_INDEX
-from hsa_rig.target.commands import Arm, Estop, Event, Result, SetGains, Start
+from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, Start
 from hsa_rig.target.cycle import Mode
 from hsa_rig.target.shm import Layout, Shm, W
 from hsa_rig.target.telemetry import Publisher, batch_payload
@@ -212,6 +212,16 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
         slow["n"] = 40
         assert h.wait(lambda: h.cycle.mode == Mode.FAULT)
         assert h.cycle.fault == "overrun" and h.hal.u == 0.0
+        # reset and arm again: the storm that tripped it is not held against the new session
+        assert h.wait(lambda: slow["n"] == 0)
+        assert h.link.call(Reset()).ok
+        assert h.link.call(Arm()).ok
+        slow["n"] = 1
+        assert h.wait(lambda: slow["n"] == 0)
+        time.sleep(0.05)
+        assert h.cycle.mode == Mode.ARMED, (h.cycle.fault, h.cycle.fault_detail)
+        slow["n"] = 40
+        assert h.wait(lambda: h.cycle.mode == Mode.FAULT)
         time.sleep(0.02)
         shm = h.link.shm
         b, _, _ = shm.read_rows(max(0, int(shm.words[W.TEL_HEAD]) - 5))
