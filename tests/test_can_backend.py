@@ -18,11 +18,12 @@ import uuid
 import can
 import numpy as np
 import pytest
+from canvirtual import VirtualCanRig  # tests/canvirtual.py
 from hsa_rig.drivers.can import codec as C
 from hsa_rig.drivers.can.backend import CanBackend
 from hsa_rig.drivers.can.codec import RigCodec
 from hsa_rig.drivers.config import ConfigError, load_rig, load_toml, resolve_preset, rig_from_dict
-from hsa_rig.drivers.hal import HAL, HALError
+from hsa_rig.drivers.hal import HAL, HALError, VirtualClock
 from hsa_rig.target.control import make_controller
 from hsa_rig.target.control.trajectory import load_trajectory
 from hsa_rig.target.cycle import Cycle, Mode
@@ -195,6 +196,63 @@ def test_hal_errors(rig_node) -> None:
         be.read(0.1)
 
 
+class _SteppingClock:
+    """A clock that moves 50 ms at every look: from SYNC to the first look the deadline has passed."""
+
+    def __init__(self) -> None:
+        self.t, self.calls = 50.0, 0
+
+    def now(self) -> float:
+        self.calls += 1
+        self.t += 0.05
+        return self.t
+
+
+def test_deadline_and_heartbeat_are_on_the_configured_clock(rig_node) -> None:
+    """The frame deadline and the D/A heartbeat timeout are measured on the clock given to
+    configure, not on the machine's: on a clock that is 50 ms on at its first look after SYNC, the
+    answers of a node that replies at once are missing at the 40 ms deadline (and late at the
+    next SYNC); a heartbeat 4 periods old on that clock is lost without any real time passing."""
+    rig, node, be = rig_node
+    clock = _SteppingClock()
+    be.configure(clock)
+    r = be.read(0.0)
+    assert not r.ok and "missing at the 40000 us deadline" in r.fault
+    assert clock.calls == 2 and be.stats.extra["missing"] == 2
+    time.sleep(0.05)  # the answers are on the bus now
+    vc = VirtualClock(100.0)
+    be.configure(vc)
+    node.script = node.good
+    c = node.codec
+    node.send(c.hb_id["valve"], c.encode_heartbeat("valve", applied=0.0))
+    assert be.read(0.05).ok and be.stats.extra["heartbeats"]["valve"] == C.NMT_OPERATIONAL
+    vc.advance(4 * 0.05 - 1e-3)  # just inside 4 heartbeat periods on the backend's clock
+    assert be.read(0.1).ok
+    vc.advance(2e-3)
+    with pytest.raises(HALError, match="heartbeat lost for 201 ms"):
+        be.read(0.15)
+
+
+def test_activate_refused_by_a_stopped_da_node(rig_node) -> None:
+    """activate (on arm) refuses while the D/A heartbeat reports it not operational; once it is,
+    commands go out in mode ClosedLoop from the first write on, 0 V included; deactivate -> Null."""
+    rig, node, be = rig_node
+    c = node.codec
+    node.send(c.hb_id["valve"], c.encode_heartbeat("valve", C.NMT_STOPPED))
+    be.read(0.0)
+    with pytest.raises(HALError, match="D/A node is not operational"):
+        be.activate()
+    node.send(c.hb_id["valve"], c.encode_heartbeat("valve", C.NMT_OPERATIONAL))
+    be.read(0.05)
+    be.activate()
+    be.write(0.0, 0.05)
+    be.deactivate()
+    be.write(0.0, 0.05)
+    time.sleep(0.1)
+    assert [(cm.u, cm.mode) for cm in node.commands] == [
+        (0.0, C.MODE_CLOSED_LOOP), (0.0, C.MODE_NULL), (0.0, C.MODE_NULL)]
+
+
 def test_bus_off_error_frame(rig_node) -> None:
     rig, node, be = rig_node
     node.script = lambda s: []
@@ -269,49 +327,33 @@ def _run_experiment(hal, rig, step_hook=None) -> np.ndarray:
 
 def test_can_path_in_virtual_time_matches_sim() -> None:
     """The whole CAN path (SYNC, codec, 1 um / 10 kPa / 1 mV frames, counters and CRC, the backend's
-    checks, the emulator's plant, sensor model and D/A) on a clock the test owns: each SYNC reaches
-    the emulator at the cycle's time and each command at the same instant (no transport delay, no
-    jitter, no missed frame). The indices then equal the sim backend's (same rig, gains, trajectory,
-    seed) within 10 %; the remaining difference is the 1 mV command LSB (the sim's D/A has 0.3 mV).
-    What real time adds on top (transport delay, loop jitter, missed frames) is measured by
-    tests/integration/test_can_e2e.py and bench/bench_can.py."""
-    from hsa_rig.drivers.can.bus import parse_can_config
-    from hsa_rig.drivers.can.emulator import Emulator
+    checks, the emulator's plant, sensor model and D/A) on a clock the test owns (tests/canvirtual.py:
+    a VirtualClock given to the backend with ``configure``, the emulator handling each frame at that
+    clock's time): no transport delay, no jitter, no missed frame, and no dependence on machine load.
+    The indices then equal the sim backend's (same rig, gains, trajectory, seed) within 10 %; the
+    remaining difference is the 1 mV command LSB (the sim's D/A has 0.3 mV). What real time adds on
+    top (transport delay, loop jitter, missed frames) is measured by tests/integration/test_can_e2e.py
+    and bench/bench_can.py."""
     from hsa_rig.drivers.sim.backend import SimBackend
 
     # no transport delay on this clock: compare with the sim backend without its command_delay
     bench = load_rig("bench")
     rig = dataclasses.replace(bench, valve=dataclasses.replace(bench.valve, command_delay=0.0))
     sim = _run_experiment(SimBackend(rig, seed=0), rig, lambda c: c.step())
-    ch = f"det-{uuid.uuid4().hex[:8]}"
-    cfg = parse_can_config({"interface": "virtual", "channel": ch, "deadline": "0.9 ms"}, period=rig.dt)
-    emu = Emulator(rig, cfg, seed=0, actuation="arrival")
-    be = CanBackend(rig, cfg)
-    clock = [1000.0]
-    send = be.bus.send
-
-    def send_and_deliver(msg, timeout=None):
-        send(msg, timeout)
-        if msg.arbitration_id == C.SYNC_ID:
-            emu.on_sync(msg.data[0], clock[0])
-        elif msg.arbitration_id == emu.codec.cmd_id:
-            emu.on_command(bytes(msg.data), clock[0])
-
-    be.bus.send = send_and_deliver
+    vr = VirtualCanRig(rig, seed=0, clock=VirtualClock(1000.0))
+    be = vr.backend
 
     def step(c):
         c.step()
-        clock[0] += rig.dt
-        while emu.bus.recv(0) is not None:  # the emulator's own frames, echoed by the virtual bus
-            pass
+        vr.clock.set(1000.0 + c.t)
 
     try:
         can_e = _run_experiment(be, rig, step)
     finally:
-        be.close()
-        emu.bus.shutdown()
+        vr.close()
     for name, f in (("Me", lambda e: np.max(np.abs(e))), ("mu_e", lambda e: np.mean(np.abs(e))),
                     ("sigma_e", np.std)):
         a, b = f(can_e), f(sim)
         assert abs(a - b) <= 0.10 * b, f"{name}: CAN {a * 1e3:.4f} mm vs sim {b * 1e3:.4f} mm"
-    assert be.stats.extra["frames"] > 2 * 2000
+    x = be.stats.extra
+    assert be.stats.bad_reads == 0 and x["missing"] == 0 and x["frames"] == 2 * be.stats.reads > 2 * 2000

@@ -8,16 +8,23 @@ and configs/rig.dbc.
 One control cycle (drivers/hal.py contract):
 
 1. ``read(t)`` sends SYNC with the next counter (mod 256), then collects the position and pressure
-   TPDOs that answer *this* SYNC until ``deadline`` after it (default 500 us, inside the 1 ms cycle;
-   bench/bench_can.py measures the latency it has to cover).
+   TPDOs that answer *this* SYNC until ``deadline`` after it on the backend's clock (default 500 us,
+   inside the 1 ms cycle; bench/bench_can.py measures the latency it has to cover). The clock is
+   the one given to ``configure`` (drivers/hal.py): real time on the target, a test's
+   VirtualClock in tests/test_can_backend.py, so a test that owns the clock does not depend on load.
    The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
    of this cycle, a rolling counter that moved, A/D status ok and values inside the rig's converter
    ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.
-2. ``write(u, t)`` applies :func:`drivers.hal.safe_command` (non-finite -> 0 V, clamp to +-u_max),
-   quantises to the frame's 1 mV and sends the valve command (RPDO1 of the D/A node) carrying this
-   cycle's SYNC counter. Returns the voltage sent.
+2. ``write(u, t)`` (HALBase has applied :func:`drivers.hal.safe_command`: non-finite -> 0 V, clamp
+   to +-u_max, and quantised to the 1 mV the frame carries) sends the valve command (RPDO1 of the D/A
+   node) carrying this cycle's SYNC counter. Returns the voltage sent.
 3. ``advance(dt)``: nothing; real time passes on its own. ``null()`` sends a 0 V command (mode Null)
    at once.
+
+Lifecycle: ``activate`` (on arm) puts the D/A into mode ClosedLoop from the next write on, refused
+when its heartbeat reports it not operational; ``deactivate`` (disarm, trip) sends 0 V mode Null,
+and writes of exactly 0 V keep mode Null until the next ``activate`` (without ``activate`` the first
+non-zero write switches to ClosedLoop); ``close`` nulls and shuts the bus down.
 
 Faults. A bad reading is not a fault by itself: the safety layer (target/safety.py) trips
 ``stale_sensor`` after ``rig.loop.stale_max`` bad readings in a row (5 on the bench and paper rigs),
@@ -39,7 +46,6 @@ and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 6553
 from __future__ import annotations
 
 import contextlib
-import time
 from array import array
 
 import can
@@ -48,6 +54,7 @@ from hsa_rig.drivers.can.codec import (
     EMCY_NO_ERROR,
     MODE_CLOSED_LOOP,
     MODE_NULL,
+    NMT_OPERATIONAL,
     STATUS_OK,
     VOLTAGE_LSB,
     FrameError,
@@ -55,7 +62,7 @@ from hsa_rig.drivers.can.codec import (
     Sample,
 )
 from hsa_rig.drivers.config import RigConfig
-from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+from hsa_rig.drivers.hal import ChannelSpec, HALBase, HALError, HALStats, Reading
 
 # socketcan error-frame classes (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x40
@@ -71,10 +78,15 @@ class CanStats(HALStats):
 
     __slots__ = ("latency", "n_latency")
 
-    def __init__(self) -> None:
+    def __init__(self, deadline: float = 1e-3) -> None:
         super().__init__()
         self.latency = array("d", bytes(8 * LATENCY_RING))
         self.n_latency = 0
+
+    def record(self, x: float) -> None:
+        """One good reading's SYNC-to-last-frame latency, s."""
+        self.latency[self.n_latency % LATENCY_RING] = x
+        self.n_latency += 1
 
     def latencies(self) -> list[float]:
         """The recorded latencies (s), oldest first (at most the last 65536)."""
@@ -96,11 +108,16 @@ class CanStats(HALStats):
         return d
 
 
-class CanBackend:
+class CanBackend(HALBase):
     """HAL over CAN. ``can_cfg`` is the raw ``[can]`` table (with command-line overrides applied) or
-    a parsed :class:`CanConfig`. Opening the bus fails with HALError naming the bus."""
+    a parsed :class:`CanConfig`. Opening the bus fails with HALError naming the bus. ``bus``: an
+    already open python-can bus to use instead of opening ``can_cfg``'s (a test's in-process bus);
+    it is shut down by :meth:`close` all the same."""
 
-    def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None) -> None:
+    kind = "CAN"
+
+    def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None, *,
+                 bus: can.BusABC | None = None) -> None:
         self.rig = rig
         self.cfg = (can_cfg if isinstance(can_cfg, CanConfig)
                     else parse_can_config(can_cfg, f"{rig.source or rig.name}: [can]", period=rig.dt))
@@ -111,7 +128,7 @@ class CanBackend:
         self.position = ChannelSpec("position", "m", -s.position_range, s.position_range, 1e-6)
         self.p_load = ChannelSpec("p_load", "Pa", -s.pressure_range, s.pressure_range, 1e4)
         self.p_supply = ChannelSpec("p_supply", "Pa", 0.0, s.pressure_range, 1e4)
-        self.stats = CanStats()
+        super().__init__(CanStats(self.cfg.deadline))
         self.stats.extra.update(
             interface=self.cfg.interface, channel=self.cfg.channel, deadline_us=self.cfg.deadline * 1e6,
             frames=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
@@ -120,7 +137,8 @@ class CanBackend:
         self._x = self.stats.extra
         self.deadline = self.cfg.deadline
         self._ids = {c.pos_id: 0, c.pres_id: 1}
-        self.bus = open_bus(self.cfg, [c.pos_id, c.pres_id, *c.hb_ids, *c.emcy_ids], "CAN backend")
+        self.bus = bus if bus is not None else open_bus(
+            self.cfg, [c.pos_id, c.pres_id, *c.hb_ids, *c.emcy_ids], "CAN backend")
         self._sync = 0
         self._cmd_counter = 0
         self._last_counter = [-1, -1]
@@ -131,9 +149,8 @@ class CanBackend:
         self._good = [0.0, 0.0, 0.0]  # last good y, p_L, p_s
         self._nulled = True
         self._err_times: list[float] = []
-        self._hb_seen: float | None = None  # perf_counter of the last D/A heartbeat
+        self._hb_seen: float | None = None  # clock time of the last D/A heartbeat
         self._hb_timeout = 4.0 * self.cfg.heartbeat_period
-        self._closed = False
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -249,11 +266,8 @@ class CanBackend:
 
     # --- HAL -------------------------------------------------------------------------------------
 
-    def read(self, t: float) -> Reading:
-        if self._closed:
-            raise HALError("CAN backend is closed")
+    def _read(self, t: float) -> Reading:
         st = self.stats
-        st.reads += 1
         s = self._sync = (self._sync + 1) & 0xFF
         old = (s - _LATE_WINDOW) & 0xFF
         for pend in self._pending:
@@ -263,7 +277,7 @@ class CanBackend:
         fresh[0] = fresh[1] = None
         why = self._why
         why[0] = why[1] = None
-        now = time.perf_counter
+        now = self.clock.now
         t_sync = now()
         self._send(self.codec.sync_id, self.codec.encode_sync(s), "SYNC")
         end = t_sync + self.deadline
@@ -283,12 +297,10 @@ class CanBackend:
         g = self._good
         p, q = fresh
         if p is not None and q is not None:
-            st.latency[st.n_latency % LATENCY_RING] = t_last - t_sync
-            st.n_latency += 1
+            st.record(t_last - t_sync)
             g[0] = p.values[0]
             g[1], g[2] = q.values
             return Reading(t, g[0], g[1], g[2])
-        st.bad_reads += 1
         reasons = []
         for k, name in ((0, "position"), (1, "pressure")):
             if fresh[k] is None:
@@ -301,15 +313,10 @@ class CanBackend:
             g[1], g[2] = q.values
         return Reading(t, g[0], g[1], g[2], ok=False, fault="; ".join(reasons))
 
-    def write(self, u: float, t: float) -> float:
-        if self._closed:
-            raise HALError("CAN backend is closed")
-        spec = self.valve
-        c = safe_command(u, spec, self.stats)
-        c = spec.clamp(round(c / VOLTAGE_LSB) * VOLTAGE_LSB)
+    def _write(self, u: float, t: float) -> float:
+        c = self.valve.clamp(round(u / VOLTAGE_LSB) * VOLTAGE_LSB)  # the frame's LSB (a no-op at 1 mV)
         if c != 0.0:
             self._nulled = False
-        self.stats.writes += 1
         self._send_command(c, MODE_NULL if self._nulled else MODE_CLOSED_LOOP)
         return c
 
@@ -318,36 +325,22 @@ class CanBackend:
         self._send(self.codec.cmd_id, self.codec.encode_command(u, self._sync, mode, self._cmd_counter),
                    "valve command")
 
-    def advance(self, dt: float) -> None:
-        return None
+    def _null(self) -> None:
+        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null until activate.
 
-    def null(self) -> None:
-        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null.
-
-        Never raises: it is what the cycle calls while tripping a fault, including the fault of a
-        bus that is gone. A failed send is counted (``null_failed``, ``last_error``); the D/A node
-        then goes to 0 V by itself when its command timeout expires."""
+        HALBase.null never raises: a failed send is counted (``null_failed``, ``last_error``); the
+        D/A node then goes to 0 V by itself when its command timeout expires."""
         self._nulled = True
-        if self._closed:
-            return
-        try:
-            self._send_command(0.0, MODE_NULL)
-        except HALError as exc:
-            self._x["null_failed"] = self._x.get("null_failed", 0) + 1
-            self._x["last_error"] = str(exc)
+        self._send_command(0.0, MODE_NULL)
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        with contextlib.suppress(HALError):
-            self.null()
-        self._closed = True
+    def _activate(self) -> None:
+        """Closed-loop mode from the next write on, 0 V included. Refused (HALError) when the D/A
+        node's heartbeat says it is not operational (stopped, pre-operational, booting)."""
+        st = self._x["heartbeats"]["valve"]
+        if st is not None and st != NMT_OPERATIONAL:
+            raise HALError(f"CAN {self.cfg.label}: D/A node is not operational (NMT state 0x{st:02X})")
+        self._nulled = False
+
+    def _close(self) -> None:
         with contextlib.suppress(can.CanError, OSError):
             self.bus.shutdown()
-
-    def __enter__(self) -> CanBackend:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
