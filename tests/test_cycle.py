@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.sim.backend import SimBackend
+from hsa_rig.drivers.testing import FaultyHAL
 from hsa_rig.target.control import load_gains, make_controller
 from hsa_rig.target.control.trajectory import Sine
 from hsa_rig.target.cycle import Cycle, Landing, Mode, StateError
@@ -65,24 +66,6 @@ def test_run_end_and_stop_land_without_velocity_jump() -> None:
     assert abs(np.diff(xd)[-1]) < 1e-12
 
 
-class _DroppingBackend(SimBackend):
-    """The sim backend with every n-th A/D sample lost (as a late CAN frame is): ok=False, values
-    stale. The plant itself runs on."""
-
-    def __init__(self, rig, n: int) -> None:
-        super().__init__(rig, seed=0)
-        self.n, self.k, self.held = n, 0, None
-
-    def read(self, t):
-        r = super().read(t)
-        self.k += 1
-        if self.held is not None and self.k % self.n == 0:
-            h = self.held
-            return type(r)(t, h.position, h.p_load, h.p_supply, ok=False, fault="frame missing")
-        self.held = r
-        return r
-
-
 @pytest.mark.parametrize("n", [100, 20])
 def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
     """A lost sample makes the ESO predict (Measurement.fresh = False) instead of correcting with
@@ -102,11 +85,11 @@ def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
         assert c.fault is None
         e = np.array(e[300:])
         lost = int(np.isnan(e).sum())  # a lost sample has no measured error
-        assert lost == (len(e) // n if isinstance(hal, _DroppingBackend) else 0), lost
+        assert lost == (len(e) // n if isinstance(hal, FaultyHAL) else 0), lost
         return float(np.nanmax(np.abs(e)))
 
     clean = run(SimBackend(rig, seed=0))
-    lossy = run(_DroppingBackend(rig, n))
+    lossy = run(FaultyHAL(SimBackend(rig, seed=0), drop_every=n))  # every n-th sample lost, plant runs on
     assert lossy < 3 * clean + 0.2e-3, (clean, lossy)
 
 
