@@ -357,3 +357,32 @@ def test_can_path_in_virtual_time_matches_sim() -> None:
         assert abs(a - b) <= 0.10 * b, f"{name}: CAN {a * 1e3:.4f} mm vs sim {b * 1e3:.4f} mm"
     x = be.stats.extra
     assert be.stats.bad_reads == 0 and x["missing"] == 0 and x["frames"] == 2 * be.stats.reads > 2 * 2000
+
+
+def test_latency_percentiles_from_the_histogram_match_a_sort() -> None:
+    """CanStats keeps a 1 us histogram of the last LATENCY_RING latencies (O(1) per reading); its
+    p50/p99 are the upper edge of the bin (within 1 us above the sorted order statistic), the max
+    and any percentile beyond the deadline (overflow bin) exact, and old values leave the window."""
+    from hsa_rig.drivers.can.backend import LATENCY_RING, CanStats
+
+    st = CanStats(500e-6)
+    assert st.as_dict()["latency_us"] == {"n": 0, "p50": None, "p99": None, "max": None}
+    rng = np.random.default_rng(3)
+    first = rng.uniform(600e-6, 900e-6, LATENCY_RING)  # all beyond the deadline: overflow bin only
+    for x in first.tolist():
+        st.record(x)
+    d = st.as_dict()["latency_us"]
+    s = np.sort(first) * 1e6
+    assert d == {"n": LATENCY_RING, "p50": s[LATENCY_RING // 2], "p99": s[int(LATENCY_RING * 0.99)],
+                 "max": s[-1]}
+    second = rng.lognormal(np.log(150e-6), 0.4, LATENCY_RING + 123)  # overwrites all of ``first``
+    second[::500] = 0.75e-3  # 0.2 % beyond the deadline
+    for x in second.tolist():
+        st.record(x)
+    win = np.sort(second[-LATENCY_RING:]) * 1e6
+    d = st.as_dict()["latency_us"]
+    assert d["n"] == LATENCY_RING and d["max"] == win[-1]
+    assert int(np.frombuffer(st.counts, dtype=np.int64).sum()) == LATENCY_RING
+    for k, i in (("p50", LATENCY_RING // 2), ("p99", int(LATENCY_RING * 0.99))):
+        assert win[i] <= d[k] <= win[i] + 1.0, (k, d[k], win[i])
+    assert sorted(st.latencies()) == sorted(second[-LATENCY_RING:].tolist())

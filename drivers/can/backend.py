@@ -40,15 +40,18 @@ after their deadline, a subset of missing), ``out_of_sequence`` (SYNC echo of no
 repeated rolling counter: duplicated or frozen frames), ``out_of_range`` (A/D status not ok or value
 outside the converter range), ``malformed`` (wrong length or CRC), ``bus_errors`` (error frames),
 ``emcy``, ``last_emcy``, ``da_applied`` (the voltage the D/A reports applying, from its heartbeat),
-and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 65536 cycles.
+and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 65536 good readings
+(:class:`CanStats`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 from array import array
 
 import can
+import numpy as np
 from hsa_rig.drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
 from hsa_rig.drivers.can.codec import (
     EMCY_NO_ERROR,
@@ -74,18 +77,36 @@ _SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is
 
 
 class CanStats(HALStats):
-    """HALStats whose dict adds the SYNC-to-last-frame latency percentiles (us)."""
+    """HALStats whose dict adds the SYNC-to-last-frame latency percentiles (us) of the last
+    LATENCY_RING good readings.
 
-    __slots__ = ("latency", "n_latency")
+    :meth:`record` is O(1) per reading: the value goes into a ring and its 1 us bin (0 .. deadline,
+    plus one overflow bin) into a histogram, the value it overwrites leaves its bin. A status query
+    (:meth:`as_dict`) then reads percentiles off the cumulative counts of ~500 bins (numpy) instead
+    of sorting 65536 values under the GIL beside the loop (bench/bench_can_stats.py measures both).
+    p50 and p99 are the upper edge of their bin (1 us resolution, rounded up, capped at the max);
+    a percentile in the overflow bin and the max are exact."""
+
+    __slots__ = ("latency", "n_latency", "counts", "_top")
 
     def __init__(self, deadline: float = 1e-3) -> None:
         super().__init__()
         self.latency = array("d", bytes(8 * LATENCY_RING))
         self.n_latency = 0
+        self._top = max(1, math.ceil(deadline * 1e6))  # the overflow bin: >= deadline (whole us)
+        self.counts = array("q", bytes(8 * (self._top + 1)))
 
     def record(self, x: float) -> None:
         """One good reading's SYNC-to-last-frame latency, s."""
-        self.latency[self.n_latency % LATENCY_RING] = x
+        i = self.n_latency & (LATENCY_RING - 1)
+        top = self._top
+        c = self.counts
+        if self.n_latency >= LATENCY_RING:
+            b = int(self.latency[i] * 1e6)
+            c[top if b > top else b if b > 0 else 0] -= 1
+        self.latency[i] = x
+        b = int(x * 1e6)
+        c[top if b > top else b if b > 0 else 0] += 1
         self.n_latency += 1
 
     def latencies(self) -> list[float]:
@@ -96,15 +117,34 @@ class CanStats(HALStats):
         k = n % LATENCY_RING
         return (self.latency[k:] + self.latency[:k]).tolist()
 
+    def percentiles_us(self) -> dict:
+        """{"n", "p50", "p99", "max"} over the window, us (None when empty)."""
+        counts = np.frombuffer(self.counts, dtype=np.int64)
+        cum = np.cumsum(counts)
+        n = int(cum[-1])  # from the counts themselves: consistent even if the loop records meanwhile
+        if n <= 0:
+            return {"n": 0, "p50": None, "p99": None, "max": None}
+        vals = np.frombuffer(self.latency, dtype=np.float64)[: min(self.n_latency, LATENCY_RING)]
+        top = self._top
+        over = None
+        if counts[top] > 0:
+            over = np.sort(vals[vals >= top * 1e-6]) * 1e6  # the few beyond the deadline, exact
+            mx = float(over[-1]) if len(over) else float(top)
+        else:
+            mx = float(np.max(vals)) * 1e6 if len(vals) else 0.0
+
+        def at(rank: int) -> float:
+            b = int(np.searchsorted(cum, rank, side="right"))
+            if b < top:
+                return min(float(b + 1), mx)
+            j = rank - (int(cum[top - 1]) if top > 0 else 0)
+            return float(over[min(max(j, 0), len(over) - 1)]) if over is not None and len(over) else mx
+
+        return {"n": n, "p50": at(n // 2), "p99": at(min(n - 1, int(n * 0.99))), "max": mx}
+
     def as_dict(self) -> dict:
         d = super().as_dict()
-        lat = sorted(self.latencies())
-        if lat:
-            n = len(lat)
-            d["latency_us"] = {"n": n, "p50": lat[n // 2] * 1e6, "p99": lat[min(n - 1, int(n * 0.99))] * 1e6,
-                               "max": lat[-1] * 1e6}
-        else:
-            d["latency_us"] = {"n": 0, "p50": None, "p99": None, "max": None}
+        d["latency_us"] = self.percentiles_us()
         return d
 
 
