@@ -37,6 +37,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from enum import Enum
+from math import isfinite as _isfinite
 from typing import Protocol, runtime_checkable
 
 
@@ -236,6 +237,7 @@ class HALBase:
         self.stats = stats if stats is not None else HALStats()
         self.clock: Clock = MonotonicClock()
         self.state = State.INACTIVE
+        self._closed = False  # state is CLOSED (a plain bool: checked twice per cycle)
 
     # --- per cycle -------------------------------------------------------------------------------
 
@@ -243,20 +245,21 @@ class HALBase:
         return HALError(f"{self.kind} backend is closed ({what} refused)")
 
     def read(self, t: float) -> Reading:
-        if self.state is State.CLOSED:
+        if self._closed:
             raise self._closed_error("read")
         st = self.stats
         st.reads += 1
         r = self._read(t)
-        if r.ok and not r.finite():
+        if r.ok:
+            if _isfinite(r.position) and _isfinite(r.p_load) and _isfinite(r.p_supply):
+                return r
             r.ok = False
             r.fault = "a reading is not finite"
-        if not r.ok:
-            st.bad_reads += 1
+        st.bad_reads += 1
         return r
 
     def write(self, u: float, t: float) -> float:
-        if self.state is State.CLOSED:
+        if self._closed:
             raise self._closed_error("write")
         spec = self.valve
         c = safe_command(u, spec, self.stats)
@@ -267,7 +270,7 @@ class HALBase:
         return self._write(c, t)
 
     def advance(self, dt: float) -> None:
-        if self.state is State.CLOSED:
+        if self._closed:
             raise self._closed_error("advance")
         self._advance(dt)
 
@@ -325,6 +328,7 @@ class HALBase:
             return
         self.deactivate()
         self.state = State.CLOSED
+        self._closed = True
         try:
             self._close()
         except HALError as exc:
