@@ -301,12 +301,17 @@ class HALBase:
         self.clock = clock
 
     def activate(self) -> None:
-        """Enable the output stage (on arm). Idempotent; HALError if the backend refuses or is closed."""
+        """Enable the output stage (on arm). Idempotent. HALError if the backend refuses (valve nulled,
+        still INACTIVE) or is closed."""
         if self.state is State.CLOSED:
             raise self._closed_error("activate")
         if self.state is State.ACTIVE:
             return
-        self._activate()
+        try:
+            self._activate()
+        except BaseException:
+            self.null()  # a refused activate leaves the valve at null, the backend INACTIVE
+            raise
         self.state = State.ACTIVE
 
     def deactivate(self) -> None:

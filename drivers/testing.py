@@ -4,7 +4,8 @@
 runs on under the faults) and passes everything through, except what the test has armed:
 
 * lost samples: ``drop_every=n`` (every n-th reading, as a late CAN frame) or :meth:`bad_readings`
-  (the next n): ok=False, the last good values held, the plant stepped all the same;
+  (the next n): ok=False, the last good values held (NaN before the first), the plant stepped all
+  the same;
 * non-finite samples: :meth:`nonfinite_readings` (the backend marks them not ok);
 * stuck values: :meth:`stick` (readings stay ok but repeat the values of the moment: a frozen A/D
   that a plausibility check, not the frame check, has to find) until :meth:`unstick`;
@@ -98,11 +99,11 @@ class FaultyHAL(HALBase):
             self._nan -= 1
             return Reading(t, math.nan, r.p_load, r.p_supply)
         lost = self._bad > 0 or (self.drop_every is not None and self.n_reads % self.drop_every == 0)
-        h = self._held
-        if lost and h is not None:
+        if lost:
             if self._bad > 0:
                 self._bad -= 1
             self.dropped += 1
+            h = self._held or Reading(t, math.nan, math.nan, math.nan)  # nothing good to hold yet
             return Reading(t, h.position, h.p_load, h.p_supply, ok=False,
                            fault=self._bad_text or "injected: frame missing")
         if self._sticking and r.ok:

@@ -59,10 +59,11 @@ def test_lifecycle_hooks_reach_the_backend_in_order() -> None:
 
 def test_refused_activate_stays_inactive() -> None:
     f = FaultyHAL(SimBackend(RIG))
+    f.write(3.0, 0.0)
     f.fail_activate("drive did not enable")
     with pytest.raises(HALError, match="drive did not enable"):
         f.activate()
-    assert f.state is State.INACTIVE and f.inner.state is State.INACTIVE
+    assert f.state is State.INACTIVE and f.inner.state is State.INACTIVE and f.u == 0.0 and f.nulled
     f.fail_activate(None)
     f.activate()
     assert f.state is State.ACTIVE and f.inner.state is State.ACTIVE
@@ -103,6 +104,17 @@ def test_failed_null_is_counted_never_raised() -> None:
     f.fail_null(None)
     f.null()
     assert f.nulled and f.u == 0.0
+
+
+def test_lost_reading_before_any_good_one_is_nan() -> None:
+    f = FaultyHAL(SimBackend(RIG))
+    f.bad_readings(2, "injected: node silent")
+    r = f.read(0.0)
+    assert not r.ok and r.fault == "injected: node silent" and math.isnan(r.position)
+    r = f.read(RIG.dt)
+    assert not r.ok and math.isnan(r.p_load)  # the second of the two
+    r = f.read(2 * RIG.dt)
+    assert r.ok and f.dropped == 2 and f.stats.bad_reads == 2
 
 
 def test_stuck_values_stay_ok() -> None:
