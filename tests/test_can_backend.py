@@ -16,6 +16,7 @@ import time
 import uuid
 
 import can
+import cycles
 import numpy as np
 import pytest
 from canvirtual import VirtualCanRig  # tests/canvirtual.py
@@ -234,8 +235,9 @@ def test_deadline_and_heartbeat_are_on_the_configured_clock(rig_node) -> None:
 
 
 def test_activate_refused_by_a_stopped_da_node(rig_node) -> None:
-    """activate (on arm) refuses while the D/A heartbeat reports it not operational; once it is,
-    commands go out in mode ClosedLoop from the first write on, 0 V included; deactivate -> Null."""
+    """activate (on arm) refuses while the D/A heartbeat reports it not operational, nulling the
+    valve; once it is, commands go out in mode ClosedLoop from the first write on, 0 V included;
+    deactivate -> Null, and 0 V stays Null."""
     rig, node, be = rig_node
     c = node.codec
     node.send(c.hb_id["valve"], c.encode_heartbeat("valve", C.NMT_STOPPED))
@@ -250,6 +252,7 @@ def test_activate_refused_by_a_stopped_da_node(rig_node) -> None:
     be.write(0.0, 0.05)
     time.sleep(0.1)
     assert [(cm.u, cm.mode) for cm in node.commands] == [
+        (0.0, C.MODE_NULL),  # the refused activate nulled the valve
         (0.0, C.MODE_CLOSED_LOOP), (0.0, C.MODE_NULL), (0.0, C.MODE_NULL)]
 
 
@@ -281,7 +284,7 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     rig, node, be = rig_node
     cyc = Cycle(be, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
     cyc.step()
-    cyc.arm()
+    cycles.arm(cyc)
     for _ in range(3):
         cyc.step()
     assert cyc.mode == Mode.ARMED
@@ -295,9 +298,9 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     time.sleep(0.1)
     assert node.commands[-1].u == 0.0 and node.commands[-1].mode == C.MODE_NULL
     node.script = node.good
-    cyc.reset()
+    cycles.reset(cyc)
     cyc.step()
-    cyc.arm()
+    cycles.arm(cyc)
     cyc.step()
     assert cyc.mode == Mode.ARMED
 
@@ -305,7 +308,7 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
 def _run_experiment(hal, rig, step_hook=None) -> np.ndarray:
     """ASTSMC on exp-40mm-5hz through the real Cycle; returns the tracking error after the fade-in."""
     traj = load_trajectory("exp-40mm-5hz")
-    c = Cycle(hal, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt, fade_in=traj.fade_in)
+    c = Cycle(hal, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
     step = step_hook or (lambda: c.step())
 
     def one():
@@ -313,10 +316,10 @@ def _run_experiment(hal, rig, step_hook=None) -> np.ndarray:
 
     for _ in range(50):
         one()
-    c.arm()
+    cycles.arm(c)
     for _ in range(200):
         one()
-    c.start(traj)
+    cycles.start(c, traj)
     es = []
     while c.mode == Mode.RUNNING:
         one()

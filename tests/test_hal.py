@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import math
 
+import cycles  # tests/cycles.py
 import pytest
 from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.hal import HALError, MonotonicClock, State, VirtualClock
 from hsa_rig.drivers.sim.backend import SimBackend
 from hsa_rig.drivers.testing import FaultyHAL
+from hsa_rig.target.commands import Estop
 from hsa_rig.target.control import make_controller
 from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.safety import Safety
@@ -38,7 +40,7 @@ def test_clocks() -> None:
 def _armed(hal) -> Cycle:
     c = Cycle(hal, make_controller("pid", RIG, "bench", RIG.dt), Safety(RIG), RIG.dt)
     c.step()
-    c.arm()
+    cycles.arm(c)
     c.step()
     assert c.mode == Mode.ARMED
     return c
@@ -98,7 +100,7 @@ def test_failed_null_is_counted_never_raised() -> None:
     c = _armed(f)
     f.write(4.0, c.t)
     f.fail_null("null frame not sent")
-    c.trip("estop")  # the trip latches although the null failed
+    cycles.must(c, Estop())  # the trip latches although the null failed
     assert c.mode == Mode.FAULT and not f.nulled
     assert f.stats.extra["null_failed"] == 1 and f.stats.extra["last_error"] == "null frame not sent"
     f.fail_null(None)

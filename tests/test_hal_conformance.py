@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import cycles  # tests/cycles.py
 import pytest
 from canvirtual import VirtualCanRig  # tests/canvirtual.py
 from hsa_rig.drivers.can.emulator import Faults
@@ -26,6 +27,7 @@ from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.hal import HAL, HALBase, HALError, MonotonicClock, State, VirtualClock
 from hsa_rig.drivers.sim.backend import SimBackend
 from hsa_rig.drivers.testing import FaultyHAL
+from hsa_rig.target.commands import Estop
 from hsa_rig.target.control.base import Controller, GainSpec, Measurement, Reference
 from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.safety import Safety
@@ -84,12 +86,12 @@ class HALConformance:
     def test_null_on_trip(self, hal) -> None:
         cyc = Cycle(hal, _Constant({"u": U}, RIG.dt, RIG.valve.u_max), Safety(RIG), RIG.dt)
         cyc.step()
-        cyc.arm()
+        cycles.arm(cyc)
         for _ in range(3):
             cyc.step()
         assert cyc.mode == Mode.ARMED
         assert self.applied(hal) == pytest.approx(U, abs=self.lsb + self.tol)
-        cyc.trip("estop")
+        cycles.must(cyc, Estop("conformance"))
         assert self.applied(hal) == 0.0  # in the trip itself, not at the next cycle
         cyc.step()
         assert cyc.mode == Mode.FAULT and self.applied(hal) == 0.0

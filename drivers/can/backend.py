@@ -49,6 +49,8 @@ from __future__ import annotations
 import contextlib
 import math
 from array import array
+from collections.abc import Mapping
+from typing import Any
 
 import can
 import numpy as np
@@ -66,6 +68,7 @@ from hsa_rig.drivers.can.codec import (
 )
 from hsa_rig.drivers.config import RigConfig
 from hsa_rig.drivers.hal import ChannelSpec, HALBase, HALError, HALStats, Reading
+from hsa_rig.drivers.registry import BackendOption
 
 # socketcan error-frame classes (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x40
@@ -154,7 +157,19 @@ class CanBackend(HALBase):
     already open python-can bus to use instead of opening ``can_cfg``'s (a test's in-process bus);
     it is shut down by :meth:`close` all the same."""
 
-    kind = "CAN"
+    kind = "CAN"  # in HALBase messages
+
+    # registry declaration (drivers/registry.py): owns the rig file's [can] section; the options
+    # override its interface and channel
+    name = "can"
+    SECTION = "can"
+    OPTIONS = (BackendOption("interface", "python-can interface (e.g. socketcan, udp_multicast)"),
+               BackendOption("channel", "python-can channel (e.g. vcan0)"))
+
+    @classmethod
+    def from_config(cls, rig: RigConfig, section: Mapping[str, Any], options: Mapping[str, Any],
+                    seed: int) -> CanBackend:
+        return cls(rig, {**section, **options})
 
     def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None, *,
                  bus: can.BusABC | None = None) -> None:

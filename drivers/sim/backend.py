@@ -12,6 +12,9 @@ the D/A at 0 V through ``_null``).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from hsa_rig.drivers.config import RigConfig
 from hsa_rig.drivers.hal import ChannelSpec, HALBase, Reading
 from hsa_rig.drivers.sim.plant import Plant
@@ -25,7 +28,17 @@ class SimBackend(HALBase):
     initial piston position (m), at rest.
     """
 
-    kind = "sim"
+    # registry declaration (drivers/registry.py): the plant truth is the core [sim] section
+    name = "sim"
+    SECTION = None
+    OPTIONS = ()
+
+    @classmethod
+    def from_config(cls, rig: RigConfig, section: Mapping[str, Any], options: Mapping[str, Any],
+                    seed: int) -> SimBackend:
+        return cls(rig, seed=seed)
+
+    kind = "sim"  # in HALBase messages
 
     def __init__(self, rig: RigConfig, seed: int = 0, y0: float = 0.0) -> None:
         super().__init__()

@@ -3,6 +3,7 @@ commands, refusals with exit codes, a full experiment (run) with indices, record
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -23,6 +24,7 @@ HOST = [str(Path(sys.executable).parent / "hsa-host")]
 ROOT = Path(__file__).resolve().parents[2]
 ROW_KEYS = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error", "std_error", "std_abs_error",
             "paper"}
+PLOTS = ("run", "tracking", "error", "control", "pressure", "eso")  # host/analysis.py plot_run
 
 
 
@@ -45,13 +47,31 @@ def host(target, *args, timeout: float = 60.0, check: int | None = 0) -> subproc
     return r
 
 
-def test_help_of_every_command():
+# every command and one option its help must show (the offline ones too: their fallback when
+# host.offline fails to import has no options, so it fails here)
+HELP_SHOWS = {"status": "--json", "config": "--json", "gains": "--controller", "controller": "--gains",
+              "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
+              "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",
+              "record": "--until", "run": "--settle", "analyze": "--skip", "demo": "--out",
+              "sim": "--seed", "tune": "--budget", "check": "--trajectory"}
+
+
+def test_help_of_every_command(capsys):
+    """``--help`` of every command, in-process through the parser ``hsa-host`` runs (argparse raises
+    on a bad help string only when it formats it); the console script itself once."""
+    from hsa_rig.host.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(HELP_SHOWS)  # a new command gets a line in HELP_SHOWS
+    for cmd, option in HELP_SHOWS.items():
+        with pytest.raises(SystemExit) as exc:
+            build_parser().parse_args([cmd, "--help"])
+        out = capsys.readouterr().out
+        assert exc.value.code == 0 and out.startswith(f"usage: hsa-host {cmd} "), cmd
+        assert option in out, f"{cmd} --help does not show {option}:\n{out}"
     r = subprocess.run([*HOST, "--help"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 0 and "exit status" in r.stdout
-    for cmd in ("status", "config", "gains", "controller", "trajectory", "arm", "start", "stop", "disarm",
-                "estop", "reset", "monitor", "record", "run", "analyze", "demo"):
-        r = subprocess.run([*HOST, cmd, "--help"], capture_output=True, text=True, timeout=30)
-        assert r.returncode == 0 and "usage: hsa-host" in r.stdout, cmd
+    assert all(cmd in r.stdout for cmd in HELP_SHOWS)
 
 
 def test_unreachable_target_exit_3_one_line():
@@ -77,11 +97,11 @@ def test_commands_and_refusals(target, tmp_path):
     assert cf["backend"] == "sim"
     r = host(target, "start", check=4)  # IDLE: refused with the target's code and message
     assert "bad_state" in r.stderr and r.stderr.count("\n") == 1
-    r = host(target, "trajectory", "set", "no-such-trajectory", check=4)
-    assert "refused" in r.stderr
+    r = host(target, "trajectory", "set", "no-such-trajectory", check=2)  # bad input, found by the target
+    assert "refused" in r.stderr and "bad_value" in r.stderr
     r = host(target, "gains", "set", "k1=abc", check=2)
     assert "not a number" in r.stderr
-    r = host(target, "gains", "set", "k1=-5", check=4)
+    r = host(target, "gains", "set", "k1=-5", check=2)
     assert "bad_value" in r.stderr and "k1" in r.stderr
     g0 = json.loads(host(target, "gains", "get", "--json").stdout)
     r = json.loads(host(target, "gains", "set", f"k1={g0['gains']['k1'] * 1.01!r}", "--json").stdout)
@@ -142,7 +162,7 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     off = simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench").row()
     for k in ("max_abs_error", "mean_abs_error"):
         assert row[k] == pytest.approx(off[k], rel=0.3), (k, row[k], off[k])
-    assert {Path(p).name for p in row["plots"]} >= {"run-tracking.png", "run-error.png", "run-control.png"}
+    assert {Path(p).name for p in row["plots"]} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert all(Path(p).stat().st_size > 1000 for p in row["plots"])
     st = json.loads(host(target, "status", "--json").stdout)
     assert st["state"] == "IDLE"  # disarmed at the end: valve at null
@@ -167,7 +187,7 @@ def test_infeasible_trajectory_refused_with_numbers_then_forced(target, tmp_path
     f = tmp_path / "too-fast.toml"
     f.write_text('type = "sine"\namplitude = "130 mm"\nfrequency = "20 Hz"\nduration = "1 s"\n'
                  'fade_in = "0.25 s"\n')
-    r = host(target, "trajectory", "set", str(f), check=4)
+    r = host(target, "trajectory", "set", str(f), check=2)
     assert "infeasible" in r.stderr and any(ch.isdigit() for ch in r.stderr)
     assert "Traceback" not in r.stderr
     r = json.loads(host(target, "trajectory", "set", str(f), "--force", "--json").stdout)
@@ -228,6 +248,5 @@ def test_demo_end_to_end(tmp_path):
     assert res["controller"] == "astsmc" and res["reference"] == "exp-40mm-5hz"
     assert 0 < res["max_abs_error"] < 4e-3
     assert (out / "demo.mcap").stat().st_size > 10_000
-    assert {p.name for p in out.glob("*.png")} >= {"run-tracking.png", "run-error.png", "run-control.png",
-                                                    "run-eso.png"}
+    assert {p.name for p in out.glob("*.png")} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert "exit status 0" in r.stderr and "[mm]" in r.stderr  # the human log goes to stderr with --json
