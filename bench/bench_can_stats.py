@@ -1,17 +1,20 @@
 """Cost of a ``status`` query's CAN part: ``CanBackend.stats.as_dict()`` with a full latency window.
 
-What the target's status handler calls (target/commands.py: ``hal.stats.as_dict()``) on a real
+What the target's status costs on the CAN backend (the real-time loop's snapshot, target/loop.py,
+calls ``hal.stats.as_dict()`` every ``snapshot_every`` cycles, in the loop's own thread) on a real
 CanBackend (python-can ``virtual`` bus, no traffic) whose window holds 65536 + 1000 recorded
 SYNC-to-last-frame latencies (lognormal around 150 us, 0.5 % beyond the 500 us deadline):
 
 * ``before``: the percentiles as the backend computed them up to this change (copy the window to a
   Python list, ``sorted`` it, index p50 / p99 / max), reproduced here as :func:`sorted_percentiles`;
 * ``after``: ``CanStats.as_dict()`` (1 us histogram bins up to the deadline plus an overflow bin,
-  percentiles from cumulative counts, drivers/can/backend.py).
+  percentiles from cumulative counts, values beyond the deadline kept exactly in a FIFO;
+  drivers/can/backend.py).
 
 Each timed ``--calls`` times (default 1000) with time.perf_counter; prints median and p99 in us, and
 the per-reading cost of ``CanStats.record`` (the loop's side). Also checks both give the same p50 /
-p99 within the histogram's 1 us and the same max. Runs in ~10-30 s (the "before" sorts dominate).
+p99 within the histogram's 1 us and the same max (beyond the deadline here, so exact). Runs in
+~10-30 s (the "before" sorts dominate).
 
     .venv/bin/python bench/bench_can_stats.py [--calls 1000] [--json]
 """

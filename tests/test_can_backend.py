@@ -364,8 +364,8 @@ def test_can_path_in_virtual_time_matches_sim() -> None:
 
 def test_latency_percentiles_from_the_histogram_match_a_sort() -> None:
     """CanStats keeps a 1 us histogram of the last LATENCY_RING latencies (O(1) per reading); its
-    p50/p99 are the upper edge of the bin (within 1 us above the sorted order statistic), the max
-    and any percentile beyond the deadline (overflow bin) exact, and old values leave the window."""
+    p50/p99/max are the upper edge of the bin (within 1 us above the sorted order statistic), exact
+    beyond the deadline (overflow bin), and old values leave the window."""
     from hsa_rig.drivers.can.backend import LATENCY_RING, CanStats
 
     st = CanStats(500e-6)
@@ -389,3 +389,11 @@ def test_latency_percentiles_from_the_histogram_match_a_sort() -> None:
     for k, i in (("p50", LATENCY_RING // 2), ("p99", int(LATENCY_RING * 0.99))):
         assert win[i] <= d[k] <= win[i] + 1.0, (k, d[k], win[i])
     assert sorted(st.latencies()) == sorted(second[-LATENCY_RING:].tolist())
+    third = rng.uniform(100e-6, 400e-6, LATENCY_RING)  # nothing beyond the deadline any more
+    for x in third.tolist():
+        st.record(x)
+    win = np.sort(third) * 1e6
+    d = st.as_dict()["latency_us"]
+    assert len(st._over) == 0 and d["n"] == LATENCY_RING
+    for k, i in (("p50", LATENCY_RING // 2), ("p99", int(LATENCY_RING * 0.99)), ("max", LATENCY_RING - 1)):
+        assert win[i] <= d[k] <= win[i] + 1.0, (k, d[k], win[i])

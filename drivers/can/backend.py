@@ -49,6 +49,7 @@ from __future__ import annotations
 import contextlib
 import math
 from array import array
+from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
@@ -84,13 +85,14 @@ class CanStats(HALStats):
     LATENCY_RING good readings.
 
     :meth:`record` is O(1) per reading: the value goes into a ring and its 1 us bin (0 .. deadline,
-    plus one overflow bin) into a histogram, the value it overwrites leaves its bin. A status query
-    (:meth:`as_dict`) then reads percentiles off the cumulative counts of ~500 bins (numpy) instead
-    of sorting 65536 values under the GIL beside the loop (bench/bench_can_stats.py measures both).
-    p50 and p99 are the upper edge of their bin (1 us resolution, rounded up, capped at the max);
-    a percentile in the overflow bin and the max are exact."""
+    plus one overflow bin) into a histogram, the value it overwrites leaves its bin; values in the
+    overflow bin (beyond the deadline: rare) are also kept, in order, in a small FIFO. A status
+    query (:meth:`as_dict`, also posted by the real-time loop's snapshot, target/loop.py) then reads
+    the percentiles off the cumulative counts of ~500 bins instead of sorting 65536 values under the
+    GIL (bench/bench_can_stats.py measures both). p50, p99 and max are the upper edge of their bin
+    (1 us resolution, rounded up); in the overflow bin they are exact."""
 
-    __slots__ = ("latency", "n_latency", "counts", "_top")
+    __slots__ = ("latency", "n_latency", "counts", "_top", "_over")
 
     def __init__(self, deadline: float = 1e-3) -> None:
         super().__init__()
@@ -98,6 +100,7 @@ class CanStats(HALStats):
         self.n_latency = 0
         self._top = max(1, math.ceil(deadline * 1e6))  # the overflow bin: >= deadline (whole us)
         self.counts = array("q", bytes(8 * (self._top + 1)))
+        self._over: deque[float] = deque()  # the window's overflow values, oldest first
 
     def record(self, x: float) -> None:
         """One good reading's SYNC-to-last-frame latency, s."""
@@ -106,10 +109,18 @@ class CanStats(HALStats):
         c = self.counts
         if self.n_latency >= LATENCY_RING:
             b = int(self.latency[i] * 1e6)
-            c[top if b > top else b if b > 0 else 0] -= 1
+            if b >= top:
+                c[top] -= 1
+                self._over.popleft()  # FIFO: the oldest value in the window is the oldest overflow
+            else:
+                c[b if b > 0 else 0] -= 1
         self.latency[i] = x
         b = int(x * 1e6)
-        c[top if b > top else b if b > 0 else 0] += 1
+        if b >= top:
+            c[top] += 1
+            self._over.append(x)
+        else:
+            c[b if b > 0 else 0] += 1
         self.n_latency += 1
 
     def latencies(self) -> list[float]:
@@ -124,26 +135,19 @@ class CanStats(HALStats):
         """{"n", "p50", "p99", "max"} over the window, us (None when empty)."""
         counts = np.frombuffer(self.counts, dtype=np.int64)
         cum = np.cumsum(counts)
-        n = int(cum[-1])  # from the counts themselves: consistent even if the loop records meanwhile
+        n = int(cum[-1])
         if n <= 0:
             return {"n": 0, "p50": None, "p99": None, "max": None}
-        vals = np.frombuffer(self.latency, dtype=np.float64)[: min(self.n_latency, LATENCY_RING)]
         top = self._top
-        over = None
-        if counts[top] > 0:
-            over = np.sort(vals[vals >= top * 1e-6]) * 1e6  # the few beyond the deadline, exact
-            mx = float(over[-1]) if len(over) else float(top)
-        else:
-            mx = float(np.max(vals)) * 1e6 if len(vals) else 0.0
+        over = sorted(self._over.copy())  # copy(): atomic under the GIL, whoever records meanwhile
+        below = int(cum[top - 1])
 
         def at(rank: int) -> float:
-            b = int(np.searchsorted(cum, rank, side="right"))
-            if b < top:
-                return min(float(b + 1), mx)
-            j = rank - (int(cum[top - 1]) if top > 0 else 0)
-            return float(over[min(max(j, 0), len(over) - 1)]) if over is not None and len(over) else mx
+            if rank < below or not over:
+                return float(np.searchsorted(cum, min(rank, below - 1), side="right") + 1)
+            return over[min(rank - below, len(over) - 1)] * 1e6
 
-        return {"n": n, "p50": at(n // 2), "p99": at(min(n - 1, int(n * 0.99))), "max": mx}
+        return {"n": n, "p50": at(n // 2), "p99": at(min(n - 1, int(n * 0.99))), "max": at(n - 1)}
 
     def as_dict(self) -> dict:
         d = super().as_dict()
