@@ -8,16 +8,23 @@ and configs/rig.dbc.
 One control cycle (drivers/hal.py contract):
 
 1. ``read(t)`` sends SYNC with the next counter (mod 256), then collects the position and pressure
-   TPDOs that answer *this* SYNC until ``deadline`` after it (default 500 us, inside the 1 ms cycle;
-   bench/bench_can.py measures the latency it has to cover).
+   TPDOs that answer *this* SYNC until ``deadline`` after it on the backend's clock (default 500 us,
+   inside the 1 ms cycle; bench/bench_can.py measures the latency it has to cover). The clock is
+   the one given to ``configure`` (drivers/hal.py): real time on the target, a test's
+   VirtualClock in tests/test_can_backend.py, so a test that owns the clock does not depend on load.
    The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
    of this cycle, a rolling counter that moved, A/D status ok and values inside the rig's converter
    ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.
-2. ``write(u, t)`` applies :func:`drivers.hal.safe_command` (non-finite -> 0 V, clamp to +-u_max),
-   quantises to the frame's 1 mV and sends the valve command (RPDO1 of the D/A node) carrying this
-   cycle's SYNC counter. Returns the voltage sent.
+2. ``write(u, t)`` (HALBase has applied :func:`drivers.hal.safe_command`: non-finite -> 0 V, clamp
+   to +-u_max, and quantised to the 1 mV the frame carries) sends the valve command (RPDO1 of the D/A
+   node) carrying this cycle's SYNC counter. Returns the voltage sent.
 3. ``advance(dt)``: nothing; real time passes on its own. ``null()`` sends a 0 V command (mode Null)
    at once.
+
+Lifecycle: ``activate`` (on arm) puts the D/A into mode ClosedLoop from the next write on, refused
+when its heartbeat reports it not operational; ``deactivate`` (disarm, trip) sends 0 V mode Null,
+and writes of exactly 0 V keep mode Null until the next ``activate`` (without ``activate`` the first
+non-zero write switches to ClosedLoop); ``close`` nulls and shuts the bus down.
 
 Faults. A bad reading is not a fault by itself: the safety layer (target/safety.py) trips
 ``stale_sensor`` after ``rig.loop.stale_max`` bad readings in a row (5 on the bench and paper rigs),
@@ -33,23 +40,27 @@ after their deadline, a subset of missing), ``out_of_sequence`` (SYNC echo of no
 repeated rolling counter: duplicated or frozen frames), ``out_of_range`` (A/D status not ok or value
 outside the converter range), ``malformed`` (wrong length or CRC), ``bus_errors`` (error frames),
 ``emcy``, ``last_emcy``, ``da_applied`` (the voltage the D/A reports applying, from its heartbeat),
-and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 65536 cycles.
+and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 65536 good readings
+(:class:`CanStats`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import time
+import math
 from array import array
+from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
 import can
+import numpy as np
 from hsa_rig.drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
 from hsa_rig.drivers.can.codec import (
     EMCY_NO_ERROR,
     MODE_CLOSED_LOOP,
     MODE_NULL,
+    NMT_OPERATIONAL,
     STATUS_OK,
     VOLTAGE_LSB,
     FrameError,
@@ -57,7 +68,7 @@ from hsa_rig.drivers.can.codec import (
     Sample,
 )
 from hsa_rig.drivers.config import RigConfig
-from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+from hsa_rig.drivers.hal import ChannelSpec, HALBase, HALError, HALStats, Reading
 from hsa_rig.drivers.registry import BackendOption
 
 # socketcan error-frame classes (linux/can/error.h)
@@ -70,14 +81,47 @@ _SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is
 
 
 class CanStats(HALStats):
-    """HALStats whose dict adds the SYNC-to-last-frame latency percentiles (us)."""
+    """HALStats whose dict adds the SYNC-to-last-frame latency percentiles (us) of the last
+    LATENCY_RING good readings.
 
-    __slots__ = ("latency", "n_latency")
+    :meth:`record` is O(1) per reading: the value goes into a ring and its 1 us bin (0 .. deadline,
+    plus one overflow bin) into a histogram, the value it overwrites leaves its bin; values in the
+    overflow bin (beyond the deadline: rare) are also kept, in order, in a small FIFO. A status
+    query (:meth:`as_dict`, also posted by the real-time loop's snapshot, target/loop.py) then reads
+    the percentiles off the cumulative counts of ~500 bins instead of sorting 65536 values under the
+    GIL (bench/bench_can_stats.py measures both). p50, p99 and max are the upper edge of their bin
+    (1 us resolution, rounded up); in the overflow bin they are exact."""
 
-    def __init__(self) -> None:
+    __slots__ = ("latency", "n_latency", "counts", "_top", "_over")
+
+    def __init__(self, deadline: float = 1e-3) -> None:
         super().__init__()
         self.latency = array("d", bytes(8 * LATENCY_RING))
         self.n_latency = 0
+        self._top = max(1, math.ceil(deadline * 1e6))  # the overflow bin: >= deadline (whole us)
+        self.counts = array("q", bytes(8 * (self._top + 1)))
+        self._over: deque[float] = deque()  # the window's overflow values, oldest first
+
+    def record(self, x: float) -> None:
+        """One good reading's SYNC-to-last-frame latency, s."""
+        i = self.n_latency & (LATENCY_RING - 1)
+        top = self._top
+        c = self.counts
+        if self.n_latency >= LATENCY_RING:
+            b = int(self.latency[i] * 1e6)
+            if b >= top:
+                c[top] -= 1
+                self._over.popleft()  # FIFO: the oldest value in the window is the oldest overflow
+            else:
+                c[b if b > 0 else 0] -= 1
+        self.latency[i] = x
+        b = int(x * 1e6)
+        if b >= top:
+            c[top] += 1
+            self._over.append(x)
+        else:
+            c[b if b > 0 else 0] += 1
+        self.n_latency += 1
 
     def latencies(self) -> list[float]:
         """The recorded latencies (s), oldest first (at most the last 65536)."""
@@ -87,21 +131,37 @@ class CanStats(HALStats):
         k = n % LATENCY_RING
         return (self.latency[k:] + self.latency[:k]).tolist()
 
+    def percentiles_us(self) -> dict:
+        """{"n", "p50", "p99", "max"} over the window, us (None when empty)."""
+        counts = np.frombuffer(self.counts, dtype=np.int64)
+        cum = np.cumsum(counts)
+        n = int(cum[-1])
+        if n <= 0:
+            return {"n": 0, "p50": None, "p99": None, "max": None}
+        top = self._top
+        over = sorted(self._over.copy())  # copy(): atomic under the GIL, whoever records meanwhile
+        below = int(cum[top - 1])
+
+        def at(rank: int) -> float:
+            if rank < below or not over:
+                return float(np.searchsorted(cum, min(rank, below - 1), side="right") + 1)
+            return over[min(rank - below, len(over) - 1)] * 1e6
+
+        return {"n": n, "p50": at(n // 2), "p99": at(min(n - 1, int(n * 0.99))), "max": at(n - 1)}
+
     def as_dict(self) -> dict:
         d = super().as_dict()
-        lat = sorted(self.latencies())
-        if lat:
-            n = len(lat)
-            d["latency_us"] = {"n": n, "p50": lat[n // 2] * 1e6, "p99": lat[min(n - 1, int(n * 0.99))] * 1e6,
-                               "max": lat[-1] * 1e6}
-        else:
-            d["latency_us"] = {"n": 0, "p50": None, "p99": None, "max": None}
+        d["latency_us"] = self.percentiles_us()
         return d
 
 
-class CanBackend:
+class CanBackend(HALBase):
     """HAL over CAN. ``can_cfg`` is the raw ``[can]`` table (with command-line overrides applied) or
-    a parsed :class:`CanConfig`. Opening the bus fails with HALError naming the bus."""
+    a parsed :class:`CanConfig`. Opening the bus fails with HALError naming the bus. ``bus``: an
+    already open python-can bus to use instead of opening ``can_cfg``'s (a test's in-process bus);
+    it is shut down by :meth:`close` all the same."""
+
+    kind = "CAN"  # in HALBase messages
 
     # registry declaration (drivers/registry.py): owns the rig file's [can] section; the options
     # override its interface and channel
@@ -115,7 +175,8 @@ class CanBackend:
                     seed: int) -> CanBackend:
         return cls(rig, {**section, **options})
 
-    def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None) -> None:
+    def __init__(self, rig: RigConfig, can_cfg: dict | CanConfig | None = None, *,
+                 bus: can.BusABC | None = None) -> None:
         self.rig = rig
         self.cfg = (can_cfg if isinstance(can_cfg, CanConfig)
                     else parse_can_config(can_cfg, f"{rig.source or rig.name}: [can]", period=rig.dt))
@@ -126,7 +187,7 @@ class CanBackend:
         self.position = ChannelSpec("position", "m", -s.position_range, s.position_range, 1e-6)
         self.p_load = ChannelSpec("p_load", "Pa", -s.pressure_range, s.pressure_range, 1e4)
         self.p_supply = ChannelSpec("p_supply", "Pa", 0.0, s.pressure_range, 1e4)
-        self.stats = CanStats()
+        super().__init__(CanStats(self.cfg.deadline))
         self.stats.extra.update(
             interface=self.cfg.interface, channel=self.cfg.channel, deadline_us=self.cfg.deadline * 1e6,
             frames=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
@@ -135,7 +196,8 @@ class CanBackend:
         self._x = self.stats.extra
         self.deadline = self.cfg.deadline
         self._ids = {c.pos_id: 0, c.pres_id: 1}
-        self.bus = open_bus(self.cfg, [c.pos_id, c.pres_id, *c.hb_ids, *c.emcy_ids], "CAN backend")
+        self.bus = bus if bus is not None else open_bus(
+            self.cfg, [c.pos_id, c.pres_id, *c.hb_ids, *c.emcy_ids], "CAN backend")
         self._sync = 0
         self._cmd_counter = 0
         self._last_counter = [-1, -1]
@@ -146,9 +208,8 @@ class CanBackend:
         self._good = [0.0, 0.0, 0.0]  # last good y, p_L, p_s
         self._nulled = True
         self._err_times: list[float] = []
-        self._hb_seen: float | None = None  # perf_counter of the last D/A heartbeat
+        self._hb_seen: float | None = None  # clock time of the last D/A heartbeat
         self._hb_timeout = 4.0 * self.cfg.heartbeat_period
-        self._closed = False
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -264,11 +325,8 @@ class CanBackend:
 
     # --- HAL -------------------------------------------------------------------------------------
 
-    def read(self, t: float) -> Reading:
-        if self._closed:
-            raise HALError("CAN backend is closed")
+    def _read(self, t: float) -> Reading:
         st = self.stats
-        st.reads += 1
         s = self._sync = (self._sync + 1) & 0xFF
         old = (s - _LATE_WINDOW) & 0xFF
         for pend in self._pending:
@@ -278,7 +336,7 @@ class CanBackend:
         fresh[0] = fresh[1] = None
         why = self._why
         why[0] = why[1] = None
-        now = time.perf_counter
+        now = self.clock.now
         t_sync = now()
         self._send(self.codec.sync_id, self.codec.encode_sync(s), "SYNC")
         end = t_sync + self.deadline
@@ -298,12 +356,10 @@ class CanBackend:
         g = self._good
         p, q = fresh
         if p is not None and q is not None:
-            st.latency[st.n_latency % LATENCY_RING] = t_last - t_sync
-            st.n_latency += 1
+            st.record(t_last - t_sync)
             g[0] = p.values[0]
             g[1], g[2] = q.values
             return Reading(t, g[0], g[1], g[2])
-        st.bad_reads += 1
         reasons = []
         for k, name in ((0, "position"), (1, "pressure")):
             if fresh[k] is None:
@@ -316,15 +372,10 @@ class CanBackend:
             g[1], g[2] = q.values
         return Reading(t, g[0], g[1], g[2], ok=False, fault="; ".join(reasons))
 
-    def write(self, u: float, t: float) -> float:
-        if self._closed:
-            raise HALError("CAN backend is closed")
-        spec = self.valve
-        c = safe_command(u, spec, self.stats)
-        c = spec.clamp(round(c / VOLTAGE_LSB) * VOLTAGE_LSB)
+    def _write(self, u: float, t: float) -> float:
+        c = self.valve.clamp(round(u / VOLTAGE_LSB) * VOLTAGE_LSB)  # the frame's LSB (a no-op at 1 mV)
         if c != 0.0:
             self._nulled = False
-        self.stats.writes += 1
         self._send_command(c, MODE_NULL if self._nulled else MODE_CLOSED_LOOP)
         return c
 
@@ -333,36 +384,22 @@ class CanBackend:
         self._send(self.codec.cmd_id, self.codec.encode_command(u, self._sync, mode, self._cmd_counter),
                    "valve command")
 
-    def advance(self, dt: float) -> None:
-        return None
+    def _null(self) -> None:
+        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null until activate.
 
-    def null(self) -> None:
-        """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null.
-
-        Never raises: it is what the cycle calls while tripping a fault, including the fault of a
-        bus that is gone. A failed send is counted (``null_failed``, ``last_error``); the D/A node
-        then goes to 0 V by itself when its command timeout expires."""
+        HALBase.null never raises: a failed send is counted (``null_failed``, ``last_error``); the
+        D/A node then goes to 0 V by itself when its command timeout expires."""
         self._nulled = True
-        if self._closed:
-            return
-        try:
-            self._send_command(0.0, MODE_NULL)
-        except HALError as exc:
-            self._x["null_failed"] = self._x.get("null_failed", 0) + 1
-            self._x["last_error"] = str(exc)
+        self._send_command(0.0, MODE_NULL)
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        with contextlib.suppress(HALError):
-            self.null()
-        self._closed = True
+    def _activate(self) -> None:
+        """Closed-loop mode from the next write on, 0 V included. Refused (HALError) when the D/A
+        node's heartbeat says it is not operational (stopped, pre-operational, booting)."""
+        st = self._x["heartbeats"]["valve"]
+        if st is not None and st != NMT_OPERATIONAL:
+            raise HALError(f"CAN {self.cfg.label}: D/A node is not operational (NMT state 0x{st:02X})")
+        self._nulled = False
+
+    def _close(self) -> None:
         with contextlib.suppress(can.CanError, OSError):
             self.bus.shutdown()
-
-    def __enter__(self) -> CanBackend:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
