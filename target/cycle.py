@@ -214,6 +214,10 @@ class Cycle:
             why = self._hal_error or self._last.fault or "no valid reading"
             raise StateError(f"arm: no valid sensor reading in the last {self.safety.stale_max} cycles "
                              f"({why})")
+        try:
+            self.hal.activate()  # enable the output stage; a refusal leaves the valve at null
+        except HALError as exc:
+            raise StateError(f"arm: the I/O backend refused to activate: {exc}") from None
         self.controller.reset(self._good)
         self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
         self._landing = None
@@ -254,7 +258,7 @@ class Cycle:
         if self.mode == Mode.RUNNING:
             self.trajectory = None
         self.mode = Mode.IDLE
-        self.hal.null()
+        self.hal.deactivate()
         self._event("state", "IDLE")
 
     def trip(self, fault: str, detail: str = "") -> None:
@@ -265,7 +269,7 @@ class Cycle:
         self.fault = fault
         self.fault_detail = detail or FAULTS.get(fault, fault)
         self.trajectory = None
-        self.hal.null()
+        self.hal.deactivate()
         self._event("fault", f"{fault}: {self.fault_detail}", fault)
 
     def _hal_fault(self, text: str) -> None:

@@ -14,15 +14,17 @@ from collections.abc import Mapping
 from typing import Any
 
 from hsa_rig.drivers.config import ConfigError, RigConfig, parse_quantity
-from hsa_rig.drivers.hal import ChannelSpec, HALError, HALStats, Reading, safe_command
+from hsa_rig.drivers.hal import ChannelSpec, HALBase, Reading
 from hsa_rig.drivers.registry import BackendOption
 from hsa_rig.target.control.base import Controller, GainSpec, Measurement, Reference, Signal
 
 
-class LoopbackBackend:
-    """HAL over a first-order plant: ``advance(dt)`` integrates exactly with u held."""
+class LoopbackBackend(HALBase):
+    """HAL over a first-order plant: ``advance(dt)`` integrates exactly with u held. HALBase keeps
+    the shared rules (closed, clamp, non-finite, lifecycle); this class fills in its hooks."""
 
     name = "loopback"
+    kind = "loopback"
     SECTION = "loopback"
     OPTIONS = (BackendOption("tau", "time constant of the loopback plant, s", type=float, metavar="S"),)
     _KEYS = {"gain": "length", "tau": "time"}  # [loopback] key -> dimension (gain: m per V)
@@ -42,36 +44,26 @@ class LoopbackBackend:
     def __init__(self, rig: RigConfig, gain: float = 0.01, tau: float = 0.02) -> None:
         if not (gain > 0 and tau > 0):
             raise ConfigError(f"loopback: gain and tau must be > 0, got gain={gain!r} m/V, tau={tau!r} s")
+        super().__init__()
         self.gain, self.tau = float(gain), float(tau)
         s, v = rig.sensors, rig.valve
         self.valve = ChannelSpec("valve", "V", -v.u_max, v.u_max, 0.0)
         self.position = ChannelSpec("position", "m", -s.position_range, s.position_range, 0.0)
         self.p_load = ChannelSpec("p_load", "Pa", -s.pressure_range, s.pressure_range, 0.0)
         self.p_supply = ChannelSpec("p_supply", "Pa", 0.0, s.pressure_range, 0.0)
-        self.stats = HALStats()
         self.p_s = rig.plant.supply_pressure
         self.y = 0.0
         self.v = 0.0
         self.u = 0.0
-        self._closed = False
 
-    def _check(self) -> None:
-        if self._closed:
-            raise HALError("loopback backend is closed")
-
-    def read(self, t: float) -> Reading:
-        self._check()
-        self.stats.reads += 1
+    def _read(self, t: float) -> Reading:
         return Reading(t, self.y, 0.0, self.p_s)
 
-    def write(self, u: float, t: float) -> float:
-        self._check()
-        self.u = safe_command(u, self.valve, self.stats)
-        self.stats.writes += 1
-        return self.u
+    def _write(self, u: float, t: float) -> float:
+        self.u = u
+        return u
 
-    def advance(self, dt: float) -> None:
-        self._check()
+    def _advance(self, dt: float) -> None:
         target = self.gain * self.u
         y = target + (self.y - target) * math.exp(-dt / self.tau)
         self.v = (y - self.y) / dt
@@ -80,12 +72,8 @@ class LoopbackBackend:
     def truth(self) -> tuple[float, float, float, float]:
         return (self.y, self.v, math.nan, math.nan)
 
-    def null(self) -> None:
+    def _null(self) -> None:
         self.u = 0.0
-
-    def close(self) -> None:
-        self.u = 0.0
-        self._closed = True
 
 
 class PD(Controller):
