@@ -18,6 +18,7 @@ from hsa_rig import protocol as P
 from hsa_rig.protocol.fields import FIELD_INDEX
 from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, Start
 from hsa_rig.target.cycle import Mode
+from hsa_rig.target.loop import Envelope
 from hsa_rig.target.shm import Layout, Shm, W
 from hsa_rig.target.telemetry import Publisher, batch_payload
 from rtharness import Harness
@@ -239,15 +240,14 @@ def test_comms_silence_trips_comms_lost_while_armed():
         h.link._thread.join(1.0)
         time.sleep(0.3)
         assert h.cycle.mode == Mode.IDLE  # nothing to protect while IDLE
+        t0 = time.monotonic()  # the last beat: the loop may trip comms_timeout after it, not before
         h.link.shm.words[W.COMMS_BEAT] += 1
-        ok = h.link.shm.inbox.put(pickle.dumps(__import__("hsa_rig.target.loop", fromlist=["Envelope"])
-                                               .Envelope(1, Arm())))
-        assert ok and h.wait(lambda: h.cycle.mode == Mode.ARMED)
-        t0 = time.monotonic()
+        ok = h.link.shm.inbox.put(pickle.dumps(Envelope(1, Arm())))
+        assert ok and h.wait(lambda: h.cycle.mode != Mode.IDLE)
         assert h.wait(lambda: h.cycle.mode == Mode.FAULT, timeout=2.0)
         dt = time.monotonic() - t0
         assert h.cycle.fault == "comms_lost" and h.hal.u == 0.0
-        assert 0.08 < dt < 1.0, dt
+        assert 0.1 <= dt < 1.0, dt  # 100 cycles take at least 0.1 s of wall time
     finally:
         h.close()
 
