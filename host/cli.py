@@ -8,7 +8,6 @@ target's state or operator rules refuse. Errors are one line on stderr, ``hsa-ho
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import textwrap
@@ -30,7 +29,9 @@ from hsa_rig.host.client import (
     analyze_file,
     resolve_gains,
 )
+from hsa_rig.host.cliutil import CliError, print_json
 from hsa_rig.protocol.keys import DEFAULT_RIG
+from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target.control.registry import controller_names
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_UNREACHABLE, EXIT_REFUSED = 0, 1, 2, 3, 4
@@ -48,12 +49,6 @@ EPILOG = "exit status:\n" + "\n".join(textwrap.fill(v, 96, initial_indent=f"  {k
 # target refusal codes (protocol/errors.py) that mean bad input, not a refusal by state
 INPUT_ERRORS = frozenset({"bad_payload", "bad_version", "unknown_key", "bad_value", "infeasible",
                           "unknown_verb"})
-
-
-class CliError(Exception):
-    def __init__(self, message: str, code: int = 2) -> None:
-        super().__init__(message)
-        self.code = code
 
 
 def _stderr_console():
@@ -85,30 +80,9 @@ def _progress_bar(label: str):
 
 def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
     if getattr(args, "json", False):
-        print(json.dumps(obj, indent=None, default=_json_default))
+        print_json(obj)
     else:
         print(human() if callable(human) else human)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, Path):
-        return str(o)
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN/inf: replace them by null."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def _client(args) -> RigClient:
@@ -146,14 +120,14 @@ def _fmt_status(st: dict) -> str:
 def cmd_status(args) -> int:
     with _client(args) as c:
         st = c.status()
-    _out(args, _finite(st), lambda: _fmt_status(st))
+    _out(args, st, lambda: _fmt_status(st))
     return 0
 
 
 def cmd_config(args) -> int:
     with _client(args) as c:
         cf = c.config()
-    _out(args, _finite(cf), lambda: json.dumps(_finite(cf), indent=2))
+    _out(args, cf, lambda: dumps(cf, indent=2))
     return 0
 
 
@@ -214,7 +188,7 @@ def cmd_trajectory(args) -> int:
             s += "\nfeasibility: " + ", ".join(f"{k}={v}" for k, v in fe.items())
         return s
 
-    _out(args, _finite(r), human)
+    _out(args, r, human)
     return 0
 
 
@@ -263,7 +237,7 @@ def cmd_monitor(args) -> int:
         c.status()  # fail fast, with the unreachable message, before the live view starts
         res = monitor(c, duration=args.duration, console=_stderr_console() if args.json else None)
     if args.json:
-        print(json.dumps(res))
+        print_json(res)
     return 0
 
 
@@ -328,7 +302,7 @@ def cmd_run(args) -> int:
             row = c.run_experiment(args.controller, args.gains, args.trajectory, out, plot_dir=args.plot,
                                    progress=cb, force=args.force, settle=args.settle,
                                    overwrite=args.overwrite)
-    _out(args, _finite(row), lambda: _row_human(row))
+    _out(args, row, lambda: _row_human(row))
     if _faulted("run", row):
         return EXIT_FAILED
     if row.get("end") != "state":
@@ -352,7 +326,7 @@ def cmd_analyze(args) -> int:
                                                  controller=row.get("controller"), skip=row["skip_s"],
                                                  source=f"recording {Path(args.file).name}",
                                                  fault=row.get("fault"))]
-    _out(args, _finite(row), lambda: _row_human(row))
+    _out(args, row, lambda: _row_human(row))
     return EXIT_FAILED if _faulted("analyze", {**row, "file": args.file}) else EXIT_OK
 
 
@@ -369,7 +343,7 @@ def cmd_demo(args) -> int:
     with prog:
         res = run_demo(args.out, progress=cb, log=log, timeout=args.timeout)
     if args.json:
-        print(json.dumps(_finite(res), default=_json_default))
+        print_json(res)
     return 0 if res.get("end") == "state" else 1
 
 

@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import math
 import shlex
 import sys
 from pathlib import Path
 
 from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
 from hsa_rig.host.analysis import format_table, plot_comparison, plot_run
+from hsa_rig.host.cliutil import CliError, print_json
 from hsa_rig.host.extras import require_plotting
 from hsa_rig.host.sim import PAPER_TABLE2, simulate
 from hsa_rig.target.control import controller_names, load_gains
@@ -25,14 +24,6 @@ from hsa_rig.target.control.trajectory import load_trajectory
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
 TABLE2_CONTROLLERS = ("pid", "smc", "astsmc")
 TABLE2_SEED = 1  # tuning uses seeds 100..102: the evaluation sees other disturbances than training did
-
-
-class CliError(Exception):
-    """A refused request (bad input or an infeasible trajectory): printed as one line, exit code 2."""
-
-    def __init__(self, message: str, code: int = 2) -> None:
-        super().__init__(message)
-        self.code = code
 
 
 def _load(args, controller: str | None = None):
@@ -70,7 +61,7 @@ def cmd_sim(args) -> int:
     row = r.row()
     if args.json:
         row.update(samples=int(len(r.data["t"])), wall_s=r.wall_s, fault=r.fault, plots=plots)
-        print(json.dumps(row))
+        print_json(row)
     else:
         print(format_table([row], with_paper=row["paper"] is not None))
         sim_s = len(r.data["t"]) * rig.dt
@@ -111,7 +102,7 @@ def cmd_table2(args) -> int:
             plot_comparison(runs, args.plot, f"{ref}, rig {rig.name}", prefix=f"{rig.name}-{ref}",
                             skip=float(getattr(trajs[ref], "fade_in", 0.0)))
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print_json(rows, indent=1)
         return 0
     print(f"Paper Table 2 beside ours: rig {rig.name}, gains {args.gains or rig.name}, seed {args.seed}, "
           f"disturbances and mismatch as stated in {rig.source} [sim]")
@@ -157,8 +148,10 @@ def cmd_tune(args) -> int:
                            f"tuned by `{command}`\ncost (mean over {', '.join(names)} of the worst "
                            f"J = mean|e| + 0.2 max|e| over {args.seeds} seeds): "
                            f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
-    print(json.dumps(out) if args.json else
-          f"{args.controller}: J {res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm after "
+    if args.json:
+        print_json(out)
+        return 0
+    print(f"{args.controller}: J {res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm after "
           f"{res.evaluations} evaluations\n" + "\n".join(f"  {k} = {v:.6g}" for k, v in res.gains.items()))
     return 0
 
@@ -168,9 +161,7 @@ def cmd_check(args) -> int:
     traj = load_trajectory(args.trajectory)
     rep = feasibility_check(traj, rig)
     if args.json:
-        d = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)  # strict JSON: no Infinity
-             for k, v in dataclasses.asdict(rep).items()}
-        print(json.dumps(d | {"ok": rep.ok, "message": rep.message()}))
+        print_json(dataclasses.asdict(rep) | {"ok": rep.ok, "message": rep.message()})
     else:
         print(rep.message())
     return 0 if rep.ok else 2  # infeasible: exit 2, as host/cli.py's EXIT_CODES says

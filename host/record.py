@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 from hsa_rig.protocol.fields import TELEMETRY_FIELDS, describe_field
+from hsa_rig.protocol.strictjson import dumps, plain
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -115,22 +116,10 @@ def event_schema() -> dict:
 
 
 def clean(obj: Any) -> Any:
-    """JSON-safe copy: non-finite floats -> None, bytes -> hex, tuples -> lists; in a map, a key
-    whose value is None is left out (absent = null, so the schemas need no type unions)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        out = {}
-        for k, v in obj.items():
-            c = clean(v)
-            if c is not None:
-                out[str(k)] = c
-        return out
-    if isinstance(obj, list | tuple):
-        return [clean(v) for v in obj]
-    if isinstance(obj, bytes | bytearray):
-        return bytes(obj).hex()
-    return obj
+    """The MCAP JSON shape of a value: strict (protocol/strictjson.py: non-finite numbers are null,
+    numpy values plain numbers), a map key whose value is null left out (absent = null, so the
+    schemas need no type unions)."""
+    return plain(obj, drop_null=True)
 
 
 def topics(rig: str) -> dict[str, str]:
@@ -230,12 +219,12 @@ class Recorder:
         self._ch: dict[str, int] = {}
         for kind, topic, schema in channels(rig):
             sid = self._w.register_schema(name=schema["title"], encoding="jsonschema",
-                                          data=json.dumps(schema).encode())
+                                          data=dumps(schema).encode())
             self._ch[kind] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         meta = {"rig": rig, "host_version": _host_version(), "time_base": self.time_base,
                 "wall0": repr(self.wall0), "started_unix": repr(time.time())}
         for k, v in (metadata or {}).items():
-            meta[k] = v if isinstance(v, str) else json.dumps(clean(v))
+            meta[k] = v if isinstance(v, str) else dumps(clean(v))
         try:
             self._w.add_metadata("hsa-run", meta)
             self._w.flush()
@@ -295,7 +284,7 @@ class Recorder:
                 row = telemetry_row(cols, i)
                 ns = self._ns(float(tcol[i]))
                 self._w.add_message(self._ch["telemetry"], log_time=ns, publish_time=ns,
-                                    data=json.dumps(row, separators=(",", ":")).encode(), sequence=seq)
+                                    data=dumps(row, compact=True, clean=False).encode(), sequence=seq)
                 self.last_state = row["state"]
             self.samples += n
             self._maybe_flush()
@@ -309,7 +298,7 @@ class Recorder:
                 return
             try:
                 self._w.add_message(self._ch[kind], log_time=ns, publish_time=ns,
-                                    data=json.dumps(clean(msg), separators=(",", ":")).encode(),
+                                    data=dumps(clean(msg), compact=True, clean=False).encode(),
                                     sequence=int(seq) if isinstance(seq, int) else 0)
                 self._maybe_flush()
             except OSError as exc:
@@ -325,7 +314,7 @@ class Recorder:
         with self._lock:
             if not self.closed and self.error is None:
                 try:
-                    self._w.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(clean(v))
+                    self._w.add_metadata(name, {k: v if isinstance(v, str) else dumps(clean(v))
                                                 for k, v in data.items()})
                 except OSError as exc:
                     self._failed(exc)

@@ -271,22 +271,48 @@ class TelemetryBatch:
         return [dict(zip(names, vals, strict=True)) for vals in zip(*cols, strict=True)]
 
 
-def encode_telemetry(rig: str, seq0: int, columns: Mapping[str, Sequence]) -> bytes:
-    """Pack one batch. ``columns`` maps every name of TELEMETRY_FIELDS, and any extra signal column
-    (:func:`protocol.fields.is_extra_field`), to a sequence of equal length (plain lists of Python
-    floats/ints: the target converts its numpy block with ``.tolist()``)."""
-    n = len(columns["seq"])
-    cols: dict[str, list] = {}
-    extra = [f for f in columns if f not in TELEMETRY_FIELDS]
-    bad = [f for f in extra if not is_extra_field(f)]
+def encode_telemetry(rig: str, block: Any, fields: Sequence[str] | None = None) -> bytes:
+    """Pack one batch: the target's one encoder (its publisher calls it every ~10 ms).
+
+    ``block``: an ``(n, len(fields))`` float array, column ``i`` the values of ``fields[i]`` (default
+    TELEMETRY_FIELDS; the target passes its layout: the contract's columns, then any plug-in signal
+    columns, :func:`protocol.fields.is_extra_field`); one more column is the optional top-level
+    ``t_mono`` list (see the contract above). Each column goes out with one ``tolist()`` (17 us for a
+    10-row batch on the dev VM), the INT_FIELDS columns as ints. A mapping ``{name: sequence}`` (every
+    contract column, extra signal columns after them, optional ``"t_mono"``) is stacked into such a
+    block first (tests, other tools)."""
+    import numpy as np
+
+    if isinstance(block, Mapping):
+        missing = [f for f in TELEMETRY_FIELDS if f not in block]
+        if missing:
+            raise ValueError(f"telemetry columns: missing {missing[0]!r}")
+        fields = [*TELEMETRY_FIELDS, *(f for f in block if f not in TELEMETRY_FIELDS and f != "t_mono")]
+        names = [*fields, "t_mono"] if "t_mono" in block else list(fields)
+        n = len(block["seq"])
+        for f in names:
+            if len(block[f]) != n:
+                raise ValueError(f"telemetry column {f!r} has {len(block[f])} values, 'seq' has {n}")
+        block = np.array([block[f] for f in names], dtype=float).T.reshape(n, len(names))
+    else:
+        block = np.asarray(block, dtype=float)
+    fields = TELEMETRY_FIELDS if fields is None else tuple(fields)
+    bad = [f for f in fields if f not in TELEMETRY_FIELDS and not is_extra_field(f)]
     if bad:
         raise ValueError(f"telemetry column {bad[0]!r}: not a signal name")
-    for f in (*TELEMETRY_FIELDS, *extra):
-        c = columns[f]
-        if len(c) != n:
-            raise ValueError(f"telemetry column {f!r} has {len(c)} values, 'seq' has {n}")
-        cols[f] = [int(x) for x in c] if f in INT_FIELDS else [float(x) for x in c]
-    return encode({"v": SCHEMA_VERSION, "rig": rig, "seq0": int(seq0), "n": n, "fields": cols})
+    nf = len(fields)
+    if block.ndim != 2 or block.shape[1] not in (nf, nf + 1):
+        raise ValueError(f"telemetry block of shape {block.shape}: expected (n, {nf}) or (n, {nf + 1})")
+    n = block.shape[0]
+    cols: dict[str, list] = {}
+    for i, f in enumerate(fields):
+        col = block[:, i]
+        cols[f] = col.astype(np.int64).tolist() if f in INT_FIELDS else col.tolist()
+    msg: dict[str, Any] = {"v": SCHEMA_VERSION, "rig": rig, "seq0": cols["seq"][0] if n else 0, "n": n,
+                           "fields": cols}
+    if block.shape[1] == nf + 1:
+        msg["t_mono"] = block[:, nf].tolist()
+    return encode(msg)
 
 
 def decode_telemetry(payload: bytes | bytearray | memoryview | None) -> TelemetryBatch:

@@ -103,7 +103,7 @@ SCRIPT = textwrap.dedent('''
     cols = {name: [f[k] for f in full[:10]] for k, name in enumerate(layout.fields)}
     for k in ("seq", "state", "gains_version"):
         cols[k] = [int(x) for x in cols[k]]
-    b = P.decode_telemetry(P.encode_telemetry("rig1", int(cols["seq"][0]), cols))
+    b = P.decode_telemetry(P.encode_telemetry("rig1", cols))
     out["wire_e_dot"] = b.fields["e_dot"] == cols["e_dot"]
     print(json.dumps(out))
 ''')

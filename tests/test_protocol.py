@@ -191,7 +191,7 @@ def _cols(seq0: int, n: int) -> dict:
 
 
 def test_telemetry_roundtrip():
-    b = P.decode_telemetry(P.encode_telemetry("rig1", 100, _cols(100, 20)))
+    b = P.decode_telemetry(P.encode_telemetry("rig1", _cols(100, 20)))
     assert (b.rig, b.seq0, b.n) == ("rig1", 100, 20)
     assert b.fields["seq"] == list(range(100, 120))
     assert all(isinstance(x, int) for x in b.fields["state"] + b.fields["gains_version"])
@@ -203,15 +203,15 @@ def test_telemetry_roundtrip():
 def test_telemetry_carries_a_plugin_signal_column():
     """A plug-in controller's own signal is an extra float column: packed, accepted, in the rows."""
     c = _cols(0, 4) | {"e_dot": [0.0, 1.0, math.nan, 3.0]}
-    b = P.decode_telemetry(P.encode_telemetry("rig1", 0, c))
+    b = P.decode_telemetry(P.encode_telemetry("rig1", c))
     assert b.fields["e_dot"][:2] == [0.0, 1.0] and math.isnan(b.fields["e_dot"][2])
     assert list(b.rows()[3])[-1] == "e_dot" and b.rows()[3]["e_dot"] == 3.0
     with pytest.raises(ValueError, match="'u-2'"):
-        P.encode_telemetry("rig1", 0, _cols(0, 4) | {"u-2": [0.0] * 4})
+        P.encode_telemetry("rig1", _cols(0, 4) | {"u-2": [0.0] * 4})
 
 
 def test_telemetry_malformed():
-    good = P.decode(P.encode_telemetry("r", 0, _cols(0, 3)))
+    good = P.decode(P.encode_telemetry("r", _cols(0, 3)))
 
     def variant(**kw):
         m = {**good, **kw}
@@ -235,7 +235,7 @@ def test_telemetry_malformed():
                 P.decode_telemetry(p)
             assert ei.value.code == code
     with pytest.raises(ValueError):
-        P.encode_telemetry("r", 0, {**_cols(0, 3), "y": [1.0]})
+        P.encode_telemetry("r", {**_cols(0, 3), "y": [1.0]})
 
 
 def test_status_and_events():
@@ -252,3 +252,29 @@ def test_status_and_events():
         P.make_event(0, 0, "gossip", "")
     with pytest.raises(ProtocolError):
         P.decode_event(P.encode({"v": 1, "t": 0, "seq": 0, "kind": "gossip", "text": ""}))
+
+
+def test_telemetry_block_is_what_the_target_sends():
+    """The target's numpy block (seq, ..., optional t_mono column) packs to ints where the contract
+    says ints, floats elsewhere (NaN kept), t_mono at the top level; the mapping form gives the same bytes."""
+    import numpy as np
+
+    nf = len(P.TELEMETRY_FIELDS)
+    block = np.full((4, nf + 1), 0.25)
+    seq, state = P.TELEMETRY_FIELDS.index("seq"), P.TELEMETRY_FIELDS.index("state")
+    block[:, seq] = [41, 42, 43, 44]
+    block[:, state] = 2
+    block[1, P.TELEMETRY_FIELDS.index("e")] = math.nan
+    block[:, nf] = [10.0, 10.001, 10.002, 10.003]
+    raw = P.decode(P.encode_telemetry("r", block))
+    assert raw["seq0"] == 41 and raw["n"] == 4 and raw["t_mono"] == [10.0, 10.001, 10.002, 10.003]
+    assert raw["fields"]["state"] == [2, 2, 2, 2] and all(type(v) is int for v in raw["fields"]["seq"])
+    assert type(raw["fields"]["t"][0]) is float and math.isnan(raw["fields"]["e"][1])
+    b = P.decode_telemetry(P.encode_telemetry("r", block[:, :nf]))
+    assert b.seq0 == 41 and "t_mono" not in P.decode(P.encode_telemetry("r", block[:, :nf]))
+    cols = {f: block[:, i].tolist() for i, f in enumerate(P.TELEMETRY_FIELDS)}
+    cols["t_mono"] = block[:, nf].tolist()
+    assert P.encode_telemetry("r", cols) == P.encode_telemetry("r", block)
+    with pytest.raises(ValueError, match="shape"):
+        P.encode_telemetry("r", block[:, :3])
+    assert P.decode(P.encode_telemetry("r", np.zeros((0, nf))))["n"] == 0
