@@ -21,7 +21,6 @@ waited for something else).
 from __future__ import annotations
 
 import contextlib
-import csv
 import math
 import os
 import queue
@@ -105,37 +104,31 @@ def _host_id() -> str:
 
 def read_trajectory_file(path: str | Path) -> dict[str, Any]:
     """A trajectory file as request arguments: ``.toml`` -> ``{"spec": table}``, ``.csv`` ->
-    ``{"points": {"t": [s], "x": [m]}}`` (columns named ``t`` and ``x``, SI units; ``#`` comments;
-    without a header the first two columns are t and x)."""
+    ``{"points": {"t": [s], "x": [m]}}``, read by the one points reader the offline commands use
+    (target/control/trajectory.py ``read_points_csv``: header names in any order, units, line numbers
+    in errors). A TOML points table's ``file = "..."`` (relative to the TOML) is read here the same
+    way and sent as its ``t`` and ``x``: the target cannot see this machine's files."""
+    from hsa_rig.target.control.trajectory import read_points_csv
+
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"trajectory file not found: {p}")
     if p.suffix == ".toml":
         try:
             with open(p, "rb") as f:
-                return {"spec": tomllib.load(f)}
+                spec = tomllib.load(f)
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{p}: not valid TOML: {exc}") from None
+        if spec.get("type") == "points" and isinstance(spec.get("file"), str):
+            if "t" in spec or "x" in spec:
+                raise ValueError(f"{p}: file: give either file or t/x arrays, not both")
+            f = Path(spec.pop("file"))
+            t, x = read_points_csv(f if f.is_absolute() else p.parent / f)
+            spec |= {"t": t.tolist(), "x": x.tolist()}
+        return {"spec": spec}
     if p.suffix == ".csv":
-        rows = [r for r in csv.reader(line for line in p.read_text().splitlines()
-                                      if line.strip() and not line.lstrip().startswith("#"))]
-        if not rows:
-            raise ValueError(f"{p}: no rows")
-        it, ix = 0, 1
-        try:
-            float(rows[0][0])
-        except ValueError:
-            head = [h.strip() for h in rows[0]]
-            if "t" not in head or "x" not in head:
-                raise ValueError(f"{p}: header {head} needs columns 't' and 'x'") from None
-            it, ix = head.index("t"), head.index("x")
-            rows = rows[1:]
-        try:
-            t = [float(r[it]) for r in rows]
-            x = [float(r[ix]) for r in rows]
-        except (ValueError, IndexError) as exc:
-            raise ValueError(f"{p}: bad row: {exc}") from None
-        return {"points": {"t": t, "x": x}}
+        t, x = read_points_csv(p)
+        return {"points": {"t": t.tolist(), "x": x.tolist()}}
     raise ValueError(f"trajectory file {p}: use .toml (a spec) or .csv (t, x points)")
 
 

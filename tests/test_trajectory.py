@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hsa_rig.drivers.config import ConfigError
 from hsa_rig.target.control.trajectory import (
+    MAX_POINTS,
     MultiSine,
     Points,
     RampHold,
@@ -16,6 +17,7 @@ from hsa_rig.target.control.trajectory import (
     SmoothStep,
     fade_in,
     load_trajectory,
+    read_points_csv,
     smoothstep7,
     trajectory_from_dict,
 )
@@ -219,3 +221,77 @@ def test_unknown_preset_and_infinite_duration() -> None:
         load_trajectory("no-such-trajectory")
     tr = trajectory_from_dict({"type": "sine", "amplitude": 0.01, "frequency": 2.0, "duration": "inf"})
     assert tr.duration == math.inf and tr.eval(1e4).x == pytest.approx(0.0, abs=1e-9)
+
+
+# --- the points file (read_points_csv): one reader for every command ------------------------------
+
+
+def test_points_file_columns_in_any_order_and_header_units(tmp_path: Path) -> None:
+    t = [0.0, 0.25, 0.5, 1.0]
+    x = [0.0, 0.004, 0.010, 0.002]
+    files = {
+        "tx.csv": "t,x\n" + "".join(f"{a},{b}\n" for a, b in zip(t, x, strict=True)),
+        "xt.csv": "x,t\n" + "".join(f"{b},{a}\n" for a, b in zip(t, x, strict=True)),
+        "units.csv": "# exported by a person\n x_mm , t_ms \n"
+                     + "".join(f"{b * 1e3:g},{a * 1e3:g}\n" for a, b in zip(t, x, strict=True)) + "\n\n",
+        "bare.csv": "".join(f"{a},{b}\n" for a, b in zip(t, x, strict=True)),  # no header: t, x in SI
+        "um_us.csv": "t_us,x_um\n" + "".join(f"{a * 1e6:g},{b * 1e6:g}\n" for a, b in zip(t, x, strict=True)),
+    }
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+        tt, xx = read_points_csv(tmp_path / name)
+        assert tt.tolist() == pytest.approx(t, abs=1e-15), name
+        assert xx.tolist() == pytest.approx(x, abs=1e-15), name
+        tr = load_trajectory(str(tmp_path / name))
+        assert tr.duration == 1.0 and tr.eval(0.5).x == pytest.approx(0.010, abs=1e-15), name
+
+
+@pytest.mark.parametrize("text,words", [
+    ("t,x\n0,0\n\n1,0.001\n", "line 3: blank row"),
+    ("t,x\n0,0\n ,  \n1,0.001\n", "line 3: blank row"),
+    ("t,x\n0,0\n0.5,nan\n1,0\n", "line 3: x = 'nan' is not finite"),
+    ("t,x\n0,0\ninf,0\n", "line 3: t = 'inf' is not finite"),
+    ("t,x\n0,0\n# c\n0.5,zz\n", "line 4: x = 'zz' is not a number"),
+    ("t,x\n0,0\n0.5,0\n0.5,0.001\n", "line 4: t = 0.5 s is not after 0.5 s (line 3)"),
+    ("t,x\n0,0\n0.5,0\n0.4,0.001\n", "line 4: t = 0.4 s is not after 0.5 s (line 3)"),
+    ("x_mm,t_ms\n0,0\n1,0\n", "line 3: t = 0 s is not after 0 s (line 2)"),
+    ("t\n0\n1\n", "line 1: header t: missing column 'x'"),
+    ("x_mm\n0\n1\n", "line 1: header x_mm: missing column 't'"),
+    ("t,x,v\n0,0,0\n", "line 1: column 'v': unknown"),
+    ("t,x_kg\n0,0\n", "line 1: column 'x_kg': 'kg' is not a length unit"),
+    ("t,x,x_mm\n0,0,0\n", "line 1: header t,x,x_mm: column x appears twice"),
+    ("0,zz\n1,0\n", "line 1: '0,zz' is neither a header"),
+    ("t,x\n0,0\n1\n", "line 3: 1 value(s), expected 2 (t, x)"),
+    ("t,x\n0,0\n1,2,3\n", "line 3: 3 value(s), expected 2 (t, x)"),
+    ("t,x\n0,0\n", ": 1 point(s); a points trajectory needs at least 2"),
+    ("# only a comment\n", ": 0 point(s)"),
+    ("", ": 0 point(s)"),
+])
+def test_points_file_refusals_name_the_line(tmp_path: Path, text: str, words: str) -> None:
+    f = tmp_path / "bad.csv"
+    f.write_text(text)
+    for load in (read_points_csv, lambda p: load_trajectory(str(p))):
+        with pytest.raises(ConfigError) as ei:
+            load(f)
+        assert str(ei.value).startswith(str(f)) and words in str(ei.value), str(ei.value)
+
+
+def test_points_file_limit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import hsa_rig.target.control.trajectory as T
+    from hsa_rig.protocol.messages import MAX_POINTS as WIRE
+
+    assert MAX_POINTS == WIRE == 1_000_000  # a file the wire can carry
+    monkeypatch.setattr(T, "MAX_POINTS", 3)
+    f = tmp_path / "long.csv"
+    f.write_text("t,x\n" + "".join(f"{i},0\n" for i in range(3)))
+    assert read_points_csv(f)[0].size == 3
+    f.write_text("t,x\n" + "".join(f"{i},0\n" for i in range(4)))
+    with pytest.raises(ConfigError, match="line 5: more than 3 points"):
+        read_points_csv(f)
+
+
+def test_points_file_in_a_toml_reads_the_same(tmp_path: Path) -> None:
+    (tmp_path / "pts.csv").write_text("x_mm,t\n0,0\n10,0.5\n0,1\n")
+    (tmp_path / "p.toml").write_text('type = "points"\nfile = "pts.csv"\n')
+    tr = load_trajectory(str(tmp_path / "p.toml"))
+    assert tr.duration == 1.0 and tr.eval(0.5).x == pytest.approx(0.010)

@@ -7,10 +7,10 @@ Every trajectory has ``duration`` (s, ``math.inf`` for an endless one) and ``eva
 - :class:`SmoothStep`: 7th-order polynomial, C3 (velocity, acceleration, jerk zero at both ends);
 - :class:`RampHold`: piecewise-linear waypoints (ramps and holds) whose corners are smoothed by
   blending the velocity steps with the C3 smoothstep over ``corner`` seconds (x is C4);
-- :class:`Points`: samples (CSV ``t,x`` or arrays) interpolated by a CUBIC spline with zero end
-  velocity (clamped), solved by the tridiagonal (Thomas) algorithm: x, v, a are continuous, the
-  third derivative is piecewise constant and jumps at the knots (it is continuous only if the data
-  are a cubic). Outside the samples it holds the end values.
+- :class:`Points`: samples (a points file read by :func:`read_points_csv`, or arrays) interpolated
+  by a CUBIC spline with zero end velocity (clamped), solved by the tridiagonal (Thomas) algorithm:
+  x, v, a are continuous, the third derivative is piecewise constant and jumps at the knots (it is
+  continuous only if the data are a cubic). Outside the samples it holds the end values.
 
 :func:`fade_in` blends a trajectory in from a hold position with a C3 smoothstep weight, so a rig
 never starts with a velocity jump. :func:`load_trajectory` reads presets from
@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from hsa_rig.drivers.config import ConfigError, load_toml, parse_quantity, resolve_preset
+from hsa_rig.drivers.config import UNITS, ConfigError, load_toml, parse_quantity, resolve_preset
+from hsa_rig.protocol.messages import MAX_POINTS as WIRE_MAX_POINTS
 from hsa_rig.target.control.base import Reference
 
 TWO_PI = 2.0 * math.pi
@@ -240,26 +241,120 @@ class Points:
 
     @classmethod
     def from_csv(cls, path: str | os.PathLike, duration: float | None = None) -> Points:
-        """CSV with columns t, x in SI (s, m); an optional header row ``t,x`` is skipped."""
-        ts: list[float] = []
-        xs: list[float] = []
-        with open(path, newline="") as f:
-            for n, row in enumerate(csv.reader(f), start=1):
-                if not row or row[0].strip().startswith("#"):
-                    continue
-                if len(row) < 2:
-                    raise ConfigError(f"{path}: line {n}: expected 't,x', got {row!r}")
-                try:
-                    ts.append(float(row[0]))
-                    xs.append(float(row[1]))
-                except ValueError:
-                    if n == 1 and not ts:
-                        continue  # header
-                    raise ConfigError(f"{path}: line {n}: not numbers: {row!r}") from None
+        """A points file (see :func:`read_points_csv`) as a trajectory named after the file."""
+        t, x = read_points_csv(path)
         try:
-            return cls(ts, xs, duration)
-        except ValueError as exc:
+            traj = cls(t, x, duration)
+        except ValueError as exc:  # read_points_csv checked what Points checks: not reached
             raise ConfigError(f"{path}: {exc}") from None
+        traj.name = Path(path).stem
+        return traj
+
+
+# --- the points file: one reader for every command ------------------------------------------------
+
+MAX_POINTS = WIRE_MAX_POINTS  # per file: what a trajectory request can carry (protocol/messages.py)
+_COLUMN_DIMS = {"t": "time", "x": "length"}
+
+
+def _column(name: str, where: str) -> tuple[str, float]:
+    """Header cell -> (column, factor to SI): ``t`` / ``x`` (SI: s, m) or ``t_<unit>`` / ``x_<unit>``."""
+    base, _, unit = name.partition("_")
+    if base not in _COLUMN_DIMS:
+        raise ConfigError(f"{where}: column {name!r}: unknown (the columns are t and x, optionally with a "
+                          f"unit: t_ms, x_mm, ...)")
+    table = UNITS[_COLUMN_DIMS[base]]
+    if not unit:
+        return base, 1.0
+    if unit not in table:
+        raise ConfigError(f"{where}: column {name!r}: {unit!r} is not a {_COLUMN_DIMS[base]} unit "
+                          f"(use one of: {', '.join(table)})")
+    return base, table[unit]
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def read_points_csv(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a points file: ``(t, x)`` arrays in SI (s, m). The one reader of every command
+    (``hsa-host trajectory set``, ``run``, ``sim``, ``check``, ``tune``, a TOML ``file = ...``).
+
+    Format (comma-separated, UTF-8):
+
+    - lines starting with ``#`` are comments; blank lines are refused, except at the end of the file;
+    - an optional header row names the columns, in any order: ``t`` (s) and ``x`` (m), or with a unit
+      suffix from drivers/config.py's UNITS: ``t_s``, ``t_ms``, ``t_us``; ``x_m``, ``x_cm``, ``x_mm``,
+      ``x_um``. Without a header the columns are ``t, x`` in SI. No other column is accepted;
+    - every row has one value per column, finite numbers, ``t`` strictly increasing;
+    - 2 to :data:`MAX_POINTS` rows.
+
+    Every refusal is a ConfigError naming the file and the line (1-based, comments counted).
+    """
+    where = str(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{where}: cannot read: {exc}") from None
+    while lines and not lines[-1].strip():
+        lines.pop()  # trailing blank lines: the end of the file, not a blank row
+    cols: list[tuple[str, float]] | None = None
+    t = np.empty(min(len(lines), MAX_POINTS + 1))
+    x = np.empty_like(t)
+    n = 0
+    prev_line = 0
+    for lineno, row in zip(range(1, len(lines) + 1), csv.reader(lines), strict=True):
+        raw = lines[lineno - 1]
+        at = f"{where}: line {lineno}"
+        if raw.lstrip().startswith("#"):
+            continue
+        cells = [c.strip() for c in row]
+        if not raw.strip() or not any(cells):
+            raise ConfigError(f"{at}: blank row (remove it, or start it with '#')")
+        if cols is None:
+            numeric = [_is_number(c) for c in cells]
+            if any(numeric) and not all(numeric):
+                raise ConfigError(f"{at}: {raw.strip()!r} is neither a header (column names t, x) nor a row "
+                                  "of numbers")
+            if not any(numeric):  # the header
+                cols = [_column(c, at) for c in cells]
+                names = [c for c, _ in cols]
+                for c in names:
+                    if names.count(c) > 1:
+                        raise ConfigError(f"{at}: header {','.join(cells)}: column {c} appears twice")
+                for c in _COLUMN_DIMS:
+                    if c not in names:
+                        raise ConfigError(f"{at}: header {','.join(cells)}: missing column {c!r}")
+                continue
+            cols = [("t", 1.0), ("x", 1.0)]
+        if len(cells) != len(cols):
+            raise ConfigError(f"{at}: {len(cells)} value(s), expected {len(cols)} "
+                              f"({', '.join(c for c, _ in cols)})")
+        if n >= MAX_POINTS:
+            raise ConfigError(f"{at}: more than {MAX_POINTS} points (the limit of a points file)")
+        vals = {}
+        for (c, k), cell in zip(cols, cells, strict=True):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise ConfigError(f"{at}: {c} = {cell!r} is not a number") from None
+            if not math.isfinite(v):
+                raise ConfigError(f"{at}: {c} = {cell!r} is not finite")
+            vals[c] = v * k
+        if n and not vals["t"] > t[n - 1]:
+            raise ConfigError(f"{at}: t = {vals['t']:g} s is not after {t[n - 1]:g} s (line {prev_line}): "
+                              "t must increase strictly")
+        t[n], x[n] = vals["t"], vals["x"]
+        n += 1
+        prev_line = lineno
+    if n < 2:
+        raise ConfigError(f"{where}: {n} point(s); a points trajectory needs at least 2")
+    return t[:n].copy(), x[:n].copy()
 
 
 def _clamped_spline_second_derivatives(t: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -447,7 +542,8 @@ def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_di
 
 
 def load_trajectory(name_or_path: str | os.PathLike) -> Trajectory:
-    """A preset ``configs/trajectories/<name>.toml``, a TOML path, or a CSV path (``t,x`` in s, m).
+    """A preset ``configs/trajectories/<name>.toml``, a TOML path, or a points file ``.csv``
+    (:func:`read_points_csv`: header names in any order, units s and m or ``t_ms``, ``x_mm``...).
 
     TOML keys: ``type`` (sine, multisine, smoothstep, ramphold, points), ``duration`` (e.g. "2 s",
     or "inf"), ``fade_in`` (e.g. "0.25 s", exposed as ``traj.fade_in``), and per type: sine
@@ -461,8 +557,6 @@ def load_trajectory(name_or_path: str | os.PathLike) -> Trajectory:
         p = Path(s)
         if not p.is_file():
             raise ConfigError(f"trajectories: file not found: {s}")
-        traj = Points.from_csv(p)
-        traj.name = p.stem
-        return traj
+        return Points.from_csv(p)
     path = resolve_preset("trajectories", name_or_path)
     return trajectory_from_dict(load_toml(path), str(path), path.parent)

@@ -188,6 +188,50 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     assert "astsmc" in human and "[mm]" in human
 
 
+def test_points_file_columns_x_t_read_alike_by_every_command(target, tmp_path):
+    """One points reader (target/control/trajectory.py read_points_csv) behind trajectory set, sim and
+    check: a file with the columns as x,t (mm) is the same trajectory as its t,x twin (m). Before,
+    sim and check took the first column as t whatever the header said."""
+    t = np.linspace(0.0, 1.0, 101)
+    x = 0.005 * np.sin(np.pi * t) ** 2
+    tx, xt = tmp_path / "tx.csv", tmp_path / "xt.csv"
+    tx.write_text("t,x\n" + "".join(f"{a:.17g},{b:.17g}\n" for a, b in zip(t, x, strict=True)))
+    xt.write_text("x_mm,t\n" + "".join(f"{b * 1e3:.17g},{a:.17g}\n" for a, b in zip(t, x, strict=True)))
+    replies = [json.loads(host(target, "trajectory", "set", str(f), "--json").stdout) for f in (tx, xt)]
+    for r in replies:
+        assert r["trajectory"]["duration"] == pytest.approx(1.0)
+        assert r["trajectory"]["peaks"]["position"] == pytest.approx(0.005, rel=1e-3)
+    assert replies[0]["trajectory"]["peaks"] == pytest.approx(replies[1]["trajectory"]["peaks"], rel=1e-9)
+    checks = []
+    for f in (tx, xt):
+        r = subprocess.run([*HOST, "check", "--trajectory", str(f), "--json"], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0, r.stderr
+        checks.append(json.loads(r.stdout))
+    assert checks[0]["duration"] == pytest.approx(1.0) and checks[0]["ok"]
+    assert checks[0]["peak_position"] == pytest.approx(0.005, rel=1e-3)
+    assert checks[1].keys() == checks[0].keys()
+    for k, v in checks[0].items():
+        if k not in ("trajectory", "message"):  # named after the file
+            assert checks[1][k] == (pytest.approx(v, rel=1e-9) if isinstance(v, float) else v), k
+    rows = []
+    for f in (tx, xt):
+        r = subprocess.run([*HOST, "sim", "--controller", "pid", "--trajectory", str(f), "--json"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        rows.append(json.loads(r.stdout))
+    assert rows[0]["samples"] > 1000 and 0 < rows[0]["max_abs_error"] < 0.005
+    for k in ("max_abs_error", "mean_abs_error", "std_error", "samples"):
+        assert rows[1][k] == pytest.approx(rows[0][k], rel=1e-9), k
+    r = host(target, "trajectory", "set", str(_write(tmp_path / "nan.csv", "x,t\n0,0\nnan,1\n")), check=2)
+    assert r.stderr.count("\n") == 1 and "nan.csv: line 3: x = 'nan' is not finite" in r.stderr
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
 def test_infeasible_trajectory_refused_with_numbers_then_forced(target, tmp_path):
     f = tmp_path / "too-fast.toml"
     f.write_text('type = "sine"\namplitude = "130 mm"\nfrequency = "20 Hz"\nduration = "1 s"\n'
