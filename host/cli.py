@@ -31,6 +31,7 @@ from hsa_rig.host.client import (
 )
 from hsa_rig.host.cliutil import CliError, print_json
 from hsa_rig.protocol.keys import DEFAULT_RIG
+from hsa_rig.protocol.session import add_zenoh_argument
 from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target.control.registry import controller_names
 
@@ -86,7 +87,8 @@ def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
 
 
 def _client(args) -> RigClient:
-    return RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode)
+    return RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
+                     zenoh_config=args.zenoh_config or ())
 
 
 # --- commands -------------------------------------------------------------------------------------
@@ -365,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds to wait for a reply (default 3)")
     ap.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                     help="zenoh session mode (default peer: a dead target is noticed at once)")
+    add_zenoh_argument(ap)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, func: Callable, help: str, json_flag: bool = True, **kw) -> argparse.ArgumentParser:

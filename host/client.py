@@ -1,16 +1,16 @@
 """Python client of an hsa-rig target: everything the ``hsa-host`` CLI does, for scripts and notebooks.
 
->>> from host.client import RigClient
+>>> from hsa_rig.host.client import RigClient
 >>> with RigClient("tcp/127.0.0.1:7447", rig="rig1") as rig:          # doctest: +SKIP
 ...     rig.status()["state"]
 ...     result = rig.run_experiment("astsmc", "bench", "exp-40mm-5hz", "out/run.mcap", plot_dir="out")
 ...     result["max_abs_error"]
 
-The session is a zenoh *peer* (or client) that connects to the one endpoint given and listens on
-none, with multicast scouting and gossip off, and declares the operator liveliness token
-``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target trips ``operator_lost``
-(valve to null) when the last operator goes away while the rig is ARMED or RUNNING. Commands are
-zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
+The session (built by protocol/session.py) is a zenoh *peer* (or client) that connects to the one
+endpoint given and listens on none, with multicast scouting and gossip off, and declares the
+operator liveliness token ``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target
+trips ``operator_lost`` (valve to null) when the last operator goes away while the rig is ARMED or
+RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
 
 Errors: :class:`RigUnreachable` (no session, or no reply within ``timeout``: the message names the
 endpoint and rig), :class:`CommandRefused` (the target's error reply: ``code`` and ``message``),
@@ -29,7 +29,7 @@ import threading
 import time
 import tomllib
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +41,9 @@ from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.fields import STATE_NAMES
 from hsa_rig.protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
+from hsa_rig.protocol.session import DEFAULT_ENDPOINT, config_from_items
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT = DEFAULT_ENDPOINT
 
 
 class RigError(Exception):
@@ -74,27 +75,6 @@ class RigFault(RigError):
         super().__init__(f"rig faulted: {fault}: {detail}")
         self.fault = fault
         self.detail = detail
-
-
-def zenoh_config(connect: str | None = None, listen: str | None = None, mode: str = "peer") -> zenoh.Config:
-    """A zenoh config with the given endpoints only, no multicast scouting, no gossip.
-
-    Peer mode is the default (as configs/zenoh/host.json5): when the target dies, its liveliness
-    token is dropped with the link at once, so a recording ends with "target went away" within
-    milliseconds; in client mode the session only notices a stall."""
-    if mode not in ("client", "peer"):
-        raise ValueError(f"zenoh mode {mode!r}: use 'client' or 'peer'")
-    c = zenoh.Config()
-    c.insert_json5("mode", f'"{mode}"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("connect/endpoints", f'["{connect}"]' if connect else "[]")
-    c.insert_json5("listen/endpoints", f'["{listen}"]' if listen else "[]")
-    # as configs/zenoh/host.json5: a 1 s lease (keep-alive every 250 ms) bounds how long the target
-    # takes to notice a hung host; a killed one closes its TCP link and is noticed at once
-    c.insert_json5("transport/link/tx/lease", "1000")
-    c.insert_json5("transport/link/tx/keep_alive", "4")
-    return c
 
 
 def _host_id() -> str:
@@ -165,7 +145,12 @@ class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
     def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
-                 mode: str = "peer", host_id: str | None = None, operator: bool = True) -> None:
+                 mode: str = "peer", host_id: str | None = None, operator: bool = True,
+                 zenoh_config: Iterable[str] = ()) -> None:
+        """``mode``: peer (default: when the target dies its liveliness token goes with the link at
+        once, so a recording ends with "target went away" within milliseconds; in client mode the
+        session only notices a stall) or client. ``zenoh_config``: ``--zenoh-config`` items
+        (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings."""
         self.connect = connect
         self.rig = keys.check_id(rig)
         self.timeout = float(timeout)
@@ -173,8 +158,9 @@ class RigClient:
             raise ValueError(f"timeout {timeout!r}: must be a positive number of seconds")
         self.host_id = keys.check_id(host_id or _host_id(), "host id")
         self.session = None
+        conf = config_from_items(zenoh_config, mode=mode, connect=connect, listen=())
         try:
-            self.session = zenoh.open(zenoh_config(connect=connect, mode=mode))
+            self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
             raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}): {str(exc).split(' at ')[0]}") \
                 from None

@@ -13,11 +13,12 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from hsa_rig.host.client import CommandRefused, RigClient, RigUnreachable, zenoh_config
-from hsa_rig.host.demo import TargetProcess, free_port
+from hsa_rig.host.client import CommandRefused, RigClient, RigUnreachable
+from hsa_rig.host.launch import TargetProcess, free_port
 from hsa_rig.host.record import telemetry_schema
 from hsa_rig.protocol import keys
 from hsa_rig.protocol.fields import TELEMETRY_FIELDS
+from hsa_rig.protocol.session import session_config
 from mcap.reader import make_reader
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 
@@ -33,7 +34,7 @@ LONG_SINE = {"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 8.
 def target(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("target")
     log = tmp / "target.log"
-    with TargetProcess(log_path=log, args=["--rig-config", str(tolerant_rig(tmp))]) as tp:
+    with TargetProcess(["--rig-config", str(tolerant_rig(tmp))], log_path=log) as tp:
         yield tp
         rc = tp.stop()
     assert rc == 0, f"hsa-target exit status {rc} after SIGTERM (log {log})"
@@ -196,7 +197,7 @@ def test_every_malformed_command_is_answered_and_changes_nothing(target, rig):
         start_long_run(rig)
         g0 = rig.gains()
         st0 = rig.status()
-        with zenoh.open(zenoh_config(connect=target.endpoint)) as s:
+        with zenoh.open(session_config(connect=target.endpoint)) as s:
             for verb, payload, code in MALFORMED:
                 ok, msg = _raw(s, keys.cmd(target.rig, verb), payload)
                 assert not ok, f"{verb} {payload!r}: accepted ({msg})"
