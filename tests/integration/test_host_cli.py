@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
-from hsa_rig.host.demo import TargetProcess, free_port
+from hsa_rig.host.launch import TargetProcess, free_port
 from hsa_rig.host.record import read_recording
 from mcap.reader import make_reader
 from rigfiles import tolerant_rig  # tests/rigfiles.py
@@ -33,7 +33,7 @@ PLOTS = ("run", "tracking", "error", "control", "pressure", "eso")  # host/analy
 def target(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("target")
     log = tmp / "target.log"
-    with TargetProcess(log_path=log, args=["--rig-config", str(tolerant_rig(tmp)), "--gains", "bench"]) as tp:
+    with TargetProcess(["--rig-config", str(tolerant_rig(tmp)), "--gains", "bench"], log_path=log) as tp:
         yield tp
         rc = tp.stop()
     assert rc == 0, f"hsa-target exit status {rc} after SIGTERM (log {log})"
@@ -88,6 +88,20 @@ def test_wrong_rig_id_no_reply_exit_3(target):
     r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", "not-this-rig", "--timeout", "0.5",
                         "status"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 3 and "no reply" in r.stderr and "not-this-rig" in r.stderr
+
+
+def test_zenoh_config_passthrough(target, tmp_path):
+    """--zenoh-config KEY=VALUE (protocol/session.py) reaches the session: a valid setting works, a
+    client-mode session through it too, and a bad one is exit 2 naming it, before anything is sent."""
+    st = json.loads(host(target, "--zenoh-config", "transport/link/tx/lease=2000", "--zenoh-config",
+                         "mode='client'", "status", "--json").stdout)
+    assert st["rig"] == target.rig
+    r = host(target, "--zenoh-config", "transport/link/tx/lease=soon", "status", check=2)
+    assert r.stderr.count("\n") == 1 and "transport/link/tx/lease=soon" in r.stderr
+    # the endpoint override wins over --connect (applied last): a port nobody listens on
+    r = host(target, "--zenoh-config", f"connect/endpoints=['tcp/127.0.0.1:{free_port()}']", "status",
+             check=3)
+    assert "cannot connect" in r.stderr
 
 
 def test_commands_and_refusals(target, tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
-from hsa_rig.host.demo import TargetProcess
+from hsa_rig.host.launch import TargetProcess
 from hsa_rig.host.record import read_recording
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 
@@ -33,7 +33,7 @@ OPERATOR_LOST_BOUND_S = 0.5
 
 
 def target_process(tmp: Path) -> TargetProcess:
-    return TargetProcess(log_path=tmp / "target.log", args=["--rig-config", str(tolerant_rig(tmp))])
+    return TargetProcess(["--rig-config", str(tolerant_rig(tmp))], log_path=tmp / "target.log")
 
 
 def wait_samples(path: Path, n: int, timeout: float = 10.0) -> None:

@@ -20,9 +20,9 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from conftest import HSA_TARGET  # tests/conftest.py
 from hsa_rig import protocol as P
 from hsa_rig.drivers.config import CONFIG_DIR
+from hsa_rig.host.launch import target_command
 from hsa_rig.protocol import keys
 
 pytestmark = pytest.mark.integration
@@ -247,11 +247,10 @@ def test_last_operator_closing_trips_operator_lost_within_2s(target, zenoh_conne
 
 
 HUNG_HOST = textwrap.dedent("""
-    import json, sys, time, zenoh
-    conf = zenoh.Config.from_file(sys.argv[1])
-    conf.insert_json5("connect/endpoints", json.dumps([sys.argv[2]]))
-    s = zenoh.open(conf)
-    tok = s.liveliness().declare_token(sys.argv[3])
+    import sys, time, zenoh
+    from hsa_rig.protocol.session import session_config
+    s = zenoh.open(session_config(connect=sys.argv[1]))
+    tok = s.liveliness().declare_token(sys.argv[2])
     print("token", flush=True)
     time.sleep(60)
 """)
@@ -261,8 +260,8 @@ def test_hung_operator_host_trips_operator_lost_within_the_lease(target, zenoh_c
     obs = Raw(zenoh_connect(target.endpoint), target.rig)
     script = tmp_path / "hung.py"
     script.write_text(HUNG_HOST)
-    proc = subprocess.Popen([sys.executable, str(script), str(CONFIG_DIR / "zenoh" / "host.json5"),
-                             target.endpoint, keys.operator(target.rig, "hung")], stdout=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, str(script), target.endpoint, keys.operator(target.rig, "hung")],
+                            stdout=subprocess.PIPE)
     try:
         assert proc.stdout.readline().strip() == b"token"
         t_end = time.monotonic() + 3
@@ -275,7 +274,7 @@ def test_hung_operator_host_trips_operator_lost_within_the_lease(target, zenoh_c
         proc.send_signal(signal.SIGSTOP)  # hung: the TCP link stays open, keep-alives stop
         fault, dt = _wait_fault(obs, 5.0)
         assert fault == "operator_lost", fault
-        # lease 1 s (configs/zenoh/host.json5) + liveliness propagation + one cycle
+        # lease 1 s (protocol/session.py LEASE_MS) + liveliness propagation + one cycle
         print(f"operator_lost {dt * 1e3:.0f} ms after the operator host hung (SIGSTOP)")
         assert dt < 2.0, f"operator_lost {dt:.2f} s after the host hung"
         obs.q("reset")
@@ -310,7 +309,7 @@ def test_sigterm_stops_with_valve_at_null_and_exits_0(start_target, zenoh_connec
 
 
 def test_latency_test_json():
-    out = subprocess.run([*HSA_TARGET, "latency-test", "--duration", "1", "--json",
+    out = subprocess.run([*target_command(), "latency-test", "--duration", "1", "--json",
                           "--priority", "0"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     import json
@@ -331,5 +330,5 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
                         (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch"),
                         (["--priority", "200"], "1..99"), (["--cpu", "99"], "--cpu 99"),
                         (["--comms-timeout", "0"], "--comms-timeout"), (["--blackbox-s", "60"], "16")):
-        out = subprocess.run([*HSA_TARGET, *args], capture_output=True, text=True, timeout=30)
+        out = subprocess.run([*target_command(), *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
