@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 from hsa_rig.host.client import RigClient
-from hsa_rig.host.demo import TargetProcess
+from hsa_rig.host.launch import TargetProcess
 
 
 def pcts(x: list[float]) -> dict[str, float]:

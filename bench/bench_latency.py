@@ -56,10 +56,9 @@ def pcts(x, qs=(50, 99, 99.9)) -> dict[str, float]:
 
 def zenoh_session(endpoint: str):
     import zenoh
+    from hsa_rig.protocol.session import session_config
 
-    conf = zenoh.Config.from_file(str(REPO / "configs" / "zenoh" / "host.json5"))
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    return zenoh.open(session_config(connect=endpoint))
 
 
 # --- subscriber process --------------------------------------------------------------------------
@@ -121,39 +120,11 @@ def subscribe(endpoint: str, rig: str, out: str) -> int:
 # --- helpers shared with bench_loop.py -----------------------------------------------------------
 
 
-class Target:
-    """hsa-target on a free loopback port with a unique rig id."""
+def Target(args: list[str], log: Path):  # noqa: N802 - kept as the name bench_loop.py imports
+    """hsa-target on a free loopback port with a unique rig id (host/launch.py, as the tests)."""
+    from hsa_rig.host.launch import start_target
 
-    def __init__(self, args: list[str], log: Path) -> None:
-        import socket
-
-        with socket.socket() as so:
-            so.bind(("127.0.0.1", 0))
-            self.port = so.getsockname()[1]
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.rig = f"bench{uuid.uuid4().hex[:8]}"
-        self.log = log
-        self._f = open(log, "wb")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "hsa_rig.target.daemon", "--listen",
-                                      self.endpoint, "--rig", self.rig, *args], stdout=self._f,
-                                     stderr=subprocess.STDOUT, cwd=REPO)
-        t_end = time.monotonic() + 20
-        while "hsa-target ready" not in log.read_text(errors="replace"):
-            if self.proc.poll() is not None or time.monotonic() > t_end:
-                self.stop()
-                raise RuntimeError(f"hsa-target did not start:\n{log.read_text()[-2000:]}")
-            time.sleep(0.05)
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._f.close()
-        return self.proc.returncode
+    return start_target(args, rig=f"bench{uuid.uuid4().hex[:8]}", log_path=log)
 
 
 class Operator:

@@ -17,7 +17,9 @@ import json
 import canenv
 import numpy as np
 import pytest
+from hsa_rig.host.launch import start_target
 from hsa_rig.host.record import read_recording
+from hsa_rig.protocol.keys import DEFAULT_RIG
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
 
@@ -51,6 +53,13 @@ def start(tr, argv, ready, timeout=20.0):
     return p
 
 
+def start_can_target(tr, backend: str, rig: str, tmp, name: str):
+    """hsa-target inside the namespace (host/launch.py, ``ip netns exec`` as its prefix) on the
+    fixed port ``PORTS[name]`` with the default rig id (the host commands here name no --rig)."""
+    return start_target(["--backend", backend, "--rig-config", rig], port=PORTS[name], rig=DEFAULT_RIG,
+                        prefix=tr.wrap([]), log_path=tmp / f"target-{name}.log")
+
+
 def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, str]:
     """The same experiment on the CAN backend (emulator) and on the sim backend, each with its own
     hsa-target; returns (can indices, sim indices, the CAN target's hal status, CAN mcap path)."""
@@ -63,9 +72,8 @@ def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, st
     out = {}
     try:
         for backend in ("can", "sim"):
-            ep = f"tcp/127.0.0.1:{PORTS[backend]}"
-            tgt = start(transport, [str(B / "hsa-target"), "--backend", backend, "--rig-config", rig,
-                                    "--listen", ep], "hsa-target ready")
+            tgt = start_can_target(transport, backend, rig, tmp_path, backend)
+            ep = tgt.endpoint
             try:
                 mcap = tmp_path / f"run-{controller}-{backend}.mcap"
                 r = transport.run([str(B / "hsa-host"), "--connect", ep, "run", "--json", "--controller",
@@ -78,7 +86,7 @@ def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, st
                 assert st["fault"] is None, (backend, st["fault"], st["fault_detail"])
                 out[backend] = (json.loads(r.stdout), st["hal"], str(mcap))
             finally:
-                transport.stop(tgt)
+                tgt.stop()
     finally:
         transport.stop(emu)
     (can_row, hal, mcap), (sim_row, _, _) = out["can"], out["sim"]
@@ -187,15 +195,14 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     rig = rig_file(transport, tmp_path, stale_max=5)
     emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
                             "--fault-on-signal", "--stop-after", "0"], "emulator ready")
-    ep = f"tcp/127.0.0.1:{PORTS['fault']}"
-    tgt = start(transport, [str(B / "hsa-target"), "--backend", "can", "--rig-config", rig, "--listen", ep],
-                "hsa-target ready")
+    tgt = start_can_target(transport, "can", rig, tmp_path, "fault")  # emu: stopped by the fixture if not
+    ep = tgt.endpoint
     try:
         r = transport.run([str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid)], timeout=60)
         assert r.returncode == 0, r.stderr[-2000:]
         out = json.loads(r.stdout.strip().splitlines()[-1])
     finally:
-        transport.stop(tgt)
+        tgt.stop()
         log = transport.stop(emu)
     assert out["armed"], f"could not hold ARMED: {out}"
     assert out["fault_after_s"] < 2.0, f"no fault within 2 s: {out}"
