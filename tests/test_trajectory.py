@@ -295,3 +295,21 @@ def test_points_file_in_a_toml_reads_the_same(tmp_path: Path) -> None:
     (tmp_path / "p.toml").write_text('type = "points"\nfile = "pts.csv"\n')
     tr = load_trajectory(str(tmp_path / "p.toml"))
     assert tr.duration == 1.0 and tr.eval(0.5).x == pytest.approx(0.010)
+
+
+def test_host_sends_what_the_offline_commands_read(tmp_path: Path) -> None:
+    """host.client.read_trajectory_file (trajectory set, run) uses the same reader: a .csv becomes
+    SI points, a TOML's points file is read here and sent as t/x (the target cannot see this disk)."""
+    from hsa_rig.host.client import read_trajectory_file
+
+    (tmp_path / "pts.csv").write_text("x_mm,t_ms\n0,0\n10,500\n0,1000\n")
+    assert read_trajectory_file(tmp_path / "pts.csv") == {"points": {"t": [0.0, 0.5, 1.0],
+                                                                     "x": [0.0, 0.01, 0.0]}}
+    (tmp_path / "p.toml").write_text('type = "points"\nfile = "pts.csv"\nfade_in = "0.1 s"\n')
+    spec = read_trajectory_file(tmp_path / "p.toml")["spec"]
+    assert spec == {"type": "points", "fade_in": "0.1 s", "t": [0.0, 0.5, 1.0], "x": [0.0, 0.01, 0.0]}
+    tr = trajectory_from_dict(spec, "sent")  # what the target builds from it
+    assert tr.eval(0.5).x == pytest.approx(load_trajectory(str(tmp_path / "p.toml")).eval(0.5).x)
+    (tmp_path / "bad.csv").write_text("t,x\n0,0\n0,1\n")
+    with pytest.raises(ConfigError, match="bad.csv: line 3"):
+        read_trajectory_file(tmp_path / "bad.csv")
