@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from enum import Enum
 from pathlib import PurePath
 from typing import Any, Literal
@@ -24,14 +24,17 @@ from typing import Any, Literal
 __all__ = ["plain", "dumps"]
 
 
-def plain(obj: Any, *, nonfinite: Literal["null", "keep"] = "null", drop_null: bool = False) -> Any:
+def plain(obj: Any, *, nonfinite: Literal["null", "keep"] = "null", drop_null: bool = False,
+          default: Callable[[Any], Any] | None = None) -> Any:
     """A copy of ``obj`` made of dict (str keys), list, str, int, float, bool and None only.
 
     numpy scalars and arrays become Python numbers and lists; tuples and sets lists; dataclasses
     dicts; paths and enums their string / value; bytes hex. ``nonfinite="null"``: NaN and +-inf
     become None. ``drop_null``: a map key whose value is None is left out (absent = null, so a JSON
-    schema needs no type unions). Anything else raises TypeError naming its type.
+    schema needs no type unions). Anything else goes to ``default`` (e.g. ``str``), or raises
+    TypeError naming its type.
     """
+    kw = {"nonfinite": nonfinite, "drop_null": drop_null, "default": default}
     if obj is None or isinstance(obj, bool | str):
         return obj
     if isinstance(obj, int):
@@ -41,22 +44,24 @@ def plain(obj: Any, *, nonfinite: Literal["null", "keep"] = "null", drop_null: b
     if isinstance(obj, Mapping):
         out = {}
         for k, v in obj.items():
-            c = plain(v, nonfinite=nonfinite, drop_null=drop_null)
+            c = plain(v, **kw)
             if c is not None or not drop_null:
                 out[str(k)] = c
         return out
     if isinstance(obj, list | tuple | set | frozenset):
-        return [plain(v, nonfinite=nonfinite, drop_null=drop_null) for v in obj]
+        return [plain(v, **kw) for v in obj]
     if isinstance(obj, bytes | bytearray | memoryview):
         return bytes(obj).hex()
     if isinstance(obj, PurePath):
         return str(obj)
     if isinstance(obj, Enum):
-        return plain(obj.value, nonfinite=nonfinite, drop_null=drop_null)
+        return plain(obj.value, **kw)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return plain(dataclasses.asdict(obj), nonfinite=nonfinite, drop_null=drop_null)
+        return plain(dataclasses.asdict(obj), **kw)
     if hasattr(obj, "tolist") and hasattr(obj, "dtype"):  # numpy array or scalar
-        return plain(obj.tolist(), nonfinite=nonfinite, drop_null=drop_null)
+        return plain(obj.tolist(), **kw)
+    if default is not None:
+        return plain(default(obj), **(kw | {"default": None}))
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 

@@ -59,7 +59,9 @@ def test_non_finite_is_null_and_types_are_plain(tmp_path):
         dumps({"x": object()})
     with pytest.raises(ValueError):  # clean=False: the caller promised finite values; a NaN raises
         dumps({"x": math.nan}, clean=False)
-    assert plain({"x": math.nan}, nonfinite="keep")["x"] != plain({"x": math.nan}, nonfinite="keep")["x"]
+    kept = plain({"x": math.nan, "y": (math.inf,)}, nonfinite="keep")  # msgpack carries them
+    assert math.isnan(kept["x"]) and kept["y"] == [math.inf]
+    assert plain({"o": object}, default=lambda o: o.__name__) == {"o": "object"}
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
