@@ -55,7 +55,10 @@ class TargetProcess:
 
     ``rig``: rig id (default a unique one); ``port``: loopback port (default a free one, retried if
     taken); ``log_path``: where its output goes (default a new temporary file); ``prefix``: a command
-    to run it under (``ip netns exec NS``); ``env``, ``cwd``: as for subprocess.
+    to run it under (``ip netns exec NS``); ``env``: as for subprocess; ``cwd``: its working directory,
+    default the log's directory, so what it writes to relative paths (the black box, ``blackbox/``)
+    lands beside its log and not in the caller's directory (a test run from the repository wrote
+    its black boxes into it). So give paths in ``args`` absolute (or relative to ``cwd``).
     """
 
     def __init__(self, args: Sequence[str] = (), *, rig: str | None = None, port: int | None = None,
@@ -89,7 +92,8 @@ class TargetProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, env=self.env, cwd=self.cwd)
+                                     stdin=subprocess.DEVNULL, env=self.env,
+                                     cwd=self.cwd if self.cwd is not None else self.log_path.parent)
         return self
 
     def start(self, timeout: float = START_TIMEOUT_S) -> TargetProcess:

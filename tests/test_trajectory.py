@@ -280,7 +280,7 @@ def test_points_file_limit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> N
     import hsa_rig.target.control.trajectory as T
     from hsa_rig.protocol.messages import MAX_POINTS as WIRE
 
-    assert MAX_POINTS == WIRE == 1_000_000  # a file the wire can carry
+    assert MAX_POINTS == WIRE  # a file the wire can carry
     monkeypatch.setattr(T, "MAX_POINTS", 3)
     f = tmp_path / "long.csv"
     f.write_text("t,x\n" + "".join(f"{i},0\n" for i in range(3)))

@@ -8,6 +8,7 @@ import signal
 import socket
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from hsa_rig.host.client import RigClient
@@ -23,6 +24,22 @@ def test_ready_target_answers_and_stops_with_status_0(tmp_path):
             assert c.status()["state"] == "IDLE"
         assert tp.stop() == 0
     assert "valve at null" in (tmp_path / "t.log").read_text()
+
+
+def test_what_it_writes_lands_beside_its_log(tmp_path):
+    """Its working directory is the log's: the black box of a fault goes to <log dir>/blackbox, not
+    into the directory the caller (pytest, in the repository) runs in."""
+    here = {p.name for p in Path("blackbox").glob("*")} if Path("blackbox").is_dir() else set()
+    with start_target(["--priority", "0"], log_path=tmp_path / "t.log") as tp, \
+            RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator=False) as c:
+        c.estop("launcher test")
+        c.wait_state("FAULT", fault_ok=True)
+        deadline = time.monotonic() + 5
+        while not list(tmp_path.glob("blackbox/*estop*.csv")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert list(tmp_path.glob("blackbox/*estop*.csv"))
+    now = {p.name for p in Path("blackbox").glob("*")} if Path("blackbox").is_dir() else set()
+    assert now == here
 
 
 def test_a_target_that_cannot_start_says_why(tmp_path):
