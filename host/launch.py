@@ -55,20 +55,24 @@ class TargetProcess:
 
     ``rig``: rig id (default a unique one); ``port``: loopback port (default a free one, retried if
     taken); ``log_path``: where its output goes (default a new temporary file); ``prefix``: a command
-    to run it under (``ip netns exec NS``); ``env``: as for subprocess; ``cwd``: its working directory,
-    default the log's directory, so what it writes to relative paths (the black box, ``blackbox/``)
-    lands beside its log and not in the caller's directory (a test run from the repository wrote
-    its black boxes into it). So give paths in ``args`` absolute (or relative to ``cwd``).
+    to run it under (``ip netns exec NS``); ``command``: the hsa-target to run (default
+    :func:`target_command`; another installation's, say); ``env``: as for subprocess; ``cwd``: its
+    working directory, default the log's directory, so what it writes to relative paths (the black
+    box, ``blackbox/``) lands beside its log and not in the caller's directory (a test run from the
+    repository wrote its black boxes into it). So give paths in ``args`` absolute (or relative to
+    ``cwd``).
     """
 
     def __init__(self, args: Sequence[str] = (), *, rig: str | None = None, port: int | None = None,
                  log_path: str | Path | None = None, prefix: Sequence[str] = (),
-                 env: Mapping[str, str] | None = None, cwd: str | Path | None = None) -> None:
+                 command: Sequence[str] | None = None, env: Mapping[str, str] | None = None,
+                 cwd: str | Path | None = None) -> None:
         self.args = list(args)
         self.rig = rig or f"t{uuid.uuid4().hex[:10]}"
         self._fixed_port = port is not None
         self.port = port or free_port()
         self.prefix = list(prefix)
+        self.command = list(command) if command is not None else target_command()
         self.env = dict(env) if env is not None else None
         self.cwd = cwd
         if log_path is None:
@@ -85,7 +89,7 @@ class TargetProcess:
 
     @property
     def cmd(self) -> list[str]:
-        return [*self.prefix, *target_command(), "--listen", self.endpoint, "--rig", self.rig, *self.args]
+        return [*self.prefix, *self.command, "--listen", self.endpoint, "--rig", self.rig, *self.args]
 
     def launch(self) -> TargetProcess:
         """Start the process without waiting (see :meth:`wait_ready`)."""

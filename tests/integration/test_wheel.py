@@ -15,7 +15,6 @@ import importlib.metadata as md
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -24,7 +23,7 @@ from email.parser import Parser
 from pathlib import Path
 
 import pytest
-from conftest import free_port  # tests/conftest.py
+from hsa_rig.host.launch import TargetProcess
 from packaging.requirements import Requirement
 
 pytestmark = pytest.mark.integration
@@ -176,31 +175,15 @@ def test_check_sim_and_the_host_extra_from_an_unrelated_directory(installed, use
 
 def test_target_and_status_from_an_unrelated_directory(installed, user_dir):
     venv, _, _ = installed
-    endpoint, rig = f"tcp/127.0.0.1:{free_port()}", f"w{os.getpid()}"
-    log = user_dir / "target.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen([str(venv / "bin" / "hsa-target"), "--listen", endpoint, "--rig", rig],
-                                cwd=user_dir, env=env(venv, user_dir), stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 20
-        while "hsa-target ready" not in log.read_text(errors="replace"):
-            assert proc.poll() is None, f"hsa-target exited {proc.returncode}:\n{log.read_text()[-3000:]}"
-            assert time.monotonic() < deadline, f"hsa-target not ready:\n{log.read_text()[-3000:]}"
-            time.sleep(0.05)
-        r = run(venv, user_dir, "hsa-host", "--connect", endpoint, "--rig", rig, "status", "--json")
+    tp = TargetProcess(command=[str(venv / "bin" / "hsa-target")], rig=f"w{os.getpid()}", cwd=user_dir,
+                       env=env(venv, user_dir), log_path=user_dir / "target.log")
+    with tp.start():  # host/launch.py: ready line, or the end of its output
+        r = run(venv, user_dir, "hsa-host", "--connect", tp.endpoint, "--rig", tp.rig, "status", "--json")
         assert r.returncode == 0, r.stderr
         st = json.loads(r.stdout)
-        assert st["rig"] == rig and st["state"] == "IDLE"
-        r = run(venv, user_dir, "hsa-host", "--connect", endpoint, "--rig", rig, "status")
-        assert r.returncode == 0 and f"rig {rig}: IDLE" in r.stdout, r.stderr
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
-    assert proc.returncode == 0, log.read_text()[-3000:]
-    assert "Traceback" not in log.read_text()
+        assert st["rig"] == tp.rig and st["state"] == "IDLE"
+        r = run(venv, user_dir, "hsa-host", "--connect", tp.endpoint, "--rig", tp.rig, "status")
+        assert r.returncode == 0 and f"rig {tp.rig}: IDLE" in r.stdout, r.stderr
+        rc = tp.stop()
+    assert rc == 0, tp.log()[-3000:]
+    assert "Traceback" not in tp.log()
