@@ -15,7 +15,6 @@ sends SIGTERM and, if the process has not exited within the timeout, SIGKILL.
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import socket
 import subprocess
@@ -54,17 +53,17 @@ class TargetProcess:
     """One ``hsa-target`` child: ``args`` are its options beyond ``--listen`` and ``--rig``.
 
     ``rig``: rig id (default a unique one); ``port``: loopback port (default a free one, retried if
-    taken); ``log_path``: where its output goes (default a new temporary file); ``prefix``: a command
-    to run it under (``ip netns exec NS``); ``command``: the hsa-target to run (default
-    :func:`target_command`; another installation's, say); ``env``: as for subprocess; ``cwd``: its
-    working directory, default the log's directory, so what it writes to relative paths (the black
-    box, ``blackbox/``) lands beside its log and not in the caller's directory (a test run from the
-    repository wrote its black boxes into it). So give paths in ``args`` absolute (or relative to
-    ``cwd``).
+    taken); ``log_path``: where its output goes (default ``target.log`` in a new temporary
+    directory); ``blackbox_dir``: its ``--blackbox-dir``, default ``blackbox/`` beside the log, so a
+    test's or the demo's black boxes stay with its other output instead of filling the user's
+    ~/.local/state (not added when ``args`` name one); ``prefix``: a command to run it under
+    (``ip netns exec NS``); ``command``: the hsa-target to run (default :func:`target_command`;
+    another installation's, say); ``env``, ``cwd``: as for subprocess.
     """
 
     def __init__(self, args: Sequence[str] = (), *, rig: str | None = None, port: int | None = None,
-                 log_path: str | Path | None = None, prefix: Sequence[str] = (),
+                 log_path: str | Path | None = None, blackbox_dir: str | Path | None = None,
+                 prefix: Sequence[str] = (),
                  command: Sequence[str] | None = None, env: Mapping[str, str] | None = None,
                  cwd: str | Path | None = None) -> None:
         self.args = list(args)
@@ -75,11 +74,12 @@ class TargetProcess:
         self.command = list(command) if command is not None else target_command()
         self.env = dict(env) if env is not None else None
         self.cwd = cwd
-        if log_path is None:
-            fd, name = tempfile.mkstemp(prefix="hsa-target-", suffix=".log")
-            os.close(fd)
-            log_path = name
+        if log_path is None:  # a directory of its own: the log and the black boxes
+            log_path = Path(tempfile.mkdtemp(prefix="hsa-target-")) / "target.log"
         self.log_path = Path(log_path)
+        if not any(a == "--blackbox-dir" or a.startswith("--blackbox-dir=") for a in self.args):
+            bb = Path(blackbox_dir) if blackbox_dir is not None else self.log_path.parent / "blackbox"
+            self.args += ["--blackbox-dir", str(bb.resolve())]
         self.proc: subprocess.Popen | None = None
         self._log = None
 
@@ -97,7 +97,7 @@ class TargetProcess:
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, env=self.env,
-                                     cwd=self.cwd if self.cwd is not None else self.log_path.parent)
+                                     cwd=self.cwd)
         return self
 
     def start(self, timeout: float = START_TIMEOUT_S) -> TargetProcess:

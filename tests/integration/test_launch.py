@@ -27,8 +27,8 @@ def test_ready_target_answers_and_stops_with_status_0(tmp_path):
 
 
 def test_what_it_writes_lands_beside_its_log(tmp_path):
-    """Its working directory is the log's: the black box of a fault goes to <log dir>/blackbox, not
-    into the directory the caller (pytest, in the repository) runs in."""
+    """The black box of a fault goes to <log dir>/blackbox (the launcher's --blackbox-dir), not into
+    the user's ~/.local/state or the directory the caller (pytest, in the repository) runs in."""
     here = {p.name for p in Path("blackbox").glob("*")} if Path("blackbox").is_dir() else set()
     with start_target(["--priority", "0"], log_path=tmp_path / "t.log") as tp, \
             RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator=False) as c:
@@ -38,6 +38,7 @@ def test_what_it_writes_lands_beside_its_log(tmp_path):
         while not list(tmp_path.glob("blackbox/*estop*.csv")) and time.monotonic() < deadline:
             time.sleep(0.05)
     assert list(tmp_path.glob("blackbox/*estop*.csv"))
+    assert not list((Path.home() / ".local" / "state" / "hsa-rig" / "blackbox").glob(f"*{tp.rig}*"))
     now = {p.name for p in Path("blackbox").glob("*")} if Path("blackbox").is_dir() else set()
     assert now == here
 
