@@ -1,5 +1,6 @@
 """Shared test helpers (small on purpose).
 
+- :func:`free_port` (from host/launch.py): a TCP port on 127.0.0.1 that was free a moment ago.
 - :func:`zenoh_session`: a raw zenoh session that connects to a loopback endpoint, built by the one
   configuration builder every program uses (protocol/session.py: scouting and gossip off).
 - fixture ``start_target`` (``start_target_module`` for one per test module): a factory;
@@ -16,7 +17,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from hsa_rig.host.launch import TargetProcess
+from hsa_rig.host.launch import TargetProcess, free_port  # noqa: F401 - free_port: tests import it here
 from hsa_rig.protocol.session import session_config
 
 REPO = Path(__file__).resolve().parent.parent
