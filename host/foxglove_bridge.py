@@ -23,7 +23,6 @@ layout in configs/foxglove/ shows a live rig and a recording alike.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import signal
 import sys
@@ -36,6 +35,7 @@ from typing import Any
 from hsa_rig.host import extras
 from hsa_rig.host.client import RigClient
 from hsa_rig.host.record import TargetClock, channels, clean, telemetry_columns, telemetry_row
+from hsa_rig.protocol.strictjson import dumps
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -102,7 +102,7 @@ class Bridge:
         self._subs = [client.subscribe_telemetry(self._on_telemetry),
                       client.subscribe_status(self._on_status), client.subscribe_events(self._on_event),
                       client.subscribe_alive(self._on_alive)]
-        self.channels["status"].log(json.dumps(clean(st), separators=(",", ":")).encode(),
+        self.channels["status"].log(dumps(clean(st), compact=True, clean=False).encode(),
                                     log_time=self.clock.message_ns(st))
 
     @property
@@ -145,7 +145,7 @@ class Bridge:
         clock = self.clock
         for i in range(n):
             row = telemetry_row(cols, i)
-            ch.log(json.dumps(row, separators=(",", ":")).encode(), log_time=clock.ns(row["t"]))
+            ch.log(dumps(row, compact=True, clean=False).encode(), log_time=clock.ns(row["t"]))
         self.sent += n
 
     def _on_status(self, st: dict) -> None:
@@ -168,11 +168,11 @@ class Bridge:
                     for batch in self._pending:
                         self._emit(*batch)
                     self._pending, self._pending_n = [], 0
-        self.channels["status"].log(json.dumps(clean(st), separators=(",", ":")).encode(),
+        self.channels["status"].log(dumps(clean(st), compact=True, clean=False).encode(),
                                     log_time=self.clock.message_ns(st))
 
     def _on_event(self, ev: dict) -> None:
-        self.channels["events"].log(json.dumps(clean(ev), separators=(",", ":")).encode(),
+        self.channels["events"].log(dumps(clean(ev), compact=True, clean=False).encode(),
                                     log_time=self.clock.message_ns(ev))
 
     def _on_alive(self, up: bool) -> None:

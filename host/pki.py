@@ -310,12 +310,12 @@ def _cmd_issue(args) -> int:
 def _cmd_list(args) -> int:
     rows = list_identities(args.dir)
     if args.json:
-        import json
+        from hsa_rig.host.cliutil import print_json
 
-        print(json.dumps([{"name": i.name, "role": i.role, "cert": str(i.cert),
-                           "key": str(i.key) if i.key else None, "serial": f"{i.serial:x}",
-                           "not_after": i.not_after.isoformat(), "sans": list(i.sans),
-                           "sha256": i.fingerprint} for i in rows]))
+        print_json([{"name": i.name, "role": i.role, "cert": str(i.cert),
+                     "key": str(i.key) if i.key else None, "serial": f"{i.serial:x}",
+                     "not_after": i.not_after.isoformat(), "sans": list(i.sans),
+                     "sha256": i.fingerprint} for i in rows])
         return 0
     if not rows:
         print(f"no identities in {args.dir} (issue one with 'hsa-host pki issue')")
