@@ -1,16 +1,16 @@
 """Python client of an hsa-rig target: everything the ``hsa-host`` CLI does, for scripts and notebooks.
 
->>> from host.client import RigClient
+>>> from hsa_rig.host.client import RigClient
 >>> with RigClient("tcp/127.0.0.1:7447", rig="rig1") as rig:          # doctest: +SKIP
 ...     rig.status()["state"]
 ...     result = rig.run_experiment("astsmc", "bench", "exp-40mm-5hz", "out/run.mcap", plot_dir="out")
 ...     result["max_abs_error"]
 
-The session is a zenoh *peer* (or client) that connects to the one endpoint given and listens on
-none, with multicast scouting and gossip off, and declares the operator liveliness token
-``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target trips ``operator_lost``
-(valve to null) when the last operator goes away while the rig is ARMED or RUNNING. Commands are
-zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
+The session (built by protocol/session.py) is a zenoh *peer* (or client) that connects to the one
+endpoint given and listens on none, with multicast scouting and gossip off, and declares the
+operator liveliness token ``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target
+trips ``operator_lost`` (valve to null) when the last operator goes away while the rig is ARMED or
+RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
 
 Errors: :class:`RigUnreachable` (no session, or no reply within ``timeout``: the message names the
 endpoint and rig), :class:`CommandRefused` (the target's error reply: ``code`` and ``message``),
@@ -21,7 +21,6 @@ waited for something else).
 from __future__ import annotations
 
 import contextlib
-import csv
 import math
 import os
 import queue
@@ -30,7 +29,7 @@ import threading
 import time
 import tomllib
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +41,9 @@ from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.fields import STATE_NAMES
 from hsa_rig.protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
+from hsa_rig.protocol.session import DEFAULT_ENDPOINT, config_from_items
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT = DEFAULT_ENDPOINT
 
 
 class RigError(Exception):
@@ -77,27 +77,6 @@ class RigFault(RigError):
         self.detail = detail
 
 
-def zenoh_config(connect: str | None = None, listen: str | None = None, mode: str = "peer") -> zenoh.Config:
-    """A zenoh config with the given endpoints only, no multicast scouting, no gossip.
-
-    Peer mode is the default (as configs/zenoh/host.json5): when the target dies, its liveliness
-    token is dropped with the link at once, so a recording ends with "target went away" within
-    milliseconds; in client mode the session only notices a stall."""
-    if mode not in ("client", "peer"):
-        raise ValueError(f"zenoh mode {mode!r}: use 'client' or 'peer'")
-    c = zenoh.Config()
-    c.insert_json5("mode", f'"{mode}"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("connect/endpoints", f'["{connect}"]' if connect else "[]")
-    c.insert_json5("listen/endpoints", f'["{listen}"]' if listen else "[]")
-    # as configs/zenoh/host.json5: a 1 s lease (keep-alive every 250 ms) bounds how long the target
-    # takes to notice a hung host; a killed one closes its TCP link and is noticed at once
-    c.insert_json5("transport/link/tx/lease", "1000")
-    c.insert_json5("transport/link/tx/keep_alive", "4")
-    return c
-
-
 def _host_id() -> str:
     h = "".join(ch if ch.isalnum() or ch in "_-." else "-" for ch in socket.gethostname())[:24] or "host"
     return f"{h}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -105,37 +84,31 @@ def _host_id() -> str:
 
 def read_trajectory_file(path: str | Path) -> dict[str, Any]:
     """A trajectory file as request arguments: ``.toml`` -> ``{"spec": table}``, ``.csv`` ->
-    ``{"points": {"t": [s], "x": [m]}}`` (columns named ``t`` and ``x``, SI units; ``#`` comments;
-    without a header the first two columns are t and x)."""
+    ``{"points": {"t": [s], "x": [m]}}``, read by the one points reader the offline commands use
+    (target/control/trajectory.py ``read_points_csv``: header names in any order, units, line numbers
+    in errors). A TOML points table's ``file = "..."`` (relative to the TOML) is read here the same
+    way and sent as its ``t`` and ``x``: the target cannot see this machine's files."""
+    from hsa_rig.target.control.trajectory import read_points_csv
+
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"trajectory file not found: {p}")
     if p.suffix == ".toml":
         try:
             with open(p, "rb") as f:
-                return {"spec": tomllib.load(f)}
+                spec = tomllib.load(f)
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{p}: not valid TOML: {exc}") from None
+        if spec.get("type") == "points" and isinstance(spec.get("file"), str):
+            if "t" in spec or "x" in spec:
+                raise ValueError(f"{p}: file: give either file or t/x arrays, not both")
+            f = Path(spec.pop("file"))
+            t, x = read_points_csv(f if f.is_absolute() else p.parent / f)
+            spec |= {"t": t.tolist(), "x": x.tolist()}
+        return {"spec": spec}
     if p.suffix == ".csv":
-        rows = [r for r in csv.reader(line for line in p.read_text().splitlines()
-                                      if line.strip() and not line.lstrip().startswith("#"))]
-        if not rows:
-            raise ValueError(f"{p}: no rows")
-        it, ix = 0, 1
-        try:
-            float(rows[0][0])
-        except ValueError:
-            head = [h.strip() for h in rows[0]]
-            if "t" not in head or "x" not in head:
-                raise ValueError(f"{p}: header {head} needs columns 't' and 'x'") from None
-            it, ix = head.index("t"), head.index("x")
-            rows = rows[1:]
-        try:
-            t = [float(r[it]) for r in rows]
-            x = [float(r[ix]) for r in rows]
-        except (ValueError, IndexError) as exc:
-            raise ValueError(f"{p}: bad row: {exc}") from None
-        return {"points": {"t": t, "x": x}}
+        t, x = read_points_csv(p)
+        return {"points": {"t": t.tolist(), "x": x.tolist()}}
     raise ValueError(f"trajectory file {p}: use .toml (a spec) or .csv (t, x points)")
 
 
@@ -172,7 +145,12 @@ class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
     def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
-                 mode: str = "peer", host_id: str | None = None, operator: bool = True) -> None:
+                 mode: str = "peer", host_id: str | None = None, operator: bool = True,
+                 zenoh_config: Iterable[str] = ()) -> None:
+        """``mode``: peer (default: when the target dies its liveliness token goes with the link at
+        once, so a recording ends with "target went away" within milliseconds; in client mode the
+        session only notices a stall) or client. ``zenoh_config``: ``--zenoh-config`` items
+        (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings."""
         self.connect = connect
         self.rig = keys.check_id(rig)
         self.timeout = float(timeout)
@@ -180,8 +158,9 @@ class RigClient:
             raise ValueError(f"timeout {timeout!r}: must be a positive number of seconds")
         self.host_id = keys.check_id(host_id or _host_id(), "host id")
         self.session = None
+        conf = config_from_items(zenoh_config, mode=mode, connect=connect, listen=())
         try:
-            self.session = zenoh.open(zenoh_config(connect=connect, mode=mode))
+            self.session = zenoh.open(conf)
         except zenoh.ZError as exc:
             raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}): {str(exc).split(' at ')[0]}") \
                 from None

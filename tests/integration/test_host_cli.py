@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
-from hsa_rig.host.demo import TargetProcess, free_port
+from hsa_rig.host.launch import TargetProcess, free_port
 from hsa_rig.host.record import read_recording
 from mcap.reader import make_reader
 from rigfiles import tolerant_rig  # tests/rigfiles.py
@@ -33,7 +33,7 @@ PLOTS = ("run", "tracking", "error", "control", "pressure", "eso")  # host/analy
 def target(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("target")
     log = tmp / "target.log"
-    with TargetProcess(log_path=log, args=["--rig-config", str(tolerant_rig(tmp)), "--gains", "bench"]) as tp:
+    with TargetProcess(["--rig-config", str(tolerant_rig(tmp)), "--gains", "bench"], log_path=log) as tp:
         yield tp
         rc = tp.stop()
     assert rc == 0, f"hsa-target exit status {rc} after SIGTERM (log {log})"
@@ -88,6 +88,20 @@ def test_wrong_rig_id_no_reply_exit_3(target):
     r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", "not-this-rig", "--timeout", "0.5",
                         "status"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 3 and "no reply" in r.stderr and "not-this-rig" in r.stderr
+
+
+def test_zenoh_config_passthrough(target, tmp_path):
+    """--zenoh-config KEY=VALUE (protocol/session.py) reaches the session: a valid setting works, a
+    client-mode session through it too, and a bad one is exit 2 naming it, before anything is sent."""
+    st = json.loads(host(target, "--zenoh-config", "transport/link/tx/lease=2000", "--zenoh-config",
+                         "mode='client'", "status", "--json").stdout)
+    assert st["rig"] == target.rig
+    r = host(target, "--zenoh-config", "transport/link/tx/lease=soon", "status", check=2)
+    assert r.stderr.count("\n") == 1 and "transport/link/tx/lease=soon" in r.stderr
+    # the endpoint override wins over --connect (applied last): a port nobody listens on
+    r = host(target, "--zenoh-config", f"connect/endpoints=['tcp/127.0.0.1:{free_port()}']", "status",
+             check=3)
+    assert "cannot connect" in r.stderr
 
 
 def test_commands_and_refusals(target, tmp_path):
@@ -186,6 +200,50 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     assert set(a) >= ROW_KEYS
     human = host(target, "analyze", str(out)).stdout
     assert "astsmc" in human and "[mm]" in human
+
+
+def test_points_file_columns_x_t_read_alike_by_every_command(target, tmp_path):
+    """One points reader (target/control/trajectory.py read_points_csv) behind trajectory set, sim and
+    check: a file with the columns as x,t (mm) is the same trajectory as its t,x twin (m). Before,
+    sim and check took the first column as t whatever the header said."""
+    t = np.linspace(0.0, 1.0, 101)
+    x = 0.005 * np.sin(np.pi * t) ** 2
+    tx, xt = tmp_path / "tx.csv", tmp_path / "xt.csv"
+    tx.write_text("t,x\n" + "".join(f"{a:.17g},{b:.17g}\n" for a, b in zip(t, x, strict=True)))
+    xt.write_text("x_mm,t\n" + "".join(f"{b * 1e3:.17g},{a:.17g}\n" for a, b in zip(t, x, strict=True)))
+    replies = [json.loads(host(target, "trajectory", "set", str(f), "--json").stdout) for f in (tx, xt)]
+    for r in replies:
+        assert r["trajectory"]["duration"] == pytest.approx(1.0)
+        assert r["trajectory"]["peaks"]["position"] == pytest.approx(0.005, rel=1e-3)
+    assert replies[0]["trajectory"]["peaks"] == pytest.approx(replies[1]["trajectory"]["peaks"], rel=1e-9)
+    checks = []
+    for f in (tx, xt):
+        r = subprocess.run([*HOST, "check", "--trajectory", str(f), "--json"], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0, r.stderr
+        checks.append(json.loads(r.stdout))
+    assert checks[0]["duration"] == pytest.approx(1.0) and checks[0]["ok"]
+    assert checks[0]["peak_position"] == pytest.approx(0.005, rel=1e-3)
+    assert checks[1].keys() == checks[0].keys()
+    for k, v in checks[0].items():
+        if k not in ("trajectory", "message"):  # named after the file
+            assert checks[1][k] == (pytest.approx(v, rel=1e-9) if isinstance(v, float) else v), k
+    rows = []
+    for f in (tx, xt):
+        r = subprocess.run([*HOST, "sim", "--controller", "pid", "--trajectory", str(f), "--json"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        rows.append(json.loads(r.stdout))
+    assert rows[0]["samples"] > 1000 and 0 < rows[0]["max_abs_error"] < 0.005
+    for k in ("max_abs_error", "mean_abs_error", "std_error", "samples"):
+        assert rows[1][k] == pytest.approx(rows[0][k], rel=1e-9), k
+    r = host(target, "trajectory", "set", str(_write(tmp_path / "nan.csv", "x,t\n0,0\nnan,1\n")), check=2)
+    assert r.stderr.count("\n") == 1 and "nan.csv: line 3: x = 'nan' is not finite" in r.stderr
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
 
 
 def test_infeasible_trajectory_refused_with_numbers_then_forced(target, tmp_path):
