@@ -25,7 +25,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig
 from hsa_rig.protocol.codec import MAX_PAYLOAD, encode
 from hsa_rig.protocol.errors import ProtocolError
@@ -38,6 +37,7 @@ from hsa_rig.protocol.messages import (
     ok_reply,
     parse_request,
 )
+from hsa_rig.protocol.strictjson import plain
 from hsa_rig.target.commands import (
     Arm,
     Command,
@@ -231,7 +231,7 @@ class Verbs:
         d["message"] = rep.message()
         if hasattr(rep, "problems"):
             d["problems"] = list(rep.problems())
-        return _plain(d)
+        return plain(d, nonfinite="keep", default=str)
 
     def _need_operator(self, verb: str) -> None:
         if self.require_operator and self.operators() < 1:
@@ -289,7 +289,8 @@ class Verbs:
             "state": state, "fault": fault, "fault_detail": detail,
             "controller": s.get("controller"), "gains": dict(s.get("gains", {})),
             "gains_version": s.get("gains_version", 0), "trajectory": s.get("trajectory"),
-            "seq": link.seq(), "loop": self.loop_stats(), "hal": _plain(s.get("hal", {})),
+            "seq": link.seq(), "loop": self.loop_stats(),
+            "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
             "operators": int(self.operators()), "rt": dict(self.rt_steps),
         }
 
@@ -317,16 +318,3 @@ def rig_summary(rig: RigConfig) -> dict:
         "overrun": {"window": int(rig.loop.overrun_window), "max": int(rig.loop.overrun_max)},
         "stale_max": int(rig.loop.stale_max),
     }
-
-
-def _plain(obj: Any) -> Any:
-    """Make a value msgpack-safe (tuples -> lists, numpy scalars -> floats, other -> str)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if obj is None or isinstance(obj, bool | int | float | str):
-        return obj
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return str(obj)

@@ -14,8 +14,8 @@ trajectory's feasibility check) is being processed; ``estop`` then takes the sha
 channel, never the command mailbox.
 
 Operator liveliness: the target watches ``hsa/<rig>/operator/**``. A killed host closes its TCP link
-and its token disappears at once; a hung host is dropped when its zenoh lease expires (1 s in
-configs/zenoh/host.json5, keep-alive every 250 ms). The last token gone while ARMED or RUNNING trips
+and its token disappears at once; a hung host is dropped when its zenoh lease expires (1 s, set in
+protocol/session.py, keep-alive every 250 ms). The last token gone while ARMED or RUNNING trips
 ``operator_lost`` (valve to null) at the next cycle boundary.
 
 Either death leaves the valve at null: the real-time process trips ``comms_lost`` when this process
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import math
 import os
@@ -45,6 +44,8 @@ from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
 from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
 from hsa_rig.protocol import keys
 from hsa_rig.protocol.messages import VERBS, encode_error
+from hsa_rig.protocol.session import DEFAULT_ENDPOINT, ZenohConfigError, add_zenoh_argument, config_from_items
+from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target import blackbox, rt
 from hsa_rig.target.commands import Event, Trip
 from hsa_rig.target.control.registry import controller_names
@@ -54,7 +55,7 @@ from hsa_rig.target.shm import W
 
 log = logging.getLogger("hsa.target")
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = DEFAULT_ENDPOINT
 DEFAULT_PRIORITY = 80
 RT_COST = {  # what a failed real-time step costs, said when it fails
     "sched_fifo": "the loop runs at normal priority: any busy process delays it by milliseconds",
@@ -66,13 +67,6 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
 FAST_VERBS = frozenset({"status", "config", "estop"})  # never wait behind another request
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
-ZENOH_DEFAULTS: dict[str, Any] = {  # = configs/zenoh/target.json5, so the daemon needs no file
-    "mode": "peer",
-    "listen": {"endpoints": [DEFAULT_LISTEN]},
-    "connect": {"endpoints": []},
-    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    "transport": {"link": {"tx": {"lease": 1000, "keep_alive": 4}}},
-}
 CONFIG_KEYS = {
     "rig",
     "rig_config",
@@ -92,7 +86,7 @@ CONFIG_KEYS = {
 }
 CONFIG_KEYS |= set(backend_option_keys())  # each backend's options: can_interface, can_channel, ...
 CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "blackbox_s": float,
-                "no_operator_check": bool}
+                "no_operator_check": bool, "zenoh_config": list}
 
 
 class StartupError(RuntimeError):
@@ -100,23 +94,6 @@ class StartupError(RuntimeError):
 
 
 # --- building blocks -----------------------------------------------------------------------------
-
-
-def zenoh_config(listen: str, path: str | None = None):
-    import zenoh
-
-    if path:
-        try:
-            conf = zenoh.Config.from_file(path)
-        except Exception as exc:
-            raise StartupError(f"--zenoh-config {path}: {exc}") from None
-    else:
-        conf = zenoh.Config.from_json5(json.dumps(ZENOH_DEFAULTS))
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    # never multicast scouting or gossip, whatever a file says
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    return conf
 
 
 class Daemon:
@@ -142,6 +119,10 @@ class Daemon:
             raise StartupError(str(exc)) from None
         if opts.backend not in BACKEND_REGISTRY:
             raise StartupError(f"--backend: {BACKEND_REGISTRY.unknown(opts.backend)}")
+        try:  # before anything starts: a bad zenoh setting changes nothing
+            self.zenoh_conf = config_from_items(opts.zenoh_config, listen=opts.listen)
+        except ZenohConfigError as exc:
+            raise StartupError(str(exc)) from None
         pmax = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "sched_get_priority_max") else 99
         if not 0 <= opts.priority <= pmax:
             raise StartupError(f"--priority {opts.priority}: SCHED_FIFO priorities are 1..{pmax} "
@@ -242,9 +223,8 @@ class Daemon:
         rig_id = o.rig
         # this process and its threads (zenoh's runtime, workers, publisher) stay off the loop's CPU
         self.rt_steps["comms_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
-        conf = zenoh_config(o.listen, o.zenoh_config)
         try:
-            self.session = session = zenoh.open(conf)
+            self.session = session = zenoh.open(self.zenoh_conf)
         except Exception as exc:
             raise StartupError(f"zenoh: cannot listen on {o.listen}: {exc}") from None
         startup = Startup(rig=self.rig, rig_id=rig_id, backend=o.backend,
@@ -345,9 +325,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--listen", metavar="ENDPOINT", help=f"zenoh endpoint to listen on (default {DEFAULT_LISTEN})"
     )
-    p.add_argument(
-        "--zenoh-config", metavar="FILE", help="zenoh json5 config (e.g. configs/zenoh/target.json5)"
-    )
+    add_zenoh_argument(p)
     p.add_argument("--backend", choices=backend_names(), help="I/O backend (default sim)")
     add_backend_arguments(p)  # each backend's own options: --can-interface, --can-channel, ...
     p.add_argument(
@@ -430,6 +408,7 @@ DEFAULTS = {
 def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
     """Defaults <- --config file [target] table <- command line."""
     merged = dict(DEFAULTS)
+    table_zc: list[str] = []
     if args.config:
         try:
             with open(args.config, "rb") as f:
@@ -445,6 +424,8 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
                 f"--config {args.config}: unknown key {unknown[0]!r} "
                 f"(known: {', '.join(sorted(CONFIG_KEYS))})"
             )
+        if isinstance(table.get("zenoh_config"), str):  # one item: a json5 file or KEY=VALUE
+            table["zenoh_config"] = [table["zenoh_config"]]
         for k, v in table.items():
             want = CONFIG_TYPES.get(k, str)
             if want is float and isinstance(v, int) and not isinstance(v, bool):
@@ -452,10 +433,13 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
             if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
                 raise StartupError(f"--config {args.config}: {k} must be a {want.__name__}, got {v!r}")
         merged.update(table)
+        table_zc = table.get("zenoh_config") or []
     for k in DEFAULTS:
         v = getattr(args, k, None)
         if v is not None:
             merged[k] = v
+    # zenoh items add up: the file's first, the command line's after (applied last, so they win)
+    merged["zenoh_config"] = [*table_zc, *(args.zenoh_config or [])]
     return argparse.Namespace(**merged, command=args.command)
 
 
@@ -467,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         cpu = args.lt_cpu if args.lt_cpu is not None else rt.default_cpu()
         rep = latency.run(args.duration, args.interval_us, args.lt_priority, None if cpu == -1 else cpu)
-        print(json.dumps(rep) if args.json else latency.format_report(rep))
+        print(dumps(rep) if args.json else latency.format_report(rep))
         return 0
     try:
         opts = resolve_options(args)

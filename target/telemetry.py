@@ -18,31 +18,14 @@ import time
 from collections.abc import Callable
 
 from hsa_rig.protocol.codec import encode
-from hsa_rig.protocol.messages import INT_FIELDS, SCHEMA_VERSION, make_event
+from hsa_rig.protocol.messages import encode_telemetry, make_event
 from hsa_rig.target.commands import Event
+from hsa_rig.target.control.registry import telemetry_layout
 from hsa_rig.target.rtlink import EventQueue
 from hsa_rig.target.shm import Shm
 
 log = logging.getLogger("hsa.target.telemetry")
 
-
-
-def batch_payload(rig_id: str, block, fields: tuple[str, ...] | None = None) -> bytes:
-    """Pack a (n, len(TELEMETRY_FIELDS) [+ 1]) float block into a protocol v1 telemetry batch; an extra
-    last column becomes the optional top-level ``t_mono`` list."""
-    if fields is None:
-        from hsa_rig.target.control.registry import telemetry_layout
-
-        fields = telemetry_layout().fields
-    cols = {}
-    for i, f in enumerate(fields):
-        col = block[:, i]
-        cols[f] = col.astype("int64").tolist() if f in INT_FIELDS else col.tolist()
-    seq0 = int(block[0, 0]) if len(block) else 0
-    msg = {"v": SCHEMA_VERSION, "rig": rig_id, "seq0": seq0, "n": len(block), "fields": cols}
-    if block.shape[1] > len(fields):  # the ring's cycle-start times (see protocol: t_mono)
-        msg["t_mono"] = block[:, len(fields)].tolist()
-    return encode(msg)
 
 
 class Publisher:
@@ -59,6 +42,7 @@ class Publisher:
         self.shm = shm
         self.events = events
         self.rig_id = rig_id
+        self.fields = telemetry_layout().fields  # once: building the layout takes ~3 ms
         self.put_telemetry, self.put_status, self.put_event = put_telemetry, put_status, put_event
         self.status = status
         self.batch_s, self.status_s = batch_s, status_s
@@ -98,7 +82,7 @@ class Publisher:
             if len(block) == 0:
                 return
             try:
-                self.put_telemetry(batch_payload(self.rig_id, block))
+                self.put_telemetry(encode_telemetry(self.rig_id, block, self.fields))
                 self.batches += 1
             except Exception:
                 log.exception("telemetry put failed")

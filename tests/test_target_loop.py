@@ -20,7 +20,7 @@ from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, 
 from hsa_rig.target.cycle import Mode
 from hsa_rig.target.loop import Envelope
 from hsa_rig.target.shm import Layout, Shm, W
-from hsa_rig.target.telemetry import Publisher, batch_payload
+from hsa_rig.target.telemetry import Publisher
 from rtharness import Harness
 
 SEQ, GV, STATE, U = FIELD_INDEX["seq"], FIELD_INDEX["gains_version"], FIELD_INDEX["state"], FIELD_INDEX["u"]
@@ -321,8 +321,8 @@ def test_publisher_batches_are_contiguous_and_decode(h):
     assert pub.lost == 0
 
 
-def test_batch_payload_types():
+def test_encoded_block_types():
     block = np.zeros((3, len(P.TELEMETRY_FIELDS)))
     block[:, SEQ] = [7, 8, 9]
-    b = P.decode_telemetry(batch_payload("r", block))
+    b = P.decode_telemetry(P.encode_telemetry("r", block))
     assert b.seq0 == 7 and all(isinstance(x, int) for x in b.fields["seq"])
