@@ -238,14 +238,51 @@ SIM_SCHEMA = {
 }
 
 
+# What a detector does when it fires (target/safety.py, target/cycle.py), as a servo-hydraulic test
+# controller offers it: "indicate" = an event only; "hold" = ARMED, holding the position measured
+# then; "stop" = a running trajectory lands smoothly (target/cycle.py Landing), then ARMED;
+# "interlock" = valve to null, FAULT latched until reset.
+DETECTOR_ACTIONS = ("indicate", "hold", "stop", "interlock")
+DETECTORS = ("position", "velocity", "load_pressure", "error", "saturation")
+
+
 @dataclass(frozen=True)
 class LimitParams:
-    """Safety limits checked every cycle (target/safety.py) and by the feasibility check."""
+    """Safety limits checked every cycle (target/safety.py) and by the feasibility check.
+
+    Detectors and their defaults (each acts in the cycle whose reading crosses it):
+
+    - ``position``: |y| beyond it (required; inside the end stops);
+    - ``velocity``: |dy/dt| (backward difference of the position over 5 cycles) beyond it,
+      default 1 m/s;
+    - ``load_pressure``: |p_L| beyond it, default 0.95 of ``plant.supply_pressure``;
+    - ``error``: |x_d - y| beyond it while ARMED or RUNNING, default 5 mm;
+    - ``saturation``: the valve command at +-u_max (within 2 %) for ``saturation_time`` net (a leaky
+      count: +1 per saturated cycle, -1 per other cycle), default 0.1 s: the bang-bang of a
+      destabilising gain set.
+
+    ``<detector>_action`` says what each does (DETECTOR_ACTIONS); every default is ``interlock``. In IDLE
+    (valve at null) no detector acts: a crossing is an ``info`` event, once per excursion.
+    ``jog_speed`` bounds the ``jog``/``home`` move (default 20 mm/s).
+    """
 
     position: float  # m, |y| beyond this trips a fault (inside the end stops)
     load_pressure_fraction: float  # |p_L| / p_s the feasibility check allows
     valve_fraction: float  # fraction of valve capacity the feasibility check allows
     min_supply_pressure: float  # Pa, below this the rig faults (pump off / lost)
+    velocity: float = 1.0  # m/s
+    load_pressure: float = math.inf  # Pa (rig_from_dict: default 0.95 plant.supply_pressure)
+    error: float = 5e-3  # m
+    saturation_time: float = 0.1  # s
+    jog_speed: float = 0.02  # m/s
+    position_action: str = "interlock"
+    velocity_action: str = "interlock"
+    load_pressure_action: str = "interlock"
+    error_action: str = "interlock"
+    saturation_action: str = "interlock"
+
+    def action(self, detector: str) -> str:
+        return getattr(self, f"{detector}_action")
 
 
 LIMIT_SCHEMA = {
@@ -253,7 +290,33 @@ LIMIT_SCHEMA = {
     "load_pressure_fraction": Spec("ratio", positive=True, hi=1.0, default=0.9),
     "valve_fraction": Spec("ratio", positive=True, hi=1.0, default=0.9),
     "min_supply_pressure": Spec("pressure", lo=0.0, default=0.0),
+    "velocity": Spec("velocity", positive=True, hi=100.0, default=1.0),
+    "load_pressure": Spec("pressure", positive=True, default=math.inf),
+    "error": Spec("length", positive=True, default=5e-3),
+    "saturation_time": Spec("time", positive=True, hi=10.0, default=0.1),
+    "jog_speed": Spec("velocity", positive=True, hi=1.0, default=0.02),
 }
+LOAD_PRESSURE_DEFAULT = 0.95  # of plant.supply_pressure
+
+
+def _load_actions(raw: Any, where: str) -> tuple[dict, dict[str, str]]:
+    """Split the ``<detector>_action`` keys (strings) off a [limits] table and check them."""
+    if not isinstance(raw, dict):
+        return raw, {}
+    rest, acts = {}, {}
+    for k, v in raw.items():
+        if k.endswith("_action"):
+            det = k[: -len("_action")]
+            if det not in DETECTORS:
+                raise ConfigError(f"{where}.{k}: unknown detector {det!r} "
+                                  f"(detectors: {', '.join(DETECTORS)})")
+            if v not in DETECTOR_ACTIONS:
+                raise ConfigError(f"{where}.{k}: {v!r} is not an action "
+                                  f"(one of: {', '.join(DETECTOR_ACTIONS)})")
+            acts[k] = v
+        else:
+            rest[k] = v
+    return rest, acts
 
 
 @dataclass(frozen=True)
@@ -316,8 +379,12 @@ def rig_from_dict(raw: dict, source: str = "<dict>") -> RigConfig:
     for sec, (cls, schema, required) in _SECTIONS.items():
         if sec not in raw and required:
             raise ConfigError(f"{source}: [{sec}]: missing section")
-        vals = _load_section(raw.get(sec, {}), schema, f"{source}: {sec}")
-        parts[sec] = cls(**{f.name: vals[f.name] for f in fields(cls)})
+        table, acts = _load_actions(raw.get(sec, {}), f"{source}: {sec}") if sec == "limits" \
+            else (raw.get(sec, {}), {})
+        vals = _load_section(table, schema, f"{source}: {sec}")
+        if sec == "limits" and "load_pressure" not in table:
+            vals["load_pressure"] = LOAD_PRESSURE_DEFAULT * parts["plant"].supply_pressure
+        parts[sec] = cls(**{f.name: vals[f.name] for f in fields(cls) if f.name in vals}, **acts)
     meta = raw.get("rig", {})
     p: PlantParams = parts["plant"]
     lim: LimitParams = parts["limits"]

@@ -69,7 +69,13 @@ start          (none)                                        ``state``, ``seq``;
 stop           (none)                                        ``state``; RUNNING -> ARMED
 disarm         (none)                                        ``state``; ARMED/RUNNING -> IDLE
 estop          optional ``reason``: str                      ``state`` (FAULT, fault ``estop``)
-reset          (none)                                        ``state``; FAULT -> IDLE
+reset          (none)                                        ``state``; FAULT -> IDLE; refused
+                                                             (``bad_state``) while the fault's cause
+                                                             persists, naming it; ``warning`` when the
+                                                             piston is beyond the position limit
+jog            ``target``: m; optional ``speed``: m/s (0:     ``state``, ``target``, ``speed``,
+               the rig's limits.jog_speed), ``stay_armed``:   ``move_s``, ``then``; from IDLE (back to
+               bool                                          IDLE at the end) or ARMED at rest
 =============  ============================================  =======================================
 
 A gain change is applied between two control cycles: sample ``applied_at_seq`` is the first one

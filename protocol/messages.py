@@ -22,7 +22,7 @@ from hsa_rig.protocol.fields import STATE_NAMES, TELEMETRY_FIELDS, is_extra_fiel
 SCHEMA_VERSION = 1
 
 VERBS: tuple[str, ...] = ("status", "config", "gains", "controller", "trajectory",
-                          "arm", "disarm", "start", "stop", "estop", "reset")
+                          "arm", "disarm", "start", "stop", "estop", "reset", "jog")
 # a controller name as the target's registry spells them (drivers/registry.py NAME); which names
 # exist only the target knows: an unknown one is its ``bad_value``
 CONTROLLER_NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
@@ -143,6 +143,9 @@ _ARGS: dict[str, dict[str, tuple[bool, Any]]] = {
     "stop": {},
     "estop": {"reason": (False, _text)},
     "reset": {},
+    # move the piston under closed loop (from IDLE or ARMED at rest): target m, speed m/s (0 or
+    # absent: the rig's limits.jog_speed); the target checks both against its limits
+    "jog": {"target": (True, _number), "speed": (False, _number), "stay_armed": (False, _bool)},
 }
 
 

@@ -117,6 +117,19 @@ class Estop(Command):
 
 
 @dataclass(frozen=True, slots=True)
+class Jog(Command):
+    """Move the piston to ``target`` (m) under closed loop at a peak speed of ``speed`` (m/s, at most
+    the rig's ``limits.jog_speed``; 0: that bound), over a C3 smoothstep. Allowed from IDLE (the loop
+    closes for the move; back to IDLE at its end unless ``stay_armed``) and from ARMED at rest. The
+    remedy for a piston beyond the position limit: ``home`` is a jog to 0."""
+
+    target: float = 0.0
+    speed: float = 0.0
+    stay_armed: bool = False
+    verb = "jog"
+
+
+@dataclass(frozen=True, slots=True)
 class Trip(Command):
     """A fault raised outside the cycle (operator lost, communication lost); trips only while the
     valve is under control (ARMED or RUNNING), like every supervision fault."""
@@ -126,5 +139,5 @@ class Trip(Command):
     verb = "trip"
 
 
-__all__ = ["EVENT_KINDS", "Arm", "Command", "Disarm", "Estop", "Event", "Reset", "Result", "SetController",
-           "SetGains", "SetTrajectory", "Start", "Stop", "Trip"]
+__all__ = ["EVENT_KINDS", "Arm", "Command", "Disarm", "Estop", "Event", "Jog", "Reset", "Result",
+           "SetController", "SetGains", "SetTrajectory", "Start", "Stop", "Trip"]

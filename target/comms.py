@@ -42,6 +42,7 @@ from hsa_rig.target.commands import (
     Arm,
     Command,
     Disarm,
+    Jog,
     Reset,
     Result,
     SetController,
@@ -51,6 +52,7 @@ from hsa_rig.target.commands import (
     Stop,
 )
 from hsa_rig.target.control.base import GainError
+from hsa_rig.target.cycle import effective_fade
 from hsa_rig.target.loop import pcts
 from hsa_rig.target.rtlink import LinkError, RtLink
 from hsa_rig.target.shm import STATS_WINDOW, W
@@ -82,6 +84,7 @@ class Verbs:
         self.emit = emit
         self.rt_steps = rt_steps if rt_steps is not None else {}
         self.require_operator = require_operator
+        self._loaded: tuple[Any, bool] | None = None  # the trajectory last accepted, and its force flag
 
     # --- entry point ---------------------------------------------------------------------------
 
@@ -190,9 +193,10 @@ class Verbs:
         if not feas.get("ok", False) and not force:
             raise ProtocolError("infeasible",
                                 f"{feas.get('message', '')}\n(send force: true to accept anyway)")
-        info = {"name": name, "duration": float(traj.duration),
+        info = {"name": name, "duration": float(traj.duration), "fade_in": effective_fade(traj),
                 "peaks": {k[5:]: v for k, v in feas.items() if k.startswith("peak_")}}
         self._apply(SetTrajectory(trajectory=traj, info=info))
+        self._loaded = (traj, bool(force))
         return {"trajectory": info, "feasibility": feas, "forced": bool(force and not feas.get("ok", False))}
 
     def _check_bounds(self, traj: Any) -> None:
@@ -214,18 +218,24 @@ class Verbs:
             raise ProtocolError("bad_value", f"trajectory: duration {d:g} s (finite, > 0 and at most "
                                              f"{MAX_DURATION:g} s; only a periodic reference may be endless)")
 
-    def _feasibility(self, traj: Any) -> dict:
-        """target.control.feasibility.check from the position the rig holds now (the fade-in starts
-        there); at most FEAS_HORIZON s of a periodic reference (its peaks repeat)."""
-        from hsa_rig.target.control.feasibility import check
-
+    def _last_row(self, name: str) -> float:
         shm = self.link.shm
         head = int(shm.words[W.TEL_HEAD])
-        x0 = float(shm.ring[(head - 1) % shm.layout.ring_rows, FIELD_INDEX["y"]]) if head else 0.0
+        return float(shm.ring[(head - 1) % shm.layout.ring_rows, FIELD_INDEX[name]]) if head else math.nan
+
+    def _feasibility(self, traj: Any, x0: float | None = None) -> dict:
+        """target.control.feasibility.check with the fade-in ``start`` applies (target/cycle.py
+        effective_fade, never less than MIN_FADE_S) from ``x0`` (default: the position measured now);
+        at most FEAS_HORIZON s of a periodic reference (its peaks repeat)."""
+        from hsa_rig.target.control.feasibility import check
+
+        if x0 is None:
+            x0 = self._last_row("y")
         horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
             hasattr(traj, "components") else None
         probe = _Horizon(traj, horizon) if horizon is not None and horizon < traj.duration else traj
-        rep = check(probe, self.rig, x0=x0 if math.isfinite(x0) else 0.0, rate=2000.0)
+        rep = check(probe, self.rig, fade=effective_fade(traj), x0=x0 if math.isfinite(x0) else 0.0,
+                    rate=2000.0)
         d = dataclasses.asdict(rep) if dataclasses.is_dataclass(rep) else {}
         d["ok"] = bool(rep.ok)
         d["message"] = rep.message()
@@ -243,8 +253,24 @@ class Verbs:
         return self._apply(Arm())
 
     def _v_start(self) -> dict:
+        """The fade-in from the position held now is checked again before the start (the trajectory
+        was checked from where the piston was when it was loaded)."""
         self._need_operator("start")
+        snap = self.link.snapshot
+        if self._loaded is not None and snap.get("state") == "ARMED":
+            traj, force = self._loaded
+            xd = self._last_row("x_d")
+            if math.isfinite(xd):
+                feas = self._feasibility(traj, x0=xd)
+                if not feas.get("ok", False) and not force:
+                    raise ProtocolError("infeasible", f"start: from the hold at {xd * 1e3:.2f} mm: "
+                                                      f"{feas.get('message', '')}\n(reload the trajectory "
+                                                      "with force: true to accept anyway)")
         return self._apply(Start())
+
+    def _v_jog(self, target: float, speed: float = 0.0, stay_armed: bool = False) -> dict:
+        self._need_operator("jog")
+        return self._apply(Jog(target=target, speed=speed, stay_armed=stay_armed))
 
     def _v_stop(self) -> dict:
         return self._apply(Stop())
@@ -311,9 +337,7 @@ def rig_summary(rig: RigConfig) -> dict:
         "name": rig.name, "description": rig.description, "rate_hz": rig.loop.rate_hz, "dt": rig.dt,
         "u_max": rig.valve.u_max, "supply_pressure": rig.plant.supply_pressure,
         "half_stroke": rig.plant.half_stroke, "piston_area": rig.plant.piston_area,
-        "limits": {"position": rig.limits.position, "min_supply_pressure": rig.limits.min_supply_pressure,
-                   "load_pressure_fraction": rig.limits.load_pressure_fraction,
-                   "valve_fraction": rig.limits.valve_fraction},
+        "limits": _plain(dataclasses.asdict(rig.limits)),
         "overrun": {"window": int(rig.loop.overrun_window), "max": int(rig.loop.overrun_max)},
         "stale_max": int(rig.loop.stale_max),
     }

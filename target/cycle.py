@@ -10,6 +10,15 @@ States: IDLE (valve at null) -> ARMED (closed loop, holding the position capture
 RUNNING (tracking the trajectory) -> ARMED again at the trajectory's end (or on ``stop``).
 FAULT latches with the valve at null until ``reset`` (back to IDLE).
 
+Supervision (target/safety.py): the position, velocity and load-pressure detectors look at every
+valid reading, the error detector at |x_d - y| once the cycle's reference is known, the saturation
+monitor at the valve command; all before the D/A is written, so an ``interlock`` nulls the valve in
+the cycle whose reading fired it. The other actions: ``indicate`` (an ``info`` event), ``hold``
+(ARMED at the measured position), ``stop`` (a running trajectory lands, then ARMED). In IDLE the
+detectors only report (an ``info`` event per excursion): a piston beyond the position limit with the
+valve at null is shown, not latched; ``arm`` refuses it and ``jog``/``home`` (:class:`Move`) brings it
+back under closed loop at a bounded speed.
+
 Neither end of a run has a velocity jump: ``start`` blends the trajectory in from the hold position
 (fade-in), and at its end or on ``stop`` the ARMED hold lands on a fixed point over a C3 blend
 (:class:`Landing`) instead of holding still at once (a 60 mm, 10 Hz sine ends at 3.8 m/s).
@@ -28,6 +37,7 @@ from hsa_rig.target.commands import (
     Disarm,
     Estop,
     Event,
+    Jog,
     Reset,
     Result,
     SetController,
@@ -40,7 +50,7 @@ from hsa_rig.target.commands import (
 from hsa_rig.target.control.base import Controller, GainError, Measurement, Reference
 from hsa_rig.target.control.registry import TelemetryLayout, telemetry_layout
 from hsa_rig.target.control.trajectory import fade_in, smoothstep7
-from hsa_rig.target.safety import FAULTS, Safety
+from hsa_rig.target.safety import DETECTOR_FAULTS, FAULTS, Safety
 
 
 class Mode(IntEnum):
@@ -80,11 +90,37 @@ class Landing:
                          g3 * dx + 3.0 * g2 * r.v + 3.0 * g1 * r.a + g * r.j)
 
 
+class Move:
+    """A point-to-point move from rest at ``x0`` to rest at ``x1``: x = x0 + (x1 - x0) S7(tau / T).
+    The peak speed is 35/16 |x1 - x0| / T (S7' peaks at tau = T/2), so T follows from the speed bound."""
+
+    __slots__ = ("x0", "x1", "T", "duration", "x_end")
+    PEAK = 35.0 / 16.0
+
+    def __init__(self, x0: float, x1: float, speed: float) -> None:
+        self.x0, self.x1 = float(x0), float(x1)
+        self.T = max(self.PEAK * abs(x1 - x0) / speed, 0.05)
+        self.duration = self.T
+        self.x_end = self.x1
+
+    def eval(self, tau: float) -> Reference:
+        if tau >= self.T:
+            return Reference(self.x1, 0.0, 0.0, 0.0)
+        T, d = self.T, self.x1 - self.x0
+        w, w1, w2, w3 = smoothstep7(tau / T)
+        return Reference(self.x0 + w * d, w1 * d / T, w2 * d / (T * T), w3 * d / (T * T * T))
+
+
 LANDING_S = 0.2  # landing time when the trajectory has no fade-in of its own
+MIN_FADE_S = 0.2  # shortest fade-in ``start`` applies (a trajectory without one gets this)
 
 
 class StateError(RuntimeError):
     """A command not allowed in the current state (e.g. start while IDLE). Nothing changed."""
+
+
+class BadValue(ValueError):
+    """A command's value outside what the rig allows (e.g. a jog beyond the limit). Nothing changed."""
 
 
 _NAN4 = (math.nan,) * 4
@@ -122,8 +158,9 @@ class Cycle:
         self._t0 = 0.0  # trajectory start time on the cycle clock
         self._fade = 0.0  # fade-in of the running trajectory (the landing takes as long)
         self._hold = Reference(0.0, 0.0, 0.0, 0.0)
-        self._landing: Landing | None = None
+        self._landing: Landing | Move | None = None
         self._t_land = 0.0
+        self._move_then_idle = False  # a jog from IDLE goes back to IDLE at its end
         self._last = Reading(0.0, 0.0, 0.0, 0.0, ok=False, fault="no reading yet")
         self._good_seen = False
         self._hal_error = ""  # the last HAL error seen while IDLE (kept for arm's refusal)
@@ -144,7 +181,7 @@ class Cycle:
             fields = handler(self, cmd)
         except StateError as exc:
             return Result.refused("bad_state", str(exc))
-        except GainError as exc:
+        except (GainError, BadValue) as exc:
             return Result.refused("bad_value", str(exc))
         return Result(True, fields if fields is not None else self._state_fields())
 
@@ -194,19 +231,48 @@ class Cycle:
     def _cmd_disarm(self, cmd: Disarm) -> None:
         self._disarm()
 
-    def _cmd_reset(self, cmd: Reset) -> None:
-        self._reset()
+    def _cmd_reset(self, cmd: Reset) -> dict:
+        return self._reset()
 
     def _cmd_estop(self, cmd: Estop) -> dict:
         self.trip("estop", cmd.reason or "emergency stop commanded by the operator")
         return {**self._state_fields(), "fault": self.fault}
+
+    def _cmd_jog(self, cmd: Jog) -> dict:
+        lim = self.safety.limits
+        target, speed = float(cmd.target), float(cmd.speed) or lim.jog_speed
+        if not (math.isfinite(target) and abs(target) <= lim.position):
+            raise BadValue(f"jog: target {target * 1e3:g} mm is not inside the position limit "
+                            f"+-{lim.position * 1e3:g} mm")
+        if not (math.isfinite(speed) and 0.0 < speed <= lim.jog_speed):
+            raise BadValue(f"jog: speed {speed * 1e3:g} mm/s is not in (0, {lim.jog_speed * 1e3:g}] mm/s "
+                            f"(limits.jog_speed)")
+        if self.mode == Mode.ARMED:
+            if self._landing is not None:
+                raise StateError("jog: a landing or move is in progress; wait for ARMED at rest")
+            x0 = self._hold.x
+            self._move_then_idle = False
+        elif self.mode == Mode.IDLE:
+            self._arm(beyond_ok=True)
+            x0 = self._hold.x
+            self._move_then_idle = not cmd.stay_armed
+        else:
+            raise StateError(f"jog: only from IDLE or ARMED (state is {self.mode.name})")
+        mv = Move(x0, target, speed)
+        self.safety.allow_homing(x0)
+        self._landing, self._t_land = mv, self.t
+        self._hold = Reference(target, 0.0, 0.0, 0.0)
+        self._event("state", f"ARMED, moving {x0 * 1e3:.2f} -> {target * 1e3:.2f} mm at <= "
+                             f"{speed * 1e3:g} mm/s ({mv.T:.2f} s)", move_s=mv.T)
+        return {**self._state_fields(), "target": target, "speed": speed, "move_s": mv.T,
+                "then": "IDLE" if self._move_then_idle else "ARMED"}
 
     def _cmd_trip(self, cmd: Trip) -> dict:
         if self.mode in (Mode.ARMED, Mode.RUNNING):
             self.trip(cmd.fault, cmd.detail)
         return {**self._state_fields(), "fault": self.fault}
 
-    def _arm(self) -> None:
+    def _arm(self, beyond_ok: bool = False) -> None:
         if self.mode != Mode.IDLE:
             raise StateError(f"arm: only from IDLE (state is {self.mode.name})")
         # a recent valid reading, not necessarily this cycle's: one missed frame must not refuse arm
@@ -214,6 +280,17 @@ class Cycle:
             why = self._hal_error or self._last.fault or "no valid reading"
             raise StateError(f"arm: no valid sensor reading in the last {self.safety.stale_max} cycles "
                              f"({why})")
+        lim = self.safety.position_limit
+        if not beyond_ok and abs(self._good.y) > lim:
+            raise StateError(f"arm: |y| = {abs(self._good.y) * 1e3:.1f} mm is beyond the position limit "
+                             f"{lim * 1e3:.1f} mm; bring the piston back first (hsa-host home, or "
+                             "jog --to MM)")
+        if self.safety.min_supply > 0 and self._good.p_s < self.safety.min_supply:
+            raise StateError(f"arm: p_s = {self._good.p_s / 1e6:.2f} MPa is below the minimum "
+                             f"{self.safety.min_supply / 1e6:.2f} MPa (is the pump on?)")
+        self.safety.clear_active()
+        self.safety.end_homing()
+        self._move_then_idle = False
         self.controller.reset(self._good)
         self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
         self._landing = None
@@ -225,8 +302,14 @@ class Cycle:
         """ARMED -> RUNNING on ``trajectory``, blended in from the hold over its own ``fade_in``."""
         if self.mode != Mode.ARMED:
             raise StateError(f"start: only from ARMED (state is {self.mode.name})")
-        self._fade = float(getattr(trajectory, "fade_in", 0.0))
-        self.trajectory = fade_in(trajectory, self._fade, self._ref.x) if self._fade > 0 else trajectory
+        if self._landing is not None:
+            left = self._landing.duration - (self.t - self._t_land)
+            raise StateError(f"start: the reference is still moving ({left:.2f} s left of a landing or "
+                             "move); start from ARMED at rest")
+        # always blended in from the hold (never a step): at least MIN_FADE_S (target/comms.py checks
+        # the same fade-in from the same hold position for feasibility)
+        self._fade = effective_fade(trajectory)
+        self.trajectory = fade_in(trajectory, self._fade, self._hold.x)
         self._t0 = self.t
         self.run_k0 = self.k
         self.mode = Mode.RUNNING
@@ -253,6 +336,9 @@ class Cycle:
             raise StateError("disarm: state is FAULT, use reset")
         if self.mode == Mode.RUNNING:
             self.trajectory = None
+        self._landing = None
+        self._move_then_idle = False
+        self.safety.end_homing()
         self.mode = Mode.IDLE
         self.hal.null()
         self._event("state", "IDLE")
@@ -265,6 +351,9 @@ class Cycle:
         self.fault = fault
         self.fault_detail = detail or FAULTS.get(fault, fault)
         self.trajectory = None
+        self._landing = None
+        self._move_then_idle = False
+        self.safety.end_homing()
         self.hal.null()
         self._event("fault", f"{fault}: {self.fault_detail}", fault)
 
@@ -277,14 +366,35 @@ class Cycle:
             self._hal_error = text
             self._event("info", f"I/O error while IDLE: {text}")
 
-    def _reset(self) -> None:
+    def _reset(self) -> dict:
+        """FAULT -> IDLE, unless a condition that would fault the rig at once persists: then refused,
+        naming it and what to do. A piston beyond the position limit is no such condition (IDLE only
+        reports it): reset succeeds with a ``warning`` naming the remedy (``home``)."""
         if self.mode != Mode.FAULT:
             raise StateError(f"reset: only from FAULT (state is {self.mode.name})")
+        sf = self.safety
+        if not self._good_seen or self.t - self._good.t > sf.stale_max * self.dt:
+            why = self._hal_error or self._last.fault or "no valid reading"
+            raise StateError(f"reset: {self.fault} cannot be cleared: no valid sensor reading in the last "
+                             f"{sf.stale_max} cycles ({why}); check the sensors and the I/O link, then reset")
+        if sf.min_supply > 0 and self._good.p_s < sf.min_supply:
+            raise StateError(f"reset: {self.fault} cannot be cleared: p_s = {self._good.p_s / 1e6:.2f} "
+                             f"MPa is below the minimum {sf.min_supply / 1e6:.2f} MPa; start the pump, then "
+                             "reset")
+        warning = ""
+        if abs(self._good.y) > sf.position_limit:
+            warning = (f"|y| = {abs(self._good.y) * 1e3:.1f} mm is beyond the position limit "
+                       f"{sf.position_limit * 1e3:.1f} mm: arm is refused until `hsa-host home` (or "
+                       f"`jog --to MM`) brings the piston back")
         self.mode = Mode.IDLE
         self.fault = None
         self.fault_detail = ""
         self.safety.bad_in_row = 0
-        self._event("state", "IDLE (reset)")
+        self._event("state", "IDLE (reset)" + (f"; {warning}" if warning else ""))
+        out = self._state_fields()
+        if warning:
+            out["warning"] = warning
+        return out
 
     def progress(self) -> float:
         """Fraction of the running trajectory done (0 when not RUNNING)."""
@@ -294,6 +404,38 @@ class Cycle:
         return min(1.0, (self.k - self.run_k0) * self.dt / tr.duration)
 
     # --- the cycle -------------------------------------------------------------------------------
+
+    def _detected(self, fired: list[tuple[str, str]]) -> None:
+        """Apply each firing detector's configured action (drivers/config.py LimitParams); in IDLE
+        (valve at null) every detector only reports."""
+        for det, detail in fired:
+            mode = self.mode
+            if mode == Mode.FAULT:
+                return
+            action = self.safety.actions[det] if mode != Mode.IDLE else "report"
+            extra = {"detector": det, "action": action}
+            if action == "interlock":
+                self.trip(DETECTOR_FAULTS[det], detail)
+            elif action == "report":
+                hint = "; `hsa-host home` brings the piston back" if det == "position" else ""
+                self._event("info", f"{det} detector while IDLE (valve at null, reported only): "
+                                    f"{detail}{hint}", **extra)
+            elif action == "hold":
+                y = self._good.y
+                self.trajectory = None
+                self._landing = None
+                self._move_then_idle = False
+                self._hold = Reference(y, 0.0, 0.0, 0.0)
+                self._ref = self._hold
+                self.mode = Mode.ARMED
+                self._event("state", f"ARMED (hold: {det} detector: {detail}), holding y = {y * 1e3:.3f} mm",
+                            **extra)
+            elif action == "stop" and mode == Mode.RUNNING:
+                self._land(self.t - self._t0)
+                self.mode = Mode.ARMED
+                self._event("state", f"ARMED (stop: {det} detector: {detail}), landing", **extra)
+            else:  # indicate, or stop with nothing running
+                self._event("info", f"{det} detector ({action}): {detail}", **extra)
 
     def step(self, lateness_us: float = 0.0, tet_us: float = 0.0) -> tuple:
         """Run one period at ``self.t``; return the telemetry row (protocol.fields order)."""
@@ -307,7 +449,8 @@ class Cycle:
             mode = self.mode
         self._last = rd
         active = mode == Mode.ARMED or mode == Mode.RUNNING
-        fault = self.safety.check_reading(rd, active)
+        sf = self.safety
+        fault = sf.check_reading(rd, active)
         g = self._good
         if rd.ok and rd.finite():
             g.t, g.y, g.p_L, g.p_s = t, rd.position, rd.p_load, rd.p_supply
@@ -317,35 +460,37 @@ class Cycle:
         else:
             g.fresh = False  # the controller gets the last good values, marked as held
         if fault is not None and mode != Mode.FAULT:
-            self.trip(fault, self.safety.last_detail)
-            mode = self.mode
-            active = False
+            self.trip(fault, sf.last_detail)
+        elif mode != Mode.FAULT:
+            fired = sf.detect_reading(rd)
+            if fired:
+                self._detected(fired)
+        mode = self.mode
+        active = mode == Mode.ARMED or mode == Mode.RUNNING
 
         u = 0.0
         if active:
-            if mode == Mode.RUNNING:
-                traj = self.trajectory
-                tau = t - self._t0
-                if tau >= traj.duration:
-                    self._land(traj.duration)
-                    self.mode = mode = Mode.ARMED
-                    self._event("state", "ARMED (trajectory done)")
-                else:
-                    ref = traj.eval(tau)
-            if mode == Mode.ARMED:
-                landing = self._landing
-                if landing is None:
-                    ref = self._hold
-                else:
-                    tau = t - self._t_land
-                    ref = landing.eval(tau)
-                    if tau >= landing.duration:
-                        self._landing = None
+            ref = self._reference(t)
+            mode = self.mode
+            if g.fresh:
+                fired = sf.detect_error(ref.x - rd.position)
+                if fired:
+                    self._detected(fired)
+                    mode = self.mode
+                    active = mode == Mode.ARMED or mode == Mode.RUNNING
+                    ref = self._ref if mode == Mode.ARMED and self._landing is None else self._reference(t)
+        if active:
             self._ref = ref
             u = self.controller.step(self._good, ref)
-            if self.safety.check_command(u) is not None:
+            if sf.check_command(u) is not None:
                 self.trip("nonfinite_command")
-                mode = self.mode
+                u = 0.0
+            else:
+                fired = sf.detect_command(u)
+                if fired:
+                    self._detected(fired)
+            mode = self.mode
+            if mode == Mode.FAULT:
                 u = 0.0
         try:
             u_w = self.hal.write(u, t) if mode != Mode.FAULT else self.hal.write(0.0, t)
@@ -363,14 +508,43 @@ class Cycle:
         e = xd - rd.position if g.fresh else math.nan
         row = (self.k, t, int(self.mode), xd, rd.position, e, u_w, rd.p_load, rd.p_supply,
                *sig, *truth, self.gains_version, lateness_us, tet_us)
+        if active and self._landing is None and self._move_then_idle:
+            self._disarm()  # a jog from IDLE has arrived: back to IDLE (the row above was its last ARMED one)
         self.hal.advance(self.dt)
         self.k += 1
         # k * dt, not t += dt: no drift of the cycle clock over long runs
         self.t = self.k * self.dt
         return row
 
+    def _reference(self, t: float) -> Reference:
+        """This cycle's reference: the running trajectory, else the ARMED hold (through a landing or
+        a move while one lasts). Ends a finished trajectory (RUNNING -> ARMED, landing)."""
+        if self.mode == Mode.RUNNING:
+            traj = self.trajectory
+            tau = t - self._t0
+            if tau < traj.duration:
+                return traj.eval(tau)
+            self._land(traj.duration)
+            self.mode = Mode.ARMED
+            self._event("state", "ARMED (trajectory done)")
+        landing = self._landing
+        if landing is None:
+            return self._hold
+        tau = t - self._t_land
+        ref = landing.eval(tau)
+        if tau >= landing.duration:
+            self._landing = None
+            self.safety.end_homing()
+            self._event("state", f"ARMED at rest, holding x_d = {landing.x_end * 1e3:.3f} mm", landed=True)
+        return ref
+
+
+def effective_fade(trajectory: object) -> float:
+    """The fade-in ``start`` applies to ``trajectory``: its own ``fade_in``, at least MIN_FADE_S."""
+    return max(float(getattr(trajectory, "fade_in", 0.0) or 0.0), MIN_FADE_S)
+
 
 _HANDLERS = {SetGains: Cycle._cmd_gains, SetController: Cycle._cmd_controller,
              SetTrajectory: Cycle._cmd_trajectory, Arm: Cycle._cmd_arm, Start: Cycle._cmd_start,
              Stop: Cycle._cmd_stop, Disarm: Cycle._cmd_disarm, Reset: Cycle._cmd_reset,
-             Estop: Cycle._cmd_estop, Trip: Cycle._cmd_trip}
+             Estop: Cycle._cmd_estop, Trip: Cycle._cmd_trip, Jog: Cycle._cmd_jog}

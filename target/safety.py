@@ -1,15 +1,26 @@
-"""Per-cycle safety checks: safe by default, faults latch (README.md, Architecture, "One cycle, three
-clocks"; the trip and the latch are target/cycle.py's).
+"""Per-cycle supervision: sensor checks and the limit/error detectors of a servo-hydraulic test
+controller (the trip, the latch and the actions are target/cycle.py's).
 
-Each check returns a fault code (a short snake_case string) or None. The cycle trips on the first
-fault: valve to null in the same cycle, state FAULT until ``reset``.
+Two kinds of checks:
+
+- :meth:`Safety.check_reading`: the reading itself (stale, non-finite) and the supply pressure; a
+  fault code or None. These always interlock (valve to null, FAULT latched until ``reset``).
+- :meth:`Safety.detect_reading`, :meth:`Safety.detect_error`, :meth:`Safety.detect_command`: the
+  detectors of drivers/config.py ``LimitParams`` (position, velocity, load pressure, tracking error,
+  valve saturation). Each returns the detectors that *fire* this cycle: a detector fires on the cycle
+  its condition becomes true and not again until the condition has stayed clear for ``REARM_S``
+  (one action per excursion; an oscillation through a limit is one excursion). What a firing does (indicate, hold, stop, interlock) is the rig config's
+  ``<detector>_action``, applied by the cycle in the same cycle.
+
+The velocity is the backward difference of the measured position over ``VEL_CYCLES`` cycles (on the
+bench rig's 2 um rms position noise: ~0.6 mm/s rms of estimate noise, 2.5 ms of lag).
 """
 
 from __future__ import annotations
 
 import math
 
-from hsa_rig.drivers.config import RigConfig
+from hsa_rig.drivers.config import DETECTORS, RigConfig
 from hsa_rig.drivers.hal import Reading
 
 # Fault codes, with the text an operator reads.
@@ -17,6 +28,10 @@ FAULTS: dict[str, str] = {
     "nonfinite_sensor": "a sensor value is not finite",
     "stale_sensor": "sensor readings missing or invalid for too many cycles in a row",
     "position_limit": "piston position beyond the safety limit",
+    "velocity_limit": "piston velocity beyond the safety limit",
+    "load_pressure_limit": "load pressure beyond the safety limit",
+    "tracking_error": "|x_d - y| beyond the error limit (the loop lost the reference)",
+    "valve_saturation": "valve command at its limit for too long (an unstable or overloaded loop)",
     "supply_pressure_low": "supply pressure below the configured minimum",
     "nonfinite_command": "the controller produced a non-finite valve command",
     "overrun": "too many missed deadlines in the overrun window",
@@ -25,14 +40,43 @@ FAULTS: dict[str, str] = {
     "hal_error": "the I/O backend reported an error",
 }
 
+# detector -> the fault code its interlock latches
+DETECTOR_FAULTS: dict[str, str] = {
+    "position": "position_limit", "velocity": "velocity_limit", "load_pressure": "load_pressure_limit",
+    "error": "tracking_error", "saturation": "valve_saturation",
+}
+VEL_CYCLES = 5  # backward difference of y over this many cycles
+SAT_FRACTION = 0.98  # |u| at or beyond this fraction of u_max counts as saturated
+REARM_S = 0.5  # s a detector's condition must stay clear before it can fire again
+POSITION_MARGIN = 2e-3  # m: a homing move from beyond the limit may be this much further out
+
 
 class Safety:
     def __init__(self, rig: RigConfig) -> None:
-        self.position_limit = rig.limits.position
-        self.min_supply = rig.limits.min_supply_pressure
+        lim = rig.limits
+        self.limits = lim
+        self.position_limit = lim.position
+        self.velocity_limit = lim.velocity
+        self.load_pressure_limit = lim.load_pressure
+        self.error_limit = lim.error
+        self.min_supply = lim.min_supply_pressure
+        self.u_sat = SAT_FRACTION * rig.valve.u_max
+        self.sat_cycles = max(1, round(lim.saturation_time / rig.dt))
         self.stale_max = int(rig.loop.stale_max)
+        self.dt = rig.dt
+        self.actions = {d: lim.action(d) for d in DETECTORS}
         self.bad_in_row = 0
         self.last_detail = ""
+        self.sat_count = 0
+        self.allowance = lim.position  # the position detector's bound (wider during a homing move)
+        self.velocity = math.nan  # the last estimate, m/s
+        self._yb = [math.nan] * (VEL_CYCLES + 1)
+        self._yi = 0
+        self._on: set[str] = set()  # detectors that fired and have not re-armed yet
+        self._clear: dict[str, int] = {}  # cycles each has been clear since
+        self.rearm_cycles = max(1, round(REARM_S / rig.dt))
+
+    # --- sensor checks (always interlock) --------------------------------------------------------
 
     def check_reading(self, r: Reading, active: bool) -> str | None:
         """Check one A/D sample. ``active``: the valve is under closed-loop control (ARMED/RUNNING).
@@ -44,18 +88,94 @@ class Safety:
         """
         if not r.ok or not r.finite():
             self.bad_in_row += 1
+            self._push(math.nan)
             if active and self.bad_in_row >= self.stale_max:
                 self.last_detail = f"{self.bad_in_row} bad readings in a row ({r.fault or 'non-finite'})"
                 return "stale_sensor" if r.finite() or not r.ok else "nonfinite_sensor"
             return None
         self.bad_in_row = 0
-        if abs(r.position) > self.position_limit:
-            self.last_detail = f"|y| = {abs(r.position) * 1e3:.1f} mm > {self.position_limit * 1e3:.1f} mm"
-            return "position_limit"
+        self._push(r.position)
         if active and r.p_supply < self.min_supply:
             self.last_detail = f"p_s = {r.p_supply / 1e6:.2f} MPa < {self.min_supply / 1e6:.2f} MPa"
             return "supply_pressure_low"
         return None
+
+    def _push(self, y: float) -> None:
+        b, i = self._yb, self._yi
+        b[i] = y
+        old = b[(i + 1) % len(b)]  # the value VEL_CYCLES cycles ago
+        self._yi = (i + 1) % len(b)
+        self.velocity = (y - old) / (VEL_CYCLES * self.dt)  # NaN while any of the two is missing
+
+    # --- detectors ---------------------------------------------------------------------------------
+
+    def _edge(self, name: str, on: bool, detail: str, out: list[tuple[str, str]]) -> None:
+        """Fire on a rising edge; re-arm only once the condition has been clear for REARM_S (an
+        oscillation through a limit is one excursion, not an event per period)."""
+        if on:
+            self._clear[name] = 0
+            if name not in self._on:
+                self._on.add(name)
+                out.append((name, detail))
+        elif name in self._on:
+            n = self._clear.get(name, 0) + 1
+            self._clear[name] = n
+            if n >= self.rearm_cycles:
+                self._on.discard(name)
+
+    def detect_reading(self, r: Reading) -> list[tuple[str, str]]:
+        """Position, velocity and load-pressure detectors on a valid reading: ``(detector, detail)``
+        for each that fires this cycle."""
+        out: list[tuple[str, str]] = []
+        if not (r.ok and r.finite()):
+            return out
+        ay = abs(r.position)
+        if self.allowance > self.position_limit:  # homing from beyond the limit: the bound follows it in
+            self.allowance = max(self.position_limit, min(self.allowance, ay + POSITION_MARGIN))
+        bound = self.allowance
+        self._edge("position", ay > bound,
+                   f"|y| = {ay * 1e3:.1f} mm > {bound * 1e3:.1f} mm", out)
+        v = self.velocity
+        self._edge("velocity", v == v and abs(v) > self.velocity_limit,
+                   f"|v| = {abs(v):.3f} m/s > {self.velocity_limit:.3f} m/s", out)
+        ap = abs(r.p_load)
+        self._edge("load_pressure", ap > self.load_pressure_limit,
+                   f"|p_L| = {ap / 1e6:.2f} MPa > {self.load_pressure_limit / 1e6:.2f} MPa", out)
+        return out
+
+    def detect_error(self, e: float) -> list[tuple[str, str]]:
+        """The error detector on this cycle's |x_d - y| (NaN, a lost sample: no decision)."""
+        out: list[tuple[str, str]] = []
+        if e == e:
+            self._edge("error", abs(e) > self.error_limit,
+                       f"|x_d - y| = {abs(e) * 1e3:.2f} mm > {self.error_limit * 1e3:.2f} mm", out)
+        return out
+
+    def detect_command(self, u: float) -> list[tuple[str, str]]:
+        """The saturation monitor on this cycle's valve command: a leaky count (+1 saturated, -1
+        otherwise) reaching ``saturation_time`` fires."""
+        out: list[tuple[str, str]] = []
+        if abs(u) >= self.u_sat:
+            self.sat_count = min(self.sat_count + 1, self.sat_cycles)
+        elif self.sat_count > 0:
+            self.sat_count -= 1
+        self._edge("saturation", self.sat_count >= self.sat_cycles,
+                   f"|u| >= {self.u_sat:.2f} V for a net {self.sat_cycles * self.dt:.3f} s", out)
+        return out
+
+    def clear_active(self) -> None:
+        """Forget the loop's own detectors (error, saturation) when the loop opens or closes."""
+        self.sat_count = 0
+        self._on.discard("error")
+        self._on.discard("saturation")
+
+    def allow_homing(self, y: float) -> None:
+        """A move under closed loop starts at ``y``: beyond the limit, the position detector's bound
+        starts just outside |y| and follows the piston in (never out)."""
+        self.allowance = max(self.position_limit, abs(y) + POSITION_MARGIN)
+
+    def end_homing(self) -> None:
+        self.allowance = self.position_limit
 
     @staticmethod
     def check_command(u: float) -> str | None:
