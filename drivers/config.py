@@ -243,7 +243,7 @@ SIM_SCHEMA = {
 # then; "stop" = a running trajectory lands smoothly (target/cycle.py Landing), then ARMED;
 # "interlock" = valve to null, FAULT latched until reset.
 DETECTOR_ACTIONS = ("indicate", "hold", "stop", "interlock")
-DETECTORS = ("position", "velocity", "load_pressure", "error", "saturation")
+DETECTORS = ("position", "velocity", "load_pressure", "error", "saturation", "oscillation")
 
 
 @dataclass(frozen=True)
@@ -259,7 +259,11 @@ class LimitParams:
     - ``error``: |x_d - y| beyond it while ARMED or RUNNING, default 5 mm;
     - ``saturation``: the valve command at +-u_max (within 2 %) for ``saturation_time`` net (a leaky
       count: +1 per saturated cycle, -1 per other cycle), default 0.1 s: the bang-bang of a
-      destabilising gain set.
+      destabilising gain set;
+    - ``oscillation``: while ARMED with the reference still, the rms of the valve command over 0.2 s
+      beyond it, default 3 V (a healthy hold needs well under 1 V: 0.02-0.16 V for the bench's SMC and
+      ASTSMC, 0.7-0.9 V for its limit-cycling PID): a destabilising gain set that stays inside the
+      error bound and off the valve's limits.
 
     ``<detector>_action`` says what each does (DETECTOR_ACTIONS); every default is ``interlock``. In IDLE
     (valve at null) no detector acts: a crossing is an ``info`` event, once per excursion.
@@ -274,12 +278,14 @@ class LimitParams:
     load_pressure: float = math.inf  # Pa (rig_from_dict: default 0.95 plant.supply_pressure)
     error: float = 5e-3  # m
     saturation_time: float = 0.1  # s
+    oscillation: float = 3.0  # V rms
     jog_speed: float = 0.02  # m/s
     position_action: str = "interlock"
     velocity_action: str = "interlock"
     load_pressure_action: str = "interlock"
     error_action: str = "interlock"
     saturation_action: str = "interlock"
+    oscillation_action: str = "interlock"
 
     def action(self, detector: str) -> str:
         return getattr(self, f"{detector}_action")
@@ -295,6 +301,7 @@ LIMIT_SCHEMA = {
     "error": Spec("length", positive=True, default=5e-3),
     "saturation_time": Spec("time", positive=True, hi=10.0, default=0.1),
     "jog_speed": Spec("velocity", positive=True, hi=1.0, default=0.02),
+    "oscillation": Spec("voltage", positive=True, default=3.0),
 }
 LOAD_PRESSURE_DEFAULT = 0.95  # of plant.supply_pressure
 

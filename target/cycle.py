@@ -486,7 +486,7 @@ class Cycle:
                 self.trip("nonfinite_command")
                 u = 0.0
             else:
-                fired = sf.detect_command(u)
+                fired = sf.detect_command(u, mode == Mode.ARMED and self._landing is None)
                 if fired:
                     self._detected(fired)
             mode = self.mode

@@ -7,9 +7,10 @@ Two kinds of checks:
   fault code or None. These always interlock (valve to null, FAULT latched until ``reset``).
 - :meth:`Safety.detect_reading`, :meth:`Safety.detect_error`, :meth:`Safety.detect_command`: the
   detectors of drivers/config.py ``LimitParams`` (position, velocity, load pressure, tracking error,
-  valve saturation). Each returns the detectors that *fire* this cycle: a detector fires on the cycle
-  its condition becomes true and not again until the condition has stayed clear for ``REARM_S``
-  (one action per excursion; an oscillation through a limit is one excursion). What a firing does (indicate, hold, stop, interlock) is the rig config's
+  valve saturation, valve oscillation while holding still). Each returns the detectors that *fire*
+  this cycle: a detector fires on the cycle its condition becomes true and not again until the
+  condition has stayed clear for ``REARM_S`` (one action per excursion; an oscillation through a
+  limit is one excursion). What a firing does (indicate, hold, stop, interlock) is the rig config's
   ``<detector>_action``, applied by the cycle in the same cycle.
 
 The velocity is the backward difference of the measured position over ``VEL_CYCLES`` cycles (on the
@@ -32,6 +33,7 @@ FAULTS: dict[str, str] = {
     "load_pressure_limit": "load pressure beyond the safety limit",
     "tracking_error": "|x_d - y| beyond the error limit (the loop lost the reference)",
     "valve_saturation": "valve command at its limit for too long (an unstable or overloaded loop)",
+    "hold_oscillation": "valve command oscillating while the rig holds still (an unstable loop)",
     "supply_pressure_low": "supply pressure below the configured minimum",
     "nonfinite_command": "the controller produced a non-finite valve command",
     "overrun": "too many missed deadlines in the overrun window",
@@ -43,10 +45,11 @@ FAULTS: dict[str, str] = {
 # detector -> the fault code its interlock latches
 DETECTOR_FAULTS: dict[str, str] = {
     "position": "position_limit", "velocity": "velocity_limit", "load_pressure": "load_pressure_limit",
-    "error": "tracking_error", "saturation": "valve_saturation",
+    "error": "tracking_error", "saturation": "valve_saturation", "oscillation": "hold_oscillation",
 }
 VEL_CYCLES = 5  # backward difference of y over this many cycles
 SAT_FRACTION = 0.98  # |u| at or beyond this fraction of u_max counts as saturated
+OSC_WINDOW_S = 0.2  # s: window of the oscillation monitor's rms
 REARM_S = 0.5  # s a detector's condition must stay clear before it can fire again
 POSITION_MARGIN = 2e-3  # m: a homing move from beyond the limit may be this much further out
 
@@ -62,6 +65,11 @@ class Safety:
         self.min_supply = lim.min_supply_pressure
         self.u_sat = SAT_FRACTION * rig.valve.u_max
         self.sat_cycles = max(1, round(lim.saturation_time / rig.dt))
+        self.osc_ms = lim.oscillation * lim.oscillation  # V^2: mean square of u at rest that fires
+        self._u2 = [0.0] * max(1, round(OSC_WINDOW_S / rig.dt))
+        self._u2i = 0
+        self._u2n = 0
+        self._u2sum = 0.0
         self.stale_max = int(rig.loop.stale_max)
         self.dt = rig.dt
         self.actions = {d: lim.action(d) for d in DETECTORS}
@@ -151,10 +159,27 @@ class Safety:
                        f"|x_d - y| = {abs(e) * 1e3:.2f} mm > {self.error_limit * 1e3:.2f} mm", out)
         return out
 
-    def detect_command(self, u: float) -> list[tuple[str, str]]:
+    def detect_command(self, u: float, at_rest: bool = False) -> list[tuple[str, str]]:
         """The saturation monitor on this cycle's valve command: a leaky count (+1 saturated, -1
-        otherwise) reaching ``saturation_time`` fires."""
+        otherwise) reaching ``saturation_time`` fires. ``at_rest`` (ARMED, the reference still): the
+        oscillation monitor, the rms of u over the last OSC_WINDOW_S beyond ``limits.oscillation``."""
         out: list[tuple[str, str]] = []
+        if at_rest:
+            b, i = self._u2, self._u2i
+            q = u * u
+            self._u2sum += q - b[i]
+            b[i] = q
+            self._u2i = (i + 1) % len(b)
+            if self._u2n < len(b):
+                self._u2n += 1
+            full = self._u2n == len(b)
+            ms = self._u2sum / len(b)
+            self._edge("oscillation", full and ms > self.osc_ms,
+                       f"u rms {math.sqrt(max(ms, 0.0)):.2f} V over {len(b) * self.dt:.2f} s holding still "
+                       f"> {math.sqrt(self.osc_ms):.2f} V", out)
+        elif self._u2n:
+            self._u2n, self._u2sum, self._u2i = 0, 0.0, 0
+            self._u2[:] = [0.0] * len(self._u2)
         if abs(u) >= self.u_sat:
             self.sat_count = min(self.sat_count + 1, self.sat_cycles)
         elif self.sat_count > 0:
@@ -166,8 +191,10 @@ class Safety:
     def clear_active(self) -> None:
         """Forget the loop's own detectors (error, saturation) when the loop opens or closes."""
         self.sat_count = 0
-        self._on.discard("error")
-        self._on.discard("saturation")
+        self._u2n, self._u2sum, self._u2i = 0, 0.0, 0
+        self._u2[:] = [0.0] * len(self._u2)
+        for d in ("error", "saturation", "oscillation"):
+            self._on.discard(d)
 
     def allow_homing(self, y: float) -> None:
         """A move under closed loop starts at ``y``: beyond the limit, the position detector's bound

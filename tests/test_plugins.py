@@ -56,10 +56,10 @@ SCRIPT = textwrap.dedent('''
     opts = backend_options_from(ap.parse_args(["--loopback-tau", "0.01"]), "loopback")
     gains = {"kp": 2000.0, "kd": 1.0, "tf": 0.002}
 
-    # (1) an offline experiment: host.sim.simulate on the virtual clock. simulate() builds the sim
-    # backend by its class name, so that name is pointed at the registry's loopback backend.
-    host_sim.SimBackend = lambda rig, seed=0: make_backend("loopback", rig, opts, seed)
-    r = host_sim.simulate(rig, "pd", gains, Sine(0.01, 1.0, duration=1.0), reference_name="sine-10mm-1hz")
+    # (1) an offline experiment: host.sim.simulate on the virtual clock, on the registry's loopback
+    # backend (these gains on the hydraulic sim plant oscillate and trip hold_oscillation)
+    r = host_sim.simulate(rig, "pd", gains, Sine(0.01, 1.0, duration=1.0), reference_name="sine-10mm-1hz",
+                          backend="loopback", backend_options=opts)
     out["offline"] = {"fault": r.fault, "max_abs_error": r.indices["max_abs_error"],
                       "controller": r.controller, "y_true_max": float(abs(r.data["y_true"]).max())}
 

@@ -47,7 +47,7 @@ from collections.abc import Mapping
 
 from hsa_rig.target.control.base import GainError, GainSpec, Measurement, Reference, Signal
 from hsa_rig.target.control.model import NominalModel
-from hsa_rig.target.control.smc import ESO_GAINS, ESO_SIGNALS, ESOController
+from hsa_rig.target.control.smc import ESO_GAINS, ESO_SIGNALS, K1_MAX, K2_MAX, ESOController
 
 _ALPHA_UNIT = "m^0.5/s^2"  # alpha |s|^(1/2) is m/s^3 with s in m/s^2
 
@@ -57,8 +57,8 @@ class ASTSMC(ESOController):
     # The tunable gains come first, in the order the tuner has always searched them: the seeded
     # search draws one number per tunable gain in this order, and configs/gains/bench.toml was made so.
     GAINS = {
-        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 2e3", tunable=True),
-        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 6e2", tunable=True),
+        "k1": GainSpec(0.0, K1_MAX, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 2e3", tunable=True),
+        "k2": GainSpec(0.0, K2_MAX, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 6e2", tunable=True),
         "w0": ESO_GAINS["w0"],
         "alpha0": GainSpec(0.0, 1e9, _ALPHA_UNIT, "initial alpha; paper k3 = 2e2 read as alpha0",
                            tunable=True),

@@ -43,6 +43,14 @@ from hsa_rig.target.control.model import NominalModel
 if TYPE_CHECKING:
     from hsa_rig.drivers.config import RigConfig
 
+# Surface gains (Eq. 19): the error dynamics z'' + k2 z' + k1 z = 0 have natural frequency sqrt(k1)
+# and a fast pole near k2. K1_MAX = 4e6 1/s^2 (sqrt 2000 rad/s = 320 Hz) and K2_MAX = 5e3 1/s (800 Hz)
+# are already far beyond what the oil column (bench: 124 Hz) and the spool (250 Hz) can follow, and
+# beyond the loop's Nyquist frequency (500 Hz); inside them, sets that still destabilise the rig are
+# the supervision's (target/safety.py: saturation and oscillation monitors, error detector).
+K1_MAX = 4e6
+K2_MAX = 5e3
+
 ESO_GAINS = {
     "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)", tunable=True),
     "eso_matched": GainSpec(0.0, 1.0, "", "0: Eq. 11 gains (corrected); 1: gains placing the poles of the "
@@ -151,9 +159,11 @@ class ESOController(Controller):
 class SMC(ESOController):
     name = "smc"
     GAINS = {
-        "k1": GainSpec(0.0, 1e9, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 4e3", tunable=True),
-        "k2": GainSpec(0.0, 1e6, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 2e3", tunable=True),
-        "k3": GainSpec(0.0, 1e9, "m/s^3", "switching gain (Eq. 37); paper k3 = 2e2", tunable=True),
+        "k1": GainSpec(0.0, K1_MAX, "1/s^2", "surface gain on z1 (Eq. 19); paper k1 = 4e3", tunable=True),
+        "k2": GainSpec(0.0, K2_MAX, "1/s", "surface gain on z2 (Eq. 19); paper k2 = 2e3", tunable=True),
+        "k3": GainSpec(0.0, 1e7, "m/s^3", "switching gain (Eq. 37); paper k3 = 2e2; at most 1e7, beyond the "
+                                            "whole valve authority f1 u_max (8.5e6 on the bench rig)",
+                        tunable=True),
         "phi": GainSpec(1e-9, 1e9, "m/s^2", "boundary layer width of sat(s/phi) (not in the paper)",
                         tunable=True),
         **ESO_GAINS,
