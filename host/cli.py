@@ -237,9 +237,37 @@ def _simple(verb: str) -> Callable:
                         f"started with --no-operator-check)", code=4)
             r = getattr(c, verb)()
         _out(args, r, lambda: f"{verb}: state {r.get('state')}")
+        if r.get("warning"):
+            print(f"hsa-host: {verb}: {r['warning']}", file=sys.stderr)
         return 0
 
     return run
+
+
+def cmd_jog(args) -> int:
+    """``home`` (to 0) and ``jog --to MM``: the move under closed loop; waits for its end. From IDLE
+    the rig is back in IDLE at the end (unless --stay-armed)."""
+    target = 0.0 if args.command == "home" else args.to * 1e-3
+    speed = None if args.speed is None else args.speed * 1e-3
+    if speed is not None and not (math.isfinite(speed) and speed > 0):
+        raise CliError(f"{args.command}: --speed {args.speed!r}: must be a positive number of mm/s")
+    with _client(args) as c:
+        if args.stay_armed and int(c.status().get("operators", 0)) <= 1:
+            raise CliError(f"{args.command}: --stay-armed needs another operator session (`hsa-host "
+                           "monitor`), else the target trips operator_lost when this command exits", code=4)
+        r = c.jog(target, speed, stay_armed=args.stay_armed)
+        then, move_s = r.get("then", "ARMED"), float(r.get("move_s", 0.0))
+        if then == "IDLE":
+            st = c.wait_state("IDLE", timeout=move_s + 5.0)
+        else:
+            time.sleep(move_s + 0.05)
+            st = c.status()
+            if st.get("state") == "FAULT":
+                raise RigFault(st.get("fault"), st.get("fault_detail", ""))
+    r["state"] = st.get("state")
+    _out(args, r, lambda: f"{args.command}: moved to {target * 1e3:.2f} mm in {move_s:.2f} s; "
+                          f"state {st.get('state')}")
+    return 0
 
 
 def _seconds(name: str, v: float | None, zero_ok: bool = False) -> None:
@@ -426,6 +454,15 @@ def build_parser() -> argparse.ArgumentParser:
         if verb in _NEEDS_OPERATOR:
             p.add_argument("--lone", action="store_true",
                            help="send although no other operator session holds the rig")
+    for name, text in (("home", "move the piston to 0 under closed loop at a bounded speed (from IDLE or "
+                                "ARMED at rest; from IDLE back to IDLE at the end)"),
+                       ("jog", "move the piston to --to MM under closed loop at a bounded speed")):
+        p = add(name, cmd_jog, text)
+        if name == "jog":
+            p.add_argument("--to", type=float, required=True, metavar="MM", help="target position, mm")
+        p.add_argument("--speed", type=float, metavar="MM/S",
+                       help="peak speed, mm/s (default and bound: the rig's limits.jog_speed)")
+        p.add_argument("--stay-armed", action="store_true", help="stay ARMED at the target (from IDLE)")
     p = add("monitor", cmd_monitor, "live terminal view of the main signals and loop timing (Ctrl-C ends)")
     p.add_argument("--duration", type=float, metavar="S", help="end after S seconds")
     p = add("record", cmd_record, "record telemetry, status and events to an MCAP file")

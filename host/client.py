@@ -396,7 +396,8 @@ class RigClient:
                progress: Callable[[float, str], None] | None = None,
                stall: float = 2.0, started: threading.Event | None = None,
                max_duration: float | None = None, after_state: str | None = None,
-               overwrite: bool = False) -> dict[str, Any]:
+               overwrite: bool = False, linger: float = 0.0,
+               cancel: threading.Event | None = None) -> dict[str, Any]:
         """Record telemetry, status and events to an MCAP file until the first of:
 
         - ``duration`` seconds of samples (target time) have been recorded;
@@ -408,6 +409,9 @@ class RigClient:
         - a write to the file fails (a full disk): within 0.05 s, the file readable up to its last
           flushed chunk.
 
+        ``linger``: once ``until_state`` is reached, go on for this many seconds of samples (target
+        time), e.g. over the landing that follows a trajectory's end. ``cancel``: set it to end the
+        recording now (``end`` "interrupted"); the file is closed with its index either way.
         An existing ``path`` is refused (FileExistsError) unless ``overwrite``. ``started`` is set
         once the recorder is subscribed (so a caller can then start the rig).
         Returns ``{"path", "samples", "lost", "gaps", "end", "message", "first_seq", "last_seq"}``;
@@ -440,7 +444,7 @@ class RigClient:
         end: dict[str, str] = {}
         want = STATE_NAMES.index(until_state) if until_state else None
         after = STATE_NAMES.index(after_state) if after_state else None
-        info = {"t0": None, "last_rx": time.monotonic(), "prev_state": None}
+        info = {"t0": None, "last_rx": time.monotonic(), "prev_state": None, "end_at": None}
 
         def finish(kind: str, message: str) -> None:
             if not end:
@@ -464,9 +468,14 @@ class RigClient:
                     finish("fault", "the rig went to FAULT")
                 prev = info["prev_state"]
                 if want is not None and s == want and prev is not None and prev != want \
-                        and (after is None or prev == after):
-                    finish("state", f"state {until_state} reached")
+                        and (after is None or prev == after) and info["end_at"] is None:
+                    if linger > 0:
+                        info["end_at"] = ts[-1] + linger
+                    else:
+                        finish("state", f"state {until_state} reached")
                 info["prev_state"] = s
+            if info["end_at"] is not None and ts[-1] >= info["end_at"]:
+                finish("state", f"state {until_state} reached, and {linger:g} s after it recorded")
             if duration is not None and ts[-1] - info["t0"] >= duration:
                 finish("duration", f"{duration:g} s recorded")
 
@@ -483,7 +492,9 @@ class RigClient:
         try:
             while not done.wait(0.05):
                 now = time.monotonic()
-                if rec.error is not None:
+                if cancel is not None and cancel.is_set():
+                    finish("interrupted", "recording interrupted")
+                elif rec.error is not None:
                     finish("write_error", f"writing {rec.path} failed ({rec.error.strerror or rec.error}): "
                                           f"recording stopped; the file is readable up to its last complete "
                                           f"chunk (at least {rec.flushed_samples} samples)")
@@ -510,13 +521,63 @@ class RigClient:
 
     # --- experiment ------------------------------------------------------------------------------
 
+    def _gentle_end(self, th: threading.Thread, cancel: threading.Event, linger: float) -> None:
+        """End a run gently: a RUNNING rig is stopped (it lands), the recorder ``th`` goes on over the
+        landing (its ``linger``) and closes the file; then an ARMED rig is disarmed. Not RUNNING (an
+        interrupt before the start): the recorder is cancelled. A second KeyboardInterrupt aborts the
+        wait for the landing; the recording is still cancelled and closed and the rig disarmed."""
+        try:
+            try:
+                st = self.status()
+                if st.get("state") == "RUNNING":
+                    with contextlib.suppress(CommandRefused):
+                        self.stop()
+                elif th.is_alive():
+                    cancel.set()
+            except RigError:
+                cancel.set()
+            th.join(linger + 5.0)
+        except KeyboardInterrupt:
+            cancel.set()
+            th.join(2.0)
+            with contextlib.suppress(RigError):
+                self.disarm()
+            raise
+        if th.is_alive():
+            cancel.set()
+            th.join(2.0)
+        try:
+            st = self.status()
+            # ARMED at rest after the landing; still RUNNING: the stop did not land (refused, lost)
+            if st["state"] in ("ARMED", "RUNNING"):
+                self.disarm()
+        except RigError:
+            pass
+
+    def jog(self, target: float, speed: float | None = None, stay_armed: bool = False) -> dict[str, Any]:
+        """Move the piston to ``target`` (m) under closed loop at a peak speed ``speed`` (m/s; None:
+        the rig's limits.jog_speed); from IDLE (back to IDLE at the end unless ``stay_armed``) or ARMED
+        at rest. Returns at once with ``move_s``, the move's duration."""
+        args: dict[str, Any] = {"target": float(target)}
+        if speed is not None:
+            args["speed"] = float(speed)
+        if stay_armed:
+            args["stay_armed"] = True
+        return self.request("jog", **args)
+
     def run_experiment(self, controller: str, gains: Mapping[str, float] | str | None,
                        trajectory: str | Mapping,
                        out_mcap: str | Path, plot_dir: str | Path | None = None,
                        progress: Callable[[float, str], None] | None = None, force: bool = False,
                        settle: float = 0.2, overwrite: bool = False) -> dict[str, Any]:
         """One experiment: controller (+ gains) and trajectory pushed, arm, ``settle`` s holding,
-        start, record until the trajectory ends, disarm (valve to null), indices of the recording.
+        start, record until the trajectory ends and its landing is over (ARMED at rest), disarm (valve
+        to null), indices of the recording.
+
+        Every end is gentle: at the trajectory's end, on an error on our side and on Ctrl-C
+        (KeyboardInterrupt) the rig goes RUNNING -> stop -> landing -> ARMED at rest -> disarm, the
+        recording covers the landing and is closed with its index; a second Ctrl-C while waiting for
+        the landing aborts the wait (the recording is still closed, the rig disarmed if it can be).
 
         ``trajectory``: preset name, .toml/.csv path, or a spec mapping. The rig must be IDLE or
         ARMED (disarmed first). Returns the ``analyze --json`` row plus ``samples``, ``lost``,
@@ -555,6 +616,9 @@ class RigClient:
         info = tr["trajectory"]
         duration = float(info["duration"])
         fade = fade_in_of(info, trajectory)
+        # the landing after the trajectory's end (or a stop) lasts the fade-in (target/cycle.py)
+        linger = max(fade, MIN_LANDING_S) + LANDING_MARGIN_S
+        cancel = threading.Event()
         started = threading.Event()
         result: dict[str, Any] = {}
         errors: list[BaseException] = []
@@ -568,7 +632,8 @@ class RigClient:
             try:
                 result.update(self.record(out_mcap, until_state="ARMED", after_state="RUNNING",
                                           metadata=meta, started=started, overwrite=overwrite,
-                                          max_duration=duration + settle + 30.0))
+                                          max_duration=duration + settle + linger + 30.0,
+                                          linger=linger, cancel=cancel))
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 errors.append(exc)
                 started.set()
@@ -578,6 +643,7 @@ class RigClient:
         started.wait(self.timeout)
         if errors:
             raise errors[0]
+        interrupted = False
         try:
             step(0.0, "arm")
             self.arm()
@@ -595,16 +661,12 @@ class RigClient:
                 th.join(0.1)
                 el = time.monotonic() - running["t0"]
                 step(min(1.0, el / duration) if duration > 0 else 1.0, "running")
+        except KeyboardInterrupt:
+            interrupted = True
         finally:
-            if th.is_alive():  # an exception on our side: stop the rig before leaving
-                with contextlib.suppress(RigError):
-                    self.stop()
-                th.join(5.0)
-            try:
-                if self.status()["state"] in ("ARMED", "RUNNING"):
-                    self.disarm()
-            except RigError:
-                pass
+            self._gentle_end(th, cancel, linger)
+        if interrupted:
+            raise KeyboardInterrupt
         if errors:
             raise errors[0]
         step(1.0, "analysis")
@@ -624,6 +686,10 @@ class RigClient:
         if result["end"] != "state":
             row["warning"] = f"recording ended early: {result['message']}"
         return row
+
+
+MIN_LANDING_S = 0.2  # target/cycle.py MIN_FADE_S: the shortest landing the target makes
+LANDING_MARGIN_S = 0.1  # recorded after the landing's end: the rig at rest
 
 
 def fade_in_of(info: Mapping[str, Any], trajectory: Any) -> float:
