@@ -521,31 +521,32 @@ class RigClient:
 
     # --- experiment ------------------------------------------------------------------------------
 
-    def _gentle_end(self, th: threading.Thread, cancel: threading.Event, linger: float) -> None:
-        """End a run gently: a RUNNING rig is stopped (it lands), the recorder ``th`` goes on over the
-        landing (its ``linger``) and closes the file; then an ARMED rig is disarmed. Not RUNNING (an
-        interrupt before the start): the recorder is cancelled. A second KeyboardInterrupt aborts the
-        wait for the landing; the recording is still cancelled and closed and the rig disarmed."""
+    def _gentle_end(self, rec_done: threading.Event, cancel: threading.Event, linger: float) -> None:
+        """End a run gently: a RUNNING rig is stopped (it lands), the recorder (``rec_done`` set at
+        its end) goes on over the landing (its ``linger``) and closes the file; then an ARMED rig is
+        disarmed. Not RUNNING (an interrupt before the start): the recorder is cancelled. A second
+        KeyboardInterrupt aborts the wait for the landing; the recording is still cancelled and
+        closed and the rig disarmed."""
         try:
             try:
                 st = self.status()
                 if st.get("state") == "RUNNING":
                     with contextlib.suppress(CommandRefused):
                         self.stop()
-                elif th.is_alive():
+                elif not rec_done.is_set():
                     cancel.set()
             except RigError:
                 cancel.set()
-            th.join(linger + 5.0)
+            rec_done.wait(linger + 5.0)
         except KeyboardInterrupt:
             cancel.set()
-            th.join(2.0)
+            rec_done.wait(2.0)
             with contextlib.suppress(RigError):
                 self.disarm()
             raise
-        if th.is_alive():
+        if not rec_done.is_set():
             cancel.set()
-            th.join(2.0)
+            rec_done.wait(2.0)
         try:
             st = self.status()
             # ARMED at rest after the landing; still RUNNING: the stop did not land (refused, lost)
@@ -628,6 +629,10 @@ class RigClient:
                 "fade_in": fade, "feasibility": tr.get("feasibility")}
         running = {"t0": None}
 
+        # the recorder's end is an Event, not Thread.join/is_alive: a KeyboardInterrupt inside
+        # Thread.join can leave a live thread marked as stopped (CPython before 3.13)
+        rec_done = threading.Event()
+
         def recorder() -> None:
             try:
                 result.update(self.record(out_mcap, until_state="ARMED", after_state="RUNNING",
@@ -637,6 +642,8 @@ class RigClient:
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 errors.append(exc)
                 started.set()
+            finally:
+                rec_done.set()
 
         th = threading.Thread(target=recorder, name="hsa-record", daemon=True)
         th.start()
@@ -657,14 +664,13 @@ class RigClient:
                     raise RigFault(st.get("fault"), st.get("fault_detail", "")) from None
                 raise
             running["t0"] = time.monotonic()
-            while th.is_alive():
-                th.join(0.1)
+            while not rec_done.wait(0.1):
                 el = time.monotonic() - running["t0"]
                 step(min(1.0, el / duration) if duration > 0 else 1.0, "running")
         except KeyboardInterrupt:
             interrupted = True
         finally:
-            self._gentle_end(th, cancel, linger)
+            self._gentle_end(rec_done, cancel, linger)
         if interrupted:
             raise KeyboardInterrupt
         if errors:

@@ -1,0 +1,118 @@
+"""Gentle ends with real processes: an hsa-target process on the sim backend, driven over zenoh on
+loopback by RigClient and by the hsa-host CLI. ``run`` and Ctrl-C go RUNNING -> stop -> landing ->
+ARMED at rest -> disarm, the recording covers the landing and ends with its index; ``home`` is the
+wire verb ``jog`` and ends IDLE."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hsa_rig.host.client import RigClient
+from hsa_rig.host.demo import TargetProcess
+from hsa_rig.host.record import read_recording
+from mcap.reader import make_reader
+from rigfiles import tolerant_rig  # tests/rigfiles.py
+
+pytestmark = pytest.mark.integration
+HOST = [str(Path(sys.executable).parent / "hsa-host")]
+ARMED, RUNNING = 1, 2
+
+
+@pytest.fixture(scope="module")
+def target(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("target")
+    log = tmp / "target.log"
+    with TargetProcess(log_path=log, args=["--rig-config", str(tolerant_rig(tmp)), "--gains", "bench"]) as tp:
+        yield tp
+        rc = tp.stop()
+    assert rc == 0, f"hsa-target exit status {rc} after SIGTERM (log {log})"
+
+
+def _indexed(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary() is not None
+
+
+def _landing(path: Path, fade: float) -> dict:
+    """What the recording shows after its last RUNNING sample."""
+    rec = read_recording(path)
+    d = rec.data
+    st = d["state"]
+    last_run = int(np.flatnonzero(st == RUNNING)[-1])
+    after = slice(last_run + 1, None)
+    assert (st[after] == ARMED).all()  # no IDLE (valve cut) inside the recording after the run
+    t_after = d["t"][-1] - d["t"][last_run]
+    xd = d["x_d"][after]
+    tail = slice(-50, None)
+    return {"complete": rec.complete, "t_after": t_after, "landed_still": float(np.ptp(xd[tail])),
+            "v_end": float(np.abs(d["v_true"][tail]).max()),
+            "v_at_end_of_run": float(abs(d["v_true"][last_run])),
+            "fade": fade}
+
+
+def test_run_records_the_landing_then_disarms_at_rest(target, tmp_path):
+    """A 10 Hz, 20 mm sine ends at 1.26 m/s: the run lands over its 0.25 s fade-in time before the
+    disarm, and the recording shows it down to rest."""
+    out = tmp_path / "run.mcap"
+    spec = {"type": "sine", "amplitude": 0.02, "frequency": 10.0, "duration": 1.05, "fade_in": 0.25,
+            "phase": 0.0}
+    with RigClient(target.endpoint, rig=target.rig, timeout=3.0) as c:
+        row = c.run_experiment("astsmc", "bench", spec, out)
+        st = c.status()
+    assert row["end"] == "state" and st["state"] == "IDLE"
+    info = _landing(out, 0.25)
+    print("run:", info)
+    assert info["complete"] and _indexed(out)
+    assert info["v_at_end_of_run"] > 0.3  # the run did end in motion
+    assert info["t_after"] >= 0.25  # the whole landing is in the file
+    assert info["landed_still"] == 0.0 and info["v_end"] < 0.02  # ARMED at rest at the end
+
+
+def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_path):
+    """Injected: SIGINT to `hsa-host run` 1 s into an 8 s sine. The CLI stops the rig, records the
+    landing, closes the MCAP with its index, disarms and exits 130."""
+    traj = tmp_path / "long-sine.toml"
+    traj.write_text('type = "sine"\namplitude = "20 mm"\nfrequency = "2 Hz"\nduration = "8 s"\n'
+                    'fade_in = "0.25 s"\n')
+    out = tmp_path / "ctrlc.mcap"
+    cmd = [*HOST, "--connect", target.endpoint, "--rig", target.rig, "--timeout", "3", "run",
+           "--controller", "astsmc", "--gains", "bench", "--trajectory", str(traj), "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with RigClient(target.endpoint, rig=target.rig, timeout=3.0) as c:
+        end = time.monotonic() + 20.0
+        while c.status()["state"] != "RUNNING" and time.monotonic() < end:
+            time.sleep(0.05)
+        assert c.status()["state"] == "RUNNING"
+        time.sleep(1.0)
+        t_int = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=20)
+        t_exit = time.monotonic() - t_int
+        st = c.status()
+    print(f"Ctrl-C: exit {p.returncode} after {t_exit:.2f} s; {err.strip()[-2000:]}")
+    rec = read_recording(out)
+    print("states", np.unique(rec.data["state"], return_counts=True), [e.get("text") for e in rec.events][-8:])
+    assert p.returncode == 130
+    assert st["state"] == "IDLE" and st["fault"] is None
+    info = _landing(out, 0.25)
+    print("ctrl-c:", info)
+    assert info["complete"] and _indexed(out)
+    assert info["t_after"] >= 0.25 and info["landed_still"] == 0.0 and info["v_end"] < 0.02
+
+
+def test_home_over_the_wire_ends_idle(target):
+    """`hsa-host home` from IDLE: the jog verb moves the piston to 0 under closed loop, back to IDLE."""
+    base = [*HOST, "--connect", target.endpoint, "--rig", target.rig, "--timeout", "3"]
+    r = subprocess.run([*base, "home", "--json"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["then"] == "IDLE" and rep["state"] == "IDLE" and rep["target"] == 0.0
+    r = subprocess.run([*base, "jog", "--to", "500"], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "position limit" in r.stderr
