@@ -96,9 +96,8 @@ def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_p
         _, err = p.communicate(timeout=20)
         t_exit = time.monotonic() - t_int
         st = c.status()
-    print(f"Ctrl-C: exit {p.returncode} after {t_exit:.2f} s; {err.strip()[-2000:]}")
-    rec = read_recording(out)
-    print("states", np.unique(rec.data["state"], return_counts=True), [e.get("text") for e in rec.events][-8:])
+    print(f"Ctrl-C: exit {p.returncode} after {t_exit:.2f} s; {err.strip()[-200:]}")
+    print("events:", [e.get("text") for e in read_recording(out).events][-4:])
     assert p.returncode == 130
     assert st["state"] == "IDLE" and st["fault"] is None
     info = _landing(out, 0.25)

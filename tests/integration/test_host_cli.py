@@ -53,7 +53,8 @@ HELP_SHOWS = {"status": "--json", "config": "--json", "gains": "--controller", "
               "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
               "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",
               "record": "--until", "run": "--settle", "analyze": "--skip", "demo": "--out",
-              "sim": "--seed", "tune": "--budget", "check": "--trajectory"}
+              "sim": "--seed", "tune": "--budget", "check": "--trajectory", "home": "--speed",
+              "jog": "--to"}
 
 
 def test_help_of_every_command(capsys):
