@@ -126,6 +126,10 @@ def test_error_detector_actions_hold_stop_indicate_interlock():
             if action == "indicate":
                 # the firing row itself is still RUNNING; later rows too (an event only)
                 assert i >= 0 and (rows[i:i + 300, F["state"]] == RUNNING).all()
+                ev = [e for e in h.events.drain() if e.extra.get("detector") == "error"]
+                assert len(ev) == 1 and ev[0].kind == "info"
+                print(f"error_action=indicate: crossing {rows[i, F['t']] - rows[0, F['t']]:.3f} s after the "
+                      f"injection, one info event, still RUNNING")
             else:
                 # the crossing is seen on the row that acted: its state is the action's
                 j = first(rows, rows[:, F["state"]] != RUNNING)
@@ -145,8 +149,8 @@ def test_error_detector_actions_hold_stop_indicate_interlock():
                 if action == "interlock":
                     assert rows[j, F["u"]] == 0.0
                     assert h.wait(lambda h=h: h.verbs.status()["fault"] == "tracking_error", 1.0)
-                print(f"error_action={action}: crossing at t = {rows[j, F['t']]:.3f} s, state "
-                      f"{Mode(int(rows[j, F['state']])).name} in that cycle")
+                print(f"error_action={action}: crossing {rows[j, F['t']] - rows[0, F['t']]:.3f} s after the "
+                      f"injection, state {Mode(int(rows[j, F['state']])).name} in that cycle")
         finally:
             h.close()
 
@@ -167,7 +171,8 @@ def test_velocity_and_load_pressure_detectors():
         y = rows[:, F["y"]]
         v_est = (y[j] - y[j - 5]) / (5 * h.rig.dt)
         assert abs(v_est) > 0.1 and abs((y[j - 1] - y[j - 6]) / (5 * h.rig.dt)) <= 0.1
-        print(f"velocity stop at t = {rows[j, F['t']]:.3f} s, |v| {abs(v_est):.3f} m/s")
+        print(f"velocity stop {rows[j, F['t']] - rows[0, F['t']]:.3f} s after start, "
+              f"|v| {abs(v_est):.3f} m/s")
     finally:
         h.close()
     h = harness(load_pressure=3e6, load_pressure_action="interlock")  # bench.toml: indicate
@@ -181,7 +186,7 @@ def test_velocity_and_load_pressure_detectors():
         assert j > 0 and abs(rows[j, F["p_L"]]) > 3e6 and abs(rows[j - 1, F["p_L"]]) <= 3e6
         assert rows[j, F["u"]] == 0.0
         assert h.wait(lambda: h.verbs.status()["fault"] == "load_pressure_limit", 1.0)
-        print(f"load pressure interlock at t = {rows[j, F['t']]:.3f} s, "
+        print(f"load pressure interlock {rows[j, F['t']] - rows[0, F['t']]:.3f} s after the 2 kN load, "
               f"p_L {rows[j, F['p_L']] / 1e6:.2f} MPa")
     finally:
         h.close()
