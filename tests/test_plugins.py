@@ -56,8 +56,7 @@ SCRIPT = textwrap.dedent('''
     opts = backend_options_from(ap.parse_args(["--loopback-tau", "0.01"]), "loopback")
     gains = {"kp": 2000.0, "kd": 1.0, "tf": 0.002}
 
-    # (1) an offline experiment: host.sim.simulate on the virtual clock, on the registry's loopback
-    # backend (these gains on the hydraulic sim plant oscillate and trip hold_oscillation)
+    # (1) an offline experiment: host.sim.simulate on the virtual clock, its backend by registry name
     r = host_sim.simulate(rig, "pd", gains, Sine(0.01, 1.0, duration=1.0), reference_name="sine-10mm-1hz",
                           backend="loopback", backend_options=opts)
     out["offline"] = {"fault": r.fault, "max_abs_error": r.indices["max_abs_error"],
@@ -80,10 +79,9 @@ SCRIPT = textwrap.dedent('''
     for _ in range(700):
         row = cycle.step()
         rows.append(row)
-        # the row in the registry's layout: the cycle's base fields, the active controller's declared
-        # signals placed by name, the tail (what Cycle.step is to build, see the report)
-        sl = layout.signal_slice
-        full.append(row[:sl.start] + to_block(ctrl.signal_values()) + row[sl.start + len(SIGNAL_FIELDS):])
+        # the cycle's row is in the registry's layout: base fields, the active controller's declared
+        # signals placed by name (the plug-in's e_dot among them), the tail
+        full.append(row)
     i = P.FIELD_INDEX
     run = [r for r in rows[n0 + 100:] if r[i["state"]] == 2]  # RUNNING, after 0.1 s
     li = layout.index
@@ -91,7 +89,9 @@ SCRIPT = textwrap.dedent('''
         "states": sorted({int(r[i["state"]]) for r in rows}), "final": cycle.mode.name,
         "running": len(run), "max_abs_error": max(abs(r[i["e"]]) for r in run),
         "amplitude_seen": max(abs(r[i["y"]]) for r in run),
-        "row_len": len(rows[-1]), "contract_len": len(TELEMETRY_FIELDS),
+        "row_len": len(rows[-1]), "layout_len": len(layout.fields),
+        "signals_placed": list(to_block(ctrl.signal_values())) == list(
+            rows[-1][layout.signal_slice.start:layout.signal_slice.start + len(layout.nan_signals)]),
         "layout": list(layout.fields), "units": layout.units,
         # e_dot is the derivative of the e column (PD's filter: 2 ms, no noise on this plant)
         "e_dot_error": max(abs(f[li["e_dot"]] - (f[li["e"]] - g[li["e"]]) / rig.dt)
@@ -214,7 +214,7 @@ def test_plugin_backend_and_controller_in_an_experiment_and_a_target_cycle(plugi
     cyc = out["cycle"]
     assert cyc["states"] == [0, 1, 2] and cyc["final"] == "ARMED"  # IDLE, ARMED, RUNNING, back at the end
     assert cyc["running"] == 400 and cyc["max_abs_error"] < 1.5e-3 and cyc["amplitude_seen"] > 8e-3, cyc
-    assert cyc["row_len"] == cyc["contract_len"]
+    assert cyc["row_len"] == cyc["layout_len"] and cyc["signals_placed"], cyc
     from hsa_rig.protocol.fields import TAIL_FIELDS, TELEMETRY_FIELDS
 
     n_tail = len(TAIL_FIELDS)

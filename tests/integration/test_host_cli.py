@@ -53,8 +53,10 @@ HELP_SHOWS = {"status": "--json", "config": "--json", "gains": "--controller", "
               "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
               "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",
               "record": "--until", "run": "--settle", "analyze": "--skip", "demo": "--out",
-              "sim": "--seed", "tune": "--budget", "check": "--trajectory", "home": "--speed",
-              "jog": "--to"}
+              "sim": "--seed", "tune": "--budget", "check": "--trajectory", "foxglove": "--port"}
+
+
+HELP_SHOWS.update({"home": "--speed", "jog": "--to"})  # the jog verb's commands (target/cycle.py Jog)
 
 
 def test_help_of_every_command(capsys):
@@ -110,15 +112,20 @@ def test_commands_and_refusals(target, tmp_path):
     host(target, "controller", "set", "pid", "--json")
     assert json.loads(host(target, "gains", "get", "--json").stdout)["controller"] == "pid"
     host(target, "controller", "set", "astsmc")
+    # long enough that it is still RUNNING when the next hsa-host process gets there (each one takes
+    # 0.4-1 s to start on a loaded machine): the test must not depend on the machine's load
     csv = tmp_path / "pts.csv"
-    t = np.linspace(0, 1.0, 101)
-    csv.write_text("t,x\n" + "\n".join(f"{a},{0.005 * np.sin(2 * np.pi * a) ** 2}" for a in t))
+    t = np.linspace(0, 60.0, 601)
+    csv.write_text("t,x\n" + "\n".join(f"{a},{0.005 * np.sin(2 * np.pi * a / 10) ** 2}" for a in t))
     r = json.loads(host(target, "trajectory", "set", str(csv), "--json").stdout)
-    assert r["trajectory"]["duration"] == pytest.approx(1.0, abs=0.05)
+    assert r["trajectory"]["duration"] == pytest.approx(60.0, abs=0.05)
     # Each hsa-host command is its own zenoh session with its own operator token; the rig stays
     # ARMED/RUNNING only while some operator session is held open (here: this test's, as an
     # operator's `hsa-host monitor` in another terminal would).
-    with RigClient(target.endpoint, rig=target.rig):
+    with RigClient(target.endpoint, rig=target.rig) as held:
+        end = time.monotonic() + 10  # the target has seen this session's token before we rely on it
+        while held.status()["operators"] < 1 and time.monotonic() < end:
+            time.sleep(0.02)
         host(target, "arm")
         host(target, "start")
         assert json.loads(host(target, "status", "--json").stdout)["state"] == "RUNNING"
