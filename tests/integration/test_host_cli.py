@@ -56,17 +56,16 @@ HELP_SHOWS = {"status": "--json", "config": "--json", "gains": "--controller", "
               "sim": "--seed", "tune": "--budget", "check": "--trajectory", "foxglove": "--port"}
 
 
-HELP_SHOWS.update({"home": "--speed", "jog": "--to"})  # the jog verb's commands (target/cycle.py Jog)
-
-
 def test_help_of_every_command(capsys):
     """``--help`` of every command, in-process through the parser ``hsa-host`` runs (argparse raises
     on a bad help string only when it formats it); the console script itself once."""
     from hsa_rig.host.cli import build_parser
 
+    shows = {**HELP_SHOWS, "home": "--speed", "jog": "--to"}  # the jog verb's commands (target/cycle.py Jog)
+
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(sub.choices) == set(HELP_SHOWS)  # a new command gets a line in HELP_SHOWS
-    for cmd, option in HELP_SHOWS.items():
+    assert set(sub.choices) == set(shows)  # a new command gets a line in HELP_SHOWS
+    for cmd, option in shows.items():
         with pytest.raises(SystemExit) as exc:
             build_parser().parse_args([cmd, "--help"])
         out = capsys.readouterr().out
