@@ -275,11 +275,27 @@ class Cycle:
     def _arm(self, beyond_ok: bool = False) -> None:
         if self.mode != Mode.IDLE:
             raise StateError(f"arm: only from IDLE (state is {self.mode.name})")
+        self._arm_limits(beyond_ok)
         # a recent valid reading, not necessarily this cycle's: one missed frame must not refuse arm
         if not self._good_seen or self.t - self._good.t > self.safety.stale_max * self.dt:
             why = self._hal_error or self._last.fault or "no valid reading"
             raise StateError(f"arm: no valid sensor reading in the last {self.safety.stale_max} cycles "
                              f"({why})")
+        self.controller.reset(self._good)
+        self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
+        self._landing = None
+        self.safety.clear_active()  # the loop's own monitors start afresh
+        self.safety.end_homing()
+        self._move_then_idle = False
+        self._ref = self._hold
+        self.mode = Mode.ARMED
+        self._event("state", f"ARMED, holding y = {self._good.y * 1e3:.3f} mm")
+
+    def _arm_limits(self, beyond_ok: bool) -> None:
+        """arm's refusals for a rig that would fault at once: beyond the position limit (unless a jog
+        brings it back, ``beyond_ok``), supply pressure below the minimum."""
+        if not self._good_seen:
+            return  # arm refuses anyway (no valid reading)
         lim = self.safety.position_limit
         if not beyond_ok and abs(self._good.y) > lim:
             raise StateError(f"arm: |y| = {abs(self._good.y) * 1e3:.1f} mm is beyond the position limit "
@@ -288,15 +304,6 @@ class Cycle:
         if self.safety.min_supply > 0 and self._good.p_s < self.safety.min_supply:
             raise StateError(f"arm: p_s = {self._good.p_s / 1e6:.2f} MPa is below the minimum "
                              f"{self.safety.min_supply / 1e6:.2f} MPa (is the pump on?)")
-        self.safety.clear_active()
-        self.safety.end_homing()
-        self._move_then_idle = False
-        self.controller.reset(self._good)
-        self._hold = Reference(self._good.y, 0.0, 0.0, 0.0)
-        self._landing = None
-        self._ref = self._hold
-        self.mode = Mode.ARMED
-        self._event("state", f"ARMED, holding y = {self._good.y * 1e3:.3f} mm")
 
     def _start(self, trajectory: Trajectory) -> None:
         """ARMED -> RUNNING on ``trajectory``, blended in from the hold over its own ``fade_in``."""
@@ -334,11 +341,11 @@ class Cycle:
     def _disarm(self) -> None:
         if self.mode == Mode.FAULT:
             raise StateError("disarm: state is FAULT, use reset")
-        if self.mode == Mode.RUNNING:
-            self.trajectory = None
         self._landing = None
         self._move_then_idle = False
         self.safety.end_homing()
+        if self.mode == Mode.RUNNING:
+            self.trajectory = None
         self.mode = Mode.IDLE
         self.hal.null()
         self._event("state", "IDLE")
@@ -347,13 +354,13 @@ class Cycle:
         """Latch a fault: valve to null now, FAULT until reset. Idempotent."""
         if self.mode == Mode.FAULT:
             return
+        self._landing = None
+        self._move_then_idle = False
+        self.safety.end_homing()
         self.mode = Mode.FAULT
         self.fault = fault
         self.fault_detail = detail or FAULTS.get(fault, fault)
         self.trajectory = None
-        self._landing = None
-        self._move_then_idle = False
-        self.safety.end_homing()
         self.hal.null()
         self._event("fault", f"{fault}: {self.fault_detail}", fault)
 
