@@ -23,6 +23,10 @@ from rigfiles import tolerant_rig  # tests/rigfiles.py
 pytestmark = pytest.mark.integration
 HOST = [str(Path(sys.executable).parent / "hsa-host")]
 ARMED, RUNNING = 1, 2
+# "at rest": the bench ASTSMC holding still moves the piston with peaks of 0.026-0.043 m/s (rms 5-7
+# mm/s) under the rig's stated disturbances (bench.toml [sim]; 3 s ARMED, seeds 0-3); the runs here
+# end at 0.25 and 1.26 m/s
+AT_REST = 0.05  # m/s, peak |v_true| over the last 50 ms of the recording
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +76,7 @@ def test_run_records_the_landing_then_disarms_at_rest(target, tmp_path):
     assert info["complete"] and _indexed(out)
     assert info["v_at_end_of_run"] > 0.3  # the run did end in motion
     assert info["t_after"] >= 0.25  # the whole landing is in the file
-    assert info["landed_still"] == 0.0 and info["v_end"] < 0.02  # ARMED at rest at the end
+    assert info["landed_still"] == 0.0 and info["v_end"] < AT_REST  # ARMED at rest at the end
 
 
 def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_path):
@@ -103,7 +107,7 @@ def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_p
     info = _landing(out, 0.25)
     print("ctrl-c:", info)
     assert info["complete"] and _indexed(out)
-    assert info["t_after"] >= 0.25 and info["landed_still"] == 0.0 and info["v_end"] < 0.02
+    assert info["t_after"] >= 0.25 and info["landed_still"] == 0.0 and info["v_end"] < AT_REST
 
 
 def test_home_over_the_wire_ends_idle(target):
