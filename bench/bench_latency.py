@@ -11,11 +11,13 @@ Two modes:
 
     .venv/bin/python bench/bench_latency.py [--duration 600] [--commands 500] [--json OUT]
         starts hsa-target (sim, ASTSMC tracking an endless 40 mm / 5 Hz sine), a subscriber process,
-        sends the commands midway, prints the figures. Goals (issue 3): 0 lost over 10 minutes,
-        latency p99 < 20 ms, gains-set p99 < 5 ms.
-    .venv/bin/python bench/bench_latency.py --subscribe ENDPOINT RIG OUT.json
+        sends the commands midway, prints the figures. Goals (issues 3 and 8): 0 lost over 10
+        minutes, latency p99 < 20 ms, gains-set p99 < 3 ms.
+    .venv/bin/python bench/bench_latency.py --subscribe ENDPOINT RIG OUT.json [--raw OUT.npz]
         the subscriber process alone (used by bench_loop.py): runs until SIGINT/SIGTERM, then writes
-        its summary JSON (also the per-sample lateness/TET percentiles over everything received).
+        its summary JSON (also the per-sample lateness/TET percentiles over everything received) and,
+        with ``--raw``, every sample's ``seq``, ``t_mono``, ``lateness_us``, ``tet_us`` and ``state``
+        (numpy .npz), so that a caller can take the figures over an exact window of time.
 """
 
 from __future__ import annotations
@@ -62,15 +64,35 @@ def zenoh_session(endpoint: str):
     return zenoh.open(conf)
 
 
+def reply_of(r) -> dict:
+    """The target's ok reply map from a zenoh reply; ProtocolError with the target's code for its
+    error replies. zenoh's own error reply (``b"Timeout"`` when no answer came in time: not a msgpack
+    map, so never the target's) raises TimeoutError instead of passing for a ``bad_payload``."""
+    if r.ok is not None:
+        return P.parse_reply(r.ok.payload.to_bytes())
+    body = r.err.payload.to_bytes()
+    try:
+        P.decode(body)
+    except P.ProtocolError:
+        raise TimeoutError(f"no reply (zenoh: {body[:80].decode(errors='replace')})") from None
+    return P.parse_reply(body, is_error=True)
+
+
 # --- subscriber process --------------------------------------------------------------------------
 
 
-def subscribe(endpoint: str, rig: str, out: str) -> int:
+def fmt(d: dict, key: str, spec: str = ".2f") -> str:
+    """``d[key]`` formatted, or "-" when the figure is absent (no samples, tool missing)."""
+    v = d.get(key) if isinstance(d, dict) else None
+    return "-" if v is None else format(v, spec)
+
+
+def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     lock = threading.Lock()
-    seq0s, ns, lat_ms, late_us, tet_us, states = [], [], [], [], [], []
+    seq0s, ns, lat_ms, late_us, tet_us, states, seqs, tmono = [], [], [], [], [], [], [], []
     bad = [0]
 
     def on(sample) -> None:
@@ -86,6 +108,8 @@ def subscribe(endpoint: str, rig: str, out: str) -> int:
             ns.append(b.n)
             if tm:
                 lat_ms.extend((now - t) * 1e3 for t in tm if math.isfinite(t))
+            tmono.extend(tm if tm and len(tm) == b.n else [math.nan] * b.n)
+            seqs.extend(range(b.seq0, b.seq0 + b.n))
             late_us.extend(b.fields["lateness_us"])
             tet_us.extend(b.fields["tet_us"])
             states.extend(b.fields["state"])
@@ -114,6 +138,11 @@ def subscribe(endpoint: str, rig: str, out: str) -> int:
             "late_over_1ms": int((late > 1000.0).sum()),
             "running_samples": int(sum(1 for x in states if x == 2)),
         }
+    if raw:
+        with open(raw, "wb") as f:
+            np.savez(f, seq=np.asarray(seqs, dtype=np.int64), t_mono=np.asarray(tmono, dtype=float),
+                     lateness_us=late,
+                     tet_us=np.asarray(tet_us, dtype=float), state=np.asarray(states, dtype=np.int8))
     Path(out).write_text(json.dumps(summary))
     return 0
 
@@ -167,13 +196,14 @@ class Operator:
         while self.q("status")["operators"] < 1 and time.monotonic() < t_end:
             time.sleep(0.02)
 
-    def q(self, verb: str, **args) -> dict:
+    def q(self, verb: str, timeout: float = 5.0, **args) -> dict:
         body = P.make_request(verb, **args)
-        for r in self.s.get(keys.cmd(self.rig, verb), payload=body, timeout=5):
-            if r.ok is not None:
-                return P.parse_reply(r.ok.payload.to_bytes())
-            return P.parse_reply(r.err.payload.to_bytes(), is_error=True)
-        raise TimeoutError(f"{verb}: no reply")
+        for r in self.s.get(keys.cmd(self.rig, verb), payload=body, timeout=timeout):
+            try:
+                return reply_of(r)
+            except TimeoutError as exc:
+                raise TimeoutError(f"{verb}: {exc}") from None
+        raise TimeoutError(f"{verb}: no reply (no queryable answered)")
 
     def start_tracking(self) -> None:
         self.q("trajectory", spec=ENDLESS)
@@ -200,9 +230,9 @@ class Operator:
         self.s.close()
 
 
-def start_subscriber(endpoint: str, rig: str, out: Path) -> subprocess.Popen:
+def start_subscriber(endpoint: str, rig: str, out: Path, raw: Path | None = None) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--subscribe", endpoint, rig,
-                          str(out)], stdout=subprocess.PIPE, cwd=REPO)
+                          str(out), *(["--raw", str(raw)] if raw else [])], stdout=subprocess.PIPE, cwd=REPO)
     assert p.stdout.readline().strip() == b"subscribed"
     return p
 
@@ -229,13 +259,14 @@ def loose_rig(tmp: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--subscribe", nargs=3, metavar=("ENDPOINT", "RIG", "OUT"), help=argparse.SUPPRESS)
+    ap.add_argument("--raw", metavar="OUT.npz", help=argparse.SUPPRESS)
     ap.add_argument("--duration", type=float, default=600.0, help="seconds of telemetry (default 600)")
     ap.add_argument("--commands", type=int, default=500, help="gains-set round trips (default 500)")
     ap.add_argument("--priority", type=int, default=80)
     ap.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     a = ap.parse_args(argv)
     if a.subscribe:
-        return subscribe(*a.subscribe)
+        return subscribe(*a.subscribe, raw=a.raw)
     import tempfile
 
     with tempfile.TemporaryDirectory() as td:
@@ -250,17 +281,20 @@ def main(argv: list[str] | None = None) -> int:
             rtt = op.gains_round_trips(a.commands)
             time.sleep(max(0.0, a.duration - (time.monotonic() - t0)))
             st = op.q("status")
+            for verb in ("stop", "disarm"):  # before the operator leaves, which would trip operator_lost
+                op.q(verb)
             op.close()
             tel = stop_subscriber(sub, tmp / "sub.json")
         finally:
             rc = tgt.stop()
     res = {"duration_s": a.duration, "telemetry": tel, "gains_set_rtt_ms": rtt, "target_exit": rc,
            "final_state": st["state"], "fault": st["fault"]}
+    lm = tel["latency_ms"]
     print(f"telemetry over {a.duration:g} s: received {tel['received']}, lost {tel['lost']}, "
-          f"latency p50 {tel['latency_ms']['p50']:.2f} ms p99 {tel['latency_ms']['p99']:.2f} ms "
-          f"max {tel['latency_ms']['max']:.2f} ms (goal: 0 lost, p99 < 20 ms)")
-    print(f"gains set round trip (N={rtt['n']}): p50 {rtt['p50']:.2f} ms p99 {rtt['p99']:.2f} ms "
-          f"max {rtt['max']:.2f} ms (goal p99 < 5 ms)")
+          f"latency p50 {fmt(lm, 'p50')} ms p99 {fmt(lm, 'p99')} ms max {fmt(lm, 'max')} ms "
+          f"(goal: 0 lost, p99 < 20 ms)")
+    print(f"gains set round trip (N={rtt['n']}): p50 {fmt(rtt, 'p50')} ms p99 {fmt(rtt, 'p99')} ms "
+          f"max {fmt(rtt, 'max')} ms (goal p99 < 3 ms)")
     print(f"target: state {st['state']} fault {st['fault']}, exit {rc}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2))
