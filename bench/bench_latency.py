@@ -94,6 +94,7 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
     lock = threading.Lock()
     seq0s, ns, lat_ms, late_us, tet_us, states, seqs, tmono = [], [], [], [], [], [], [], []
     bad = [0]
+    closing = [False]
 
     def on(sample) -> None:
         now = time.monotonic()
@@ -104,6 +105,8 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
             bad[0] += 1
             return
         with lock:
+            if closing[0]:
+                return
             seq0s.append(b.seq0)
             ns.append(b.n)
             if tm:
@@ -119,9 +122,8 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
     print("subscribed", flush=True)
     while not stop.wait(0.1):
         pass
-    sub.undeclare()
-    s.close()
-    with lock:
+    with lock:  # callbacks after this note nothing; the summary is written before zenoh closes
+        closing[0] = True
         received = int(sum(ns))
         if seq0s:
             first, last = seq0s[0], seq0s[-1] + ns[-1] - 1
@@ -143,7 +145,11 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
             np.savez(f, seq=np.asarray(seqs, dtype=np.int64), t_mono=np.asarray(tmono, dtype=float),
                      lateness_us=late,
                      tet_us=np.asarray(tet_us, dtype=float), state=np.asarray(states, dtype=np.int8))
-    Path(out).write_text(json.dumps(summary))
+    tmp = Path(f"{out}.part")
+    tmp.write_text(json.dumps(summary))
+    tmp.replace(out)  # complete or absent, even if closing zenoh below hangs
+    sub.undeclare()
+    s.close()
     return 0
 
 
@@ -237,9 +243,22 @@ def start_subscriber(endpoint: str, rig: str, out: Path, raw: Path | None = None
     return p
 
 
-def stop_subscriber(p: subprocess.Popen, out: Path) -> dict:
-    p.send_signal(signal.SIGINT)
-    p.wait(20)
+def stop_subscriber(p: subprocess.Popen, out: Path, timeout: float = 30.0) -> dict:
+    """SIGINT, then its summary. A subscriber that has written its summary but hangs closing zenoh is
+    killed (the summary counts); one that wrote nothing gives {"error": ...}."""
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(5)
+        if not out.exists():
+            return {"error": f"the subscriber wrote no summary within {timeout:g} s of SIGINT (killed)",
+                    "lost": None, "received": 0}
+    if not out.exists():
+        return {"error": f"the subscriber exited with {p.returncode} and no summary", "lost": None,
+                "received": 0}
     return json.loads(out.read_text())
 
 
@@ -289,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             rc = tgt.stop()
     res = {"duration_s": a.duration, "telemetry": tel, "gains_set_rtt_ms": rtt, "target_exit": rc,
            "final_state": st["state"], "fault": st["fault"]}
-    lm = tel["latency_ms"]
+    lm = tel.get("latency_ms", {})
     print(f"telemetry over {a.duration:g} s: received {tel['received']}, lost {tel['lost']}, "
           f"latency p50 {fmt(lm, 'p50')} ms p99 {fmt(lm, 'p99')} ms max {fmt(lm, 'max')} ms "
           f"(goal: 0 lost, p99 < 20 ms)")

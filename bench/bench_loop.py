@@ -410,6 +410,10 @@ def _loop_window(raw: Path, t_a: float, t_b: float, rate_hz: float = 1000.0) -> 
     ``t_mono`` column: the same clock as this process's time.monotonic()). ``periods_skipped``: periods
     of the window in which no cycle ran (the loop skips the periods an overrun has passed; a sample
     lost in transit would count here too, see the telemetry loss)."""
+    if not raw.exists():
+        return {"error": "the measuring subscriber left no samples", "samples": 0, "expected": 0,
+                "periods": 0, "periods_skipped": None, "lateness_us": {"n": 0}, "over_1ms": None,
+                "tet_us": {"n": 0}}
     with np.load(raw) as z:
         seq, tm, late, tet = z["seq"], z["t_mono"], z["lateness_us"], z["tet_us"]
     m = (tm >= t_a) & (tm <= t_b)
@@ -442,6 +446,7 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
         tgt = Target(args, tmp / "target.log")
         procs: list[subprocess.Popen] = []
         res: dict[str, Any] = {"scenario": scenario}
+        op = None
         try:
             op = Operator(tgt.endpoint, tgt.rig)
             events: list[dict] = []
@@ -550,19 +555,25 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
             else:
                 rec_info = {"error": "no recorder (--no-record, or hsa-host not installed)"}
             ev_sub.undeclare()
-            op.close()
             res["loop"] = _loop_window(tmp / "sub0.npz", t0, t_b)
             res["phase_s"]["teardown"] = time.monotonic() - t_w
         finally:
             for p in procs:
                 if p.poll() is None:
                     p.kill()
+            if op is not None:
+                with contextlib.suppress(Exception):
+                    op.close()
             rc = tgt.stop()
             res["target_log_tail"] = (tmp / "target.log").read_text(errors="replace")[-1500:]
     faults = [e for e in events if e.get("kind") == "fault" and e.get("fault") != "estop"]
     n_estop = sum(1 for e in events if e.get("kind") == "fault" and e.get("fault") == "estop")
     res["events"] = {"received": len(events), "estop_faults": n_estop}
-    losses = [t["lost"] for t in tel] + ([rec_info["lost"]] if "lost" in rec_info else [])
+    for i, t in enumerate(tel):
+        if "error" in t:
+            res.setdefault("problems", []).append(f"subscriber {i}: {t['error']}")
+    losses = [t["lost"] for t in tel if t.get("lost") is not None] + \
+        ([rec_info["lost"]] if "lost" in rec_info else [])
     res.update({
         "telemetry": {"subscribers": tel, "lost": max(losses) if losses else None},
         "recorder": rec_info, "target_exit": rc, "final_state": st.get("state"),
@@ -756,15 +767,27 @@ def main(argv: list[str] | None = None) -> int:
           + (f"cyclictest -p {a.priority + 1} -i {CT_INTERVAL_US} on the same cpu at the same time"
              if ct_exe else "no cyclictest"), flush=True)
     for sc in scenarios:
-        runs = []
+        runs: list[dict] = []
+        failed: list[dict] = []
         for i in range(a.runs):
-            r = one_run(a, sc, cpu, ct_exe)
+            try:
+                r = one_run(a, sc, cpu, ct_exe)
+            except Exception as exc:  # noqa: BLE001 - one broken run must not lose the others' figures
+                print(f"  run {i + 1} [{sc}]: FAILED ({type(exc).__name__}: {exc}); not counted", flush=True)
+                failed.append({"run": i + 1, "error": f"{type(exc).__name__}: {exc}"})
+                continue
             r["n_faults"] = len(r["faults"])
             runs.append(r)
             print_run(i, r)
+        if not runs:
+            res["scenarios"][sc] = {"runs": [], "failed": failed}
+            print(f"[{sc}] every run failed\n", flush=True)
+            continue
         summ = summarize(runs)
         ver = verdicts(runs, summ)
-        res["scenarios"][sc] = {"runs": runs, "summary": summ, "verdicts": ver}
+        res["scenarios"][sc] = {"runs": runs, "failed": failed, "summary": summ, "verdicts": ver}
+        if failed:
+            print(f"  !! {len(failed)} run(s) failed and are not counted: {failed}")
         print(f"\n[{sc}] median [min-max] over {len(runs)} run(s):")
         for label, _, spec in FIGURES:
             s = summ[label]
