@@ -308,7 +308,7 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
 
     if kind == "status":
         body = P.make_request("status")
-        threads.append(threading.Thread(target=paced, args=(
+        threads.append(threading.Thread(name="status", target=paced, args=(
             "status", STATUS_RATE, lambda i: fire("status", "status", body, 200))))
         rtts = ("status",)
     elif kind == "gains":
@@ -317,7 +317,7 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
         name = "k1" if "k1" in g0 else next(iter(g0))
         base = float(g0[name])
         bodies = [P.make_request("gains", gains={name: base * f}) for f in (1.01, 1.0)]
-        threads.append(threading.Thread(target=paced, args=(
+        threads.append(threading.Thread(name="gains", target=paced, args=(
             "gains", GAINS_RATE, lambda i: fire("gains", "gains", bodies[i % 2], 40))))
         rtts = ("gains",)
         res["gain"] = name
@@ -344,20 +344,25 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
             note("16MB", code)
             rtt_big.append(ms)
 
-        threads.append(threading.Thread(target=paced, args=("garbage", garbage_rate, send_small)))
-        threads.append(threading.Thread(target=paced, args=("big", garbage_rate, send_big)))
+        threads += [threading.Thread(name=n, target=paced, args=(n, garbage_rate, f))
+                    for n, f in (("garbage", send_small), ("big", send_big))]
         rtts = ()
     else:
         raise SystemExit(f"unknown client kind {kind!r}")
     print("started", flush=True)
     for t in threads:
+        t.daemon = True  # one stuck in a send must not keep the summary from being written
         t.start()
+    while not stop.wait(0.2):
+        pass
     for t in threads:
-        t.join()
+        t.join(12.0)  # the longest send: a 16 MB query, 10 s timeout
+    stuck = [t.name for t in threads if t.is_alive()]
+    if stuck:
+        res["stuck_in_a_send"] = stuck
     t_end = time.monotonic() + 6.0  # the last queries' replies or timeouts
     while outstanding[0] > 0 and time.monotonic() < t_end:
         time.sleep(0.02)
-    s.close()
     with lock:
         for name in rtts:
             d = replies.get(name, {"rtt": [], "codes": {}, "skipped": 0})
@@ -369,7 +374,10 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
         res["rtt_ms"] = {"garbage": pcts(rtt_small), "16MB": pcts(rtt_big)}
         res["unexpected"] = {lab: {c: n for c, n in d.items() if c not in REFUSALS}
                              for lab, d in per.items() if any(c not in REFUSALS for c in d)}
-    Path(out).write_text(json.dumps(res))
+    tmp = Path(f"{out}.part")
+    tmp.write_text(json.dumps(res))
+    tmp.replace(out)  # complete or absent, even if closing zenoh below hangs
+    s.close()
     return 0
 
 
@@ -390,7 +398,8 @@ def stop_client(p: subprocess.Popen, out: Path) -> dict:
     except subprocess.TimeoutExpired:
         p.kill()
         p.wait(5)
-        return {"error": "client did not end within 30 s"}
+        if not out.exists():
+            return {"error": "the client wrote no summary within 30 s of SIGINT (killed)"}
     return json.loads(out.read_text()) if out.exists() else {"error": f"client exited {p.returncode}"}
 
 
@@ -719,6 +728,10 @@ def print_run(i: int, r: dict) -> None:
                      f"trajectory unchanged {r['trajectory_unchanged']}")
         if gb.get("unexpected"):
             notes.append(f"garbage replies other than bad_value/bad_payload: {gb['unexpected']}")
+    for k, c in r["clients"].items():
+        if "error" in c or c.get("stuck_in_a_send"):
+            why = c.get("error") or f"a thread stuck in a send: {c['stuck_in_a_send']}"
+            notes.append(f"{k} client: {why}")
     for k in ("status", "gains"):
         c = r["clients"].get(k, {}).get(k, {})
         if c.get("behind") or c.get("skipped_too_many_outstanding"):
