@@ -91,10 +91,10 @@ def ensure_cyclictest(install: bool = True) -> str | None:
     """The cyclictest executable; installed with apt-get (package rt-tests) when missing and this
     process is root. None (with how to install it printed) when it cannot be had."""
     exe = shutil.which("cyclictest")
-    if exe is not None or not install:
+    if exe is not None:
         return exe
     apt = shutil.which("apt-get")
-    if apt is not None and os.geteuid() == 0:
+    if install and apt is not None and os.geteuid() == 0:
         print("cyclictest missing: apt-get install -y rt-tests ...", flush=True)
         env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
         for step in ([], [[apt, "update"]]):
