@@ -23,6 +23,7 @@ Two modes:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -78,6 +79,26 @@ def reply_of(r) -> dict:
     return P.parse_reply(body, is_error=True)
 
 
+def dump_stacks_on_sigusr1(path: Path):
+    """SIGUSR1 writes every thread's Python stack to ``path`` (faulthandler: C level, works while a
+    thread holds the GIL), so a helper process that hangs can say where. Returns the open file."""
+    import faulthandler
+
+    f = open(path, "w")  # noqa: SIM115 - the caller closes it at its end
+    faulthandler.register(signal.SIGUSR1, file=f, all_threads=True)
+    return f
+
+
+def kill_with_stacks(p: subprocess.Popen, stacks: Path) -> str:
+    """Ask a hung helper for its stacks (SIGUSR1), then SIGKILL it; the stacks' text ("" if none)."""
+    with contextlib.suppress(ProcessLookupError):
+        p.send_signal(signal.SIGUSR1)
+    time.sleep(1.0)
+    p.kill()
+    p.wait(5)
+    return stacks.read_text(errors="replace")[-6000:] if stacks.exists() else ""
+
+
 # --- subscriber process --------------------------------------------------------------------------
 
 
@@ -91,6 +112,7 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stacks = dump_stacks_on_sigusr1(Path(f"{out}.stacks"))
     lock = threading.Lock()
     seq0s, ns, lat_ms, late_us, tet_us, states, seqs, tmono = [], [], [], [], [], [], [], []
     bad = [0]
@@ -150,6 +172,7 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
     tmp.replace(out)  # complete or absent, even if closing zenoh below hangs
     sub.undeclare()
     s.close()
+    stacks.close()
     return 0
 
 
@@ -251,11 +274,10 @@ def stop_subscriber(p: subprocess.Popen, out: Path, timeout: float = 30.0) -> di
     try:
         p.wait(timeout)
     except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait(5)
+        stacks = kill_with_stacks(p, Path(f"{out}.stacks"))
         if not out.exists():
             return {"error": f"the subscriber wrote no summary within {timeout:g} s of SIGINT (killed)",
-                    "lost": None, "received": 0}
+                    "lost": None, "received": 0, "stacks": stacks}
     if not out.exists():
         return {"error": f"the subscriber exited with {p.returncode} and no summary", "lost": None,
                 "received": 0}

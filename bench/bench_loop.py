@@ -61,6 +61,8 @@ sys.path.insert(0, str(REPO / "bench"))
 from bench_latency import (  # noqa: E402
     Operator,
     Target,
+    dump_stacks_on_sigusr1,
+    kill_with_stacks,
     loose_rig,
     pcts,
     reply_of,
@@ -217,6 +219,7 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stacks = dump_stacks_on_sigusr1(Path(f"{out}.stacks"))
     s = zenoh_session(endpoint)
     res: dict[str, Any] = {"kind": kind}
     lock = threading.Lock()
@@ -378,6 +381,7 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
     tmp.write_text(json.dumps(res))
     tmp.replace(out)  # complete or absent, even if closing zenoh below hangs
     s.close()
+    stacks.close()
     return 0
 
 
@@ -396,10 +400,9 @@ def stop_client(p: subprocess.Popen, out: Path) -> dict:
     try:
         p.wait(30)
     except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait(5)
+        stacks = kill_with_stacks(p, Path(f"{out}.stacks"))
         if not out.exists():
-            return {"error": "the client wrote no summary within 30 s of SIGINT (killed)"}
+            return {"error": "the client wrote no summary within 30 s of SIGINT (killed)", "stacks": stacks}
     return json.loads(out.read_text()) if out.exists() else {"error": f"client exited {p.returncode}"}
 
 
