@@ -79,6 +79,20 @@ def reply_of(r) -> dict:
     return P.parse_reply(body, is_error=True)
 
 
+def stop_flag_on_signals() -> list[bool]:
+    """A flag that SIGINT/SIGTERM set. A plain list item, not a threading.Event: Event.set() takes a
+    lock, and a second signal arriving while the handler is inside set() deadlocked a subscriber
+    (its stack: set -> handler -> set, waiting on the lock the first set holds)."""
+    flag = [False]
+
+    def on(*_: object) -> None:
+        flag[0] = True
+
+    signal.signal(signal.SIGINT, on)
+    signal.signal(signal.SIGTERM, on)
+    return flag
+
+
 def dump_stacks_on_sigusr1(path: Path):
     """SIGUSR1 writes every thread's Python stack to ``path`` (faulthandler: C level, works while a
     thread holds the GIL), so a helper process that hangs can say where. Returns the open file."""
@@ -109,9 +123,7 @@ def fmt(d: dict, key: str, spec: str = ".2f") -> str:
 
 
 def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_flag_on_signals()
     stacks = dump_stacks_on_sigusr1(Path(f"{out}.stacks"))
     lock = threading.Lock()
     seq0s, ns, lat_ms, late_us, tet_us, states, seqs, tmono = [], [], [], [], [], [], [], []
@@ -142,8 +154,8 @@ def subscribe(endpoint: str, rig: str, out: str, raw: str | None = None) -> int:
     s = zenoh_session(endpoint)
     sub = s.declare_subscriber(keys.telemetry(rig), on)
     print("subscribed", flush=True)
-    while not stop.wait(0.1):
-        pass
+    while not stop[0]:
+        time.sleep(0.1)
     with lock:  # callbacks after this note nothing; the summary is written before zenoh closes
         closing[0] = True
         received = int(sum(ns))

@@ -67,6 +67,7 @@ from bench_latency import (  # noqa: E402
     pcts,
     reply_of,
     start_subscriber,
+    stop_flag_on_signals,
     stop_subscriber,
     zenoh_session,
 )
@@ -216,9 +217,8 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
     each reply (a 16 MB backlog would only measure this machine's memory). A send that falls more
     than one period behind its schedule moves the schedule on (counted as ``behind``) instead of
     sending a burst."""
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_flag = stop_flag_on_signals()
+    stop = threading.Event()  # set by the main thread, never in a signal handler (see stop_flag_on_signals)
     stacks = dump_stacks_on_sigusr1(Path(f"{out}.stacks"))
     s = zenoh_session(endpoint)
     res: dict[str, Any] = {"kind": kind}
@@ -356,8 +356,9 @@ def client(kind: str, endpoint: str, rig: str, out: str, garbage_rate: float) ->
     for t in threads:
         t.daemon = True  # one stuck in a send must not keep the summary from being written
         t.start()
-    while not stop.wait(0.2):
-        pass
+    while not stop_flag[0]:
+        time.sleep(0.1)
+    stop.set()
     for t in threads:
         t.join(12.0)  # the longest send: a 16 MB query, 10 s timeout
     stuck = [t.name for t in threads if t.is_alive()]
