@@ -24,12 +24,16 @@ the target sends once its state is FAULT). Scenario ``garbage`` adds a client se
 and 16 MB payloads to ``cmd/trajectory`` at ``--garbage-rate``/s each: every reply must be
 ``bad_value`` or ``bad_payload`` and the loaded trajectory must not change.
 
-Figures per run (loop figures over the cycles of cyclictest's window, from the telemetry columns of
-every cycle): loop lateness p50/p99/p99.9/max and cycles > 1 ms, cyclictest's same figures, the
-ratio of the p99s, TET p99, ``gains set`` and ``estop`` round trips, faults seen (other than the
-commanded estops), telemetry samples lost (each subscriber and the recording). With ``--runs N``
-the median and range (min-max) of each figure over the runs, and one verdict per goal. Nothing is
-asserted.
+Figures per run (loop figures over the cycles that started in cyclictest's window, by the telemetry's
+``t_mono`` column, from the columns of every cycle): loop lateness p50/p99/p99.9/max, cycles > 1 ms
+and periods in which no cycle ran (the loop skips those an overrun passed), cyclictest's same
+figures, the ratio of the p99s, TET, ``gains set``, ``estop`` and ``status`` round trips, faults
+seen (other than the commanded estops), telemetry samples lost (each subscriber and the recording).
+With ``--runs N`` the median and range (min-max) of each figure over the runs, and one verdict per
+goal (timing goals on the median of the runs, "no fault" over all runs). Each run also lists other
+SCHED_FIFO/RR threads at the loop's priority or above that may run on its CPU (another engineer's
+target, say): cyclictest, one priority above, does not see them, so such a run is flagged as not
+representative. Nothing is asserted.
 
     .venv/bin/python bench/bench_loop.py [--duration 60] [--runs 5] [--scenario both] [--json OUT]
 """
