@@ -64,6 +64,75 @@ def indices_of_run(data: Mapping[str, np.ndarray], skip: float = 0.0) -> dict[st
     return compute_indices(np.asarray(data["e"], dtype=float)[m])
 
 
+def window_indices(data: Mapping[str, np.ndarray], width: float, skip: float = 0.0) -> list[dict[str, float]]:
+    """M_e and mu_e per window of ``width`` s over the evaluation window (:func:`evaluation_mask`):
+    windows [t0 + i width, t0 + (i + 1) width), t0 the first evaluated sample; the last may be
+    shorter. ``t0``/``t1`` in s from the trajectory's start (first RUNNING sample)."""
+    if not (math.isfinite(width) and width > 0.0):
+        raise ValueError(f"window width must be finite and > 0 s, got {width!r}")
+    m = evaluation_mask(data, skip)
+    if not m.any():
+        return []
+    t = np.asarray(data["t"], dtype=float)
+    start = t[np.asarray(data["state"]) == 2][0]
+    e = np.abs(np.asarray(data["e"], dtype=float))
+    tm, em = t[m], e[m]
+    first = tm[0]
+    k = np.floor((tm - first) / width + 1e-9).astype(int)
+    out = []
+    for i in range(int(k.max()) + 1):
+        sel = k == i
+        if sel.any():
+            out.append({"t0": float(first + i * width - start), "t1": float(min(first + (i + 1) * width,
+                                                                                tm[-1]) - start),
+                        "max_abs_error": float(em[sel].max()), "mean_abs_error": float(em[sel].mean())})
+    return out
+
+
+REST_SETTLE_S = 0.1  # s skipped at the start of a hold at rest (the observer's reset transient)
+REST_U_RMS = 0.05  # V: command ripple at rest, the goal of issue 11 point 3
+REST_Y_PP = 20e-6  # m: position ripple at rest (peak to peak), same goal
+
+
+def rest_ripple(data: Mapping[str, np.ndarray], dt: float) -> list[dict[str, float | str]]:
+    """Ripple in every hold at rest of a run: each ARMED stretch (state 1) whose reference is constant
+    (after arm; after the landing: from where x_d stops moving), less its first REST_SETTLE_S.
+
+    Per hold: ``u_rms`` = rms of u about its mean (V), ``u_step_rms`` = rms of the step-to-step change
+    of u (V), ``y_pp`` = peak to peak of the true position where the run has one (``y_true``, a
+    simulation), else of the measured y (m), ``y_meas_pp`` of the measured y (sensor noise included),
+    ``ok`` = u_rms < REST_U_RMS and y_pp < REST_Y_PP."""
+    state = np.asarray(data["state"])
+    armed = state == 1
+    xd = np.asarray(data["x_d"], dtype=float)
+    u = np.asarray(data["u"], dtype=float)
+    y = np.asarray(data["y"], dtype=float)
+    yt = np.asarray(data["y_true"], dtype=float) if "y_true" in data else None
+    t = np.asarray(data["t"], dtype=float)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], armed.astype(int), [0]])))
+    out: list[dict[str, float | str]] = []
+    ran = False
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        if a > 0 and (state[:a] == 2).any():
+            ran = True
+        seg = xd[a:b]
+        moving = np.flatnonzero(seg != seg[-1])
+        a0 = a + (int(moving[-1]) + 1 if moving.size else 0) + round(REST_SETTLE_S / dt)
+        if b - a0 < 10:
+            continue
+        sl = slice(a0, b)
+        uu = u[sl]
+        pos = yt[sl] if yt is not None and np.isfinite(yt[sl]).all() else y[sl]
+        ym = y[sl][np.isfinite(y[sl])]
+        u_rms = float(np.std(uu))
+        y_pp = float(np.ptp(pos))
+        out.append({"hold": "landing" if ran else "arm", "t0": float(t[a0]), "t1": float(t[b - 1]),
+                    "u_rms": u_rms, "u_step_rms": float(np.sqrt(np.mean(np.diff(uu) ** 2))),
+                    "y_pp": y_pp, "y_meas_pp": float(np.ptp(ym)) if ym.size else math.nan,
+                    "ok": bool(u_rms < REST_U_RMS and y_pp < REST_Y_PP)})
+    return out
+
+
 def format_table(rows: list[Mapping], with_paper: bool = True) -> str:
     """A fixed-width table in mm of index rows (``sim --json`` row shape)."""
     head = f"{'rig':<7} {'reference':<16} {'controller':<8} {'Me':>8} {'mu_e':>8} {'std(e)':>8} {'std|e|':>8}"
@@ -77,6 +146,32 @@ def format_table(rows: list[Mapping], with_paper: bool = True) -> str:
             p = r.get("paper")
             s += " | " + (" ".join(f"{v * 1e3:{w}.3f}" for v, w in zip(p, (8, 7, 7), strict=True))
                           if p else f"{'-':>8} {'-':>7} {'-':>7}")
+        lines.append(s)
+    return "\n".join(lines)
+
+
+def format_dist_table(rows: list[Mapping], seeds: list[int] | None = None) -> str:
+    """Rows over seeds (host/offline.py ``aggregate``): each index as median [min-max] in mm; with rest
+    ripple (``--rest``) the worst hold's command rms (V) and position peak to peak (um) likewise."""
+    rest = any("rest_u_rms" in r for r in rows)
+    head = (f"{'rig':<7} {'reference':<16} {'controller':<8} {'Me [mm]':>22} {'mu_e [mm]':>22} "
+            f"{'std|e| [mm]':>22}")
+    if rest:
+        head += f" {'rest u [V rms]':>22} {'rest y [um p-p]':>19}"
+    lines = [head + (f"   median [min-max] over {len(seeds)} seeds" if seeds else ""), "-" * len(head)]
+
+    def cell(r, k, scale, fmt, width):
+        txt = f"{r[k] * scale:{fmt}} [{r['min'][k] * scale:{fmt}}-{r['max'][k] * scale:{fmt}}]"
+        return f"{txt:>{width}}"
+
+    for r in rows:
+        s = (f"{r['rig']:<7} {r['reference']:<16} {r['controller']:<8} "
+             + " ".join(cell(r, k, 1e3, ".3f", 22)
+                        for k in ("max_abs_error", "mean_abs_error", "std_abs_error")))
+        if rest:
+            s += " " + cell(r, "rest_u_rms", 1.0, ".3f", 22) + " " + cell(r, "rest_y_pp", 1e6, ".0f", 19)
+        if r.get("faulted_seeds"):
+            s += f"  FAULT on seeds {r['faulted_seeds']}"
         lines.append(s)
     return "\n".join(lines)
 

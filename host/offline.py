@@ -9,12 +9,14 @@ import argparse
 import dataclasses
 import json
 import math
+import multiprocessing
 import shlex
+import statistics
 import sys
 from pathlib import Path
 
 from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
-from hsa_rig.host.analysis import format_table, plot_comparison, plot_run
+from hsa_rig.host.analysis import INDEX_KEYS, format_dist_table, format_table, plot_comparison, plot_run
 from hsa_rig.host.extras import require_plotting
 from hsa_rig.host.sim import PAPER_TABLE2, simulate
 from hsa_rig.target.control import controller_names, load_gains
@@ -25,6 +27,89 @@ from hsa_rig.target.control.trajectory import load_trajectory
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
 TABLE2_CONTROLLERS = ("pid", "smc", "astsmc")
 TABLE2_SEED = 1  # tuning uses seeds 100..102: the evaluation sees other disturbances than training did
+MAX_JOBS = 2  # worker processes for --seeds (the machine is shared: at most two)
+REST_KEYS = ("rest_u_rms", "rest_y_pp")  # the worst hold of a run (with --rest)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1-10"``, ``"1,4,7-9"`` -> the seeds in order, each once. Refuses anything else."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if sep else a
+        except ValueError:
+            raise CliError(f"--seeds: {text!r} is not a list of seeds like 1-10 or 1,3,5-7") from None
+        if a < 0 or b < a:
+            raise CliError(f"--seeds: range {part!r} must be ascending and non-negative")
+        out.extend(v for v in range(a, b + 1) if v not in out)
+    if not out:
+        raise CliError("--seeds: no seed given")
+    return out
+
+
+def _job(spec: dict) -> dict:
+    """One closed-loop run from names (a worker process builds everything itself)."""
+    rig = load_rig(spec["rig"])
+    gains = load_gains(spec["gains"] or rig.name, spec["controller"])
+    gains.update(spec.get("overrides") or {})
+    traj = load_trajectory(spec["trajectory"])
+    r = simulate(rig, spec["controller"], gains, traj, reference_name=spec["reference"],
+                 duration=spec.get("duration"), seed=spec["seed"], windows=spec.get("windows"),
+                 rest=bool(spec.get("rest")))
+    row = r.row() | {"seed": spec["seed"]}
+    if r.fault:
+        row["fault"] = r.fault
+    if r.rest is not None:
+        row["rest_u_rms"] = max((h["u_rms"] for h in r.rest), default=math.nan)
+        row["rest_y_pp"] = max((h["y_pp"] for h in r.rest), default=math.nan)
+    return row
+
+
+def run_jobs(specs: list[dict], jobs: int = MAX_JOBS) -> list[dict]:
+    """Rows of ``specs`` in their order, on up to ``jobs`` (<= MAX_JOBS) worker processes."""
+    jobs = max(1, min(jobs, MAX_JOBS, len(specs)))
+    if jobs == 1:
+        return [_job(s) for s in specs]
+    with multiprocessing.get_context("fork").Pool(jobs) as pool:
+        return pool.map(_job, specs, chunksize=1)
+
+
+def aggregate(rows: list[dict]) -> dict:
+    """One row over seeds: the index keys hold the median over ``rows`` (one per seed), ``min`` and
+    ``max`` map each index to its extremes, ``per_seed`` keeps every seed's row; ``windows`` (when
+    the runs have them) holds the median per window."""
+    first = rows[0]
+    keys = [k for k in (*INDEX_KEYS, *REST_KEYS) if k in first]
+    out = {k: first[k] for k in ("rig", "reference", "controller", "paper")}
+    out |= {k: statistics.median(r[k] for r in rows) for k in keys}
+    out["min"] = {k: min(r[k] for r in rows) for k in keys}
+    out["max"] = {k: max(r[k] for r in rows) for k in keys}
+    out["seeds"] = [r["seed"] for r in rows]
+    faults = [r["seed"] for r in rows if r.get("fault")]
+    if faults:
+        out["faulted_seeds"] = faults
+    if "windows" in first:
+        n = min(len(r["windows"]) for r in rows)
+        out["windows"] = [{"t0": first["windows"][i]["t0"], "t1": first["windows"][i]["t1"],
+                           **{k: statistics.median(r["windows"][i][k] for r in rows)
+                              for k in ("max_abs_error", "mean_abs_error")}} for i in range(n)]
+    out["per_seed"] = [{k: v for k, v in r.items() if k not in ("rig", "reference", "controller", "paper")}
+                       for r in rows]
+    return out
+
+
+def _strict(o):
+    """JSON without Infinity/NaN (a faulted run's indices are infinite): null instead."""
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _strict(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_strict(v) for v in o]
+    return o
 
 
 class CliError(Exception):
@@ -62,23 +147,69 @@ def cmd_sim(args) -> int:
     rig, gains = _load(args, args.controller)
     traj = load_trajectory(args.trajectory)
     _feasible_or_raise(traj, rig, args.force, reference_name(args.trajectory))
+    if args.seeds:
+        return _sim_seeds(args, rig)
     r = simulate(rig, args.controller, gains, traj, reference_name=reference_name(args.trajectory),
-                 duration=args.duration, seed=args.seed)
+                 duration=args.duration, seed=args.seed, windows=args.windows, rest=args.rest)
     plots = [str(p) for p in plot_run(r.data, args.plot, rig=r.rig, reference=r.reference,
                                       controller=r.controller, skip=r.skip_s,
                                       source=f"hsa-host sim, seed {args.seed}")] if args.plot else []
     row = r.row()
     if args.json:
         row.update(samples=int(len(r.data["t"])), wall_s=r.wall_s, fault=r.fault, plots=plots)
-        print(json.dumps(row))
+        print(json.dumps(_strict(row)))
     else:
         print(format_table([row], with_paper=row["paper"] is not None))
+        _print_extras(row)
         sim_s = len(r.data["t"]) * rig.dt
         print(f"{len(r.data['t'])} cycles, {sim_s:.2f} s simulated in {r.wall_s:.2f} s wall "
               f"({sim_s / r.wall_s:.1f}x real time)" + (f"; FAULT {r.fault}" if r.fault else ""))
         for p in plots:
             print(f"plot: {p}")
     return 1 if r.fault else 0
+
+
+def _print_extras(row: dict) -> None:
+    for w in row.get("windows") or []:
+        print(f"  window {w['t0']:7.2f}-{w['t1']:7.2f} s: Me {w['max_abs_error'] * 1e3:8.3f} mm  "
+              f"mu_e {w['mean_abs_error'] * 1e3:8.3f} mm")
+    for h in row.get("rest") or []:
+        print(f"  rest ({h['hold']}, {h['t0']:.2f}-{h['t1']:.2f} s): u {h['u_rms']:.4f} V rms, "
+              f"y {h['y_pp'] * 1e6:.1f} um p-p" + ("" if h["ok"] else "  (over the goal)"))
+
+
+def _spec(args, rig, controller: str, trajectory: str, seed: int) -> dict:
+    return {"rig": args.rig, "gains": args.gains, "controller": controller, "trajectory": trajectory,
+            "reference": reference_name(trajectory), "seed": seed, "duration": args.duration,
+            "windows": args.windows, "rest": args.rest}
+
+
+def _sim_seeds(args, rig) -> int:
+    seeds = parse_seeds(args.seeds)
+    rows = run_jobs([_spec(args, rig, args.controller, args.trajectory, s) for s in seeds], args.jobs)
+    row = aggregate(rows)
+    if args.json:
+        print(json.dumps(_strict(row)))
+    else:
+        print(format_dist_table([row], seeds))
+        for w in row.get("windows") or []:
+            print(f"  window {w['t0']:7.2f}-{w['t1']:7.2f} s: median Me {w['max_abs_error'] * 1e3:8.3f} mm  "
+                  f"mu_e {w['mean_abs_error'] * 1e3:8.3f} mm")
+    return 1 if "faulted_seeds" in row else 0
+
+
+def _ranking(rows: list[dict], ref: str, seeds: list[int]) -> str:
+    """ASTSMC < SMC < PID on the medians of Me and mu_e, and on how many seeds it holds."""
+    by = {r["controller"]: r for r in rows if r["reference"] == ref}
+    parts = []
+    for k, label in (("max_abs_error", "Me"), ("mean_abs_error", "mu_e")):
+        med = by["astsmc"][k] < by["smc"][k] < by["pid"][k]
+        per = [{p["seed"]: p[k] for p in by[c]["per_seed"]} for c in ("astsmc", "smc", "pid")]
+        n = sum(per[0][s] < per[1][s] < per[2][s] for s in seeds)
+        n_as = sum(per[0][s] < per[1][s] for s in seeds)
+        parts.append(f"{label}: ASTSMC < SMC < PID on medians {'holds' if med else 'does not hold'}, "
+                     f"on {n}/{len(seeds)} seeds (ASTSMC < SMC on {n_as}/{len(seeds)})")
+    return f"{ref}: " + "; ".join(parts)
 
 
 def cmd_table2(args) -> int:
@@ -96,12 +227,15 @@ def cmd_table2(args) -> int:
         raise CliError("infeasible references:\n" + "\n".join(problems) + "\n(use --force to run anyway)", 2)
     for p in problems:
         print(f"warning: {p}", file=sys.stderr)
+    if args.seeds:
+        return _table2_seeds(args, rig)
     rows = []
     for ref in TABLE2_REFERENCES:
         runs = {}
         for c in TABLE2_CONTROLLERS:
             gains = load_gains(args.gains or rig.name, c)
-            r = simulate(rig, c, gains, trajs[ref], reference_name=ref, seed=args.seed)
+            r = simulate(rig, c, gains, trajs[ref], reference_name=ref, seed=args.seed,
+                         duration=args.duration, windows=args.windows, rest=args.rest)
             runs[c] = r.data
             rows.append(r.row() | ({"fault": r.fault} if r.fault else {}))
             if args.plot and c == "astsmc":
@@ -111,7 +245,7 @@ def cmd_table2(args) -> int:
             plot_comparison(runs, args.plot, f"{ref}, rig {rig.name}", prefix=f"{rig.name}-{ref}",
                             skip=float(getattr(trajs[ref], "fade_in", 0.0)))
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print(json.dumps(_strict(rows), indent=1))
         return 0
     print(f"Paper Table 2 beside ours: rig {rig.name}, gains {args.gains or rig.name}, seed {args.seed}, "
           f"disturbances and mismatch as stated in {rig.source} [sim]")
@@ -125,6 +259,35 @@ def cmd_table2(args) -> int:
         pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
         print(f"{ref}: Me reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
               f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+    return 0
+
+
+def _table2_seeds(args, rig) -> int:
+    """Table 2 over seeds: every controller, reference and seed (worker processes), one row per
+    reference and controller with the median and [min, max] over the seeds (:func:`aggregate`)."""
+    seeds = parse_seeds(args.seeds)
+    if args.plot:
+        print("warning: --plot is ignored with --seeds", file=sys.stderr)
+    specs = [_spec(args, rig, c, ref, s) for ref in TABLE2_REFERENCES for c in TABLE2_CONTROLLERS
+             for s in seeds]
+    flat = run_jobs(specs, args.jobs)
+    rows = [aggregate(flat[i:i + len(seeds)]) for i in range(0, len(flat), len(seeds))]
+    if args.json:
+        print(json.dumps(_strict(rows), indent=1))
+        return 0
+    print(f"Paper Table 2 beside ours over seeds {args.seeds}: rig {rig.name}, "
+          f"gains {args.gains or rig.name}, median [min-max] [sim]")
+    print(format_dist_table(rows, seeds))
+    print()
+    for ref in TABLE2_REFERENCES:
+        by = {r["controller"]: r for r in rows if r["reference"] == ref}
+        pid = by["pid"]["max_abs_error"]
+        red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
+        pp = PAPER_TABLE2[ref]
+        pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
+        print(f"{ref}: median Me reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
+              f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+        print(_ranking(rows, ref, seeds))
     return 0
 
 
@@ -196,6 +359,15 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     p.add_argument("--trajectory", help="trajectory preset (configs/trajectories) or .toml/.csv file")
     p.add_argument("--duration", type=float, help="seconds to run (default: the trajectory's duration)")
     p.add_argument("--seed", type=int, default=None, help="noise/disturbance seed (default 0; table2: 1)")
+    p.add_argument("--seeds", help="run every seed of a list like 1-10 or 1,3,5-7; rows hold the median, "
+                                   "min/max and per_seed")
+    p.add_argument("--jobs", type=int, default=MAX_JOBS, help=f"worker processes for --seeds (at most "
+                                                              f"{MAX_JOBS})")
+    p.add_argument("--windows", type=_positive, metavar="W",
+                   help="also indices per window of W s after the fade-in (a windows list)")
+    p.add_argument("--rest", action="store_true",
+                   help="also simulate the landing and a hold after it, and measure the ripple of every "
+                        "hold at rest (command rms, position peak to peak)")
     p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
     p.add_argument("--force", action="store_true", help="run even if the feasibility check refuses")
     p.set_defaults(func=_sim_entry)
@@ -222,6 +394,13 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     _common(p)
     p.add_argument("--trajectory", required=True)
     p.set_defaults(func=_guard(cmd_check))
+
+
+def _positive(text: str) -> float:
+    v = float(text)
+    if not (math.isfinite(v) and v > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
 
 
 def _sim_entry(args) -> int:

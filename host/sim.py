@@ -8,6 +8,7 @@ starts as soon as the last one is done.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Mapping
@@ -16,11 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from hsa_rig.drivers.config import RigConfig, load_rig, reference_name
 from hsa_rig.drivers.registry import make_backend
-from hsa_rig.host.analysis import indices_of_run
-from hsa_rig.target.commands import Arm, Command, Result, SetTrajectory, Start
+from hsa_rig.host.analysis import indices_of_run, rest_ripple, window_indices
+from hsa_rig.target.commands import Arm, Command, Result, SetTrajectory, Start, Stop
 from hsa_rig.target.control import load_gains, make_controller
-from hsa_rig.target.control.trajectory import load_trajectory
-from hsa_rig.target.cycle import Cycle, Mode
+from hsa_rig.target.control.trajectory import MultiSine, Sine, load_trajectory
+from hsa_rig.target.cycle import LANDING_S, Cycle, Mode
 from hsa_rig.target.safety import Safety
 
 # The paper's Table 2 (mm): (Me, mu_e, sigma_e) per reference and controller.
@@ -33,6 +34,19 @@ PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {
 
 
 HOLD_S = 0.5  # s ARMED at rest before the trajectory starts (observer and adaptation settle)
+REST_S = 0.5  # s ARMED at rest after the landing when a run measures rest ripple (``rest=True``)
+PERIODIC = (Sine, MultiSine)  # references that may run for any duration (issue 11 point 2)
+
+
+def extended(trajectory, duration: float | None):
+    """``trajectory`` running for ``duration`` s: a periodic one (sine, multi-sine) is continued
+    beyond its nominal duration (a copy, the preset is unchanged); any other type keeps its own end
+    (after it the rig lands and holds, as on the target)."""
+    if duration is None or not isinstance(trajectory, PERIODIC) or duration <= trajectory.duration:
+        return trajectory
+    t = copy.copy(trajectory)
+    t.duration = float(duration)
+    return t
 
 
 @dataclass
@@ -46,6 +60,8 @@ class SimResult:
     skip_s: float
     fault: str | None = None
     gains: dict[str, float] = field(default_factory=dict)
+    windows: list[dict[str, float]] | None = None
+    rest: list[dict[str, float]] | None = None
 
     def row(self) -> dict:
         """The ``sim --json`` row (metres)."""
@@ -56,18 +72,26 @@ class SimResult:
             "controller": self.controller,
             **self.indices,
             "paper": [v * 1e-3 for v in paper] if paper else None,
+            **({"windows": self.windows} if self.windows is not None else {}),
+            **({"rest": self.rest} if self.rest is not None else {}),
         }
 
 
 def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajectory, *,
              reference_name: str = "", duration: float | None = None, seed: int = 0,
              settle: float = HOLD_S, backend: str = "sim",
-             backend_options: Mapping[str, object] | None = None) -> SimResult:
+             backend_options: Mapping[str, object] | None = None, windows: float | None = None,
+             rest: bool = False) -> SimResult:
     """Run one closed loop: ``settle`` s ARMED at rest, then the trajectory to its end.
 
     The indices are taken over RUNNING samples after the trajectory's fade-in. A fault ends the
-    run early; the result then carries it and infinite indices.
+    run early; the result then carries it and infinite indices. A periodic reference runs for any
+    ``duration`` (:func:`extended`). ``windows`` (s): also the indices per window of that length
+    from the end of the fade-in (``SimResult.windows``, host/analysis.py ``window_indices``).
+    ``rest``: after the trajectory, the landing and REST_S s of hold are simulated too, and the
+    ripple of every hold is measured (``SimResult.rest``, host/analysis.py ``rest_ripple``).
     """
+    trajectory = extended(trajectory, duration)
     dt = rig.dt
     fade = float(getattr(trajectory, "fade_in", 0.0))
     hal = make_backend(backend, rig, backend_options or {}, seed)
@@ -91,6 +115,14 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
         rows.append(step())
         if cycle.mode == Mode.FAULT:
             break
+    if rest and cycle.mode != Mode.FAULT:
+        if cycle.mode == Mode.RUNNING:  # cut short by ``duration``: stopped as an operator would
+            _must(cycle.apply(Stop()), Stop())
+        # the landing (as long as the fade-in, else LANDING_S; target/cycle.py), then the hold
+        for _ in range(round(((fade if fade > 0 else LANDING_S) + REST_S) / dt)):
+            rows.append(step())
+            if cycle.mode == Mode.FAULT:
+                break
     wall = time.perf_counter() - t0
     arr = np.array(rows, dtype=float)
     data = {name: arr[:, i] for i, name in enumerate(cycle.layout.fields)}
@@ -98,8 +130,10 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
         indices = indices_of_run(data, skip=fade)
     else:
         indices = dict.fromkeys(("max_abs_error", "mean_abs_error", "std_error", "std_abs_error"), math.inf)
+    win = window_indices(data, windows, skip=fade) if windows and cycle.fault is None else None
+    rip = rest_ripple(data, rig.dt) if rest else None
     return SimResult(rig.name, reference_name, controller, data, indices, wall, fade, cycle.fault,
-                     dict(cycle.controller.gains))
+                     dict(cycle.controller.gains), win, rip)
 
 
 def _must(res: Result, cmd: Command) -> None:

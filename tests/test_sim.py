@@ -117,3 +117,51 @@ def test_fault_ends_a_run_with_infinite_indices() -> None:
     assert r.fault == "position_limit"
     assert r.data["state"][-1] == Mode.FAULT and r.data["u"][-1] == 0.0
     assert math.isinf(r.indices["max_abs_error"])
+
+
+def test_seeds_rows_hold_median_min_max_and_per_seed(capsys) -> None:
+    """sim --seeds: the index keys hold the median over the seeds, min/max their extremes, per_seed
+    each seed's own run (the same numbers a single-seed run gives)."""
+    code = offline.main(["sim", "--controller", "smc", "--trajectory", "exp-40mm-5hz", "--duration", "0.6",
+                         "--seeds", "1-3", "--json"])
+    out, _ = capsys.readouterr()
+    assert code == 0
+    row = json.loads(out)
+    assert row["seeds"] == [1, 2, 3] and [p["seed"] for p in row["per_seed"]] == [1, 2, 3]
+    me = sorted(p["max_abs_error"] for p in row["per_seed"])
+    assert row["max_abs_error"] == me[1] and row["min"]["max_abs_error"] == me[0]
+    assert row["max"]["max_abs_error"] == me[2] and me[0] < me[2]
+    one = simulate_named("bench", "smc", "exp-40mm-5hz", duration=0.6, seed=2)
+    assert row["per_seed"][1]["max_abs_error"] == one.indices["max_abs_error"]
+    assert offline.parse_seeds("1,3,5-7") == [1, 3, 5, 6, 7]
+    with pytest.raises(offline.CliError):
+        offline.parse_seeds("3-1")
+
+
+def test_periodic_reference_runs_for_any_duration_with_windows() -> None:
+    """A sine preset of 2 s runs for 5.25 s when asked; the windows cover the evaluation window and
+    their worst Me is the run's Me."""
+    rig = load_rig("bench")
+    traj = load_trajectory("paper-sine")
+    r = simulate(rig, "smc", load_gains("bench", "smc"), traj, duration=5.25, seed=1, windows=1.0)
+    assert traj.duration == 2.0  # the preset itself is unchanged
+    assert (r.data["state"] == Mode.RUNNING).sum() == 5250
+    assert len(r.windows) == 5
+    assert r.windows[0]["t0"] == pytest.approx(0.25) and r.windows[-1]["t1"] == pytest.approx(5.249)
+    assert max(w["max_abs_error"] for w in r.windows) == r.indices["max_abs_error"]
+
+
+def test_rest_ripple_measured_in_both_holds() -> None:
+    """rest=True: the landing and a hold after it are simulated; the arm hold and the landing hold
+    are measured, and a limit-cycling hold (PID with ten times its kp) is seen as one."""
+    rig = load_rig("bench")
+    traj = load_trajectory("exp-40mm-5hz")
+    r = simulate(rig, "smc", load_gains("bench", "smc"), traj, duration=0.6, seed=1, rest=True)
+    assert [h["hold"] for h in r.rest] == ["arm", "landing"]
+    for h in r.rest:
+        assert h["t1"] - h["t0"] > 0.3
+        assert h["u_rms"] < 0.2 and h["y_pp"] < 1e-3
+    g = load_gains("bench", "pid")
+    g["kp"] *= 10.0
+    bad = simulate(rig, "pid", g, traj, duration=0.6, seed=1, rest=True)
+    assert bad.rest and max(h["u_rms"] for h in bad.rest) > 10 * max(h["u_rms"] for h in r.rest)
