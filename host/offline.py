@@ -19,7 +19,7 @@ from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
 from hsa_rig.host.analysis import INDEX_KEYS, format_dist_table, format_table, plot_comparison, plot_run
 from hsa_rig.host.extras import require_plotting
 from hsa_rig.host.sim import PAPER_TABLE2, simulate
-from hsa_rig.target.control import controller_names, load_gains
+from hsa_rig.target.control import controller_class, controller_names, load_gains
 from hsa_rig.target.control.base import GainError
 from hsa_rig.target.control.feasibility import check as feasibility_check
 from hsa_rig.target.control.trajectory import load_trajectory
@@ -125,7 +125,14 @@ def _load(args, controller: str | None = None):
     gains = None
     if controller is not None:
         gains = load_gains(args.gains or rig.name, controller)
+        gains.update(_gain_overrides(getattr(args, "set", []), controller))
     return rig, gains
+
+
+def _overrides_for(args, controller: str) -> dict[str, float]:
+    """--set gains that ``controller`` has (paper-table2 runs controllers with different gains)."""
+    names = set(controller_class(controller).GAINS)
+    return _gain_overrides([it for it in args.set or [] if it.partition("=")[0].strip() in names], controller)
 
 
 def _feasible_or_raise(traj, rig, force: bool, name: str) -> None:
@@ -181,7 +188,7 @@ def _print_extras(row: dict) -> None:
 def _spec(args, rig, controller: str, trajectory: str, seed: int) -> dict:
     return {"rig": args.rig, "gains": args.gains, "controller": controller, "trajectory": trajectory,
             "reference": reference_name(trajectory), "seed": seed, "duration": args.duration,
-            "windows": args.windows, "rest": args.rest}
+            "windows": args.windows, "rest": args.rest, "overrides": _overrides_for(args, controller)}
 
 
 def _sim_seeds(args, rig) -> int:
@@ -233,7 +240,7 @@ def cmd_table2(args) -> int:
     for ref in TABLE2_REFERENCES:
         runs = {}
         for c in TABLE2_CONTROLLERS:
-            gains = load_gains(args.gains or rig.name, c)
+            gains = load_gains(args.gains or rig.name, c) | _overrides_for(args, c)
             r = simulate(rig, c, gains, trajs[ref], reference_name=ref, seed=args.seed,
                          duration=args.duration, windows=args.windows, rest=args.rest)
             runs[c] = r.data
@@ -307,18 +314,22 @@ def cmd_tune(args) -> int:
         print(f"\r[{i}/{args.budget}] best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="",
               file=sys.stderr, flush=True)
 
-    res = tune(rig, args.controller, start, trajs, args.budget, seed=args.seed, n_seeds=args.seeds,
-               progress=progress)
+    dseeds = parse_seeds(args.disturbance_seeds) if args.disturbance_seeds else \
+        list(range(args.seed, args.seed + args.seeds))
+    start = start | _gain_overrides(args.set, args.controller)
+    res = tune(rig, args.controller, start, trajs, args.budget, seed=args.seed, progress=progress,
+               disturbance_seeds=dseeds)
     print(file=sys.stderr)
     command = "hsa-host " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     out = {"controller": args.controller, "rig": rig.name, "trajectories": names,
-           "budget": args.budget, "seed": args.seed, "seeds": args.seeds, "start_cost": res.start_cost,
-           "cost": res.cost, "gains": res.gains, "command": command}
+           "budget": args.budget, "seed": args.seed, "disturbance_seeds": dseeds,
+           "start_cost": res.start_cost, "cost": res.cost, "gains": res.gains, "command": command}
     if args.out:
         path = Path(args.out)
         write_gain_section(path, args.controller, res.gains,
                            f"tuned by `{command}`\ncost (mean over {', '.join(names)} of the worst "
-                           f"J = mean|e| + 0.2 max|e| over {args.seeds} seeds): "
+                           f"J = (mean|e| + 0.2 max|e|) (1 + rest excess) over seeds "
+                           f"{','.join(map(str, dseeds))}): "
                            f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
     print(json.dumps(out) if args.json else
           f"{args.controller}: J {res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm after "
@@ -368,6 +379,9 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     p.add_argument("--rest", action="store_true",
                    help="also simulate the landing and a hold after it, and measure the ripple of every "
                         "hold at rest (command rms, position peak to peak)")
+    p.add_argument("--set", action="append", default=[], metavar="GAIN=VALUE",
+                   help="override a gain of the gain set (e.g. eso_spool=1; repeat); with paper-table2 it "
+                        "applies to every controller that has that gain")
     p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
     p.add_argument("--force", action="store_true", help="run even if the feasibility check refuses")
     p.set_defaults(func=_sim_entry)
@@ -382,8 +396,14 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     p.add_argument("--trajectory", required=True, action="append",
                    help="training trajectory, not an evaluated reference (repeat for several)")
     p.add_argument("--budget", type=int, default=100, help="candidates evaluated (default 100)")
-    p.add_argument("--seed", type=int, default=100, help="search seed = first disturbance seed (default 100)")
-    p.add_argument("--seeds", type=int, default=3, help="disturbance seeds per candidate; the worst counts")
+    p.add_argument("--seed", type=int, default=100, help="search seed (default 100)")
+    p.add_argument("--seeds", type=int, default=3,
+                   help="disturbance seeds per candidate, from --seed on, unless --disturbance-seeds; the "
+                        "worst counts")
+    p.add_argument("--disturbance-seeds", help="the disturbance seeds of every candidate, e.g. 100-102 "
+                                               "(separate from the search seed)")
+    p.add_argument("--set", action="append", default=[], metavar="GAIN=VALUE",
+                   help="override a gain of the start set (e.g. eso_spool=1; repeat)")
     p.add_argument("--out", help="write the tuned [controller] table into this gain-set TOML")
     p.set_defaults(func=_guard(cmd_tune))
 
@@ -394,6 +414,22 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     _common(p)
     p.add_argument("--trajectory", required=True)
     p.set_defaults(func=_guard(cmd_check))
+
+
+def _gain_overrides(items: list[str], controller: str) -> dict[str, float]:
+    """``["eso_spool=1", ...]`` -> gains, checked against the controller's declared gains."""
+    out: dict[str, float] = {}
+    for it in items or []:
+        k, sep, v = it.partition("=")
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise CliError(f"--set: {it!r} is not GAIN=NUMBER") from None
+        if not sep:
+            raise CliError(f"--set: {it!r} is not GAIN=NUMBER")
+    if out:
+        controller_class(controller).validate_gains(out, partial=True)
+    return out
 
 
 def _positive(text: str) -> float:

@@ -22,6 +22,15 @@ Procedure (``hsa-host tune``), identical for PID, SMC and ASTSMC:
    an adaptive gain that grows over the hold by more than 2 % (ASTSMC with mu below the noise of s:
    alpha then climbs for as long as the rig runs, until the loop rings): gains that track only by
    bang-bang control, hum at rest or drift to instability are not gains a lab would run.
+   Quiet at rest (issue 11 point 3), on every seed evaluated: each run also lands and holds
+   host.sim.REST_S s after the trajectory, and in both holds (after arm, after the landing) the
+   command ripple (rms of u about its mean) and the true position's peak to peak are measured
+   (host/analysis.py ``rest_ripple``) against the goals 0.05 V rms and 20 um. Over a goal, J is
+   multiplied by 1 + the sum of the relative excesses over the holds, (u_rms - 0.05 V) / 0.05 V and
+   (y_pp - 20 um) / 20 um: a penalty, not a refusal, so the search can still move when no gain set
+   in reach meets the goals.
+   The search seed (``--seed``: the candidates' random steps) is separate from the disturbance
+   seeds (``--disturbance-seeds``, default 100..100+K-1 with K = ``--seeds``).
 4. ``--budget N`` candidates in all (the start point included), each costing K simulations. When
    the step size has collapsed (sigma < 0.02) the search restarts around the incumbent with sigma0.
 """
@@ -36,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 from hsa_rig.drivers.config import RigConfig
-from hsa_rig.host.analysis import evaluation_mask
+from hsa_rig.host.analysis import REST_U_RMS, REST_Y_PP, evaluation_mask
 from hsa_rig.host.sim import HOLD_S, simulate
 from hsa_rig.target.control import CONTROLLERS, controller_class
 
@@ -57,8 +66,14 @@ class TuneResult:
     history: list[float]
 
 
+def rest_penalty(holds: Sequence[Mapping]) -> float:
+    """Sum over the holds of the relative excess of the command ripple and the position peak to peak
+    over their goals (0 when every hold meets both)."""
+    return sum(max(0.0, h["u_rms"] / REST_U_RMS - 1.0) + max(0.0, h["y_pp"] / REST_Y_PP - 1.0) for h in holds)
+
+
 def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], trajs: Sequence,
-            seeds: range) -> float:
+            seeds: Sequence[int]) -> float:
     """Mean over ``trajs`` of the worst J over ``seeds`` (inf for a fault, saturation or chatter)."""
     total = 0.0
     for traj in trajs:
@@ -73,7 +88,7 @@ def cost_of(rig: RigConfig, controller: str, gains: Mapping[str, float], trajs: 
 
 def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj, seed: int) -> float:
     try:
-        r = simulate(rig, controller, gains, traj, seed=seed, settle=HOLD_S)
+        r = simulate(rig, controller, gains, traj, seed=seed, settle=HOLD_S, rest=True)
     except (ValueError, ArithmeticError):
         return math.inf
     if r.fault is not None:
@@ -91,12 +106,16 @@ def _cost_one(rig: RigConfig, controller: str, gains: Mapping[str, float], traj,
     alpha = r.data["alpha"][held][: round(HOLD_S / rig.dt)]
     if alpha.size and np.isfinite(alpha).all() and alpha[-1] > ALPHA_HOLD_GROWTH * alpha[0]:
         return math.inf
-    return r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
+    j = r.indices["mean_abs_error"] + 0.2 * r.indices["max_abs_error"]
+    return j * (1.0 + rest_penalty(r.rest or []))
 
 
 def tune(rig: RigConfig, controller: str, start: Mapping[str, float], trajs: Sequence, budget: int,
          seed: int = 100, n_seeds: int = 3,
-         progress: Callable[[int, float, float], None] | None = None) -> TuneResult:
+         progress: Callable[[int, float, float], None] | None = None,
+         disturbance_seeds: Sequence[int] | None = None) -> TuneResult:
+    """The search of the module docstring: ``seed`` seeds the search's steps; each candidate runs on
+    ``disturbance_seeds`` (default ``seed .. seed + n_seeds - 1``)."""
     if budget < 1:
         raise ValueError("budget must be >= 1 evaluation")
     cls = controller_class(controller)
@@ -105,7 +124,9 @@ def tune(rig: RigConfig, controller: str, start: Mapping[str, float], trajs: Seq
     if not names:
         raise ValueError(f"tune: controller {controller!r} declares no tunable gain")
     rng = random.Random(seed)
-    seeds = range(seed, seed + n_seeds)
+    seeds = list(disturbance_seeds) if disturbance_seeds is not None else list(range(seed, seed + n_seeds))
+    if not seeds:
+        raise ValueError("tune: no disturbance seed")
     best = dict(start)
     best_cost = cost_of(rig, controller, best, trajs, seeds)
     start_cost = best_cost

@@ -403,3 +403,30 @@ def test_make_controller() -> None:
         make_controller("lqr", RIG, PID_G)
     with pytest.raises(ConfigError, match="no gain set named like rig 'elsewhere'"):
         make_controller("pid", dataclasses.replace(RIG, name="elsewhere"))
+
+
+def test_astsmc_alpha_leak_bounds_alpha_by_the_stated_rule() -> None:
+    """Sigma-modification (astsmc.py): with |s| above mu on every cycle Eq. 22 alone climbs to
+    alpha_max; with alpha_leak = sigma alpha settles at alpha_min + omega1 sqrt(gamma1/2) / sigma."""
+    base = dict(AST_G, mu=0.0, alpha0=20.0, alpha_min=10.0, alpha_max=1e6, omega1=1000.0, gamma1=2.0)
+    ref = Reference(1e-6, 0.0, 0.0, 0.0)  # 1 um off: |s| > mu = 0, u far from its limits
+    out = {}
+    for leak in (0.0, 1.0):
+        c = ASTSMC(MODEL, dict(base, alpha_leak=leak), DT, UMAX)
+        c.reset(meas())
+        peak = 0.0
+        for _ in range(20000):  # 20 s
+            c.applied(c.step(meas(), ref))
+            peak = max(peak, c.alpha)
+        out[leak] = (c.alpha, peak)
+    bound = 10.0 + 1000.0 / 1.0
+    assert out[0.0][0] > 1.5e4  # unbounded but for alpha_max: 1000 per s for 20 s
+    assert out[1.0][1] <= bound * (1 + 1e-9)
+    assert out[1.0][0] == pytest.approx(bound, rel=1e-3)  # relaxed to the bound (time constant 1 s)
+
+
+def test_astsmc_without_alpha_leak_is_eq22() -> None:
+    """A gain file without alpha_leak (or eso_spool, spool_comp) loads with the paper's 0."""
+    g = {k: v for k, v in AST_G.items() if k not in ("alpha_leak", "eso_spool", "spool_comp")}
+    c = ASTSMC(MODEL, g, DT, UMAX)
+    assert c.gains["alpha_leak"] == 0.0 and c.gains["eso_spool"] == 0.0 and c.gains["spool_comp"] == 0.0

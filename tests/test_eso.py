@@ -208,3 +208,30 @@ def test_delayed_input_model_is_exact_and_estimates_converge() -> None:
         xs = phi @ xs + g_new * w + g_old * w_prev
         w_prev = w
     assert eso.x4 == pytest.approx(dist, rel=1e-6)
+
+
+def test_spool_eso_is_exact_on_its_sampled_model_with_delay() -> None:
+    """The 5-state ESO (spool as a first-order lag, eso.py SpoolESO) recovers every state, the spool's
+    q and a constant x4 included, of the plant it models (its own exact discretisation with the
+    command delay) driven by an arbitrary command; its poles are four at exp(-w0 dt) and the spool's."""
+    from hsa_rig.target.control.eso import SpoolESO, spool_discretise, spool_time_constant
+
+    dt, delay, w0 = 1e-3, 4e-4, 1500.0
+    tau = spool_time_constant(RIG.valve.spool_bandwidth_hz, RIG.valve.spool_damping)
+    assert tau == pytest.approx(2 * 0.8 / (2 * math.pi * 250.0))
+    phi, g_new, g_old, _, mm = spool_discretise(MODEL, tau, w0, dt, delay)
+    eig = np.sort(np.abs(np.linalg.eigvals(mm)))
+    assert eig[:4] == pytest.approx([math.exp(-w0 * dt)] * 4, rel=1e-3)
+    assert eig[4] == pytest.approx(math.exp(-dt / tau), rel=1e-6)
+    rng = np.random.default_rng(7)
+    x = np.array([0.0, 0.0, 0.0, 3.0e4, 0.0])  # x4 = 3e4 m/s^3, constant
+    eso = SpoolESO(MODEL, w0, dt, tau, delay=delay)
+    eso.reset(0.0)
+    w_prev = w_prev2 = 0.0
+    for _ in range(400):
+        x = phi @ x + g_new * w_prev + g_old * w_prev2
+        eso.update(float(x[0]), w_prev)
+        w_prev2, w_prev = w_prev, float(rng.normal(0.0, 2e5))
+    est = np.array([eso.x1, eso.x2, eso.x3, eso.x4, eso.q])
+    scale = np.array([1e-3, 1e-1, 1e2, 1e4, 1e5])
+    assert np.all(np.abs(est - x) / scale < 1e-6), (est, x)

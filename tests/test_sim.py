@@ -165,3 +165,12 @@ def test_rest_ripple_measured_in_both_holds() -> None:
     g["kp"] *= 10.0
     bad = simulate(rig, "pid", g, traj, duration=0.6, seed=1, rest=True)
     assert bad.rest and max(h["u_rms"] for h in bad.rest) > 10 * max(h["u_rms"] for h in r.rest)
+
+
+def test_rest_penalty_is_the_relative_excess_over_the_goals() -> None:
+    from hsa_rig.host.tune import rest_penalty
+
+    quiet = {"u_rms": 0.01, "y_pp": 5e-6}
+    assert rest_penalty([quiet, quiet]) == 0.0
+    loud = {"u_rms": 0.10, "y_pp": 60e-6}  # 2x and 3x the goals: excess 1 + 2
+    assert rest_penalty([quiet, loud]) == pytest.approx(3.0)

@@ -26,7 +26,21 @@ Adaptive gain, Eq. 22 as in Shtessel et al. 2012:
     alpha' = omega1 sqrt(gamma1 / 2) sign(|s| - mu)   while alpha > alpha_min
     alpha' = eta (> 0)                                 when alpha <= alpha_min
 
-and alpha is clamped to [alpha_min, alpha_max]. The paper prints the rate as gamma1 sqrt(omega/2)
+and alpha is clamped to [alpha_min, alpha_max]. NOT IN THE PAPER nor in Shtessel 2012 (gain
+``alpha_leak`` = sigma, 1/s; 0 is the law above): a sigma-modification (Ioannou and Kokotovic's
+leakage, as used for adaptive laws that must stay bounded under persistent disturbances),
+
+    alpha' = omega1 sqrt(gamma1 / 2) sign(|s| - mu) - sigma (alpha - alpha_min)   while alpha > alpha_min.
+
+Derivation of the bound: with r = omega1 sqrt(gamma1 / 2), alpha' <= r - sigma (alpha - alpha_min),
+so alpha' < 0 whenever alpha > alpha_min + r / sigma: whatever |s| does, alpha never exceeds
+max(alpha0, alpha_min + r / sigma) (the stated rule, README's departures table), and relaxes to it
+with time constant 1 / sigma. Where |s| < mu holds (the rig at rest, or tracking well) the leak adds
+to the decrease. Without it (sigma = 0) Shtessel's law assumes |s| enters the band mu in finite time;
+on the bench rig's multi-sine the unmodelled spool lag keeps |s| above any useful mu for much of the
+period, and alpha climbed without end (2173 -> 7077 over 10 s, issue 11) until the loop rang.
+Forward Euler at the control period: alpha[k+1] = alpha[k] + r dt sign(.) - sigma dt (alpha[k] -
+alpha_min), a contraction for sigma dt < 2. The paper prints the rate as gamma1 sqrt(omega/2)
 (3.46 1/s with its gamma1 = 2, omega = 6): we use Shtessel's omega1 sqrt(gamma1/2) (6 1/s with the
 same numbers), the law the paper cites. The paper's "v = 2" is mu (the band |s| < mu where alpha
 decreases); its k3 = 2e2 appears nowhere in Eq. 21 and is read as the initial alpha (alpha0).
@@ -74,15 +88,19 @@ class ASTSMC(ESOController):
         "gamma1": GainSpec(0.0, 1e12, "", "adaptation constant gamma1 (Eq. 22); paper 2"),
         "eta": GainSpec(0.0, 1e12, _ALPHA_UNIT + "/s", "alpha rate when alpha <= alpha_min (Shtessel 2012)"),
         **{k: v for k, v in ESO_GAINS.items() if k != "w0"},
+        "alpha_leak": GainSpec(0.0, 1e3, "1/s", "sigma-modification of alpha (not in the paper): alpha <= "
+                                               "max(alpha0, alpha_min + omega1 sqrt(gamma1/2) / alpha_leak); "
+                                               "0 (default when absent) = Eq. 22"),
     }
     SIGNALS = (*ESO_SIGNALS, Signal("alpha", _ALPHA_UNIT, "adaptive super-twisting gain (Eq. 22)"))
 
     __slots__ = ("k1", "k2", "alpha0", "alpha_min", "alpha_max", "rate", "two_eps_dt", "mu", "eta_dt",
-                 "inv_phi", "alpha", "v", "_sat")
+                 "inv_phi", "alpha", "v", "_sat", "leak_dt")
+    OPTIONAL = {**ESOController.OPTIONAL, "alpha_leak": 0.0}
 
     def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float,
-                 delay: float = 0.0) -> None:
-        super().__init__(model, gains, dt, u_max, delay)
+                 delay: float = 0.0, spool_tau: float = 0.0) -> None:
+        super().__init__(model, gains, dt, u_max, delay, spool_tau)
         self._s = 0.0
         self._sat = 0.0
         self.v = 0.0
@@ -112,6 +130,7 @@ class ASTSMC(ESOController):
         self.mu = new["mu"]
         self.eta_dt = new["eta"] * dt
         self.inv_phi = 1.0 / new["phi"]
+        self.leak_dt = new["alpha_leak"] * dt  # <= 1e3 1/s: a contraction (sigma dt < 2) for dt < 2 ms
         if hasattr(self, "alpha"):  # bumpless: keep alpha, only inside the new bounds
             self.alpha = min(self.alpha_max, max(self.alpha_min, self.alpha))
 
@@ -140,12 +159,13 @@ class ASTSMC(ESOController):
         # v enters u with a + sign: skip a step that pushes u further into the limit it hit
         if not ((over > self._tol and dv > 0.0) or (over < -self._tol and dv < 0.0)):
             self.v += dv
-        if a > self.alpha_min:  # Eq. 22 (Shtessel 2012)
+        if a > self.alpha_min:  # Eq. 22 (Shtessel 2012), with the sigma-modification leak
             if abs(self._s) > self.mu:
                 if not clamped:
                     a += self.rate
             else:
                 a -= self.rate
+            a -= self.leak_dt * (self.alpha - self.alpha_min)
         else:
             a += self.eta_dt
         lo, hi = self.alpha_min, self.alpha_max

@@ -254,3 +254,138 @@ class ESO:
         self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + w3 * w + o3 * wo + l3 * y
         self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + w4 * w + o4 * wo + l4 * y
         self._wold = w
+
+
+# --- beyond the paper: the servo valve's spool in the observer's model ----------------------------
+
+
+def spool_time_constant(bandwidth_hz: float, damping: float) -> float:
+    """First-order equivalent of the rig config's 2nd-order spool (valve.spool_bandwidth_hz, .spool_damping):
+    tau = 2 zeta / w_n, which matches 1 / (s^2 / w_n^2 + 2 zeta s / w_n + 1) in its low-frequency phase
+    lag (2 zeta w / w_n = w tau to first order in w) and gain; 0 for an ideal valve (bandwidth 0).
+    At the bench rig's 250 Hz and zeta = 0.8: tau = 1.02 ms, a phase lag of 3.7 degrees at 10 Hz and
+    of 9.2 degrees at 25 Hz, which the paper's 4-state model leaves to x4_hat."""
+    if bandwidth_hz <= 0.0:
+        return 0.0
+    return 2.0 * damping / (2.0 * math.pi * bandwidth_hz)
+
+
+def spool_model_matrices(model: NominalModel, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """Extended model with the spool as a first-order lag, x = (x1, x2, x3, x4, q):
+
+        x3' = q - a2 x2 - a3 x3 + x4,   q' = (w - q) / tau,   w = f1 u (the command's flow term)
+
+    q is f1 times the spool's effective opening (m/s^3): what Eq. 6's f1 u becomes once the valve is
+    not ideal. tau -> 0 gives back Eq. 7 (q = w)."""
+    if not tau > 0.0:
+        raise ValueError(f"spool ESO: time constant must be > 0 s, got {tau!r}")
+    a = np.zeros((5, 5))
+    a[0, 1] = a[1, 2] = 1.0
+    a[2, 1], a[2, 2], a[2, 3], a[2, 4] = -model.a2, -model.a3, 1.0, 1.0
+    a[4, 4] = -1.0 / tau
+    b = np.zeros(5)
+    b[4] = 1.0 / tau
+    return a, b
+
+
+def _zoh_n(a: np.ndarray, b: np.ndarray, dt: float, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation of x' = a x + b w over dt, in balanced coordinates x = diag(d) xi."""
+    n = a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = a * d[None, :] / d[:, None] * dt
+    m[:n, n] = b / d * dt
+    e = expm(m)
+    return e[:n, :n] * d[:, None] / d[None, :], e[:n, n] * d
+
+
+def spool_discretise(model: NominalModel, tau: float, w0: float, dt: float, delay: float = 0.0
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The 5-state current estimator of :class:`SpoolESO`: (Phi, G_new, G_old, L, M) with
+    x_hat[k] = M x_hat[k-1] + (I - L C)(G_new w[k-1] + G_old w[k-2]) + L y[k], M = (I - L C) Phi.
+
+    Poles of M: four at exp(-w0 dt) (the image of Eq. 10's (s + w0)^4, as :class:`ESO`) and the fifth
+    at the spool's own exp(-dt / tau): q is predicted from the known command, y need not speed it up.
+    Ackermann on (Phi, C Phi) as :func:`discrete_gain`; the command delay splits the period as in
+    :func:`delayed_inputs`."""
+    a, b = spool_model_matrices(model, tau)
+    c = 1.0 / dt
+    d = np.array([1.0, c, c * c, c ** 3, c ** 3])
+    phi, g = _zoh_n(a, b, dt, d)
+    if delay > 0.0:
+        if not delay < dt:
+            raise ValueError(f"ESO: command delay {delay:g} s must be shorter than the period {dt:g} s")
+        phi_rest, g_rest = _zoh_n(a, b, dt - delay, d)
+        _, g_first = _zoh_n(a, b, delay, d)
+        g_new, g_old = g_rest, phi_rest @ g_first
+    else:
+        g_new, g_old = g, np.zeros(5)
+    ph = phi * d[None, :] / d[:, None]
+    cc = ph[0, :]
+    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(5)])
+    coef = np.poly([math.exp(-w0 * dt)] * 4 + [math.exp(-dt / tau)])
+    p_of = sum(coef[i] * np.linalg.matrix_power(ph, 5 - i) for i in range(6))
+    lg = (p_of @ np.linalg.solve(obs, np.eye(5)[4])) * d
+    ilc = np.eye(5)
+    ilc[:, 0] -= lg
+    return phi, g_new, g_old, lg, ilc @ phi
+
+
+class SpoolESO:
+    """Beyond the paper: the ESO of Eq. 8 with the spool as a fifth, first-order state q
+    (:func:`spool_model_matrices`), exactly discretised like :class:`ESO` (:func:`spool_discretise`).
+    The same interface as :class:`ESO` (reset, update, predict, set_bandwidth, x1..x4) plus ``q``
+    (m/s^3), the flow term the valve delivers now; x4_hat no longer has to absorb the spool's lag."""
+
+    __slots__ = ("model", "dt", "delay", "tau", "w0", "matched", "x1", "x2", "x3", "x4", "q", "_m", "_n",
+                 "_no", "_l", "_phi", "_g", "_go", "_wold")
+
+    def __init__(self, model: NominalModel, w0: float, dt: float, tau: float, delay: float = 0.0) -> None:
+        self.model, self.dt, self.delay, self.tau = model, float(dt), float(delay), float(tau)
+        self.matched = True  # the gains are placed on the model with its a2, a3 (and the spool)
+        self.w0 = 0.0
+        self.x1 = self.x2 = self.x3 = self.x4 = self.q = 0.0
+        self._wold = 0.0
+        self.set_bandwidth(w0)
+
+    def set_bandwidth(self, w0: float, matched: bool | None = None) -> None:
+        """Recompute for bandwidth ``w0`` (rad/s); ``matched`` is accepted for :class:`ESO`'s interface
+        (the 5-state gains are always placed on the full model). Estimates kept."""
+        w0 = float(w0)
+        if not (math.isfinite(w0) and w0 > 0.0):
+            raise ValueError(f"ESO bandwidth w0 must be finite and > 0, got {w0!r}")
+        phi, g_new, g_old, lg, mm = spool_discretise(self.model, self.tau, w0, self.dt, self.delay)
+        ilc = np.eye(5)
+        ilc[:, 0] -= lg
+        parts = (mm, ilc @ g_new, ilc @ g_old, lg, phi, g_new, g_old)
+        if not all(np.isfinite(x).all() for x in parts):
+            raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
+        self._m = tuple(tuple(float(v) for v in row) for row in mm)
+        self._n, self._no, self._l = (tuple(float(v) for v in x) for x in parts[1:4])
+        self._phi = tuple(tuple(float(v) for v in row) for row in phi)
+        self._g, self._go = (tuple(float(v) for v in x) for x in parts[5:])
+        self.w0 = w0
+
+    def reset(self, y: float) -> None:
+        self.x1, self.x2, self.x3, self.x4, self.q = float(y), 0.0, 0.0, 0.0, 0.0
+        self._wold = 0.0
+
+    @property
+    def x_hat(self) -> tuple[float, float, float, float]:
+        return (self.x1, self.x2, self.x3, self.x4)
+
+    def _advance(self, rows, g, go, w: float, extra) -> None:
+        x = (self.x1, self.x2, self.x3, self.x4, self.q)
+        wo = self._wold
+        out = [sum(r[j] * x[j] for j in range(5)) + g[i] * w + go[i] * wo + extra[i]
+               for i, r in enumerate(rows)]
+        self.x1, self.x2, self.x3, self.x4, self.q = out
+        self._wold = w
+
+    def predict(self, w: float) -> None:
+        """One period on the model alone (a missing or invalid sample), as :meth:`ESO.predict`."""
+        self._advance(self._phi, self._g, self._go, w, (0.0,) * 5)
+
+    def update(self, y: float, w: float) -> None:
+        """One period to the current sample y, ``w = f1 u`` of the last command (m/s^3)."""
+        ly = self._l
+        self._advance(self._m, self._n, self._no, w, tuple(v * y for v in ly))

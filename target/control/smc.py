@@ -37,7 +37,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from hsa_rig.target.control.base import Controller, GainError, GainSpec, Measurement, Reference, Signal
-from hsa_rig.target.control.eso import ESO
+from hsa_rig.target.control.eso import ESO, SpoolESO, spool_time_constant
 from hsa_rig.target.control.model import NominalModel
 
 if TYPE_CHECKING:
@@ -49,8 +49,13 @@ ESO_GAINS = {
                                          "observer with the model's f2, f3 at (s + w0)^4 (see eso.py)"),
     "half_step": GainSpec(0.0, 1.0, "", "1: evaluate the law at t + dt/2 (first-order prediction), "
                                        "compensating the zero-order hold's half-period lag; 0: at t"),
+    "eso_spool": GainSpec(0.0, 1.0, "", "NOT IN THE PAPER: 1 = 5-state ESO with the valve's spool as a "
+                                       "first-order lag (tau from the rig config, see eso.py SpoolESO); "
+                                       "0 (default when absent) = the paper's 4-state ESO"),
+    "spool_comp": GainSpec(0.0, 1.0, "", "NOT IN THE PAPER, with eso_spool = 1: fraction of the one-period "
+                                        "inversion of the spool lag in the law (see smc.py); 0 = none"),
 }
-_FLAGS = ("eso_matched", "half_step")
+_FLAGS = ("eso_matched", "half_step", "eso_spool")
 # the ESO's state estimates and the sliding variable, published by SMC and ASTSMC
 ESO_SIGNALS = (
     Signal("x1_hat", "m", "ESO position estimate"),
@@ -62,19 +67,36 @@ ESO_SIGNALS = (
 
 
 class ESOController(Controller):
-    """Common part of the model-based controllers: own ESO, f1 of the applied command as its input."""
+    """Common part of the model-based controllers: own ESO, f1 of the applied command as its input.
+
+    Beyond the paper (gain ``eso_spool = 1``; README, departures): the observer is
+    :class:`target.control.eso.SpoolESO`, whose model carries the servo valve's spool as a first-order
+    lag q' = (f1 u - q) / tau, tau = 2 zeta / w_n from the rig config (eso.py ``spool_time_constant``).
+    The law's bracket N (Eq. 21 / 37) is then the flow term q* the piston should get, and the command
+    w = f1 u is chosen so that q reaches q* within one period: the spool's exact discrete step
+    q[k+1] = a q[k] + (1 - a) w, a = exp(-dt / tau), solved for q[k+1] = q* gives
+    w = q* + a / (1 - a) (q* - q_hat). ``spool_comp`` in [0, 1] scales the second term (0: the ESO
+    alone, 1: the full one-period inversion; a / (1 - a) = 0.60 on the bench rig).
+    """
 
     __slots__ = ("model", "eso", "delay", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw",
-                 "_tol", "_s")
+                 "_tol", "_s", "spool_tau", "_comp", "_spool")
+    # gains added after gain files existed: absent from a file, they take these (paper) values
+    OPTIONAL: dict[str, float] = {"eso_spool": 0.0, "spool_comp": 0.0}
 
     def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float,
-                 delay: float = 0.0) -> None:
+                 delay: float = 0.0, spool_tau: float = 0.0) -> None:
         self.delay = float(delay)  # the rig's command delay (valve.command_delay), s
+        self.spool_tau = float(spool_tau)  # s, first-order equivalent of the rig's spool; 0 = ideal
         super().__init__(gains, dt, u_max)
         self.model = model
         self.c1, self.a2, self.a3, self.min_drop = model.c1, model.a2, model.a3, model.min_drop
-        self.eso = ESO(model, self.gains["w0"], self.dt, matched=self.gains["eso_matched"] >= 0.5,
-                       delay=self.delay)
+        self._spool = self.gains["eso_spool"] >= 0.5 and self.spool_tau > 0.0
+        if self._spool:
+            self.eso = SpoolESO(model, self.gains["w0"], self.dt, self.spool_tau, delay=self.delay)
+        else:
+            self.eso = ESO(model, self.gains["w0"], self.dt, matched=self.gains["eso_matched"] >= 0.5,
+                           delay=self.delay)
         self._w = 0.0  # f1 u of the command applied over the last period (ESO input, m/s^3)
         self._pL = 0.0
         self._ps = 0.0
@@ -83,12 +105,17 @@ class ESOController(Controller):
 
     @classmethod
     def from_rig(cls, rig: RigConfig, gains: Mapping[str, float], dt: float) -> ESOController:
-        # the observer's model knows the rig's command delay
-        return cls(NominalModel(rig.plant), gains, dt, rig.valve.u_max, delay=rig.valve.command_delay)
+        # the observer's model knows the rig's command delay (and, with eso_spool, its spool)
+        tau = spool_time_constant(rig.valve.spool_bandwidth_hz, rig.valve.spool_damping)
+        return cls(NominalModel(rig.plant), gains, dt, rig.valve.u_max, delay=rig.valve.command_delay,
+                   spool_tau=tau)
 
     @classmethod
     def validate_gains(cls, gains: Mapping[str, object], partial: bool = True,
                        base: Mapping[str, float] | None = None) -> dict[str, float]:
+        if not partial and isinstance(gains, Mapping):
+            have = set(gains) | set(base or {})
+            gains = {**{k: v for k, v in cls.OPTIONAL.items() if k not in have}, **gains}
         out = super().validate_gains(gains, partial, base)
         for k in _FLAGS:
             if out.get(k, 0.0) not in (0.0, 1.0):
@@ -97,9 +124,14 @@ class ESOController(Controller):
 
     def _apply_gains(self, new: dict[str, float]) -> None:
         old = self.gains
+        if hasattr(self, "eso") and new["eso_spool"] != old["eso_spool"]:
+            raise GainError(f"{self.name}: gain 'eso_spool' changes the observer's order: set it before arm "
+                            f"(a new controller), not between two cycles")
         if hasattr(self, "eso") and (new["w0"] != old["w0"] or new["eso_matched"] != old["eso_matched"]):
             self.eso.set_bandwidth(new["w0"], new["eso_matched"] >= 0.5)  # estimates kept: bumpless
         self.gains = dict(new)
+        a = math.exp(-self.dt / self.spool_tau) if self.spool_tau > 0.0 else 0.0
+        self._comp = new["spool_comp"] * a / (1.0 - a) if new["eso_spool"] >= 0.5 else 0.0
         # the command acts over [t + d, t + d + dt]: evaluate the law at its middle
         self.h = self.delay + 0.5 * self.dt if new["half_step"] >= 0.5 else 0.0
 
@@ -134,7 +166,10 @@ class ESOController(Controller):
         return x2, x3, z2, z3, s
 
     def _command(self, m: Measurement, n: float) -> float:
-        """u = n / f1(p_L, p_s, sign u) (Eqs. 21, 37); sign(u) = sign(n) since f1 > 0."""
+        """u = n / f1(p_L, p_s, sign u) (Eqs. 21, 37); sign(u) = sign(n) since f1 > 0. With the spool
+        compensator (class docstring) n is first the target q* and becomes q* + c (q* - q_hat)."""
+        if self._comp:
+            n += self._comp * (n - self.eso.q)
         drop = m.p_s - m.p_L if n >= 0.0 else m.p_s + m.p_L
         md = self.min_drop
         u = n / (self.c1 * math.sqrt(drop if drop > md else md))
@@ -163,8 +198,8 @@ class SMC(ESOController):
     __slots__ = ("k1", "k2", "k3", "inv_phi")
 
     def __init__(self, model: NominalModel, gains: Mapping[str, float], dt: float, u_max: float,
-                 delay: float = 0.0) -> None:
-        super().__init__(model, gains, dt, u_max, delay)
+                 delay: float = 0.0, spool_tau: float = 0.0) -> None:
+        super().__init__(model, gains, dt, u_max, delay, spool_tau)
         self._s = 0.0
         self._apply_gains(self.gains)
 
