@@ -70,7 +70,7 @@ def test_paper_table2_on_bench(capsys) -> None:
 
 def test_paper_rig_references_are_infeasible_with_numbers(capsys) -> None:
     code, out, err = _table2(capsys, "--rig", "paper")
-    assert code == 3
+    assert code == 2  # infeasible: exit 2 (host/cli.py EXIT_CODES)
     assert "paper-sine" in err and "paper-multisine" in err
     assert "MPa" in err  # the load pressure the reference would need
 
@@ -174,3 +174,21 @@ def test_rest_penalty_is_the_relative_excess_over_the_goals() -> None:
     assert rest_penalty([quiet, quiet]) == 0.0
     loud = {"u_rms": 0.10, "y_pp": 60e-6}  # 2x and 3x the goals: excess 1 + 2
     assert rest_penalty([quiet, loud]) == pytest.approx(3.0)
+
+
+def test_paper_table2_over_seeds(capsys) -> None:
+    """paper-table2 --seeds: six rows, each with today's index keys (the medians), min/max and per_seed;
+    the text table prints median [min-max] and the ranking's seed count."""
+    code, out, _ = _table2(capsys, "--seeds", "1-2", "--duration", "0.5", "--json")
+    assert code == 0
+    rows = json.loads(out)
+    assert [(r["reference"], r["controller"]) for r in rows] == [
+        (ref, c) for ref in ("paper-sine", "paper-multisine") for c in ("pid", "smc", "astsmc")]
+    for r in rows:
+        assert [p["seed"] for p in r["per_seed"]] == [1, 2]
+        for k in ("max_abs_error", "mean_abs_error", "std_error", "std_abs_error"):
+            vals = [p[k] for p in r["per_seed"]]
+            assert r["min"][k] == min(vals) <= r[k] <= r["max"][k] == max(vals)
+    code, out, _ = _table2(capsys, "--seeds", "1-2", "--duration", "0.5")
+    assert code == 0
+    assert "median [min-max] over 2 seeds" in out and "/2 seeds" in out
