@@ -1,6 +1,9 @@
 """Offline subcommands of ``hsa-host``: ``sim``, ``sim paper-table2``, ``tune``, ``check``.
 
 They need no target: the closed loop runs in this process on a virtual clock (host/sim.py).
+``--seeds 1-10`` runs every seed (at most MAX_JOBS worker processes) and reports each index as the
+median over the seeds with its min/max and every seed's row (:func:`aggregate`); ``--windows W``
+adds indices per W s window, ``--rest`` the ripple of every hold at rest (host/analysis.py).
 """
 
 from __future__ import annotations
