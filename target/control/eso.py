@@ -336,8 +336,8 @@ class SpoolESO:
     The same interface as :class:`ESO` (reset, update, predict, set_bandwidth, x1..x4) plus ``q``
     (m/s^3), the flow term the valve delivers now; x4_hat no longer has to absorb the spool's lag."""
 
-    __slots__ = ("model", "dt", "delay", "tau", "w0", "matched", "x1", "x2", "x3", "x4", "q", "_m", "_n",
-                 "_no", "_l", "_phi", "_g", "_go", "_wold")
+    __slots__ = ("model", "dt", "delay", "tau", "w0", "matched", "x1", "x2", "x3", "x4", "q", "_cu", "_cp",
+                 "_wold")
 
     def __init__(self, model: NominalModel, w0: float, dt: float, tau: float, delay: float = 0.0) -> None:
         self.model, self.dt, self.delay, self.tau = model, float(dt), float(delay), float(tau)
@@ -359,10 +359,10 @@ class SpoolESO:
         parts = (mm, ilc @ g_new, ilc @ g_old, lg, phi, g_new, g_old)
         if not all(np.isfinite(x).all() for x in parts):
             raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
-        self._m = tuple(tuple(float(v) for v in row) for row in mm)
-        self._n, self._no, self._l = (tuple(float(v) for v in x) for x in parts[1:4])
-        self._phi = tuple(tuple(float(v) for v in row) for row in phi)
-        self._g, self._go = (tuple(float(v) for v in x) for x in parts[5:])
+        flat = [float(v) for v in mm.ravel()] + [float(v) for x in parts[1:4] for v in x]
+        self._cu = tuple(flat)  # corrected step: M, (I - L C) G_new, (I - L C) G_old, L
+        self._cp = tuple([float(v) for v in phi.ravel()] + [float(v) for x in (g_new, g_old) for v in x]
+                         + [0.0] * 5)  # model step alone: Phi, G_new, G_old, no L
         self.w0 = w0
 
     def reset(self, y: float) -> None:
@@ -373,19 +373,24 @@ class SpoolESO:
     def x_hat(self) -> tuple[float, float, float, float]:
         return (self.x1, self.x2, self.x3, self.x4)
 
-    def _advance(self, rows, g, go, w: float, extra) -> None:
-        x = (self.x1, self.x2, self.x3, self.x4, self.q)
+    def _step(self, c: tuple[float, ...], w: float, y: float) -> None:
+        """x <- M x + G w + G_old w_old (+ L y): 25 + 15 scalar products, unrolled (every cycle)."""
+        (m00, m01, m02, m03, m04, m10, m11, m12, m13, m14, m20, m21, m22, m23, m24,
+         m30, m31, m32, m33, m34, m40, m41, m42, m43, m44,
+         g0, g1, g2, g3, g4, o0, o1, o2, o3, o4, l0, l1, l2, l3, l4) = c
+        x0, x1, x2, x3, x4 = self.x1, self.x2, self.x3, self.x4, self.q
         wo = self._wold
-        out = [sum(r[j] * x[j] for j in range(5)) + g[i] * w + go[i] * wo + extra[i]
-               for i, r in enumerate(rows)]
-        self.x1, self.x2, self.x3, self.x4, self.q = out
+        self.x1 = (m00 * x0 + m01 * x1 + m02 * x2 + m03 * x3 + m04 * x4 + g0 * w + o0 * wo + l0 * y)
+        self.x2 = (m10 * x0 + m11 * x1 + m12 * x2 + m13 * x3 + m14 * x4 + g1 * w + o1 * wo + l1 * y)
+        self.x3 = (m20 * x0 + m21 * x1 + m22 * x2 + m23 * x3 + m24 * x4 + g2 * w + o2 * wo + l2 * y)
+        self.x4 = (m30 * x0 + m31 * x1 + m32 * x2 + m33 * x3 + m34 * x4 + g3 * w + o3 * wo + l3 * y)
+        self.q = (m40 * x0 + m41 * x1 + m42 * x2 + m43 * x3 + m44 * x4 + g4 * w + o4 * wo + l4 * y)
         self._wold = w
 
     def predict(self, w: float) -> None:
         """One period on the model alone (a missing or invalid sample), as :meth:`ESO.predict`."""
-        self._advance(self._phi, self._g, self._go, w, (0.0,) * 5)
+        self._step(self._cp, w, 0.0)
 
     def update(self, y: float, w: float) -> None:
         """One period to the current sample y, ``w = f1 u`` of the last command (m/s^3)."""
-        ly = self._l
-        self._advance(self._m, self._n, self._no, w, tuple(v * y for v in ly))
+        self._step(self._cu, w, y)
