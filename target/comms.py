@@ -338,7 +338,7 @@ def rig_summary(rig: RigConfig) -> dict:
         "name": rig.name, "description": rig.description, "rate_hz": rig.loop.rate_hz, "dt": rig.dt,
         "u_max": rig.valve.u_max, "supply_pressure": rig.plant.supply_pressure,
         "half_stroke": rig.plant.half_stroke, "piston_area": rig.plant.piston_area,
-        "limits": _plain(dataclasses.asdict(rig.limits)),
+        "limits": plain(dataclasses.asdict(rig.limits), nonfinite="keep", default=str),
         "overrun": {"window": int(rig.loop.overrun_window), "max": int(rig.loop.overrun_max)},
         "stale_max": int(rig.loop.stale_max),
     }
