@@ -330,14 +330,15 @@ def _panel_signal(ax, r: _Run, est: str, true: str | None, what: str, unit: str)
     friction step at a velocity reversal) would otherwise flatten the estimate; the legend then says
     how far they reach."""
     r.shade(ax, label=False)
-    both = np.concatenate([r.d[est], r.d[true]]) if true and r.has(true) else r.d[est]
-    k, u = si_prefix(both, unit)
     e = np.abs(r.d[est][np.isfinite(r.d[est])])
     span = float(e.max()) if e.size else 0.0
     label = f"x{what} (plant truth)"
-    if true and r.has(true):
-        a = np.abs(r.d[true][np.isfinite(r.d[true])])
+    a = np.abs(r.d[true][np.isfinite(r.d[true])]) if true and r.has(true) else None
+    if a is not None and a.size:
         span = max(span, float(np.percentile(a, 99.8)))
+    # the prefix of what the axis spans, not of a clipped spike
+    k, u = si_prefix(np.array([span]) if span > 0 else r.d[est], unit)
+    if a is not None:
         if a.max() > 1.15 * span > 0:
             label = f"x{what} (truth; clipped, |max| {a.max() * k:.3g} {u})"
         ax.plot(r.t, r.d[true] * k, color="k", lw=0.8, label=label, zorder=2)

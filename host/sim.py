@@ -109,12 +109,15 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
         _must(cycle.apply(cmd), cmd)
     for _ in range(n_settle):
         rows.append(cycle.step())
-    _must(cycle.apply(Start()), Start())
-    step = cycle.step
-    for _ in range(n_run):
-        rows.append(step())
-        if cycle.mode == Mode.FAULT:
+        if cycle.mode == Mode.FAULT:  # the hold itself faulted (an unstable gain set): a failed run
             break
+    if cycle.mode != Mode.FAULT:
+        _must(cycle.apply(Start()), Start())
+        step = cycle.step
+        for _ in range(n_run):
+            rows.append(step())
+            if cycle.mode == Mode.FAULT:
+                break
     if rest and cycle.mode != Mode.FAULT:
         if cycle.mode == Mode.RUNNING:  # cut short by ``duration``: stopped as an operator would
             _must(cycle.apply(Stop()), Stop())

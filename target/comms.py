@@ -234,9 +234,10 @@ class Verbs:
         horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
             hasattr(traj, "components") else None
         probe = _Horizon(traj, horizon) if horizon is not None and horizon < traj.duration else traj
-        rep = check(probe, self.rig, fade=effective_fade(traj), x0=x0 if math.isfinite(x0) else 0.0,
-                    rate=2000.0)
+        x0 = x0 if math.isfinite(x0) else 0.0
+        rep = check(probe, self.rig, fade=effective_fade(traj), x0=x0, rate=2000.0)
         d = dataclasses.asdict(rep) if dataclasses.is_dataclass(rep) else {}
+        d["x0"] = x0  # m: the position the fade-in starts from, which the peaks include
         d["ok"] = bool(rep.ok)
         d["message"] = rep.message()
         if hasattr(rep, "problems"):

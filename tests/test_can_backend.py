@@ -280,7 +280,7 @@ def test_cannot_open_bus_names_it() -> None:
 
 def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     """Through the real Cycle: rig.loop.stale_max (5) bad readings in a row -> FAULT stale_sensor in
-    that very cycle, valve command 0 V mode Null on the bus; reset recovers."""
+    that very cycle, valve command 0 V mode Null on the bus; reset recovers once the node answers."""
     rig, node, be = rig_node
     cyc = Cycle(be, make_controller("astsmc", rig, "bench", rig.dt), Safety(rig), rig.dt)
     cyc.step()
@@ -298,6 +298,7 @@ def test_stale_readings_trip_the_cycle_at_stale_max(rig_node) -> None:
     time.sleep(0.1)
     assert node.commands[-1].u == 0.0 and node.commands[-1].mode == C.MODE_NULL
     node.script = node.good
+    cyc.step()  # a valid reading again: reset refuses while the cause persists (target/cycle.py)
     cycles.reset(cyc)
     cyc.step()
     cycles.arm(cyc)

@@ -299,7 +299,7 @@ def test_catalog_declares_units_ranges_and_signals() -> None:
     cat = catalog()
     assert list(cat) == list(controller_names())
     json.dumps(cat, allow_nan=False)  # plain data for the config reply
-    assert cat["pid"]["gains"]["kp"] == {"unit": "V/m", "lo": 0.0, "hi": 2e3, "tunable": True,
+    assert cat["pid"]["gains"]["kp"] == {"unit": "V/m", "lo": 0.0, "hi": 1e4, "tunable": True,
                                          "doc": controller_class("pid").GAINS["kp"].doc}
     assert cat["pid"]["signals"] == {} and list(cat["astsmc"]["signals"]) == list(SIGNAL_FIELDS)
     assert all(isinstance(g, GainSpec) for g in controller_class("smc").GAINS.values())

@@ -72,12 +72,12 @@ def test_tune_and_sim_of_a_failed_run_print_strict_json(tmp_path):
     """Infinite results: the cost of a start gain set that saturates the valve (tune) and the indices
     of a run that trips the stroke limit (sim), which --json wrote as Infinity before."""
     gains = tmp_path / "unstable.toml"
-    gains.write_text("[pid]\nkp = 90000.0\nki = 170.0\nkd = 0.033\ntf = 0.002\n")
+    gains.write_text("[pid]\nkp = 10000.0\nki = 170.0\nkd = 0.033\ntf = 0.002\n")
     r = _run("tune", "--controller", "pid", "--gains", str(gains), "--trajectory", "train-sine",
              "--budget", "1", "--seeds", "1", "--json")
     assert r.returncode == 0, r.stderr
     out = strict_loads(r.stdout)
-    assert out["start_cost"] is None and out["gains"]["kp"] == 90000.0
+    assert out["start_cost"] is None and out["gains"]["kp"] == 10000.0
     far = tmp_path / "beyond-the-stroke.toml"
     far.write_text('type = "smoothstep"\nto = "200 mm"\nrise = "1 s"\nduration = "1.5 s"\n')
     r = _run("sim", "--controller", "pid", "--trajectory", str(far), "--force", "--json")

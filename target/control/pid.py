@@ -31,7 +31,7 @@ class PID(Controller):
     # ranges: kp up to 2e3 V/m is the full valve (10 V) at 5 mm of error; ki up to 1e5 V/(m s), kd up
     # to 10 V s/m (10 V at 1 m/s of error rate); beyond them a PID only bangs the valve
     GAINS = {
-        "kp": GainSpec(0.0, 2e3, "V/m", "proportional gain (paper Kp = 120, read as V/m)", tunable=True),
+        "kp": GainSpec(0.0, 1e4, "V/m", "proportional gain (paper Kp = 120, read as V/m)", tunable=True),
         "ki": GainSpec(0.0, 1e5, "V/(m*s)", "integral gain (paper Ki = 10)", tunable=True),
         "kd": GainSpec(0.0, 10.0, "V*s/m", "derivative gain (paper Kd = 0.1)", tunable=True),
         "tf": GainSpec(0.0, 1.0, "s", "derivative filter time constant (not in the paper)"),

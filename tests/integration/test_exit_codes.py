@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from hsa_rig.host.cli import EPILOG, EXIT_CODES
-from hsa_rig.host.demo import TargetProcess, free_port
+from hsa_rig.host.launch import TargetProcess, free_port
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 
 pytestmark = pytest.mark.integration

@@ -275,7 +275,7 @@ def test_restarted_target_gets_its_own_clock_and_no_sample_the_old_one(tmp_path)
     """The target stopped and a new one started on the same endpoint: the bridge carries on; the
     new target's samples (its seq and t start again) are stamped wall0' + t with its own anchor,
     after the old target's last sample, one anchor per target."""
-    from hsa_rig.host.demo import TargetProcess
+    from hsa_rig.host.launch import TargetProcess
 
     first = TargetProcess(log_path=tmp_path / "target-1.log").start(timeout=30)
     second = None

@@ -49,7 +49,8 @@ def host(target, *args, timeout: float = 60.0, check: int | None = 0) -> subproc
 
 # every command and one option its help must show (the offline ones too: their fallback when
 # host.offline fails to import has no options, so it fails here)
-HELP_SHOWS = {"status": "--json", "config": "--json", "gains": "--controller", "controller": "--gains",
+HELP_SHOWS = {"pki": "init",
+              "status": "--json", "config": "--json", "gains": "--controller", "controller": "--gains",
               "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
               "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",
               "record": "--until", "run": "--settle", "analyze": "--skip", "demo": "--out",
@@ -214,10 +215,11 @@ def test_points_file_columns_x_t_read_alike_by_every_command(target, tmp_path):
     tx.write_text("t,x\n" + "".join(f"{a:.17g},{b:.17g}\n" for a, b in zip(t, x, strict=True)))
     xt.write_text("x_mm,t\n" + "".join(f"{b * 1e3:.17g},{a:.17g}\n" for a, b in zip(t, x, strict=True)))
     replies = [json.loads(host(target, "trajectory", "set", str(f), "--json").stdout) for f in (tx, xt)]
-    for r in replies:
+    for r in replies:  # the target checks from where the piston is (x0, drifting in IDLE): both files
+        # reach 5 mm, and the fade-in from x0 adds |x0| as the peak if it is the larger
         assert r["trajectory"]["duration"] == pytest.approx(1.0)
-        assert r["trajectory"]["peaks"]["position"] == pytest.approx(0.005, rel=1e-3)
-    assert replies[0]["trajectory"]["peaks"] == pytest.approx(replies[1]["trajectory"]["peaks"], rel=1e-9)
+        x0 = r["feasibility"]["x0"]
+        assert r["trajectory"]["peaks"]["position"] == pytest.approx(max(0.005, abs(x0)), rel=1e-3), x0
     checks = []
     for f in (tx, xt):
         r = subprocess.run([*HOST, "check", "--trajectory", str(f), "--json"], capture_output=True, text=True,

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
-from hsa_rig.host.demo import TargetProcess
+from hsa_rig.host.launch import TargetProcess
 from hsa_rig.host.record import read_recording
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 
