@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,23 +29,20 @@ from hsa_rig.host.client import (
     resolve_gains,
 )
 from hsa_rig.host.cliutil import CliError, print_json
+from hsa_rig.protocol.exitcodes import (  # noqa: E402 - one table for the three programs
+    EPILOG,
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_REFUSED,
+    EXIT_UNREACHABLE,
+)
+from hsa_rig.protocol.exitcodes import version as _version  # noqa: E402
 from hsa_rig.protocol.keys import DEFAULT_RIG
 from hsa_rig.protocol.session import add_zenoh_argument
 from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target.control.registry import controller_names
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_UNREACHABLE, EXIT_REFUSED = 0, 1, 2, 3, 4
-EXIT_CODES: dict[int, str] = {
-    EXIT_OK: "ok",
-    EXIT_FAILED: "the run ended badly or the rig faulted (the fault and its detail are printed); also a "
-                 "feature whose host extra is not installed",
-    EXIT_BAD_INPUT: "bad input or infeasible: usage, a file, a value, a preset name, a trajectory the rig "
-                    "cannot follow (whichever side finds it)",
-    EXIT_UNREACHABLE: "target unreachable or no reply within --timeout",
-    EXIT_REFUSED: "refused by the target in its state or for this operator (its code and message printed)",
-}
-EPILOG = "exit status:\n" + "\n".join(textwrap.fill(v, 96, initial_indent=f"  {k}  ",
-                                                   subsequent_indent="     ") for k, v in EXIT_CODES.items())
 # target refusal codes (protocol/errors.py) that mean bad input, not a refusal by state
 INPUT_ERRORS = frozenset({"bad_payload", "bad_version", "unknown_key", "bad_value", "infeasible",
                           "unknown_verb"})
@@ -488,15 +484,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     pki.register(sub, epilog=EPILOG)
     return ap
-
-
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("hsa-rig")
-    except PackageNotFoundError:
-        return "unknown (not installed)"
 
 
 def _line(command: str, exc: BaseException) -> str:

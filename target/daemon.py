@@ -43,6 +43,7 @@ from hsa_rig.drivers.config import ConfigError, load_rig
 from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
 from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
 from hsa_rig.protocol import keys
+from hsa_rig.protocol.exitcodes import EPILOG, version
 from hsa_rig.protocol.messages import VERBS, encode_error
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, ZenohConfigError, add_zenoh_argument, config_from_items
 from hsa_rig.protocol.strictjson import dumps
@@ -310,10 +311,11 @@ class Daemon:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="hsa-target",
+        prog="hsa-target", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="hsa-rig target daemon: the 1 kHz control loop "
         "over zenoh (protocol v1, see protocol/__init__.py).",
     )
+    p.add_argument("--version", action="version", version=f"hsa-target {version()}")
     p.add_argument(
         "--config",
         metavar="F",

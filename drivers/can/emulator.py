@@ -101,6 +101,7 @@ from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
 from hsa_rig.drivers.hal import HALError
 from hsa_rig.drivers.sim.plant import Plant
 from hsa_rig.drivers.sim.sensors import SensorModel
+from hsa_rig.protocol.exitcodes import EPILOG, version
 
 log = logging.getLogger("hsa.emulator")
 
@@ -656,8 +657,10 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="hsa-rig-emulator",
         description="Play the rig's CAN I/O nodes (valve D/A, position and pressure A/D) with the "
                     "simulated plant, on a python-can bus.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Fault windows: faults act from --fault-after S after the first SYNC (or from SIGUSR1 "
-               "with --fault-on-signal); SIGUSR2 ends them, SIGUSR1 starts them again.")
+               "with --fault-on-signal); SIGUSR2 ends them, SIGUSR1 starts them again.\n\n" + EPILOG)
+    p.add_argument("--version", action="version", version=f"hsa-rig-emulator {version()}")
     p.add_argument("--config", metavar="F", help="TOML file with a [can] table (default: the rig config's)")
     p.add_argument("--rig-config", metavar="NAME", default="bench", help="rig preset or file (default bench)")
     p.add_argument("--can-interface", metavar="I", help="python-can interface (overrides the config)")
