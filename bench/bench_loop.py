@@ -487,7 +487,7 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
                        for k in kinds}
             procs += clients.values()
             time.sleep(1.0)  # the load is running
-            m = re.search(r"rt_pid=(\d+)", tgt.log.read_text(errors="replace"))
+            m = re.search(r"rt_pid=(\d+)", tgt.log())
             ours = {os.getpid(), tgt.proc.pid, *(p.pid for p in procs)} | ({int(m.group(1))} if m else set())
             res["rt_competitors"] = rt_competitors(cpu, a.priority, ours)
             ct = None
