@@ -29,7 +29,7 @@ from hsa_rig.host.client import (
     resolve_gains,
 )
 from hsa_rig.host.cliutil import CliError, print_json
-from hsa_rig.protocol.exitcodes import (  # noqa: E402 - one table for the three programs
+from hsa_rig.protocol.exitcodes import (  # one table for the three programs
     EPILOG,
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -37,7 +37,7 @@ from hsa_rig.protocol.exitcodes import (  # noqa: E402 - one table for the three
     EXIT_REFUSED,
     EXIT_UNREACHABLE,
 )
-from hsa_rig.protocol.exitcodes import version as _version  # noqa: E402
+from hsa_rig.protocol.exitcodes import version as _version
 from hsa_rig.protocol.keys import DEFAULT_RIG
 from hsa_rig.protocol.session import add_zenoh_argument
 from hsa_rig.protocol.strictjson import dumps

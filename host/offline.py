@@ -243,14 +243,19 @@ def cmd_table2(args) -> int:
     print(format_table(rows))
     print()
     for ref in TABLE2_REFERENCES:
-        by = {r["controller"]: r for r in rows if r["reference"] == ref}
-        pid = by["pid"]["max_abs_error"]
-        red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
-        pp = PAPER_TABLE2[ref]
-        pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
-        print(f"{ref}: Me reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
-              f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+        print(_reduction_line(rows, ref))
     return 0
+
+
+def _reduction_line(rows: list[dict], ref: str, what: str = "Me") -> str:
+    """``ref: Me reduction vs PID: SMC x % (paper y %), ASTSMC ...`` from the rows' max_abs_error."""
+    by = {r["controller"]: r for r in rows if r["reference"] == ref}
+    pid = by["pid"]["max_abs_error"]
+    red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
+    pp = PAPER_TABLE2[ref]
+    pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
+    return (f"{ref}: {what} reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
+            f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
 
 
 def _table2_seeds(args, rig) -> int:
@@ -271,13 +276,7 @@ def _table2_seeds(args, rig) -> int:
     print(format_dist_table(rows, seeds))
     print()
     for ref in TABLE2_REFERENCES:
-        by = {r["controller"]: r for r in rows if r["reference"] == ref}
-        pid = by["pid"]["max_abs_error"]
-        red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
-        pp = PAPER_TABLE2[ref]
-        pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
-        print(f"{ref}: median Me reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
-              f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+        print(_reduction_line(rows, ref, "median Me"))
         print(_ranking(rows, ref, seeds))
     return 0
 

@@ -61,6 +61,18 @@ def start_target_module(tmp_path_factory):
     cleanup()
 
 
+@pytest.fixture(scope="module")
+def target(tmp_path_factory):
+    """One hsa-target per test module on the tolerant bench rig (tests/rigfiles.py), via the launcher
+    (a module that needs another target defines its own ``target``)."""
+    from rigfiles import tolerant_rig
+
+    tmp = tmp_path_factory.mktemp("target")
+    with TargetProcess(log_path=tmp / "target.log", args=["--rig-config", str(tolerant_rig(tmp))]) as tp:
+        yield tp
+        tp.stop()
+
+
 @pytest.fixture
 def zenoh_connect():
     """Factory: ``zenoh_connect(endpoint)`` -> session (see :func:`zenoh_session`), closed at teardown."""

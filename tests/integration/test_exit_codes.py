@@ -11,9 +11,8 @@ from importlib.metadata import version
 from pathlib import Path
 
 import pytest
-from hsa_rig.host.cli import EPILOG, EXIT_CODES
-from hsa_rig.host.launch import TargetProcess, free_port
-from rigfiles import tolerant_rig  # tests/rigfiles.py
+from hsa_rig.host.launch import free_port
+from hsa_rig.protocol.exitcodes import EPILOG, EXIT_CODES
 
 pytestmark = pytest.mark.integration
 
@@ -26,12 +25,6 @@ def hsa(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run([*HOST, *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def target(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("target")
-    with TargetProcess(log_path=tmp / "target.log", args=["--rig-config", str(tolerant_rig(tmp))]) as tp:
-        yield tp
-        tp.stop()
 
 
 def on(target, *args: str) -> subprocess.CompletedProcess:

@@ -17,21 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
-from hsa_rig.host.launch import TargetProcess
 from hsa_rig.host.record import read_recording
-from rigfiles import tolerant_rig  # tests/rigfiles.py
 
 pytestmark = pytest.mark.integration
 
 HOST = [str(Path(sys.executable).parent / "hsa-host")]
 
 
-@pytest.fixture(scope="module")
-def target(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("target")
-    with TargetProcess(log_path=tmp / "target.log", args=["--rig-config", str(tolerant_rig(tmp))]) as tp:
-        yield tp
-        tp.stop()
 
 
 def host(target, *args: str, timeout: float = 60.0, **kw) -> subprocess.CompletedProcess:
