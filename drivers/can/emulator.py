@@ -29,7 +29,11 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   ``rig.valve.resolution`` (after the frame's 1 mV), and holds it. ``--actuation arrival`` (default,
   an event-driven RPDO) applies it when the frame arrives, ~0.3-0.5 ms after the SYNC here;
   ``--actuation sync`` (CANopen synchronous RPDO) applies the last command received at the next
-  SYNC: jitter-free but a whole cycle late. No valid command for ``command_timeout`` (default
+  SYNC: jitter-free but a whole cycle late; ``--actuation latch`` (with ``--plant-clock sync``) is a
+  hardware-timed output stage, as distributed-clock I/O has: the command takes effect at SYNC + the
+  rig's ``valve.command_delay`` (the delay the controllers' model assumes), or on arrival if it
+  comes later (then counted late), so the software's jitter before the latch does not reach the
+  plant. No valid command for ``command_timeout`` (default
   20 ms, [can] section or ``--command-timeout-ms``) ->
   output 0 V, EMCY 0x8250 once; the next valid command clears it (EMCY 0x0000). A frame that fails
   its length or CRC check is ignored (EMCY 0x8210, at most once per 100 ms).
@@ -189,8 +193,11 @@ class Emulator:
     def __init__(self, rig: RigConfig, cfg: CanConfig, seed: int = 0, faults: Faults | None = None,
                  actuation: str = "arrival", substep: float = 200e-6, bus: can.BusABC | None = None,
                  plant_clock: str = "wall") -> None:
-        if actuation not in ("sync", "arrival"):
-            raise ValueError(f"actuation must be sync or arrival, got {actuation!r}")
+        if actuation not in ("sync", "arrival", "latch"):
+            raise ValueError(f"actuation must be sync, arrival or latch, got {actuation!r}")
+        if actuation == "latch" and plant_clock != "sync":
+            raise ValueError("actuation latch needs --plant-clock sync (the latch is a time in the SYNC "
+                             "period)")
         if plant_clock not in ("wall", "sync"):
             raise ValueError(f"plant clock must be wall or sync, got {plant_clock!r}")
         if not (math.isfinite(substep) and 10e-6 <= substep <= 1e-3):
@@ -202,6 +209,10 @@ class Emulator:
         self.plant_clock = plant_clock
         self.h = substep
         self.steps_per_sync = max(1, round(rig.dt / substep))
+        # actuation latch: a hardware-timed output stage applies the command at SYNC + the rig's
+        # command delay (valve.command_delay, what the controllers' model assumes), or on arrival
+        # if it comes later (counted in cmd_applied); rounded to the substep
+        self._latch_k = min(self.steps_per_sync, round(rig.valve.command_delay / substep))
         if plant_clock == "sync" and abs(self.steps_per_sync * substep - rig.dt) > 1e-9:
             raise ValueError(f"with --plant-clock sync the substep must divide the period {rig.dt:g} s")
         self.codec = c = RigCodec(cfg.nodes)
@@ -419,9 +430,12 @@ class Emulator:
             self._timed_out = False
             log.info("D/A: commands back after timeout")
             self._send(self.codec.emcy_id["valve"], self.codec.encode_emcy("valve", EMCY_NO_ERROR))
-        if self.actuation == "arrival":
+        if self.actuation in ("arrival", "latch"):
             if self.plant_clock == "sync":  # the command lands d into the period: step up to there
-                k = min(self.steps_per_sync, round((now - self._sync_wall) / self.h))
+                k = round((now - self._sync_wall) / self.h)
+                if self.actuation == "latch":  # not before the output latch; a later one on arrival
+                    k = max(k, self._latch_k)
+                k = min(self.steps_per_sync, k)
                 if cmd.sync == self._sync_seen:
                     self.cmd_applied.add(max(k, self._done) * self.h)
                     self._cmd_in_period = True
@@ -444,7 +458,7 @@ class Emulator:
         the same period then lands at the period's end, as it does when it arrives after the SYNC."""
         if self.plant_clock != "sync" or self._t0 is None:
             return
-        if self.actuation == "arrival" and not self._cmd_in_period:
+        if self.actuation in ("arrival", "latch") and not self._cmd_in_period:
             return
         step, u, h = self.plant.step, self.applied, self.h
         n = self.steps_per_sync - self._done
@@ -669,9 +683,11 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="plant disturbance phases and sensor noise (default 0)")
     p.add_argument("--node-ids", type=int, nargs=3, metavar=("VALVE", "POSITION", "PRESSURE"),
                    help="CANopen node ids (default from config, else 1 2 3)")
-    p.add_argument("--actuation", choices=("sync", "arrival"), default="arrival",
-                   help="D/A applies a command when it arrives (default) or at the next SYNC "
-                        "(CANopen synchronous RPDO: one cycle later)")
+    p.add_argument("--actuation", choices=("sync", "arrival", "latch"), default="arrival",
+                   help="D/A applies a command when it arrives (default), at the next SYNC "
+                        "(CANopen synchronous RPDO: one cycle later), or latched at SYNC + the rig's "
+                        "valve.command_delay (a hardware-timed output; on arrival if later; needs "
+                        "--plant-clock sync)")
     p.add_argument("--plant-clock", choices=("wall", "sync"), default="wall",
                    help="plant time follows the wall clock (default) or advances one period per SYNC "
                         "(implies --actuation sync)")

@@ -87,8 +87,8 @@ class ESOController(Controller):
     alone, 1: the full one-period inversion; a / (1 - a) = 0.60 on the bench rig).
     """
 
-    __slots__ = ("model", "eso", "delay", "c1", "a2", "a3", "min_drop", "h", "_w", "_pL", "_ps", "_u_raw",
-                 "_tol", "_s", "spool_tau", "_comp", "_spool")
+    __slots__ = ("model", "eso", "delay", "c1", "a2", "a3", "min_drop", "h", "_w", "_gap", "_pL", "_ps",
+                 "_u_raw", "_tol", "_s", "spool_tau", "_comp", "_spool")
     # gains added after gain files existed: absent from a file, they take these (paper) values
     OPTIONAL: dict[str, float] = {"eso_spool": 0.0, "spool_comp": 0.0}
 
@@ -106,6 +106,7 @@ class ESOController(Controller):
             self.eso = ESO(model, self.gains["w0"], self.dt, matched=self.gains["eso_matched"] >= 0.5,
                            delay=self.delay)
         self._w = 0.0  # f1 u of the command applied over the last period (ESO input, m/s^3)
+        self._gap = 0
         self._pL = 0.0
         self._ps = 0.0
         self._u_raw = 0.0
@@ -145,6 +146,7 @@ class ESOController(Controller):
 
     def _reset_common(self, m: Measurement) -> None:
         self.eso.reset(m.y)
+        self._gap = 0  # consecutive lost samples just before this one
         self._w = 0.0
         self._pL, self._ps = m.p_L, m.p_s
         self._u_raw = 0.0
@@ -156,12 +158,21 @@ class ESOController(Controller):
         half_step, else 0; first-order prediction). Sets ``_s`` for the telemetry.
         """
         eso = self.eso
-        if m.fresh:
+        if m.fresh and self._gap < 2:
             eso.update(m.y, self._w)
             y = m.y
+        elif m.fresh:
+            # the first sample after two or more lost ones: the prediction has drifted open loop
+            # for that long, and the near-deadbeat correction would turn the whole drift into one
+            # velocity and disturbance kick (measured over CAN: a 7 mm innovation after 3 lost
+            # samples drove x2 to 13 m/s and the valve to +-10 V). Beyond the paper: re-seed the
+            # position on the measurement and let the following samples correct the rest.
+            eso.predict(self._w)
+            eso.x1 = y = m.y
         else:  # held sample: predict, and take the position from the prediction too
             eso.predict(self._w)
             y = eso.x1
+        self._gap = 0 if m.fresh else self._gap + 1
         x2, x3 = eso.x2, eso.x3
         self._pL, self._ps = m.p_L, m.p_s
         h = self.h
