@@ -60,7 +60,7 @@ def start_can_target(tr, backend: str, rig: str, tmp, name: str):
                         prefix=tr.wrap([]), log_path=tmp / f"target-{name}.log")
 
 
-def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, str]:
+def run_both(transport, tmp_path, controller: str, gains: str = "bench") -> tuple[dict, dict, dict, str]:
     """The same experiment on the CAN backend (emulator) and on the sim backend, each with its own
     hsa-target; returns (can indices, sim indices, the CAN target's hal status, CAN mcap path)."""
     rig = rig_file(transport, tmp_path, stale_max=20)
@@ -77,7 +77,8 @@ def run_both(transport, tmp_path, controller: str) -> tuple[dict, dict, dict, st
             try:
                 mcap = tmp_path / f"run-{controller}-{backend}.mcap"
                 r = transport.run([str(B / "hsa-host"), "--connect", ep, "run", "--json", "--controller",
-                                   controller, "--trajectory", "exp-40mm-5hz", "--out", str(mcap)],
+                                   controller, "--gains", gains, "--trajectory", "exp-40mm-5hz", "--out",
+                                   str(mcap)],
                                   timeout=90)
                 st = transport.run([str(B / "hsa-host"), "--connect", ep, "status", "--json"])
                 st = json.loads(st.stdout)
@@ -113,8 +114,11 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
     1 mV command LSB (sim D/A 0.3 mV) and the 1-3 % of readings missed on this VM's bus, for which the
     cycle holds the last good sample: at the sine's peak speed (1.26 m/s) one missed cycle shows as
     1.26 mm more error in that sample, which is what moves the maximum Me most. The sensor noise is
-    the same sequence for the same seed."""
-    can_row, sim_row, _, _ = run_both(transport, tmp_path, "pid")
+    the same sequence for the same seed. The PID gains are configs/gains/bench-rest.toml's, which hold
+    still at rest: bench.toml's PID limit-cycles at about 80 Hz while holding (issue 11), and the
+    amplitude such a cycle reaches depends on its phase, not on the I/O path under test here (with
+    those gains CAN Me was 17.6 mm against the sim's 8.8 mm in one run of eight)."""
+    can_row, sim_row, _, _ = run_both(transport, tmp_path, "pid", gains="bench-rest")
     for k, tol in (("mean_abs_error", 0.15), ("std_error", 0.15), ("max_abs_error", 0.40)):
         assert abs(can_row[k] - sim_row[k]) <= tol * sim_row[k], (k, can_row[k], sim_row[k])
 
