@@ -141,6 +141,9 @@ class Subscription:
         self.close()
 
 
+_NEEDS_TOKEN = frozenset({"arm", "start", "jog"})  # refused by the target without an operator
+
+
 class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
@@ -151,6 +154,7 @@ class RigClient:
         once, so a recording ends with "target went away" within milliseconds; in client mode the
         session only notices a stall) or client. ``zenoh_config``: ``--zenoh-config`` items
         (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings."""
+        self._token_seen = False  # the target has counted this session's operator token
         self.connect = connect
         self.rig = keys.check_id(rig)
         self.timeout = float(timeout)
@@ -209,7 +213,25 @@ class RigClient:
             payload = make_request(verb, **args)
         except ProtocolError as exc:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
+        if verb in _NEEDS_TOKEN:
+            self._await_own_token()
         return self._query(verb, payload, timeout)
+
+    def _await_own_token(self, timeout: float = 1.0) -> None:
+        """The target refuses arm/start/jog while it sees no operator token; a session just opened
+        may send before its own token has reached the target: wait (at most ``timeout``) until the
+        target counts at least one."""
+        if self._token_seen:
+            return
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                if int(self._query("status", make_request("status"), None).get("operators", 0)) >= 1:
+                    self._token_seen = True
+                    return
+            except RigError:
+                return  # the command itself will say why
+            time.sleep(0.02)
 
     def _query(self, verb: str, payload: bytes, timeout: float | None) -> dict[str, Any]:
         to = self.timeout if timeout is None else timeout

@@ -61,6 +61,7 @@ class RtLink:
         self.proc: subprocess.Popen | None = None
         self._startup_error: str | None = None
         self._lifeline: int | None = None  # write end of the pipe the real-time process watches
+        self.poll_s = 0.001  # the link thread serves the outbox and beats this often
         self.cycle: Any = None  # start_in_thread only (tests)
         self.loop: Any = None
 
@@ -91,6 +92,8 @@ class RtLink:
         from hsa_rig.target.rtproc import build
 
         self.cycle, self.loop = build(self.startup, hal, self.shm)
+        # in one process the link thread takes the GIL from the loop each time it wakes: less often
+        self.poll_s = 0.005
         self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
         self._wait_ready(timeout)
         self._thread_start()
@@ -187,7 +190,7 @@ class RtLink:
                     self._declare_dead(f"the real-time process ran no cycle for {now - last_change:.2f} s "
                                        "(stopped or hung); killed")
                     self.proc.send_signal(signal.SIGKILL)
-            time.sleep(0.001)
+            time.sleep(self.poll_s)
 
     def _declare_dead(self, why: str) -> None:
         self.died = why

@@ -181,9 +181,11 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     # time spent ARMED before the start and so the noise/disturbance phase, not by much
     from hsa_rig.host.sim import simulate_named
 
-    off = simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench").row()
+    # the rig run is one draw of the disturbance phase: within 30 % of the offline runs' span over seeds
+    offs = [simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench", seed=s).row() for s in range(5)]
     for k in ("max_abs_error", "mean_abs_error"):
-        assert row[k] == pytest.approx(off[k], rel=0.3), (k, row[k], off[k])
+        lo, hi = min(o[k] for o in offs), max(o[k] for o in offs)
+        assert 0.7 * lo <= row[k] <= 1.3 * hi, (k, row[k], lo, hi)
     assert {Path(p).name for p in row["plots"]} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert all(Path(p).stat().st_size > 1000 for p in row["plots"])
     st = json.loads(host(target, "status", "--json").stdout)

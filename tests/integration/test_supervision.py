@@ -189,15 +189,17 @@ bus = can.Bus(interface=iface, channel=chan, hop_limit=0) if iface == "udp_multi
 out = {}
 with RigClient(connect=ep, timeout=3.0) as client:
     client.set_trajectory(spec={"type": "sine", "amplitude": "5 mm", "frequency": 1.0, "duration": "inf"})
-    for _ in range(4):
+    for _ in range(6):  # a VM stall can trip stale_sensor before the kill: reset, arm and start again
         if client.status()["state"] == "FAULT":
+            time.sleep(0.1)
             client.reset()
         try:
-            client.arm()
+            if client.status()["state"] == "IDLE":
+                client.arm()
+            client.start()
             break
         except Exception:
             time.sleep(0.2)
-    client.start()
     time.sleep(0.5)
     out["before"] = client.status()["hal"]["da_applied"]
     t_kill = time.monotonic()
