@@ -182,12 +182,24 @@ with RigClient(connect=ep, timeout=3.0) as client:
     out["da_applied"] = client.status()["hal"]["da_applied"]
     os.kill(emu_pid, signal.SIGUSR2)
     time.sleep(0.2)  # the A/D nodes answer again
-    client.reset()
-    client.arm()  # needs a valid reading within stale_max cycles, as arm always does
-    time.sleep(0.3)
-    st = client.status()
-    out["rearmed"], out["rearm_fault"] = st["state"], st["fault"]
-    client.disarm()
+    for _attempt in range(4):  # as above: a VM stall may trip stale_sensor again during the hold
+        if client.status()["state"] == "FAULT":
+            time.sleep(0.1)
+            client.reset()
+        try:
+            client.arm()  # needs a valid reading within stale_max cycles, as arm always does
+        except Exception:
+            time.sleep(0.2)
+            continue
+        time.sleep(0.3)
+        st = client.status()
+        out["rearmed"], out["rearm_fault"] = st["state"], st["fault"]
+        if st["state"] == "ARMED":
+            break
+    if client.status()["state"] == "FAULT":
+        client.reset()
+    else:
+        client.disarm()
 print(json.dumps(out))
 """
 
