@@ -261,16 +261,24 @@ def make_backend(name: str, rig: RigConfig, options: Mapping[str, Any] | None = 
         raise BackendError(f"backend {name!r}: {type(exc).__name__}: {exc}") from exc
 
 
+def _loadable(names: Iterable[str] | None) -> list[tuple[str, type]]:
+    """(name, class) of the backends ``names`` (default: all) that import; a broken plug-in is left
+    out (choosing it reports why)."""
+    out = []
+    for name in backend_names() if names is None else names:
+        try:
+            out.append((name, backend_class(name)))
+        except PluginError:
+            continue
+    return out
+
+
 def add_backend_arguments(parser: argparse.ArgumentParser, names: Iterable[str] | None = None) -> None:
     """Add every registered backend's options (``--can-interface`` ...) to ``parser``, default None.
 
     A plug-in that fails to import is left out here (choosing it reports why).
     """
-    for name in backend_names() if names is None else names:
-        try:
-            cls = backend_class(name)
-        except PluginError:
-            continue
+    for name, cls in _loadable(names):
         for opt in cls.OPTIONS:
             parser.add_argument(opt.flag(name), dest=opt.dest(name), type=opt.type, metavar=opt.metavar,
                                 default=None, help=f"{opt.help} (--backend {name})")
@@ -280,11 +288,7 @@ def backend_option_keys(names: Iterable[str] | None = None) -> dict[str, tuple[s
     """Config-file / argparse dest keys of every backend option: ``{"can_interface": ("can",
     "interface"), ...}`` (for the daemon's ``--config`` [target] table)."""
     out: dict[str, tuple[str, str]] = {}
-    for name in backend_names() if names is None else names:
-        try:
-            cls = backend_class(name)
-        except PluginError:
-            continue
+    for name, cls in _loadable(names):
         for opt in cls.OPTIONS:
             out[opt.dest(name)] = (name, opt.name)
     return out
