@@ -61,6 +61,7 @@ log = logging.getLogger("hsa.target.comms")
 
 _PRESET = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
+START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the hold position
 
 
 class Verbs:
@@ -218,21 +219,25 @@ class Verbs:
             raise ProtocolError("bad_value", f"trajectory: duration {d:g} s (finite, > 0 and at most "
                                              f"{MAX_DURATION:g} s; only a periodic reference may be endless)")
 
-    def _last_row(self, name: str) -> float:
+    def _last_row(self, name: str, back: int = 1) -> float:
+        """Field ``name`` of the ``back``-th last telemetry row (NaN before there is one)."""
         shm = self.link.shm
         head = int(shm.words[W.TEL_HEAD])
-        return float(shm.ring[(head - 1) % shm.layout.ring_rows, FIELD_INDEX[name]]) if head else math.nan
+        return float(shm.ring[(head - back) % shm.layout.ring_rows, FIELD_INDEX[name]]) if head >= back \
+            else math.nan
 
-    def _feasibility(self, traj: Any, x0: float | None = None) -> dict:
+    def _feasibility(self, traj: Any, x0: float | None = None, span: float | None = None) -> dict:
         """target.control.feasibility.check with the fade-in ``start`` applies (target/cycle.py
         effective_fade, never less than MIN_FADE_S) from ``x0`` (default: the position measured now);
-        at most FEAS_HORIZON s of a periodic reference (its peaks repeat)."""
+        at most FEAS_HORIZON s of a periodic reference (its peaks repeat), or the first ``span`` s."""
         from hsa_rig.target.control.feasibility import check
 
         if x0 is None:
             x0 = self._last_row("y")
         horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
             hasattr(traj, "components") else None
+        if span is not None:
+            horizon = min(span, traj.duration, horizon if horizon is not None else math.inf)
         probe = _Horizon(traj, horizon) if horizon is not None and horizon < traj.duration else traj
         x0 = x0 if math.isfinite(x0) else 0.0
         rep = check(probe, self.rig, fade=effective_fade(traj), x0=x0, rate=2000.0)
@@ -255,14 +260,20 @@ class Verbs:
 
     def _v_start(self) -> dict:
         """The fade-in from the position held now is checked again before the start (the trajectory
-        was checked from where the piston was when it was loaded)."""
+        was checked from where the piston was when it was loaded). Only the fade-in and START_MARGIN_S
+        after it: from there on the reference is the one checked at load, and a 60 s periodic check
+        (0.3 s of CPU) would hold every later command in this worker for that long."""
         self._need_operator("start")
         snap = self.link.snapshot
         if self._loaded is not None and snap.get("state") == "ARMED":
             traj, force = self._loaded
             xd = self._last_row("x_d")
+            prev = self._last_row("x_d", back=2)
+            if math.isfinite(prev) and xd != prev:  # a landing or a jog still moves the reference
+                raise ProtocolError("bad_state", "start: the reference is still moving (a landing or a "
+                                                 "move); start from ARMED at rest")
             if math.isfinite(xd):
-                feas = self._feasibility(traj, x0=xd)
+                feas = self._feasibility(traj, x0=xd, span=effective_fade(traj) + START_MARGIN_S)
                 if not feas.get("ok", False) and not force:
                     raise ProtocolError("infeasible", f"start: from the hold at {xd * 1e3:.2f} mm: "
                                                       f"{feas.get('message', '')}\n(reload the trajectory "

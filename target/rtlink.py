@@ -31,7 +31,7 @@ from typing import Any
 from hsa_rig.target.commands import Command, Event, Result
 from hsa_rig.target.loop import Envelope
 from hsa_rig.target.rtproc import Startup
-from hsa_rig.target.shm import Shm, W
+from hsa_rig.target.shm import Shm, W, remove_stale
 
 log = logging.getLogger("hsa.target.rtlink")
 
@@ -47,6 +47,8 @@ class RtLink:
                  on_event: Callable[[Event], None] | None = None) -> None:
         self.startup = startup
         self.loop_timeout = float(loop_timeout)
+        for path in remove_stale(rig_id):
+            log.info("removed %s, left by a target that was killed", path)
         self.shm = Shm.create(f"hsa-{rig_id}-{os.getpid()}")
         self.on_event = on_event or (lambda e: None)
         self.snapshot: dict[str, Any] = {}

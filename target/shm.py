@@ -185,8 +185,7 @@ class Shm:
     @classmethod
     def create(cls, name: str, layout: Layout | None = None) -> Shm:
         layout = layout or Layout()
-        base = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(os.environ.get("TMPDIR", "/tmp"))
-        path = base / name
+        path = shm_dir() / name
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
         try:
             os.ftruncate(fd, layout.size)
@@ -262,3 +261,40 @@ class Shm:
     def unlink(self) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.path)
+
+
+def shm_dir() -> Path:
+    """Where the regions live: ``/dev/shm``, or ``$TMPDIR`` (``/tmp``) without one."""
+    return Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(os.environ.get("TMPDIR", "/tmp"))
+
+
+def remove_stale(rig_id: str) -> list[Path]:
+    """Unlink the regions ``hsa-<rig_id>-<pid>`` whose comms process is gone -> the paths removed.
+
+    A target removes its region when it ends, but when both of its processes are SIGKILLed at once
+    nobody does, and every such crash would leave 20 MB in RAM-backed ``/dev/shm``. Only regions of
+    this rig with our magic word and a pid that no longer exists are touched (a live pid, even a
+    reused one, keeps its file)."""
+    removed = []
+    prefix = f"hsa-{rig_id}-"
+    for path in shm_dir().glob(f"{prefix}*"):
+        pid = path.name[len(prefix):]
+        if not pid.isdigit():
+            continue  # another rig whose id extends this one (rig-1 vs rig-1-b)
+        try:
+            os.kill(int(pid), 0)
+            continue  # alive (or not ours to signal): keep
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        try:
+            with open(path, "rb") as f:
+                magic = f.read(8)
+        except OSError:
+            continue
+        if len(magic) == 8 and struct.unpack("=q", magic)[0] == MAGIC:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+            removed.append(path)
+    return removed

@@ -315,3 +315,29 @@ def test_start_without_fade_in_from_a_hold_is_faded_and_checked():
         assert v_true < 1.3 * v_pred
     finally:
         h.close()
+
+
+def test_start_checks_the_fade_in_again_from_the_hold_position():
+    """Loaded from y = 0 the fade-in to -100 mm is feasible (48 % of the valve's capacity); after a
+    jog to +100 mm the same 0.2 s fade-in would need 97 %, above the 90 % limit: ``start`` refuses,
+    names the hold, and leaves the rig ARMED. The start check covers only the fade-in (0.25 s
+    checked, not the reference's whole span), so it cannot hold later commands back."""
+    rig = rig_with(jog_speed=0.1)
+    rig = dataclasses.replace(rig, plant=dataclasses.replace(rig.plant, flow_gain=rig.plant.flow_gain / 6))
+    h = Harness(rig=rig, overrun_window=1000, overrun_max=1000)
+    try:
+        spec = {"type": "sine", "amplitude": 0.001, "frequency": 1.0, "offset": -0.1, "fade_in": 0.2,
+                "duration": 30.0}
+        ok, r = h.req("trajectory", spec=spec)
+        assert ok and r["feasibility"]["ok"], r
+        assert r["feasibility"]["duration"] == pytest.approx(30.0)
+        assert h.req("jog", target=0.1, speed=0.0, stay_armed=True)[0]
+        assert h.wait(lambda: h.req("start")[1].get("error") != "bad_state", 6.0)
+        ok, r = h.req("start")
+        assert not ok and r["error"] == "infeasible", r
+        assert "from the hold at 100.00 mm" in r["message"] and "valve" in r["message"], r["message"]
+        assert h.req("status")[1]["state"] == "ARMED"
+        feas = h.verbs._feasibility(h.verbs._loaded[0], x0=0.1, span=0.25)
+        assert feas["duration"] == pytest.approx(0.25) and not feas["ok"]
+    finally:
+        h.close()

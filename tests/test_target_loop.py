@@ -8,6 +8,7 @@ sim backend; normal scheduling."""
 from __future__ import annotations
 
 import math
+import os
 import pickle
 import time
 
@@ -326,3 +327,32 @@ def test_encoded_block_types():
     block[:, SEQ] = [7, 8, 9]
     b = P.decode_telemetry(P.encode_telemetry("r", block))
     assert b.seq0 == 7 and all(isinstance(x, int) for x in b.fields["seq"])
+
+
+def test_stale_regions_of_killed_targets_are_removed_and_live_ones_kept():
+    import subprocess
+    import sys
+
+    from hsa_rig.target.shm import remove_stale
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # its pid exists no more (reuse within this test is vanishingly unlikely)
+    rig = f"stale{os.getpid()}"
+    layout = Layout(ring_rows=128, inbox=1000, outbox=1000)
+    regions = {n: Shm.create(n, layout) for n in
+               (f"hsa-{rig}-{dead.pid}", f"hsa-{rig}-{os.getpid()}", f"hsa-{rig}-b-{dead.pid}")}
+    paths = {n: r.path for n, r in regions.items()}
+    for r in regions.values():
+        r.owner = False  # as after a SIGKILL: nobody unlinks
+        r.close()
+    foreign = paths[f"hsa-{rig}-{os.getpid()}"].with_name(f"hsa-{rig}-{dead.pid + 1_000_000}")
+    foreign.write_bytes(b"not ours")  # no magic word: not an hsa-rig region, left alone
+    try:
+        assert remove_stale(rig) == [paths[f"hsa-{rig}-{dead.pid}"]]
+        assert not paths[f"hsa-{rig}-{dead.pid}"].exists()
+        assert paths[f"hsa-{rig}-{os.getpid()}"].exists()  # a live pid keeps its region
+        assert paths[f"hsa-{rig}-b-{dead.pid}"].exists()  # another rig's (rig id "<rig>-b")
+        assert foreign.exists()
+    finally:
+        for p in [*paths.values(), foreign]:
+            p.unlink(missing_ok=True)
