@@ -21,6 +21,7 @@ import dataclasses
 import logging
 import math
 import re
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -86,6 +87,9 @@ class Verbs:
         self.rt_steps = rt_steps if rt_steps is not None else {}
         self.require_operator = require_operator
         self._loaded: tuple[Any, bool] | None = None  # the trajectory last accepted, and its force flag
+        # trajectory and start run on different threads (target/daemon.py): the cycle's trajectory and
+        # _loaded change together, and start checks the one the cycle will run
+        self._traj_lock = threading.Lock()
 
     # --- entry point ---------------------------------------------------------------------------
 
@@ -196,8 +200,9 @@ class Verbs:
                                 f"{feas.get('message', '')}\n(send force: true to accept anyway)")
         info = {"name": name, "duration": float(traj.duration), "fade_in": effective_fade(traj),
                 "peaks": {k[5:]: v for k, v in feas.items() if k.startswith("peak_")}}
-        self._apply(SetTrajectory(trajectory=traj, info=info))
-        self._loaded = (traj, bool(force))
+        with self._traj_lock:
+            self._apply(SetTrajectory(trajectory=traj, info=info))
+            self._loaded = (traj, bool(force))
         return {"trajectory": info, "feasibility": feas, "forced": bool(force and not feas.get("ok", False))}
 
     def _check_bounds(self, traj: Any) -> None:
@@ -264,6 +269,10 @@ class Verbs:
         after it: from there on the reference is the one checked at load, and a 60 s periodic check
         (0.3 s of CPU) would hold every later command in this worker for that long."""
         self._need_operator("start")
+        with self._traj_lock:
+            return self._start_checked()
+
+    def _start_checked(self) -> dict:
         snap = self.link.snapshot
         if self._loaded is not None and snap.get("state") == "ARMED":
             traj, force = self._loaded

@@ -9,9 +9,12 @@
   HAL and the shared memory (target/shm.py), nothing else.
 
 Requests: zenoh's callbacks only enqueue. ``status``, ``config`` and ``estop`` go to one worker,
-every other verb to another, so ``estop`` and ``status`` are answered while a long request (a large
-trajectory's feasibility check) is being processed; ``estop`` then takes the shared memory's urgent
-channel, never the command mailbox.
+``trajectory`` (the one verb whose work is long: decoding up to 100,000 points and a feasibility
+check of up to 60 s of reference, ~0.5 s) to a second, every other verb to a third, so ``estop`` and
+``status`` are answered, and ``gains``/``start``/``stop`` served, while a trajectory is being
+checked; ``estop`` then takes the shared memory's urgent channel, never the command mailbox. The
+process's GIL switch interval is 0.5 ms (CPython's default 5 ms would let a worker decoding a large
+payload hold an ``estop`` back that long).
 
 Operator liveliness: the target watches ``hsa/<rig>/operator/**``. A killed host closes its TCP link
 and its token disappears at once; a hung host is dropped when its zenoh lease expires (1 s, set in
@@ -66,6 +69,8 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
     "timer_slack": "wake-ups may be up to 50 us later",
 }
 FAST_VERBS = frozenset({"status", "config", "estop"})  # never wait behind another request
+LONG_VERBS = frozenset({"trajectory"})  # long but bounded work: a worker of its own
+GIL_SWITCH_S = 0.0005  # s: how long a busy worker may keep the GIL from the others
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
 CONFIG_KEYS = {
@@ -140,6 +145,7 @@ class Daemon:
         self._op_lock = threading.Lock()
         self.fast: queue.SimpleQueue = queue.SimpleQueue()
         self.slow: queue.SimpleQueue = queue.SimpleQueue()
+        self.long: queue.SimpleQueue = queue.SimpleQueue()
         self.events = EventQueue()
         self.session = None
         self.link: RtLink | None = None
@@ -152,7 +158,7 @@ class Daemon:
 
     def _on_query(self, query) -> None:
         verb = keys.verb_of(self.o.rig, str(query.key_expr))
-        (self.fast if verb in FAST_VERBS else self.slow).put(query)
+        (self.fast if verb in FAST_VERBS else self.long if verb in LONG_VERBS else self.slow).put(query)
 
     def _on_operator(self, sample) -> None:
         import zenoh
@@ -224,6 +230,7 @@ class Daemon:
         rig_id = o.rig
         # this process and its threads (zenoh's runtime, workers, publisher) stay off the loop's CPU
         self.rt_steps["comms_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
+        self.rt_steps["comms_gil_switch"] = rt.set_switch_interval(GIL_SWITCH_S)
         try:
             self.session = session = zenoh.open(self.zenoh_conf)
         except Exception as exc:
@@ -263,7 +270,7 @@ class Daemon:
         token = session.liveliness().declare_token(keys.alive(rig_id))
         self.publisher.start()
         workers = [threading.Thread(target=self._worker, args=(q,), name=f"hsa-{n}", daemon=True)
-                   for n, q in (("fast", self.fast), ("commands", self.slow))]
+                   for n, q in (("fast", self.fast), ("commands", self.slow), ("trajectory", self.long))]
         for w in workers:
             w.start()
         for k, v in self.rt_steps.items():

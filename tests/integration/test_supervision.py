@@ -149,9 +149,10 @@ def test_sigint_and_sighup_end_with_the_valve_at_null(start_target, zenoh_connec
 
 
 def test_estop_and_status_answered_while_a_long_request_runs(start_target, zenoh_connect, rig_file, tmp_path):
-    """A trajectory whose feasibility check takes seconds (an hour of points) ties up the command
-    worker; status and estop are served by their own worker and answered while it still runs (not
-    queued behind it). Their latency is a benchmark figure (bench/bench_loop.py), not asserted."""
+    """A trajectory whose feasibility check takes seconds (an hour of points) ties up its worker;
+    status and estop (their own worker) and gains (the commands worker) are answered while it still
+    runs, not queued behind it. Their latency is a benchmark figure (bench/bench_loop.py), not
+    asserted."""
     import threading
 
     t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
@@ -168,6 +169,10 @@ def test_estop_and_status_answered_while_a_long_request_runs(start_target, zenoh
         st = c.ok("status")
         assert st["state"] == "RUNNING", (st["fault"], st["fault_detail"])
         times.append(time.monotonic() - t0)
+    g = c.ok("gains")["gains"]
+    name = sorted(g)[0]
+    assert c.ok("gains", gains={name: g[name]})["gains"][name] == g[name]
+    assert not long, "the long request ended before gains was answered"
     t0 = time.monotonic()
     r = c.ok("estop", reason="while busy")
     t_estop = time.monotonic() - t0
