@@ -150,7 +150,7 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
 # process, and every later test's sessions would then connect inside it.
 FAULT_DRIVER = r"""
 import json, signal, os, sys, time
-from hsa_rig.host.client import RigClient
+from hsa_rig.host.client import CommandRefused, RigClient
 ep, emu_pid = sys.argv[1], int(sys.argv[2])
 out = {}
 with RigClient(connect=ep, timeout=3.0) as client:
@@ -196,10 +196,11 @@ with RigClient(connect=ep, timeout=3.0) as client:
         out["rearmed"], out["rearm_fault"] = st["state"], st["fault"]
         if st["state"] == "ARMED":
             break
-    if client.status()["state"] == "FAULT":
-        client.reset()
-    else:
-        client.disarm()
+    if client.status()["state"] != "IDLE":
+        try:
+            client.disarm()
+        except CommandRefused:  # FAULT: a stall tripped stale_sensor again since that status
+            client.reset()
 print(json.dumps(out))
 """
 
