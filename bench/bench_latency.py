@@ -305,24 +305,30 @@ def main(argv: list[str] | None = None) -> int:
             rtt = op.gains_round_trips(a.commands)
             time.sleep(max(0.0, a.duration - (time.monotonic() - t0)))
             st = op.q("status")
-            for verb in ("stop", "disarm"):  # before the operator leaves, which would trip operator_lost
+            # before the operator leaves, which would trip operator_lost; a faulted run is reported
+            for verb in {"RUNNING": ("stop", "disarm"), "ARMED": ("disarm",), "FAULT": ("reset",)}.get(
+                    st["state"], ()):
                 op.q(verb)
             op.close()
+            if st["fault"]:
+                keep = Path(tempfile.gettempdir()) / f"bench_latency-target-{os.getpid()}.log"
+                keep.write_bytes((tmp / "target.log").read_bytes())
+                print(f"FAULT {st['fault']}: {st.get('fault_detail', '')} (target log: {keep})", flush=True)
             tel = stop_subscriber(sub, tmp / "sub.json")
         finally:
             rc = tgt.stop()
     res = {"duration_s": a.duration, "telemetry": tel, "gains_set_rtt_ms": rtt, "target_exit": rc,
-           "final_state": st["state"], "fault": st["fault"]}
+           "final_state": st["state"], "fault": st["fault"], "fault_detail": st.get("fault_detail", "")}
     lm = tel.get("latency_ms", {})
     print(f"telemetry over {a.duration:g} s: received {tel['received']}, lost {tel['lost']}, "
           f"latency p50 {fmt(lm, 'p50')} ms p99 {fmt(lm, 'p99')} ms max {fmt(lm, 'max')} ms "
           f"(goal: 0 lost, p99 < 20 ms)")
     print(f"gains set round trip (N={rtt['n']}): p50 {fmt(rtt, 'p50')} ms p99 {fmt(rtt, 'p99')} ms "
           f"max {fmt(rtt, 'max')} ms (goal p99 < 3 ms)")
-    print(f"target: state {st['state']} fault {st['fault']}, exit {rc}")
+    print(f"target: state {st['state']} fault {st['fault']}, exit {rc} (goal: no fault)")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2))
-    return 0
+    return 1 if st["fault"] else 0
 
 
 if __name__ == "__main__":
