@@ -84,7 +84,7 @@ def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
 
 def _client(args) -> RigClient:
     return RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
-                     zenoh_config=args.zenoh_config or ())
+                     zenoh_config=args.zenoh_config or (), security=args.security, identity=args.identity)
 
 
 # --- commands -------------------------------------------------------------------------------------
@@ -198,7 +198,8 @@ _NEEDS_OPERATOR = {"arm": "IDLE", "start": "ARMED"}  # verb -> the state it is a
 def _simple(verb: str) -> Callable:
     def run(args) -> int:
         with _client(args) as c:
-            if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False):
+            # a viewer holds no operator token and may not send it: the rig's silence says so
+            if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False) and c.role != "viewer":
                 st = c.status()
                 # only where the target would accept it; otherwise its own refusal (bad_state) says why
                 if st.get("state") == _NEEDS_OPERATOR[verb] and int(st.get("operators", 0)) <= 1:
@@ -392,6 +393,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                     help="zenoh session mode (default peer: a dead target is noticed at once)")
     add_zenoh_argument(ap)
+    ap.add_argument("--security", metavar="DIR",
+                    help="secured lab network: the security directory (hsa-host pki) whose certificate "
+                         "--identity names; mutual TLS, --connect tls/HOST:PORT")
+    ap.add_argument("--identity", metavar="NAME",
+                    help="who this host is: with --security a certificate's name (an operator or viewer); "
+                         "without, a name recorded with each command (default: the login name)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, func: Callable, help: str, json_flag: bool = True, **kw) -> argparse.ArgumentParser:
@@ -480,6 +487,9 @@ def build_parser() -> argparse.ArgumentParser:
                            formatter_class=argparse.RawDescriptionHelpFormatter).set_defaults(func=unavailable)
     else:
         offline.register(sub, epilog=EPILOG)
+    from hsa_rig.host import rigs  # every rig seen on the network
+
+    rigs.register(add)
     from hsa_rig.host import pki  # cryptography is imported only when a pki command runs
 
     pki.register(sub, epilog=EPILOG)

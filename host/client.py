@@ -12,15 +12,25 @@ operator liveliness token ``hsa/<rig>/operator/<host_id>`` for as long as it is 
 trips ``operator_lost`` (valve to null) when the last operator goes away while the rig is ARMED or
 RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
 
+On a secured lab network (``security=DIR, identity=NAME``: protocol/security.py, the directory made
+by ``hsa-host pki``) the session speaks mutual TLS with NAME's certificate only, its operator token
+is ``hsa/<rig>/operator/NAME_<session>`` (the only ones the target's access control lets NAME
+declare) and every query carries NAME as its attachment, so the target can name who sent each
+command (a viewer holds no token: it must not keep a rig's loop alive). ``client.identity`` is NAME
+(the certificate's common name); unsecured, it is the ``identity`` given or the login name, an
+unverified claim.
+
 Errors: :class:`RigUnreachable` (no session, or no reply within ``timeout``: the message names the
-endpoint and rig), :class:`CommandRefused` (the target's error reply: ``code`` and ``message``),
-:class:`WaitTimeout` (a state was not reached in time), :class:`RigFault` (the rig faulted while we
-waited for something else).
+endpoint and rig; on a secured link :class:`NoReply`, which says the query may have been denied),
+:class:`CommandRefused` (the target's error reply: ``code`` and ``message``), :class:`WaitTimeout`
+(a state was not reached in time), :class:`RigFault` (the rig faulted while we waited for something
+else).
 """
 
 from __future__ import annotations
 
 import contextlib
+import getpass
 import math
 import os
 import queue
@@ -37,6 +47,7 @@ import zenoh
 from hsa_rig.drivers.config import reference_name
 from hsa_rig.host.extras import require_plotting
 from hsa_rig.protocol import keys
+from hsa_rig.protocol import security as security_mod
 from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.fields import STATE_NAMES
@@ -52,6 +63,10 @@ class RigError(Exception):
 
 class RigUnreachable(RigError):
     """No zenoh session to the endpoint, or no reply from the rig within the timeout."""
+
+
+class NoReply(RigUnreachable):
+    """No reply on a secured link: zenoh drops a denied query without a word, so it may be either."""
 
 
 class CommandRefused(RigError):
@@ -80,6 +95,20 @@ class RigFault(RigError):
 def _host_id() -> str:
     h = "".join(ch if ch.isalnum() or ch in "_-." else "-" for ch in socket.gethostname())[:24] or "host"
     return f"{h}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _secured_host_id(identity: str) -> str:
+    """``IDENTITY_<pid>-<random>-<host>`` (protocol/security.py operator_host_id: the unique part
+    first, the host name cut to fit)."""
+    h = "".join(ch if ch.isalnum() or ch in "-." else "-" for ch in socket.gethostname()) or "host"
+    return security_mod.operator_host_id(identity, f"{os.getpid()}-{uuid.uuid4().hex[:8]}-{h}")
+
+
+def _login_name() -> str:
+    try:
+        return getpass.getuser()
+    except (OSError, KeyError):  # no passwd entry (a container)
+        return f"uid{os.getuid()}"
 
 
 def read_trajectory_file(path: str | Path) -> dict[str, Any]:
@@ -141,6 +170,12 @@ class Subscription:
         self.close()
 
 
+def _is_timeout(raw: bytes) -> bool:
+    """zenoh answers a query nobody replied to in time with an error reply whose payload is
+    ``Timeout``; the target's own error replies are msgpack maps."""
+    return raw.strip().lower() == b"timeout"
+
+
 _NEEDS_TOKEN = frozenset({"arm", "start", "jog"})  # refused by the target without an operator
 
 
@@ -149,38 +184,73 @@ class RigClient:
 
     def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
                  mode: str = "peer", host_id: str | None = None, operator: bool = True,
-                 zenoh_config: Iterable[str] = ()) -> None:
+                 zenoh_config: Iterable[str] = (), security: str | Path | None = None,
+                 identity: str | None = None) -> None:
         """``mode``: peer (default: when the target dies its liveliness token goes with the link at
         once, so a recording ends with "target went away" within milliseconds; in client mode the
-        session only notices a stall) or client. ``zenoh_config``: ``--zenoh-config`` items
-        (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings."""
+        session only notices a stall) or client; a peer that finds a router at ``connect`` (hsa-router)
+        reopens as its client (:attr:`mode` says which). ``zenoh_config``: ``--zenoh-config`` items
+        (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings.
+        ``security``: a security directory (``hsa-host pki``) and ``identity`` the name of an
+        operator or viewer certificate in it: mutual TLS, ``connect`` must be ``tls/HOST:PORT``.
+        Raises ValueError (protocol/security.py SecurityError) for an unusable directory/identity."""
         self._token_seen = False  # the target has counted this session's operator token
         self.connect = connect
         self.rig = keys.check_id(rig)
         self.timeout = float(timeout)
         if not (self.timeout > 0 and math.isfinite(self.timeout)):
             raise ValueError(f"timeout {timeout!r}: must be a positive number of seconds")
-        self.host_id = keys.check_id(host_id or _host_id(), "host id")
         self.session = None
-        conf = config_from_items(zenoh_config, mode=mode, connect=connect, listen=())
-        try:
-            self.session = zenoh.open(conf)
-        except zenoh.ZError as exc:
-            raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}): {str(exc).split(' at ')[0]}") \
-                from None
-        # a peer session opens even when nobody listens (it keeps retrying): wait for the link
-        deadline = time.monotonic() + self.timeout
-        while not (list(self.session.info.peers_zid()) or list(self.session.info.routers_zid())):
-            if time.monotonic() > deadline:
-                self.session.close()
-                self.session = None
-                raise RigUnreachable(f"cannot connect to {connect} (rig {rig!r}) within {self.timeout:g} s "
-                                     "(is hsa-target running and listening there?)")
-            time.sleep(0.01)
+        self.mode = mode
+        self.secured = security is not None
+        self.role: str | None = None
+        inserts: list[tuple[str, str]] = []
+        if self.secured:
+            if not identity:
+                raise security_mod.SecurityError("--security needs --identity NAME (a certificate in "
+                                                 f"{security})")
+            self.role = security_mod.require_role(security, identity, ("operator", "viewer"), "a host")
+            if not str(connect).startswith("tls/"):
+                raise security_mod.SecurityError(f"--connect {connect}: a secured host connects to "
+                                                 "tls/HOST:PORT")
+            inserts = security_mod.json5_inserts(security, identity, acl=False)
+            operator = operator and self.role == "operator"
+        self.identity: str = identity or _login_name()
+        self.host_id = keys.check_id(host_id or (_secured_host_id(self.identity) if self.secured
+                                                 else _host_id()), "host id")
+        conf = config_from_items(zenoh_config, mode=mode, connect=connect, listen=(), security=inserts)
+        self.session = self._open(conf)
+        info = self.session.info
+        if mode == "peer" and list(info.routers_zid()) and not list(info.peers_zid()):
+            # a router at the endpoint (hsa-router): a zenoh router relays between its clients and a
+            # peer, not between peers (they would mesh by gossip, which is off): be its client
+            self.session.close()
+            self.session = self._open(config_from_items(zenoh_config, mode="client", connect=connect,
+                                                        listen=(), security=inserts))
+            self.mode = "client"
         self._token = self.session.liveliness().declare_token(keys.operator(self.rig, self.host_id)) \
             if operator else None
 
     # --- session ---------------------------------------------------------------------------------
+
+    def _open(self, conf: zenoh.Config) -> zenoh.Session:
+        """A session on ``conf``, once it has a link (a peer session opens even when nobody listens:
+        it keeps retrying). Raises RigUnreachable."""
+        where = f"{self.connect} (rig {self.rig!r})"
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise RigUnreachable(f"cannot connect to {where}: {str(exc).split(' at ')[0]}") from None
+        deadline = time.monotonic() + self.timeout
+        while not (list(session.info.peers_zid()) or list(session.info.routers_zid())):
+            if time.monotonic() > deadline:
+                session.close()
+                hint = ("; with TLS: is it this lab's CA, and is the address in the listener's certificate "
+                        "(hsa-host pki list)?") if self.secured else ""
+                raise RigUnreachable(f"cannot connect to {where} within {self.timeout:g} s "
+                                     f"(is hsa-target running and listening there?{hint})")
+            time.sleep(0.01)
+        return session
 
     def close(self) -> None:
         if getattr(self, "session", None) is None:
@@ -238,12 +308,17 @@ class RigClient:
         key = keys.cmd(self.rig, verb)
         t0 = time.monotonic()
         try:
-            replies = self.session.get(key, payload=payload, timeout=to)
+            replies = self.session.get(key, payload=payload, timeout=to, attachment=self.identity.encode())
             reply = next(iter(replies), None)
         except zenoh.ZError as exc:
             raise RigUnreachable(f"{verb}: {self.where()}: {exc}") from None
+        if reply is not None and reply.ok is None and _is_timeout(reply.err.payload.to_bytes()):
+            reply = None  # zenoh's own "Timeout" error reply: nobody answered
         if reply is None:
             waited = time.monotonic() - t0
+            if self.secured:
+                raise NoReply(f"{verb}: {security_mod.no_reply_message(self.identity)} ({self.where()}, "
+                              f"{to:g} s)")
             raise RigUnreachable(f"{verb}: no reply from {self.where()} within {to:g} s "
                                  f"(waited {waited:.2f} s; is hsa-target running with --rig {self.rig}?)")
         try:
@@ -434,7 +509,8 @@ class RigClient:
             raise ValueError(f"after_state {after_state!r}: one of {', '.join(STATE_NAMES)}")
         st = self.status()
         wall0 = float(st["wall"]) - float(st["t"])
-        meta = {"rig_id": self.rig, "endpoint": self.connect, "controller": st.get("controller"),
+        meta = {"rig_id": self.rig, "endpoint": self.connect, "recorded_by": self.identity,
+                "secured": self.secured, "controller": st.get("controller"),
                 "gains": st.get("gains"), "gains_version": st.get("gains_version"),
                 "trajectory": st.get("trajectory")}
         with contextlib.suppress(RigError):

@@ -58,14 +58,16 @@ class TargetProcess:
     test's or the demo's black boxes stay with its other output instead of filling the user's
     ~/.local/state (not added when ``args`` name one); ``prefix``: a command to run it under
     (``ip netns exec NS``); ``command``: the hsa-target to run (default :func:`target_command`;
-    another installation's, say); ``env``, ``cwd``: as for subprocess.
+    another installation's, say); ``env``, ``cwd``: as for subprocess; ``proto``: the listening
+    endpoint's protocol (``tls`` for a secured target, whose ``--security``/``--identity`` are in
+    ``args``).
     """
 
     def __init__(self, args: Sequence[str] = (), *, rig: str | None = None, port: int | None = None,
                  log_path: str | Path | None = None, blackbox_dir: str | Path | None = None,
                  prefix: Sequence[str] = (),
                  command: Sequence[str] | None = None, env: Mapping[str, str] | None = None,
-                 cwd: str | Path | None = None) -> None:
+                 cwd: str | Path | None = None, proto: str = "tcp") -> None:
         self.args = list(args)
         self.rig = rig or f"t{uuid.uuid4().hex[:10]}"
         self._fixed_port = port is not None
@@ -74,6 +76,7 @@ class TargetProcess:
         self.command = list(command) if command is not None else target_command()
         self.env = dict(env) if env is not None else None
         self.cwd = cwd
+        self.proto = proto
         if log_path is None:  # a directory of its own: the log and the black boxes
             log_path = Path(tempfile.mkdtemp(prefix="hsa-target-")) / "target.log"
         self.log_path = Path(log_path)
@@ -85,7 +88,7 @@ class TargetProcess:
 
     @property
     def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.port}"
+        return f"{self.proto}/127.0.0.1:{self.port}"
 
     @property
     def cmd(self) -> list[str]:

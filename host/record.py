@@ -12,7 +12,9 @@ File layout (JSON message encoding, one jsonschema per channel, so Foxglove open
 - ``/hsa/<rig>/status``: the target's status map (~5 Hz), as received.
 - ``/hsa/<rig>/events``: the target's events (state changes, faults, command outcomes).
 - metadata record ``hsa-run`` (written first, so even a cut file has it): rig id, rig name,
-  controller, gains, trajectory, fade-in, host version, time base; ``hsa-run-end`` at a clean close.
+  controller, gains, trajectory, fade-in, host version, time base, ``recorded_by`` (the host's
+  identity: its certificate's common name when ``secured`` is true, host/client.py); ``hsa-run-end``
+  at a clean close. Every ``command`` event names who sent it (``identity``, target/comms.py).
 
 The live Foxglove bridge (host/foxglove_bridge.py) advertises the same channels (:func:`channels`),
 messages (:func:`telemetry_columns`, :func:`telemetry_row`, :func:`clean`) and time stamps

@@ -101,14 +101,17 @@ Status map (``hsa/<rig>/status`` and the ``status`` reply)
 "trajectory": {"name", "duration", "progress"}|null, "seq": last seq, "loop": {"rate_hz", "cycles",
 "lateness_us": {"p50","p99","p999","max"}, "tet_us": {same}, "overruns": int (cycles that started more
 than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int,
-"rt": {step: "ok" | reason}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last
-few seconds of cycles.
+"rt": {step: "ok" | reason}, "security": {"tls": bool, "identity": the target's certificate name|null,
+"warning": the --insecure warning|null}}`` (the ``status`` reply adds ``"ok": true``). Percentiles
+cover the last few seconds of cycles.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------
 ``{"v": 1, "t": target time s, "seq": event counter, "kind": "state"|"fault"|"command"|"info",
 "text": str, ...}``; ``fault`` events carry ``"fault": code``, ``command`` events ``"verb"`` and
-``"ok"`` (and ``"error"`` when refused).
+``"ok"`` (and ``"error"`` when refused), ``"identity"`` (who sent it: the name in the query's
+attachment, which a secured target keeps only when that identity's operator token backs it,
+target/access.py) and ``"verified"``.
 
 Python API: :mod:`protocol.keys` (key builders), :mod:`protocol.messages` (validation, replies,
 telemetry), :mod:`protocol.codec` (msgpack), :mod:`protocol.errors` (codes).

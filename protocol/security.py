@@ -295,6 +295,31 @@ def access_control(roles: Mapping[str, Mapping[str, Any] | str], rig: str | None
             "policies": policies}
 
 
+def require_role(directory: str | Path, identity: str, roles: tuple[str, ...], program: str) -> str:
+    """:func:`identity_role`, refused (SecurityError naming both) unless it is one of ``roles``."""
+    role = identity_role(directory, identity)
+    if role not in roles:
+        raise SecurityError(f"--identity {identity} has role {role} in {Path(directory) / ROLES_FILE}; "
+                            f"{program} needs a {' or '.join(roles)} identity")
+    return role
+
+
+def served_rig(directory: str | Path, identity: str) -> str:
+    """The rig a target identity serves: its roles.toml ``rig`` entry, else its own name."""
+    entry = load_roles(directory).get(check_name(identity), {})
+    return str(entry.get("rig", identity))
+
+
+def claim_of(attachment: bytes | None) -> str | None:
+    """The identity a host names in its query's attachment (:func:`attribute_command`), as text of at
+    most 64 printable characters, or None when there is none."""
+    if not attachment:
+        return None
+    text = bytes(attachment[:256]).decode("utf-8", errors="replace").strip()
+    text = "".join(ch for ch in text if ch.isprintable())[:64]
+    return text or None
+
+
 # --- refusals --------------------------------------------------------------------------------------
 
 
@@ -317,6 +342,19 @@ def listen_refusal(endpoints: list[str], secured: bool, insecure: bool = False) 
         if not secured and wide and not insecure:
             return (f"--listen {ep} is reachable beyond this machine and nothing authenticates it "
                     "(anyone there could arm the rig): give --security DIR --identity NAME, or "
+                    "--insecure to accept that")
+    return None
+
+
+def connect_refusal(connect: list[str], secured: bool, insecure: bool) -> str | None:
+    """As :func:`listen_refusal`, for the endpoints a node connects to (a router beyond this
+    machine relays commands from whoever reaches it)."""
+    for ep in connect:
+        if secured and not ep.startswith("tls/"):
+            return f"--connect {ep}: a secured node connects to tls/HOST:PORT only"
+        if not secured and not insecure and not is_loopback_endpoint(ep):
+            return (f"--connect {ep} is beyond this machine and nothing authenticates the link (anyone "
+                    "reaching that router could arm the rig): give --security DIR --identity NAME, or "
                     "--insecure to accept that")
     return None
 

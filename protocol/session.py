@@ -7,7 +7,9 @@ take ``--cfg KEY:VALUE``; or ``--zenoh-config FILE.json5``). Layers, each over t
 1. a json5 file if one is given (configs/zenoh/target.json5 and host.json5 are the documented
    examples and hold these same values), else the rig's defaults: mode ``peer``, no endpoints,
    link lease :data:`LEASE_MS` with a keep-alive every lease / :data:`KEEP_ALIVE`;
-2. the program's own ``mode``, ``listen``, ``connect``, ``lease_ms``, ``keep_alive`` when given;
+2. the program's own ``mode``, ``listen``, ``connect``, ``lease_ms``, ``keep_alive`` when given,
+   and on a secured lab network its TLS and access control settings (``security``: the
+   ``(path, json)`` pairs of protocol/security.py ``json5_inserts``);
 3. the ``KEY=VALUE`` overrides in order: KEY a path in zenoh's configuration
    (``transport/link/tx/lease``), VALUE a JSON5 value (``2000``, ``"client"``, ``["tcp/..."]``);
 4. multicast scouting and gossip off, always: every session reaches its peer through a named
@@ -36,7 +38,8 @@ if TYPE_CHECKING:
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LEASE_MS = 1000
 KEEP_ALIVE = 4  # keep-alives per lease: one every 250 ms
-MODES = ("peer", "client")
+MODES = ("peer", "client")  # a target's and a host's; hsa-router (host/router.py) also takes "router"
+_ALL_MODES = (*MODES, "router")
 _ALWAYS_OFF = ("scouting/multicast/enabled", "scouting/gossip/enabled")
 
 
@@ -105,13 +108,16 @@ def _endpoints(v: str | Sequence[str]) -> str:
 def session_config(*, mode: str | None = None, listen: str | Sequence[str] | None = None,
                    connect: str | Sequence[str] | None = None, lease_ms: int | None = None,
                    keep_alive: int | None = None, file: str | Path | None = None,
-                   overrides: Iterable[str | tuple[str, str]] = ()) -> zenoh.Config:
+                   overrides: Iterable[str | tuple[str, str]] = (),
+                   security: Iterable[tuple[str, str]] = ()) -> zenoh.Config:
     """The zenoh configuration (layers in the module docstring). ``listen`` / ``connect``: one endpoint
     or a list; None leaves the layer below (the file's, or none). ``overrides``: ``"KEY=VALUE"``
-    strings or ``(KEY, VALUE)`` pairs. Raises ZenohConfigError naming the refused item."""
+    strings or ``(KEY, VALUE)`` pairs. ``security``: ``(path, json)`` pairs from
+    protocol/security.py ``json5_inserts`` (TLS only, mutual, and the access control of a node that
+    others connect to). Raises ZenohConfigError naming the refused item."""
     import zenoh
 
-    if mode is not None and mode not in MODES:
+    if mode is not None and mode not in _ALL_MODES:
         raise ZenohConfigError(f"zenoh mode {mode!r}: use one of {', '.join(MODES)}")
     if file is not None:
         try:
@@ -135,6 +141,8 @@ def session_config(*, mode: str | None = None, listen: str | Sequence[str] | Non
         _insert(conf, "transport/link/tx/lease", json.dumps(int(lease_ms)), "zenoh")
     if keep_alive is not None:
         _insert(conf, "transport/link/tx/keep_alive", json.dumps(int(keep_alive)), "zenoh")
+    for key, value in security:
+        _insert(conf, key, value, "security")
     for off in _ALWAYS_OFF:  # a file that does not say gets zenoh's default (on): off here
         conf.insert_json5(off, "false")
     for item in overrides:

@@ -70,13 +70,16 @@ class Verbs:
 
     ``gains_source``: the gain-set preset/path the daemon started with (defaults for ``controller``
     without full gains). ``operators``: callable returning the number of operator tokens present.
-    ``emit``: callable ``(kind, text, **extra)`` that publishes an event.
+    ``emit``: callable ``(kind, text, **extra)`` that publishes an event. ``security``: the status
+    map's ``security`` entry (target/access.py). :attr:`identity`: who sent the request being handled
+    in this thread (``handle(identity=...)``; None: nobody named, or not backed by a token).
     """
 
     def __init__(self, link: RtLink, rig: RigConfig, rig_id: str, backend: str, gains_source: str,
                  operators: Callable[[], int] = lambda: 1,
                  emit: Callable[..., None] = lambda kind, text, **kw: None,
-                 rt_steps: dict[str, str] | None = None, require_operator: bool = True) -> None:
+                 rt_steps: dict[str, str] | None = None, require_operator: bool = True,
+                 security: dict[str, Any] | None = None) -> None:
         self.link = link
         self.rig = rig
         self.rig_id = rig_id
@@ -90,10 +93,22 @@ class Verbs:
         # trajectory and start run on different threads (target/daemon.py): the cycle's trajectory and
         # _loaded change together, and start checks the one the cycle will run
         self._traj_lock = threading.Lock()
+        self.security = security if security is not None else \
+            {"tls": False, "identity": None, "warning": None}
+        self._caller = threading.local()  # the workers handle requests at once (target/daemon.py)
+
+    @property
+    def identity(self) -> str | None:
+        """The identity that sent the request this thread is handling (None outside :meth:`handle`)."""
+        return getattr(self._caller, "identity", None)
 
     # --- entry point ---------------------------------------------------------------------------
 
-    def handle(self, verb: str, payload: bytes | None) -> tuple[bool, bytes]:
+    def handle(self, verb: str, payload: bytes | None, identity: str | None = None,
+               verified: bool = False) -> tuple[bool, bytes]:
+        """``identity``: who sent it (target/access.py), ``verified``: backed by its certificate's
+        operator token; both go into the ``command`` event."""
+        self._caller.identity = identity
         try:
             if payload is not None and len(payload) > MAX_PAYLOAD:
                 raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
@@ -113,10 +128,13 @@ class Verbs:
             log.exception("command %s failed", verb)
             ok, msg = False, error_reply("internal", f"{type(exc).__name__}: {exc}")
         if verb not in ("status", "config") and not (verb == "gains" and ok and "applied_at_seq" not in msg):
-            extra = {"verb": verb, "ok": ok}
+            extra = {"verb": verb, "ok": ok, "identity": identity, "verified": bool(verified)}
             if not ok:
                 extra["error"] = msg["error"]
-            self.emit("command", f"{verb}: {'ok' if ok else msg['error'] + ': ' + msg['message']}", **extra)
+            by = f" (by {identity})" if identity else ""
+            self.emit("command", f"{verb}{by}: {'ok' if ok else msg['error'] + ': ' + msg['message']}",
+                      **extra)
+        self._caller.identity = None
         return ok, encode(msg)
 
     def _apply(self, cmd: Command) -> dict:
@@ -338,7 +356,7 @@ class Verbs:
             "gains_version": s.get("gains_version", 0), "trajectory": s.get("trajectory"),
             "seq": link.seq(), "loop": self.loop_stats(),
             "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
-            "operators": int(self.operators()), "rt": dict(self.rt_steps),
+            "operators": int(self.operators()), "rt": dict(self.rt_steps), "security": dict(self.security),
         }
 
 

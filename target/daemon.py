@@ -21,6 +21,10 @@ and its token disappears at once; a hung host is dropped when its zenoh lease ex
 protocol/session.py, keep-alive every 250 ms). The last token gone while ARMED or RUNNING trips
 ``operator_lost`` (valve to null) at the next cycle boundary.
 
+Who may reach it (target/access.py): loopback only, unless ``--security DIR --identity NAME``
+(mutual TLS, default-deny access control from DIR/roles.toml) or ``--insecure`` (a warning at start
+and in status). Every ``command`` event names the identity that sent it.
+
 Either death leaves the valve at null: the real-time process trips ``comms_lost`` when this process
 dies or stops serving the mailbox for ``--comms-timeout`` (and exits when it is gone); this process
 reports ``loop_died`` (status, events, exit code 1) when the real-time process exits or stops
@@ -45,12 +49,12 @@ from typing import Any
 from hsa_rig.drivers.config import ConfigError, load_rig
 from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
 from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
-from hsa_rig.protocol import keys
+from hsa_rig.protocol import keys, security
 from hsa_rig.protocol.exitcodes import EPILOG, version
 from hsa_rig.protocol.messages import VERBS, encode_error
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, ZenohConfigError, add_zenoh_argument, config_from_items
 from hsa_rig.protocol.strictjson import dumps
-from hsa_rig.target import blackbox, rt
+from hsa_rig.target import access, blackbox, rt
 from hsa_rig.target.commands import Event, Trip
 from hsa_rig.target.control.registry import controller_names
 from hsa_rig.target.rtlink import EventQueue, RtLink
@@ -77,6 +81,10 @@ CONFIG_KEYS = {
     "rig",
     "rig_config",
     "listen",
+    "connect",
+    "security",
+    "identity",
+    "insecure",
     "backend",
     "controller",
     "gains",
@@ -92,7 +100,7 @@ CONFIG_KEYS = {
 }
 CONFIG_KEYS |= set(backend_option_keys())  # each backend's options: can_interface, can_channel, ...
 CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "blackbox_s": float,
-                "no_operator_check": bool, "zenoh_config": list}
+                "no_operator_check": bool, "zenoh_config": list, "insecure": bool}
 
 
 class StartupError(RuntimeError):
@@ -125,8 +133,15 @@ class Daemon:
             raise StartupError(str(exc)) from None
         if opts.backend not in BACKEND_REGISTRY:
             raise StartupError(f"--backend: {BACKEND_REGISTRY.unknown(opts.backend)}")
+        connect = [opts.connect] if opts.connect else []
+        try:  # who may reach this target (target/access.py): refused here, before anything starts
+            self.access = access.setup([opts.listen], connect, opts.rig, opts.security, opts.identity,
+                                       bool(opts.insecure))
+        except ValueError as exc:  # SecurityError
+            raise StartupError(str(exc)) from None
         try:  # before anything starts: a bad zenoh setting changes nothing
-            self.zenoh_conf = config_from_items(opts.zenoh_config, listen=opts.listen)
+            self.zenoh_conf = config_from_items(opts.zenoh_config, listen=opts.listen,
+                                                connect=connect or None, security=self.access.inserts)
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
         pmax = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "sched_get_priority_max") else 99
@@ -210,7 +225,9 @@ class Daemon:
                     )
                 else:
                     p = query.payload
-                    ok, payload = self.verbs.handle(verb, p.to_bytes() if p is not None else None)
+                    who, verified = self._attribute(query)
+                    ok, payload = self.verbs.handle(verb, p.to_bytes() if p is not None else None,
+                                                    identity=who, verified=verified)
                 if ok:
                     query.reply(query.key_expr, payload)
                 else:
@@ -220,6 +237,15 @@ class Daemon:
             finally:
                 with contextlib.suppress(Exception):
                     query.drop()
+
+    def _attribute(self, query) -> tuple[str | None, bool]:
+        """Who sent ``query`` (target/access.py): its attachment's claim, kept on a secured target
+        only when an operator token of that identity is present."""
+        a = query.attachment
+        claim = security.claim_of(a.to_bytes() if a is not None else None)
+        with self._op_lock:
+            held = [keys.operator_id(self.o.rig, k) or "" for k in self.operators]
+        return self.access.attribute(claim, held)
 
     def run(self) -> int:
         import zenoh
@@ -231,6 +257,8 @@ class Daemon:
         # this process and its threads (zenoh's runtime, workers, publisher) stay off the loop's CPU
         self.rt_steps["comms_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
         self.rt_steps["comms_gil_switch"] = rt.set_switch_interval(GIL_SWITCH_S)
+        if self.access.warning:
+            log.warning("%s", self.access.warning)
         try:
             self.session = session = zenoh.open(self.zenoh_conf)
         except Exception as exc:
@@ -258,7 +286,7 @@ class Daemon:
         self.verbs = Verbs(
             link, self.rig, rig_id, o.backend, self.gains_source, operators=self.operator_count,
             emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,
-            require_operator=not o.no_operator_check,
+            require_operator=not o.no_operator_check, security=self.access.status(),
         )
         self.publisher = Publisher(link.shm, self.events, rig_id, pub_t.put, pub_s.put, pub_e.put,
                                    self.verbs.status, on_fault=self._on_fault,
@@ -282,8 +310,10 @@ class Daemon:
             "info",
             f"target up: rig {self.rig.name}, controller {self.controller.name}, backend {o.backend}",
         )
-        log.info("ready: rig id %s, rig %s, listen %s, backend %s, controller %s, cpu %s, priority %d",
-                 rig_id, self.rig.name, o.listen, o.backend, self.controller.name, self.cpu, o.priority)
+        log.info("ready: rig id %s, rig %s, listen %s, backend %s, controller %s, cpu %s, priority %d, %s",
+                 rig_id, self.rig.name, o.listen, o.backend, self.controller.name, self.cpu, o.priority,
+                 f"secured as {self.access.identity} (mutual TLS, access control from {o.security})"
+                 if self.access.secured else "NOT secured")
         print(f"hsa-target ready rig={rig_id} listen={o.listen} rt_pid={link.proc.pid}", flush=True)
         code = 0
         while not self.stop_event.wait(0.2):
@@ -334,6 +364,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--listen", metavar="ENDPOINT", help=f"zenoh endpoint to listen on (default {DEFAULT_LISTEN})"
     )
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to as well, e.g. a lab router (hsa-router)")
+    p.add_argument("--security", metavar="DIR",
+                   help="secured lab network: the security directory (hsa-host pki); mutual TLS with the "
+                        "--identity certificate, access control (default deny) from DIR/roles.toml")
+    p.add_argument("--identity", metavar="NAME", help="with --security: the rig's certificate (role target)")
+    p.add_argument("--insecure", action="store_true", default=None,
+                   help="listen/connect beyond this machine without --security (a warning at start and in "
+                        "status); refused otherwise (exit 2)")
     add_zenoh_argument(p)
     p.add_argument("--backend", choices=backend_names(), help="I/O backend (default sim)")
     add_backend_arguments(p)  # each backend's own options: --can-interface, --can-channel, ...
@@ -397,6 +436,10 @@ DEFAULTS = {
     "rig": keys.DEFAULT_RIG,
     "rig_config": "bench",
     "listen": DEFAULT_LISTEN,
+    "connect": None,
+    "security": None,
+    "identity": None,
+    "insecure": False,
     "backend": "sim",
     "controller": "astsmc",
     "gains": None,

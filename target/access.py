@@ -1,0 +1,82 @@
+"""Who may reach a target and who sent each command: the target's side of protocol/security.py.
+
+:func:`setup` checks ``--listen`` / ``--connect`` / ``--security`` / ``--identity`` / ``--insecure``
+before anything starts (a refusal is one line, exit 2, target/daemon.py) and returns a
+:class:`TargetAccess`: the zenoh settings (mutual TLS, TLS only, the default-deny access control
+from the directory's roles.toml for this rig), the ``security`` entry of the status map, the
+warning of an unsecured target reachable beyond this machine, and :meth:`TargetAccess.attribute`,
+which names the identity behind a command.
+
+Attribution: zenoh tells a queryable nothing of the querier, so the host names itself in the
+query's attachment (host/client.py). On a secured target the claim is kept only when an operator
+token of that identity is present (the access control lets only that certificate declare it,
+protocol/security.py ``token_key_expr``); otherwise the command is recorded with ``identity`` None.
+Unsecured, the claim is recorded as given, ``verified`` false.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hsa_rig.protocol import security
+from hsa_rig.protocol.security import SecurityError
+
+
+@dataclass(frozen=True)
+class TargetAccess:
+    """A target's security settings (see :func:`setup`)."""
+
+    secured: bool
+    identity: str | None = None  # the target's certificate common name
+    directory: str | None = None
+    warning: str | None = None  # unsecured and reachable beyond this machine (--insecure)
+    inserts: list[tuple[str, str]] = field(default_factory=list)  # session.py's ``security``
+
+    def status(self) -> dict[str, Any]:
+        """The status map's ``security`` entry: ``{"tls", "identity" (CN or None), "warning"}``."""
+        return {"tls": self.secured, "identity": self.identity, "warning": self.warning}
+
+    def attribute(self, claim: str | None, host_ids: Iterable[str]) -> tuple[str | None, bool]:
+        """``(identity, verified)`` of a command whose query named ``claim``, with the operator
+        tokens' host ids present now (module docstring)."""
+        if not self.secured:
+            return claim, False
+        who = security.attribute_command(claim, set(host_ids))
+        return who, who is not None
+
+
+def setup(listen: Sequence[str], connect: Sequence[str], rig: str, directory: str | Path | None = None,
+          identity: str | None = None, insecure: bool = False) -> TargetAccess:
+    """Check the options and build the target's :class:`TargetAccess`. Raises SecurityError (a
+    ValueError) with the one line to print: an endpoint reachable beyond this machine without
+    ``--security`` (unless ``insecure``), a plain endpoint on a secured target, an identity that is
+    not a target's or serves another rig, a directory without its files."""
+    listen, connect = [str(e) for e in listen], [str(e) for e in connect]
+    secured = directory is not None
+    if identity is not None and not secured:
+        raise SecurityError("--identity needs --security DIR (the directory its certificate is in)")
+    if secured and identity is None:
+        raise SecurityError(f"--security {directory}: give --identity NAME, the rig's certificate in it")
+    if secured and insecure:
+        raise SecurityError("--insecure and --security: a secured target is not insecure; give one")
+    try:
+        refusal = security.listen_refusal(listen, secured, insecure)
+        if refusal is None:
+            refusal = security.connect_refusal(connect, secured, insecure)
+    except ValueError as exc:  # an endpoint without PROTOCOL/HOST:PORT
+        raise SecurityError(str(exc)) from None
+    if refusal is not None:
+        raise SecurityError(refusal)
+    if not secured:
+        return TargetAccess(secured=False, warning=security.insecure_warning([*listen, *connect]))
+    security.require_role(directory, identity, ("target",), "hsa-target")
+    serves = security.served_rig(directory, identity)
+    if serves != rig:
+        where = Path(directory) / security.ROLES_FILE
+        raise SecurityError(f"--identity {identity} serves rig {serves!r} ({where}), not --rig {rig}")
+    inserts = security.json5_inserts(directory, identity, rig=rig, acl=True)
+    return TargetAccess(secured=True, identity=identity, directory=str(directory), inserts=inserts)
+
