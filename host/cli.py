@@ -29,7 +29,7 @@ from hsa_rig.host.client import (
     resolve_gains,
 )
 from hsa_rig.host.cliutil import CliError, print_json
-from hsa_rig.protocol.exitcodes import (  # one table for the three programs
+from hsa_rig.protocol.exitcodes import (  # one table for every program
     EPILOG,
     EXIT_BAD_INPUT,
     EXIT_FAILED,
@@ -201,6 +201,10 @@ def _simple(verb: str) -> Callable:
             # a viewer holds no operator token and may not send it: the rig's silence says so
             if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False) and c.role != "viewer":
                 st = c.status()
+                end = time.monotonic() + 1.0  # this session's own token may reach the target after the
+                while int(st.get("operators", 0)) == 1 and time.monotonic() < end:  # status query
+                    time.sleep(0.05)
+                    st = c.status()
                 # only where the target would accept it; otherwise its own refusal (bad_state) says why
                 if st.get("state") == _NEEDS_OPERATOR[verb] and int(st.get("operators", 0)) <= 1:
                     raise CliError(

@@ -1,5 +1,6 @@
-"""One exit-status table for the three programs (``hsa-host``, ``hsa-target``, ``hsa-rig-emulator``),
-printed at the end of every ``--help``; and the installed version for ``--version``. No I/O."""
+"""One exit-status table for the programs (``hsa-host``, ``hsa-target``, ``hsa-router``,
+``hsa-rig-emulator``), printed at the end of every ``--help``; and the installed version for
+``--version``. No I/O."""
 
 from __future__ import annotations
 

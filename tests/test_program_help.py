@@ -1,4 +1,4 @@
-"""The three programs share one exit-status table (protocol/exitcodes.py) at the end of every
+"""The four programs share one exit-status table (protocol/exitcodes.py) at the end of every
 ``--help`` and answer ``--version`` with the installed version."""
 
 from __future__ import annotations
@@ -6,10 +6,12 @@ from __future__ import annotations
 import pytest
 from hsa_rig.drivers.can.emulator import _build_parser as emulator_parser
 from hsa_rig.host.cli import build_parser as host_parser
+from hsa_rig.host.router import _parser as router_parser
 from hsa_rig.protocol.exitcodes import EXIT_CODES, version
 from hsa_rig.target.daemon import _parser as target_parser
 
-PARSERS = {"hsa-host": host_parser, "hsa-target": target_parser, "hsa-rig-emulator": emulator_parser}
+PARSERS = {"hsa-host": host_parser, "hsa-target": target_parser, "hsa-router": router_parser,
+           "hsa-rig-emulator": emulator_parser}
 
 
 @pytest.mark.parametrize("prog", list(PARSERS))

@@ -49,7 +49,7 @@ def host(target, *args, timeout: float = 60.0, check: int | None = 0) -> subproc
 
 # every command and one option its help must show (the offline ones too: their fallback when
 # host.offline fails to import has no options, so it fails here)
-HELP_SHOWS = {"pki": "init",
+HELP_SHOWS = {"pki": "init", "rigs": "--json",
               "status": "--json", "config": "--json", "gains": "--controller", "controller": "--gains",
               "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
               "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",

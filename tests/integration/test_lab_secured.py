@@ -1,0 +1,179 @@
+"""A secured rig end to end (issue 10): certificates from ``hsa-host pki``, a real ``hsa-target``
+with ``--security`` listening on ``tls/127.0.0.1``, hosts as separate processes. The operator runs
+an experiment (its recording and every command event name it); the viewer gets status and telemetry
+and its ``arm`` gets the no-reply line and exit 3 within its timeout; a plain host gets no link;
+a claim no token backs is not recorded as that identity. Refusals at start: an unsecured target
+reachable beyond this machine exits 2 in one line, unless ``--insecure`` (then a warning at start
+and in status); those run in a private network namespace (``unshare -n``), whose only interface is
+its own loopback, so nothing listens on this machine's network.
+
+Never skipped: a security property that is not checked does not hold.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hsa_rig.host import pki
+from hsa_rig.host.client import RigClient
+from hsa_rig.host.launch import TargetProcess, free_port
+from hsa_rig.host.record import read_recording
+from hsa_rig.protocol import keys, security
+from hsa_rig.protocol.messages import make_request
+from rigfiles import tolerant_rig  # tests/rigfiles.py
+
+pytestmark = pytest.mark.integration
+
+BIN = Path(sys.executable).parent
+RIG = "secrig"
+TIMEOUT = 2.0  # s: the hosts' --timeout
+PY_START_S = 3.0  # s: an hsa-host process's own start and session setup on a loaded 2-core VM
+NETNS = ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh"]  # then the command
+
+
+@pytest.fixture(scope="module")
+def sec(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("lab") / "sec"
+    pki.init_ca(d)
+    pki.issue(d, RIG, "target")
+    pki.issue(d, "alice", "operator")
+    pki.issue(d, "bob", "operator")
+    pki.issue(d, "vic", "viewer")
+    return d
+
+
+@pytest.fixture(scope="module")
+def target(sec, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("target")
+    tp = TargetProcess(["--security", str(sec), "--identity", RIG, "--rig-config", str(tolerant_rig(tmp)),
+                        "--gains", "bench"], rig=RIG, log_path=tmp / "target.log", proto="tls")
+    with tp:
+        yield tp
+        assert tp.stop() == 0, tp.log()
+
+
+def host(target, sec, identity: str | None, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    who = ["--security", str(sec), "--identity", identity] if identity else []
+    cmd = [str(BIN / "hsa-host"), *who, "--connect", target.endpoint, "--rig", target.rig,
+           "--timeout", f"{TIMEOUT:g}", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+def test_target_is_secured(target) -> None:
+    assert target.endpoint.startswith("tls/127.0.0.1:")
+    assert f"secured as {RIG}" in target.log()
+
+
+def test_viewer_watches_but_its_arm_gets_no_reply(target, sec, tmp_path) -> None:
+    r = host(target, sec, "vic", "status", "--json")
+    assert r.returncode == 0, r.stderr
+    st = json.loads(r.stdout)
+    assert st["state"] == "IDLE" and st["security"] == {"tls": True, "identity": RIG, "warning": None}
+    rec = host(target, sec, "vic", "record", str(tmp_path / "vic.mcap"), "--duration", "0.3", "--json")
+    assert rec.returncode == 0, rec.stderr
+    assert json.loads(rec.stdout)["samples"] >= 250  # telemetry reaches a viewer
+    t0 = time.monotonic()
+    r = host(target, sec, "vic", "arm")
+    took = time.monotonic() - t0
+    assert r.returncode == 3, (r.returncode, r.stderr)
+    assert r.stderr.count("\n") == 1 and security.no_reply_message("vic") in r.stderr, r.stderr
+    assert took < TIMEOUT + PY_START_S  # within its timeout, no hang
+    st = json.loads(host(target, sec, "vic", "status", "--json").stdout)
+    assert st["state"] == "IDLE" and st["operators"] == 0  # nothing moved, no viewer token counted
+
+
+def test_host_without_certificate_gets_no_link(target, sec) -> None:
+    r = host(target, sec, None, "status")
+    assert r.returncode == 3 and "cannot connect" in r.stderr, r.stderr
+    plain = target.endpoint.replace("tls/", "tcp/")
+    r = subprocess.run([str(BIN / "hsa-host"), "--connect", plain, "--rig", RIG, "--timeout", "1", "status"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 3, r.stderr
+
+
+def test_operator_runs_and_is_named(target, sec, tmp_path) -> None:
+    out = tmp_path / "alice.mcap"
+    r = host(target, sec, "alice", "run", "--controller", "astsmc", "--trajectory", "step-10mm",
+             "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["end"] == "state"
+    rec = read_recording(out)
+    assert rec.run["recorded_by"] == "alice" and rec.run["secured"] is True
+    commands = [e for e in rec.events if e["kind"] == "command"]
+    assert {e["verb"] for e in commands} >= {"arm", "start"}  # the disarm comes after the file
+    for e in commands:
+        assert e["identity"] == "alice" and e["verified"] is True, e
+        assert "(by alice)" in e["text"]
+    seq = rec.data["seq"]
+    assert rec.lost == 0 and (seq[1:] - seq[:-1] == 1).all()
+
+
+def test_a_claim_no_token_backs_is_not_kept(target, sec) -> None:
+    """bob (an operator) names alice in his query's attachment while alice holds no token: the
+    target records the command with no identity; bob's own claim is kept."""
+    with RigClient(target.endpoint, rig=RIG, security=sec, identity="bob", timeout=TIMEOUT) as c:
+        assert c.identity == "bob" and c.role == "operator" and c.host_id.startswith("bob_")
+        got: queue.Queue = queue.Queue()
+        with c.subscribe_events(lambda e: got.put(e) if e["kind"] == "command" else None):
+            time.sleep(0.3)  # the subscription reaches the target
+            for claim in (b"alice", b"bob"):
+                replies = c.session.get(keys.cmd(RIG, "reset"), payload=make_request("reset"),
+                                        attachment=claim, timeout=TIMEOUT)
+                assert [r for r in replies if r.err is not None]  # IDLE: reset refused, but answered
+            events = [got.get(timeout=TIMEOUT), got.get(timeout=TIMEOUT)]
+    assert [(e["verb"], e["identity"], e["verified"]) for e in events] == \
+        [("reset", None, False), ("reset", "bob", True)]
+
+
+# --- refusals at start ---------------------------------------------------------------------------
+
+
+def _netns_run(argv: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([*NETNS, *argv], capture_output=True, text=True, timeout=timeout)
+
+
+def test_refusals_at_start_are_one_line_exit_2(sec, tmp_path) -> None:
+    tgt, rtr, p = str(BIN / "hsa-target"), str(BIN / "hsa-router"), free_port()
+    cases = {
+        "wide": ([tgt, "--listen", f"tcp/0.0.0.0:{p}"], "--security DIR"),
+        "wide-router": ([rtr, "--listen", f"tcp/0.0.0.0:{p}"], "--insecure"),
+        "wide-connect": ([tgt, "--listen", f"tcp/127.0.0.1:{p}", "--connect", "tcp/10.1.2.3:7447"],
+                         "--connect tcp/10.1.2.3:7447"),
+        "plain-secured": ([tgt, "--security", str(sec), "--identity", RIG, "--rig", RIG, "--listen",
+                           f"tcp/127.0.0.1:{p}"], "tls/HOST:PORT"),
+        "not-a-target": ([tgt, "--security", str(sec), "--identity", "alice", "--rig", RIG, "--listen",
+                          f"tls/127.0.0.1:{p}"], "needs a target identity"),
+        "other-rig": ([tgt, "--security", str(sec), "--identity", RIG, "--rig", "rig9", "--listen",
+                       f"tls/127.0.0.1:{p}"], "not --rig rig9"),
+        "viewer-host": ([str(BIN / "hsa-host"), "--security", str(sec), "--identity", "vic", "--connect",
+                         f"tcp/127.0.0.1:{p}", "status"], "tls/HOST:PORT"),
+    }
+    procs = {k: subprocess.Popen([*NETNS, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, (argv, _) in cases.items()}
+    for k, proc in procs.items():
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2, f"{k}: exit {proc.returncode}\n{err}"
+        assert err.count("\n") == 1 and cases[k][1] in err, f"{k}: {err!r}"
+
+
+def test_insecure_warns_at_start_and_in_status(tmp_path) -> None:
+    """--insecure on tcp/0.0.0.0 inside a private network namespace: a WARNING at start, the
+    warning in status (asked from inside the same namespace)."""
+    p = free_port()
+    tp = TargetProcess(["--listen", f"tcp/0.0.0.0:{p}", "--insecure"], rig="wide", port=p,
+                       log_path=tmp_path / "target.log", prefix=NETNS)
+    with tp:
+        assert "WARNING" in tp.log() and f"INSECURE: tcp/0.0.0.0:{p}" in tp.log()
+        r = subprocess.run(["nsenter", f"--net=/proc/{tp.proc.pid}/ns/net", str(BIN / "hsa-host"),
+                            "--connect", f"tcp/127.0.0.1:{p}", "--rig", "wide", "status", "--json"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        st = json.loads(r.stdout)["security"]
+        assert st["tls"] is False and f"tcp/0.0.0.0:{p}" in st["warning"]
+        assert tp.stop() == 0
