@@ -317,8 +317,8 @@ class RigClient:
         if reply is None:
             waited = time.monotonic() - t0
             if self.secured:
-                raise NoReply(f"{verb}: {security_mod.no_reply_message(self.identity)} ({self.where()}, "
-                              f"{to:g} s)")
+                raise NoReply(f"{verb}: {security_mod.no_reply_message(self.identity)} ({self.where()}; "
+                              f"waited {waited:.2f} s of {to:g})")
             raise RigUnreachable(f"{verb}: no reply from {self.where()} within {to:g} s "
                                  f"(waited {waited:.2f} s; is hsa-target running with --rig {self.rig}?)")
         try:
