@@ -260,7 +260,8 @@ def cmd_foxglove(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:  # refused before connecting (Bridge checks it too)
         raise ValueError(f"--port {args.port}: use 0..65535 (0: any free port)")
     with RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
-                   operator=False) as c:
+                   operator=False, zenoh_config=args.zenoh_config or (), security=args.security,
+                   identity=args.identity) as c:
         summary = run(c, host=args.host, port=args.port, duration=args.duration)
     print(f"foxglove: stopped; {summary}", flush=True)
     return 0

@@ -98,7 +98,7 @@ def status_schema() -> dict:
             "controller": {"type": "string"}, "gains": {"type": "object"},
             "gains_version": {"type": "integer"}, "trajectory": {"type": "object"},
             "seq": {"type": "integer"}, "loop": {"type": "object"}, "hal": {"type": "object"},
-            "operators": {"type": "integer"}, "rt": {"type": "object"},
+            "operators": {"type": "integer"}, "rt": {"type": "object"}, "security": {"type": "object"},
         },
     }
 

@@ -9,6 +9,7 @@ at all, so "denied" is asserted as no reply within 1 s beside a positive control
 from __future__ import annotations
 
 import json
+import re
 import stat
 import time
 from pathlib import Path
@@ -405,3 +406,57 @@ def test_identity_errors_name_the_problem(lab: Path) -> None:
     with pytest.raises(security.SecurityError, match="no roles file"):
         security.load_roles(lab.parent)
     assert security.no_reply_message("vic") == "no reply: not permitted for vic, or the rig is unreachable"
+
+
+# --- the target's side (target/access.py) and the session builder -------------------------------
+
+
+def test_target_access_setup_refusals_and_attribution(lab: Path) -> None:
+    from hsa_rig.target import access
+
+    a = access.setup(["tls/127.0.0.1:7447"], [], RIG, lab, "rig1")
+    assert a.secured and a.identity == "rig1"
+    assert a.status() == {"tls": True, "identity": "rig1", "warning": None}
+    acl = security.access_control(security.load_roles(lab), RIG)
+    assert dict(a.inserts)["access_control"] == json.dumps(acl)
+    held = [security.operator_host_id("alice", "pc-1"), "pc-2-cd"]
+    assert a.attribute("alice", held) == ("alice", True)
+    assert a.attribute("mallory", held) == (None, False) and a.attribute(None, held) == (None, False)
+    plain = access.setup(["tcp/127.0.0.1:7447"], [], RIG)
+    assert plain.inserts == [] and plain.attribute("anyone", []) == ("anyone", False)
+    wide = access.setup(["tcp/0.0.0.0:7447"], [], RIG, insecure=True)
+    assert "INSECURE" in wide.status()["warning"]
+    for kw, says in (
+        ({"listen": ["tcp/0.0.0.0:7447"]}, "--security DIR"),
+        ({"connect": ["tcp/10.0.0.2:7447"]}, "--connect tcp/10.0.0.2:7447"),
+        ({"directory": lab, "identity": "rig1", "connect": ["tcp/127.0.0.1:1"]}, "tls/HOST:PORT"),
+        ({"directory": lab, "identity": "alice"}, "needs a target identity"),
+        ({"directory": lab, "identity": "rig1", "rig": "rig2"}, "not --rig rig2"),
+        ({"directory": lab}, "give --identity"),
+        ({"identity": "rig1"}, "--identity needs --security"),
+        ({"directory": lab, "identity": "rig1", "insecure": True}, "give one"),
+        ({"listen": ["nonsense"]}, "PROTOCOL/HOST:PORT"),
+    ):
+        args = {"listen": ["tls/127.0.0.1:7447"] if "directory" in kw else ["tcp/127.0.0.1:7447"],
+                "connect": [], "rig": RIG, **kw}
+        with pytest.raises(security.SecurityError, match=re.escape(says)):
+            access.setup(args.pop("listen"), args.pop("connect"), args.pop("rig"), **args)
+
+
+def test_session_builder_takes_the_security_settings(lab: Path) -> None:
+    from hsa_rig.protocol.session import session_config
+
+    c = session_config(listen="tls/127.0.0.1:1", security=security.json5_inserts(lab, "rig1", rig=RIG))
+    assert json.loads(c.get_json("transport/link/protocols")) == ["tls"]
+    assert json.loads(c.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(c.get_json("access_control/default_permission")) == "deny"
+    assert json.loads(c.get_json("transport/link/tx/lease")) == 1000  # the rest of transport kept
+    assert json.loads(c.get_json("scouting/gossip/enabled")) is False
+    r = session_config(mode="router", listen="tcp/127.0.0.1:1")
+    assert json.loads(r.get_json("mode")) == "router"
+
+
+def test_claim_of_attachment() -> None:
+    assert security.claim_of(None) is None and security.claim_of(b"") is None
+    assert security.claim_of(b"alice") == "alice"
+    assert security.claim_of(b"x\n\x00y" + b"z" * 300) == "xy" + "z" * 62
