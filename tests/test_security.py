@@ -460,3 +460,27 @@ def test_claim_of_attachment() -> None:
     assert security.claim_of(None) is None and security.claim_of(b"") is None
     assert security.claim_of(b"alice") == "alice"
     assert security.claim_of(b"x\n\x00y" + b"z" * 300) == "xy" + "z" * 62
+
+
+def test_a_query_nobody_answers_is_no_reply_not_a_bad_payload() -> None:
+    """zenoh ends a query whose queryable does not answer in time with an error reply whose payload
+    is ``Timeout``: the client says no reply (RigUnreachable, exit 3), not a refusal."""
+    from hsa_rig.host.client import RigClient, RigUnreachable
+    from hsa_rig.protocol.session import session_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    silent = zenoh.open(session_config(listen=ep))
+    held: list = []  # queries kept unanswered (a dropped one would be finalised at once)
+    q = silent.declare_queryable(f"hsa/{RIG}/cmd/*", held.append)
+    try:
+        with RigClient(ep, rig=RIG, timeout=0.5, operator=False) as c:
+            replies = list(c.session.get(f"hsa/{RIG}/cmd/status", timeout=0.5))
+            assert [r.err.payload.to_bytes() for r in replies if r.err is not None] == [b"Timeout"]
+            t0 = time.monotonic()
+            with pytest.raises(RigUnreachable, match="no reply") as exc:
+                c.status()
+            assert "Timeout" not in str(exc.value) and time.monotonic() - t0 < 0.5 + DENIED_WAIT
+    finally:
+        held.clear()
+        q.undeclare()
+        silent.close()
