@@ -109,6 +109,11 @@ def _fmt_status(st: dict) -> str:
         f"loop {lp.get('rate_hz')} Hz, {lp.get('cycles')} cycles, overruns {lp.get('overruns')}, "
         f"missed {lp.get('missed')}; lateness us p50/p99/p99.9/max {pc(lat)}; TET us {pc(tet)}",
     ]
+    sec = st.get("security") or {}
+    if sec.get("warning"):
+        lines.append(f"WARNING {sec['warning']}")
+    elif sec.get("tls"):
+        lines.append(f"secured: mutual TLS as {sec.get('identity')}, access control default deny")
     rt = st.get("rt") or {}
     if rt:
         lines.append("rt setup: " + ", ".join(f"{k} {v}" for k, v in rt.items()))

@@ -85,18 +85,25 @@ def _control_text(c: Any) -> str:
     return str(c)
 
 
+def _link_text(sec: Any) -> str:
+    """``tls``, ``INSECURE`` (reachable beyond its machine without TLS: --insecure) or ``tcp``."""
+    if not isinstance(sec, dict):
+        return "-"
+    return "tls" if sec.get("tls") else "INSECURE" if sec.get("warning") else "tcp"
+
+
 def format_rows(rows: list[dict[str, Any]]) -> str:
     """The listing as a table for a person, one line per rig."""
-    head = ("RIG", "STATE", "CONTROLLER", "FAULT", "OPERATORS", "CONTROL")
+    head = ("RIG", "STATE", "CONTROLLER", "FAULT", "OPERATORS", "CONTROL", "LINK")
     lines = [head]
     notes = []
     for r in rows:
         if r["error"]:
-            lines.append((r["rig"], "?", "?", "?", "?", "?"))
+            lines.append((r["rig"], "?", "?", "?", "?", "?", "?"))
             notes.append(f"{r['rig']}: {r['error']}")
             continue
         lines.append((r["rig"], str(r["state"]), str(r["controller"]), r["fault"] or "-",
-                      str(r["operators"]), _control_text(r.get("control"))))
+                      str(r["operators"]), _control_text(r.get("control")), _link_text(r.get("security"))))
     width = [max(len(x[i]) for x in lines) for i in range(len(head))]
     out = ["  ".join(c.ljust(w) for c, w in zip(line, width, strict=True)).rstrip() for line in lines]
     return "\n".join(out + notes)

@@ -97,6 +97,9 @@ def test_rigs_lists_all_three_then_notices_one_stop(lab) -> None:
         assert row["operators"] == 0 and row["error"] is None  # `rigs` holds no operator token
     human = host(router, "rigs")
     assert human.returncode == 0 and all(f"lab{i}" in human.stdout for i in range(3))
+    assert human.stdout.splitlines()[0].split() == ["RIG", "STATE", "CONTROLLER", "FAULT", "OPERATORS",
+                                                    "CONTROL", "LINK"]
+    assert human.stdout.splitlines()[1].split() == ["lab0", "IDLE", "astsmc", "-", "0", "-", "tcp"]
 
     with RigClient(router.endpoint, operator=False, timeout=3.0) as c:
         assert c.mode == "client"  # found the router: relays for clients, not between peers

@@ -75,6 +75,7 @@ def test_viewer_watches_but_its_arm_gets_no_reply(target, sec, tmp_path) -> None
     assert r.returncode == 0, r.stderr
     st = json.loads(r.stdout)
     assert st["state"] == "IDLE" and st["security"] == {"tls": True, "identity": RIG, "warning": None}
+    assert f"secured: mutual TLS as {RIG}" in host(target, sec, "vic", "status").stdout
     rec = host(target, sec, "vic", "record", str(tmp_path / "vic.mcap"), "--duration", "0.3", "--json")
     assert rec.returncode == 0, rec.stderr
     assert json.loads(rec.stdout)["samples"] >= 250  # telemetry reaches a viewer
@@ -176,4 +177,8 @@ def test_insecure_warns_at_start_and_in_status(tmp_path) -> None:
         assert r.returncode == 0, r.stderr
         st = json.loads(r.stdout)["security"]
         assert st["tls"] is False and f"tcp/0.0.0.0:{p}" in st["warning"]
+        r = subprocess.run(["nsenter", f"--net=/proc/{tp.proc.pid}/ns/net", str(BIN / "hsa-host"),
+                            "--connect", f"tcp/127.0.0.1:{p}", "--rig", "wide", "status"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and f"WARNING INSECURE: tcp/0.0.0.0:{p}" in r.stdout, r.stdout
         assert tp.stop() == 0
