@@ -283,7 +283,7 @@ class RigClient:
             payload = make_request(verb, **args)
         except ProtocolError as exc:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
-        if verb in _NEEDS_TOKEN:
+        if verb in _NEEDS_TOKEN and self._token is not None:  # no token of its own to wait for
             self._await_own_token()
         return self._query(verb, payload, timeout)
 
