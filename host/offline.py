@@ -28,7 +28,7 @@ from hsa_rig.target.control.feasibility import check as feasibility_check
 from hsa_rig.target.control.trajectory import load_trajectory
 
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
-TABLE2_CONTROLLERS = ("pid", "smc", "astsmc")
+TABLE2_CONTROLLERS = ("pid", "smc", "astsmc", "pid_ff")  # pid_ff: not in the paper (issue 11 point 5)
 TABLE2_SEED = 1  # tuning uses seeds 100..102: the evaluation sees other disturbances than training did
 MAX_JOBS = 2  # worker processes for --seeds (the machine is shared: at most two)
 REST_KEYS = ("rest_u_rms", "rest_y_pp")  # the worst hold of a run (with --rest)
@@ -200,6 +200,12 @@ def _ranking(rows: list[dict], ref: str, seeds: list[int]) -> str:
         n_as = sum(per[0][s] < per[1][s] for s in seeds)
         parts.append(f"{label}: ASTSMC < SMC < PID on medians {'holds' if med else 'does not hold'}, "
                      f"on {n}/{len(seeds)} seeds (ASTSMC < SMC on {n_as}/{len(seeds)})")
+        if "pid_ff" in by:  # the practitioner's baseline beside the paper's ranking
+            ff = {p["seed"]: p[k] for p in by["pid_ff"]["per_seed"]}
+            n_ff = sum(per[0][s] < ff[s] for s in seeds)
+            parts.append(f"{label}: ASTSMC {'<' if by['astsmc'][k] < by['pid_ff'][k] else '>='} PID-FF on "
+                         f"medians ({by['astsmc'][k] * 1e3:.3f} vs {by['pid_ff'][k] * 1e3:.3f} mm), "
+                         f"ASTSMC < PID-FF on {n_ff}/{len(seeds)} seeds")
     return f"{ref}: " + "; ".join(parts)
 
 
@@ -254,8 +260,12 @@ def _reduction_line(rows: list[dict], ref: str, what: str = "Me") -> str:
     red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
     pp = PAPER_TABLE2[ref]
     pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
-    return (f"{ref}: {what} reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
+    line = (f"{ref}: {what} reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
             f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+    if "pid_ff" in by:
+        ff = 100 * (1 - by["astsmc"]["max_abs_error"] / by["pid_ff"]["max_abs_error"])
+        line += f"; vs PID-FF: ASTSMC {ff:.1f} %"
+    return line
 
 
 def _table2_seeds(args, rig) -> int:

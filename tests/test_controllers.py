@@ -14,6 +14,7 @@ from hsa_rig.target.control.astsmc import ASTSMC
 from hsa_rig.target.control.base import SIGNALS, GainError, Measurement, Reference
 from hsa_rig.target.control.model import NominalModel
 from hsa_rig.target.control.pid import PID
+from hsa_rig.target.control.pidff import PIDFF
 from hsa_rig.target.control.smc import SMC
 from hsa_rig.target.control.trajectory import Sine, fade_in
 
@@ -29,6 +30,7 @@ SMC_G = dict(k1=1.6e5, k2=800.0, k3=3.0e5, phi=100.0, w0=3000.0, eso_matched=1, 
 AST_G = dict(k1=1.6e5, k2=800.0, alpha0=2000.0, alpha_min=10.0, alpha_max=1e5, gamma1=2.0, omega1=1000.0,
              epsilon=5.0, mu=2.0, eta=10.0, phi=2.0, w0=3000.0, eso_matched=1, half_step=1)
 PID_G = dict(kp=250.0, ki=200.0, kd=0.1, tf=0.002)
+PIDFF_G = dict(PID_G, kv=0.7, ka=1e-3, ff_pc=0.0)
 
 
 def meas(y: float = 0.0, p_L: float = 0.0, p_s: float = PS, t: float = 0.0) -> Measurement:
@@ -114,6 +116,64 @@ def test_pid_kp_change_is_bumpless() -> None:
     u1 = c.step(meas(), r)
     assert u1 == pytest.approx(u0, rel=1e-12)
     assert c.gains["kp"] == 300.0
+
+
+# --- PID with feedforward ------------------------------------------------------------------------
+
+
+def test_pid_ff_model_kv_is_eq3_flow_for_a_v_d() -> None:
+    kv = PIDFF.model_kv(MODEL)
+    assert kv == pytest.approx(P.piston_area / (P.flow_gain * math.sqrt(PS)), rel=1e-12)
+    assert kv == pytest.approx(0.712, abs=1e-3)  # the bench value in the pidff docstring
+    # Eq. 3 at the nominal drop: the voltage kv v passes the flow A v
+    assert P.flow_gain * (kv * 2.0) * math.sqrt(PS) == pytest.approx(P.piston_area * 2.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("pc", [0.0, 1.0])
+def test_pid_ff_is_the_pid_plus_kv_v_plus_ka_a(pc: float) -> None:
+    pid, ff = PID(MODEL, PID_G, DT, UMAX), PIDFF(MODEL, dict(PIDFF_G, ff_pc=pc), DT, UMAX)
+    pid.reset(meas())
+    ff.reset(meas())
+    p_L = 6e6
+    for k in range(30):
+        m = meas(y=1e-4 * k, p_L=p_L)
+        r = Reference(2e-4 * k, 0.5 + 0.01 * k, 30.0 - k, 0.0)
+        up, uf = pid.step(m, r), ff.step(m, r)
+        g = math.sqrt(PS / (PS - p_L)) if pc else 1.0  # v_d > 0: the drop p_s - p_L of Eq. 3
+        assert uf == pytest.approx(up + (0.7 * r.v + 1e-3 * r.a) * g, rel=1e-12)
+        pid.applied(up)
+        ff.applied(uf)
+    # at rest (v_d = a_d = 0) it is the PID
+    assert ff.step(meas(), Reference(0.0, 0.0, 0.0, 0.0)) == pytest.approx(
+        pid.step(meas(), Reference(0.0, 0.0, 0.0, 0.0)), rel=1e-12)
+
+
+def test_pid_ff_pressure_factor_is_bounded_and_ff_pc_is_a_flag() -> None:
+    c = PIDFF(MODEL, dict(PIDFF_G, ff_pc=1.0, ka=0.0), DT, UMAX)
+    c.reset(meas())
+    u = c.step(meas(p_L=PS), Reference(0.0, 1.0, 0.0, 0.0))  # no drop left: the factor stops at 2
+    assert u == pytest.approx(2.0 * 0.7, rel=1e-12)
+    with pytest.raises(GainError, match="'ff_pc' must be 0 or 1"):
+        c.set_gains({"ff_pc": 0.5})
+    with pytest.raises(ValueError, match="nominal model"):
+        PIDFF(None, PIDFF_G, DT, UMAX)
+
+
+def test_pid_ff_feedforward_change_is_bumpless() -> None:
+    c = PIDFF(MODEL, PIDFF_G, DT, UMAX)
+    c.reset(meas())
+    r = Reference(0.01, 0.4, 20.0, 0.0)
+    u0 = c.step(meas(p_L=3e6), r)
+    c.applied(u0)
+    c.set_gains({"kv": 1.3, "ka": 2e-3, "ff_pc": 1.0, "kp": 200.0})
+    u1 = c.step(meas(p_L=3e6), r)
+    assert u1 == pytest.approx(u0 + PID_G["ki"] * 0.01 * DT, rel=1e-9)
+
+
+def test_pid_ff_beats_pid_on_paper_sine_on_nominal_plant() -> None:
+    pid = _late(closed_loop(PID(MODEL, PID_G, DT, UMAX), PAPER_SINE, 1.5))
+    ff = _late(closed_loop(PIDFF(MODEL, dict(PIDFF_G, kv=PIDFF.model_kv(MODEL)), DT, UMAX), PAPER_SINE, 1.5))
+    assert np.max(np.abs(ff[:, 1])) < 0.5 * np.max(np.abs(pid[:, 1]))
 
 
 # --- SMC / ASTSMC algebra ------------------------------------------------------------------------
@@ -304,7 +364,7 @@ def _state(c) -> dict:
     return out
 
 
-@pytest.mark.parametrize("cls,g", [(PID, PID_G), (SMC, SMC_G), (ASTSMC, AST_G)])
+@pytest.mark.parametrize("cls,g", [(PID, PID_G), (PIDFF, PIDFF_G), (SMC, SMC_G), (ASTSMC, AST_G)])
 def test_bad_set_gains_changes_nothing(cls, g) -> None:
     c = cls(MODEL, g, DT, UMAX)
     c.reset(meas())
@@ -357,7 +417,7 @@ def test_signals_follow_base_order() -> None:
             y = 0.001 + 0.002 * math.sin(2 * math.pi * 5.0 * k * DT)
             c.applied(c.step(meas(y, p_L=1e6 * y / 0.003, t=k * DT), Reference(0.003, 0.01, 0.2, 5.0)))
         sig = dict(zip(SIGNALS, c.signals(), strict=True))
-        if name == "pid":
+        if name in ("pid", "pid_ff"):
             assert all(math.isnan(x) for x in sig.values())
             continue
         assert [sig[f"x{i}_hat"] for i in (1, 2, 3, 4)] == list(c.eso.x_hat), name
@@ -379,7 +439,7 @@ def test_signal_values_are_the_declared_ones() -> None:
         for k in range(5):
             c.applied(c.step(meas(1e-5 * k), Reference(0.001, 0.01 * k, 0.0, 0.0)))
         values = dict(zip(c.signal_names(), c.signal_values(), strict=True))
-        if name == "pid":
+        if name in ("pid", "pid_ff"):
             assert values == {}
         else:
             e = c.eso
@@ -399,7 +459,7 @@ def test_make_controller() -> None:
     assert isinstance(c, ASTSMC) and c.dt == RIG.dt and c.u_max == RIG.valve.u_max
     assert make_controller("pid", RIG, PID_G, dt=5e-4).dt == 5e-4
     assert isinstance(make_controller("smc", RIG), SMC)  # gains named like the rig: bench.toml
-    with pytest.raises(UnknownControllerError, match=r"'lqr' \(controllers: astsmc, pid, smc\)"):
+    with pytest.raises(UnknownControllerError, match=r"'lqr' \(controllers: astsmc, pid, pid_ff, smc\)"):
         make_controller("lqr", RIG, PID_G)
     with pytest.raises(ConfigError, match="no gain set named like rig 'elsewhere'"):
         make_controller("pid", dataclasses.replace(RIG, name="elsewhere"))

@@ -11,6 +11,7 @@ from hsa_rig.target.control.base import GainError
 
 PAPER_PRINTED = {
     "pid": {"kp": 120.0, "ki": 10.0, "kd": 0.1},
+    "pid_ff": {"kp": 120.0, "ki": 10.0, "kd": 0.1},  # not in the paper: its PID plus feedforward
     "smc": {"k1": 4e3, "k2": 2e3, "k3": 2e2},
     "astsmc": {"k1": 2e3, "k2": 6e2, "alpha0": 2e2, "gamma1": 2.0, "omega1": 6.0, "epsilon": 5.0, "mu": 2.0},
 }

@@ -202,7 +202,7 @@ def test_plugin_backend_and_controller_in_an_experiment_and_a_target_cycle(plugi
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = json.loads(_run([str(py), "script.py", str(rig_file)], work, env=env))
     assert out["backends"] == ["can", "sim", "loopback"]  # the core's first, then the plug-in's
-    assert out["controllers"] == ["astsmc", "pid", "smc", "pd"]
+    assert out["controllers"] == ["astsmc", "pid", "pid_ff", "smc", "pd"]
     assert out["providers"] == ["hsa-rig-loopback", "hsa-rig-loopback"]
     assert out["plant"] == [0.005, 0.01]  # gain from its [loopback] section, tau from --loopback-tau
 

@@ -98,6 +98,10 @@ def test_load_pid_controller() -> None:
     _check_controller_loads("pid", "hsa_rig.target.control.pid", "PID")
 
 
+def test_load_pid_ff_controller() -> None:
+    _check_controller_loads("pid_ff", "hsa_rig.target.control.pidff", "PIDFF")
+
+
 def test_load_smc_controller() -> None:
     _check_controller_loads("smc", "hsa_rig.target.control.smc", "SMC")
 
@@ -111,14 +115,14 @@ def test_load_astsmc_controller() -> None:
 
 def test_names_core_first_sorted() -> None:
     assert backend_names() == ("can", "sim")
-    assert controller_names() == ("astsmc", "pid", "smc") == tuple(CONTROLLERS)
+    assert controller_names() == ("astsmc", "pid", "pid_ff", "smc") == tuple(CONTROLLERS)
 
 
 def test_unknown_names_list_the_known_ones() -> None:
     with pytest.raises(UnknownNameError, match=r"unknown backend 'ethercat' \(backends: can, sim\)"):
         make_backend("ethercat", RIG, {}, 0)
     with pytest.raises(UnknownControllerError,
-                       match=r"unknown controller 'lqr' \(controllers: astsmc, pid, smc\)"):
+                       match=r"unknown controller 'lqr' \(controllers: astsmc, pid, pid_ff, smc\)"):
         controller_class("lqr")
     assert issubclass(UnknownControllerError, ConfigError) and issubclass(UnknownControllerError, ValueError)
 
@@ -133,7 +137,7 @@ def test_unknown_controller_over_the_wire_is_bad_value() -> None:
     try:
         ok, reply = h.req("controller", name="lqr")
         assert not ok and reply["error"] == "bad_value", reply
-        assert "unknown controller 'lqr' (controllers: astsmc, pid, smc)" in reply["message"]
+        assert "unknown controller 'lqr' (controllers: astsmc, pid, pid_ff, smc)" in reply["message"]
         ok, st = h.req("status")  # the status contract: the active controller's declared gains
         assert ok and st["controller"] in controller_names()
         assert list(st["gains"]) == list(controller_class(st["controller"]).GAINS)
@@ -260,6 +264,7 @@ def test_tunable_gains_are_the_tuners_historical_lists() -> None:
     order, as host/tune.py's former TUNABLE table (configs/gains/bench.toml was made with it)."""
     assert {n: controller_class(n).tunable_gains() for n in CONTROLLERS} == {
         "pid": ("kp", "ki", "kd"),
+        "pid_ff": ("kp", "ki", "kd", "kv", "ka"),
         "smc": ("k1", "k2", "k3", "phi", "w0"),
         "astsmc": ("k1", "k2", "w0", "alpha0", "epsilon", "omega1", "mu", "phi"),
     }

@@ -52,12 +52,12 @@ def test_paper_table2_on_bench(capsys) -> None:
     code, out, _ = _table2(capsys, "--rig", "bench", "--json")
     assert code == 0
     rows = json.loads(out)
-    assert len(rows) == 6
+    assert len(rows) == 8
     keys = {"rig", "reference", "controller", "max_abs_error", "mean_abs_error", "std_error", "std_abs_error",
             "paper"}
     for r in rows:
         assert keys <= set(r)
-        assert len(r["paper"]) == 3
+        assert r["paper"] is None if r["controller"] == "pid_ff" else len(r["paper"]) == 3
     paper_reduction = {"paper-sine": (0.183, 0.488), "paper-multisine": (0.305, 0.575)}
     for ref, (smc_red, ast_red) in paper_reduction.items():
         by = {r["controller"]: r for r in rows if r["reference"] == ref}
@@ -66,6 +66,8 @@ def test_paper_table2_on_bench(capsys) -> None:
         pid = by["pid"]["max_abs_error"]
         assert 1 - by["smc"]["max_abs_error"] / pid >= smc_red, ref
         assert 1 - by["astsmc"]["max_abs_error"] / pid >= ast_red, ref
+        # the feedforward baseline: better than the PID, not as good as ASTSMC on seed 1
+        assert by["astsmc"]["max_abs_error"] < by["pid_ff"]["max_abs_error"] < pid, ref
 
 
 def test_paper_rig_references_are_infeasible_with_numbers(capsys) -> None:
@@ -177,13 +179,14 @@ def test_rest_penalty_is_the_relative_excess_over_the_goals() -> None:
 
 
 def test_paper_table2_over_seeds(capsys) -> None:
-    """paper-table2 --seeds: six rows, each with today's index keys (the medians), min/max and per_seed;
+    """paper-table2 --seeds: eight rows (pid_ff beside the paper's three), each with today's index keys
+    (the medians), min/max and per_seed;
     the text table prints median [min-max] and the ranking's seed count."""
     code, out, _ = _table2(capsys, "--seeds", "1-2", "--duration", "0.5", "--json")
     assert code == 0
     rows = json.loads(out)
     assert [(r["reference"], r["controller"]) for r in rows] == [
-        (ref, c) for ref in ("paper-sine", "paper-multisine") for c in ("pid", "smc", "astsmc")]
+        (ref, c) for ref in ("paper-sine", "paper-multisine") for c in ("pid", "smc", "astsmc", "pid_ff")]
     for r in rows:
         assert [p["seed"] for p in r["per_seed"]] == [1, 2]
         for k in ("max_abs_error", "mean_abs_error", "std_error", "std_abs_error"):
