@@ -11,12 +11,13 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from hsa_rig.drivers.config import RigConfig, load_rig, reference_name
 from hsa_rig.drivers.registry import make_backend
+from hsa_rig.drivers.testing import FaultyHAL
 from hsa_rig.host.analysis import indices_of_run, rest_ripple, window_indices
 from hsa_rig.target.commands import Arm, Command, Result, SetTrajectory, Start, Stop
 from hsa_rig.target.control import load_gains, make_controller
@@ -81,7 +82,8 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
              reference_name: str = "", duration: float | None = None, seed: int = 0,
              settle: float = HOLD_S, backend: str = "sim",
              backend_options: Mapping[str, object] | None = None, windows: float | None = None,
-             rest: bool = False) -> SimResult:
+             rest: bool = False, plant_rig: RigConfig | None = None, lost: Sequence[float] = (),
+             lost_kind: str = "held") -> SimResult:
     """Run one closed loop: ``settle`` s ARMED at rest, then the trajectory to its end.
 
     The indices are taken over RUNNING samples after the trajectory's fade-in. A fault ends the
@@ -90,11 +92,22 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     from the end of the fade-in (``SimResult.windows``, host/analysis.py ``window_indices``).
     ``rest``: after the trajectory, the landing and REST_S s of hold are simulated too, and the
     ripple of every hold is measured (``SimResult.rest``, host/analysis.py ``rest_ripple``).
+
+    ``plant_rig``: the rig the backend simulates (a perturbed plant, bench/bench_robustness.py); the
+    controller, its nominal model and the safety limits stay those of ``rig``. ``lost``: times (s on
+    the cycle clock) at which one A/D sample is lost, through drivers/testing.py's FaultyHAL around
+    the backend: ``lost_kind`` "held" (marked not ok, the last good values held: a missing frame) or
+    "repeated" (the previous sample again, marked ok: a stale reading no check can tell).
     """
+    if lost_kind not in LOST_KINDS:
+        raise ValueError(f"lost_kind must be one of {', '.join(LOST_KINDS)}, got {lost_kind!r}")
     trajectory = extended(trajectory, duration)
     dt = rig.dt
     fade = float(getattr(trajectory, "fade_in", 0.0))
-    hal = make_backend(backend, rig, backend_options or {}, seed)
+    hal = make_backend(backend, plant_rig or rig, backend_options or {}, seed)
+    faults = _lost_schedule(lost, lost_kind, dt)
+    if faults:
+        hal = FaultyHAL(hal)
     # the same commands, through the same Cycle.apply, as the rig gets them over the wire
     cycle = Cycle(hal, make_controller(controller, rig, gains, dt), Safety(rig), dt)
     run_for = trajectory.duration if duration is None else duration
@@ -103,17 +116,17 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     n_settle = max(1, round(settle / dt))
     n_run = round(run_for / dt)
     rows = []
+    step = cycle.step if not faults else _faulty_step(cycle, hal, faults)
     t0 = time.perf_counter()
-    rows.append(cycle.step())
+    rows.append(step())
     for cmd in (SetTrajectory(trajectory=trajectory, info={"name": reference_name}), Arm()):
         _must(cycle.apply(cmd), cmd)
     for _ in range(n_settle):
-        rows.append(cycle.step())
+        rows.append(step())
         if cycle.mode == Mode.FAULT:  # the hold itself faulted (an unstable gain set): a failed run
             break
     if cycle.mode != Mode.FAULT:
         _must(cycle.apply(Start()), Start())
-        step = cycle.step
         for _ in range(n_run):
             rows.append(step())
             if cycle.mode == Mode.FAULT:
@@ -137,6 +150,38 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     rip = rest_ripple(data, rig.dt) if rest else None
     return SimResult(rig.name, reference_name, controller, data, indices, wall, fade, cycle.fault,
                      dict(cycle.controller.gains), win, rip)
+
+
+LOST_KINDS = ("held", "repeated")
+
+
+def _lost_schedule(lost: Sequence[float], kind: str, dt: float) -> dict[int, str]:
+    """Cycle index -> FaultyHAL action for one lost sample at each time in ``lost``."""
+    out: dict[int, str] = {}
+    for t in lost:
+        if not (math.isfinite(t) and t >= dt):
+            raise ValueError(f"lost: a lost sample's time must be >= one period ({dt:g} s), got {t!r}")
+        k = round(t / dt)
+        if kind == "held":
+            out[k] = "bad"
+        else:  # FaultyHAL.stick() freezes from the next reading on: stick at k-1, release after k
+            out[k - 1] = "stick"
+            out[k + 1] = "unstick"
+    return out
+
+
+def _faulty_step(cycle: Cycle, hal: FaultyHAL, faults: dict[int, str]):
+    def step() -> tuple:
+        act = faults.get(cycle.k)
+        if act == "bad":
+            hal.bad_readings(1)
+        elif act == "stick":
+            hal.stick()
+        elif act == "unstick":
+            hal.unstick()
+        return cycle.step()
+
+    return step
 
 
 def _must(res: Result, cmd: Command) -> None:

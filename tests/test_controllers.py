@@ -490,3 +490,24 @@ def test_astsmc_without_alpha_leak_is_eq22() -> None:
     g = {k: v for k, v in AST_G.items() if k not in ("alpha_leak", "eso_spool", "spool_comp")}
     c = ASTSMC(MODEL, g, DT, UMAX)
     assert c.gains["alpha_leak"] == 0.0 and c.gains["eso_spool"] == 0.0 and c.gains["spool_comp"] == 0.0
+
+
+@pytest.mark.parametrize("cls,g", [(SMC, SMC_G), (ASTSMC, AST_G)])
+def test_a_repeated_sample_while_moving_is_taken_as_lost(cls, g) -> None:
+    """smc.py STALE_DY: a reading equal to the last one to the bit while the observer and the
+    reference move the piston by more than 20 um per period is predicted over as a lost (held) one;
+    with the reference at rest a repeated reading (common with a 1 um LSB) is a measurement."""
+    def run(v_ref: float, last: Measurement) -> tuple:
+        c = cls(MODEL, g, DT, UMAX)
+        c.reset(meas())
+        for k in range(200):  # the piston on a ramp at 0.5 m/s: x2_hat converges to it
+            m = meas(y=0.5 * k * DT, t=k * DT)
+            c.applied(c.step(m, Reference(v_ref * k * DT, v_ref, 0.0, 0.0)))
+        c.applied(c.step(last, Reference(v_ref * 200 * DT, v_ref, 0.0, 0.0)))
+        return c.eso.x_hat
+
+    y_prev = 0.5 * 199 * DT
+    for v_ref, stale_is_lost in ((0.5, True), (0.0, False)):
+        repeated = run(v_ref, Measurement(200 * DT, y_prev, 0.0, PS))
+        held = run(v_ref, Measurement(200 * DT, y_prev, 0.0, PS, fresh=False))
+        assert (repeated == held) is stale_is_lost, v_ref

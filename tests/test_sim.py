@@ -195,3 +195,16 @@ def test_paper_table2_over_seeds(capsys) -> None:
     code, out, _ = _table2(capsys, "--seeds", "1-2", "--duration", "0.5")
     assert code == 0
     assert "median [min-max] over 2 seeds" in out and "/2 seeds" in out
+
+
+def test_lost_sample_options_refuse_bad_input() -> None:
+    rig = load_rig("bench")
+    g = load_gains("bench", "pid")
+    traj = load_trajectory("paper-sine")
+    with pytest.raises(ValueError, match="lost_kind must be one of held, repeated"):
+        simulate(rig, "pid", g, traj, duration=0.5, lost=[0.3], lost_kind="dropped")
+    with pytest.raises(ValueError, match="must be >= one period"):
+        simulate(rig, "pid", g, traj, duration=0.5, lost=[0.0])
+    # one held sample: exactly one row with no measured error, marked by the cycle as lost
+    r = simulate(rig, "pid", g, traj, duration=0.5, lost=[0.3])
+    assert int(np.sum(np.isnan(r.data["e"][r.data["state"] >= 1]))) == 1

@@ -51,6 +51,15 @@ if TYPE_CHECKING:
 K1_MAX = 4e6
 K2_MAX = 5e3
 
+# A sample whose y repeats the last one to the bit while the ESO's x2_hat and the reference's v both
+# move the piston the same way by more than this in a period is stale (ESOController._surface).
+# 50 um: a stale sample below it has an innovation within the ESO's normal ones (p99.9 45-110 um on
+# paper-sine with the bench sets), so it needs no exception; and a moving piston (0.05 m/s) reads the
+# same value twice only with an 18-sigma noise draw on the bench rig (2 um rms, 1 um LSB). Genuine
+# repeats do occur where the piston sticks at a reversal (Stribeck friction) while x2_hat lags: there
+# x2_hat and v_d had opposite signs, or |x2_hat| under 0.03 m/s, in every case found over seeds 1-10.
+STALE_DY = 50e-6
+
 ESO_GAINS = {
     "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)", tunable=True),
     "eso_matched": GainSpec(0.0, 1.0, "", "0: Eq. 11 gains (corrected); 1: gains placing the poles of the "
@@ -88,7 +97,7 @@ class ESOController(Controller):
     """
 
     __slots__ = ("model", "eso", "delay", "c1", "a2", "a3", "min_drop", "h", "_w", "_gap", "_pL", "_ps",
-                 "_u_raw", "_tol", "_s", "spool_tau", "_comp", "_spool")
+                 "_u_raw", "_tol", "_s", "spool_tau", "_comp", "_spool", "_y_prev")
     # gains added after gain files existed: absent from a file, they take these (paper) values
     OPTIONAL: dict[str, float] = {"eso_spool": 0.0, "spool_comp": 0.0}
 
@@ -147,6 +156,7 @@ class ESOController(Controller):
     def _reset_common(self, m: Measurement) -> None:
         self.eso.reset(m.y)
         self._gap = 0  # consecutive lost samples just before this one
+        self._y_prev = math.nan  # the last sample's y (for the stale-sample check of _surface)
         self._w = 0.0
         self._pL, self._ps = m.p_L, m.p_s
         self._u_raw = 0.0
@@ -158,10 +168,23 @@ class ESOController(Controller):
         half_step, else 0; first-order prediction). Sets ``_s`` for the telemetry.
         """
         eso = self.eso
-        if m.fresh and self._gap < 2:
+        fresh = m.fresh
+        if (fresh and self._gap < 2 and m.y == self._y_prev and eso.x2 * r.v > 0.0
+                and min(abs(eso.x2), abs(r.v)) * self.dt > STALE_DY):
+            # a repeated reading while the observer and the reference both have the piston moving the
+            # same way by more than STALE_DY in the period: a stale sample (a frame repeated by the
+            # I/O), not a measurement (x2_hat alone is not enough: its noise at rest crosses it). Beyond
+            # the paper: predict as for a lost one. (Taken as fresh, the innovation -x2 dt, 3.8 mm
+            # at paper-sine's 3.8 m/s, went through the near-deadbeat gains into x2_hat..x4_hat and
+            # drove ASTSMC into the hold_oscillation fault; README, departures.) At most two in a
+            # row: a third is taken, through the re-seed below (a frozen sensor is not predicted
+            # over for ever).
+            fresh = False
+        self._y_prev = m.y
+        if fresh and self._gap < 2:
             eso.update(m.y, self._w)
             y = m.y
-        elif m.fresh:
+        elif fresh:
             # the first sample after two or more lost ones: the prediction has drifted open loop
             # for that long, and the near-deadbeat correction would turn the whole drift into one
             # velocity and disturbance kick (measured over CAN: a 7 mm innovation after 3 lost
@@ -172,7 +195,7 @@ class ESOController(Controller):
         else:  # held sample: predict, and take the position from the prediction too
             eso.predict(self._w)
             y = eso.x1
-        self._gap = 0 if m.fresh else self._gap + 1
+        self._gap = 0 if fresh else self._gap + 1
         x2, x3 = eso.x2, eso.x3
         self._pL, self._ps = m.p_L, m.p_s
         h = self.h
