@@ -257,11 +257,14 @@ def _reduction_line(rows: list[dict], ref: str, what: str = "Me") -> str:
     """``ref: Me reduction vs PID: SMC x % (paper y %), ASTSMC ...`` from the rows' max_abs_error."""
     by = {r["controller"]: r for r in rows if r["reference"] == ref}
     pid = by["pid"]["max_abs_error"]
-    red = {c: 100 * (1 - by[c]["max_abs_error"] / pid) for c in ("smc", "astsmc")}
     pp = PAPER_TABLE2[ref]
     pred = {c: 100 * (1 - pp[c][0] / pp["pid"][0]) for c in ("smc", "astsmc")}
-    line = (f"{ref}: {what} reduction vs PID: SMC {red['smc']:.1f} % (paper {pred['smc']:.1f} %), "
-            f"ASTSMC {red['astsmc']:.1f} % (paper {pred['astsmc']:.1f} %)")
+    if math.isfinite(pid):
+        red = {c: f"{100 * (1 - by[c]['max_abs_error'] / pid):.1f} %" for c in ("smc", "astsmc")}
+    else:  # the PID run faulted (its error interlock): no reduction to state
+        red = dict.fromkeys(("smc", "astsmc"), "- (PID faulted)")
+    line = (f"{ref}: {what} reduction vs PID: SMC {red['smc']} (paper {pred['smc']:.1f} %), "
+            f"ASTSMC {red['astsmc']} (paper {pred['astsmc']:.1f} %)")
     if "pid_ff" in by:
         ff = 100 * (1 - by["astsmc"]["max_abs_error"] / by["pid_ff"]["max_abs_error"])
         line += f"; vs PID-FF: ASTSMC {ff:.1f} %"

@@ -180,7 +180,7 @@ def test_plugin_installed_beside_the_core(plugin_env) -> None:
     assert Path(where).is_relative_to(py.parent.parent), where  # the wheel's copy, not this checkout
     # the CLI offers the plug-in controller and runs an offline experiment with it (sim backend)
     help_text = _run([str(bindir / "hsa-host"), "sim", "--help"], work)
-    assert "{astsmc,pid,smc,pd}" in help_text
+    assert "{astsmc,pid,pid_ff,smc,pd}" in help_text
     (work / "pd.toml").write_text(PD_GAINS)
     row = json.loads(_run([str(bindir / "hsa-host"), "sim", "--controller", "pd", "--gains", "pd.toml",
                            "--trajectory", "exp-40mm-5hz", "--json"], work))
