@@ -145,6 +145,22 @@ def test_unknown_controller_over_the_wire_is_bad_value() -> None:
         h.close()
 
 
+def test_pid_ff_over_the_wire() -> None:
+    """pid_ff is chosen by name like the built-ins: the target builds it with the rig's gain set and
+    reports its declared gains (feedforward included)."""
+    from rtharness import Harness
+
+    h = Harness(controller="pid")
+    try:
+        ok, reply = h.req("controller", name="pid_ff")
+        assert ok and reply["controller"] == "pid_ff", reply
+        ok, st = h.req("status")
+        assert ok and st["controller"] == "pid_ff"
+        assert list(st["gains"]) == list(controller_class("pid_ff").GAINS) and st["gains"]["kv"] > 0.0
+    finally:
+        h.close()
+
+
 def test_backend_errors_name_the_backend() -> None:
     with pytest.raises(BackendError,
                        match=r"backend 'can': unknown option 'bitrate' \(options: channel, interface\)"):
