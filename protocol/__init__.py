@@ -21,9 +21,18 @@ key                            kind                         payload
 ``hsa/<rig>/operator/<id>``    liveliness token (host)      (none) one per host session; ``<id>`` unique
 =============================  ===========================  =========================================
 
-The target watches ``hsa/<rig>/operator/**``. If the last operator token disappears while the rig is
-ARMED or RUNNING the target trips fault ``operator_lost`` (valve to null). A host that wants to keep
-the rig moving must hold a token for as long as it is connected.
+The target watches ``hsa/<rig>/operator/**``. ``<id>`` is ``IDENTITY_SESSION``: the operator identity
+(a certificate's name on a secured link; else what the host states, default ``user-at-host``; letters,
+digits, ``-``, ``.``) in front of ``_``. The identity that arms (or jogs) holds control while any of
+its sessions' tokens exists; if its last token disappears while the rig is ARMED or RUNNING the target
+trips fault ``operator_lost`` (valve to null), whatever other identities are present. A host that
+wants to keep the rig moving must hold a token for as long as it is connected. Every request names
+its identity in the query **attachment** (UTF-8 bytes of the name; none: ``(unnamed)``, as a token
+without ``IDENTITY_``). Another identity's commanding verbs (everything but ``status``, ``config``,
+``gains`` without arguments and ``estop``) are refused with ``not_in_control`` naming the holder;
+``take_over`` moves control explicitly (an ``info`` event names both). A target does not start when
+the ``alive`` token of its rig id exists already; a host that gets two answers for one rig refuses
+to command it.
 
 Requests and replies
 --------------------
@@ -38,7 +47,7 @@ Error codes (:data:`protocol.errors.ERROR_CODES`): ``bad_payload`` (not msgpack,
 keys, empty), ``bad_version`` (``v`` missing or not 1; the message names both versions), ``unknown_key``
 (names it), ``bad_value`` (wrong type, non-finite number, out of range; names the key), ``bad_state``
 (not allowed in this state), ``infeasible`` (trajectory exceeds the rig; numbers in the message),
-``unknown_verb``, ``internal``.
+``unknown_verb``, ``internal``, ``not_in_control`` (another identity holds control; named).
 
 Verbs (arguments -> reply fields besides ``v`` and ``ok``):
 
@@ -76,6 +85,8 @@ reset          (none)                                        ``state``; FAULT ->
 jog            ``target``: m; optional ``speed``: m/s (0:     ``state``, ``target``, ``speed``,
                the rig's limits.jog_speed), ``stay_armed``:   ``move_s``, ``then``; from IDLE (back to
                bool                                          IDLE at the end) or ARMED at rest
+take_over      (none; the identity is the attachment)        ``control`` (the requester), ``previous``
+                                                             (who held it, or null)
 =============  ============================================  =======================================
 
 A gain change is applied between two control cycles: sample ``applied_at_seq`` is the first one
@@ -100,9 +111,10 @@ Status map (``hsa/<rig>/status`` and the ``status`` reply)
 "fault": code|null, "fault_detail": str, "controller": name, "gains": {..}, "gains_version": int,
 "trajectory": {"name", "duration", "progress"}|null, "seq": last seq, "loop": {"rate_hz", "cycles",
 "lateness_us": {"p50","p99","p999","max"}, "tet_us": {same}, "overruns": int (cycles that started more
-than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int,
-"rt": {step: "ok" | reason}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last
-few seconds of cycles.
+than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int
+(operator tokens present), "rt": {step: "ok" | reason}, "control": identity holding control | null,
+"operator_identities": {identity: [host ids of its tokens]}}`` (the ``status`` reply adds
+``"ok": true``). Percentiles cover the last few seconds of cycles.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------

@@ -13,6 +13,8 @@ ERROR_CODES: dict[str, str] = {
     "unknown_key": "the request has a key this verb does not take",
     "bad_value": "a value has the wrong type, is not finite, or is out of range",
     "bad_state": "the command is not allowed in the current state (e.g. start while IDLE)",
+    "not_in_control": "another operator identity holds control of the rig (the message names it): watch "
+                      "and estop only, or take control explicitly (take_over)",
     "infeasible": "the trajectory exceeds the rig's capacity (numbers in the message)",
     "unknown_verb": "no such command verb",
     "timeout": "the target did not answer in time (raised by clients, never sent by the target)",

@@ -22,7 +22,7 @@ from hsa_rig.protocol.fields import STATE_NAMES, TELEMETRY_FIELDS, is_extra_fiel
 SCHEMA_VERSION = 1
 
 VERBS: tuple[str, ...] = ("status", "config", "gains", "controller", "trajectory",
-                          "arm", "disarm", "start", "stop", "estop", "reset", "jog")
+                          "arm", "disarm", "start", "stop", "estop", "reset", "jog", "take_over")
 # a controller name as the target's registry spells them (drivers/registry.py NAME); which names
 # exist only the target knows: an unknown one is its ``bad_value``
 CONTROLLER_NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
@@ -41,7 +41,7 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")  # preset names: no p
 
 STATUS_KEYS: tuple[str, ...] = ("v", "rig", "t", "wall", "state", "fault", "fault_detail", "controller",
                                 "gains", "gains_version", "trajectory", "seq", "loop", "hal", "operators",
-                                "rt")
+                                "rt", "control", "operator_identities")
 LOOP_KEYS: tuple[str, ...] = ("rate_hz", "cycles", "lateness_us", "tet_us", "overruns", "missed")
 PERCENTILE_KEYS: tuple[str, ...] = ("p50", "p99", "p999", "max")
 
@@ -146,6 +146,7 @@ _ARGS: dict[str, dict[str, tuple[bool, Any]]] = {
     # move the piston under closed loop (from IDLE or ARMED at rest): target m, speed m/s (0 or
     # absent: the rig's limits.jog_speed); the target checks both against its limits
     "jog": {"target": (True, _number), "speed": (False, _number), "stay_armed": (False, _bool)},
+    "take_over": {},  # the requester's identity (query attachment) takes control (target/control_owner.py)
 }
 
 

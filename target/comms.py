@@ -52,6 +52,7 @@ from hsa_rig.target.commands import (
     Stop,
 )
 from hsa_rig.target.control.base import GainError
+from hsa_rig.target.control_owner import ControlOwner, claim_of, is_guarded
 from hsa_rig.target.cycle import effective_fade
 from hsa_rig.target.loop import pcts
 from hsa_rig.target.rtlink import LinkError, RtLink
@@ -68,13 +69,16 @@ class Verbs:
 
     ``gains_source``: the gain-set preset/path the daemon started with (defaults for ``controller``
     without full gains). ``operators``: callable returning the number of operator tokens present.
-    ``emit``: callable ``(kind, text, **extra)`` that publishes an event.
+    ``emit``: callable ``(kind, text, **extra)`` that publishes an event. ``control``: who holds
+    control (target/control_owner.py; default: one that needs no operator session, for a bench
+    without a daemon); each request's identity comes from its query attachment (:meth:`handle`).
     """
 
     def __init__(self, link: RtLink, rig: RigConfig, rig_id: str, backend: str, gains_source: str,
                  operators: Callable[[], int] = lambda: 1,
                  emit: Callable[..., None] = lambda kind, text, **kw: None,
-                 rt_steps: dict[str, str] | None = None, require_operator: bool = True) -> None:
+                 rt_steps: dict[str, str] | None = None, require_operator: bool = True,
+                 control: ControlOwner | None = None) -> None:
         self.link = link
         self.rig = rig
         self.rig_id = rig_id
@@ -84,17 +88,33 @@ class Verbs:
         self.emit = emit
         self.rt_steps = rt_steps if rt_steps is not None else {}
         self.require_operator = require_operator
+        self.control = control if control is not None else ControlOwner(require_session=False)
         self._loaded: tuple[Any, bool] | None = None  # the trajectory last accepted, and its force flag
 
     # --- entry point ---------------------------------------------------------------------------
 
-    def handle(self, verb: str, payload: bytes | None) -> tuple[bool, bytes]:
+    def handle(self, verb: str, payload: bytes | None, attachment: bytes | None = None) -> tuple[bool, bytes]:
+        """``attachment``: the query's attachment, the identity the request states
+        (target/control_owner.py claim_of); the commanding verbs are checked against who holds
+        control before anything is applied."""
+        identity = "?"
         try:
             if payload is not None and len(payload) > MAX_PAYLOAD:
                 raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
                                                  f"{MAX_PAYLOAD} bytes")
             args = parse_request(verb, payload)
-            reply = getattr(self, f"_v_{verb}")(**args)
+            identity = self._identity(verb, attachment, bool(args))
+            acquired, previous = self.control.authorize(verb, identity, has_args=bool(args))
+            try:
+                reply = getattr(self, f"_v_{verb}")(**args, **({"identity": identity} if verb == "take_over"
+                                                               else {}))
+            except BaseException:
+                if acquired:
+                    self.control.undo(identity, previous)
+                raise
+            if acquired:
+                self.emit("info", f"control: {identity} holds control of the rig ({verb})", control=identity,
+                          previous=None)
             ok, msg = True, ok_reply(**reply)
         except ProtocolError as exc:
             ok, msg = False, error_reply(exc.code, exc.message)
@@ -108,11 +128,23 @@ class Verbs:
             log.exception("command %s failed", verb)
             ok, msg = False, error_reply("internal", f"{type(exc).__name__}: {exc}")
         if verb not in ("status", "config") and not (verb == "gains" and ok and "applied_at_seq" not in msg):
-            extra = {"verb": verb, "ok": ok}
+            extra = {"verb": verb, "ok": ok, "operator": identity}
             if not ok:
                 extra["error"] = msg["error"]
-            self.emit("command", f"{verb}: {'ok' if ok else msg['error'] + ': ' + msg['message']}", **extra)
+            self.emit("command", f"{verb} by {identity}: "
+                                 f"{'ok' if ok else msg['error'] + ': ' + msg['message']}", **extra)
         return ok, encode(msg)
+
+    def _identity(self, verb: str, attachment: bytes | None, has_args: bool) -> str:
+        """The request's identity. A malformed claim refuses a commanding verb (``bad_value``); for
+        status, config and estop it is ignored (an estop is never refused for its attachment)."""
+        try:
+            claim = claim_of(attachment)
+        except ProtocolError:
+            if is_guarded(verb, has_args) or verb == "take_over":
+                raise
+            claim = None
+        return self.control.identity(claim)
 
     def _apply(self, cmd: Command) -> dict:
         res: Result = self.link.call(cmd)
@@ -250,7 +282,7 @@ class Verbs:
                                              f"token on hsa/{self.rig_id}/operator/<id>)")
 
     def _v_arm(self) -> dict:
-        self._need_operator("arm")
+        self._need_operator("arm")  # and one of the sender's identity: ControlOwner.authorize
         return self._apply(Arm())
 
     def _v_start(self) -> dict:
@@ -281,6 +313,13 @@ class Verbs:
 
     def _v_reset(self) -> dict:
         return self._apply(Reset())
+
+    def _v_take_over(self, identity: str) -> dict:
+        previous = self.control.take_over(identity)
+        if previous != identity:
+            self.emit("info", f"control taken over by {identity} from {previous or 'nobody'}",
+                      control=identity, previous=previous)
+        return {"control": identity, "previous": previous}
 
     def _v_estop(self, reason: str | None = None) -> dict:
         return self.link.estop(reason or "emergency stop commanded by the operator")
@@ -319,6 +358,7 @@ class Verbs:
             "seq": link.seq(), "loop": self.loop_stats(),
             "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
             "operators": int(self.operators()), "rt": dict(self.rt_steps),
+            "control": self.control.holder, "operator_identities": self.control.present(),
         }
 
 

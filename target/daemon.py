@@ -13,10 +13,13 @@ every other verb to another, so ``estop`` and ``status`` are answered while a lo
 trajectory's feasibility check) is being processed; ``estop`` then takes the shared memory's urgent
 channel, never the command mailbox.
 
-Operator liveliness: the target watches ``hsa/<rig>/operator/**``. A killed host closes its TCP link
-and its token disappears at once; a hung host is dropped when its zenoh lease expires (1 s, set in
-protocol/session.py, keep-alive every 250 ms). The last token gone while ARMED or RUNNING trips
-``operator_lost`` (valve to null) at the next cycle boundary.
+Operator liveliness and control: the target watches ``hsa/<rig>/operator/**``. A killed host closes
+its TCP link and its token disappears at once; a hung host is dropped when its zenoh lease expires
+(1 s, set in protocol/session.py, keep-alive every 250 ms). One operator identity holds control
+(target/control_owner.py: the one that armed, or took over); the last token of that identity gone
+while ARMED or RUNNING trips ``operator_lost`` (valve to null) at the next cycle boundary, whatever
+other identities are present. A target does not start with a rig id whose ``alive`` token is
+already on the network (:func:`duplicate_refusal`).
 
 Either death leaves the valve at null: the real-time process trips ``comms_lost`` when this process
 dies or stops serving the mailbox for ``--comms-timeout`` (and exits when it is gone); this process
@@ -35,6 +38,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -50,6 +54,7 @@ from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target import blackbox, rt
 from hsa_rig.target.commands import Event, Trip
 from hsa_rig.target.control.registry import controller_names
+from hsa_rig.target.control_owner import ControlOwner
 from hsa_rig.target.rtlink import EventQueue, RtLink
 from hsa_rig.target.rtproc import Startup
 from hsa_rig.target.shm import W
@@ -136,8 +141,7 @@ class Daemon:
         if opts.cpu is not None and opts.cpu < 0:
             self.cpu = None
         self.stop_event = threading.Event()
-        self.operators: set[str] = set()
-        self._op_lock = threading.Lock()
+        self.control = ControlOwner(require_session=not opts.no_operator_check)
         self.fast: queue.SimpleQueue = queue.SimpleQueue()
         self.slow: queue.SimpleQueue = queue.SimpleQueue()
         self.events = EventQueue()
@@ -158,24 +162,29 @@ class Daemon:
         import zenoh
 
         key = str(sample.key_expr)
-        with self._op_lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.operators.add(key)
-                n = len(self.operators)
-                gone = False
-            else:
-                self.operators.discard(key)
-                n = len(self.operators)
-                gone = n == 0
-        self.publisher.emit(
-            "info",
-            f"operator {'joined' if sample.kind == zenoh.SampleKind.PUT else 'left'}: {key} ({n} present)",
-        )
-        if gone and self.link is not None and self.link.died is None:
-            self.link.post(Trip(fault="operator_lost", detail="no operator liveliness token remains"))
+        host_id = keys.operator_id(self.o.rig, key) or key
+        joined = sample.kind == zenoh.SampleKind.PUT
+        loss = None
+        if joined:
+            ident = self.control.joined(host_id)
+        else:
+            ident = self.control.identity_of_token(host_id)
+            loss = self.control.left(host_id)
+        n = self.control.count()
+        self.publisher.emit("info", f"operator {'joined' if joined else 'left'}: {key} (identity {ident}; "
+                                    f"{n} present)", operator=ident)
+        trip = None
+        if loss is not None:
+            self.publisher.emit("info", f"control released: {loss.detail()}", control=None,
+                                previous=loss.identity)
+            trip = loss.detail()
+        elif not joined and n == 0:
+            trip = "no operator liveliness token remains"
+        if trip is not None and self.link is not None and self.link.died is None:
+            self.link.post(Trip(fault="operator_lost", detail=trip))  # ignored unless ARMED/RUNNING
 
     def operator_count(self) -> int:
-        return len(self.operators)
+        return self.control.count()
 
     def _on_fault(self, e: Event) -> None:
         """A fault latched: write the black box from the shared ring (valve already at null)."""
@@ -203,8 +212,9 @@ class Daemon:
                                      f"no verb at {query.key_expr} (verbs: {', '.join(VERBS)})"),
                     )
                 else:
-                    p = query.payload
-                    ok, payload = self.verbs.handle(verb, p.to_bytes() if p is not None else None)
+                    p, a = query.payload, query.attachment
+                    ok, payload = self.verbs.handle(verb, p.to_bytes() if p is not None else None,
+                                                    a.to_bytes() if a is not None else None)
                 if ok:
                     query.reply(query.key_expr, payload)
                 else:
@@ -228,6 +238,10 @@ class Daemon:
             self.session = session = zenoh.open(self.zenoh_conf)
         except Exception as exc:
             raise StartupError(f"zenoh: cannot listen on {o.listen}: {exc}") from None
+        refusal = duplicate_refusal(session, rig_id, self.zenoh_conf)
+        if refusal is not None:
+            session.close()
+            raise StartupError(refusal)
         startup = Startup(rig=self.rig, rig_id=rig_id, backend=o.backend,
                           backend_options={k: getattr(o, k) for k in backend_option_keys([o.backend])},
                           seed=o.seed, controller=self.controller, priority=o.priority, cpu=self.cpu,
@@ -251,7 +265,7 @@ class Daemon:
         self.verbs = Verbs(
             link, self.rig, rig_id, o.backend, self.gains_source, operators=self.operator_count,
             emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,
-            require_operator=not o.no_operator_check,
+            require_operator=not o.no_operator_check, control=self.control,
         )
         self.publisher = Publisher(link.shm, self.events, rig_id, pub_t.put, pub_s.put, pub_e.put,
                                    self.verbs.status, on_fault=self._on_fault,
@@ -304,6 +318,31 @@ class Daemon:
         del st
         link.release()
         return code
+
+
+def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0) -> str | None:
+    """Why this target must not serve ``rig_id`` (one line), or None: another target's ``alive``
+    token of the same rig id is visible. With ``connect`` endpoints configured, the links are
+    given up to ``wait`` s to come up first (a target that only listens has no peer yet)."""
+    import zenoh
+
+    try:
+        connect = conf.get_json("connect/endpoints")
+    except Exception:  # noqa: BLE001 - no such setting: nothing to wait for
+        connect = None
+    if connect:
+        end = time.monotonic() + wait
+        while not (list(session.info.peers_zid()) or list(session.info.routers_zid())) \
+                and time.monotonic() < end:
+            time.sleep(0.01)
+    try:
+        for r in session.liveliness().get(keys.alive(rig_id), timeout=wait):
+            if r.ok is not None:
+                return (f"--rig {rig_id}: another target already serves this rig id (its liveliness token "
+                        f"{keys.alive(rig_id)} exists); stop it or give this one another --rig")
+    except zenoh.ZError:
+        return None
+    return None
 
 
 # --- CLI -----------------------------------------------------------------------------------------
