@@ -21,6 +21,7 @@ from hsa_rig.host.client import (
     DEFAULT_CONNECT,
     CommandRefused,
     RigClient,
+    RigConflict,
     RigError,
     RigFault,
     RigUnreachable,
@@ -83,8 +84,22 @@ def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
 
 
 def _client(args) -> RigClient:
-    return RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
-                     zenoh_config=args.zenoh_config or ())
+    c = RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
+                  zenoh_config=args.zenoh_config or (), operator=getattr(args, "operator", None) or True)
+    if getattr(args, "take_over", False):
+        try:
+            r = c.take_over()
+        except BaseException:
+            c.close()
+            raise
+        if r.get("previous") not in (None, c.identity):
+            print(f"hsa-host: {c.identity} took control from {r['previous']}", file=sys.stderr)
+    return c
+
+
+# the commands that command the rig: they take --take-over (target/control_owner.py GUARDED)
+TAKE_OVER_COMMANDS = ("gains", "controller", "trajectory", "arm", "start", "stop", "disarm", "reset", "home",
+                      "jog", "run")
 
 
 # --- commands -------------------------------------------------------------------------------------
@@ -106,6 +121,9 @@ def _fmt_status(st: dict) -> str:
         "trajectory " + (f"{tr.get('name')} ({tr.get('duration'):g} s, progress "
                          f"{100 * (tr.get('progress') or 0):.1f} %)" if tr else "none"),
         f"t {st.get('t', 0):.3f} s  seq {st.get('seq')}  operators {st.get('operators')}",
+        f"control {st.get('control') or 'nobody'}; operators present: "
+        + (", ".join(f"{k} ({len(v)} session{'s' if len(v) != 1 else ''})"
+                     for k, v in sorted((st.get("operator_identities") or {}).items())) or "none"),
         f"loop {lp.get('rate_hz')} Hz, {lp.get('cycles')} cycles, overruns {lp.get('overruns')}, "
         f"missed {lp.get('missed')}; lateness us p50/p99/p99.9/max {pc(lat)}; TET us {pc(tet)}",
     ]
@@ -199,14 +217,7 @@ def _simple(verb: str) -> Callable:
     def run(args) -> int:
         with _client(args) as c:
             if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False):
-                st = c.status()
-                # only where the target would accept it; otherwise its own refusal (bad_state) says why
-                if st.get("state") == _NEEDS_OPERATOR[verb] and int(st.get("operators", 0)) <= 1:
-                    raise CliError(
-                        f"{verb}: no other operator session is open, so the target would trip "
-                        f"operator_lost as soon as this command exits. Keep `hsa-host monitor` open in "
-                        f"another terminal (or use `hsa-host run`); --lone sends it anyway (a target "
-                        f"started with --no-operator-check)", code=4)
+                _need_other_session(c, verb)
             r = getattr(c, verb)()
         _out(args, r, lambda: f"{verb}: state {r.get('state')}")
         if r.get("warning"):
@@ -214,6 +225,28 @@ def _simple(verb: str) -> Callable:
         return 0
 
     return run
+
+
+def _own_others(c: RigClient, st: dict) -> int:
+    """Other sessions of this command's identity the target counts (its own token awaited first);
+    for a target that does not report identities, the other operator sessions of any identity."""
+    n = c.sessions_of_identity(st)
+    return n - 1 if n >= 0 else int(st.get("operators", 0)) - 1
+
+
+def _need_other_session(c: RigClient, verb: str) -> None:
+    """Refuse (exit 4) to leave the rig under closed loop from a one-shot command when no other
+    session of this identity is open: control is this identity's, and its last session (this
+    command's) ends with the command."""
+    c._await_own_token()
+    st = c.status()
+    # only where the target would accept it; otherwise its own refusal (bad_state) says why
+    if st.get("state") == _NEEDS_OPERATOR[verb] and _own_others(c, st) < 1:
+        raise CliError(
+            f"{verb}: no other operator session of {c.identity} is open, so the target would trip "
+            f"operator_lost as soon as this command exits. Keep `hsa-host monitor` open in "
+            f"another terminal (same --operator; or use `hsa-host run`); --lone sends it anyway (a target "
+            f"started with --no-operator-check)", code=4)
 
 
 def cmd_jog(args) -> int:
@@ -224,9 +257,12 @@ def cmd_jog(args) -> int:
     if speed is not None and not (math.isfinite(speed) and speed > 0):
         raise CliError(f"{args.command}: --speed {args.speed!r}: must be a positive number of mm/s")
     with _client(args) as c:
-        if args.stay_armed and int(c.status().get("operators", 0)) <= 1:
-            raise CliError(f"{args.command}: --stay-armed needs another operator session (`hsa-host "
-                           "monitor`), else the target trips operator_lost when this command exits", code=4)
+        if args.stay_armed:
+            c._await_own_token()
+            if _own_others(c, c.status()) < 1:
+                raise CliError(f"{args.command}: --stay-armed needs another operator session of "
+                               f"{c.identity} (`hsa-host monitor`), else the target trips operator_lost "
+                               "when this command exits", code=4)
         r = c.jog(target, speed, stay_armed=args.stay_armed)
         then, move_s = r.get("then", "ARMED"), float(r.get("move_s", 0.0))
         if then == "IDLE":
@@ -392,6 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                     help="zenoh session mode (default peer: a dead target is noticed at once)")
     add_zenoh_argument(ap)
+    ap.add_argument("--operator", metavar="NAME",
+                    help="operator identity this host states in its requests and operator token (letters, "
+                         "digits, '-', '.'; default USER-at-HOST; on a secured link the certificate's name)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, func: Callable, help: str, json_flag: bool = True, **kw) -> argparse.ArgumentParser:
@@ -466,6 +505,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo-out", metavar="DIR", help="output directory (default demo-out)")
     from hsa_rig.host import foxglove_bridge  # the live Foxglove bridge (its options are its own)
 
+    for name in TAKE_OVER_COMMANDS:
+        sub.choices[name].add_argument(
+            "--take-over", action="store_true",
+            help="take control of the rig from the identity holding it (logged as an event naming both)")
     foxglove_bridge.register(add)
     try:
         from hsa_rig.host import offline
@@ -510,6 +553,9 @@ def main(argv: list[str] | None = None) -> int:
     except RigUnreachable as exc:
         print(_line(args.command, exc), file=sys.stderr)
         return EXIT_UNREACHABLE
+    except RigConflict as exc:  # two targets answer for one rig id: nothing was sent
+        print(_line(args.command, exc), file=sys.stderr)
+        return EXIT_REFUSED
     except CommandRefused as exc:  # "<verb> refused: <code>: <message>"
         print(f"hsa-host: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT if exc.code in INPUT_ERRORS else EXIT_REFUSED

@@ -8,9 +8,16 @@
 
 The session (built by protocol/session.py) is a zenoh *peer* (or client) that connects to the one
 endpoint given and listens on none, with multicast scouting and gossip off, and declares the
-operator liveliness token ``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target
-trips ``operator_lost`` (valve to null) when the last operator goes away while the rig is ARMED or
-RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
+operator liveliness token ``hsa/<rig>/operator/<IDENTITY>_<session>`` for as long as it is open.
+``IDENTITY`` is the operator identity (``operator=``; default :func:`default_operator`,
+``user-at-host``); every request names it in the query attachment. The identity that arms holds
+control while any of its sessions is open; the target trips ``operator_lost`` (valve to null) when
+that identity's last session goes away while the rig is ARMED or RUNNING, and refuses other
+identities' commands (``not_in_control``) unless they :meth:`RigClient.take_over`
+(target/control_owner.py). Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>``
+(protocol/__init__.py has the contract). Before each commanding verb the client asks every queryable
+of the rig for its status: two answers (two targets with one rig id) raise :class:`RigConflict` and
+nothing is sent.
 
 Errors: :class:`RigUnreachable` (no session, or no reply within ``timeout``: the message names the
 endpoint and rig), :class:`CommandRefused` (the target's error reply: ``code`` and ``message``),
@@ -41,6 +48,7 @@ from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.fields import STATE_NAMES
 from hsa_rig.protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
+from hsa_rig.protocol.security import check_name, operator_host_id
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, config_from_items
 
 DEFAULT_CONNECT = DEFAULT_ENDPOINT
@@ -64,6 +72,10 @@ class CommandRefused(RigError):
         self.message = message
 
 
+class RigConflict(RigError):
+    """More than one target answers for this rig id: the client refuses to command either."""
+
+
 class WaitTimeout(RigError):
     """A waited-for state was not reached in time."""
 
@@ -80,6 +92,28 @@ class RigFault(RigError):
 def _host_id() -> str:
     h = "".join(ch if ch.isalnum() or ch in "_-." else "-" for ch in socket.gethostname())[:24] or "host"
     return f"{h}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _chunk(text: str, most: int) -> str:
+    """``text`` as letters, digits, '-' and '.' (others become '-'), at most ``most`` characters,
+    starting and ending with a letter or digit (protocol/security.py check_name)."""
+    s = "".join(ch if (ch.isascii() and ch.isalnum()) or ch in "-." else "-" for ch in text)[:most]
+    return s.strip("-.").replace("..", ".")
+
+
+def default_operator() -> str:
+    """The operator identity of an unsecured host: ``USER-at-HOST`` (a zenoh key chunk and a
+    certificate name allow no '@' and the token key no '_' in the identity: protocol/security.py
+    check_name), e.g. ``alice-at-bench-pc``; ``operator`` if neither is known."""
+    import getpass
+
+    try:
+        user = _chunk(getpass.getuser(), 24)
+    except (KeyError, OSError):  # no user name for this uid (a container)
+        user = ""
+    host = _chunk(socket.gethostname().split(".")[0], 24)
+    name = "-at-".join(p for p in (user, host) if p) or "operator"
+    return check_name(name)
 
 
 def read_trajectory_file(path: str | Path) -> dict[str, Any]:
@@ -141,16 +175,24 @@ class Subscription:
         self.close()
 
 
-_NEEDS_TOKEN = frozenset({"arm", "start", "jog"})  # refused by the target without an operator
+_NEEDS_TOKEN = frozenset({"arm", "start", "jog", "take_over"})  # refused by the target without an operator
+
+
+def _commands(verb: str, args: Mapping[str, Any]) -> bool:
+    """True for a verb that commands the rig (target/control_owner.py GUARDED, and take_over)."""
+    return verb not in ("status", "config", "estop") and not (verb == "gains" and not args)
 
 
 class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
     def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
-                 mode: str = "peer", host_id: str | None = None, operator: bool = True,
+                 mode: str = "peer", host_id: str | None = None, operator: bool | str = True,
                  zenoh_config: Iterable[str] = ()) -> None:
-        """``mode``: peer (default: when the target dies its liveliness token goes with the link at
+        """``operator``: the operator identity (a name: letters, digits, '-', '.'), True for
+        :func:`default_operator`, False for a watcher that holds no operator token (it still names
+        the default identity in its requests). ``mode``: peer (default: when the target dies its
+        liveliness token goes with the link at
         once, so a recording ends with "target went away" within milliseconds; in client mode the
         session only notices a stall) or client. ``zenoh_config``: ``--zenoh-config`` items
         (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings."""
@@ -160,7 +202,9 @@ class RigClient:
         self.timeout = float(timeout)
         if not (self.timeout > 0 and math.isfinite(self.timeout)):
             raise ValueError(f"timeout {timeout!r}: must be a positive number of seconds")
-        self.host_id = keys.check_id(host_id or _host_id(), "host id")
+        self.identity = check_name(operator) if isinstance(operator, str) else default_operator()
+        self.host_id = keys.check_id(host_id, "host id") if host_id else \
+            operator_host_id(self.identity, f"{os.getpid()}-{uuid.uuid4().hex[:8]}")
         self.session = None
         conf = config_from_items(zenoh_config, mode=mode, connect=connect, listen=())
         try:
@@ -213,32 +257,85 @@ class RigClient:
             payload = make_request(verb, **args)
         except ProtocolError as exc:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
+        if _commands(verb, args):
+            self.single_target()
         if verb in _NEEDS_TOKEN:
             self._await_own_token()
-        return self._query(verb, payload, timeout)
+        return self._query(verb, payload, timeout, every=verb == "estop")
+
+    def single_target(self, timeout: float | None = None) -> dict[str, Any]:
+        """Ask every queryable of this rig id for its status (zenoh QueryTarget.ALL, no reply
+        consolidation) and return the one status; raise :class:`RigConflict` if more than one
+        target answers (two targets started with one rig id: a command would reach either)."""
+        to = self.timeout if timeout is None else timeout
+        try:
+            replies = list(self.session.get(keys.cmd(self.rig, "status"), payload=make_request("status"),
+                                            attachment=self.identity.encode(), timeout=to,
+                                            target=zenoh.QueryTarget.ALL,
+                                            consolidation=zenoh.ConsolidationMode.NONE))
+        except zenoh.ZError as exc:
+            raise RigUnreachable(f"status: {self.where()}: {exc}") from None
+        if len(replies) > 1:
+            who = []
+            for r in replies:
+                with contextlib.suppress(Exception):  # replier_id is unstable API: a nicety only
+                    who.append(str(r.replier_id.zid))
+            raise RigConflict(f"{len(replies)} targets answer for rig {self.rig!r} at {self.connect}"
+                              + (f" (zenoh ids {', '.join(who)})" if who else "")
+                              + ": refusing to command either; stop one, or give each its own --rig")
+        if not replies:
+            raise RigUnreachable(f"status: no reply from {self.where()} within {to:g} s "
+                                 f"(is hsa-target running with --rig {self.rig}?)")
+        r = replies[0]
+        try:
+            return parse_reply(r.ok.payload.to_bytes()) if r.ok is not None else \
+                parse_reply(r.err.payload.to_bytes(), is_error=True)
+        except ProtocolError as exc:
+            raise CommandRefused("status", exc.code, exc.message) from None
 
     def _await_own_token(self, timeout: float = 1.0) -> None:
-        """The target refuses arm/start/jog while it sees no operator token; a session just opened
-        may send before its own token has reached the target: wait (at most ``timeout``) until the
-        target counts at least one."""
-        if self._token_seen:
+        """The target refuses arm/start/jog while it sees no operator session of this identity; a
+        session just opened may send before its own token has reached the target: wait (at most
+        ``timeout``) until the target lists this session's token (status ``operator_identities``;
+        a target without that key: until it counts at least one operator)."""
+        if self._token_seen or self._token is None:
             return
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             try:
-                if int(self._query("status", make_request("status"), None).get("operators", 0)) >= 1:
-                    self._token_seen = True
-                    return
+                st = self._query("status", make_request("status"), None)
             except RigError:
                 return  # the command itself will say why
+            ids = st.get("operator_identities")
+            if (self.host_id in ids.get(self.identity, ())) if isinstance(ids, Mapping) \
+                    else int(st.get("operators", 0)) >= 1:
+                self._token_seen = True
+                return
             time.sleep(0.02)
 
-    def _query(self, verb: str, payload: bytes, timeout: float | None) -> dict[str, Any]:
+    def sessions_of_identity(self, st: Mapping[str, Any] | None = None) -> int:
+        """Operator sessions of this identity the target counts (``st``: a status, else asked now);
+        -1 if the target does not say."""
+        st = self.status() if st is None else st
+        ids = st.get("operator_identities")
+        return len(ids.get(self.identity, ())) if isinstance(ids, Mapping) else -1
+
+    def take_over(self) -> dict[str, Any]:
+        """Take control of the rig for this identity (``control`` and ``previous`` in the reply;
+        the target logs an event naming both)."""
+        return self.request("take_over")
+
+    def _query(self, verb: str, payload: bytes, timeout: float | None, every: bool = False) -> dict[str, Any]:
+        """One query; ``every``: to every queryable of the rig (estop: every target that answers
+        for this rig id stops), the first reply returned."""
         to = self.timeout if timeout is None else timeout
         key = keys.cmd(self.rig, verb)
         t0 = time.monotonic()
+        extra = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE} \
+            if every else {}
         try:
-            replies = self.session.get(key, payload=payload, timeout=to)
+            replies = self.session.get(key, payload=payload, attachment=self.identity.encode(), timeout=to,
+                                       **extra)
             reply = next(iter(replies), None)
         except zenoh.ZError as exc:
             raise RigUnreachable(f"{verb}: {self.where()}: {exc}") from None

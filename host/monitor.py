@@ -120,6 +120,9 @@ class _View:
             loop.add_row("cycles / overruns / missed",
                          f"{lp.get('cycles')} / {lp.get('overruns')} / {lp.get('missed')}")
             loop.add_row("operators", str(st.get("operators")))
+            ids = st.get("operator_identities") or {}
+            present = ", ".join(f"{k} ({len(v)})" for k, v in sorted(ids.items())) or "none"
+            loop.add_row("control", f"{st.get('control') or 'nobody'}; present: {present}")
         else:
             loop.add_row("status", "waiting...")
         loop.add_row("samples/s received", str(rate))

@@ -97,6 +97,7 @@ def status_schema() -> dict:
             "gains_version": {"type": "integer"}, "trajectory": {"type": "object"},
             "seq": {"type": "integer"}, "loop": {"type": "object"}, "hal": {"type": "object"},
             "operators": {"type": "integer"}, "rt": {"type": "object"},
+            "control": {"type": "string"}, "operator_identities": {"type": "object"},
         },
     }
 
