@@ -5,6 +5,11 @@ unit of the same dimension (``"21 MPa"``, ``"60 mm"``, ``"300 kg"``). A wrong di
 key, an unknown key, a non-finite or out-of-range value is refused with :class:`ConfigError` naming
 the file and the key, and nothing is loaded.
 
+A bare number for a dimensional key is read in SI and must lie inside the key's physical range
+(:attr:`Spec.phys`, e.g. ``plant.supply_pressure`` 1 bar .. 1000 bar): ``supply_pressure = 28`` (28 Pa,
+meant as MPa) is refused, saying it was read in Pa and which range applies; a value written with
+its unit (``"28 MPa"``) states the intent and is held only to the key's bounds.
+
 Presets: ``resolve_preset("rig", "bench")`` finds ``configs/rig/bench.toml``; any argument that is an
 existing file path (or ends in ``.toml``/``.csv``) is taken as a path instead.
 """
@@ -80,6 +85,22 @@ def parse_quantity(value: Any, dimension: str, where: str) -> float:
     return x
 
 
+def _check_bare(value: Any, x: float, spec: Spec, where: str) -> None:
+    """Refuse a bare number outside the key's physical range (it was read in SI; the writer most
+    likely meant another unit), naming the SI unit it was read in and the range."""
+    if spec.phys is None or isinstance(value, str) or UNITS[spec.dimension].get("") is not None:
+        return
+    lo, hi = spec.phys
+    if lo <= x <= hi:
+        return
+    unit = si_unit(spec.dimension)
+    table = UNITS[spec.dimension]
+    fits = [u for u, f in table.items() if u != unit and lo <= float(value) * f <= hi]
+    hint = f'e.g. "{value!r} {fits[0]}"' if fits else f"units: {', '.join(table)}"
+    raise ConfigError(f"{where} = {value!r}: a bare number is read in SI, {x:g} {unit}, outside the "
+                      f"physical range of this key [{lo:g}, {hi:g}] {unit}; write the unit ({hint})")
+
+
 @dataclass(frozen=True)
 class Spec:
     """Schema of one key: dimension, bounds (inclusive), default (None = required)."""
@@ -90,6 +111,12 @@ class Spec:
     default: float | None = None
     positive: bool = False  # strictly > 0
     doc: str = ""
+    phys: tuple[float, float] | None = None  # SI range a bare number must be in (None: not checked)
+
+
+def si_unit(dimension: str) -> str:
+    """The SI unit of a dimension as written in a config (the unit of factor 1)."""
+    return next((u for u, f in UNITS[dimension].items() if f == 1.0), "")
 
 
 def _load_section(raw: dict, schema: dict[str, Spec], where: str) -> dict[str, float]:
@@ -113,6 +140,7 @@ def _load_section(raw: dict, schema: dict[str, Spec], where: str) -> dict[str, f
             raise ConfigError(f"{w}: {x:g} is outside [{spec.lo:g}, {spec.hi:g}]")
         if spec.dimension == "count" and x != int(x):
             raise ConfigError(f"{w}: must be a whole number, got {x:g}")
+        _check_bare(raw[key], x, spec, w)
         out[key] = x
     return out
 
@@ -137,16 +165,16 @@ class PlantParams:
 
 
 PLANT_SCHEMA = {
-    "mass": Spec("mass", positive=True),
-    "piston_area": Spec("area", positive=True),
-    "total_volume": Spec("volume", positive=True),
-    "bulk_modulus": Spec("pressure", positive=True),
-    "viscous_friction": Spec("damping", lo=0.0),
-    "leakage": Spec("leakage", lo=0.0),
-    "flow_gain": Spec("flow_gain", positive=True),
-    "supply_pressure": Spec("pressure", positive=True),
-    "fluid_density": Spec("density", positive=True),
-    "half_stroke": Spec("length", positive=True),
+    "mass": Spec("mass", phys=(0.01, 100000.0), positive=True),
+    "piston_area": Spec("area", phys=(1e-06, 1.0), positive=True),
+    "total_volume": Spec("volume", phys=(1e-08, 1.0), positive=True),
+    "bulk_modulus": Spec("pressure", phys=(10000000.0, 10000000000.0), positive=True),
+    "viscous_friction": Spec("damping", phys=(0.0, 10000000.0), lo=0.0),
+    "leakage": Spec("leakage", phys=(0.0, 1e-08), lo=0.0),
+    "flow_gain": Spec("flow_gain", phys=(1e-12, 0.001), positive=True),
+    "supply_pressure": Spec("pressure", phys=(100000.0, 100000000.0), positive=True),
+    "fluid_density": Spec("density", phys=(500.0, 2000.0), positive=True),
+    "half_stroke": Spec("length", phys=(0.001, 5.0), positive=True),
 }
 
 
@@ -162,11 +190,11 @@ class ValveParams:
 
 
 VALVE_SCHEMA = {
-    "u_max": Spec("voltage", positive=True),
-    "resolution": Spec("voltage", lo=0.0, default=0.0),
-    "spool_bandwidth_hz": Spec("frequency", lo=0.0, default=0.0),
+    "u_max": Spec("voltage", phys=(0.1, 100.0), positive=True),
+    "resolution": Spec("voltage", phys=(0.0, 1.0), lo=0.0, default=0.0),
+    "spool_bandwidth_hz": Spec("frequency", phys=(0.0, 100000.0), lo=0.0, default=0.0),
     "spool_damping": Spec("ratio", positive=True, default=0.7),
-    "command_delay": Spec("time", lo=0.0, default=0.0),
+    "command_delay": Spec("time", phys=(0.0, 1.0), lo=0.0, default=0.0),
 }
 
 
@@ -184,12 +212,12 @@ class SensorParams:
 
 
 SENSOR_SCHEMA = {
-    "position_range": Spec("length", positive=True),
-    "position_resolution": Spec("length", lo=0.0, default=0.0),
-    "position_noise": Spec("length", lo=0.0, default=0.0),
-    "pressure_range": Spec("pressure", positive=True),
-    "pressure_resolution": Spec("pressure", lo=0.0, default=0.0),
-    "pressure_noise": Spec("pressure", lo=0.0, default=0.0),
+    "position_range": Spec("length", phys=(0.001, 10.0), positive=True),
+    "position_resolution": Spec("length", phys=(0.0, 0.01), lo=0.0, default=0.0),
+    "position_noise": Spec("length", phys=(0.0, 0.01), lo=0.0, default=0.0),
+    "pressure_range": Spec("pressure", phys=(100000.0, 1000000000.0), positive=True),
+    "pressure_resolution": Spec("pressure", phys=(0.0, 10000000.0), lo=0.0, default=0.0),
+    "pressure_noise": Spec("pressure", phys=(0.0, 10000000.0), lo=0.0, default=0.0),
     "delay_cycles": Spec("count", lo=0, hi=100, default=0),
 }
 
@@ -219,22 +247,22 @@ class SimParams:
 
 
 SIM_SCHEMA = {
-    "coulomb_friction": Spec("force", lo=0.0, default=0.0),
-    "stribeck_friction": Spec("force", lo=0.0, default=0.0),
-    "stribeck_velocity": Spec("velocity", positive=True, default=0.01),
-    "load_force": Spec("force", default=0.0),
-    "load_force_amplitude": Spec("force", lo=0.0, default=0.0),
-    "load_force_frequency": Spec("frequency", lo=0.0, default=0.0),
-    "flow_disturbance": Spec("flow", default=0.0),
-    "flow_disturbance_amplitude": Spec("flow", lo=0.0, default=0.0),
-    "flow_disturbance_frequency": Spec("frequency", lo=0.0, default=0.0),
+    "coulomb_friction": Spec("force", phys=(0.0, 10000000.0), lo=0.0, default=0.0),
+    "stribeck_friction": Spec("force", phys=(0.0, 10000000.0), lo=0.0, default=0.0),
+    "stribeck_velocity": Spec("velocity", phys=(1e-06, 10.0), positive=True, default=0.01),
+    "load_force": Spec("force", phys=(-100000000.0, 100000000.0), default=0.0),
+    "load_force_amplitude": Spec("force", phys=(0.0, 100000000.0), lo=0.0, default=0.0),
+    "load_force_frequency": Spec("frequency", phys=(0.0, 10000.0), lo=0.0, default=0.0),
+    "flow_disturbance": Spec("flow", phys=(-1.0, 1.0), default=0.0),
+    "flow_disturbance_amplitude": Spec("flow", phys=(0.0, 1.0), lo=0.0, default=0.0),
+    "flow_disturbance_frequency": Spec("frequency", phys=(0.0, 10000.0), lo=0.0, default=0.0),
     "mass_factor": Spec("ratio", positive=True, default=1.0),
     "bulk_modulus_factor": Spec("ratio", positive=True, default=1.0),
     "flow_gain_factor": Spec("ratio", positive=True, default=1.0),
     "viscous_factor": Spec("ratio", lo=0.0, default=1.0),
     "leakage_factor": Spec("ratio", lo=0.0, default=1.0),
     "bulk_modulus_drift": Spec("ratio", lo=0.0, hi=0.9, default=0.0),
-    "bulk_modulus_drift_period": Spec("time", positive=True, default=10.0),
+    "bulk_modulus_drift_period": Spec("time", phys=(0.001, 100000.0), positive=True, default=10.0),
 }
 
 
@@ -292,16 +320,16 @@ class LimitParams:
 
 
 LIMIT_SCHEMA = {
-    "position": Spec("length", positive=True),
+    "position": Spec("length", phys=(0.0001, 5.0), positive=True),
     "load_pressure_fraction": Spec("ratio", positive=True, hi=1.0, default=0.9),
     "valve_fraction": Spec("ratio", positive=True, hi=1.0, default=0.9),
-    "min_supply_pressure": Spec("pressure", lo=0.0, default=0.0),
-    "velocity": Spec("velocity", positive=True, hi=100.0, default=1.0),
-    "load_pressure": Spec("pressure", positive=True, default=math.inf),
-    "error": Spec("length", positive=True, default=5e-3),
-    "saturation_time": Spec("time", positive=True, hi=10.0, default=0.1),
-    "jog_speed": Spec("velocity", positive=True, hi=1.0, default=0.02),
-    "oscillation": Spec("voltage", positive=True, default=3.0),
+    "min_supply_pressure": Spec("pressure", phys=(0.0, 100000000.0), lo=0.0, default=0.0),
+    "velocity": Spec("velocity", phys=(0.0001, 100.0), positive=True, hi=100.0, default=1.0),
+    "load_pressure": Spec("pressure", phys=(10000.0, 1000000000.0), positive=True, default=math.inf),
+    "error": Spec("length", phys=(1e-06, 1.0), positive=True, default=5e-3),
+    "saturation_time": Spec("time", phys=(0.001, 10.0), positive=True, hi=10.0, default=0.1),
+    "jog_speed": Spec("velocity", phys=(1e-05, 1.0), positive=True, hi=1.0, default=0.02),
+    "oscillation": Spec("voltage", phys=(0.001, 100.0), positive=True, default=3.0),
 }
 LOAD_PRESSURE_DEFAULT = 0.95  # of plant.supply_pressure
 
@@ -335,7 +363,7 @@ class LoopParams:
 
 
 LOOP_SCHEMA = {
-    "rate_hz": Spec("frequency", lo=10.0, hi=20000.0, default=1000.0),
+    "rate_hz": Spec("frequency", phys=(10.0, 20000.0), lo=10.0, hi=20000.0, default=1000.0),
     "overrun_window": Spec("count", lo=1, default=1000),
     "overrun_max": Spec("count", lo=1, default=50),
     "stale_max": Spec("count", lo=1, default=5),

@@ -107,3 +107,54 @@ def test_invalid_toml_is_a_config_error(tmp_path) -> None:
     p.write_text("[plant\nmass = 3\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_rig(str(p))
+
+
+@pytest.mark.parametrize(("section", "key", "bare", "unit", "si"), [
+    ("plant", "supply_pressure", 28, "Pa", "28 MPa"),  # issue 9: meant as MPa, was taken as 28 Pa
+    ("plant", "half_stroke", 150, "m", "150 mm"),
+    ("plant", "bulk_modulus", 690, "Pa", "690 MPa"),
+    ("plant", "mass", 1e9, "kg", None),  # no unit brings 1e9 into [0.01, 1e5] kg
+    ("limits", "velocity", 1e-6, "m/s", None),
+    ("sensors", "position_noise", 2, "m", "2 mm"),
+])
+def test_a_bare_number_outside_the_keys_physical_range_is_refused(bench_raw, section, key, bare, unit, si):
+    raw = copy.deepcopy(bench_raw)
+    raw[section][key] = bare
+    with pytest.raises(ConfigError) as ei:
+        rig_from_dict(raw, "bench.toml")
+    msg = str(ei.value)
+    assert msg.startswith(f"bench.toml: {section}.{key} = {bare!r}: a bare number is read in SI")
+    assert f" {unit}, outside the physical range of this key [" in msg
+    assert (f'e.g. "{bare!r} ' in msg) if si else "units:" in msg
+    if si:  # written with the unit it is taken
+        raw[section][key] = si
+        rig_from_dict(raw, "bench.toml")
+
+
+def test_a_bare_number_in_si_inside_the_range_is_taken(bench_raw) -> None:
+    raw = copy.deepcopy(bench_raw)
+    raw["plant"]["supply_pressure"] = 28e6
+    raw["plant"]["half_stroke"] = 0.15
+    raw["valve"]["spool_bandwidth_hz"] = 0  # a range that includes 0 (no spool dynamics)
+    raw["plant"]["mass"] = 5  # an int is a number too
+    rig = rig_from_dict(raw, "bench.toml")
+    assert rig.plant.supply_pressure == 28e6 and rig.plant.half_stroke == 0.15 and rig.plant.mass == 5.0
+    raw["sim"]["mass_factor"] = 1.1  # dimensionless keys take bare numbers as always
+    rig_from_dict(raw, "bench.toml")
+
+
+def test_the_target_refuses_a_bare_supply_pressure_in_one_line(tmp_path) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = (Path(CONFIG_DIR) / "rig" / "bench.toml").read_text()
+    assert 'supply_pressure = "28 MPa"' in src
+    p = tmp_path / "bare.toml"
+    p.write_text(src.replace('supply_pressure = "28 MPa"', "supply_pressure = 28"))
+    r = subprocess.run([str(Path(sys.executable).parent / "hsa-target"), "--rig-config", str(p),
+                        "--listen", "tcp/127.0.0.1:1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert "plant.supply_pressure = 28: a bare number is read in SI, 28 Pa" in lines[0], lines
