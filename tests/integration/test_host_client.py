@@ -148,9 +148,12 @@ def test_gain_change_mid_run_lands_at_a_cycle_boundary(rig):
     assert np.all(d["state"][i - 50:i + 50] == 2)
 
 
-def _raw(session: zenoh.Session, key: str, payload: bytes | None) -> tuple[bool, dict]:
-    replies = list(session.get(key, payload=payload, timeout=3.0)) if payload is not None \
-        else list(session.get(key, timeout=3.0))
+def _raw(session: zenoh.Session, key: str, payload: bytes | None,
+         identity: str | None = None) -> tuple[bool, dict]:
+    """One raw query; ``identity``: the operator identity stated in its attachment (protocol/__init__.py)."""
+    kw = {"attachment": identity.encode()} if identity else {}
+    replies = list(session.get(key, payload=payload, timeout=3.0, **kw)) if payload is not None \
+        else list(session.get(key, timeout=3.0, **kw))
     assert len(replies) == 1, f"{key}: expected exactly one reply, got {len(replies)}"
     r = replies[0]
     if r.ok is not None:
@@ -199,7 +202,8 @@ def test_every_malformed_command_is_answered_and_changes_nothing(target, rig):
         st0 = rig.status()
         with zenoh.open(session_config(connect=target.endpoint)) as s:
             for verb, payload, code in MALFORMED:
-                ok, msg = _raw(s, keys.cmd(target.rig, verb), payload)
+                # as the identity holding control (it armed): the payload, not the sender, is refused
+                ok, msg = _raw(s, keys.cmd(target.rig, verb), payload, identity=rig.identity)
                 assert not ok, f"{verb} {payload!r}: accepted ({msg})"
                 assert msg["v"] == 1 and msg["ok"] is False and msg["message"], msg
                 if code is None:
@@ -209,6 +213,9 @@ def test_every_malformed_command_is_answered_and_changes_nothing(target, rig):
             # a request without any payload at all
             ok, msg = _raw(s, keys.cmd(target.rig, "status"), None)
             assert not ok and msg["error"] == "bad_payload"
+            # a well-formed stop that names no identity: not the holder's, refused naming it
+            ok, msg = _raw(s, keys.cmd(target.rig, "stop"), P({"v": 1}))
+            assert not ok and msg["error"] == "not_in_control" and rig.identity in msg["message"], msg
         time.sleep(0.3)  # the loop keeps running after the refusals
         g1 = rig.gains()
         st1 = rig.status()
