@@ -105,20 +105,31 @@ def test_the_non_holder_is_refused_naming_the_holder_and_may_estop(tmp_path):
             alice.wait(10)
 
 
-def test_the_holder_commands_from_one_shots_beside_its_held_session(tmp_path):
-    """The README's two terminals: a held session of alice (as `hsa-host monitor` holds one) and
-    one-shot `hsa-host --operator alice ...` commands, each its own session; carol is refused."""
-    with target(tmp_path) as tp, RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator="alice") as held:
-        wait_for(lambda: held.sessions_of_identity() >= 1)
-        for args in (("trajectory", "set", "exp-40mm-5hz"), ("arm",), ("start",), ("stop",)):
-            r = host(tp, *args, operator="alice")
-            assert r.returncode == 0, (args, r.stderr)
-        st = held.wait_state("ARMED", timeout=5.0)
-        assert st["control"] == "alice"  # the one-shot sessions ended; the held one keeps control
-        r = host(tp, "disarm", operator="carol")
-        assert r.returncode == 4 and "alice holds control" in r.stderr and "carol" in r.stderr, r.stderr
-        r = host(tp, "disarm", operator="alice")
-        assert r.returncode == 0 and held.status()["state"] == "IDLE", r.stderr
+def test_the_holder_commands_from_one_shots_beside_its_monitor(tmp_path):
+    """The README's two terminals: `hsa-host --operator alice monitor` in one, one-shot
+    `hsa-host --operator alice ...` commands in another, each its own session; carol is refused;
+    the monitor killed (alice's last session) while ARMED trips operator_lost."""
+    with target(tmp_path) as tp, RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator=False) as obs:
+        mon = subprocess.Popen([*HOST, "--connect", tp.endpoint, "--rig", tp.rig, "--operator", "alice",
+                                "monitor", "--duration", "120", "--json"], stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        try:
+            assert wait_for(lambda: "alice" in obs.status()["operator_identities"], timeout=20.0)
+            for args in (("trajectory", "set", "exp-40mm-5hz"), ("arm",), ("start",), ("stop",)):
+                r = host(tp, *args, operator="alice")
+                assert r.returncode == 0, (args, r.stderr)
+            st = obs.wait_state("ARMED", timeout=5.0)
+            assert st["control"] == "alice"  # the one-shot sessions ended; the monitor's keeps control
+            assert list(st["operator_identities"]) == ["alice"]
+            r = host(tp, "disarm", operator="carol")
+            assert r.returncode == 4 and "alice holds control" in r.stderr and "carol" in r.stderr, r.stderr
+            assert obs.status()["state"] == "ARMED"
+            mon.send_signal(signal.SIGKILL)
+            st = obs.wait_state("FAULT", timeout=3.0, fault_ok=True)
+            assert st["fault"] == "operator_lost" and "alice" in st["fault_detail"], st
+        finally:
+            mon.kill()
+            mon.wait(10)
 
 
 def test_take_over_is_logged_naming_both_identities(tmp_path):
