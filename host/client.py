@@ -8,9 +8,16 @@
 
 The session (built by protocol/session.py) is a zenoh *peer* (or client) that connects to the one
 endpoint given and listens on none, with multicast scouting and gossip off, and declares the
-operator liveliness token ``hsa/<rig>/operator/<host_id>`` for as long as it is open: the target
-trips ``operator_lost`` (valve to null) when the last operator goes away while the rig is ARMED or
-RUNNING. Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>`` (protocol/__init__.py has the contract).
+operator liveliness token ``hsa/<rig>/operator/<IDENTITY>_<session>`` for as long as it is open.
+``IDENTITY`` is the operator identity (``operator=``; default :func:`default_operator`,
+``user-at-host``); every request names it in the query attachment. The identity that arms holds
+control while any of its sessions is open; the target trips ``operator_lost`` (valve to null) when
+that identity's last session goes away while the rig is ARMED or RUNNING, and refuses other
+identities' commands (``not_in_control``) unless they :meth:`RigClient.take_over`
+(target/control_owner.py). Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>``
+(protocol/__init__.py has the contract). Before each commanding verb the client asks every queryable
+of the rig for its status: two answers (two targets with one rig id) raise :class:`RigConflict` and
+nothing is sent.
 
 On a secured lab network (``security=DIR, identity=NAME``: protocol/security.py, the directory made
 by ``hsa-host pki``) the session speaks mutual TLS with NAME's certificate only, its operator token
@@ -52,6 +59,7 @@ from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.fields import STATE_NAMES
 from hsa_rig.protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
+from hsa_rig.protocol.security import check_name
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, config_from_items
 
 DEFAULT_CONNECT = DEFAULT_ENDPOINT
@@ -79,6 +87,10 @@ class CommandRefused(RigError):
         self.message = message
 
 
+class RigConflict(RigError):
+    """More than one target answers for this rig id: the client refuses to command either."""
+
+
 class WaitTimeout(RigError):
     """A waited-for state was not reached in time."""
 
@@ -92,23 +104,32 @@ class RigFault(RigError):
         self.detail = detail
 
 
-def _host_id() -> str:
-    h = "".join(ch if ch.isalnum() or ch in "_-." else "-" for ch in socket.gethostname())[:24] or "host"
-    return f"{h}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-
-
-def _secured_host_id(identity: str) -> str:
+def _operator_host_id(identity: str) -> str:
     """``IDENTITY_<pid>-<random>-<host>`` (protocol/security.py operator_host_id: the unique part
-    first, the host name cut to fit)."""
+    first, the host name cut to fit): the target reads the identity in front of the token."""
     h = "".join(ch if ch.isalnum() or ch in "-." else "-" for ch in socket.gethostname()) or "host"
     return security_mod.operator_host_id(identity, f"{os.getpid()}-{uuid.uuid4().hex[:8]}-{h}")
 
 
-def _login_name() -> str:
+def _chunk(text: str, most: int) -> str:
+    """``text`` as letters, digits, '-' and '.' (others become '-'), at most ``most`` characters,
+    starting and ending with a letter or digit (protocol/security.py check_name)."""
+    s = "".join(ch if (ch.isascii() and ch.isalnum()) or ch in "-." else "-" for ch in text)[:most]
+    return s.strip("-.").replace("..", ".")
+
+
+def default_operator() -> str:
+    """The operator identity of an unsecured host: ``USER-at-HOST`` (a zenoh key chunk and a
+    certificate name allow no '@' and the token key no '_' in the identity: protocol/security.py
+    check_name), e.g. ``alice-at-bench-pc``; ``operator`` if neither is known."""
+
     try:
-        return getpass.getuser()
-    except (OSError, KeyError):  # no passwd entry (a container)
-        return f"uid{os.getuid()}"
+        user = _chunk(getpass.getuser(), 24)
+    except (KeyError, OSError):  # no user name for this uid (a container)
+        user = ""
+    host = _chunk(socket.gethostname().split(".")[0], 24)
+    name = "-at-".join(p for p in (user, host) if p) or "operator"
+    return check_name(name)
 
 
 def read_trajectory_file(path: str | Path) -> dict[str, Any]:
@@ -176,18 +197,27 @@ def _is_timeout(raw: bytes) -> bool:
     return raw.strip().lower() == b"timeout"
 
 
-_NEEDS_TOKEN = frozenset({"arm", "start", "jog"})  # refused by the target without an operator
+_NEEDS_TOKEN = frozenset({"arm", "start", "jog", "take_over"})  # refused by the target without an operator
+
+
+def _commands(verb: str, args: Mapping[str, Any]) -> bool:
+    """True for a verb that commands the rig (target/control_owner.py GUARDED, and take_over)."""
+    return verb not in ("status", "config", "estop") and not (verb == "gains" and not args)
 
 
 class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
     def __init__(self, connect: str = DEFAULT_CONNECT, rig: str = keys.DEFAULT_RIG, timeout: float = 3.0,
-                 mode: str = "peer", host_id: str | None = None, operator: bool = True,
+                 mode: str = "peer", host_id: str | None = None, operator: bool | str = True,
                  zenoh_config: Iterable[str] = (), security: str | Path | None = None,
                  identity: str | None = None) -> None:
-        """``mode``: peer (default: when the target dies its liveliness token goes with the link at
-        once, so a recording ends with "target went away" within milliseconds; in client mode the
+        """``operator``: True (declare an operator token: this session may command and its identity
+        hold control), False for a watcher that holds none (it still names its identity in its
+        requests), or an identity name (as ``identity``). ``identity``: who this host is (letters,
+        digits, '-', '.'); default :func:`default_operator`; on a secured link the certificate's
+        name, required. ``mode``: peer (default: when the target dies its liveliness token goes with
+        the link at once, so a recording ends with "target went away" within milliseconds; in client mode the
         session only notices a stall) or client; a peer that finds a router at ``connect`` (hsa-router)
         reopens as its client (:attr:`mode` says which). ``zenoh_config``: ``--zenoh-config`` items
         (KEY=VALUE or one json5 file, protocol/session.py), applied over these settings.
@@ -213,11 +243,16 @@ class RigClient:
             if not str(connect).startswith("tls/"):
                 raise security_mod.SecurityError(f"--connect {connect}: a secured host connects to "
                                                  "tls/HOST:PORT")
+            if isinstance(operator, str) and operator != identity:
+                raise security_mod.SecurityError(f"operator {operator!r}: on a secured link the operator "
+                                                 f"identity is the certificate's name ({identity})")
             inserts = security_mod.json5_inserts(security, identity, acl=False)
-            operator = operator and self.role == "operator"
-        self.identity: str = identity or _login_name()
-        self.host_id = keys.check_id(host_id or (_secured_host_id(self.identity) if self.secured
-                                                 else _host_id()), "host id")
+            operator = bool(operator) and self.role == "operator"
+        name = identity or (operator if isinstance(operator, str) else None)
+        if identity and isinstance(operator, str) and operator != identity:
+            raise ValueError(f"identity {identity!r} and operator {operator!r}: give one name")
+        self.identity: str = check_name(name) if name else default_operator()
+        self.host_id = keys.check_id(host_id or _operator_host_id(self.identity), "host id")
         conf = config_from_items(zenoh_config, mode=mode, connect=connect, listen=(), security=inserts)
         self.session = self._open(conf)
         info = self.session.info
@@ -283,32 +318,85 @@ class RigClient:
             payload = make_request(verb, **args)
         except ProtocolError as exc:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
+        if _commands(verb, args):
+            self.single_target()
         if verb in _NEEDS_TOKEN and self._token is not None:  # no token of its own to wait for
             self._await_own_token()
-        return self._query(verb, payload, timeout)
+        return self._query(verb, payload, timeout, every=verb == "estop")
+
+    def single_target(self, timeout: float | None = None) -> dict[str, Any]:
+        """Ask every queryable of this rig id for its status (zenoh QueryTarget.ALL, no reply
+        consolidation) and return the one status; raise :class:`RigConflict` if more than one
+        target answers (two targets started with one rig id: a command would reach either)."""
+        to = self.timeout if timeout is None else timeout
+        try:
+            replies = list(self.session.get(keys.cmd(self.rig, "status"), payload=make_request("status"),
+                                            attachment=self.identity.encode(), timeout=to,
+                                            target=zenoh.QueryTarget.ALL,
+                                            consolidation=zenoh.ConsolidationMode.NONE))
+        except zenoh.ZError as exc:
+            raise RigUnreachable(f"status: {self.where()}: {exc}") from None
+        if len(replies) > 1:
+            who = []
+            for r in replies:
+                with contextlib.suppress(Exception):  # replier_id is unstable API: a nicety only
+                    who.append(str(r.replier_id.zid))
+            raise RigConflict(f"{len(replies)} targets answer for rig {self.rig!r} at {self.connect}"
+                              + (f" (zenoh ids {', '.join(who)})" if who else "")
+                              + ": refusing to command either; stop one, or give each its own --rig")
+        if not replies:
+            raise RigUnreachable(f"status: no reply from {self.where()} within {to:g} s "
+                                 f"(is hsa-target running with --rig {self.rig}?)")
+        r = replies[0]
+        try:
+            return parse_reply(r.ok.payload.to_bytes()) if r.ok is not None else \
+                parse_reply(r.err.payload.to_bytes(), is_error=True)
+        except ProtocolError as exc:
+            raise CommandRefused("status", exc.code, exc.message) from None
 
     def _await_own_token(self, timeout: float = 1.0) -> None:
-        """The target refuses arm/start/jog while it sees no operator token; a session just opened
-        may send before its own token has reached the target: wait (at most ``timeout``) until the
-        target counts at least one."""
-        if self._token_seen:
+        """The target refuses arm/start/jog while it sees no operator session of this identity; a
+        session just opened may send before its own token has reached the target: wait (at most
+        ``timeout``) until the target lists this session's token (status ``operator_identities``;
+        a target without that key: until it counts at least one operator)."""
+        if self._token_seen or self._token is None:
             return
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             try:
-                if int(self._query("status", make_request("status"), None).get("operators", 0)) >= 1:
-                    self._token_seen = True
-                    return
+                st = self._query("status", make_request("status"), None)
             except RigError:
                 return  # the command itself will say why
+            ids = st.get("operator_identities")
+            if (self.host_id in ids.get(self.identity, ())) if isinstance(ids, Mapping) \
+                    else int(st.get("operators", 0)) >= 1:
+                self._token_seen = True
+                return
             time.sleep(0.02)
 
-    def _query(self, verb: str, payload: bytes, timeout: float | None) -> dict[str, Any]:
+    def sessions_of_identity(self, st: Mapping[str, Any] | None = None) -> int:
+        """Operator sessions of this identity the target counts (``st``: a status, else asked now);
+        -1 if the target does not say."""
+        st = self.status() if st is None else st
+        ids = st.get("operator_identities")
+        return len(ids.get(self.identity, ())) if isinstance(ids, Mapping) else -1
+
+    def take_over(self) -> dict[str, Any]:
+        """Take control of the rig for this identity (``control`` and ``previous`` in the reply;
+        the target logs an event naming both)."""
+        return self.request("take_over")
+
+    def _query(self, verb: str, payload: bytes, timeout: float | None, every: bool = False) -> dict[str, Any]:
+        """One query; ``every``: to every queryable of the rig (estop: every target that answers
+        for this rig id stops), the first reply returned."""
         to = self.timeout if timeout is None else timeout
         key = keys.cmd(self.rig, verb)
         t0 = time.monotonic()
+        extra = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE} \
+            if every else {}
         try:
-            replies = self.session.get(key, payload=payload, timeout=to, attachment=self.identity.encode())
+            replies = self.session.get(key, payload=payload, attachment=self.identity.encode(), timeout=to,
+                                       **extra)
             reply = next(iter(replies), None)
         except zenoh.ZError as exc:
             raise RigUnreachable(f"{verb}: {self.where()}: {exc}") from None

@@ -99,6 +99,7 @@ def status_schema() -> dict:
             "gains_version": {"type": "integer"}, "trajectory": {"type": "object"},
             "seq": {"type": "integer"}, "loop": {"type": "object"}, "hal": {"type": "object"},
             "operators": {"type": "integer"}, "rt": {"type": "object"}, "security": {"type": "object"},
+            "control": {"type": ["string", "null"]}, "operator_identities": {"type": "object"},
         },
     }
 

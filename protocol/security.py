@@ -310,16 +310,6 @@ def served_rig(directory: str | Path, identity: str) -> str:
     return str(entry.get("rig", identity))
 
 
-def claim_of(attachment: bytes | None) -> str | None:
-    """The identity a host names in its query's attachment (:func:`attribute_command`), as text of at
-    most 64 printable characters, or None when there is none."""
-    if not attachment:
-        return None
-    text = bytes(attachment[:256]).decode("utf-8", errors="replace").strip()
-    text = "".join(ch for ch in text if ch.isprintable())[:64]
-    return text or None
-
-
 # --- refusals --------------------------------------------------------------------------------------
 
 

@@ -4,19 +4,19 @@
 before anything starts (a refusal is one line, exit 2, target/daemon.py) and returns a
 :class:`TargetAccess`: the zenoh settings (mutual TLS, TLS only, the default-deny access control
 from the directory's roles.toml for this rig), the ``security`` entry of the status map, the
-warning of an unsecured target reachable beyond this machine, and :meth:`TargetAccess.attribute`,
-which names the identity behind a command.
+and the warning of an unsecured target reachable beyond this machine.
 
-Attribution: zenoh tells a queryable nothing of the querier, so the host names itself in the
-query's attachment (host/client.py). On a secured target the claim is kept only when an operator
-token of that identity is present (the access control lets only that certificate declare it,
+Attribution (target/control_owner.py ``ControlOwner.identity``, ``verified`` when ``secured``):
+zenoh tells a queryable nothing of the querier, so the host names itself in the query's attachment
+(host/client.py). On a secured target the claim is kept only when an operator token of that
+identity is present (the access control lets only that certificate declare it,
 protocol/security.py ``token_key_expr``); otherwise the command is recorded with ``identity`` None.
 Unsecured, the claim is recorded as given, ``verified`` false.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,13 +39,6 @@ class TargetAccess:
         """The status map's ``security`` entry: ``{"tls", "identity" (CN or None), "warning"}``."""
         return {"tls": self.secured, "identity": self.identity, "warning": self.warning}
 
-    def attribute(self, claim: str | None, host_ids: Iterable[str]) -> tuple[str | None, bool]:
-        """``(identity, verified)`` of a command whose query named ``claim``, with the operator
-        tokens' host ids present now (module docstring)."""
-        if not self.secured:
-            return claim, False
-        who = security.attribute_command(claim, set(host_ids))
-        return who, who is not None
 
 
 def setup(listen: Sequence[str], connect: Sequence[str], rig: str, directory: str | Path | None = None,

@@ -411,7 +411,7 @@ def test_identity_errors_name_the_problem(lab: Path) -> None:
 # --- the target's side (target/access.py) and the session builder -------------------------------
 
 
-def test_target_access_setup_refusals_and_attribution(lab: Path) -> None:
+def test_target_access_setup_and_refusals(lab: Path) -> None:
     from hsa_rig.target import access
 
     a = access.setup(["tls/127.0.0.1:7447"], [], RIG, lab, "rig1")
@@ -419,11 +419,8 @@ def test_target_access_setup_refusals_and_attribution(lab: Path) -> None:
     assert a.status() == {"tls": True, "identity": "rig1", "warning": None}
     acl = security.access_control(security.load_roles(lab), RIG)
     assert dict(a.inserts)["access_control"] == json.dumps(acl)
-    held = [security.operator_host_id("alice", "pc-1"), "pc-2-cd"]
-    assert a.attribute("alice", held) == ("alice", True)
-    assert a.attribute("mallory", held) == (None, False) and a.attribute(None, held) == (None, False)
     plain = access.setup(["tcp/127.0.0.1:7447"], [], RIG)
-    assert plain.inserts == [] and plain.attribute("anyone", []) == ("anyone", False)
+    assert plain.inserts == [] and not plain.secured
     wide = access.setup(["tcp/0.0.0.0:7447"], [], RIG, insecure=True)
     assert "INSECURE" in wide.status()["warning"]
     for kw, says in (
@@ -454,12 +451,6 @@ def test_session_builder_takes_the_security_settings(lab: Path) -> None:
     assert json.loads(c.get_json("scouting/gossip/enabled")) is False
     r = session_config(mode="router", listen="tcp/127.0.0.1:1")
     assert json.loads(r.get_json("mode")) == "router"
-
-
-def test_claim_of_attachment() -> None:
-    assert security.claim_of(None) is None and security.claim_of(b"") is None
-    assert security.claim_of(b"alice") == "alice"
-    assert security.claim_of(b"x\n\x00y" + b"z" * 300) == "xy" + "z" * 62
 
 
 def test_a_query_nobody_answers_is_no_reply_not_a_bad_payload() -> None:
