@@ -256,12 +256,19 @@ def _new_file(command: str, path: str, overwrite: bool) -> None:
 
 def cmd_monitor(args) -> int:
     extras.require("rich", "monitor (the live terminal view)")
-    from hsa_rig.host.monitor import monitor
+    from hsa_rig.host.monitor import in_background, monitor
 
     _seconds("monitor: --duration", args.duration)
+    stream = sys.stderr if args.json else sys.stdout  # with --json stdout is the JSON
+    if in_background(stream):
+        raise CliError("monitor: started in the background on this terminal, where its live view would "
+                       "paint over the shell; run it in a terminal of its own, or send its output to a "
+                       "file (one line per second): hsa-host monitor > monitor.log &")
+    live = stream.isatty()
     with _client(args) as c:
         c.status()  # fail fast, with the unreachable message, before the live view starts
-        res = monitor(c, duration=args.duration, console=_stderr_console() if args.json else None)
+        res = monitor(c, duration=args.duration, lines=None if live else stream,
+                      console=_stderr_console() if args.json and live else None)
     if args.json:
         print_json(res)
     return 0
