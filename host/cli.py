@@ -40,7 +40,6 @@ from hsa_rig.protocol.exitcodes import (  # one table for the three programs
 from hsa_rig.protocol.exitcodes import version as _version
 from hsa_rig.protocol.keys import DEFAULT_RIG
 from hsa_rig.protocol.session import add_zenoh_argument
-from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target.control.registry import controller_names
 
 # target refusal codes (protocol/errors.py) that mean bad input, not a refusal by state
@@ -100,7 +99,13 @@ def _fmt_status(st: dict) -> str:
 
     lines = [
         f"rig {st.get('rig')}: {st.get('state')}" + (f"  FAULT {st.get('fault')}: {st.get('fault_detail')}"
-                                                     if st.get("fault") else ""),
+                                                     if st.get("fault") else "  fault none"),
+    ]
+    sig = st.get("signals") or {}
+    if sig:
+        lines.append("newest sample: " + "  ".join(
+            f"{k} {_si(sig.get(k), scale, spec)} {unit}" for k, scale, spec, unit in _STATUS_SIGNALS))
+    lines += [
         f"controller {st.get('controller')}  gains v{st.get('gains_version')}: "
         + ", ".join(f"{k}={v:g}" for k, v in (st.get("gains") or {}).items()),
         "trajectory " + (f"{tr.get('name')} ({tr.get('duration'):g} s, progress "
@@ -109,10 +114,38 @@ def _fmt_status(st: dict) -> str:
         f"loop {lp.get('rate_hz')} Hz, {lp.get('cycles')} cycles, overruns {lp.get('overruns')}, "
         f"missed {lp.get('missed')}; lateness us p50/p99/p99.9/max {pc(lat)}; TET us {pc(tet)}",
     ]
+    hal = st.get("hal") or {}
+    if hal:
+        lines.append("hal: " + _fmt_counters(hal))
     rt = st.get("rt") or {}
     if rt:
         lines.append("rt setup: " + ", ".join(f"{k} {v}" for k, v in rt.items()))
     return "\n".join(lines)
+
+
+# (key, scale from SI, format, unit) of the status's newest-sample line
+_STATUS_SIGNALS = (("y", 1e3, ".3f", "mm"), ("x_d", 1e3, ".3f", "mm"), ("e", 1e3, ".4f", "mm"),
+                   ("u", 1.0, ".3f", "V"), ("p_L", 1e-6, ".2f", "MPa"), ("p_s", 1e-6, ".2f", "MPa"))
+
+
+def _si(v: Any, scale: float, spec: str) -> str:
+    """``v * scale`` formatted, or ``-`` for a missing or non-finite value (a lost sample's ``e``)."""
+    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+        return "-"
+    return format(v * scale, spec)
+
+
+def _fmt_counters(d: dict) -> str:
+    """The HAL's counters, one ``name value`` each, a nested map (CAN latency percentiles) as
+    ``name a/b/c`` over its keys."""
+    def one(v: Any) -> str:
+        if isinstance(v, dict):
+            return "(" + ", ".join(f"{k} {one(x)}" for k, x in v.items()) + ")"
+        if isinstance(v, float):
+            return f"{v:.4g}" if math.isfinite(v) else "-"
+        return str(v)
+
+    return ", ".join(f"{k} {one(v)}" for k, v in d.items())
 
 
 def cmd_status(args) -> int:
@@ -122,10 +155,46 @@ def cmd_status(args) -> int:
     return 0
 
 
+def _fmt_config(cf: dict) -> str:
+    """The ``config`` reply (target/comms.py rig_summary) for a reader: mm, MPa, %, with the action
+    each limit takes."""
+    r = cf.get("rig") or {}
+    lim = dict(r.get("limits") or {})
+    ov = r.get("overrun") or {}
+    lines = [
+        f"rig {cf.get('rig_id')}: rig config {r.get('name')} ({r.get('description')}), backend "
+        f"{cf.get('backend')}",
+        f"loop {_si(r.get('rate_hz'), 1.0, 'g')} Hz (dt {_si(r.get('dt'), 1e3, 'g')} ms); overrun fault "
+        f"after {ov.get('max')} overruns in {ov.get('window')} cycles; stale_sensor after "
+        f"{r.get('stale_max')} bad readings in a row",
+        f"valve u_max {_si(r.get('u_max'), 1.0, 'g')} V; supply pressure "
+        f"{_si(r.get('supply_pressure'), 1e-6, '.2f')} MPa; half stroke "
+        f"{_si(r.get('half_stroke'), 1e3, '.1f')} mm; piston area "
+        f"{_si(r.get('piston_area'), 1e6, '.1f')} mm^2",
+    ]
+    units = {"position": (1e3, ".1f", "mm"), "error": (1e3, ".1f", "mm"), "velocity": (1.0, ".3g", "m/s"),
+             "jog_speed": (1e3, ".1f", "mm/s"), "load_pressure": (1e-6, ".2f", "MPa"),
+             "min_supply_pressure": (1e-6, ".2f", "MPa"),
+             "load_pressure_fraction": (100.0, ".0f", "% of p_s"),
+             "valve_fraction": (100.0, ".0f", "% of u_max"), "saturation_time": (1.0, "g", "s")}
+    actions = {k: v for k, v in lim.items() if k.endswith("_action")}
+    items = []
+    for k, v in lim.items():
+        if k in actions:
+            continue
+        scale, spec, unit = units.get(k, (1.0, "g", ""))
+        act = actions.get(f"{k.removesuffix('_time')}_action")
+        items.append(f"{k} {_si(v, scale, spec) if isinstance(v, int | float) else v}"
+                     + (f" {unit}" if unit else "") + (f" ({act})" if act else ""))
+    if items:
+        lines.append("limits: " + ", ".join(items))
+    return "\n".join(lines)
+
+
 def cmd_config(args) -> int:
     with _client(args) as c:
         cf = c.config()
-    _out(args, cf, lambda: dumps(cf, indent=2))
+    _out(args, cf, lambda: _fmt_config(cf))
     return 0
 
 
@@ -175,15 +244,14 @@ def cmd_trajectory(args) -> int:
     with _client(args) as c:
         r = c.set_trajectory(args.trajectory, force=args.force)
 
-    def human() -> str:
-        tr = r["trajectory"]
-        s = f"trajectory {tr.get('name')}: {tr.get('duration'):g} s"
-        if tr.get("peaks"):
-            s += "  peaks: " + ", ".join(f"{k}={v:.4g}" for k, v in tr["peaks"].items()
-                                         if isinstance(v, int | float))
-        fe = r.get("feasibility") or {}
-        if fe:
-            s += "\nfeasibility: " + ", ".join(f"{k}={v}" for k, v in fe.items())
+    def human() -> str:  # the feasibility table `check` prints, as the target computed it
+        tr, fe = r["trajectory"], r.get("feasibility") or {}
+        s = (f"trajectory {tr.get('name')} loaded: {_si(tr.get('duration'), 1.0, 'g')} s, fade-in "
+             f"{_si(tr.get('fade_in'), 1.0, 'g')} s from y = {_si(fe.get('x0'), 1e3, '.2f')} mm")
+        if r.get("forced"):
+            s += " (FORCED: accepted although the check below refuses it)"
+        if fe.get("message"):
+            s += "\n" + fe["message"]
         return s
 
     _out(args, r, human)
@@ -208,7 +276,8 @@ def _simple(verb: str) -> Callable:
                         f"another terminal (or use `hsa-host run`); --lone sends it anyway (a target "
                         f"started with --no-operator-check)", code=4)
             r = getattr(c, verb)()
-        _out(args, r, lambda: f"{verb}: state {r.get('state')}")
+        _out(args, r, lambda: f"{verb}: state {r.get('state')}"
+                              + (f" ({r['message']})" if r.get("message") else ""))
         if r.get("warning"):
             print(f"hsa-host: {verb}: {r['warning']}", file=sys.stderr)
         return 0
@@ -429,7 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
                        ("stop", "RUNNING -> ARMED: hold the reference reached"),
                        ("disarm", "ARMED/RUNNING -> IDLE: valve to null"),
                        ("estop", "emergency stop: FAULT estop, valve to null"),
-                       ("reset", "FAULT -> IDLE")):
+                       ("reset", "FAULT -> IDLE (in IDLE: nothing to do, success)")):
         p = add(verb, _simple(verb), text)
         if verb in _NEEDS_OPERATOR:
             p.add_argument("--lone", action="store_true",
@@ -501,13 +570,31 @@ def _line(command: str, exc: BaseException) -> str:
         else f"hsa-host: {command}: {msg}"
 
 
+def _stdout_to_devnull() -> None:
+    """Point stdout at /dev/null, so the interpreter's last flush of what the closed pipe did not take
+    fails nowhere (the Python documentation's recipe for SIGPIPE, signal module notes)."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
         if hasattr(args, "timeout") and not (args.timeout > 0 and math.isfinite(args.timeout)):
             raise CliError(f"--timeout {args.timeout}: must be a positive number of seconds")
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        try:
+            sys.stdout.flush()  # here, where a closed pipe is caught, not at exit
+        except BrokenPipeError:
+            _stdout_to_devnull()
+        return rc
+    except BrokenPipeError:  # the reader closed the pipe (``hsa-host status | head -1``): it has what
+        _stdout_to_devnull()  # it wanted; nothing more to say, and no "Exception ignored" at exit
+        return EXIT_OK
     except CliError as exc:
         print(f"hsa-host: {exc}", file=sys.stderr)
         return exc.code

@@ -12,9 +12,11 @@ import argparse
 import dataclasses
 import math
 import multiprocessing
+import re
 import shlex
 import statistics
 import sys
+import time
 from pathlib import Path
 
 from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
@@ -293,9 +295,12 @@ def cmd_tune(args) -> int:
     for traj, name in zip(trajs, names, strict=True):
         _feasible_or_raise(traj, rig, False, name)
 
+    t_start = time.monotonic()
+
     def progress(i, best, sigma):
-        print(f"\r[{i}/{args.budget}] best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="",
-              file=sys.stderr, flush=True)
+        done = tune_progress(i, args.budget, time.monotonic() - t_start)
+        print(f"\r{done}  best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="", file=sys.stderr,
+              flush=True)
 
     dseeds = parse_seeds(args.disturbance_seeds) if args.disturbance_seeds else \
         list(range(args.seed, args.seed + args.seeds))
@@ -331,6 +336,29 @@ def cmd_check(args) -> int:
     else:
         print(rep.message())
     return 0 if rep.ok else 2  # infeasible: exit 2, as host/cli.py's EXIT_CODES says
+
+
+def tune_progress(done: int, total: int, elapsed: float) -> str:
+    """``[done/total] 12 s elapsed, ETA 34 s``: the rest at the mean cost per candidate so far."""
+    eta = "ETA -" if done <= 0 else f"ETA {_dur(elapsed / done * max(0, total - done))}"
+    return f"[{done}/{total}] {_dur(elapsed)} elapsed, {eta}"
+
+
+def _dur(s: float) -> str:
+    if s < 10:
+        return f"{s:.1f} s"
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 \
+        else f"{s} s"
+
+
+def plain_help(doc: str | None) -> str:
+    """A reST docstring as ``--help`` text: inline literals and roles without their markup
+    (````--seed```` -> --seed, ``:func:`x``` -> x), emphasis without its stars."""
+    text = doc or ""
+    text = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", text)
+    text = re.sub(r"``([^`]+)``", r"\1", text)
+    return re.sub(r"(?<![\w*])\*([^*\s][^*]*?)\*(?![\w*])", r"\1", text)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -372,7 +400,7 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     from hsa_rig.host import tune as host_tune
 
     p = sub.add_parser("tune", help="tune gains on a training trajectory (one procedure for all)",
-                       description=host_tune.__doc__, epilog=epilog, formatter_class=raw)
+                       description=plain_help(host_tune.__doc__), epilog=epilog, formatter_class=raw)
     _common(p)
     p.add_argument("--controller", required=True, choices=ctrl_names)
     p.add_argument("--gains", help="start gain set (default: the rig's)")

@@ -97,6 +97,8 @@ def status_schema() -> dict:
             "gains_version": {"type": "integer"}, "trajectory": {"type": "object"},
             "seq": {"type": "integer"}, "loop": {"type": "object"}, "hal": {"type": "object"},
             "operators": {"type": "integer"}, "rt": {"type": "object"},
+            "signals": {"type": "object",
+                        "description": "newest sample's x_d, y, e (m), u (V), p_L, p_s (Pa)"},
         },
     }
 

@@ -101,8 +101,10 @@ Status map (``hsa/<rig>/status`` and the ``status`` reply)
 "trajectory": {"name", "duration", "progress"}|null, "seq": last seq, "loop": {"rate_hz", "cycles",
 "lateness_us": {"p50","p99","p999","max"}, "tet_us": {same}, "overruns": int (cycles that started more
 than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int,
-"rt": {step: "ok" | reason}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last
-few seconds of cycles.
+"rt": {step: "ok" | reason}, "signals": {"x_d", "y", "e", "u", "p_L", "p_s"}}`` (the ``status`` reply
+adds ``"ok": true``). Percentiles cover the last few seconds of cycles. ``signals`` (added in protocol
+v1, optional for a reader): the newest telemetry row's values in SI (m, V, Pa), NaN where the cycle had
+no valid value (``e`` of a lost sample), absent before the first cycle.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------

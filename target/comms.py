@@ -318,8 +318,19 @@ class Verbs:
             "gains_version": s.get("gains_version", 0), "trajectory": s.get("trajectory"),
             "seq": link.seq(), "loop": self.loop_stats(),
             "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
-            "operators": int(self.operators()), "rt": dict(self.rt_steps),
+            "operators": int(self.operators()), "rt": dict(self.rt_steps), "signals": self._signals(),
         }
+
+    STATUS_SIGNALS = ("x_d", "y", "e", "u", "p_L", "p_s")
+
+    def _signals(self) -> dict[str, float]:
+        """The newest telemetry row's main signals (SI), for ``status`` (protocol/__init__.py)."""
+        shm = self.link.shm
+        head = int(shm.words[W.TEL_HEAD])
+        if not head:
+            return {}
+        row = shm.ring[(head - 1) % shm.layout.ring_rows]
+        return {k: float(row[FIELD_INDEX[k]]) for k in self.STATUS_SIGNALS}
 
 
 class _Horizon:

@@ -380,7 +380,10 @@ class Cycle:
     def _reset(self) -> dict:
         """FAULT -> IDLE, unless a condition that would fault the rig at once persists: then refused,
         naming it and what to do. A piston beyond the position limit is no such condition (IDLE only
-        reports it): reset succeeds with a ``warning`` naming the remedy (``home``)."""
+        reports it): reset succeeds with a ``warning`` naming the remedy (``home``). In IDLE there is
+        nothing to reset: a no-op that succeeds (``message`` says so); ARMED and RUNNING refuse it."""
+        if self.mode == Mode.IDLE:
+            return {**self._state_fields(), "message": "nothing to reset: already IDLE"}
         if self.mode != Mode.FAULT:
             raise StateError(f"reset: only from FAULT (state is {self.mode.name})")
         sf = self.safety

@@ -115,3 +115,24 @@ def test_command_delay_holds_the_last_command_until_it_lands() -> None:
         assert hal.plant.y != y0
     # the flow acts for 0.6 of the period instead of all of it: the piston has less speed
     assert 0.3 * moved[0.0] < moved[0.4e-3] < 0.8 * moved[0.0]
+
+
+def test_reset_in_idle_is_a_no_op_armed_refuses_it() -> None:
+    """``reset`` where there is nothing to reset (IDLE) succeeds and changes nothing; in ARMED it is
+    refused (it would drop the closed loop), from FAULT it clears the fault."""
+    from hsa_rig.target.commands import Arm, Disarm, Estop, Reset
+
+    c = _cycle()
+    for _ in range(20):
+        c.step()
+    r = c.apply(Reset())
+    assert r.ok and r.fields["state"] == "IDLE" and "nothing to reset" in r.fields["message"]
+    assert c.mode == Mode.IDLE and c.fault is None
+    assert c.apply(Arm()).ok
+    c.step()
+    r = c.apply(Reset())
+    assert not r.ok and r.code == "bad_state" and c.mode == Mode.ARMED
+    assert c.apply(Disarm()).ok and c.apply(Estop()).ok
+    c.step()
+    r = c.apply(Reset())
+    assert r.ok and c.mode == Mode.IDLE and "message" not in r.fields

@@ -289,12 +289,13 @@ def test_iter_telemetry_and_events(rig):
         time.sleep(0.1)
         rig.arm()
         rig.disarm()
+        assert rig.reset()["message"] == "nothing to reset: already IDLE"  # IDLE: a no-op, not refused
         with pytest.raises(CommandRefused):
-            rig.reset()
+            rig.stop()
         time.sleep(0.3)
     texts = [e["text"] for e in events]
     assert any(e["kind"] == "state" and e["text"].startswith("ARMED") for e in events), texts
-    assert any(e["kind"] == "command" and e.get("verb") == "reset" and e.get("ok") is False
+    assert any(e["kind"] == "command" and e.get("verb") == "stop" and e.get("ok") is False
                for e in events), texts
 
 

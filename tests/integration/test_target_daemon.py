@@ -170,7 +170,6 @@ def test_every_malformed_command_is_answered_and_the_loop_keeps_its_period(targe
         ("trajectory", P.encode({"v": 1, "preset": "no-such"}), "bad_value"),
         ("trajectory", P.encode({"v": 1, "spec": huge}), "infeasible"),
         ("start", P.encode({"v": 1}), "bad_state"), ("stop", P.encode({"v": 1}), "bad_state"),
-        ("reset", P.encode({"v": 1}), "bad_state"),
         ("fly", P.encode({"v": 1}), "unknown_verb"),
     ]
     for verb, payload, code in cases:
