@@ -62,10 +62,11 @@ def _progress_bar(label: str):
     if not sys.stderr.isatty() or not extras.available("rich"):
         return contextlib.nullcontext(), lambda frac, text: None
 
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     prog = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f} %"),
-                    TimeElapsedColumn(), console=_stderr_console(), transient=False)
+                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=_stderr_console(),
+                    transient=False)
     task = prog.add_task(label, total=1.0)
 
     def cb(frac: float, text: str) -> None:
@@ -512,7 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--speed", type=float, metavar="MM/S",
                        help="peak speed, mm/s (default and bound: the rig's limits.jog_speed)")
         p.add_argument("--stay-armed", action="store_true", help="stay ARMED at the target (from IDLE)")
-    p = add("monitor", cmd_monitor, "live terminal view of the main signals and loop timing (Ctrl-C ends)")
+    p = add("monitor", cmd_monitor, "live terminal view of the main signals and loop timing (Ctrl-C ends); "
+                                    "stale data, a lost target and a new target session are shown as such; "
+                                    "where the output is not a terminal, one line per second")
     p.add_argument("--duration", type=float, metavar="S", help="end after S seconds")
     p = add("record", cmd_record, "record telemetry, status and events to an MCAP file")
     p.add_argument("out", metavar="OUT.mcap")
