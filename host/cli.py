@@ -583,20 +583,42 @@ def _stdout_to_devnull() -> None:
     os.close(devnull)
 
 
+class _ClosedPipeSafe:
+    """stdout that, once its reader has closed the pipe (``| head -1``), drops what is written instead
+    of raising: the command runs to its end and exits with its own status, quietly."""
+
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+
+    def _guarded(self, op: Callable[[], Any], default: Any) -> Any:
+        try:
+            return op()
+        except BrokenPipeError:
+            _stdout_to_devnull()
+            return default
+
+    def write(self, text: str) -> int:
+        return self._guarded(lambda: self._stream.write(text), len(text))
+
+    def flush(self) -> None:
+        self._guarded(self._stream.flush, None)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    stdout, sys.stdout = sys.stdout, _ClosedPipeSafe(sys.stdout)
     try:
         if hasattr(args, "timeout") and not (args.timeout > 0 and math.isfinite(args.timeout)):
             raise CliError(f"--timeout {args.timeout}: must be a positive number of seconds")
         rc = int(args.func(args) or 0)
-        try:
-            sys.stdout.flush()  # here, where a closed pipe is caught, not at exit
-        except BrokenPipeError:
-            _stdout_to_devnull()
+        sys.stdout.flush()  # here, where a closed pipe is dropped quietly, not at exit
         return rc
-    except BrokenPipeError:  # the reader closed the pipe (``hsa-host status | head -1``): it has what
-        _stdout_to_devnull()  # it wanted; nothing more to say, and no "Exception ignored" at exit
+    except BrokenPipeError:  # a write that bypassed the guard: the reader has what it wanted
+        _stdout_to_devnull()
         return EXIT_OK
     except CliError as exc:
         print(f"hsa-host: {exc}", file=sys.stderr)
@@ -622,6 +644,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hsa-host: interrupted", file=sys.stderr)
         return 130
+    finally:
+        sys.stdout = stdout
 
 
 if __name__ == "__main__":

@@ -85,7 +85,8 @@ def test_reset_in_idle_is_a_no_op_success(target):
 @pytest.mark.parametrize("args", [("status",), ("config", "--json"), ("gains", "get")])
 def test_closed_stdout_pipe_ends_quietly(target, args):
     """``hsa-host status | head -1``: the reader closes the pipe; no "Broken pipe" line, no
-    traceback, exit 0 (before: ``hsa-host: status: [Errno 32] Broken pipe``, exit 2)."""
+    traceback, the command's own exit status (before: ``hsa-host: status: [Errno 32] Broken pipe``,
+    exit 2)."""
     p = subprocess.Popen([*HOST, "--connect", target.endpoint, "--rig", target.rig, *args],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     p.stdout.close()  # before the command has written anything: its every write fails with EPIPE
@@ -98,6 +99,12 @@ def test_shell_pipe_to_head(target):
                        "echo \"status=${PIPESTATUS[0]}\"", shell=True, executable="/bin/bash",
                        capture_output=True, text=True, timeout=60)
     assert r.stdout.splitlines()[0].startswith(f"rig {target.rig}: ") and "status=0" in r.stdout
+    assert r.stderr == ""
+    # the command runs to its end and keeps its exit status: an infeasible check is still 2
+    r = subprocess.run(f"{HOST[0]} check --rig paper --trajectory paper-sine | head -1; "
+                       "echo \"status=${PIPESTATUS[0]}\"", shell=True, executable="/bin/bash",
+                       capture_output=True, text=True, timeout=60)
+    assert r.stdout.startswith("paper-sine on rig paper: INFEASIBLE") and "status=2" in r.stdout
     assert r.stderr == ""
 
 
