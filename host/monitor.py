@@ -193,10 +193,10 @@ def render(snap: dict[str, Any], where: str):
                           f"{_ago(snap['age'])}. Waiting for a target to serve the rig again (Ctrl-C "
                           "ends).", style="bold red"))
     else:
-        title = f"hsa-host monitor: {where}"
         if last is not None and snap["stale"]:
-            title += f"  [STALE: last sample {_ago(snap['age'])}]"
-        sig = Table(title=title, expand=False, style="dim" if snap["stale"] else "")
+            parts.append(Text(f"STALE: last sample {_ago(snap['age'])} (no telemetry for more than "
+                              f"{STALE_S:g} s); the values below are that sample's", style="bold yellow"))
+        sig = Table(title=f"hsa-host monitor: {where}", expand=False, style="dim" if snap["stale"] else "")
         sig.add_column("signal")
         sig.add_column("value", justify="right")
         sig.add_column("unit")

@@ -159,3 +159,32 @@ def test_monitor_refuses_background_of_a_terminal():
     text = out.decode(errors="replace")
     assert "started in the background" in text and "hsa-host monitor > monitor.log &" in text, text
     assert "exit=2" in text and "Traceback" not in text
+
+
+def test_live_view_of_a_lost_target_shows_no_old_values():
+    """The rich view: while the token is gone it names the loss and shows no signal values, with
+    the rate counted to 0; stale data is labelled with its age."""
+    from hsa_rig.host.monitor import render
+    from rich.console import Console
+
+    now = [10.0]
+    v = View(clock=lambda: now[0])
+    v.on_alive(True)
+    v.on_tel(_batch(0, 10, 0.0, 0.001))
+    now[0] += 0.8
+
+    def text() -> str:
+        con = Console(record=True, width=120, file=open(os.devnull, "w"))  # noqa: SIM115
+        con.print(render(v.snapshot(), "rig 'r'"))
+        return con.export_text()
+
+    stale = text()
+    assert "STALE: last sample 0.8 s ago" in stale and "x_d" in stale
+    v.on_alive(False)
+    now[0] += 1.5
+    lost = text()
+    assert "TARGET LOST: rig 'r': its alive token went 1.5 s ago; last sample 2.3 s ago" in lost
+    assert "x_d" not in lost and "max |e|" not in lost and re.search(r"samples/s received\s*│\s*0\b", lost)
+    v.on_alive(True)  # a target serves the rig again: a new session, nothing left of the old one
+    s = v.snapshot()
+    assert s["sessions"] == 2 and s["samples"] == 0 and s["last"] is None and not s["lost"]
