@@ -447,7 +447,11 @@ def cmd_demo(args) -> int:
         res = run_demo(args.out, progress=cb, log=log, timeout=args.timeout)
     if args.json:
         print_json(res)
-    return 0 if res.get("end") == "state" else 1
+    if res.get("end") != "state":  # say why, as `run` does: the recording ended before the trajectory did
+        why = res.get("warning") or res.get("end_message") or res.get("end")
+        print(f"hsa-host: demo: {why}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 # --- parser ---------------------------------------------------------------------------------------
