@@ -72,7 +72,10 @@ estop          optional ``reason``: str                      ``state`` (FAULT, f
 reset          (none)                                        ``state``; FAULT -> IDLE; refused
                                                              (``bad_state``) while the fault's cause
                                                              persists, naming it; ``warning`` when the
-                                                             piston is beyond the position limit
+                                                             piston is beyond the position limit; in
+                                                             IDLE a no-op, ``message`` "nothing to
+                                                             reset: already IDLE"; refused in ARMED
+                                                             and RUNNING
 jog            ``target``: m; optional ``speed``: m/s (0:     ``state``, ``target``, ``speed``,
                the rig's limits.jog_speed), ``stay_armed``:   ``move_s``, ``then``; from IDLE (back to
                bool                                          IDLE at the end) or ARMED at rest
@@ -101,16 +104,19 @@ Status map (``hsa/<rig>/status`` and the ``status`` reply)
 "trajectory": {"name", "duration", "progress"}|null, "seq": last seq, "loop": {"rate_hz", "cycles",
 "lateness_us": {"p50","p99","p999","max"}, "tet_us": {same}, "overruns": int (cycles that started more
 than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int,
-"rt": {step: "ok" | reason}, "signals": {"x_d", "y", "e", "u", "p_L", "p_s"}}`` (the ``status`` reply
-adds ``"ok": true``). Percentiles cover the last few seconds of cycles. ``signals`` (added in protocol
-v1, optional for a reader): the newest telemetry row's values in SI (m, V, Pa), NaN where the cycle had
-no valid value (``e`` of a lost sample), absent before the first cycle.
+"rt": {step: "ok" | reason}, "security": {"tls": bool, "identity": the target's certificate name|null,
+"warning": the --insecure warning|null}, "signals": {"x_d", "y", "e", "u", "p_L", "p_s"}}`` (the
+``status`` reply adds ``"ok": true``). Percentiles cover the last few seconds of cycles. ``signals``
+(added in protocol v1, optional for a reader): the newest telemetry row's values in SI (m, V, Pa),
+NaN where the cycle had no valid value (``e`` of a lost sample), absent before the first cycle.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------
 ``{"v": 1, "t": target time s, "seq": event counter, "kind": "state"|"fault"|"command"|"info",
 "text": str, ...}``; ``fault`` events carry ``"fault": code``, ``command`` events ``"verb"`` and
-``"ok"`` (and ``"error"`` when refused).
+``"ok"`` (and ``"error"`` when refused), ``"identity"`` (who sent it: the name in the query's
+attachment, which a secured target keeps only when that identity's operator token backs it,
+target/access.py) and ``"verified"``.
 
 Python API: :mod:`protocol.keys` (key builders), :mod:`protocol.messages` (validation, replies,
 telemetry), :mod:`protocol.codec` (msgpack), :mod:`protocol.errors` (codes).

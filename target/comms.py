@@ -21,6 +21,7 @@ import dataclasses
 import logging
 import math
 import re
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -61,6 +62,7 @@ log = logging.getLogger("hsa.target.comms")
 
 _PRESET = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
+START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the hold position
 
 
 class Verbs:
@@ -68,13 +70,16 @@ class Verbs:
 
     ``gains_source``: the gain-set preset/path the daemon started with (defaults for ``controller``
     without full gains). ``operators``: callable returning the number of operator tokens present.
-    ``emit``: callable ``(kind, text, **extra)`` that publishes an event.
+    ``emit``: callable ``(kind, text, **extra)`` that publishes an event. ``security``: the status
+    map's ``security`` entry (target/access.py). :attr:`identity`: who sent the request being handled
+    in this thread (``handle(identity=...)``; None: nobody named, or not backed by a token).
     """
 
     def __init__(self, link: RtLink, rig: RigConfig, rig_id: str, backend: str, gains_source: str,
                  operators: Callable[[], int] = lambda: 1,
                  emit: Callable[..., None] = lambda kind, text, **kw: None,
-                 rt_steps: dict[str, str] | None = None, require_operator: bool = True) -> None:
+                 rt_steps: dict[str, str] | None = None, require_operator: bool = True,
+                 security: dict[str, Any] | None = None) -> None:
         self.link = link
         self.rig = rig
         self.rig_id = rig_id
@@ -85,10 +90,25 @@ class Verbs:
         self.rt_steps = rt_steps if rt_steps is not None else {}
         self.require_operator = require_operator
         self._loaded: tuple[Any, bool] | None = None  # the trajectory last accepted, and its force flag
+        # trajectory and start run on different threads (target/daemon.py): the cycle's trajectory and
+        # _loaded change together, and start checks the one the cycle will run
+        self._traj_lock = threading.Lock()
+        self.security = security if security is not None else \
+            {"tls": False, "identity": None, "warning": None}
+        self._caller = threading.local()  # the workers handle requests at once (target/daemon.py)
+
+    @property
+    def identity(self) -> str | None:
+        """The identity that sent the request this thread is handling (None outside :meth:`handle`)."""
+        return getattr(self._caller, "identity", None)
 
     # --- entry point ---------------------------------------------------------------------------
 
-    def handle(self, verb: str, payload: bytes | None) -> tuple[bool, bytes]:
+    def handle(self, verb: str, payload: bytes | None, identity: str | None = None,
+               verified: bool = False) -> tuple[bool, bytes]:
+        """``identity``: who sent it (target/access.py), ``verified``: backed by its certificate's
+        operator token; both go into the ``command`` event."""
+        self._caller.identity = identity
         try:
             if payload is not None and len(payload) > MAX_PAYLOAD:
                 raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
@@ -108,10 +128,13 @@ class Verbs:
             log.exception("command %s failed", verb)
             ok, msg = False, error_reply("internal", f"{type(exc).__name__}: {exc}")
         if verb not in ("status", "config") and not (verb == "gains" and ok and "applied_at_seq" not in msg):
-            extra = {"verb": verb, "ok": ok}
+            extra = {"verb": verb, "ok": ok, "identity": identity, "verified": bool(verified)}
             if not ok:
                 extra["error"] = msg["error"]
-            self.emit("command", f"{verb}: {'ok' if ok else msg['error'] + ': ' + msg['message']}", **extra)
+            by = f" (by {identity})" if identity else ""
+            self.emit("command", f"{verb}{by}: {'ok' if ok else msg['error'] + ': ' + msg['message']}",
+                      **extra)
+        self._caller.identity = None
         return ok, encode(msg)
 
     def _apply(self, cmd: Command) -> dict:
@@ -195,8 +218,9 @@ class Verbs:
                                 f"{feas.get('message', '')}\n(send force: true to accept anyway)")
         info = {"name": name, "duration": float(traj.duration), "fade_in": effective_fade(traj),
                 "peaks": {k[5:]: v for k, v in feas.items() if k.startswith("peak_")}}
-        self._apply(SetTrajectory(trajectory=traj, info=info))
-        self._loaded = (traj, bool(force))
+        with self._traj_lock:
+            self._apply(SetTrajectory(trajectory=traj, info=info))
+            self._loaded = (traj, bool(force))
         return {"trajectory": info, "feasibility": feas, "forced": bool(force and not feas.get("ok", False))}
 
     def _check_bounds(self, traj: Any) -> None:
@@ -218,21 +242,25 @@ class Verbs:
             raise ProtocolError("bad_value", f"trajectory: duration {d:g} s (finite, > 0 and at most "
                                              f"{MAX_DURATION:g} s; only a periodic reference may be endless)")
 
-    def _last_row(self, name: str) -> float:
+    def _last_row(self, name: str, back: int = 1) -> float:
+        """Field ``name`` of the ``back``-th last telemetry row (NaN before there is one)."""
         shm = self.link.shm
         head = int(shm.words[W.TEL_HEAD])
-        return float(shm.ring[(head - 1) % shm.layout.ring_rows, FIELD_INDEX[name]]) if head else math.nan
+        return float(shm.ring[(head - back) % shm.layout.ring_rows, FIELD_INDEX[name]]) if head >= back \
+            else math.nan
 
-    def _feasibility(self, traj: Any, x0: float | None = None) -> dict:
+    def _feasibility(self, traj: Any, x0: float | None = None, span: float | None = None) -> dict:
         """target.control.feasibility.check with the fade-in ``start`` applies (target/cycle.py
         effective_fade, never less than MIN_FADE_S) from ``x0`` (default: the position measured now);
-        at most FEAS_HORIZON s of a periodic reference (its peaks repeat)."""
+        at most FEAS_HORIZON s of a periodic reference (its peaks repeat), or the first ``span`` s."""
         from hsa_rig.target.control.feasibility import check
 
         if x0 is None:
             x0 = self._last_row("y")
         horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
             hasattr(traj, "components") else None
+        if span is not None:
+            horizon = min(span, traj.duration, horizon if horizon is not None else math.inf)
         probe = _Horizon(traj, horizon) if horizon is not None and horizon < traj.duration else traj
         x0 = x0 if math.isfinite(x0) else 0.0
         rep = check(probe, self.rig, fade=effective_fade(traj), x0=x0, rate=2000.0)
@@ -255,14 +283,24 @@ class Verbs:
 
     def _v_start(self) -> dict:
         """The fade-in from the position held now is checked again before the start (the trajectory
-        was checked from where the piston was when it was loaded)."""
+        was checked from where the piston was when it was loaded). Only the fade-in and START_MARGIN_S
+        after it: from there on the reference is the one checked at load, and a 60 s periodic check
+        (0.3 s of CPU) would hold every later command in this worker for that long."""
         self._need_operator("start")
+        with self._traj_lock:
+            return self._start_checked()
+
+    def _start_checked(self) -> dict:
         snap = self.link.snapshot
         if self._loaded is not None and snap.get("state") == "ARMED":
             traj, force = self._loaded
             xd = self._last_row("x_d")
+            prev = self._last_row("x_d", back=2)
+            if math.isfinite(prev) and xd != prev:  # a landing or a jog still moves the reference
+                raise ProtocolError("bad_state", "start: the reference is still moving (a landing or a "
+                                                 "move); start from ARMED at rest")
             if math.isfinite(xd):
-                feas = self._feasibility(traj, x0=xd)
+                feas = self._feasibility(traj, x0=xd, span=effective_fade(traj) + START_MARGIN_S)
                 if not feas.get("ok", False) and not force:
                     raise ProtocolError("infeasible", f"start: from the hold at {xd * 1e3:.2f} mm: "
                                                       f"{feas.get('message', '')}\n(reload the trajectory "
@@ -318,7 +356,8 @@ class Verbs:
             "gains_version": s.get("gains_version", 0), "trajectory": s.get("trajectory"),
             "seq": link.seq(), "loop": self.loop_stats(),
             "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
-            "operators": int(self.operators()), "rt": dict(self.rt_steps), "signals": self._signals(),
+            "operators": int(self.operators()), "rt": dict(self.rt_steps), "security": dict(self.security),
+            "signals": self._signals(),
         }
 
     STATUS_SIGNALS = ("x_d", "y", "e", "u", "p_L", "p_s")
