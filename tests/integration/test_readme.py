@@ -8,7 +8,10 @@ a ``# exit N`` comment is the exit status the command must give (0 otherwise); t
 command that do not start with ``$ `` are its stdout, verbatim. The programs talk to a free
 loopback port and a unique rig id instead of the README's defaults (``hsa-target`` gets
 ``--listen``/``--rig``/``--blackbox-dir``, ``hsa-host`` ``--connect``/``--rig``), so that the test
-never meets another target on this machine.
+never meets another target on this machine. As the ``target`` fixture's, the test's target runs on
+tests/rigfiles.py's tolerant bench rig (a README command's own ``--rig-config`` comes later and wins):
+these are tests of the commands, and the bench rig's overrun policy trips on this shared VM's stalls
+(loop timing is measured in bench/).
 
 Also: the paper-rig figures the README's departures table quotes are what ``check`` computes.
 """
@@ -29,6 +32,7 @@ from pathlib import Path
 
 import pytest
 from hsa_rig.host.launch import READY, free_port
+from rigfiles import tolerant_rig  # tests/rigfiles.py
 
 pytestmark = pytest.mark.integration
 
@@ -73,10 +77,11 @@ def console_blocks(text: str) -> list[list[Step]]:
     return blocks
 
 
-def _localize(cmd: str, endpoint: str, rig: str, blackbox: Path) -> str:
+def _localize(cmd: str, endpoint: str, rig: str, blackbox: Path, rig_config: Path) -> str:
     def sub(m: re.Match) -> str:
         if m[1] == "hsa-target":
-            return f"hsa-target --listen {endpoint} --rig {rig} --blackbox-dir {shlex.quote(str(blackbox))}"
+            return (f"hsa-target --listen {endpoint} --rig {rig} --blackbox-dir {shlex.quote(str(blackbox))} "
+                    f"--rig-config {shlex.quote(str(rig_config))}")
         return f"hsa-host --connect {endpoint} --rig {rig}"
 
     return _PROGRAM.sub(sub, cmd)
@@ -98,11 +103,12 @@ def _wait_up(step: Step, log: Path, cwd: Path, proc: subprocess.Popen, timeout: 
 
 def run_block(steps: list[Step], cwd: Path) -> None:
     endpoint, rig = f"tcp/127.0.0.1:{free_port()}", f"readme{uuid.uuid4().hex[:8]}"
+    rig_config = tolerant_rig(cwd.parent)
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
     background: list[tuple[Step, subprocess.Popen, Path]] = []
     try:
         for i, step in enumerate(steps):
-            cmd = _localize(step.command, endpoint, rig, cwd / "blackbox")
+            cmd = _localize(step.command, endpoint, rig, cwd / "blackbox", rig_config)
             where = f"README.md:{step.line}: `{step.command}`"
             if step.background:
                 log = cwd / f"background-{i}.log"
