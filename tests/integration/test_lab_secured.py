@@ -126,7 +126,7 @@ def test_a_claim_no_token_backs_is_not_kept(target, sec) -> None:
             for claim in (b"alice", b"bob"):
                 replies = c.session.get(keys.cmd(RIG, "reset"), payload=make_request("reset"),
                                         attachment=claim, timeout=TIMEOUT)
-                assert [r for r in replies if r.err is not None]  # IDLE: reset refused, but answered
+                assert [r for r in replies if r.ok is not None]  # IDLE: reset a no-op, answered
             events = [got.get(timeout=TIMEOUT), got.get(timeout=TIMEOUT)]
     assert [(e["verb"], e["identity"], e["verified"]) for e in events] == \
         [("reset", None, False), ("reset", "bob", True)]
