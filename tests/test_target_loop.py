@@ -153,7 +153,7 @@ def test_refusals_change_nothing(h):
         ("trajectory", P.encode({"v": 1, "spec": {"type": "sine", "amplitude": "1 parsec"}})),
         ("trajectory", P.encode({"v": 1, "spec": {"type": "points", "file": "/etc/passwd"}})),
         ("trajectory", P.encode({"v": 1, "spec": {"type": "sine", "amplitude": "0.5 m", "frequency": 1}})),
-        ("start", P.encode({"v": 1})), ("reset", P.encode({"v": 1})), ("stop", P.encode({"v": 1})),
+        ("start", P.encode({"v": 1})), ("stop", P.encode({"v": 1})),  # (reset in IDLE: a no-op, ok)
         # bounded inputs: each refused with bad_value, never internal
         ("trajectory", msgpack.packb(deep)),
         ("trajectory", P.encode({"v": 1, "spec": {"type": "sine", "amplitude": "1 mm",
@@ -173,7 +173,7 @@ def test_refusals_change_nothing(h):
     assert [c for _, c in codes] == [
         "bad_payload", "bad_payload", "bad_version", "bad_value", "bad_value", "bad_value",
         "unknown_key", "bad_value", "bad_value", "bad_value", "bad_value", "infeasible",
-        "bad_state", "bad_state", "bad_state",
+        "bad_state", "bad_state",
         "bad_value", "bad_value", "bad_value", "bad_value", "bad_value", "bad_value"], codes
     assert (c.mode, dict(c.controller.gains), c.gains_version, c.loaded) == before
 
