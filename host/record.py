@@ -100,6 +100,8 @@ def status_schema() -> dict:
             "seq": {"type": "integer"}, "loop": {"type": "object"}, "hal": {"type": "object"},
             "operators": {"type": "integer"}, "rt": {"type": "object"}, "security": {"type": "object"},
             "control": {"type": ["string", "null"]}, "operator_identities": {"type": "object"},
+            "signals": {"type": "object",
+                        "description": "newest sample's x_d, y, e (m), u (V), p_L, p_s (Pa)"},
         },
     }
 

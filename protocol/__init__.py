@@ -81,7 +81,10 @@ estop          optional ``reason``: str                      ``state`` (FAULT, f
 reset          (none)                                        ``state``; FAULT -> IDLE; refused
                                                              (``bad_state``) while the fault's cause
                                                              persists, naming it; ``warning`` when the
-                                                             piston is beyond the position limit
+                                                             piston is beyond the position limit; in
+                                                             IDLE a no-op, ``message`` "nothing to
+                                                             reset: already IDLE"; refused in ARMED
+                                                             and RUNNING
 jog            ``target``: m; optional ``speed``: m/s (0:     ``state``, ``target``, ``speed``,
                the rig's limits.jog_speed), ``stay_armed``:   ``move_s``, ``then``; from IDLE (back to
                bool                                          IDLE at the end) or ARMED at rest
@@ -114,8 +117,11 @@ Status map (``hsa/<rig>/status`` and the ``status`` reply)
 than one period late), "missed": int (deadlines skipped)}, "hal": {backend counters}, "operators": int
 (operator tokens present), "rt": {step: "ok" | reason}, "security": {"tls": bool, "identity": the
 target's certificate name|null, "warning": the --insecure warning|null}, "control": identity holding
-control | null, "operator_identities": {identity: [host ids of its tokens]}}`` (the ``status`` reply
-adds ``"ok": true``). Percentiles cover the last few seconds of cycles.
+control | null, "operator_identities": {identity: [host ids of its tokens]}, "signals": {"x_d", "y",
+"e", "u", "p_L", "p_s"}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last few
+seconds of cycles. ``signals`` (added in protocol v1, optional for a reader): the newest telemetry
+row's values in SI (m, V, Pa), NaN where the cycle had no valid value (``e`` of a lost sample),
+absent before the first cycle.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------

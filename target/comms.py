@@ -395,7 +395,19 @@ class Verbs:
             "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
             "operators": int(self.operators()), "rt": dict(self.rt_steps), "security": dict(self.security),
             "control": self.control.holder, "operator_identities": self.control.present(),
+            "signals": self._signals(),
         }
+
+    STATUS_SIGNALS = ("x_d", "y", "e", "u", "p_L", "p_s")
+
+    def _signals(self) -> dict[str, float]:
+        """The newest telemetry row's main signals (SI), for ``status`` (protocol/__init__.py)."""
+        shm = self.link.shm
+        head = int(shm.words[W.TEL_HEAD])
+        if not head:
+            return {}
+        row = shm.ring[(head - 1) % shm.layout.ring_rows]
+        return {k: float(row[FIELD_INDEX[k]]) for k in self.STATUS_SIGNALS}
 
 
 class _Horizon:
