@@ -7,14 +7,15 @@ logging I/O. Per period:
 1. sleep to the absolute CLOCK_MONOTONIC deadline (``clock_nanosleep(TIMER_ABSTIME)``,
    :class:`hsa_rig.target.rt.Sleeper`): computation time never accumulates into drift;
 2. the boundary: an ``estop`` request in the header (urgent channel, never queued behind anything)
-   trips first; then the commands decoded in the previous period's slack are applied in order by
-   ``Cycle.apply`` and their results queued to the outbox;
+   trips first;
 3. ``Cycle.step``: read, control, safety, write; the row goes into the telemetry ring;
 4. the header is updated (mode, seq, heartbeat, timing), events go to the outbox;
-5. slack: at most one inbox record is decoded for the next boundary, a status snapshot every
-   ``snapshot_every`` cycles, and the communication process's heartbeat is checked.
+5. slack: at most one inbox record is decoded and applied by ``Cycle.apply`` (the next step runs
+   with it: between two cycles, as at the next boundary, but its result leaves a period earlier), a
+   status snapshot every ``snapshot_every`` cycles, and the communication process's heartbeat is
+   checked.
 
-Lateness (start minus deadline) and TET (boundary + step + ring write) are measured every cycle, put
+Lateness (start minus deadline) and TET (boundary + step + ring write + events) are measured every cycle, put
 in the shared windows (their percentiles are computed by the communication process) and in the row.
 
 Supervision. While ARMED or RUNNING: no heartbeat from the communication process for
@@ -134,6 +135,13 @@ class Loop:
             cycle.trip("estop", self.shm.reason() or "emergency stop commanded by the operator")
             words[W.ESTOP_SEQ] = cycle.k
             words[W.ESTOP_ACK] = req
+
+    def _apply_pending(self) -> None:
+        """Apply the commands taken from the inbox, between the step just done and the next one
+        (``cycle.k`` and ``cycle.t`` are already the next cycle's: it runs with them, as if they were
+        applied at its start), then post events, a snapshot and the results. Done in the slack,
+        right after the decode, not at the next wake: the answer leaves a period earlier."""
+        cycle = self.cycle
         if self._pending:
             was = cycle.mode
             results = []
@@ -185,6 +193,7 @@ class Loop:
                 self._pending.append(env)
             except Exception as exc:  # never from the network: only the comms process writes here
                 self._post(("event", _bad_record(self.cycle.t, exc)))
+            self._apply_pending()
         beat = int(shm.words[W.COMMS_BEAT])
         if beat != self._comms_beat:
             self._comms_beat, self._comms_beat_k = beat, k
