@@ -277,7 +277,7 @@ def cmd_record(args) -> int:
                          progress=cb if args.duration else None, overwrite=args.overwrite,
                          max_duration=None if (args.duration or args.until) else 3600.0)
     _out(args, r, lambda: f"{r['samples']} samples to {r['path']} ({r['lost']} lost in {len(r['gaps'])} "
-                          f"gap(s)); ended: {r['message']}")
+                          f"gap(s), {r['recovered']} recovered); ended: {r['message']}")
     if r["end"] in ("target_lost", "stalled", "write_error"):
         print(f"hsa-host: record: {r['message']}", file=sys.stderr)
         return EXIT_FAILED

@@ -36,7 +36,7 @@ from typing import Any
 import zenoh
 from hsa_rig.drivers.config import reference_name
 from hsa_rig.host.extras import require_plotting
-from hsa_rig.protocol import keys
+from hsa_rig.protocol import keys, streams
 from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.fields import STATE_NAMES
@@ -345,9 +345,13 @@ class RigClient:
     # --- subscriptions ---------------------------------------------------------------------------
 
     def subscribe_telemetry(self, callback: Callable[[Any], None],
-                            on_error: Callable[[Exception], None] | None = None) -> Subscription:
+                            on_error: Callable[[Exception], None] | None = None,
+                            complete: bool = False) -> Subscription:
         """``callback(batch)`` for each telemetry batch (protocol.messages.TelemetryBatch), in a zenoh
-        thread. A batch that fails to decode goes to ``on_error`` (default: dropped)."""
+        thread. A batch that fails to decode goes to ``on_error`` (default: dropped). ``complete``:
+        batches this host missed are recovered from the target's cache and delivered in order
+        (``batch.recovered`` True), as the recorder needs (protocol/streams.py); otherwise a slow
+        callback loses batches."""
         def cb(sample: zenoh.Sample) -> None:
             try:
                 b = decode_telemetry(sample.payload.to_bytes())
@@ -355,9 +359,10 @@ class RigClient:
                 if on_error:
                     on_error(exc)
                 return
+            b.recovered = complete and streams.is_recovered(sample)
             callback(b)
 
-        return Subscription(self.session.declare_subscriber(keys.telemetry(self.rig), cb))
+        return Subscription(streams.subscribe(self.session, keys.telemetry(self.rig), cb, complete=complete))
 
     def iter_telemetry(self, timeout: float = 1.0) -> Iterator[Any]:
         """Yield telemetry batches; stops when none arrives for ``timeout`` s."""
@@ -376,12 +381,13 @@ class RigClient:
 
         return Subscription(self.session.declare_subscriber(keys.status(self.rig), cb))
 
-    def subscribe_events(self, callback: Callable[[dict], None]) -> Subscription:
+    def subscribe_events(self, callback: Callable[[dict], None], complete: bool = False) -> Subscription:
+        """``callback(event)``; ``complete``: missed events are recovered from the target's cache."""
         def cb(sample: zenoh.Sample) -> None:
             with contextlib.suppress(ProtocolError):
                 callback(decode_event(sample.payload.to_bytes()))
 
-        return Subscription(self.session.declare_subscriber(keys.events(self.rig), cb))
+        return Subscription(streams.subscribe(self.session, keys.events(self.rig), cb, complete=complete))
 
     def subscribe_alive(self, callback: Callable[[bool], None]) -> Subscription:
         """``callback(True)`` when the target's token appears, ``callback(False)`` when it goes."""
@@ -415,7 +421,8 @@ class RigClient:
         recording now (``end`` "interrupted"); the file is closed with its index either way.
         An existing ``path`` is refused (FileExistsError) unless ``overwrite``. ``started`` is set
         once the recorder is subscribed (so a caller can then start the rig).
-        Returns ``{"path", "samples", "lost", "gaps", "end", "message", "first_seq", "last_seq"}``;
+        Returns ``{"path", "samples", "lost", "gaps", "recovered", "end", "message", "first_seq",
+        "last_seq"}`` (``recovered``: samples the target's cache delivered, protocol/streams.py);
         ``end`` is "duration" | "state" | "fault" | "target_lost" | "stalled" | "max_duration" |
         "write_error"; after "fault" also ``fault`` and ``fault_detail``.
         """
@@ -434,6 +441,7 @@ class RigClient:
             raise ValueError(f"after_state {after_state!r}: one of {', '.join(STATE_NAMES)}")
         st = self.status()
         wall0 = float(st["wall"]) - float(st["t"])
+        t_begin = float(st["t"])  # the first recovery may replay the caches from before it: not recorded
         meta = {"rig_id": self.rig, "endpoint": self.connect, "controller": st.get("controller"),
                 "gains": st.get("gains"), "gains_version": st.get("gains_version"),
                 "trajectory": st.get("trajectory")}
@@ -453,10 +461,10 @@ class RigClient:
                 done.set()
 
         def on_tel(b) -> None:
-            if done.is_set():
+            if done.is_set() or b.fields["t"][-1] < t_begin:  # older: the cache's, from before the start
                 return
             info["last_rx"] = time.monotonic()
-            rec.add_telemetry({"n": b.n, "fields": b.fields})
+            rec.add_telemetry({"n": b.n, "fields": b.fields}, recovered=b.recovered)
             if rec.error is not None:
                 return  # the main loop ends the recording, saying why
             ts, states = b.fields["t"], b.fields["state"]
@@ -485,8 +493,13 @@ class RigClient:
                 finish("target_lost", f"target {self.where()} went away (liveliness token lost): "
                                       "recording ends here, the file is complete up to the last sample")
 
-        subs = [self.subscribe_telemetry(on_tel), self.subscribe_status(rec.add_status),
-                self.subscribe_events(rec.add_event), self.subscribe_alive(on_alive)]
+        def on_event(ev: dict) -> None:
+            if float(ev["t"]) >= t_begin:  # older: the cache's, from before the start
+                rec.add_event(ev)
+
+        # complete: what this host's link drops (it fell behind) comes back from the target's caches
+        subs = [self.subscribe_telemetry(on_tel, complete=True), self.subscribe_status(rec.add_status),
+                self.subscribe_events(on_event, complete=True), self.subscribe_alive(on_alive)]
         if started is not None:
             started.set()
         t_start = time.monotonic()
@@ -514,6 +527,7 @@ class RigClient:
                     rec.add_status(st)
             rec.close(end.get("end", "interrupted"))
         res = {"path": str(rec.path), "samples": rec.samples, "lost": rec.lost, "gaps": rec.gaps,
+               "recovered": rec.recovered,
                "end": end.get("end", "interrupted"), "message": end.get("message", ""),
                "first_seq": rec.first_seq, "last_seq": rec.last_seq}
         if end.get("end") == "fault":

@@ -236,6 +236,7 @@ class Recorder:
         self.first_seq: int | None = None
         self.last_seq: int | None = None
         self.lost = 0  # samples missing between batches (seq gaps)
+        self.recovered = 0  # samples that came from the target's cache after this host's link dropped them
         self.gaps: list[tuple[int, int]] = []  # (first missing seq, count)
         self.last_state: int | None = None
         self.closed = False
@@ -255,18 +256,20 @@ class Recorder:
         if self.error is None:
             self.error = exc
 
-    def add_telemetry(self, batch: Mapping[str, Any]) -> int:
-        """Write one telemetry batch (protocol v1 columnar map); returns samples written."""
+    def add_telemetry(self, batch: Mapping[str, Any], recovered: bool = False) -> int:
+        """Write one telemetry batch (protocol v1 columnar map); returns samples written.
+        ``recovered``: the batch came from the target's cache, not live (protocol/streams.py); its
+        samples are counted in :attr:`recovered` (the seq check treats them as any other)."""
         n, cols = telemetry_columns(batch)
         seqs = cols[0]
         tcol = cols[1]
         try:
-            return self._write_telemetry(n, seqs, tcol, cols)
+            return self._write_telemetry(n, seqs, tcol, cols, recovered)
         except OSError as exc:
             self._failed(exc)
             return 0
 
-    def _write_telemetry(self, n: int, seqs, tcol, cols) -> int:
+    def _write_telemetry(self, n: int, seqs, tcol, cols, recovered: bool = False) -> int:
         with self._lock:
             if self.closed or self.error is not None:
                 return 0
@@ -287,6 +290,8 @@ class Recorder:
                                     data=dumps(row, compact=True, clean=False).encode(), sequence=seq)
                 self.last_state = row["state"]
             self.samples += n
+            if recovered:
+                self.recovered += n
             self._maybe_flush()
         return n
 
@@ -330,6 +335,7 @@ class Recorder:
                 if self.error is None:
                     self._w.add_metadata("hsa-run-end", {
                         "reason": reason, "samples": str(self.samples), "lost": str(self.lost),
+                        "recovered": str(self.recovered),
                         "first_seq": str(self.first_seq), "last_seq": str(self.last_seq)})
                     self._w.finish()
                     self.flushed_samples = self.samples

@@ -266,6 +266,7 @@ class TelemetryBatch:
     seq0: int
     n: int
     fields: dict[str, list]
+    recovered: bool = False  # set by a host: it came from the target's cache (protocol/streams.py)
 
     def rows(self) -> list[dict[str, Any]]:
         """One map per sample (for a recorder): the contract's columns, then any extra ones."""

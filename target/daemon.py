@@ -42,7 +42,7 @@ from typing import Any
 from hsa_rig.drivers.config import ConfigError, load_rig
 from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
 from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
-from hsa_rig.protocol import keys
+from hsa_rig.protocol import keys, streams
 from hsa_rig.protocol.exitcodes import EPILOG, version
 from hsa_rig.protocol.messages import VERBS, encode_error
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, ZenohConfigError, add_zenoh_argument, config_from_items
@@ -241,13 +241,11 @@ class Daemon:
             link.release()
             raise StartupError(str(exc)) from None
         self.rt_steps.update(link.rt_steps)
-        pub_t = session.declare_publisher(
-            keys.telemetry(rig_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
-        )
-        pub_s = session.declare_publisher(keys.status(rig_id))
-        pub_e = session.declare_publisher(
-            keys.events(rig_id), congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        # never BLOCK: a slow subscriber loses only its own samples; recorders recover from the
+        # caches (protocol/streams.py)
+        pub_t = streams.declare_publisher(session, keys.telemetry(rig_id), cache=streams.TELEMETRY_CACHE)
+        pub_s = streams.declare_status_publisher(session, keys.status(rig_id))
+        pub_e = streams.declare_publisher(session, keys.events(rig_id), cache=streams.EVENTS_CACHE)
         self.verbs = Verbs(
             link, self.rig, rig_id, o.backend, self.gains_source, operators=self.operator_count,
             emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,

@@ -116,6 +116,20 @@ def test_gap_in_seq_is_reported(tmp_path):
     assert rec.gaps == [(60, 20), (140, 20)] and rec.lost == 40 and rec.samples == 960
 
 
+def test_recovered_batches_are_counted_and_still_checked_for_gaps(tmp_path):
+    """A batch the target's cache delivered (protocol/streams.py) counts in ``recovered`` and in the
+    end metadata; the seq contiguity check treats it as any other (a gap after it is still a gap)."""
+    p = tmp_path / "rec.mcap"
+    with Recorder(p, "r") as rec:
+        rec.add_telemetry(batch(0, 10))
+        rec.add_telemetry(batch(10, 10), recovered=True)
+        rec.add_telemetry(batch(20, 10))
+        rec.add_telemetry(batch(35, 10), recovered=True)
+        assert (rec.samples, rec.recovered, rec.lost, rec.gaps) == (40, 20, 5, [(30, 5)])
+    r = read_recording(p)
+    assert r.metadata["hsa-run-end"]["recovered"] == "20" and r.gaps == [(30, 5)]
+
+
 def test_time_base_t_without_status(tmp_path):
     p = tmp_path / "t.mcap"
     write(p, n_batches=2, wall0=None)

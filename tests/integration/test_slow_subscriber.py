@@ -1,0 +1,99 @@
+"""Issue 9 point 5 with real processes: a host that sleeps 100 ms per telemetry batch
+(tests/slow_subscriber.py, its own process, as a second host would be) loses only its own samples;
+beside it the recorder (``hsa-host record``, its own process) records every sample and another
+subscriber (this process) gets every batch with no gap over 50 ms (protocol/streams.py says how).
+
+The target runs with a 16 KiB socket send buffer (``--zenoh-config transport/link/tcp/so_sndbuf``)
+and the slow host with an 8 KiB receive buffer: on loopback the kernel's autotuned buffers (4 MB
+send, up to 32 MB receive) would hold ~20 s of telemetry before the slow reader pushes back at the
+target (measured: the first blocked put 17.7 s after a slow reader subscribed, with the default
+buffers), so with them the test would pass on the old BLOCK publisher too. With small buffers the
+congestion reaches the target within ~1.5 s of the slow host subscribing, and the test checks that
+it did: the target must have dropped batches for the slow host before the recording ended (what it
+has in its socket buffers, ~25 batches, it reads at 10 a second first). The recorder and the other
+subscriber then have less room to absorb their own stalls than with the default buffers, not more.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hsa_rig.host.client import RigClient
+from hsa_rig.host.record import read_recording
+
+pytestmark = pytest.mark.integration
+
+HOST = [str(Path(sys.executable).parent / "hsa-host")]
+SLOW = Path(__file__).resolve().parent.parent / "slow_subscriber.py"
+SMALL_SNDBUF = "transport/link/tcp/so_sndbuf=16384"
+LEAD_S = 4.0  # the slow host subscribes this long before the others: it is congested by then
+RECORD_S = 8.0
+MAX_GAP_S = 0.050  # issue 9: the other subscriber has no gap over 50 ms
+
+
+def _batches(path: Path) -> list[tuple[int, int]]:
+    return [tuple(map(int, ln.split())) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def _lost(batches: list[tuple[int, int]]) -> tuple[int, int | None]:
+    """(samples missing between consecutive batches, seq of the first missing one)."""
+    lost, first = 0, None
+    for (s0, n), (s1, _) in zip(batches, batches[1:], strict=False):
+        if s1 > s0 + n:
+            lost += s1 - s0 - n
+            first = s0 + n if first is None else first
+    return lost, first
+
+
+def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
+    target = start_target("--zenoh-config", SMALL_SNDBUF)
+    slow_out = tmp_path / "slow.txt"
+    slow = subprocess.Popen([sys.executable, str(SLOW), target.endpoint, target.rig, str(slow_out)],
+                            stdout=subprocess.PIPE, text=True)
+    out = tmp_path / "run.mcap"
+    arrivals: list[tuple[float, int, int]] = []  # (monotonic s, seq0, n) at the other subscriber
+    try:
+        assert slow.stdout.readline().strip() == "subscribed"
+        time.sleep(LEAD_S)
+        with RigClient(target.endpoint, target.rig, operator=False) as other, \
+                other.subscribe_telemetry(lambda b: arrivals.append((time.monotonic(), b.seq0, b.n))):
+            r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
+                                "--duration", str(RECORD_S), "--json"],
+                               capture_output=True, text=True, timeout=60)
+    finally:
+        slow.kill()
+        slow.wait()
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+
+    rec = read_recording(out)
+    slow_batches = _batches(slow_out)
+    slow_lost, slow_first_lost = _lost(slow_batches)
+    other_lost, _ = _lost([(s0, n) for _, s0, n in arrivals])
+    gaps = [b[0] - a[0] for a, b in zip(arrivals, arrivals[1:], strict=False)]
+    i = max(range(len(gaps)), key=gaps.__getitem__)
+    print(f"\nslow host: {len(slow_batches)} batches, {slow_lost} samples lost (first at seq "
+          f"{slow_first_lost}); recording: {rec.samples} samples, {res['recovered']} recovered from the "
+          f"cache, {rec.lost} lost; other: {len(arrivals)} batches, {other_lost} samples lost, largest gap "
+          f"{gaps[i] * 1e3:.1f} ms (the batch after it: {arrivals[i + 1][2]} samples)")
+
+    # the recording has every sample
+    assert rec.complete and rec.gaps == [] and rec.lost == 0, (rec.gaps, res)
+    assert res["lost"] == 0 and res["end"] == "duration", res
+    assert rec.samples == res["last_seq"] - res["first_seq"] + 1 >= RECORD_S * 1000
+
+    # the other subscriber: every batch, no gap over 50 ms. A batch of many more than 10 samples after
+    # the gap says the target published late (its publisher thread had no CPU), not that a link stalled.
+    assert other_lost == 0, f"the other subscriber lost {other_lost} samples"
+    assert gaps[i] <= MAX_GAP_S, (f"the other subscriber's largest gap: {gaps[i] * 1e3:.1f} ms, then a "
+                                  f"batch of {arrivals[i + 1][2]} samples")
+
+    # and the slow host was congested meanwhile: the target dropped batches for it (BLOCK would not)
+    assert slow_lost > 0 and slow_first_lost is not None and slow_first_lost < res["last_seq"], \
+        f"the target dropped nothing for the slow host before the recording ended ({len(slow_batches)} " \
+        "batches)"
