@@ -56,12 +56,16 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
     slow = subprocess.Popen([sys.executable, str(SLOW), target.endpoint, target.rig, str(slow_out)],
                             stdout=subprocess.PIPE, text=True)
     out = tmp_path / "run.mcap"
-    arrivals: list[tuple[float, int, int]] = []  # (monotonic s, seq0, n) at the other subscriber
+    arrivals: list[tuple[float, int, int, float]] = []  # (monotonic s, seq0, n, last t) at the other one
+
+    def on_batch(b) -> None:
+        arrivals.append((time.monotonic(), b.seq0, b.n, b.fields["t"][-1]))
+
     try:
         assert slow.stdout.readline().strip() == "subscribed"
         time.sleep(LEAD_S)
         with RigClient(target.endpoint, target.rig, operator=False) as other, \
-                other.subscribe_telemetry(lambda b: arrivals.append((time.monotonic(), b.seq0, b.n))):
+                other.subscribe_telemetry(on_batch):
             r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
                                 "--duration", str(RECORD_S), "--json"],
                                capture_output=True, text=True, timeout=60)
@@ -74,13 +78,17 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
     rec = read_recording(out)
     slow_batches = _batches(slow_out)
     slow_lost, slow_first_lost = _lost(slow_batches)
-    other_lost, _ = _lost([(s0, n) for _, s0, n in arrivals])
+    other_lost, _ = _lost([(a[1], a[2]) for a in arrivals])
     gaps = [b[0] - a[0] for a, b in zip(arrivals, arrivals[1:], strict=False)]
     i = max(range(len(gaps)), key=gaps.__getitem__)
+    # what the way to this subscriber added to a gap beyond the target's own publication (the target
+    # time between the two batches' last samples): not asserted, printed to tell the two apart
+    added = max(g - (b[3] - a[3]) for g, a, b in zip(gaps, arrivals, arrivals[1:], strict=False))
     print(f"\nslow host: {len(slow_batches)} batches, {slow_lost} samples lost (first at seq "
           f"{slow_first_lost}); recording: {rec.samples} samples, {res['recovered']} recovered from the "
           f"cache, {rec.lost} lost; other: {len(arrivals)} batches, {other_lost} samples lost, largest gap "
-          f"{gaps[i] * 1e3:.1f} ms (the batch after it: {arrivals[i + 1][2]} samples)")
+          f"{gaps[i] * 1e3:.1f} ms (the batch after it: {arrivals[i + 1][2]} samples), at most "
+          f"{added * 1e3:.1f} ms added on the way")
 
     # the recording has every sample
     assert rec.complete and rec.gaps == [] and rec.lost == 0, (rec.gaps, res)
