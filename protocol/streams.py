@@ -46,6 +46,11 @@ from typing import Any
 TELEMETRY_CACHE = 1000  # batches: ~10 s of telemetry at 100 batches/s (~2 MB at 22 fields)
 EVENTS_CACHE = 256  # events
 HEARTBEAT_S = 0.5  # s: a lost last sample or event is noticed within this (plus a round trip)
+# the target's zenoh settings (before the operator's --zenoh-config items): 16 batches (zenoh's
+# maximum; default 2) in each link's queue of DATA messages. An express message is a batch of its own,
+# so the default queue holds 20 ms of telemetry: a target send thread held up longer than that (no
+# CPU) dropped for every host; 16 hold 160 ms. Allocated lazily, up to 16 x 64 KiB per link.
+TARGET_ZENOH = ("transport/link/tx/queue/size/data=16",)
 
 
 def declare_publisher(session: Any, key: str, *, cache: int) -> Any:

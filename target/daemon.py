@@ -58,6 +58,7 @@ log = logging.getLogger("hsa.target")
 
 DEFAULT_LISTEN = DEFAULT_ENDPOINT
 DEFAULT_PRIORITY = 80
+PUBLISHER_PRIORITY = 1  # SCHED_FIFO of the telemetry publisher thread: above normal tasks, below the loop
 RT_COST = {  # what a failed real-time step costs, said when it fails
     "sched_fifo": "the loop runs at normal priority: any busy process delays it by milliseconds",
     "mlockall": "pages are not locked: a page fault can stall a cycle",
@@ -121,7 +122,8 @@ class Daemon:
         if opts.backend not in BACKEND_REGISTRY:
             raise StartupError(f"--backend: {BACKEND_REGISTRY.unknown(opts.backend)}")
         try:  # before anything starts: a bad zenoh setting changes nothing
-            self.zenoh_conf = config_from_items(opts.zenoh_config, listen=opts.listen)
+            items = [*streams.TARGET_ZENOH, *(opts.zenoh_config or [])]  # the operator's come last
+            self.zenoh_conf = config_from_items(items, listen=opts.listen)
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
         pmax = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "sched_get_priority_max") else 99
@@ -253,7 +255,8 @@ class Daemon:
         )
         self.publisher = Publisher(link.shm, self.events, rig_id, pub_t.put, pub_s.put, pub_e.put,
                                    self.verbs.status, on_fault=self._on_fault,
-                                   clock=lambda: (link.seq() + 1) * self.rig.dt)
+                                   clock=lambda: (link.seq() + 1) * self.rig.dt,
+                                   priority=PUBLISHER_PRIORITY if o.priority > 0 else 0)
         queryable = session.declare_queryable(keys.cmd_all(rig_id), self._on_query)
         op_sub = session.liveliness().declare_subscriber(
             keys.operator_all(rig_id), self._on_operator, history=True

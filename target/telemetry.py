@@ -7,7 +7,11 @@ real-time process wrote since its last visit out of the shared ring (target/shm.
 one columnar batch (protocol v1) and hands the bytes to ``put_telemetry``. The loop never waits for
 it: if the publisher falls behind by more than the ring (16 s at 1 kHz) the oldest rows are lost,
 counted in ``lost`` and visible as a seq gap.
-The ``put_*`` callables are zenoh publishers' ``put`` in the daemon and plain functions in tests.
+The ``put_*`` callables are zenoh publishers' ``put`` in the daemon (protocol/streams.py: they never
+block on a slow subscriber) and plain functions in tests. With ``priority`` > 0 the thread runs at
+that SCHED_FIFO priority (the daemon gives it 1, far below the loop's, when the loop is real-time;
+the communication process is off the loop's CPU): at normal priority on a busy machine it was
+measured publishing 200-600 ms late, every host seeing that gap.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from collections.abc import Callable
 
 from hsa_rig.protocol.codec import encode
 from hsa_rig.protocol.messages import encode_telemetry, make_event
+from hsa_rig.target import rt
 from hsa_rig.target.commands import Event
 from hsa_rig.target.control.registry import telemetry_layout
 from hsa_rig.target.rtlink import EventQueue
@@ -37,8 +42,8 @@ class Publisher:
     def __init__(self, shm: Shm, events: EventQueue, rig_id: str, put_telemetry: Callable[[bytes], None],
                  put_status: Callable[[bytes], None], put_event: Callable[[bytes], None],
                  status: Callable[[], dict], batch_s: float = 0.01, status_s: float = 0.2,
-                 on_fault: Callable[[Event], None] | None = None, clock: Callable[[], float] | None = None
-                 ) -> None:
+                 on_fault: Callable[[Event], None] | None = None, clock: Callable[[], float] | None = None,
+                 priority: int = 0) -> None:
         self.shm = shm
         self.events = events
         self.rig_id = rig_id
@@ -48,6 +53,8 @@ class Publisher:
         self.batch_s, self.status_s = batch_s, status_s
         self.on_fault = on_fault
         self.clock = clock or (lambda: 0.0)
+        self.priority = priority  # SCHED_FIFO priority of the publishing thread; 0: normal scheduling
+        self.sched = "normal"
         self.tail = 0
         self.lost = 0
         self.batches = 0
@@ -111,6 +118,9 @@ class Publisher:
             log.exception("status put failed")
 
     def _run(self) -> None:
+        if self.priority > 0:
+            self.sched = rt.sched_fifo(self.priority)
+            log.info("publisher thread SCHED_FIFO %d: %s", self.priority, self.sched)
         next_t = time.monotonic()
         next_status = next_t
         while not self._stop.is_set():
