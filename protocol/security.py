@@ -174,6 +174,21 @@ def _rule(rid: str, flow: str, messages: tuple[str, ...], key_exprs: list[str]) 
             "key_exprs": key_exprs}
 
 
+def _recovery_rules(role: str, r: str, watcher: bool) -> list[dict[str, Any]]:
+    """zenoh.ext's advanced publisher and subscriber (protocol/streams.py) talk on
+    ``<stream>/@adv/**`` (the cache's queryable and liveliness token, its heartbeat, the recovery
+    queries and their replies, which carry the stream's own key). A verbatim ``@adv`` chunk is
+    matched by no ``**``: it is named. ``watcher``: the rules of a host that subscribes (as seen by
+    the target or router: ingress from it), else of the target that publishes."""
+    adv = [f"{r}/telemetry/@adv/**", f"{r}/events/@adv/**"]
+    data = [f"{r}/telemetry", f"{r}/events", *adv]
+    asks = ("declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query")
+    tells = ("put", "reply", "liveliness_token", "declare_queryable")
+    ours, theirs = ("ingress", "egress") if watcher else ("egress", "ingress")
+    return [_rule(f"{role}-recovery-asks", ours, asks, adv),
+            _rule(f"{role}-recovery-answers", theirs, tells, data)]
+
+
 def _watch_rules(role: str, r: str) -> list[dict[str, Any]]:
     """What an operator and a viewer both get: telemetry, status, events and the liveliness of the
     rig and its operators (seen from the node that applies the rules: ingress = from them)."""
@@ -182,6 +197,7 @@ def _watch_rules(role: str, r: str) -> list[dict[str, Any]]:
     return [
         _rule(f"{role}-subscribe", "ingress", ("declare_subscriber",), streams),
         _rule(f"{role}-streams", "egress", ("put",), streams),
+        *_recovery_rules(role, r, watcher=True),
         _rule(f"{role}-watch-liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"),
               lively),
         _rule(f"{role}-liveliness", "egress", ("liveliness_token",), [f"{r}/alive", f"{r}/operator/*"]),
@@ -220,6 +236,7 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
             _rule("target-subscribers", "egress", ("declare_subscriber",), streams),
             _rule("target-operators", "egress", ("liveliness_token",), [f"{r}/operator/*"]),
             _rule("target-alive-watch", "egress", ("declare_liveliness_subscriber",), [f"{r}/alive"]),
+            *_recovery_rules("target", r, watcher=False),
         ]
     if role == "router":
         everything = [f"{keys.PREFIX}/**"]

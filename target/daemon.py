@@ -53,7 +53,7 @@ from typing import Any
 from hsa_rig.drivers.config import ConfigError, load_rig
 from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
 from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
-from hsa_rig.protocol import keys
+from hsa_rig.protocol import keys, streams
 from hsa_rig.protocol.exitcodes import EPILOG, version
 from hsa_rig.protocol.messages import VERBS, encode_error
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, ZenohConfigError, add_zenoh_argument, config_from_items
@@ -145,8 +145,9 @@ class Daemon:
         except ValueError as exc:  # SecurityError
             raise StartupError(str(exc)) from None
         try:  # before anything starts: a bad zenoh setting changes nothing
-            self.zenoh_conf = config_from_items(opts.zenoh_config, listen=opts.listen,
-                                                connect=connect or None, security=self.access.inserts)
+            items = [*streams.TARGET_ZENOH, *(opts.zenoh_config or [])]  # the operator's come last
+            self.zenoh_conf = config_from_items(items, listen=opts.listen, connect=connect or None,
+                                                security=self.access.inserts)
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
         pmax = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "sched_get_priority_max") else 99
@@ -281,13 +282,11 @@ class Daemon:
             link.release()
             raise StartupError(str(exc)) from None
         self.rt_steps.update(link.rt_steps)
-        pub_t = session.declare_publisher(
-            keys.telemetry(rig_id), congestion_control=zenoh.CongestionControl.BLOCK, express=True
-        )
-        pub_s = session.declare_publisher(keys.status(rig_id))
-        pub_e = session.declare_publisher(
-            keys.events(rig_id), congestion_control=zenoh.CongestionControl.BLOCK
-        )
+        # never BLOCK: a slow subscriber loses only its own samples; recorders recover from the
+        # caches (protocol/streams.py)
+        pub_t = streams.declare_publisher(session, keys.telemetry(rig_id), cache=streams.TELEMETRY_CACHE)
+        pub_s = streams.declare_status_publisher(session, keys.status(rig_id))
+        pub_e = streams.declare_publisher(session, keys.events(rig_id), cache=streams.EVENTS_CACHE)
         self.verbs = Verbs(
             link, self.rig, rig_id, o.backend, self.gains_source, operators=self.operator_count,
             emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,

@@ -7,7 +7,11 @@ real-time process wrote since its last visit out of the shared ring (target/shm.
 one columnar batch (protocol v1) and hands the bytes to ``put_telemetry``. The loop never waits for
 it: if the publisher falls behind by more than the ring (16 s at 1 kHz) the oldest rows are lost,
 counted in ``lost`` and visible as a seq gap.
-The ``put_*`` callables are zenoh publishers' ``put`` in the daemon and plain functions in tests.
+The ``put_*`` callables are zenoh publishers' ``put`` in the daemon (protocol/streams.py: they never
+block on a slow subscriber) and plain functions in tests. The thread runs at normal priority, as the
+whole communication process does (README.md, Architecture): on a busy machine it was measured
+publishing 200-600 ms late (every host sees that gap; the recorder still gets every sample);
+SCHED_FIFO 1 brought that to 12-154 ms, but nothing of that process runs real-time.
 """
 
 from __future__ import annotations
@@ -37,8 +41,8 @@ class Publisher:
     def __init__(self, shm: Shm, events: EventQueue, rig_id: str, put_telemetry: Callable[[bytes], None],
                  put_status: Callable[[bytes], None], put_event: Callable[[bytes], None],
                  status: Callable[[], dict], batch_s: float = 0.01, status_s: float = 0.2,
-                 on_fault: Callable[[Event], None] | None = None, clock: Callable[[], float] | None = None
-                 ) -> None:
+                 on_fault: Callable[[Event], None] | None = None,
+                 clock: Callable[[], float] | None = None) -> None:
         self.shm = shm
         self.events = events
         self.rig_id = rig_id
