@@ -13,12 +13,20 @@
 
 from __future__ import annotations
 
+import signal
 import uuid
 from pathlib import Path
 
 import pytest
 from hsa_rig.host.launch import TargetProcess, free_port  # noqa: F401 - free_port: tests import it here
 from hsa_rig.protocol.session import session_config
+
+# A suite started as a background job of a script (`cmd &` without job control) runs with SIGINT
+# ignored, and every process it starts inherits that: Python then installs no KeyboardInterrupt
+# handler, so the tests that press Ctrl-C on a host (SIGINT) would see it ignored. A handled
+# signal is reset to the default at exec, so handling it here gives every child the default.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -91,8 +91,8 @@ def test_items_split_into_one_file_and_overrides(tmp_path):
         config_from_items([str(f)])
     with pytest.raises(ZenohConfigError, match="nope.json5"):
         config_from_items(["nope.json5"])
-    with pytest.raises(ZenohConfigError, match="mode 'router'"):
-        session_config(mode="router")
+    with pytest.raises(ZenohConfigError, match="mode 'bogus'"):
+        session_config(mode="bogus")  # peer and client for hosts and targets, router for hsa-router
 
 
 def test_two_real_sessions_built_by_it_talk_on_loopback():
