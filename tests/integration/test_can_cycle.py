@@ -193,38 +193,63 @@ FAULTS = {
 }
 
 
+def _stall_reason(why: str) -> bool:
+    """Every frame of the cycle missing at the deadline: the emulator did not answer at all."""
+    parts = [p.strip() for p in why.split(";") if p.strip()]
+    return len(parts) > 1 and all("missing" in p for p in parts)
+
+
+def _inject(r: Runner, stale_max: int) -> tuple[int, int, list[int], dict, list]:
+    """Hold ARMED with the D/A driven, inject the fault (SIGUSR1), wait for the stale_sensor trip;
+    -> (injection cycle, trip cycle, the run of bad readings ending at the trip, reading log, the
+    readings around the trip)."""
+    for _attempt in range(4):  # steady ARMED with the D/A driven (a VM stall may trip it first)
+        r.arm()
+        seen_applied = set()
+        for _ in range(20):
+            seen_applied.add(r.be.stats.extra["da_applied"])
+            time.sleep(0.01)
+        if r.cycle.mode == Mode.ARMED:
+            break
+    assert r.cycle.mode == Mode.ARMED, (r.cycle.fault_detail, r.spurious)
+    assert any(v not in (None, 0.0) for v in seen_applied), "the D/A never reported a non-zero command"
+    k_sig = r.cycle.k
+    r.emu.send_signal(signal.SIGUSR1)
+    assert r.wait(lambda c: c.mode == Mode.FAULT, 3.0), "no fault within 3 s of the injection"
+    c = r.cycle
+    assert c.fault == "stale_sensor", (c.fault, c.fault_detail)
+    time.sleep(0.05)  # the tripping cycle's telemetry row is surely in the ring now
+    k_trip = next(k for k in range(k_sig, r.cycle.k) if r.state(k) == int(Mode.FAULT))
+    # the run of bad readings ending at the trip is exactly stale_max long, and the trip comes
+    # within stale_max cycles of the injection (+3 cycles for the signal to reach the emulator's loop)
+    log = {k: (ok, why) for k, ok, why in r.reads}
+    run = []
+    k = k_trip
+    while not log[k][0]:
+        run.append(k)
+        k -= 1
+    around = [(k, log[k], r.state(k)) for k in range(k_trip - 7, k_trip + 2) if k in log]
+    return k_sig, k_trip, run, log, around
+
+
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_injected_fault_trips_within_stale_max_and_recovers(transport, fault):
     flags, reasons = FAULTS[fault]
     r = Runner(transport, ["--fault-on-signal", *flags])
     stale_max = int(r.rig.loop.stale_max)
     try:
-        for _attempt in range(4):  # steady ARMED with the D/A driven (a VM stall may trip it first)
-            r.arm()
-            seen_applied = set()
-            for _ in range(20):
-                seen_applied.add(r.be.stats.extra["da_applied"])
-                time.sleep(0.01)
-            if r.cycle.mode == Mode.ARMED:
+        # an attempt is taken again only when a VM stall (every frame of a cycle missing, which
+        # this fault cannot cause) is among the readings that tripped: then the trip is not the
+        # fault's alone. Everything is asserted on the attempt that was not disturbed.
+        for _injection in range(3):
+            k_sig, k_trip, run, log, around = _inject(r, stale_max)
+            stalled = [k for k in run if k >= k_sig and not any(x in log[k][1] for x in reasons)
+                       and _stall_reason(log[k][1])]
+            if not stalled:
                 break
-        assert r.cycle.mode == Mode.ARMED, (r.cycle.fault_detail, r.spurious)
-        assert any(v not in (None, 0.0) for v in seen_applied), "the D/A never reported a non-zero command"
-        k_sig = r.cycle.k
-        r.emu.send_signal(signal.SIGUSR1)
-        assert r.wait(lambda c: c.mode == Mode.FAULT, 3.0), "no fault within 3 s of the injection"
-        c = r.cycle
-        assert c.fault == "stale_sensor", (c.fault, c.fault_detail)
-        time.sleep(0.05)  # the tripping cycle's telemetry row is surely in the ring now
-        k_trip = next(k for k in range(k_sig, r.cycle.k) if r.state(k) == int(Mode.FAULT))
-        # the run of bad readings ending at the trip is exactly stale_max long, and the trip comes
-        # within stale_max cycles of the injection (+3 cycles for the signal to reach the emulator's loop)
-        log = {k: (ok, why) for k, ok, why in r.reads}
-        run = []
-        k = k_trip
-        while not log[k][0]:
-            run.append(k)
-            k -= 1
-        around = [(k, log[k], r.state(k)) for k in range(k_trip - 7, k_trip + 2) if k in log]
+            r.spurious.append(f"{fault}: a VM stall among the tripping readings: {log[stalled[0]][1]}")
+            r.emu.send_signal(signal.SIGUSR2)
+            time.sleep(0.05)
         assert len(run) == stale_max, f"trip after {len(run)} bad readings, not {stale_max}: {around}"
         assert k_trip <= k_sig + stale_max - 1 + 3, (k_sig, k_trip, around)
         for k in run:
