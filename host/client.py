@@ -320,7 +320,9 @@ class RigClient:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
         if _commands(verb, args):
             self.single_target()
-        if verb in _NEEDS_TOKEN and self._token is not None:  # no token of its own to wait for
+        # the target counts a command as this identity's once it sees a token of it: a secured
+        # target names nobody before that, so there every commanding verb waits (once) for it
+        if (verb in _NEEDS_TOKEN or (self.secured and _commands(verb, args))) and self._token is not None:
             self._await_own_token()
         return self._query(verb, payload, timeout, every=verb == "estop")
 

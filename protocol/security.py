@@ -239,7 +239,9 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
             *_recovery_rules("target", r, watcher=False),
         ]
     if role == "router":
-        everything = [f"{keys.PREFIX}/**"]
+        # a verbatim @adv chunk is matched by no ** (_recovery_rules): named for recovery through it
+        everything = [f"{keys.PREFIX}/**", f"{keys.PREFIX}/*/telemetry/@adv/**",
+                      f"{keys.PREFIX}/*/events/@adv/**"]
         return [_rule(f"router-{flow}", flow, _MESSAGES, everything) for flow in ("ingress", "egress")]
     raise SecurityError(f"role {role!r}: use one of {', '.join(ROLES)}")
 

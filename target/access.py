@@ -3,15 +3,18 @@
 :func:`setup` checks ``--listen`` / ``--connect`` / ``--security`` / ``--identity`` / ``--insecure``
 before anything starts (a refusal is one line, exit 2, target/daemon.py) and returns a
 :class:`TargetAccess`: the zenoh settings (mutual TLS, TLS only, the default-deny access control
-from the directory's roles.toml for this rig), the ``security`` entry of the status map, the
-and the warning of an unsecured target reachable beyond this machine.
+from the directory's roles.toml for this rig), the ``security`` entry of the status map and the
+warning of an unsecured target reachable beyond this machine.
 
 Attribution (target/control_owner.py ``ControlOwner.identity``, ``verified`` when ``secured``):
 zenoh tells a queryable nothing of the querier, so the host names itself in the query's attachment
-(host/client.py). On a secured target the claim is kept only when an operator token of that
-identity is present (the access control lets only that certificate declare it,
-protocol/security.py ``token_key_expr``); otherwise the command is recorded with ``identity`` None.
-Unsecured, the claim is recorded as given, ``verified`` false.
+(host/client.py). On a secured target the claim is kept only while an operator token of that
+identity is present (the access control lets only that certificate declare one,
+protocol/security.py ``token_key_expr``); otherwise the command counts as nobody's. ``verified``
+therefore means "a token of that name is present", not "sent by that certificate": an operator
+certificate could name another operator whose token is present. Only other certificates with the
+operator role can do that; a viewer's queries are denied. Unsecured, the claim is recorded as
+given, ``verified`` false.
 """
 
 from __future__ import annotations

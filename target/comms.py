@@ -104,7 +104,8 @@ class Verbs:
 
     @property
     def identity(self) -> str | None:
-        """The identity that sent the request this thread is handling (None outside :meth:`handle`)."""
+        """The identity that sent the request this thread is handling (None outside :meth:`handle`):
+        a verb whose work is long checks control again with it before it applies anything."""
         return getattr(self._caller, "identity", None)
 
     # --- entry point ---------------------------------------------------------------------------
@@ -249,6 +250,10 @@ class Verbs:
         info = {"name": name, "duration": float(traj.duration), "fade_in": effective_fade(traj),
                 "peaks": {k[5:]: v for k, v in feas.items() if k.startswith("peak_")}}
         with self._traj_lock:
+            # checked again: control may have changed hands (an arm or a take_over on the commands
+            # worker) while this worker checked the trajectory
+            if self.identity is not None:
+                self.control.authorize("trajectory", self.identity)
             self._apply(SetTrajectory(trajectory=traj, info=info))
             self._loaded = (traj, bool(force))
         return {"trajectory": info, "feasibility": feas, "forced": bool(force and not feas.get("ok", False))}

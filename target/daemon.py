@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import math
 import os
@@ -354,7 +355,7 @@ def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0) -
     import zenoh
 
     try:
-        connect = conf.get_json("connect/endpoints")
+        connect = json.loads(conf.get_json("connect/endpoints"))  # a JSON text: '[]' is truthy
     except Exception:  # noqa: BLE001 - no such setting: nothing to wait for
         connect = None
     if connect:

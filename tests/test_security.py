@@ -475,3 +475,40 @@ def test_a_query_nobody_answers_is_no_reply_not_a_bad_payload() -> None:
         held.clear()
         q.undeclare()
         silent.close()
+
+
+def test_recovery_traffic_passes_a_secured_router(lab: Path) -> None:
+    """zenoh.ext's recovery (protocol/streams.py: the cache's heartbeat and replies on
+    ``<stream>/@adv/**``, a verbatim chunk no ``**`` matches) reaches an operator through a secured
+    router as it does straight from the target: the router's and the target's rules name those keys."""
+    from hsa_rig.protocol import streams
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    c = _conf(mode="router", listen=ep)
+    for path, value in security.json5_inserts(lab, "hub", rig=None):
+        c.insert_json5(path, value)
+    router = zenoh.open(c)
+    tep = f"tls/127.0.0.1:{free_port()}"
+    tgt = zenoh.open(_secured(lab, "rig1", acl_rig=RIG, listen=tep, connect=ep))
+    pub = streams.declare_publisher(tgt, f"hsa/{RIG}/telemetry", cache=10)
+    got = {}
+    try:
+        time.sleep(0.3)
+        for i in range(3):
+            pub.put(b"x%d" % i)
+        for how, conf in (("direct", _secured(lab, "alice", connect=tep)),
+                          ("router", _secured(lab, "alice", connect=ep, mode="client"))):
+            s = _open_linked(conf) if how == "direct" else _open_linked_router(conf)
+            beats: list[int] = []
+            sub = s.declare_subscriber(f"hsa/{RIG}/telemetry/@adv/pub/**",
+                                       lambda _s, beats=beats: beats.append(1))
+            time.sleep(1.5)  # the heartbeat comes every 0.5 s
+            sub.undeclare()
+            cached = [r for r in s.get(f"hsa/{RIG}/telemetry/@adv/**", timeout=1.0,
+                                       accept_replies=zenoh.ReplyKeyExpr.ANY) if r.ok is not None]
+            got[how] = (len(beats), len(cached))
+            s.close()
+    finally:
+        tgt.close()
+        router.close()
+    assert all(b > 0 and n > 0 for b, n in got.values()), f"(heartbeats, cache replies): {got}"
