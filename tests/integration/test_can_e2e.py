@@ -123,6 +123,9 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
         assert abs(can_row[k] - sim_row[k]) <= tol * sim_row[k], (k, can_row[k], sim_row[k])
 
 
+STALL_US = 2500.0  # a target cycle this late: the VM took the loop's CPU for 2.5 periods
+
+
 def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     """ASTSMC on exp-40mm-5hz: CAN experiment against the sim experiment (same rig, gains,
     trajectory, seed). Stated tolerance: mu_e within 150 %, sigma_e within 10x, Me within 10 mm of
@@ -133,12 +136,24 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     after SYNC, later when this VM stalls the target), the 1 mV command LSB and the 1-4 % of readings
     missed on this VM's bus (the ESO predicts through them; those samples carry no error value). The
     transients come from the delay's spread: the tuned ASTSMC (ESO w0 ~4400 rad/s) has little margin
-    for a command landing later than its model says. PID (test above) is held to 15 %."""
-    can_row, sim_row, _, mcap = run_both(transport, tmp_path, "astsmc")
+    for a command landing later than its model says. PID (test above) is held to 15 %.
+
+    A run in which this VM took the target loop's CPU for more than STALL_US (the loop records its
+    lateness every cycle) is taken again, at most 3 times: one such stall (3.6 ms measured in a
+    20-round soak) threw ASTSMC to Me 13 mm, which is the machine's doing, not the CAN path's. The
+    tolerances above hold on the first undisturbed pair of runs."""
+    for attempt in range(3):
+        d = tmp_path / f"attempt{attempt}"
+        d.mkdir()
+        can_row, sim_row, _, mcap = run_both(transport, d, "astsmc")
+        rec = read_recording(mcap)
+        run = np.asarray(rec.data["state"]) == 2
+        worst = float(np.max(np.asarray(rec.data["lateness_us"])[run]))
+        print(f"astsmc over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us")
+        if worst <= STALL_US:
+            break
+    assert worst <= STALL_US, f"the target loop stalled {worst:.0f} us in each of 3 attempts"
     assert sim_row["mean_abs_error"] < 1e-3
-    rec = read_recording(mcap)
-    run = np.asarray(rec.data["state"]) == 2
-    print(f"astsmc over CAN: worst cycle lateness {np.max(np.asarray(rec.data['lateness_us'])[run]):.0f} us")
     assert abs(can_row["mean_abs_error"] - sim_row["mean_abs_error"]) <= 1.5 * sim_row["mean_abs_error"], \
         (can_row, sim_row)
     assert can_row["std_error"] <= 10.0 * sim_row["std_error"], (can_row, sim_row)
