@@ -140,17 +140,25 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
 
     A run in which this VM took the target loop's CPU for more than STALL_US (the loop records its
     lateness every cycle) is taken again, at most 3 times: one such stall (3.6 ms measured in a
-    20-round soak) threw ASTSMC to Me 13 mm, which is the machine's doing, not the CAN path's. The
-    tolerances above hold on the first undisturbed pair of runs."""
+    20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock (56 mm), which is
+    the machine's doing, not the CAN path's. The tolerances above hold on the first undisturbed pair
+    of runs; a fault without such a stall fails the test."""
     for attempt in range(3):
         d = tmp_path / f"attempt{attempt}"
         d.mkdir()
-        can_row, sim_row, _, mcap = run_both(transport, d, "astsmc")
+        try:
+            can_row, sim_row, _, mcap = run_both(transport, d, "astsmc")
+            failed = None
+        except AssertionError as exc:  # the run faulted (a detector): was the loop stalled first?
+            failed, mcap = exc, d / "run-astsmc-can.mcap"
         rec = read_recording(mcap)
-        run = np.asarray(rec.data["state"]) == 2
-        worst = float(np.max(np.asarray(rec.data["lateness_us"])[run]))
-        print(f"astsmc over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us")
+        lateness = np.asarray(rec.data["lateness_us"])
+        worst = float(np.max(lateness)) if len(lateness) else 0.0
+        print(f"astsmc over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us"
+              + (f"; {failed}" if failed else ""))
         if worst <= STALL_US:
+            if failed:
+                raise failed  # no stall: the fault is the CAN path's or the controller's
             break
     assert worst <= STALL_US, f"the target loop stalled {worst:.0f} us in each of 3 attempts"
     assert sim_row["mean_abs_error"] < 1e-3
