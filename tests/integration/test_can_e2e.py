@@ -183,15 +183,22 @@ with RigClient(connect=ep, timeout=3.0) as client:
             client.reset()
         try:
             client.arm()
-        except Exception:
+        except Exception as exc:
+            out.setdefault("arm_errors", []).append(f"{type(exc).__name__}: {exc}")
             time.sleep(0.2)
             continue
         time.sleep(0.3)
         st = client.status()
+        end = time.monotonic() + 1.0  # a hold's command can sit below the D/A's 1 mV for a while
+        while st["state"] == "ARMED" and st["hal"]["da_applied"] in (None, 0.0) and time.monotonic() < end:
+            time.sleep(0.05)
+            st = client.status()
         if st["state"] == "ARMED" and st["hal"]["da_applied"] not in (None, 0.0):
             break
     else:
-        print(json.dumps({"armed": False, "fault": st["fault"], "detail": st["fault_detail"]}))
+        print(json.dumps({"armed": False, "state": st["state"], "fault": st["fault"],
+                          "detail": st["fault_detail"], "da_applied": st["hal"].get("da_applied"),
+                          "arm_errors": out.get("arm_errors", [])}))
         sys.exit(0)
     out["armed"] = True
     t_sig = time.monotonic()
