@@ -117,13 +117,39 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
     the same sequence for the same seed. The PID gains are configs/gains/bench-rest.toml's, which hold
     still at rest: bench.toml's PID limit-cycles at about 80 Hz while holding (issue 11), and the
     amplitude such a cycle reaches depends on its phase, not on the I/O path under test here (with
-    those gains CAN Me was 17.6 mm against the sim's 8.8 mm in one run of eight)."""
-    can_row, sim_row, _, _ = run_both(transport, tmp_path, "pid", gains="bench-rest")
+    those gains CAN Me was 17.6 mm against the sim's 8.8 mm in one run of eight). A run during which
+    this VM stalled the loop is taken again (:func:`undisturbed`)."""
+    can_row, sim_row, _ = undisturbed(transport, tmp_path, "pid", gains="bench-rest")
     for k, tol in (("mean_abs_error", 0.15), ("std_error", 0.15), ("max_abs_error", 0.40)):
         assert abs(can_row[k] - sim_row[k]) <= tol * sim_row[k], (k, can_row[k], sim_row[k])
 
 
 STALL_US = 2500.0  # a target cycle this late: the VM took the loop's CPU for 2.5 periods
+
+
+def undisturbed(transport, tmp_path, controller: str, gains: str = "bench") -> tuple[dict, dict, str]:
+    """:func:`run_both`, taken again (at most 3 times) while this VM stalled the CAN target's loop by
+    more than STALL_US during the run (its recording has every cycle's lateness), a faulted CAN run
+    included; a fault without such a stall fails. -> (can indices, sim indices, CAN mcap path)."""
+    for attempt in range(3):
+        d = tmp_path / f"attempt{attempt}"
+        d.mkdir()
+        try:
+            can_row, sim_row, _, mcap = run_both(transport, d, controller, gains)
+            failed = None
+        except AssertionError as exc:  # the run faulted (a detector): was the loop stalled first?
+            failed, mcap = exc, d / f"run-{controller}-can.mcap"
+        rec = read_recording(mcap)
+        lateness = np.asarray(rec.data["lateness_us"])
+        worst = float(np.max(lateness)) if len(lateness) else 0.0
+        print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us"
+              + (f"; {failed}" if failed else ""))
+        if worst <= STALL_US:
+            if failed:
+                raise failed  # no stall: the fault is the CAN path's or the controller's
+            break
+    assert worst <= STALL_US, f"the target loop stalled {worst:.0f} us in each of 3 attempts"
+    return can_row, sim_row, str(mcap)
 
 
 def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
@@ -143,24 +169,7 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock (56 mm), which is
     the machine's doing, not the CAN path's. The tolerances above hold on the first undisturbed pair
     of runs; a fault without such a stall fails the test."""
-    for attempt in range(3):
-        d = tmp_path / f"attempt{attempt}"
-        d.mkdir()
-        try:
-            can_row, sim_row, _, mcap = run_both(transport, d, "astsmc")
-            failed = None
-        except AssertionError as exc:  # the run faulted (a detector): was the loop stalled first?
-            failed, mcap = exc, d / "run-astsmc-can.mcap"
-        rec = read_recording(mcap)
-        lateness = np.asarray(rec.data["lateness_us"])
-        worst = float(np.max(lateness)) if len(lateness) else 0.0
-        print(f"astsmc over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us"
-              + (f"; {failed}" if failed else ""))
-        if worst <= STALL_US:
-            if failed:
-                raise failed  # no stall: the fault is the CAN path's or the controller's
-            break
-    assert worst <= STALL_US, f"the target loop stalled {worst:.0f} us in each of 3 attempts"
+    can_row, sim_row, mcap = undisturbed(transport, tmp_path, "astsmc")
     assert sim_row["mean_abs_error"] < 1e-3
     assert abs(can_row["mean_abs_error"] - sim_row["mean_abs_error"]) <= 1.5 * sim_row["mean_abs_error"], \
         (can_row, sim_row)
