@@ -129,7 +129,7 @@ STALL_US = 2500.0  # a target cycle this late: the VM took the loop's CPU for 2.
 
 def undisturbed(transport, tmp_path, controller: str, gains: str = "bench") -> tuple[dict, dict, str]:
     """:func:`run_both`, taken again (at most 3 times) while this VM stalled the CAN target's loop by
-    more than STALL_US during the run (its recording has every cycle's lateness), a faulted CAN run
+    more than STALL_US while RUNNING (its recording has every cycle's lateness), a faulted CAN run
     included; a fault without such a stall fails. -> (can indices, sim indices, CAN mcap path)."""
     for attempt in range(3):
         d = tmp_path / f"attempt{attempt}"
@@ -140,7 +140,7 @@ def undisturbed(transport, tmp_path, controller: str, gains: str = "bench") -> t
         except AssertionError as exc:  # the run faulted (a detector): was the loop stalled first?
             failed, mcap = exc, d / f"run-{controller}-can.mcap"
         rec = read_recording(mcap)
-        lateness = np.asarray(rec.data["lateness_us"])
+        lateness = np.asarray(rec.data["lateness_us"])[np.asarray(rec.data["state"]) == 2]  # RUNNING
         worst = float(np.max(lateness)) if len(lateness) else 0.0
         print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us"
               + (f"; {failed}" if failed else ""))
