@@ -117,39 +117,41 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
     the same sequence for the same seed. The PID gains are configs/gains/bench-rest.toml's, which hold
     still at rest: bench.toml's PID limit-cycles at about 80 Hz while holding (issue 11), and the
     amplitude such a cycle reaches depends on its phase, not on the I/O path under test here (with
-    those gains CAN Me was 17.6 mm against the sim's 8.8 mm in one run of eight). A run during which
-    this VM stalled the loop is taken again (:func:`undisturbed`)."""
-    can_row, sim_row, _ = undisturbed(transport, tmp_path, "pid", gains="bench-rest")
-    for k, tol in (("mean_abs_error", 0.15), ("std_error", 0.15), ("max_abs_error", 0.40)):
-        assert abs(can_row[k] - sim_row[k]) <= tol * sim_row[k], (k, can_row[k], sim_row[k])
+    those gains CAN Me was 17.6 mm against the sim's 8.8 mm in one run of eight). A pair that misses
+    them after this VM stalled the loop is taken again (:func:`undisturbed`)."""
+
+    def check(can_row: dict, sim_row: dict) -> None:
+        for k, tol in (("mean_abs_error", 0.15), ("std_error", 0.15), ("max_abs_error", 0.40)):
+            assert abs(can_row[k] - sim_row[k]) <= tol * sim_row[k], (k, can_row[k], sim_row[k])
+
+    undisturbed(transport, tmp_path, "pid", check, gains="bench-rest")
 
 
 STALL_US = 2500.0  # a target cycle this late: the VM took the loop's CPU for 2.5 periods
 
 
-def undisturbed(transport, tmp_path, controller: str, gains: str = "bench") -> tuple[dict, dict, str]:
-    """:func:`run_both`, taken again (at most 3 times) while this VM stalled the CAN target's loop by
-    more than STALL_US while RUNNING (its recording has every cycle's lateness), a faulted CAN run
-    included; a fault without such a stall fails. -> (can indices, sim indices, CAN mcap path)."""
+def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench") -> None:
+    """:func:`run_both`, then ``check(can_row, sim_row)`` (the test's tolerances, AssertionError
+    when missed). A pair that fails (a faulted CAN run included) is taken again, at most 3 times in
+    all, only if its CAN recording shows this VM stalling the loop by more than STALL_US while
+    RUNNING; a failure without such a stall, or on the last attempt, fails the test."""
     for attempt in range(3):
         d = tmp_path / f"attempt{attempt}"
         d.mkdir()
+        mcap = d / f"run-{controller}-can.mcap"
         try:
-            can_row, sim_row, _, mcap = run_both(transport, d, controller, gains)
-            failed = None
-        except AssertionError as exc:  # the run faulted (a detector): was the loop stalled first?
-            failed, mcap = exc, d / f"run-{controller}-can.mcap"
-        rec = read_recording(mcap)
-        lateness = np.asarray(rec.data["lateness_us"])[np.asarray(rec.data["state"]) == 2]  # RUNNING
-        worst = float(np.max(lateness)) if len(lateness) else 0.0
-        print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us"
-              + (f"; {failed}" if failed else ""))
-        if worst <= STALL_US:
-            if failed:
-                raise failed  # no stall: the fault is the CAN path's or the controller's
-            break
-    assert worst <= STALL_US, f"the target loop stalled {worst:.0f} us in each of 3 attempts"
-    return can_row, sim_row, str(mcap)
+            can_row, sim_row, _, _ = run_both(transport, d, controller, gains)
+            check(can_row, sim_row)
+            return
+        except AssertionError as exc:
+            if attempt == 2 or not mcap.is_file():
+                raise
+            rec = read_recording(mcap)
+            late = np.asarray(rec.data["lateness_us"])[np.asarray(rec.data["state"]) == 2]  # RUNNING
+            worst = float(np.max(late)) if len(late) else 0.0
+            print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us; {exc}")
+            if worst <= STALL_US:
+                raise  # no stall: the failure is the CAN path's or the controller's
 
 
 def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
@@ -164,17 +166,20 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     transients come from the delay's spread: the tuned ASTSMC (ESO w0 ~4400 rad/s) has little margin
     for a command landing later than its model says. PID (test above) is held to 15 %.
 
-    A run in which this VM took the target loop's CPU for more than STALL_US (the loop records its
-    lateness every cycle) is taken again, at most 3 times: one such stall (3.6 ms measured in a
-    20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock (56 mm), which is
-    the machine's doing, not the CAN path's. The tolerances above hold on the first undisturbed pair
-    of runs; a fault without such a stall fails the test."""
-    can_row, sim_row, mcap = undisturbed(transport, tmp_path, "astsmc")
-    assert sim_row["mean_abs_error"] < 1e-3
-    assert abs(can_row["mean_abs_error"] - sim_row["mean_abs_error"]) <= 1.5 * sim_row["mean_abs_error"], \
-        (can_row, sim_row)
-    assert can_row["std_error"] <= 10.0 * sim_row["std_error"], (can_row, sim_row)
-    assert can_row["max_abs_error"] <= sim_row["max_abs_error"] + 10e-3, (can_row, sim_row)
+    A pair that misses them after this VM took the target loop's CPU for more than STALL_US (the
+    loop records its lateness every cycle) is taken again, at most 3 times in all: one such stall
+    (3.6 ms, in a 20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock
+    (56 mm), the machine's doing, not the CAN path's. A miss or fault without such a stall, or on
+    the third pair, fails the test."""
+
+    def check(can_row: dict, sim_row: dict) -> None:
+        assert sim_row["mean_abs_error"] < 1e-3
+        d_mu = abs(can_row["mean_abs_error"] - sim_row["mean_abs_error"])
+        assert d_mu <= 1.5 * sim_row["mean_abs_error"], (can_row, sim_row)
+        assert can_row["std_error"] <= 10.0 * sim_row["std_error"], (can_row, sim_row)
+        assert can_row["max_abs_error"] <= sim_row["max_abs_error"] + 10e-3, (can_row, sim_row)
+
+    undisturbed(transport, tmp_path, "astsmc", check)
 
 
 # The host side of the fault test, run as its own process inside the namespace: a zenoh session opened
