@@ -127,7 +127,7 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
     undisturbed(transport, tmp_path, "pid", check, gains="bench-rest")
 
 
-STALL_US = 2500.0  # a target cycle this late: the VM took the loop's CPU for 2.5 periods
+STALL_US = 2000.0  # a target cycle this late: the VM took the loop's CPU for 2 periods (2.47 ms threw ASTSMC)
 
 
 def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench") -> None:
