@@ -61,6 +61,13 @@ from hsa_rig.target.shm import STATS_WINDOW, W
 
 log = logging.getLogger("hsa.target.comms")
 
+Buffer = Any  # bytes, or a zenoh.ZBytes (len() and to_bytes(); handle copies it after its size check)
+
+
+def _bytes(b: Buffer | None) -> bytes | None:
+    return b if b is None or isinstance(b, bytes | bytearray) else b.to_bytes()
+
+
 _PRESET = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
 START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the hold position
@@ -110,17 +117,20 @@ class Verbs:
 
     # --- entry point ---------------------------------------------------------------------------
 
-    def handle(self, verb: str, payload: bytes | None, attachment: bytes | None = None) -> tuple[bool, bytes]:
-        """``attachment``: the query's attachment, the identity the request states
-        (target/control_owner.py claim_of); the commanding verbs are checked against who holds
-        control before anything is applied. The ``command`` event names the identity and whether a
-        certificate backs it (``verified``)."""
+    def handle(self, verb: str, payload: Buffer | None,
+               attachment: Buffer | None = None) -> tuple[bool, bytes]:
+        """``payload`` and ``attachment`` are bytes or zenoh's ``ZBytes``: a ``ZBytes`` is copied
+        only once its length is within the limit (copying 16 MB holds the GIL for about 10 ms, which
+        an ``estop`` on another worker would wait behind). ``attachment``: the identity the request
+        states (target/control_owner.py claim_of); the commanding verbs are checked against who
+        holds control before anything is applied. The ``command`` event names the identity and
+        whether a certificate backs it (``verified``)."""
         identity = "?"
         try:
             if payload is not None and len(payload) > MAX_PAYLOAD:
                 raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
                                                  f"{MAX_PAYLOAD} bytes")
-            args = parse_request(verb, payload)
+            args = parse_request(verb, _bytes(payload))
             identity = self._identity(verb, attachment, bool(args))
             self._caller.identity = identity
             acquired, previous = self.control.authorize(verb, identity, has_args=bool(args))

@@ -8,13 +8,15 @@
 - **The real-time process** (target/rtproc.py, SCHED_FIFO, pinned, memory locked): the Cycle, the
   HAL and the shared memory (target/shm.py), nothing else.
 
-Requests: zenoh's callbacks only enqueue. ``status``, ``config`` and ``estop`` go to one worker,
-``trajectory`` (the one verb whose work is long: decoding up to 100,000 points and a feasibility
-check of up to 60 s of reference, ~0.5 s) to a second, every other verb to a third, so ``estop`` and
-``status`` are answered, and ``gains``/``start``/``stop`` served, while a trajectory is being
-checked; ``estop`` then takes the shared memory's urgent channel, never the command mailbox. The
-process's GIL switch interval is 0.5 ms (CPython's default 5 ms would let a worker decoding a large
-payload hold an ``estop`` back that long).
+Requests: zenoh's callbacks only enqueue. ``estop`` has a worker of its own, ``status`` and
+``config`` a second, ``trajectory`` (the one verb whose work is long: decoding up to 100,000 points
+and a feasibility check of up to 60 s of reference, ~0.5 s) a third, every other verb a fourth, so
+``estop`` is never queued behind a status poll, and ``estop`` and ``status`` are answered, and
+``gains``/``start``/``stop`` served, while a trajectory is being checked; ``estop`` then takes the
+shared memory's urgent channel, never the command mailbox. The process's GIL switch interval is
+0.5 ms (CPython's default 5 ms would let a worker decoding a large payload hold an ``estop`` back
+that long), and a payload over the size limit is refused before it is copied out of zenoh (a 16 MB
+copy holds the GIL for about 10 ms).
 
 Operator liveliness and control: the target watches ``hsa/<rig>/operator/**``. A killed host closes
 its TCP link and its token disappears at once; a hung host is dropped when its zenoh lease expires
@@ -78,7 +80,8 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
     "comms_off_loop_cpu": "the communication process may run on the loop's CPU",
     "timer_slack": "wake-ups may be up to 50 us later",
 }
-FAST_VERBS = frozenset({"status", "config", "estop"})  # never wait behind another request
+FAST_VERBS = frozenset({"status", "config"})  # never wait behind a command
+# an estop has a worker of its own: never queued behind the 200 status queries/s a monitor may send
 LONG_VERBS = frozenset({"trajectory"})  # long but bounded work: a worker of its own
 GIL_SWITCH_S = 0.0005  # s: how long a busy worker may keep the GIL from the others
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
@@ -166,6 +169,7 @@ class Daemon:
         # secured: a request's claimed identity counts only if a token of that identity backs it (only
         # its certificate may declare one: protocol/security.py token_key_expr)
         self.control = ControlOwner(require_session=not opts.no_operator_check, verified=self.access.secured)
+        self.urgent: queue.SimpleQueue = queue.SimpleQueue()
         self.fast: queue.SimpleQueue = queue.SimpleQueue()
         self.slow: queue.SimpleQueue = queue.SimpleQueue()
         self.long: queue.SimpleQueue = queue.SimpleQueue()
@@ -181,7 +185,8 @@ class Daemon:
 
     def _on_query(self, query) -> None:
         verb = keys.verb_of(self.o.rig, str(query.key_expr))
-        (self.fast if verb in FAST_VERBS else self.long if verb in LONG_VERBS else self.slow).put(query)
+        (self.urgent if verb == "estop" else self.fast if verb in FAST_VERBS
+         else self.long if verb in LONG_VERBS else self.slow).put(query)
 
     def _on_operator(self, sample) -> None:
         import zenoh
@@ -237,9 +242,8 @@ class Daemon:
                                      f"no verb at {query.key_expr} (verbs: {', '.join(VERBS)})"),
                     )
                 else:
-                    p, a = query.payload, query.attachment
-                    ok, payload = self.verbs.handle(verb, p.to_bytes() if p is not None else None,
-                                                    a.to_bytes() if a is not None else None)
+                    # ZBytes as they are: handle copies them only within its size limits
+                    ok, payload = self.verbs.handle(verb, query.payload, query.attachment)
                 if ok:
                     query.reply(query.key_expr, payload)
                 else:
@@ -303,7 +307,8 @@ class Daemon:
         token = session.liveliness().declare_token(keys.alive(rig_id))
         self.publisher.start()
         workers = [threading.Thread(target=self._worker, args=(q,), name=f"hsa-{n}", daemon=True)
-                   for n, q in (("fast", self.fast), ("commands", self.slow), ("trajectory", self.long))]
+                   for n, q in (("estop", self.urgent), ("fast", self.fast), ("commands", self.slow),
+                                ("trajectory", self.long))]
         for w in workers:
             w.start()
         for k, v in self.rt_steps.items():

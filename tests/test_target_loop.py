@@ -15,6 +15,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from hsa_rig import protocol as P
 from hsa_rig.protocol.fields import FIELD_INDEX
 from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, Start
@@ -163,6 +164,7 @@ def test_refusals_change_nothing(h):
         ("trajectory", P.encode({"v": 1, "spec": {"type": "multisine", "duration": "2 s", "components": [
             {"amplitude": "0.01 mm", "frequency": 1.0 + i * 1e-3} for i in range(200)]}})),
         ("trajectory", b"\x81\xa1v\x01" + b"\x00" * (9 << 20)),
+        ("trajectory", zenoh.ZBytes(b"\x81\xa1v\x01" + b"\x00" * (9 << 20))),  # as the daemon passes it
         ("controller", P.encode({"v": 1, "name": "nosuch"})),
     ]
     codes = []
@@ -174,8 +176,28 @@ def test_refusals_change_nothing(h):
         "bad_payload", "bad_payload", "bad_version", "bad_value", "bad_value", "bad_value",
         "unknown_key", "bad_value", "bad_value", "bad_value", "bad_value", "infeasible",
         "bad_state", "bad_state",
-        "bad_value", "bad_value", "bad_value", "bad_value", "bad_value", "bad_value"], codes
+        "bad_value", "bad_value", "bad_value", "bad_value", "bad_value", "bad_value", "bad_value"], codes
     assert (c.mode, dict(c.controller.gains), c.gains_version, c.loaded) == before
+
+
+class _Uncopyable:
+    """A payload that may be measured but not copied (zenoh's ZBytes copy holds the GIL ~10 ms per
+    16 MB: an oversized one must be refused on its length alone)."""
+
+    def __len__(self) -> int:
+        return 16 << 20
+
+    def to_bytes(self) -> bytes:
+        raise AssertionError("an oversized payload was copied before its size was checked")
+
+
+def test_oversized_payload_refused_before_it_is_copied_and_zbytes_accepted(h):
+    ok, out = h.verbs.handle("trajectory", _Uncopyable())
+    assert not ok and P.decode(out)["error"] == "bad_value" and "exceeds the limit" in P.decode(out)["message"]
+    ok, out = h.verbs.handle("gains", zenoh.ZBytes(P.encode({"v": 1, "gains": {"k1": 70000.0}})),
+                             zenoh.ZBytes(b"alice"))
+    assert ok and P.decode(out)["gains"]["k1"] == 70000.0
+
 
 
 def test_infeasible_has_numbers_and_force_accepts():
