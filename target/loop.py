@@ -86,6 +86,7 @@ class Loop:
         self.outbox_full = 0  # records dropped because the outbox was full (comms not reading)
         self.comms_died = False  # the communication process is gone (its lifeline pipe hit EOF)
         self.lifeline = lifeline  # read end of a pipe only the communication process can write
+        self.doorbell: int | None = None  # non-blocking write end: rung after posting command results
 
     def stop(self) -> None:
         """Ask the loop to end (e.g. from a signal handler); it disarms in its last cycle."""
@@ -165,6 +166,19 @@ class Loop:
             self._post(("snapshot", self.snapshot()))
             for r in results:
                 self._post(r)
+            if results and self.doorbell is not None:
+                self._ring()
+
+    def _ring(self) -> None:
+        """Wake the communication process's link thread now (one write(2) in the slack, about a
+        microsecond) instead of at its next millisecond poll. A full pipe has been rung already; a
+        closed one means the communication process is gone, which the lifeline reports."""
+        try:
+            os.write(self.doorbell, b"\x01")
+        except BlockingIOError:
+            pass
+        except OSError:
+            self.doorbell = None
 
     def _check_lifeline(self) -> None:
         """EOF on the lifeline: every thread of the communication process has exited (one

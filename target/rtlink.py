@@ -2,8 +2,10 @@
 
 :class:`RtLink` creates the shared memory (target/shm.py), starts ``python -m
 hsa_rig.target.rtproc`` on it with a :class:`hsa_rig.target.rtproc.Startup` record, and runs one
-thread (``hsa-rtlink``) that serves the outbox every millisecond: command results to the waiting
-callers, events and status snapshots to their consumers. Each pass also bumps the comms heartbeat
+thread (``hsa-rtlink``) that serves the outbox: command results to the waiting callers, events
+and status snapshots to their consumers. It wakes every millisecond, and at once when the real-time
+process rings the doorbell (one byte on a pipe, written in the loop's slack after it posted a command
+result), so an answer does not wait for the next millisecond. Each pass also bumps the comms heartbeat
 that the loop watches, so a communication process that dies, is stopped or stops serving the mailbox
 is noticed by the real-time process within ``comms_timeout``.
 
@@ -20,6 +22,7 @@ import logging
 import os
 import pickle
 import queue
+import select
 import signal
 import subprocess
 import sys
@@ -63,6 +66,7 @@ class RtLink:
         self.proc: subprocess.Popen | None = None
         self._startup_error: str | None = None
         self._lifeline: int | None = None  # write end of the pipe the real-time process watches
+        self._bell: int | None = None  # read end of the doorbell pipe the real-time process rings
         self.poll_s = 0.001  # the link thread serves the outbox and beats this often
         self.cycle: Any = None  # start_in_thread only (tests)
         self.loop: Any = None
@@ -75,11 +79,14 @@ class RtLink:
         # the real-time process holds the read end of a pipe whose write end only this process has:
         # when this process is gone (all its threads, however it died) the read end sees EOF
         r, self._lifeline = os.pipe()
+        self._bell, bell_w = os.pipe()
         try:
-            self.proc = subprocess.Popen([sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path),
-                                          str(r)], stdin=subprocess.DEVNULL, pass_fds=(r,))
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path), str(r), str(bell_w)],
+                stdin=subprocess.DEVNULL, pass_fds=(r, bell_w))
         finally:
             os.close(r)
+            os.close(bell_w)
         self._wait_ready(timeout)
         self._thread_start()
 
@@ -94,6 +101,9 @@ class RtLink:
         from hsa_rig.target.rtproc import build
 
         self.cycle, self.loop = build(self.startup, hal, self.shm)
+        self._bell, bell_w = os.pipe()
+        os.set_blocking(bell_w, False)
+        self.loop.doorbell = bell_w
         # in one process the link thread takes the GIL from the loop each time it wakes: less often
         self.poll_s = 0.005
         self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
@@ -141,6 +151,12 @@ class RtLink:
         if self._lifeline is not None:
             os.close(self._lifeline)
             self._lifeline = None
+        if self._bell is not None:
+            os.close(self._bell)
+            self._bell = None
+        if self.loop is not None and self.loop.doorbell is not None:  # start_in_thread: our own pipe
+            os.close(self.loop.doorbell)
+            self.loop.doorbell = None
         self.shm.close()
 
     # --- the outbox ------------------------------------------------------------------------------
@@ -192,7 +208,23 @@ class RtLink:
                     self._declare_dead(f"the real-time process ran no cycle for {now - last_change:.2f} s "
                                        "(stopped or hung); killed")
                     self.proc.send_signal(signal.SIGKILL)
+            self._wait_bell()
+
+    def _wait_bell(self) -> None:
+        """Sleep ``poll_s``, or less if the doorbell rings. EOF (every write end closed: the
+        real-time process is gone) stops the doorbell; the exit is reported by the checks above."""
+        bell = self._bell
+        if bell is None:
             time.sleep(self.poll_s)
+            return
+        if select.select([bell], [], [], self.poll_s)[0]:
+            try:
+                rung = os.read(bell, 4096)
+            except OSError:
+                rung = b""
+            if not rung:
+                self._bell = None
+                os.close(bell)
 
     def _declare_dead(self, why: str) -> None:
         self.died = why

@@ -18,6 +18,10 @@ What ends it, always with the valve at null (the loop's last cycle disarms and w
   that lives but stops serving the mailbox is caught by the loop's heartbeat check
   (``comms_timeout``).
 
+It holds the write end of a second pipe, the doorbell: after posting a command result it writes one
+byte (non-blocking, in the slack) so that the communication process's link thread hands the answer
+over at once instead of at its next millisecond poll.
+
 When it ends with a fault latched and nobody left to read the shared memory, it writes the black box
 (target/blackbox.py) itself, after the valve is at null and the HAL closed.
 """
@@ -88,7 +92,7 @@ def build(st: Startup, hal: Any, shm: Shm) -> tuple[Any, Any]:
                        int(x.get("overrun_max", lp.overrun_max)), comms_timeout=st.comms_timeout)
 
 
-def run(shm_path: str, lifeline: int | None = None) -> int:
+def run(shm_path: str, lifeline: int | None = None, doorbell: int | None = None) -> int:
     from hsa_rig.target import blackbox
 
     shm = Shm.attach(shm_path)
@@ -111,6 +115,9 @@ def run(shm_path: str, lifeline: int | None = None) -> int:
     if lifeline is not None:
         os.set_blocking(lifeline, False)
         loop.lifeline = lifeline
+    if doorbell is not None:
+        os.set_blocking(doorbell, False)
+        loop.doorbell = doorbell
 
     def on_signal(sig: int, _frame: Any) -> None:
         stop["sig"] = sig
@@ -162,11 +169,12 @@ def _event(t: float, text: str):
 
 
 def main() -> int:
-    if len(sys.argv) not in (2, 3):
-        print("usage: python -m hsa_rig.target.rtproc SHM_PATH [LIFELINE_FD] (started by hsa-target)",
-              file=sys.stderr)
+    if len(sys.argv) not in (2, 3, 4):
+        print("usage: python -m hsa_rig.target.rtproc SHM_PATH [LIFELINE_FD [DOORBELL_FD]] (started by "
+              "hsa-target)", file=sys.stderr)
         return 2
-    return run(sys.argv[1], int(sys.argv[2]) if len(sys.argv) == 3 else None)
+    fds = [int(a) for a in sys.argv[2:]]
+    return run(sys.argv[1], *fds)
 
 
 if __name__ == "__main__":  # run as the module proper, so that pickled Startup records match its class

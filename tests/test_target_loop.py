@@ -199,6 +199,19 @@ def test_oversized_payload_refused_before_it_is_copied_and_zbytes_accepted(h):
     assert ok and P.decode(out)["gains"]["k1"] == 70000.0
 
 
+def test_results_wake_the_link_at_once_not_at_its_next_poll(h):
+    """The loop rings the doorbell after posting a result: with the link's poll stretched to 0.5 s
+    every answer still comes within a few cycles (without the doorbell, 20 calls would wait 0.25 s on
+    average each)."""
+    h.link.poll_s = 0.5
+    time.sleep(0.6)  # the link thread is inside a 0.5 s wait now
+    worst = 0.0
+    for i in range(20):
+        t0 = time.monotonic()
+        assert h.link.call(SetGains(gains={"k1": 70000.0 + i})).ok
+        worst = max(worst, time.monotonic() - t0)
+    assert worst < 0.25, f"a result waited {worst:.3f} s for the link's poll"
+
 
 def test_infeasible_has_numbers_and_force_accepts():
     h = Harness("paper")
