@@ -5,7 +5,10 @@ It runs alone in the real-time process (target/rtproc.py): one thread, no zenoh,
 logging I/O. Per period:
 
 1. sleep to the absolute CLOCK_MONOTONIC deadline (``clock_nanosleep(TIMER_ABSTIME)``,
-   :class:`hsa_rig.target.rt.Sleeper`): computation time never accumulates into drift;
+   :class:`hsa_rig.target.rt.Sleeper`; with a wake pipe, a timerfd at the same deadline and
+   ``select`` on both, :class:`hsa_rig.target.rt.WakeableSleeper`): computation time never
+   accumulates into drift. Woken early by the communication process, the loop takes an estop at
+   once and a command if at least 0.4 ms (at most half a period) is left, then sleeps on to the same deadline;
 2. the boundary: an ``estop`` request in the header (urgent channel, never queued behind anything)
    trips first;
 3. ``Cycle.step``: read, control, safety, write; the row goes into the telemetry ring;
@@ -38,6 +41,8 @@ from hsa_rig.target import rt
 from hsa_rig.target.commands import Command, Disarm, Result
 from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.shm import STATS_WINDOW, Shm, W
+
+EARLY_GUARD_NS = 400_000  # a command woken for is applied at once only this long before a deadline
 
 
 class Envelope:
@@ -87,6 +92,9 @@ class Loop:
         self.comms_died = False  # the communication process is gone (its lifeline pipe hit EOF)
         self.lifeline = lifeline  # read end of a pipe only the communication process can write
         self.doorbell: int | None = None  # non-blocking write end: rung after posting command results
+        self.wake: int | None = None  # read end of the pipe the communication process rings for a command
+        self.early = 0  # commands and estops taken between two cycles on a wake (not at the next slack)
+        self.early_guard_ns = min(EARLY_GUARD_NS, self.period_ns // 2)
 
     def stop(self) -> None:
         """Ask the loop to end (e.g. from a signal handler); it disarms in its last cycle."""
@@ -194,20 +202,49 @@ class Loop:
             self.cycle.trip("comms_lost", "the communication process died")
         self._stop = True
 
+    def _take_one(self) -> None:
+        """Decode and apply the inbox's oldest record (at most one per call: one bounded decode)."""
+        raw = self.shm.inbox.get()
+        try:
+            env = pickle.loads(raw)
+            if not isinstance(env, Envelope):
+                raise TypeError(f"inbox record is a {type(env).__name__}, not an Envelope")
+            self._pending.append(env)
+        except Exception as exc:  # never from the network: only the comms process writes here
+            self._post(("event", _bad_record(self.cycle.t, exc)))
+        self._apply_pending()
+
+    def _woken(self, deadline: int) -> None:
+        """The communication process rang between two cycles: an estop trips now (valve to null at
+        once, not at the next boundary), and a command is applied now if at least half a period is
+        left before the deadline (``EARLY_GUARD_NS``, at most half a period; else at the next slack, as
+        without the wake pipe). Both are
+        between the step just done and the next one, exactly as at a boundary."""
+        try:
+            rung = os.read(self.wake, 4096)
+        except BlockingIOError:
+            rung = b"\x01"
+        if not rung:  # EOF: the communication process is gone; the lifeline says so in the slack
+            self.wake = None
+            return
+        shm, cycle = self.shm, self.cycle
+        if int(shm.words[W.ESTOP_REQ]) != self._estop_seen:
+            self._boundary()
+            self.early += 1
+            for e in cycle.events:
+                self._post(("event", e))
+            cycle.events.clear()
+            self._post(("snapshot", self.snapshot()))
+        if shm.inbox.pending() and deadline - rt.now_ns() >= self.early_guard_ns:
+            self.early += 1
+            self._take_one()
+
     def _slack(self, k: int) -> None:
         shm = self.shm
         if self.lifeline is not None:
             self._check_lifeline()
         if shm.inbox.pending():
-            raw = shm.inbox.get()
-            try:
-                env = pickle.loads(raw)
-                if not isinstance(env, Envelope):
-                    raise TypeError(f"inbox record is a {type(env).__name__}, not an Envelope")
-                self._pending.append(env)
-            except Exception as exc:  # never from the network: only the comms process writes here
-                self._post(("event", _bad_record(self.cycle.t, exc)))
-            self._apply_pending()
+            self._take_one()
         beat = int(shm.words[W.COMMS_BEAT])
         if beat != self._comms_beat:
             self._comms_beat, self._comms_beat_k = beat, k
@@ -229,6 +266,7 @@ class Loop:
         Wn = STATS_WINDOW
         period = self.period_ns
         sleeper = rt.Sleeper()
+        waker = rt.WakeableSleeper(self.wake) if self.wake is not None else None
         now = rt.now_ns
         events = cycle.events
         tet_prev = 0.0
@@ -238,7 +276,13 @@ class Loop:
         self._post(("snapshot", self.snapshot()))
         words[W.READY] = 1
         while not self._stop and not words[W.SHUTDOWN]:
-            sleeper.until(deadline)
+            if waker is not None and self.wake is not None:
+                while not waker.until(deadline) and self.wake is not None:
+                    self._woken(deadline)
+                if self.wake is None:  # the wake pipe hit EOF: plain deadlines from now on
+                    sleeper.until(deadline)
+            else:
+                sleeper.until(deadline)
             start = now()
             late_ns = start - deadline
             late = late_ns * 1e-3  # us
@@ -289,6 +333,8 @@ class Loop:
                 self.missed += m
                 words[W.MISSED] = self.missed
                 self._miss(k, int(min(m, len(self._miss_at))))
+        if waker is not None:
+            waker.close()
         self._finish(tet_prev)
 
     def _finish(self, tet_prev: float) -> None:

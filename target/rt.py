@@ -7,10 +7,12 @@ rights still runs, with worse timing, and says so.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
 import os
+import select
 import sys
 import time
 
@@ -35,6 +37,24 @@ except (OSError, AttributeError):  # not Linux / no libc: fall back to time.slee
 
 now_ns = time.monotonic_ns
 
+TFD_NONBLOCK, TFD_CLOEXEC = 0o4000, 0o2000000
+TFD_TIMER_ABSTIME = 1
+
+
+class _ITimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+try:
+    _timerfd_create = _libc.timerfd_create
+    _timerfd_create.argtypes = [ctypes.c_int, ctypes.c_int]
+    _timerfd_create.restype = ctypes.c_int
+    _timerfd_settime = _libc.timerfd_settime
+    _timerfd_settime.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_ITimerspec), ctypes.c_void_p]
+    _timerfd_settime.restype = ctypes.c_int
+except AttributeError:  # no libc (see above) or no timerfd
+    _timerfd_create = _timerfd_settime = None
+
 
 class Sleeper:
     """Sleep until an absolute CLOCK_MONOTONIC deadline (ns): ``clock_nanosleep(TIMER_ABSTIME)``.
@@ -58,6 +78,44 @@ class Sleeper:
         ts.tv_sec, ts.tv_nsec = divmod(deadline_ns, 1_000_000_000)
         while _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, self._ref, None) == 4:  # EINTR: again
             pass
+
+
+class WakeableSleeper:
+    """Sleep until an absolute CLOCK_MONOTONIC deadline, or until ``fd`` becomes readable, whichever
+    comes first: a timerfd armed at the deadline (``TFD_TIMER_ABSTIME``: the same hrtimer as
+    ``clock_nanosleep``, so the wake at the deadline is as precise) and ``select(2)`` on both.
+    :meth:`until` returns True at the deadline, False when ``fd`` woke it first (call it again with
+    the same deadline to go on sleeping). OSError if the kernel has no timerfd."""
+
+    def __init__(self, fd: int) -> None:
+        if _timerfd_create is None:
+            raise OSError("timerfd_create is not available")
+        tfd = _timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK | TFD_CLOEXEC)
+        if tfd < 0:
+            raise OSError(ctypes.get_errno(), f"timerfd_create: {os.strerror(ctypes.get_errno())}")
+        self.tfd, self.fd = tfd, fd
+        self._its = _ITimerspec()
+        self._ref = ctypes.byref(self._its)
+        self._fds = [tfd, fd]
+        self._armed = -1
+        self.kind = "timerfd(CLOCK_MONOTONIC, TFD_TIMER_ABSTIME) + select on the wake pipe"
+
+    def until(self, deadline_ns: int) -> bool:
+        if deadline_ns != self._armed:
+            v = self._its.it_value
+            v.tv_sec, v.tv_nsec = divmod(deadline_ns, 1_000_000_000)
+            _timerfd_settime(self.tfd, TFD_TIMER_ABSTIME, self._ref, None)
+            self._armed = deadline_ns
+        ready = select.select(self._fds, (), ())[0]  # EINTR is retried by Python (PEP 475)
+        if self.tfd in ready:
+            with contextlib.suppress(BlockingIOError):
+                os.read(self.tfd, 8)  # the expiry count: clears the timer's readiness
+            self._armed = -1
+            return True
+        return False
+
+    def close(self) -> None:
+        os.close(self.tfd)
 
 
 # --- setup steps (each -> "ok" or a reason) ------------------------------------------------------

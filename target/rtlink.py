@@ -17,6 +17,7 @@ timeout has nulled the valve meanwhile; that timeout is the last line).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import os
@@ -67,6 +68,7 @@ class RtLink:
         self._startup_error: str | None = None
         self._lifeline: int | None = None  # write end of the pipe the real-time process watches
         self._bell: int | None = None  # read end of the doorbell pipe the real-time process rings
+        self._wake: int | None = None  # write end of the pipe that wakes the loop for a command
         self.poll_s = 0.001  # the link thread serves the outbox and beats this often
         self.cycle: Any = None  # start_in_thread only (tests)
         self.loop: Any = None
@@ -80,13 +82,16 @@ class RtLink:
         # when this process is gone (all its threads, however it died) the read end sees EOF
         r, self._lifeline = os.pipe()
         self._bell, bell_w = os.pipe()
+        wake_r, self._wake = os.pipe()
+        os.set_blocking(self._wake, False)
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path), str(r), str(bell_w)],
-                stdin=subprocess.DEVNULL, pass_fds=(r, bell_w))
+                [sys.executable, "-m", "hsa_rig.target.rtproc", str(self.shm.path), str(r), str(bell_w),
+                 str(wake_r)], stdin=subprocess.DEVNULL, pass_fds=(r, bell_w, wake_r))
         finally:
             os.close(r)
             os.close(bell_w)
+            os.close(wake_r)
         self._wait_ready(timeout)
         self._thread_start()
 
@@ -104,6 +109,9 @@ class RtLink:
         self._bell, bell_w = os.pipe()
         os.set_blocking(bell_w, False)
         self.loop.doorbell = bell_w
+        self.loop.wake, self._wake = os.pipe()
+        os.set_blocking(self.loop.wake, False)
+        os.set_blocking(self._wake, False)
         # in one process the link thread takes the GIL from the loop each time it wakes: less often
         self.poll_s = 0.005
         self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
@@ -154,9 +162,15 @@ class RtLink:
         if self._bell is not None:
             os.close(self._bell)
             self._bell = None
-        if self.loop is not None and self.loop.doorbell is not None:  # start_in_thread: our own pipe
-            os.close(self.loop.doorbell)
-            self.loop.doorbell = None
+        if self._wake is not None:
+            os.close(self._wake)
+            self._wake = None
+        if self.loop is not None:  # start_in_thread: the loop's ends of the pipes are ours too
+            for name in ("doorbell", "wake"):
+                fd = getattr(self.loop, name)
+                if fd is not None:
+                    setattr(self.loop, name, None)
+                    os.close(fd)
         self.shm.close()
 
     # --- the outbox ------------------------------------------------------------------------------
@@ -253,6 +267,7 @@ class RtLink:
                 if time.monotonic() > end or self.died is not None:
                     raise LinkError("the real-time process is not taking commands (inbox full)")
                 time.sleep(0.001)
+            self._ring()
             if not w[0].wait(max(0.0, end - time.monotonic())):
                 raise LinkError(f"the control loop did not answer within {timeout:g} s")
             if w[1] is None:
@@ -267,7 +282,18 @@ class RtLink:
         is full or the process dead."""
         if self.died is not None:
             return False
-        return self.shm.inbox.put(pickle.dumps(Envelope(0, cmd), protocol=pickle.HIGHEST_PROTOCOL))
+        if not self.shm.inbox.put(pickle.dumps(Envelope(0, cmd), protocol=pickle.HIGHEST_PROTOCOL)):
+            return False
+        self._ring()
+        return True
+
+    def _ring(self) -> None:
+        """Wake the loop between two cycles (target/loop.py ``_woken``). A full pipe has been rung
+        already; a broken one means the real-time process is gone, which the link thread reports."""
+        fd = self._wake
+        if fd is not None:
+            with contextlib.suppress(OSError):  # BlockingIOError (full), BrokenPipeError (gone)
+                os.write(fd, b"\x01")
 
     def estop(self, reason: str, timeout: float = 0.5) -> dict[str, Any]:
         """The urgent channel: never queued behind another command. Returns state, fault, seq."""
@@ -278,6 +304,7 @@ class RtLink:
             self.shm.set_reason(reason)
             req = int(words[W.ESTOP_REQ]) + 1
             words[W.ESTOP_REQ] = req
+            self._ring()
             end = time.monotonic() + timeout
             # acknowledged in the header at the trip; the snapshot saying so follows in that cycle
             while int(words[W.ESTOP_ACK]) < req or self.snapshot.get("state") != "FAULT":

@@ -20,7 +20,9 @@ What ends it, always with the valve at null (the loop's last cycle disarms and w
 
 It holds the write end of a second pipe, the doorbell: after posting a command result it writes one
 byte (non-blocking, in the slack) so that the communication process's link thread hands the answer
-over at once instead of at its next millisecond poll.
+over at once instead of at its next millisecond poll. The read end of a third, the wake pipe, is
+rung by the communication process after it puts a command in the inbox or raises an estop: the loop
+sleeps on it as well as on its deadline (target/loop.py).
 
 When it ends with a fault latched and nobody left to read the shared memory, it writes the black box
 (target/blackbox.py) itself, after the valve is at null and the HAL closed.
@@ -92,7 +94,8 @@ def build(st: Startup, hal: Any, shm: Shm) -> tuple[Any, Any]:
                        int(x.get("overrun_max", lp.overrun_max)), comms_timeout=st.comms_timeout)
 
 
-def run(shm_path: str, lifeline: int | None = None, doorbell: int | None = None) -> int:
+def run(shm_path: str, lifeline: int | None = None, doorbell: int | None = None,
+        wake: int | None = None) -> int:
     from hsa_rig.target import blackbox
 
     shm = Shm.attach(shm_path)
@@ -118,6 +121,9 @@ def run(shm_path: str, lifeline: int | None = None, doorbell: int | None = None)
     if doorbell is not None:
         os.set_blocking(doorbell, False)
         loop.doorbell = doorbell
+    if wake is not None:
+        os.set_blocking(wake, False)
+        loop.wake = wake
 
     def on_signal(sig: int, _frame: Any) -> None:
         stop["sig"] = sig
@@ -169,9 +175,9 @@ def _event(t: float, text: str):
 
 
 def main() -> int:
-    if len(sys.argv) not in (2, 3, 4):
-        print("usage: python -m hsa_rig.target.rtproc SHM_PATH [LIFELINE_FD [DOORBELL_FD]] (started by "
-              "hsa-target)", file=sys.stderr)
+    if len(sys.argv) not in (2, 3, 4, 5):
+        print("usage: python -m hsa_rig.target.rtproc SHM_PATH [LIFELINE_FD [DOORBELL_FD [WAKE_FD]]] "
+              "(started by hsa-target)", file=sys.stderr)
         return 2
     fds = [int(a) for a in sys.argv[2:]]
     return run(sys.argv[1], *fds)

@@ -193,7 +193,8 @@ class _Uncopyable:
 
 def test_oversized_payload_refused_before_it_is_copied_and_zbytes_accepted(h):
     ok, out = h.verbs.handle("trajectory", _Uncopyable())
-    assert not ok and P.decode(out)["error"] == "bad_value" and "exceeds the limit" in P.decode(out)["message"]
+    err = P.decode(out)
+    assert not ok and err["error"] == "bad_value" and "exceeds the limit" in err["message"], err
     ok, out = h.verbs.handle("gains", zenoh.ZBytes(P.encode({"v": 1, "gains": {"k1": 70000.0}})),
                              zenoh.ZBytes(b"alice"))
     assert ok and P.decode(out)["gains"]["k1"] == 70000.0
@@ -391,3 +392,37 @@ def test_stale_regions_of_killed_targets_are_removed_and_live_ones_kept():
     finally:
         for p in [*paths.values(), foreign]:
             p.unlink(missing_ok=True)
+
+
+def test_a_command_and_an_estop_wake_the_loop_between_two_cycles():
+    """The communication side rings the wake pipe after it puts a command in the inbox or raises an
+    estop: on a 10 Hz loop (100 ms periods) both are taken within a few milliseconds, not at the
+    next cycle (20 calls at the next cycle would wait 50 ms on average each); the command still
+    lands between two cycles, and the estop nulls the valve at once."""
+    from hsa_rig.drivers.config import load_toml, resolve_preset, rig_from_dict
+
+    raw = load_toml(resolve_preset("rig", "bench"))
+    raw["loop"]["rate_hz"] = 10
+    hh = Harness(rig=rig_from_dict(raw, "bench@10Hz"), gains="bench", overrun_window=1000, overrun_max=1000)
+    try:
+        time.sleep(0.25)
+        worst = 0.0
+        for i in range(20):
+            t0 = time.monotonic()
+            res = hh.link.call(SetGains(gains={"k1": 70000.0 + i}))
+            worst = max(worst, time.monotonic() - t0)
+            assert res.ok
+        assert worst < 0.05, f"a command waited {worst:.3f} s for the next cycle"
+        assert hh.loop.early >= 20
+        v = res.fields["gains_version"]
+        k = res.fields["applied_at_seq"]
+        b = hh.rows(k + 1, timeout=2.0)
+        # between two cycles, as at a boundary (all 20 came within one 100 ms period: row k-1 has none)
+        assert b[k - 1, GV] < v and b[k, GV] == v and b[k, SEQ] == k
+        assert hh.link.call(Arm()).ok
+        t0 = time.monotonic()
+        r = hh.link.estop("test")
+        assert r["state"] == "FAULT" and time.monotonic() - t0 < 0.05
+        assert hh.cycle.mode == Mode.FAULT and hh.hal.u == 0.0  # nulled at the trip, not the next cycle
+    finally:
+        hh.close()
