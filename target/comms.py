@@ -70,6 +70,7 @@ def _bytes(b: Buffer | None) -> bytes | None:
 
 _PRESET = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
+PCTS_REFRESH_S = 0.05  # s: the status's lateness/TET percentiles are at most this old
 START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the hold position
 
 
@@ -105,6 +106,7 @@ class Verbs:
         # trajectory and start run on different threads (target/daemon.py): the cycle's trajectory and
         # _loaded change together, and start checks the one the cycle will run
         self._traj_lock = threading.Lock()
+        self._pcts: tuple | None = None  # (monotonic time, cycles, lateness pcts, TET pcts): loop_stats
         self.security = security if security is not None else \
             {"tls": False, "identity": None, "warning": None}
         self._caller = threading.local()  # the workers handle requests at once (target/daemon.py)
@@ -378,15 +380,23 @@ class Verbs:
     # --- status --------------------------------------------------------------------------------
 
     def loop_stats(self) -> dict[str, Any]:
-        """Loop statistics for the status map: percentiles over the last STATS_WINDOW cycles."""
+        """Loop statistics for the status map: percentiles over the last STATS_WINDOW cycles
+        (recomputed at most every ``PCTS_REFRESH_S``: they cost 120 µs of GIL, and a monitor may ask
+        200 times a second about a 4 s window), counters and maxima of this cycle."""
         shm = self.link.shm
         w = shm.words
-        n = min(int(w[W.RT_BEAT]), STATS_WINDOW)
+        beat = int(w[W.RT_BEAT])
+        now = time.monotonic()
+        cached = self._pcts
+        if cached is None or now - cached[0] >= PCTS_REFRESH_S or beat < cached[1]:
+            n = min(beat, STATS_WINDOW)
+            cached = self._pcts = (now, beat, pcts(shm.lateness_us[:n].copy(), math.nan),
+                                   pcts(shm.tet_us[:n].copy(), math.nan))
         return {
             "rate_hz": self.rig.loop.rate_hz,
-            "cycles": int(w[W.RT_BEAT]),
-            "lateness_us": pcts(shm.lateness_us[:n].copy(), int(w[W.MAX_LATE_NS]) * 1e-3),
-            "tet_us": pcts(shm.tet_us[:n].copy(), int(w[W.MAX_TET_NS]) * 1e-3),
+            "cycles": beat,
+            "lateness_us": {**cached[2], "max": int(w[W.MAX_LATE_NS]) * 1e-3},
+            "tet_us": {**cached[3], "max": int(w[W.MAX_TET_NS]) * 1e-3},
             "overruns": int(w[W.OVERRUNS]),
             "missed": int(w[W.MISSED]),
         }
