@@ -119,9 +119,9 @@ than one period late), "missed": int (deadlines skipped)}, "hal": {backend count
 target's certificate name|null, "warning": the --insecure warning|null}, "control": identity holding
 control | null, "operator_identities": {identity: [host ids of its tokens]}, "signals": {"x_d", "y",
 "e", "u", "p_L", "p_s"}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last 4096
-cycles and are at most 50 ms old; ``max`` and the counters are of the newest cycle. ``signals`` (added in protocol v1, optional for a reader): the newest telemetry
-row's values in SI (m, V, Pa), NaN where the cycle had no valid value (``e`` of a lost sample),
-absent before the first cycle.
+cycles and are at most 50 ms old; ``max`` and the counters are of the newest cycle. ``signals``
+(added in protocol v1, optional for a reader): the newest telemetry row's values in SI (m, V, Pa),
+NaN where the cycle had no valid value (``e`` of a lost sample), absent before the first cycle.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------

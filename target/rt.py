@@ -7,7 +7,6 @@ rights still runs, with worse timing, and says so.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import ctypes.util
 import gc
@@ -96,22 +95,24 @@ class WakeableSleeper:
         self.tfd, self.fd = tfd, fd
         self._its = _ITimerspec()
         self._ref = ctypes.byref(self._its)
-        self._fds = [tfd, fd]
+        self._poll = select.poll()  # registered once: no fd sets built per cycle
+        self._poll.register(tfd, select.POLLIN)
+        self._poll.register(fd, select.POLLIN)
         self._armed = -1
-        self.kind = "timerfd(CLOCK_MONOTONIC, TFD_TIMER_ABSTIME) + select on the wake pipe"
+        self.kind = "timerfd(CLOCK_MONOTONIC, TFD_TIMER_ABSTIME) + poll on the wake pipe"
 
     def until(self, deadline_ns: int) -> bool:
         if deadline_ns != self._armed:
             v = self._its.it_value
             v.tv_sec, v.tv_nsec = divmod(deadline_ns, 1_000_000_000)
+            # arming also clears an earlier expiry (the kernel zeroes the tick count), so the timer
+            # is never read: one syscall less between the wake and the cycle
             _timerfd_settime(self.tfd, TFD_TIMER_ABSTIME, self._ref, None)
             self._armed = deadline_ns
-        ready = select.select(self._fds, (), ())[0]  # EINTR is retried by Python (PEP 475)
-        if self.tfd in ready:
-            with contextlib.suppress(BlockingIOError):
-                os.read(self.tfd, 8)  # the expiry count: clears the timer's readiness
-            self._armed = -1
-            return True
+        for fd, _ev in self._poll.poll():  # EINTR is retried by Python (PEP 475)
+            if fd == self.tfd:
+                self._armed = -1
+                return True
         return False
 
     def close(self) -> None:
