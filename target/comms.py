@@ -77,29 +77,27 @@ class Verbs:
     """Every verb against one real-time process (:class:`RtLink`).
 
     ``gains_source``: the gain-set preset/path the daemon started with (defaults for ``controller``
-    without full gains). ``operators``: callable returning the number of operator tokens present.
-    ``emit``: callable ``(kind, text, **extra)`` that publishes an event. ``control``: who holds
-    control (target/control_owner.py; default: one that needs no operator session, for a bench
-    without a daemon); each request's identity comes from its query attachment (:meth:`handle`),
+    without full gains). ``emit``: callable ``(kind, text, **extra)`` that publishes an event.
+    ``control``: the operator sessions present and who holds control (target/control_owner.py, which
+    alone decides whether an operator is present for arm, jog and start; default: one that needs no
+    operator session, for a bench without a daemon); each request's identity comes from its query
+    attachment (:meth:`handle`),
     kept on a secured link only when a token of that identity backs it (``control.verified``).
     ``security``: the status map's ``security`` entry (target/access.py). :attr:`identity`: who
     sent the request being handled in this thread.
     """
 
     def __init__(self, link: RtLink, rig: RigConfig, rig_id: str, backend: str, gains_source: str,
-                 operators: Callable[[], int] = lambda: 1,
                  emit: Callable[..., None] = lambda kind, text, **kw: None,
-                 rt_steps: dict[str, str] | None = None, require_operator: bool = True,
+                 rt_steps: dict[str, str] | None = None,
                  security: dict[str, Any] | None = None, control: ControlOwner | None = None) -> None:
         self.link = link
         self.rig = rig
         self.rig_id = rig_id
         self.backend = backend
         self.gains_source = gains_source
-        self.operators = operators
         self.emit = emit
         self.rt_steps = rt_steps if rt_steps is not None else {}
-        self.require_operator = require_operator
         self.control = control if control is not None else ControlOwner(require_session=False)
         self._loaded: tuple[Any, bool] | None = None  # the trajectory last accepted, and its force flag
         # trajectory and start run on different threads (target/daemon.py): the cycle's trajectory and
@@ -133,6 +131,7 @@ class Verbs:
             args = parse_request(verb, _bytes(payload))
             identity = self._identity(verb, attachment, bool(args))
             self._caller.identity = identity
+            # control, and for arm, jog and start an operator present: decided by ControlOwner alone
             acquired, previous = self.control.authorize(verb, identity, has_args=bool(args))
             try:
                 reply = getattr(self, f"_v_{verb}")(**args, **({"identity": identity} if verb == "take_over"
@@ -317,13 +316,7 @@ class Verbs:
             d["problems"] = list(rep.problems())
         return plain(d, nonfinite="keep", default=str)
 
-    def _need_operator(self, verb: str) -> None:
-        if self.require_operator and self.operators() < 1:
-            raise ProtocolError("bad_state", f"{verb}: no operator present (a host must hold a liveliness "
-                                             f"token on hsa/{self.rig_id}/operator/<id>)")
-
     def _v_arm(self) -> dict:
-        self._need_operator("arm")  # and one of the sender's identity: ControlOwner.authorize
         return self._apply(Arm())
 
     def _v_start(self) -> dict:
@@ -331,7 +324,6 @@ class Verbs:
         was checked from where the piston was when it was loaded). Only the fade-in and START_MARGIN_S
         after it: from there on the reference is the one checked at load, and a 60 s periodic check
         (0.3 s of CPU) would hold every later command in this worker for that long."""
-        self._need_operator("start")
         with self._traj_lock:
             return self._start_checked()
 
@@ -353,7 +345,6 @@ class Verbs:
         return self._apply(Start())
 
     def _v_jog(self, target: float, speed: float = 0.0, stay_armed: bool = False) -> dict:
-        self._need_operator("jog")
         return self._apply(Jog(target=target, speed=speed, stay_armed=stay_armed))
 
     def _v_stop(self) -> dict:
@@ -408,7 +399,7 @@ class Verbs:
             "gains_version": s.get("gains_version", 0), "trajectory": s.get("trajectory"),
             "seq": link.seq(), "loop": self.loop_stats(),
             "hal": plain(s.get("hal", {}), nonfinite="keep", default=str),
-            "operators": int(self.operators()), "rt": dict(self.rt_steps), "security": dict(self.security),
+            "operators": self.control.count(), "rt": dict(self.rt_steps), "security": dict(self.security),
             "control": self.control.holder, "operator_identities": self.control.present(),
             "signals": self._signals(),
         }

@@ -15,8 +15,10 @@ Inputs are plain strings, so the unsecured and the secured link share this modul
 
 Rules (all under one lock, so a token event and a request never interleave inside a decision):
 
-- ``arm`` and ``jog`` give control to the identity that sends them when nobody holds it, provided it
-  holds at least one session (unless ``require_session`` is off: ``--no-operator-check``);
+- ``arm``, ``jog`` and ``start`` (:data:`PRESENT`) are refused while no operator session is present
+  at all, and ``arm`` and ``jog`` give control to the identity that sends them when nobody holds it,
+  provided it holds at least one session (neither check while ``require_session`` is off:
+  ``--no-operator-check``). This is the one place that decides presence (target/comms.py asks it);
 - while one identity holds control, every other identity's commanding verbs (:data:`GUARDED`) are
   refused with ``not_in_control`` naming the holder; ``status``, ``config``, ``gains`` without
   arguments and ``estop`` are open to everyone;
@@ -37,6 +39,7 @@ from hsa_rig.protocol.security import SecurityError, attribute_command, check_na
 UNNAMED = "(unnamed)"  # sessions and requests that state no identity; not a valid name, so never a claim
 OPEN = frozenset({"status", "config", "estop", "take_over"})  # any identity (take_over: its own rule)
 ACQUIRE = frozenset({"arm", "jog"})  # give control to the sender when nobody holds it
+PRESENT = frozenset({"arm", "jog", "start"})  # refused while no operator session is present
 GUARDED = frozenset({"gains", "controller", "trajectory", "arm", "disarm", "start", "stop", "reset", "jog"})
 MAX_CLAIM = 64  # bytes of an attachment read as an identity
 
@@ -79,9 +82,11 @@ def is_guarded(verb: str, has_args: bool = True) -> bool:
 class ControlOwner:
     """The operator sessions present and the identity holding control of one rig."""
 
-    def __init__(self, require_session: bool = True, verified: bool = False) -> None:
+    def __init__(self, require_session: bool = True, verified: bool = False, rig: str = "<rig>") -> None:
+        """``rig``: the rig id the refusals name in the token key (``hsa/<rig>/operator/...``)."""
         self.require_session = require_session
         self.verified = verified
+        self.rig = rig
         self._lock = threading.Lock()
         self._sessions: dict[str, str] = {}  # host_id -> identity
         self._holder: str | None = None
@@ -151,7 +156,8 @@ class ControlOwner:
         """Check one request before it is applied. Returns ``(acquired, previous)``: ``acquired`` is
         True if this request gave ``identity`` control (undo with :meth:`undo` if the command then
         fails). Raises ProtocolError ``not_in_control`` (another identity holds control) or
-        ``bad_state`` (arm/jog by an identity with no session while sessions are required)."""
+        ``bad_state`` (arm, jog or start while no session is present, or arm/jog acquiring control
+        for an identity with no session, while sessions are required)."""
         if not is_guarded(verb, has_args):
             return False, None
         with self._lock:
@@ -160,21 +166,26 @@ class ControlOwner:
                 raise ProtocolError("not_in_control", f"{verb}: {holder} holds control of the rig "
                                                       f"(you are {identity}): you may watch and estop; "
                                                       "take control explicitly with --take-over")
+            if verb in PRESENT:
+                self._need_present(verb)
             if verb not in ACQUIRE or holder == identity:
                 return False, holder
             self._need_session(verb, identity)
             self._holder = identity
             return True, None
 
+    def _need_present(self, verb: str) -> None:
+        if self.require_session and not self._sessions:
+            raise ProtocolError("bad_state", f"{verb}: no operator present (a host must hold a liveliness "
+                                             f"token on hsa/{self.rig}/operator/<id>)")
+
     def _need_session(self, verb: str, identity: str) -> None:
         if not self.require_session:
             return
-        if not self._sessions:
-            raise ProtocolError("bad_state", f"{verb}: no operator present (a host must hold a liveliness "
-                                             "token on hsa/<rig>/operator/<id>)")
+        self._need_present(verb)
         if identity not in self._sessions.values():
             raise ProtocolError("bad_state", f"{verb}: {identity} holds no operator session on this rig "
-                                             "(its liveliness token hsa/<rig>/operator/"
+                                             f"(its liveliness token hsa/{self.rig}/operator/"
                                              f"{identity if identity != UNNAMED else ''}_...), so control "
                                              "would be lost at once")
 

@@ -168,7 +168,8 @@ class Daemon:
         self.stop_event = threading.Event()
         # secured: a request's claimed identity counts only if a token of that identity backs it (only
         # its certificate may declare one: protocol/security.py token_key_expr)
-        self.control = ControlOwner(require_session=not opts.no_operator_check, verified=self.access.secured)
+        self.control = ControlOwner(require_session=not opts.no_operator_check, verified=self.access.secured,
+                                    rig=opts.rig)
         self.urgent: queue.SimpleQueue = queue.SimpleQueue()
         self.fast: queue.SimpleQueue = queue.SimpleQueue()
         self.slow: queue.SimpleQueue = queue.SimpleQueue()
@@ -212,9 +213,6 @@ class Daemon:
             trip = "no operator liveliness token remains"
         if trip is not None and self.link is not None and self.link.died is None:
             self.link.post(Trip(fault="operator_lost", detail=trip))  # ignored unless ARMED/RUNNING
-
-    def operator_count(self) -> int:
-        return self.control.count()
 
     def _on_fault(self, e: Event) -> None:
         """A fault latched: write the black box from the shared ring (valve already at null)."""
@@ -293,9 +291,9 @@ class Daemon:
         pub_s = streams.declare_status_publisher(session, keys.status(rig_id))
         pub_e = streams.declare_publisher(session, keys.events(rig_id), cache=streams.EVENTS_CACHE)
         self.verbs = Verbs(
-            link, self.rig, rig_id, o.backend, self.gains_source, operators=self.operator_count,
+            link, self.rig, rig_id, o.backend, self.gains_source,
             emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,
-            require_operator=not o.no_operator_check, security=self.access.status(), control=self.control,
+            security=self.access.status(), control=self.control,
         )
         self.publisher = Publisher(link.shm, self.events, rig_id, pub_t.put, pub_s.put, pub_e.put,
                                    self.verbs.status, on_fault=self._on_fault,

@@ -14,12 +14,15 @@ from hsa_rig.drivers.sim.backend import SimBackend
 from hsa_rig.protocol.fields import FIELD_INDEX
 from hsa_rig.target.comms import Verbs
 from hsa_rig.target.control import make_controller
+from hsa_rig.target.control_owner import ControlOwner
 from hsa_rig.target.rtlink import EventQueue, RtLink
 from hsa_rig.target.rtproc import Startup
 from hsa_rig.target.shm import W
 
 
 class Harness:
+    OPERATOR = "harness-1"  # host id of the harness's operator session (no identity in front)
+
     def __init__(self, rig_name: str = "bench", controller: str = "astsmc", hal=None, seed: int = 1,
                  comms_timeout: float = 0.5, rig=None, priority: int = 0, cpu: int | None = None,
                  gains: str = "bench", **extra) -> None:
@@ -27,7 +30,9 @@ class Harness:
         pinning of the loop thread (0: normal scheduling)."""
         self.rig = rig = rig if rig is not None else load_rig(rig_name)
         gains = rig_name if rig is None and gains == "bench" else gains
-        self.ops = {"n": 1}
+        # one operator session without a name, the identity of the harness's requests (no attachment)
+        self.control = ControlOwner(rig="rig1")
+        self.control.joined(self.OPERATOR)
         self.events = EventQueue()
         st = Startup(rig=rig, rig_id="rig1", backend="sim", backend_options={}, seed=seed,
                      controller=make_controller(controller, rig, gains, rig.dt), priority=priority, cpu=cpu,
@@ -37,7 +42,7 @@ class Harness:
         self.hal = hal if hal is not None else SimBackend(rig, seed=seed)
         self.loop = self.link.start_in_thread(self.hal)
         self.cycle = self.link.cycle
-        self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, operators=lambda: self.ops["n"])
+        self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, control=self.control)
 
     def req(self, verb: str, **args) -> tuple[bool, dict]:
         ok, payload = self.verbs.handle(verb, P.encode({"v": 1, **args}))

@@ -86,6 +86,22 @@ def test_arm_needs_a_session_of_the_sender_unless_the_check_is_off():
     assert bench.authorize("arm", UNNAMED) == (True, None) and bench.holder == UNNAMED
 
 
+def test_arm_jog_and_start_need_an_operator_present_unless_the_check_is_off():
+    """The one presence rule target/comms.py relies on: ``start`` acquires nothing, yet is refused
+    while no operator session is present, naming the rig's token key."""
+    c = owner(A1, rig="rig7")
+    c.authorize("arm", "alice")
+    assert c.authorize("start", "alice") == (False, "alice")
+    c.left(A1)  # control released with alice's last session
+    for verb in ("arm", "jog", "start"):
+        with pytest.raises(ProtocolError) as ei:
+            c.authorize(verb, "alice")
+        assert ei.value.code == "bad_state" and ei.value.message.startswith(f"{verb}: no operator present")
+        assert "hsa/rig7/operator/<id>" in ei.value.message and c.holder is None
+    assert c.authorize("stop", "alice") == (False, None)  # the other verbs do not ask for one
+    assert owner(require_session=False).authorize("start", UNNAMED) == (False, None)
+
+
 def test_undo_gives_control_back_after_a_failed_command():
     c = owner(A1)
     acquired, prev = c.authorize("arm", "alice")

@@ -131,7 +131,7 @@ def test_trajectory_runs_to_its_end_and_holds(h):
 
 
 def test_operator_required_to_arm(h):
-    h.ops["n"] = 0
+    h.control.left(h.OPERATOR)  # the last operator session goes
     ok, r = h.req("arm")
     assert not ok and r["error"] == "bad_state" and "operator" in r["message"]
     assert h.cycle.mode == Mode.IDLE
