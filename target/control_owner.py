@@ -37,7 +37,6 @@ from hsa_rig.protocol.errors import ProtocolError
 from hsa_rig.protocol.security import SecurityError, attribute_command, check_name, token_identity
 
 UNNAMED = "(unnamed)"  # sessions and requests that state no identity; not a valid name, so never a claim
-OPEN = frozenset({"status", "config", "estop", "take_over"})  # any identity (take_over: its own rule)
 ACQUIRE = frozenset({"arm", "jog"})  # give control to the sender when nobody holds it
 PRESENT = frozenset({"arm", "jog", "start"})  # refused while no operator session is present
 GUARDED = frozenset({"gains", "controller", "trajectory", "arm", "disarm", "start", "stop", "reset", "jog"})
@@ -122,10 +121,6 @@ class ControlOwner:
     def count(self) -> int:
         """Sessions present, every identity."""
         return len(self._sessions)
-
-    def sessions_of(self, identity: str) -> int:
-        with self._lock:
-            return sum(1 for v in self._sessions.values() if v == identity)
 
     @property
     def holder(self) -> str | None:

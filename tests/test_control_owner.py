@@ -155,4 +155,4 @@ def test_a_holder_without_sessions_never_remains_after_races():
         finally:
             stop.set()
             th.join()
-        assert c.sessions_of("alice") == 0 and c.holder != "alice", c.holder
+        assert "alice" not in c.present() and c.holder != "alice", c.holder
