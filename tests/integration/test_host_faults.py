@@ -5,7 +5,6 @@ operator_lost with the valve at null within the stated time)."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,11 +18,11 @@ from hsa_rig.host.client import RigClient
 from hsa_rig.host.launch import TargetProcess
 from hsa_rig.host.record import read_recording
 from rigfiles import tolerant_rig  # tests/rigfiles.py
+from running_host import start_running_host  # tests/running_host.py
 
 pytestmark = pytest.mark.integration
 
 HOST = [str(Path(sys.executable).parent / "hsa-host")]
-ROOT = str(Path(__file__).resolve().parents[2])
 LONG_SINE = {"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 8.0, "fade_in": 0.25}
 # The target's stated bound for a host that dies (TCP link closed): target/daemon.py says
 # "milliseconds"; we hold it to 0.5 s on this noisy 2-core VM. A hung host takes its 1 s lease more.
@@ -106,20 +105,6 @@ def test_recorder_killed_mid_run_file_still_analysable(tmp_path):
     assert 0 < row["max_abs_error"] < 5e-3
 
 
-_HOST_SCRIPT = r"""
-import sys, time
-from hsa_rig.host.client import RigClient
-c = RigClient(sys.argv[1], rig=sys.argv[2], timeout=3.0)
-c.set_trajectory(spec={"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 8.0,
-                       "fade_in": 0.25})
-c.arm()
-c.start()
-c.wait_state("RUNNING", timeout=3.0)
-print("running", flush=True)
-time.sleep(120)
-"""
-
-
 def test_host_gone_while_running_target_stops_safely(tmp_path):
     with target_process(tmp_path) as tp:
         # the observer holds NO operator token: it must not keep the rig alive
@@ -132,10 +117,8 @@ def test_host_gone_while_running_target_stops_safely(tmp_path):
                     rows.append(b)
 
             sub = obs.subscribe_telemetry(on_tel)
-            host = subprocess.Popen([sys.executable, "-c", _HOST_SCRIPT, tp.endpoint, tp.rig],
-                                    stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": ROOT})
+            host = start_running_host(tp.endpoint, tp.rig, LONG_SINE["duration"])
             try:
-                assert host.stdout.readline().strip() == "running"
                 time.sleep(0.5)
                 st = obs.status()
                 assert st["state"] == "RUNNING" and st["operators"] == 1

@@ -13,38 +13,27 @@ commands and host scripts, each its own zenoh session.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from hsa_rig.host.client import RigClient, RigConflict
 from hsa_rig.host.launch import TargetProcess, free_port, target_command
 from rigfiles import tolerant_rig  # tests/rigfiles.py
+from running_host import start_running_host  # tests/running_host.py
 
 pytestmark = pytest.mark.integration
 
 HOST = [str(Path(sys.executable).parent / "hsa-host")]
-SINE = {"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 30.0, "fade_in": 0.25}
 # as tests/integration/test_host_faults.py: a killed host's token goes with its TCP link at once
 OPERATOR_LOST_BOUND_S = 0.5
-
-_ALICE = r"""
-import sys, time
-from hsa_rig.host.client import RigClient
-c = RigClient(sys.argv[1], rig=sys.argv[2], timeout=3.0, operator="alice")
-c.set_trajectory(spec={"type": "sine", "amplitude": 0.01, "frequency": 1.0, "duration": 30.0,
-                       "fade_in": 0.25})
-c.arm()
-c.start()
-c.wait_state("RUNNING", timeout=3.0)
-print("running", flush=True)
-time.sleep(120)
-"""
 
 
 def target(tmp: Path, **kw) -> TargetProcess:
@@ -58,14 +47,6 @@ def host(tp: TargetProcess, *args: str, operator: str | None = None) -> subproce
                           capture_output=True, text=True, timeout=60)
 
 
-def alice_running(tp: TargetProcess) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-c", _ALICE, tp.endpoint, tp.rig], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    line = p.stdout.readline()
-    assert line.strip() == "running", p.stderr.read() if p.poll() is not None else line
-    return p
-
-
 def wait_for(pred, timeout: float = 5.0, poll: float = 0.02):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -76,33 +57,41 @@ def wait_for(pred, timeout: float = 5.0, poll: float = 0.02):
     return pred()
 
 
+@contextlib.contextmanager
+def alice_running_bob_watching(tp: TargetProcess) -> Iterator[tuple[subprocess.Popen, RigClient]]:
+    """alice's host (tests/running_host.py) running a 30 s sine, so holding control, and bob's
+    session beside it, once the target counts it; alice's host is killed at the end."""
+    alice = start_running_host(tp.endpoint, tp.rig, 30.0, operator="alice")
+    try:
+        with RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator="bob") as bob:
+            assert wait_for(lambda: bob.sessions_of_identity() >= 1), bob.status()
+            yield alice, bob
+    finally:
+        alice.kill()
+        alice.wait(10)
+
+
 def test_the_non_holder_is_refused_naming_the_holder_and_may_estop(tmp_path):
-    with target(tmp_path) as tp:
-        alice = alice_running(tp)
-        try:
-            with RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator="bob") as bob:
-                st = wait_for(lambda: (s := bob.status())["operator_identities"].get("bob") and s)
-                assert st["control"] == "alice" and set(st["operator_identities"]) == {"alice", "bob"}
-                assert st["state"] == "RUNNING"
-                for verb in ("stop", "disarm", "arm"):
-                    r = host(tp, verb, *(["--lone"] if verb == "arm" else []), operator="bob")
-                    assert r.returncode == 4, (verb, r.stderr)
-                    assert "not_in_control" in r.stderr and "alice holds control" in r.stderr, r.stderr
-                    assert r.stderr.count("\n") == 1, r.stderr
-                r = host(tp, "trajectory", "set", "exp-40mm-5hz", operator="bob")
-                assert r.returncode == 4 and "alice holds control" in r.stderr, r.stderr
-                r = host(tp, "gains", "set", "k1=10", operator="bob")
-                assert r.returncode == 4 and "alice holds control" in r.stderr, r.stderr
-                assert bob.status()["state"] == "RUNNING"  # nothing of bob's reached the rig
-                r = host(tp, "status", "--json", operator="bob")  # watching is open to everyone
-                assert r.returncode == 0 and json.loads(r.stdout)["control"] == "alice"
-                r = host(tp, "estop", operator="bob")  # and so is the emergency stop
-                assert r.returncode == 0, r.stderr
-                st = bob.wait_state("FAULT", timeout=3.0, fault_ok=True)
-                assert st["fault"] == "estop"
-        finally:
-            alice.kill()
-            alice.wait(10)
+    with target(tmp_path) as tp, alice_running_bob_watching(tp) as (_, bob):
+        st = bob.status()
+        assert st["control"] == "alice" and set(st["operator_identities"]) == {"alice", "bob"}
+        assert st["state"] == "RUNNING"
+        for verb in ("stop", "disarm", "arm"):
+            r = host(tp, verb, *(["--lone"] if verb == "arm" else []), operator="bob")
+            assert r.returncode == 4, (verb, r.stderr)
+            assert "not_in_control" in r.stderr and "alice holds control" in r.stderr, r.stderr
+            assert r.stderr.count("\n") == 1, r.stderr
+        r = host(tp, "trajectory", "set", "exp-40mm-5hz", operator="bob")
+        assert r.returncode == 4 and "alice holds control" in r.stderr, r.stderr
+        r = host(tp, "gains", "set", "k1=10", operator="bob")
+        assert r.returncode == 4 and "alice holds control" in r.stderr, r.stderr
+        assert bob.status()["state"] == "RUNNING"  # nothing of bob's reached the rig
+        r = host(tp, "status", "--json", operator="bob")  # watching is open to everyone
+        assert r.returncode == 0 and json.loads(r.stdout)["control"] == "alice"
+        r = host(tp, "estop", operator="bob")  # and so is the emergency stop
+        assert r.returncode == 0, r.stderr
+        st = bob.wait_state("FAULT", timeout=3.0, fault_ok=True)
+        assert st["fault"] == "estop"
 
 
 def test_the_holder_commands_from_one_shots_beside_its_monitor(tmp_path):
@@ -133,66 +122,52 @@ def test_the_holder_commands_from_one_shots_beside_its_monitor(tmp_path):
 
 
 def test_take_over_is_logged_naming_both_identities(tmp_path):
-    with target(tmp_path) as tp:
-        alice = alice_running(tp)
-        try:
-            with RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator="bob") as bob:
-                events: queue.Queue = queue.Queue()
-                sub = bob.subscribe_events(events.put)
-                wait_for(lambda: bob.sessions_of_identity() >= 1)
-                r = host(tp, "stop", "--take-over", operator="bob")
-                assert r.returncode == 0, r.stderr
-                assert "bob took control from alice" in r.stderr
-                st = bob.wait_state("ARMED", timeout=5.0)
-                assert st["control"] == "bob"
-                seen = []
-                end = time.monotonic() + 3.0
-                while time.monotonic() < end:
-                    try:
-                        e = events.get(timeout=0.2)
-                    except queue.Empty:
-                        continue
-                    seen.append(e)
-                    if e.get("control") == "bob" and e.get("previous") == "alice":
-                        break
-                sub.close()
-                took = [e for e in seen if e.get("control") == "bob" and e.get("previous") == "alice"]
-                assert took, seen
-                assert "bob" in took[0]["text"] and "alice" in took[0]["text"]
-                # bob holds control now: alice's host dying trips nothing, bob's session holds the rig
-                alice.send_signal(signal.SIGKILL)
-                alice.wait(10)
-                wait_for(lambda: "alice" not in bob.status()["operator_identities"])
-                time.sleep(0.3)
-                st = bob.status()
-                assert st["state"] == "ARMED" and st["fault"] is None and st["control"] == "bob"
-                bob.disarm()
-        finally:
-            alice.kill()
-            alice.wait(10)
+    with target(tmp_path) as tp, alice_running_bob_watching(tp) as (alice, bob):
+        events: queue.Queue = queue.Queue()
+        sub = bob.subscribe_events(events.put)
+        r = host(tp, "stop", "--take-over", operator="bob")
+        assert r.returncode == 0, r.stderr
+        assert "bob took control from alice" in r.stderr
+        st = bob.wait_state("ARMED", timeout=5.0)
+        assert st["control"] == "bob"
+        seen = []
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            try:
+                e = events.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            seen.append(e)
+            if e.get("control") == "bob" and e.get("previous") == "alice":
+                break
+        sub.close()
+        took = [e for e in seen if e.get("control") == "bob" and e.get("previous") == "alice"]
+        assert took, seen
+        assert "bob" in took[0]["text"] and "alice" in took[0]["text"]
+        # bob holds control now: alice's host dying trips nothing, bob's session holds the rig
+        alice.send_signal(signal.SIGKILL)
+        alice.wait(10)
+        wait_for(lambda: "alice" not in bob.status()["operator_identities"])
+        time.sleep(0.3)
+        st = bob.status()
+        assert st["state"] == "ARMED" and st["fault"] is None and st["control"] == "bob"
+        bob.disarm()
 
 
 def test_the_holders_last_session_killed_trips_operator_lost_while_another_identity_stays(tmp_path):
-    with target(tmp_path) as tp:
-        alice = alice_running(tp)
-        try:
-            with RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator="bob") as bob:
-                wait_for(lambda: bob.sessions_of_identity() >= 1)
-                assert bob.status()["state"] == "RUNNING"
-                t_kill = time.monotonic()
-                alice.send_signal(signal.SIGKILL)
-                st = wait_for(lambda: (s := bob.status())["state"] == "FAULT" and s, timeout=5.0, poll=0.005)
-                delay = time.monotonic() - t_kill
-                assert st and st["fault"] == "operator_lost", st
-                assert "alice" in st["fault_detail"] and "bob (1)" in st["fault_detail"], st["fault_detail"]
-                assert st["control"] is None and list(st["operator_identities"]) == ["bob"]
-                print(f"operator_lost {delay * 1e3:.0f} ms after SIGKILL of alice's host (bob present)")
-                assert delay < OPERATOR_LOST_BOUND_S, f"operator_lost {delay:.3f} s after the kill"
-                bob.reset()  # nobody holds control now: bob may reset and take the rig
-                assert bob.status()["state"] == "IDLE"
-        finally:
-            alice.kill()
-            alice.wait(10)
+    with target(tmp_path) as tp, alice_running_bob_watching(tp) as (alice, bob):
+        assert bob.status()["state"] == "RUNNING"
+        t_kill = time.monotonic()
+        alice.send_signal(signal.SIGKILL)
+        st = wait_for(lambda: (s := bob.status())["state"] == "FAULT" and s, timeout=5.0, poll=0.005)
+        delay = time.monotonic() - t_kill
+        assert st and st["fault"] == "operator_lost", st
+        assert "alice" in st["fault_detail"] and "bob (1)" in st["fault_detail"], st["fault_detail"]
+        assert st["control"] is None and list(st["operator_identities"]) == ["bob"]
+        print(f"operator_lost {delay * 1e3:.0f} ms after SIGKILL of alice's host (bob present)")
+        assert delay < OPERATOR_LOST_BOUND_S, f"operator_lost {delay:.3f} s after the kill"
+        bob.reset()  # nobody holds control now: bob may reset and take the rig
+        assert bob.status()["state"] == "IDLE"
 
 
 def test_a_second_target_with_a_served_rig_id_refuses_to_start(tmp_path):
