@@ -202,13 +202,15 @@ def target(lab: Path):
     t.close()
 
 
-def _open_linked(conf: zenoh.Config, within: float = 3.0) -> zenoh.Session:
+def _open_linked(conf: zenoh.Config, within: float = 3.0, to: str = "peer") -> zenoh.Session:
+    """A session opened with ``conf``, once it has a link to a ``to`` ("peer" or "router")."""
     s = zenoh.open(conf)
+    linked = s.info.peers_zid if to == "peer" else s.info.routers_zid
     deadline = time.monotonic() + within
-    while not list(s.info.peers_zid()):
+    while not list(linked()):
         if time.monotonic() > deadline:
             s.close()
-            raise AssertionError("no link within 3 s")
+            raise AssertionError(f"no {'link' if to == 'peer' else 'router'} within {within:g} s")
         time.sleep(0.01)
     return s
 
@@ -360,8 +362,8 @@ def test_through_a_router_the_roles_hold(lab: Path) -> None:
     t = FakeTarget(lab, router=ep)
     try:
         time.sleep(0.3)  # the target's declarations reach the router
-        alice = _open_linked_router(_secured(lab, "alice", connect=ep, mode="client"))
-        vic = _open_linked_router(_secured(lab, "vic", connect=ep, mode="client"))
+        alice = _open_linked(_secured(lab, "alice", connect=ep, mode="client"), to="router")
+        vic = _open_linked(_secured(lab, "vic", connect=ep, mode="client"), to="router")
         assert _ask(alice, "arm") == [b"ok arm"]
         assert _ask(vic, "status") == [b"ok status"]
         assert _ask(vic, "arm") == [] and t.verbs == ["arm", "status"]
@@ -382,17 +384,6 @@ def test_through_a_router_the_roles_hold(lab: Path) -> None:
     finally:
         t.close()
         router.close()
-
-
-def _open_linked_router(conf: zenoh.Config, within: float = 3.0) -> zenoh.Session:
-    s = zenoh.open(conf)
-    deadline = time.monotonic() + within
-    while not list(s.info.routers_zid()):
-        if time.monotonic() > deadline:
-            s.close()
-            raise AssertionError("no router within 3 s")
-        time.sleep(0.01)
-    return s
 
 
 def test_secured_session_opens_no_plain_tcp(lab: Path) -> None:
@@ -498,7 +489,7 @@ def test_recovery_traffic_passes_a_secured_router(lab: Path) -> None:
             pub.put(b"x%d" % i)
         for how, conf in (("direct", _secured(lab, "alice", connect=tep)),
                           ("router", _secured(lab, "alice", connect=ep, mode="client"))):
-            s = _open_linked(conf) if how == "direct" else _open_linked_router(conf)
+            s = _open_linked(conf, to="peer" if how == "direct" else "router")
             beats: list[int] = []
             sub = s.declare_subscriber(f"hsa/{RIG}/telemetry/@adv/pub/**",
                                        lambda _s, beats=beats: beats.append(1))
