@@ -190,6 +190,18 @@ def _hand_a2_a3() -> tuple[float, float]:
             4 * P.bulk_modulus * P.leakage / P.total_volume + P.viscous_friction / P.mass)
 
 
+def _hand_surface(g: dict, m: Measurement, r: Reference, x2: float, x3: float,
+                  half: int) -> tuple[float, float, float, float]:
+    """(x2 at the half step, z2, z3, s): the errors and the sliding variable (Eq. 19) the SMC and
+    ASTSMC laws use, everything predicted half a cycle ahead when ``half``."""
+    h = DT / 2 if half else 0.0
+    x2m = x2 + h * x3
+    z1 = (m.y + h * x2) - (r.x + h * r.v)
+    z2 = x2m - (r.v + h * r.a)
+    z3 = x3 - (r.a + h * r.j)
+    return x2m, z2, z3, g["k1"] * z1 + g["k2"] * z2 + z3
+
+
 def _sat(q: float) -> float:
     return max(-1.0, min(1.0, q))
 
@@ -204,12 +216,7 @@ def test_smc_law_eq37_corrected(half: int, sign: float) -> None:
     r = Reference(0.004 * sign, 0.2 * sign, 30.0 * sign, 900.0 * sign)
     u = c.step(m, r)
     x2, x3 = c.eso.x2, c.eso.x3  # the estimates the law used (after this cycle's ESO update)
-    h = DT / 2 if half else 0.0
-    x2m = x2 + h * x3
-    z1 = (m.y + h * x2) - (r.x + h * r.v)
-    z2 = x2m - (r.v + h * r.a)
-    z3 = x3 - (r.a + h * r.j)
-    s = g["k1"] * z1 + g["k2"] * z2 + z3
+    x2m, z2, z3, s = _hand_surface(g, m, r, x2, x3, half)
     a2, a3 = _hand_a2_a3()
     n = a2 * x2m + a3 * x3 + r.j - g["k1"] * z2 - g["k2"] * z3 - g["k3"] * _sat(s / g["phi"])
     assert u == pytest.approx(n / _hand_f1(m.p_L, m.p_s, n), rel=1e-9)
@@ -227,12 +234,7 @@ def test_astsmc_law_eq21_corrected_and_adaptation(half: int) -> None:
     r = Reference(0.001, 0.1, 12.0, 400.0)
     u = c.step(m, r)
     x2, x3, x4 = c.eso.x2, c.eso.x3, c.eso.x4
-    h = DT / 2 if half else 0.0
-    x2m = x2 + h * x3
-    z1 = (m.y + h * x2) - (r.x + h * r.v)
-    z2 = x2m - (r.v + h * r.a)
-    z3 = x3 - (r.a + h * r.j)
-    s = g["k1"] * z1 + g["k2"] * z2 + z3
+    x2m, z2, z3, s = _hand_surface(g, m, r, x2, x3, half)
     sat = _sat(s / g["phi"])
     a2, a3 = _hand_a2_a3()
     alpha = g["alpha0"]
