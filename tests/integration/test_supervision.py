@@ -194,19 +194,34 @@ bus = can.Bus(interface=iface, channel=chan, hop_limit=0) if iface == "udp_multi
 out = {}
 with RigClient(connect=ep, timeout=3.0) as client:
     client.set_trajectory(spec={"type": "sine", "amplitude": "5 mm", "frequency": 1.0, "duration": "inf"})
+    tries = []
     for _ in range(6):  # a VM stall can trip stale_sensor before the kill: reset, arm and start again
-        if client.status()["state"] == "FAULT":
+        st = client.status()
+        if st["state"] == "FAULT":
             time.sleep(0.1)
             client.reset()
         try:
             if client.status()["state"] == "IDLE":
                 client.arm()
             client.start()
-            break
-        except Exception:
+        except Exception as exc:
+            tries.append(f"start: {exc}")
             time.sleep(0.2)
-    time.sleep(0.5)
-    out["before"] = client.status()["hal"]["da_applied"]
+            continue
+        time.sleep(0.5)
+        # the valve must be driven at the kill: RUNNING and a D/A command above its 1 mV step (the
+        # sine's command crosses 0 V twice a second); up to 1 s for that, else (a trip) again
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            st = client.status()
+            if st["state"] != "RUNNING" or st["hal"]["da_applied"] != 0.0:
+                break
+            time.sleep(0.02)
+        if st["state"] == "RUNNING" and st["hal"]["da_applied"] != 0.0:
+            break
+        tries.append(f"{st['state']} {st['fault']} da {st['hal']['da_applied']}")
+    out["tries"] = tries
+    out["before"] = st["hal"]["da_applied"] if st["state"] == "RUNNING" else None
     t_kill = time.monotonic()
     os.kill(rt_pid, signal.SIGKILL)
     hb = []
