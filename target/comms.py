@@ -51,9 +51,10 @@ from hsa_rig.target.commands import (
     SetTrajectory,
     Start,
     Stop,
+    Trip,
 )
 from hsa_rig.target.control.base import GainError
-from hsa_rig.target.control_owner import UNNAMED, ControlOwner, claim_of, is_guarded
+from hsa_rig.target.control_owner import PRESENT, UNNAMED, ControlOwner, claim_of, is_guarded
 from hsa_rig.target.cycle import effective_fade
 from hsa_rig.target.loop import pcts
 from hsa_rig.target.rtlink import LinkError, RtLink
@@ -145,6 +146,11 @@ class Verbs:
             if acquired:
                 self.emit("info", f"control: {identity} holds control of the rig ({verb})", control=identity,
                           previous=None)
+            if verb in PRESENT and not self.control.still_holds(identity):
+                # its last session went after the check: the operator_lost trip sent then found the rig
+                # still IDLE (ignored), and this command has since put it under control: trip it now
+                self.link.post(Trip(fault="operator_lost", detail=f"{identity}'s last operator session "
+                                                                  f"went while {verb} was being applied"))
             ok, msg = True, ok_reply(**reply)
         except ProtocolError as exc:
             ok, msg = False, error_reply(exc.code, exc.message)

@@ -184,6 +184,15 @@ class ControlOwner:
                                              f"{identity if identity != UNNAMED else ''}_...), so control "
                                              "would be lost at once")
 
+    def still_holds(self, identity: str) -> bool:
+        """True if ``identity`` holds control and has a session (or sessions are not required):
+        asked after an arm, jog or start was applied, since its last session may have gone while
+        the command was on its way to the loop."""
+        if not self.require_session:
+            return True
+        with self._lock:
+            return self._holder == identity and identity in self._sessions.values()
+
     def undo(self, identity: str, previous: str | None) -> None:
         """The command that gave ``identity`` control failed: give it back to ``previous``."""
         with self._lock:

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 from hsa_rig import protocol as P
 from hsa_rig.protocol.fields import FIELD_INDEX
-from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, Start
+from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, Start, Trip
 from hsa_rig.target.cycle import Mode
 from hsa_rig.target.loop import Envelope
 from hsa_rig.target.shm import Layout, Shm, W
@@ -135,6 +135,24 @@ def test_operator_required_to_arm(h):
     ok, r = h.req("arm")
     assert not ok and r["error"] == "bad_state" and "operator" in r["message"]
     assert h.cycle.mode == Mode.IDLE
+
+
+def test_operator_gone_while_arm_is_on_its_way_still_trips(h):
+    """The race: the last session goes after arm was authorized but before the loop applied it, so
+    the operator_lost trip (posted at once, as the daemon does) reaches an IDLE rig and is ignored;
+    the arm then leaves the rig ARMED with nobody in control, unless arm trips it afterwards."""
+    arm = h.verbs._v_arm
+
+    def arm_after_the_session_went(**kw):
+        assert h.control.left(h.OPERATOR) is not None  # control released: the daemon posts the trip
+        assert h.link.post(Trip(fault="operator_lost", detail="no operator liveliness token remains"))
+        return arm(**kw)
+
+    h.verbs._v_arm = arm_after_the_session_went
+    ok, r = h.req("arm")
+    assert ok, r
+    assert h.wait(lambda: h.cycle.mode == Mode.FAULT), h.cycle.mode
+    assert h.cycle.fault == "operator_lost" and "while arm" in h.cycle.fault_detail
 
 
 def test_refusals_change_nothing(h):
