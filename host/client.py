@@ -14,16 +14,17 @@ operator liveliness token ``hsa/<rig>/operator/<IDENTITY>_<session>`` for as lon
 control while any of its sessions is open; the target trips ``operator_lost`` (valve to null) when
 that identity's last session goes away while the rig is ARMED or RUNNING, and refuses other
 identities' commands (``not_in_control``) unless they :meth:`RigClient.take_over`
-(target/control_owner.py). Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>``
-(protocol/__init__.py has the contract). Before each commanding verb the client asks every queryable
-of the rig for its status: two answers (two targets with one rig id) raise :class:`RigConflict` and
-nothing is sent.
+(target/control_owner.py). Commands are zenoh queries on ``hsa/<rig>/cmd/<verb>``, the identity in
+the attachment (protocol/__init__.py has the contract). Before each commanding verb the client asks
+every queryable of the rig for its status: two answers (two targets with one rig id) raise
+:class:`RigConflict` and nothing is sent.
 
 On a secured lab network (``security=DIR, identity=NAME``: protocol/security.py, the directory made
 by ``hsa-host pki``) the session speaks mutual TLS with NAME's certificate only, its operator token
 is ``hsa/<rig>/operator/NAME_<session>`` (the only ones the target's access control lets NAME
-declare) and every query carries NAME as its attachment, so the target can name who sent each
-command (a viewer holds no token: it must not keep a rig's loop alive). ``client.identity`` is NAME
+declare) and every query goes to ``hsa/<rig>/cmd/<verb>/NAME`` (the only command keys it lets NAME
+query), so the target knows who sent each command (a viewer holds no token: it must not keep a
+rig's loop alive). ``client.identity`` is NAME
 (the certificate's common name); unsecured, it is the ``identity`` given or the login name, an
 unverified claim.
 
@@ -320,9 +321,8 @@ class RigClient:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
         if _commands(verb, args):
             self.single_target()
-        # the target counts a command as this identity's once it sees a token of it: a secured
-        # target names nobody before that, so there every commanding verb waits (once) for it
-        if (verb in _NEEDS_TOKEN or (self.secured and _commands(verb, args))) and self._token is not None:
+        # arm/jog/take_over need a session of this identity at the target: wait (once) for the token
+        if verb in _NEEDS_TOKEN and self._token is not None:
             self._await_own_token()
         return self._query(verb, payload, timeout, every=verb == "estop")
 
@@ -332,7 +332,7 @@ class RigClient:
         target answers (two targets started with one rig id: a command would reach either)."""
         to = self.timeout if timeout is None else timeout
         try:
-            replies = list(self.session.get(keys.cmd(self.rig, "status"), payload=make_request("status"),
+            replies = list(self.session.get(self._key("status"), payload=make_request("status"),
                                             attachment=self.identity.encode(), timeout=to,
                                             target=zenoh.QueryTarget.ALL,
                                             consolidation=zenoh.ConsolidationMode.NONE))
@@ -388,11 +388,17 @@ class RigClient:
         the target logs an event naming both)."""
         return self.request("take_over")
 
+    def _key(self, verb: str) -> str:
+        """Where a request goes: secured, ``hsa/<rig>/cmd/<verb>/<identity>`` (only this certificate
+        may query it, so the target can trust the name: protocol/security.py command_key_exprs);
+        unsecured ``hsa/<rig>/cmd/<verb>``, the identity in the attachment only."""
+        return keys.cmd(self.rig, verb, self.identity if self.secured else None)
+
     def _query(self, verb: str, payload: bytes, timeout: float | None, every: bool = False) -> dict[str, Any]:
         """One query; ``every``: to every queryable of the rig (estop: every target that answers
         for this rig id stops), the first reply returned."""
         to = self.timeout if timeout is None else timeout
-        key = keys.cmd(self.rig, verb)
+        key = self._key(verb)
         t0 = time.monotonic()
         extra = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE} \
             if every else {}

@@ -5,7 +5,8 @@ One liveliness query on ``hsa/*/alive`` (a router answers it from the tokens it 
 most :data:`LIST_S` seconds however many rigs there are. A rig that is gone is not listed: its
 token goes with its link (at once when its process dies, after its lease, protocol/session.py
 ``LEASE_MS``, when it hangs). The session holds no operator token (listing must not keep a rig's
-loop alive); on a secured network a viewer may list (its role may query ``cmd/status``).
+loop alive); on a secured network a viewer may list (its role may query ``cmd/status/NAME``, the
+key a secured host asks on).
 
 Each row: ``rig``, ``state``, ``controller``, ``fault``, ``fault_detail``, ``operators`` (tokens the
 target counts), ``control`` (who holds control, when the target's status says: None otherwise),
@@ -41,7 +42,8 @@ def list_rigs(session: Any, identity: str | None = None, secured: bool = False,
                 found.add(parts[1])
     left = max(0.05, within - (time.monotonic() - t0) - 0.02)
     attachment = identity.encode() if identity else None
-    pending = {rig: session.get(keys.cmd(rig, "status"), payload=make_request("status"), timeout=left,
+    named = identity if secured else None  # a secured host names itself in the key (host/client.py)
+    pending = {rig: session.get(keys.cmd(rig, "status", named), payload=make_request("status"), timeout=left,
                                 attachment=attachment)
                for rig in sorted(found) if _valid(rig)}
     rows = []

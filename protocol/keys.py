@@ -12,6 +12,8 @@ import re
 PREFIX = "hsa"
 DEFAULT_RIG = "rig1"
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+# an operator identity: a certificate common name and DNS name (protocol/security.py check_name)
+IDENTITY = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,62}[A-Za-z0-9])?$")
 
 
 def check_id(value: str, what: str = "rig id") -> str:
@@ -25,24 +27,52 @@ def root(rig: str) -> str:
     return f"{PREFIX}/{check_id(rig)}"
 
 
-def cmd(rig: str, verb: str) -> str:
-    """``hsa/<rig>/cmd/<verb>``: the target's queryable for one verb."""
-    return f"{root(rig)}/cmd/{check_id(verb, 'verb')}"
+def cmd(rig: str, verb: str, identity: str | None = None) -> str:
+    """``hsa/<rig>/cmd/<verb>``, or with ``identity`` ``hsa/<rig>/cmd/<verb>/<identity>``: the key a
+    request is sent on. The identity form is what a secured host sends: the target's access control
+    lets only the certificate named ``<identity>`` query it (protocol/security.py), so the target can
+    trust the name in the key. ``identity`` is checked as a certificate name (protocol/security.py
+    check_name: letters, digits, '-', '.'); ValueError naming it otherwise."""
+    key = f"{root(rig)}/cmd/{check_id(verb, 'verb')}"
+    return key if identity is None else f"{key}/{check_identity(identity)}"
 
 
 def cmd_all(rig: str) -> str:
-    """``hsa/<rig>/cmd/*``: what the target declares its (single) queryable on."""
-    return f"{root(rig)}/cmd/*"
+    """``hsa/<rig>/cmd/**``: what the target declares its (single) queryable on, so both
+    ``cmd/<verb>`` and ``cmd/<verb>/<identity>`` reach it."""
+    return f"{root(rig)}/cmd/**"
 
 
-def verb_of(rig: str, key: str) -> str | None:
-    """The verb of a ``cmd`` key of this rig, or None if the key is not one."""
+def check_identity(value: str) -> str:
+    """Return ``value`` if it can be an operator identity (a certificate name: 1-64 of letters,
+    digits, '-', '.', starting and ending with a letter or digit, no ``..``), else ValueError."""
+    if not isinstance(value, str) or not IDENTITY.match(value) or ".." in value:
+        raise ValueError(f"identity {value!r}: use 1-64 of letters, digits, '-', '.' "
+                         "(starting and ending with a letter or digit)")
+    return value
+
+
+def command_of(rig: str, key: str) -> tuple[str, str | None] | None:
+    """``(verb, identity)`` of a ``cmd`` key of this rig: ``cmd/<verb>`` gives ``(verb, None)``,
+    ``cmd/<verb>/<identity>`` ``(verb, identity)``. None if the key is not one (another rig, more
+    chunks, an identity that is not a valid name, a wildcard chunk)."""
     head = f"{root(rig)}/cmd/"
     key = str(key)
     if not key.startswith(head):
         return None
-    verb = key[len(head):]
-    return verb if verb and "/" not in verb else None
+    parts = key[len(head):].split("/")
+    if len(parts) > 2 or not _ID.match(parts[0]) or parts[0] in (".", ".."):
+        return None
+    if len(parts) == 1:
+        return parts[0], None
+    name = parts[1]
+    return (parts[0], name) if IDENTITY.match(name) and ".." not in name else None
+
+
+def verb_of(rig: str, key: str) -> str | None:
+    """The verb of a ``cmd`` key of this rig (either form, :func:`command_of`), or None."""
+    got = command_of(rig, key)
+    return None if got is None else got[0]
 
 
 def telemetry(rig: str) -> str:

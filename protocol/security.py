@@ -4,17 +4,23 @@ Zenoh authenticates and authorises; this module only says how. A security direct
 ``hsa-host pki``, see host/pki.py) holds the CA certificate ``ca.crt``, one ``NAME.crt`` /
 ``NAME.key`` pair per identity, and ``roles.toml`` mapping each certificate common name to a role:
 
-- ``operator``: queries every ``hsa/<rig>/cmd/*`` verb, holds operator liveliness tokens (only
-  ``operator/NAME_...``, its own name in front: :func:`operator_host_id`), watches telemetry,
-  status, events and the rig's liveliness;
+- ``operator``: queries every verb under its own name, ``hsa/<rig>/cmd/<verb>/NAME``
+  (:func:`command_key_exprs`; without a name only ``cmd/status``, ``cmd/config`` and
+  ``cmd/estop``), holds operator liveliness tokens (only ``operator/NAME_...``, its own name in
+  front: :func:`operator_host_id`), watches telemetry, status, events and the rig's liveliness;
 - ``viewer``: watches telemetry, status, events and liveliness, queries ``cmd/status`` and
-  ``cmd/config`` only, holds no operator token (it must not keep a rig's loop alive);
-- ``target``: publishes what a target publishes and answers ``cmd/*`` for its own rig;
+  ``cmd/config`` only (without a name, or under its own: ``cmd/status/NAME``), holds no operator
+  token (it must not keep a rig's loop alive);
+- ``target``: publishes what a target publishes and answers ``cmd/**`` for its own rig;
 - ``router``: a zenoh router that relays for the others (it enforces the roles of the nodes
   connected to it, so a node behind it sees only the router's name).
 
-Everything else is denied (``default_permission: deny``): a certificate of our CA whose name is not
-in roles.toml gets nothing, a certificate of another CA or none at all gets no link (mutual TLS).
+Zenoh tells a queryable nothing of who sent a query, and its access control sees key expressions
+only (not attachments), so the identity of a request is bound to its key: only the certificate NAME
+may query ``cmd/*/NAME``, and a secured target takes the name in the key as the sender
+(target/comms.py). Everything else is denied (``default_permission: deny``): a certificate of our CA
+whose name is not in roles.toml gets nothing, a certificate of another CA or none at all gets no
+link (mutual TLS).
 
 The functions return plain json5-able dicts; a session config takes them with
 ``conf.insert_json5("access_control", json.dumps(acl))`` and
@@ -27,7 +33,6 @@ from __future__ import annotations
 
 import ipaddress
 import json
-import re
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -41,9 +46,14 @@ CA_CERT = "ca.crt"
 CA_KEY = "ca.key"
 
 # a certificate common name and DNS subject alternative name: letters, digits, '-', '.'
-_NAME = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.\-]{0,62}[A-Za-z0-9])?$")
+_NAME = keys.IDENTITY
 
 # zenoh 1.x ACL message kinds (zenoh-config AclMessage)
+# read-only verbs a viewer may send; the verbs a request may name no identity in its key for
+# (status and config carry nothing to attribute, and an estop is never refused for who sent it)
+VIEWER_VERBS = ("status", "config")
+ANONYMOUS_VERBS = {"operator": ("status", "config", "estop"), "viewer": VIEWER_VERBS}
+
 _MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
              "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
 
@@ -201,7 +211,7 @@ def _watch_rules(role: str, r: str) -> list[dict[str, Any]]:
         _rule(f"{role}-watch-liveliness", "ingress", ("declare_liveliness_subscriber", "liveliness_query"),
               lively),
         _rule(f"{role}-liveliness", "egress", ("liveliness_token",), [f"{r}/alive", f"{r}/operator/*"]),
-        _rule(f"{role}-cmd-routes", "egress", ("declare_queryable",), [f"{r}/cmd/*"]),
+        _rule(f"{role}-cmd-routes", "egress", ("declare_queryable",), [f"{r}/cmd/**"]),
         _rule(f"{role}-operator-watch", "egress", ("declare_liveliness_subscriber",), [f"{r}/operator/**"]),
     ]
 
@@ -211,28 +221,29 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
     that applies them (a target or a router): ``ingress`` is what the remote sends, ``egress`` what
     it receives."""
     r = keys.root(rig) if rig is not None else f"{keys.PREFIX}/*"
-    if role == "operator":
+    if role == "operator":  # its named commands: identity_rules
+        anonymous = [f"{r}/cmd/{v}" for v in ANONYMOUS_VERBS["operator"]]
         return [
-            _rule("operator-cmd", "ingress", ("query",), [f"{r}/cmd/*"]),
-            _rule("operator-cmd-reply", "egress", ("reply",), [f"{r}/cmd/*"]),
+            _rule("operator-cmd", "ingress", ("query",), anonymous),
+            _rule("operator-cmd-reply", "egress", ("reply",), anonymous),
             *_watch_rules("operator", r),
         ]
-    if role == "viewer":
-        read = [f"{r}/cmd/status", f"{r}/cmd/config"]
+    if role == "viewer":  # its named reads: identity_rules
+        anonymous = [f"{r}/cmd/{v}" for v in ANONYMOUS_VERBS["viewer"]]
         return [
-            _rule("viewer-cmd", "ingress", ("query",), read),
-            _rule("viewer-cmd-reply", "egress", ("reply",), read),
+            _rule("viewer-cmd", "ingress", ("query",), anonymous),
+            _rule("viewer-cmd-reply", "egress", ("reply",), anonymous),
             *_watch_rules("viewer", r),
         ]
     if role == "target":
         streams = [f"{r}/telemetry", f"{r}/status", f"{r}/events"]
         return [
             _rule("target-publish", "ingress", ("put",), streams),
-            _rule("target-serve", "ingress", ("declare_queryable", "reply"), [f"{r}/cmd/*"]),
+            _rule("target-serve", "ingress", ("declare_queryable", "reply"), [f"{r}/cmd/**"]),
             _rule("target-alive", "ingress", ("liveliness_token",), [f"{r}/alive"]),
             _rule("target-watch-operators", "ingress", ("declare_liveliness_subscriber", "liveliness_query"),
                   [f"{r}/operator/**"]),
-            _rule("target-commands", "egress", ("query",), [f"{r}/cmd/*"]),
+            _rule("target-commands", "egress", ("query",), [f"{r}/cmd/**"]),
             _rule("target-subscribers", "egress", ("declare_subscriber",), streams),
             _rule("target-operators", "egress", ("liveliness_token",), [f"{r}/operator/*"]),
             _rule("target-alive-watch", "egress", ("declare_liveliness_subscriber",), [f"{r}/alive"]),
@@ -264,6 +275,21 @@ def token_identity(host_id: str) -> str | None:
     return name if sep and _NAME.match(name) else None
 
 
+def command_key_exprs(identity: str, role: str, rig: str | None = None) -> list[str]:
+    """The request keys ``identity`` may query (and get replies on) under its own name: an operator
+    ``hsa/<rig>/cmd/*/IDENTITY`` (every verb), a viewer ``cmd/status/IDENTITY`` and
+    ``cmd/config/IDENTITY``. Only that certificate gets them, so the name in a request's key
+    (protocol/keys.py cmd) is who sent it. Zenoh's access control matches a message's key only if a
+    rule's key expression includes it: a query on ``cmd/gains/*`` by another name is denied."""
+    r = keys.root(rig) if rig is not None else f"{keys.PREFIX}/*"
+    name = check_name(identity)
+    if role == "operator":
+        return [f"{r}/cmd/*/{name}"]
+    if role == "viewer":
+        return [f"{r}/cmd/{v}/{name}" for v in VIEWER_VERBS]
+    raise SecurityError(f"role {role!r}: only an operator or a viewer sends named requests")
+
+
 def token_key_expr(identity: str, rig: str | None = None) -> str:
     """The operator tokens ``identity`` may declare: ``hsa/<rig>/operator/IDENTITY_$*``."""
     r = keys.root(rig) if rig is not None else f"{keys.PREFIX}/*"
@@ -293,11 +319,18 @@ def access_control(roles: Mapping[str, Mapping[str, Any] | str], rig: str | None
         rules += role_r
         subjects.append({"id": f"{role}s", "cert_common_names": by_role[role]})
         policies.append({"id": f"{role}s", "rules": [x["id"] for x in role_r], "subjects": [f"{role}s"]})
-    for name in by_role.get("operator", []):  # each holds tokens under its own name only
-        rid = f"operator-token:{name}"
-        rules.append(_rule(rid, "ingress", ("liveliness_token",), [token_key_expr(name, rig)]))
-        subjects.append({"id": f"operator:{name}", "cert_common_names": [name]})
-        policies.append({"id": rid, "rules": [rid], "subjects": [f"operator:{name}"]})
+    for role in ("operator", "viewer"):  # each sends requests (and holds tokens) under its own name only
+        for name in by_role.get(role, []):
+            own = command_key_exprs(name, role, rig)
+            mine = [_rule(f"{role}-cmd:{name}", "ingress", ("query",), own),
+                    _rule(f"{role}-cmd-reply:{name}", "egress", ("reply",), own)]
+            if role == "operator":
+                mine.append(_rule(f"operator-token:{name}", "ingress", ("liveliness_token",),
+                                  [token_key_expr(name, rig)]))
+            rules += mine
+            subjects.append({"id": f"{role}:{name}", "cert_common_names": [name]})
+            policies.append({"id": f"{role}:{name}", "rules": [x["id"] for x in mine],
+                             "subjects": [f"{role}:{name}"]})
     for name in by_role.get("target", []):
         entry = roles[name]
         own = entry.get("rig", name) if isinstance(entry, Mapping) else name

@@ -6,15 +6,14 @@ before anything starts (a refusal is one line, exit 2, target/daemon.py) and ret
 from the directory's roles.toml for this rig), the ``security`` entry of the status map and the
 warning of an unsecured target reachable beyond this machine.
 
-Attribution (target/control_owner.py ``ControlOwner.identity``, ``verified`` when ``secured``):
-zenoh tells a queryable nothing of the querier, so the host names itself in the query's attachment
-(host/client.py). On a secured target the claim is kept only while an operator token of that
-identity is present (the access control lets only that certificate declare one,
-protocol/security.py ``token_key_expr``); otherwise the command counts as nobody's. ``verified``
-therefore means "a token of that name is present", not "sent by that certificate": an operator
-certificate could name another operator whose token is present. Only other certificates with the
-operator role can do that; a viewer's queries are denied. Unsecured, the claim is recorded as
-given, ``verified`` false.
+Attribution (target/comms.py ``Verbs._identity``, ``verified`` when ``secured``): zenoh tells a
+queryable nothing of the querier and its access control sees keys, not attachments, so a secured
+host sends each request on ``hsa/<rig>/cmd/<verb>/<its certificate's name>`` (host/client.py) and
+the access control lets only that certificate query that key (protocol/security.py
+``command_key_exprs``). A secured target therefore takes the name in the key as the sender
+(``verified``: sent by that certificate); a commanding verb on a key without a name is refused, an
+attachment naming someone else refuses a commanding verb and is ignored otherwise. Unsecured, the
+name in the key or else the attachment is recorded as given, ``verified`` false.
 """
 
 from __future__ import annotations

@@ -82,9 +82,10 @@ class Verbs:
     without full gains). ``emit``: callable ``(kind, text, **extra)`` that publishes an event.
     ``control``: the operator sessions present and who holds control (target/control_owner.py, which
     alone decides whether an operator is present for arm, jog and start; default: one that needs no
-    operator session, for a bench without a daemon); each request's identity comes from its query
-    attachment (:meth:`handle`),
-    kept on a secured link only when a token of that identity backs it (``control.verified``).
+    operator session, for a bench without a daemon); each request's identity comes from its key,
+    ``cmd/<verb>/<identity>``, which on a secured link only that certificate may query
+    (``control.verified``), else unsecured from its query attachment (:meth:`handle`,
+    :meth:`_identity`).
     ``security``: the status map's ``security`` entry (target/access.py). :attr:`identity`: who
     sent the request being handled in this thread.
     """
@@ -118,21 +119,22 @@ class Verbs:
 
     # --- entry point ---------------------------------------------------------------------------
 
-    def handle(self, verb: str, payload: Buffer | None,
-               attachment: Buffer | None = None) -> tuple[bool, bytes]:
+    def handle(self, verb: str, payload: Buffer | None, attachment: Buffer | None = None,
+               named: str | None = None) -> tuple[bool, bytes]:
         """``payload`` and ``attachment`` are bytes or zenoh's ``ZBytes``: a ``ZBytes`` is copied
         only once its length is within the limit (copying 16 MB holds the GIL for about 10 ms, which
-        an ``estop`` on another worker would wait behind). ``attachment``: the identity the request
-        states (target/control_owner.py claim_of); the commanding verbs are checked against who
-        holds control before anything is applied. The ``command`` event names the identity and
-        whether a certificate backs it (``verified``)."""
-        identity = "?"
+        an ``estop`` on another worker would wait behind). ``named``: the identity in the request's
+        key (``cmd/<verb>/<identity>``, protocol/keys.py command_of), ``attachment`` the one it
+        states there (target/control_owner.py claim_of); :meth:`_identity` says which counts. The
+        commanding verbs are checked against who holds control before anything is applied. The
+        ``command`` event names the identity and whether a certificate backs it (``verified``)."""
+        identity = named if named and self.control.verified else "?"  # the ACL vouches for it
         try:
             if payload is not None and len(payload) > MAX_PAYLOAD:
                 raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
                                                  f"{MAX_PAYLOAD} bytes")
             args = parse_request(verb, _bytes(payload))
-            identity = self._identity(verb, attachment, bool(args))
+            identity = self._identity(verb, attachment, bool(args), named)
             self._caller.identity = identity
             # control, and for arm, jog and start an operator present: decided by ControlOwner alone
             acquired, previous = self.control.authorize(verb, identity, has_args=bool(args))
@@ -174,16 +176,32 @@ class Verbs:
         self._caller.identity = None
         return ok, encode(msg)
 
-    def _identity(self, verb: str, attachment: bytes | None, has_args: bool) -> str:
-        """The request's identity. A malformed claim refuses a commanding verb (``bad_value``); for
-        status, config and estop it is ignored (an estop is never refused for its attachment)."""
+    def _identity(self, verb: str, attachment: bytes | None, has_args: bool, named: str | None) -> str:
+        """The request's identity. Secured (``control.verified``): the name in its key (``named``),
+        which the access control lets only that certificate query (protocol/security.py
+        command_key_exprs); a commanding verb whose key names nobody is refused (``bad_value``), any
+        other counts as :data:`UNNAMED`. Unsecured: the key's name, else the attachment's (an
+        unverified claim either way). A commanding verb is refused (``bad_value``) for a malformed
+        attachment or one that names another identity than its key; for status, config and estop
+        the attachment is ignored then (an estop is never refused for its attachment or key form)."""
+        commanding = is_guarded(verb, has_args) or verb == "take_over"
         try:
             claim = claim_of(attachment)
         except ProtocolError:
-            if is_guarded(verb, has_args) or verb == "take_over":
+            if commanding:
                 raise
             claim = None
-        return self.control.identity(claim)
+        if named is not None and claim is not None and claim != named:
+            if commanding:
+                raise ProtocolError("bad_value", f"{verb}: the attachment names {claim!r} but the key "
+                                                 f"names {named!r}: one request has one identity")
+            claim = None
+        if self.control.verified:
+            if named is None and commanding:
+                raise ProtocolError("bad_value", f"{verb}: a secured rig takes commands only on a key "
+                                                 f"that names the sender (hsa/<rig>/cmd/{verb}/<identity>)")
+            return named or UNNAMED
+        return self.control.identity(named or claim)
 
     def _apply(self, cmd: Command) -> dict:
         res: Result = self.link.call(cmd)

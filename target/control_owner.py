@@ -8,10 +8,11 @@ Inputs are plain strings, so the unsecured and the secured link share this modul
   On a secured link the ACL lets a certificate declare only tokens with its own name in front; on an
   unsecured one the name is what the host says (``--operator``, default ``user-at-host``).
   A token without a name in front (an older host, a raw zenoh tool) belongs to :data:`UNNAMED`;
-- a **request** names its identity in the zenoh query attachment (UTF-8 bytes of the name, as
-  protocol/security.py :func:`~hsa_rig.protocol.security.attribute_command` reads it); a request
-  without one is :data:`UNNAMED`'s. With ``verified`` (a secured link) a claim no present token of
-  that identity backs counts as :data:`UNNAMED` (attribute_command).
+- a **request** names its identity in its key, ``cmd/<verb>/<identity>`` (on a secured link the
+  only way: the access control lets only that certificate query it), or unsecured in the zenoh
+  query attachment (UTF-8 bytes of the name); a request without one is :data:`UNNAMED`'s
+  (target/comms.py ``Verbs._identity`` decides). :meth:`ControlOwner.identity` with ``verified``
+  keeps a claim only while a token of it is present (attribute_command).
 
 Rules (all under one lock, so a token event and a request never interleave inside a decision):
 

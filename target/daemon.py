@@ -166,8 +166,8 @@ class Daemon:
         if opts.cpu is not None and opts.cpu < 0:
             self.cpu = None
         self.stop_event = threading.Event()
-        # secured: a request's claimed identity counts only if a token of that identity backs it (only
-        # its certificate may declare one: protocol/security.py token_key_expr)
+        # secured: a request's identity is the name in its key, cmd/<verb>/<identity>, which only that
+        # certificate may query (protocol/security.py command_key_exprs; target/comms.py _identity)
         self.control = ControlOwner(require_session=not opts.no_operator_check, verified=self.access.secured,
                                     rig=opts.rig)
         self.urgent: queue.SimpleQueue = queue.SimpleQueue()
@@ -232,7 +232,7 @@ class Daemon:
             except queue.Empty:
                 continue
             try:
-                verb = keys.verb_of(rig_id, str(query.key_expr))
+                verb, named = keys.command_of(rig_id, str(query.key_expr)) or (None, None)
                 if verb is None or verb not in VERBS:
                     ok, payload = (
                         False,
@@ -241,7 +241,7 @@ class Daemon:
                     )
                 else:
                     # ZBytes as they are: handle copies them only within its size limits
-                    ok, payload = self.verbs.handle(verb, query.payload, query.attachment)
+                    ok, payload = self.verbs.handle(verb, query.payload, query.attachment, named)
                 if ok:
                     query.reply(query.key_expr, payload)
                 else:

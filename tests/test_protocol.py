@@ -8,7 +8,7 @@ import math
 import msgpack
 import pytest
 from hsa_rig import protocol as P
-from hsa_rig.protocol import keys
+from hsa_rig.protocol import keys, security
 from hsa_rig.protocol.errors import ERROR_CODES, ProtocolError
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -29,7 +29,8 @@ def pk(obj) -> bytes:
 
 def test_keys():
     assert keys.cmd("rig1", "gains") == "hsa/rig1/cmd/gains"
-    assert keys.cmd_all("rig1") == "hsa/rig1/cmd/*"
+    assert keys.cmd("rig1", "gains", "alice") == "hsa/rig1/cmd/gains/alice"
+    assert keys.cmd_all("rig1") == "hsa/rig1/cmd/**"
     assert keys.telemetry("r") == "hsa/r/telemetry"
     assert keys.status("r") == "hsa/r/status"
     assert keys.events("r") == "hsa/r/events"
@@ -38,11 +39,31 @@ def test_keys():
     assert keys.operator_all("r") == "hsa/r/operator/**"
     assert keys.verb_of("r", "hsa/r/cmd/arm") == "arm"
     assert keys.verb_of("r", "hsa/other/cmd/arm") is None
-    assert keys.verb_of("r", "hsa/r/cmd/a/b") is None
+    assert keys.verb_of("r", "hsa/r/cmd/a/b") == "a"
+    assert keys.verb_of("r", "hsa/r/cmd/a/b/c") is None
     assert keys.operator_id("r", "hsa/r/operator/h1") == "h1"
     for bad in ("", "a/b", "a*", "$x", "x?", "..", "a" * 65, "a b"):
         with pytest.raises(ValueError):
             keys.cmd(bad, "arm")
+
+
+def test_command_keys_name_their_sender():
+    """``cmd/<verb>/<identity>`` (a secured host's form) and ``cmd/<verb>`` parse to (verb, identity);
+    an identity is a certificate name (protocol/security.py check_name), nothing else."""
+    assert keys.command_of("r", "hsa/r/cmd/arm") == ("arm", None)
+    assert keys.command_of("r", "hsa/r/cmd/arm/alice") == ("arm", "alice")
+    assert keys.command_of("r", keys.cmd("r", "gains", "a.b-9")) == ("gains", "a.b-9")
+    for key in ("hsa/other/cmd/arm/alice", "hsa/r/cmd/arm/alice/x", "hsa/r/cmd", "hsa/r/cmd/",
+                "hsa/r/cmd/arm/*", "hsa/r/cmd/arm/**", "hsa/r/cmd/*/alice", "hsa/r/cmd/arm/al$*",
+                "hsa/r/cmd/arm/al_ice", "hsa/r/cmd/arm/-alice", "hsa/r/cmd/arm/a..b", "hsa/r/cmd/arm/",
+                "hsa/r/cmd/arm/" + "a" * 65, "hsa/r/status", "hsa/r/cmd/../alice"):
+        assert keys.command_of("r", key) is None, key
+    for bad in ("al_ice", "a*", "", "-a", "a-", "a..b", "a/b", "a" * 65, "a b"):
+        with pytest.raises(ValueError, match="identity"):
+            keys.cmd("r", "arm", bad)
+    for good in ("alice", "a", "user-at-host", "a.b", "9" * 64):
+        assert keys.check_identity(good) == good
+        assert security.check_name(good) == good  # the same rule as a certificate name
 
 
 # --- codec ---------------------------------------------------------------------------------------

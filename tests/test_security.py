@@ -1,6 +1,6 @@
 """Secured lab network: the PKI (host/pki.py) and zenoh's mutual TLS + access control built by
 protocol/security.py, with real zenoh sessions on 127.0.0.1 (no daemon: a peer stands in for the
-target with a queryable on ``hsa/rig1/cmd/*``, a telemetry publisher and the alive token).
+target with a queryable on ``hsa/rig1/cmd/**``, a telemetry publisher and the alive token).
 
 Never skipped: a security property that is not checked does not hold. A denied query gets no reply
 at all, so "denied" is asserted as no reply within 1 s beside a positive control in the same run.
@@ -21,7 +21,7 @@ from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from hsa_rig.host import pki
 from hsa_rig.host.cli import main as host_main
-from hsa_rig.protocol import security
+from hsa_rig.protocol import keys, security
 
 RIG = "rig1"
 DENIED_WAIT = 1.0  # s: a denied query or sample never comes; a granted one comes within ms
@@ -112,6 +112,37 @@ def test_acl_is_default_deny_and_names_every_identity(lab: Path) -> None:
     assert all(set(p["rules"]) <= ids for p in acl["policies"])
     viewer_queries = {k for r in acl["rules"] if r["id"] == "viewer-cmd" for k in r["key_exprs"]}
     assert viewer_queries == {"hsa/rig1/cmd/status", "hsa/rig1/cmd/config"}
+    by_id = {r["id"]: r for r in acl["rules"]}
+    policy_of = {p["id"]: p for p in acl["policies"]}
+    subject_of = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    # the shared operator rules name no verb beyond the unnamed reads and estop: no cmd/* any more
+    assert by_id["operator-cmd"]["key_exprs"] == [f"hsa/{RIG}/cmd/{v}" for v in ("status", "config", "estop")]
+    assert by_id["operator-cmd-reply"]["key_exprs"] == by_id["operator-cmd"]["key_exprs"]
+    for name, role, own in (("alice", "operator", [f"hsa/{RIG}/cmd/*/alice"]),
+                            ("mallory", "operator", [f"hsa/{RIG}/cmd/*/mallory"]),
+                            ("vic", "viewer", [f"hsa/{RIG}/cmd/status/vic", f"hsa/{RIG}/cmd/config/vic"])):
+        q, rep = by_id[f"{role}-cmd:{name}"], by_id[f"{role}-cmd-reply:{name}"]
+        assert (q["flows"], q["messages"], q["key_exprs"]) == (["ingress"], ["query"], own)
+        assert (rep["flows"], rep["messages"], rep["key_exprs"]) == (["egress"], ["reply"], own)
+        pol = policy_of[f"{role}:{name}"]
+        assert subject_of[pol["subjects"][0]] == [name] and f"{role}-cmd:{name}" in pol["rules"]
+    assert f"hsa/{RIG}/operator/alice_$*" in by_id["operator-token:alice"]["key_exprs"]
+    assert "operator-token:vic" not in by_id  # a viewer holds no token
+    # no rule lets a host query (or get replies on) every verb or every name
+    for r in acl["rules"]:
+        if r["id"].startswith(("operator", "viewer")) and {"query", "reply"} & set(r["messages"]):
+            assert not any(k.endswith(("/cmd/*", "/cmd/**")) or k.startswith(f"hsa/{RIG}/cmd/*/*")
+                           for k in r["key_exprs"]), r
+    assert by_id["target-serve:rig1"]["key_exprs"] == [f"hsa/{RIG}/cmd/**"]
+    assert by_id["target-commands:rig1"]["key_exprs"] == [f"hsa/{RIG}/cmd/**"]
+    assert by_id["operator-cmd-routes"]["key_exprs"] == [f"hsa/{RIG}/cmd/**"]
+    every = {r["id"]: r for r in security.access_control(security.load_roles(lab), None)["rules"]}
+    assert every["operator-cmd:alice"]["key_exprs"] == ["hsa/*/cmd/*/alice"]  # a router: every rig
+    assert security.command_key_exprs("vic", "viewer", "r2") == ["hsa/r2/cmd/status/vic",
+                                                                 "hsa/r2/cmd/config/vic"]
+    for bad in (("al ice", "operator"), ("a*", "operator"), ("al_ice", "viewer"), ("alice", "target")):
+        with pytest.raises(security.SecurityError):
+            security.command_key_exprs(*bad, RIG)
     with pytest.raises(security.SecurityError, match="role 'admin'"):
         security.access_control({"x": "admin"}, RIG)
 
@@ -177,14 +208,16 @@ class FakeTarget:
         self.verbs: list[str] = []
         self.claims: list[str | None] = []
         self.operators: set[str] = set()
-        self._q = self.session.declare_queryable(f"hsa/{RIG}/cmd/*", self._on_query)
+        self.named: list[str | None] = []  # the identity in each query's key
+        self._q = self.session.declare_queryable(keys.cmd_all(RIG), self._on_query)
         self.pub = self.session.declare_publisher(f"hsa/{RIG}/telemetry")
         self._token = self.session.liveliness().declare_token(f"hsa/{RIG}/alive")
         self._ops = self.session.liveliness().declare_subscriber(f"hsa/{RIG}/operator/**", self._on_op)
 
     def _on_query(self, q: zenoh.Query) -> None:
-        verb = str(q.key_expr).rsplit("/", 1)[1]
+        verb, named = keys.command_of(RIG, str(q.key_expr)) or (str(q.key_expr), None)
         self.verbs.append(verb)
+        self.named.append(named)
         self.claims.append(q.attachment.to_bytes().decode() if q.attachment is not None else None)
         q.reply(q.key_expr, f"ok {verb}".encode())
 
@@ -215,8 +248,11 @@ def _open_linked(conf: zenoh.Config, within: float = 3.0, to: str = "peer") -> z
     return s
 
 
-def _ask(s: zenoh.Session, verb: str) -> list[bytes]:
-    return [r.ok.payload.to_bytes() for r in s.get(f"hsa/{RIG}/cmd/{verb}", timeout=DENIED_WAIT) if r.ok]
+def _ask(s: zenoh.Session, verb: str, name: str | None = None) -> list[bytes]:
+    """The replies to ``cmd/<verb>`` (``name``: ``cmd/<verb>/<name>``, a key chunk as given, even
+    a wildcard)."""
+    key = f"hsa/{RIG}/cmd/{verb}" + (f"/{name}" if name else "")
+    return [r.ok.payload.to_bytes() for r in s.get(key, timeout=DENIED_WAIT) if r.ok]
 
 
 def _telemetry(s: zenoh.Session, target: FakeTarget) -> list[bytes]:
@@ -235,8 +271,18 @@ def _telemetry(s: zenoh.Session, target: FakeTarget) -> list[bytes]:
 def test_operator_is_answered_and_holds_a_token(lab: Path, target: FakeTarget) -> None:
     s = _open_linked(_secured(lab, "alice", connect=target.endpoint))
     try:
-        assert _ask(s, "arm") == [b"ok arm"]
-        assert _ask(s, "status") == [b"ok status"]
+        n = len(target.verbs)
+        assert _ask(s, "arm", "alice") == [b"ok arm"]  # a commanding verb under its own name only
+        assert _ask(s, "status", "alice") == [b"ok status"]
+        assert _ask(s, "status") == [b"ok status"] and _ask(s, "config") == [b"ok config"]
+        assert _ask(s, "estop") == [b"ok estop"]  # an estop needs no name
+        assert list(zip(target.verbs[n:], target.named[n:], strict=True)) == [
+            ("arm", "alice"), ("status", "alice"), ("status", None), ("config", None), ("estop", None)]
+        # another's name, no name, or a wildcard for the name (it includes others'): denied
+        for verb, name in (("arm", None), ("gains", None), ("arm", "vic"), ("gains", "mallory"),
+                           ("arm", "*"), ("arm", "al$*"), ("**", None)):
+            assert _ask(s, verb, name) == [], (verb, name)
+        assert len(target.verbs) == n + 5  # the target never saw them
         assert _telemetry(s, target) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
         mine = f"hsa/{RIG}/operator/{security.operator_host_id('alice', 'pc-1-ab')}"
         tok = s.liveliness().declare_token(mine)
@@ -250,7 +296,8 @@ def test_operator_is_answered_and_holds_a_token(lab: Path, target: FakeTarget) -
         assert target.operators == {mine}
         assert security.token_identity(mine.rsplit("/", 1)[1]) == "alice"
         ops = [k.rsplit("/", 1)[1] for k in target.operators]
-        assert [r.ok for r in s.get(f"hsa/{RIG}/cmd/start", attachment=b"alice", timeout=DENIED_WAIT)]
+        start = keys.cmd(RIG, "start", "alice")
+        assert [r.ok for r in s.get(start, attachment=b"alice", timeout=DENIED_WAIT)]
         assert security.attribute_command(target.claims[-1], ops) == "alice"
         assert security.attribute_command("bob", ops) is None  # a claim no token of bob backs
         forged.undeclare()
@@ -268,12 +315,16 @@ def test_viewer_watches_but_cannot_arm(lab: Path, target: FakeTarget) -> None:
     try:
         assert _ask(s, "status") == [b"ok status"]
         assert _ask(s, "config") == [b"ok config"]
+        assert _ask(s, "status", "vic") == [b"ok status"] and _ask(s, "config", "vic") == [b"ok config"]
+        assert target.named[-2:] == ["vic", "vic"]
         assert _telemetry(s, target) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
         n = len(target.verbs)
         t0 = time.monotonic()
-        for verb in ("arm", "start", "gains", "estop"):
-            assert _ask(s, verb) == [], verb
-        assert time.monotonic() - t0 < 4 * DENIED_WAIT + 1.0  # no hang: each within its timeout
+        asks = [("arm", None), ("start", None), ("gains", None), ("estop", None), ("arm", "vic"),
+                ("gains", "vic"), ("estop", "vic"), ("status", "alice")]
+        for verb, name in asks:
+            assert _ask(s, verb, name) == [], (verb, name)
+        assert time.monotonic() - t0 < len(asks) * DENIED_WAIT + 1.0  # no hang: each within its timeout
         assert target.verbs[n:] == []  # the target never saw them
         # kept in a name: a dropped token object is undeclared at once
         tok = s.liveliness().declare_token(f"hsa/{RIG}/operator/{security.operator_host_id('vic', 'pc-2')}")
@@ -287,7 +338,7 @@ def test_viewer_watches_but_cannot_arm(lab: Path, target: FakeTarget) -> None:
 def test_our_ca_but_no_role_gets_nothing(lab: Path, target: FakeTarget) -> None:
     s = _open_linked(_secured(lab, "mallory", connect=target.endpoint))  # TLS accepts it: same CA
     try:
-        assert _ask(s, "status") == [] and _ask(s, "arm") == []
+        assert _ask(s, "status") == [] and _ask(s, "arm") == [] and _ask(s, "arm", "mallory") == []
         assert _telemetry(s, target) == []
     finally:
         s.close()
@@ -336,7 +387,7 @@ def test_server_name_is_checked_and_localhost_works(lab: Path) -> None:
     t = FakeTarget(lab, host="localhost")
     try:
         s = _open_linked(_secured(lab, "alice", connect=t.endpoint))
-        assert _ask(s, "arm") == [b"ok arm"]
+        assert _ask(s, "arm", "alice") == [b"ok arm"]
         s.close()
     finally:
         t.close()
@@ -364,9 +415,11 @@ def test_through_a_router_the_roles_hold(lab: Path) -> None:
         time.sleep(0.3)  # the target's declarations reach the router
         alice = _open_linked(_secured(lab, "alice", connect=ep, mode="client"), to="router")
         vic = _open_linked(_secured(lab, "vic", connect=ep, mode="client"), to="router")
-        assert _ask(alice, "arm") == [b"ok arm"]
-        assert _ask(vic, "status") == [b"ok status"]
-        assert _ask(vic, "arm") == [] and t.verbs == ["arm", "status"]
+        assert _ask(alice, "arm", "alice") == [b"ok arm"]
+        assert _ask(vic, "status", "vic") == [b"ok status"]
+        assert _ask(vic, "arm", "vic") == [] and _ask(alice, "arm") == []
+        assert _ask(alice, "gains", "vic") == []
+        assert list(zip(t.verbs, t.named, strict=True)) == [("arm", "alice"), ("status", "vic")]
         assert _telemetry(vic, t) == [b"t0", b"t1", b"t2", b"t3", b"t4"]
         mine = f"hsa/{RIG}/operator/{security.operator_host_id('alice', 'pc-9')}"
         theirs = f"hsa/{RIG}/operator/{security.operator_host_id('vic', 'pc-9')}"

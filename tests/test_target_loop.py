@@ -155,6 +155,37 @@ def test_operator_gone_while_arm_is_on_its_way_still_trips(h):
     assert h.cycle.fault == "operator_lost" and "while arm" in h.cycle.fault_detail
 
 
+def test_a_secured_target_takes_the_identity_from_the_key(h):
+    """``control.verified`` (a secured target): the name in the request's key is the sender
+    (target/comms.py Verbs._identity); a commanding verb whose key names nobody, or whose attachment
+    names another, is refused ``bad_value`` and changes nothing; status and estop are answered
+    whatever their key form and attachment."""
+    h.control.verified = True
+    h.control.joined("alice_pc-1")
+    events: list[dict] = []
+    h.verbs.emit = lambda kind, text, **kw: events.append({"kind": kind, **kw})
+    gains = P.encode({"v": 1, "gains": dict(h.cycle.controller.gains)})
+    version = h.cycle.gains_version
+
+    def ask(verb: str, payload: bytes, attachment: bytes | None, named: str | None) -> tuple[bool, dict]:
+        ok, raw = h.verbs.handle(verb, payload, attachment, named)
+        return ok, P.decode(raw)
+
+    ok, r = ask("gains", gains, b"alice", None)
+    assert not ok and r["error"] == "bad_value" and "names the sender" in r["message"], r
+    ok, r = ask("gains", gains, b"alice", "mallory")
+    assert not ok and r["error"] == "bad_value" and "'alice'" in r["message"], r
+    assert h.cycle.gains_version == version
+    assert [(e["verb"], e["identity"], e["verified"]) for e in events] == [
+        ("gains", None, False), ("gains", "mallory", True)]
+    assert ask("status", P.encode({"v": 1}), b"al_ice", None)[0]  # a bad attachment is ignored
+    assert ask("status", P.encode({"v": 1}), b"bob", "alice")[0]  # so is another's
+    ok, r = ask("gains", gains, b"alice", "alice")
+    assert ok and r["gains_version"] == version + 1 and events[-1]["identity"] == "alice"
+    ok, r = ask("estop", P.encode({"v": 1}), b"al_ice", None)
+    assert ok and r["state"] == "FAULT" and (events[-1]["verb"], events[-1]["identity"]) == ("estop", None)
+
+
 def test_refusals_change_nothing(h):
     c = h.cycle
     before = (c.mode, dict(c.controller.gains), c.gains_version, c.loaded)

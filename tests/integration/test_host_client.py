@@ -216,6 +216,16 @@ def test_every_malformed_command_is_answered_and_changes_nothing(target, rig):
             # a well-formed stop that names no identity: not the holder's, refused naming it
             ok, msg = _raw(s, keys.cmd(target.rig, "stop"), P({"v": 1}))
             assert not ok and msg["error"] == "not_in_control" and rig.identity in msg["message"], msg
+            # the key form, cmd/<verb>/<identity>, unsecured: the key's name counts (an unverified
+            # claim, as the attachment's); an attachment naming another refuses a commanding verb
+            ok, msg = _raw(s, keys.cmd(target.rig, "stop", "intruder"), P({"v": 1}))
+            assert not ok and msg["error"] == "not_in_control" and "(you are intruder)" in msg["message"], msg
+            ok, msg = _raw(s, keys.cmd(target.rig, "stop", "intruder"), P({"v": 1}), identity=rig.identity)
+            assert not ok and msg["error"] == "bad_value" and "attachment" in msg["message"], msg
+            ok, msg = _raw(s, keys.cmd(target.rig, "status", "intruder"), P({"v": 1}), identity=rig.identity)
+            assert ok and msg["state"] == "RUNNING", msg  # status: the attachment is ignored
+            ok, msg = _raw(s, f"{keys.cmd(target.rig, 'status')}/not_a_name", P({"v": 1}))
+            assert not ok and msg["error"] == "unknown_verb", msg
         time.sleep(0.3)  # the loop keeps running after the refusals
         g1 = rig.gains()
         st1 = rig.status()

@@ -2,7 +2,8 @@
 with ``--security`` listening on ``tls/127.0.0.1``, hosts as separate processes. The operator runs
 an experiment (its recording and every command event name it); the viewer gets status and telemetry
 and its ``arm`` gets the no-reply line and exit 3 within its timeout; a plain host gets no link;
-a claim no token backs is not recorded as that identity. Refusals at start: an unsecured target
+an operator cannot command in another operator's name (the identity is the request key's, which
+only its certificate may query). Refusals at start: an unsecured target
 reachable beyond this machine exits 2 in one line, unless ``--insecure`` (then a warning at start
 and in status); those run in a private network namespace (``unshare -n``), whose only interface is
 its own loopback, so nothing listens on this machine's network.
@@ -21,10 +22,11 @@ from pathlib import Path
 
 import pytest
 from hsa_rig.host import pki
-from hsa_rig.host.client import RigClient
+from hsa_rig.host.client import CommandRefused, RigClient
 from hsa_rig.host.launch import TargetProcess, free_port
 from hsa_rig.host.record import read_recording
 from hsa_rig.protocol import keys, security
+from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.messages import make_request
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 
@@ -43,7 +45,7 @@ def sec(tmp_path_factory) -> Path:
     pki.init_ca(d)
     pki.issue(d, RIG, "target")
     pki.issue(d, "alice", "operator")
-    pki.issue(d, "bob", "operator")
+    pki.issue(d, "mallory", "operator")
     pki.issue(d, "vic", "viewer")
     return d
 
@@ -115,21 +117,59 @@ def test_operator_runs_and_is_named(target, sec, tmp_path) -> None:
     assert rec.lost == 0 and (seq[1:] - seq[:-1] == 1).all()
 
 
-def test_a_claim_no_token_backs_is_not_kept(target, sec) -> None:
-    """bob (an operator) names alice in his query's attachment while alice holds no token: the
-    target records the command with no identity; bob's own claim is kept."""
-    with RigClient(target.endpoint, rig=RIG, security=sec, identity="bob", timeout=TIMEOUT) as c:
-        assert c.identity == "bob" and c.role == "operator" and c.host_id.startswith("bob_")
-        got: queue.Queue = queue.Queue()
-        with c.subscribe_events(lambda e: got.put(e) if e["kind"] == "command" else None):
+def _command_events(c: RigClient) -> tuple[queue.Queue, object]:
+    got: queue.Queue = queue.Queue()
+    return got, c.subscribe_events(lambda e: got.put(e) if e["kind"] == "command" else None)
+
+
+def test_an_operator_cannot_command_in_anothers_name(target, sec) -> None:
+    """mallory (a second operator certificate) names alice while alice holds control: in the
+    attachment her command is refused (``bad_value``: the key names mallory) and the event names
+    mallory; sent as herself it is ``not_in_control``; on alice's key (``cmd/gains/alice``) or on a
+    key that names nobody the access control drops it unseen (zenoh ends the query with no reply);
+    an estop on a key that names nobody is taken, attributed to nobody."""
+    gains = make_request("gains", gains={"kp": 1.0})
+    with RigClient(target.endpoint, rig=RIG, security=sec, identity="alice", timeout=TIMEOUT) as alice, \
+            RigClient(target.endpoint, rig=RIG, security=sec, identity="mallory", timeout=TIMEOUT) as mallory:
+        assert mallory.identity == "mallory" and mallory.role == "operator"
+        got, sub = _command_events(mallory)
+        with sub:
             time.sleep(0.3)  # the subscription reaches the target
-            for claim in (b"alice", b"bob"):
-                replies = c.session.get(keys.cmd(RIG, "reset"), payload=make_request("reset"),
-                                        attachment=claim, timeout=TIMEOUT)
-                assert [r for r in replies if r.ok is not None]  # IDLE: reset a no-op, answered
+            assert alice.take_over()["control"] == "alice"
+            e = got.get(timeout=TIMEOUT)
+            assert (e["verb"], e["ok"], e["identity"], e["verified"]) == ("take_over", True, "alice", True)
+            version = alice.status()["gains_version"]
+            replies = list(mallory.session.get(keys.cmd(RIG, "gains", "mallory"), payload=gains,
+                                               attachment=b"alice", timeout=TIMEOUT))
+            assert [r.ok for r in replies] == [None], replies
+            err = decode(replies[0].err.payload.to_bytes())
+            assert err["error"] == "bad_value"
+            assert "'alice'" in err["message"] and "'mallory'" in err["message"]
+            with pytest.raises(CommandRefused) as refused:
+                mallory.set_gains({"kp": 1.0})
+            assert refused.value.code == "not_in_control" and "alice holds control" in str(refused.value)
             events = [got.get(timeout=TIMEOUT), got.get(timeout=TIMEOUT)]
-    assert [(e["verb"], e["identity"], e["verified"]) for e in events] == \
-        [("reset", None, False), ("reset", "bob", True)]
+            assert [(e["verb"], e["ok"], e.get("error"), e["identity"], e["verified"]) for e in events] == [
+                ("gains", False, "bad_value", "mallory", True),
+                ("gains", False, "not_in_control", "mallory", True)]
+            for key in (keys.cmd(RIG, "gains", "alice"), keys.cmd(RIG, "gains"), keys.cmd(RIG, "take_over")):
+                t0 = time.monotonic()
+                replies = list(mallory.session.get(key, payload=gains, attachment=b"alice", timeout=1.0))
+                # denied at the target's access control: the query never reaches the queryable and
+                # zenoh ends it with no reply at all, at once (measured: < 2 ms), not at its timeout
+                assert replies == [], key
+                assert time.monotonic() - t0 < 0.9, key
+            raw = list(mallory.session.get(keys.cmd(RIG, "estop"), payload=make_request("estop"),
+                                           attachment=b"alice", timeout=TIMEOUT))
+            assert [r.ok is not None for r in raw] == [True]  # an estop: never refused for its key form
+            e = got.get(timeout=TIMEOUT)
+            assert (e["verb"], e["ok"], e["identity"], e["verified"]) == ("estop", True, None, False)
+            assert got.empty()  # the denied ones never reached the target
+        st = alice.status()
+        assert st["control"] == "alice" and st["gains_version"] == version and st["state"] == "FAULT"
+        assert alice.request("reset")["state"] == "IDLE"
+        name, value = next(iter(st["gains"].items()))
+        assert alice.set_gains({name: value})["gains_version"] == version + 1  # alice's own: taken
 
 
 # --- refusals at start ---------------------------------------------------------------------------
