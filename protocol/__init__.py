@@ -13,7 +13,7 @@ Keys (``<rig>`` is the rig id, default ``rig1``; 1-64 of ``[A-Za-z0-9_.-]``)
 =============================  ===========================  =========================================
 key                            kind                         payload
 =============================  ===========================  =========================================
-``hsa/<rig>/cmd/<verb>``       queryable (target)           request map -> one reply (below)
+``hsa/<rig>/cmd/<verb>[/<n>]`` queryable (target)           request map -> one reply (below)
 ``hsa/<rig>/telemetry``        publication (target, ~100/s) telemetry batch (below)
 ``hsa/<rig>/status``           publication (target, ~5 Hz)  status map (below)
 ``hsa/<rig>/events``           publication (target)         event map (below)
@@ -26,17 +26,26 @@ The target watches ``hsa/<rig>/operator/**``. ``<id>`` is ``IDENTITY_SESSION``: 
 digits, ``-``, ``.``) in front of ``_``. The identity that arms (or jogs) holds control while any of
 its sessions' tokens exists; if its last token disappears while the rig is ARMED or RUNNING the target
 trips fault ``operator_lost`` (valve to null), whatever other identities are present. A host that
-wants to keep the rig moving must hold a token for as long as it is connected. Every request names
-its identity in the query **attachment** (UTF-8 bytes of the name; none: ``(unnamed)``, as a token
-without ``IDENTITY_``). Another identity's commanding verbs (everything but ``status``, ``config``,
-``gains`` without arguments and ``estop``) are refused with ``not_in_control`` naming the holder;
-``take_over`` moves control explicitly (an ``info`` event names both). A target does not start when
-the ``alive`` token of its rig id exists already; a host that gets two answers for one rig refuses
-to command it.
+wants to keep the rig moving must hold a token for as long as it is connected. Every request names its
+identity: in its **key**, ``hsa/<rig>/cmd/<verb>/<identity>`` (``<n>`` above; a certificate name:
+letters, digits, ``-``, ``.``), and/or in the query **attachment** (UTF-8 bytes of the name); none:
+``(unnamed)``, as a token without ``IDENTITY_``. The target declares its queryable on
+``hsa/<rig>/cmd/**`` and answers both forms. Unsecured, the key's name counts, else the attachment's
+(what the host says). On a secured target (protocol/security.py) only the certificate ``<identity>``
+may query ``cmd/<verb>/<identity>``, so the key's name is who sent it; there a commanding verb on a
+key without a name is refused (``bad_value``); ``status``, ``config`` and ``estop`` without one count
+as ``(unnamed)``. Either way a commanding verb whose attachment names another identity than its key is
+refused (``bad_value``); for ``status``, ``config`` and ``estop`` the attachment is then ignored (an
+``estop`` is never refused for its attachment or key form). Another identity's commanding verbs
+(everything but ``status``, ``config``, ``gains`` without arguments and ``estop``) are refused with
+``not_in_control`` naming the holder; ``take_over`` moves control explicitly (an ``info`` event names
+both). A target does not start when the ``alive`` token of its rig id exists already; a host that gets
+two answers for one rig refuses to command it.
 
 Requests and replies
 --------------------
-Send a zenoh query (``get``) on ``hsa/<rig>/cmd/<verb>`` with a msgpack map payload
+Send a zenoh query (``get``) on ``hsa/<rig>/cmd/<verb>/<identity>`` (or ``hsa/<rig>/cmd/<verb>``,
+unsecured or for ``status``, ``config``, ``estop``) with a msgpack map payload
 ``{"v": 1, ...arguments}``. The target answers with exactly one reply:
 
 - success, a normal reply: ``{"v": 1, "ok": true, ...fields}``
@@ -44,10 +53,12 @@ Send a zenoh query (``get``) on ``hsa/<rig>/cmd/<verb>`` with a msgpack map payl
   "message": <text>}``. A refused command changes nothing.
 
 Error codes (:data:`protocol.errors.ERROR_CODES`): ``bad_payload`` (not msgpack, not a map, non-string
-keys, empty), ``bad_version`` (``v`` missing or not 1; the message names both versions), ``unknown_key``
-(names it), ``bad_value`` (wrong type, non-finite number, out of range; names the key), ``bad_state``
-(not allowed in this state), ``infeasible`` (trajectory exceeds the rig; numbers in the message),
-``unknown_verb``, ``internal``, ``not_in_control`` (another identity holds control; named).
+keys, empty), ``bad_version`` (``v`` missing or not 1; the message names both versions),
+``unknown_key`` (names it), ``bad_value`` (wrong type, non-finite number, out of range; names the key;
+also a commanding request that names no identity on a secured target, or whose attachment and key name
+two), ``bad_state`` (not allowed in this state), ``infeasible`` (trajectory exceeds the rig; numbers
+in the message), ``unknown_verb``, ``internal``, ``not_in_control`` (another identity holds control;
+named).
 
 Verbs (arguments -> reply fields besides ``v`` and ``ok``):
 
@@ -88,7 +99,8 @@ reset          (none)                                        ``state``; FAULT ->
 jog            ``target``: m; optional ``speed``: m/s (0:     ``state``, ``target``, ``speed``,
                the rig's limits.jog_speed), ``stay_armed``:   ``move_s``, ``then``; from IDLE (back to
                bool                                          IDLE at the end) or ARMED at rest
-take_over      (none; the identity is the attachment)        ``control`` (the requester), ``previous``
+take_over      (none; the identity is the key's or           ``control`` (the requester), ``previous``
+               attachment's)
                                                              (who held it, or null)
 =============  ============================================  =======================================
 
@@ -127,9 +139,10 @@ Event map (``hsa/<rig>/events``)
 --------------------------------
 ``{"v": 1, "t": target time s, "seq": event counter, "kind": "state"|"fault"|"command"|"info",
 "text": str, ...}``; ``fault`` events carry ``"fault": code``, ``command`` events ``"verb"`` and
-``"ok"`` (and ``"error"`` when refused), ``"identity"`` (who sent it: the name in the query's
-attachment, which a secured target keeps only when that identity's operator token backs it,
-target/access.py) and ``"verified"``.
+``"ok"`` (and ``"error"`` when refused), ``"identity"`` (who sent it: on a secured target the name
+in the request's key, unsecured the key's or else the attachment's; null: nobody named,
+target/access.py) and ``"verified"`` (true: a secured target, so the access control vouches for the
+name).
 
 Python API: :mod:`protocol.keys` (key builders), :mod:`protocol.messages` (validation, replies,
 telemetry), :mod:`protocol.codec` (msgpack), :mod:`protocol.errors` (codes).
