@@ -409,16 +409,6 @@ def insecure_warning(endpoints: list[str]) -> str | None:
     return f"INSECURE: {', '.join(wide)} accepts commands from anyone who reaches it (--insecure)"
 
 
-def attribute_command(claim: str | None, host_ids: list[str] | set[str]) -> str | None:
-    """The identity to record for a command on a secured link. Zenoh tells a queryable nothing of
-    the querier, so the host names itself (``attachment=identity.encode()``) and the claim is kept
-    only if that identity holds an operator token now, which the ACL lets only its own certificate
-    declare (:func:`token_key_expr`). None: no claim, or a claim no present token backs."""
-    if not claim:
-        return None
-    return claim if any(token_identity(h) == claim for h in host_ids) else None
-
-
 def is_loopback_endpoint(endpoint: str) -> bool:
     """True if a zenoh endpoint (``proto/host:port``, optional ``#...``/``?...``) only reaches this
     machine: ``127.0.0.0/8``, ``::1`` or ``localhost``. ``0.0.0.0`` and ``[::]`` are not."""

@@ -11,8 +11,7 @@ Inputs are plain strings, so the unsecured and the secured link share this modul
 - a **request** names its identity in its key, ``cmd/<verb>/<identity>`` (on a secured link the
   only way: the access control lets only that certificate query it), or unsecured in the zenoh
   query attachment (UTF-8 bytes of the name); a request without one is :data:`UNNAMED`'s
-  (target/comms.py ``Verbs._identity`` decides). :meth:`ControlOwner.identity` with ``verified``
-  keeps a claim only while a token of it is present (attribute_command).
+  (target/comms.py ``Verbs._identity`` decides).
 
 Rules (all under one lock, so a token event and a request never interleave inside a decision):
 
@@ -35,7 +34,7 @@ import threading
 from dataclasses import dataclass, field
 
 from hsa_rig.protocol.errors import ProtocolError
-from hsa_rig.protocol.security import SecurityError, attribute_command, check_name, token_identity
+from hsa_rig.protocol.security import SecurityError, check_name, token_identity
 
 UNNAMED = "(unnamed)"  # sessions and requests that state no identity; not a valid name, so never a claim
 ACQUIRE = frozenset({"arm", "jog"})  # give control to the sender when nobody holds it
@@ -83,7 +82,9 @@ class ControlOwner:
     """The operator sessions present and the identity holding control of one rig."""
 
     def __init__(self, require_session: bool = True, verified: bool = False, rig: str = "<rig>") -> None:
-        """``rig``: the rig id the refusals name in the token key (``hsa/<rig>/operator/...``)."""
+        """``rig``: the rig id the refusals name in the token key (``hsa/<rig>/operator/...``).
+        ``verified``: a secured target, whose access control vouches for the name in a request's key
+        (target/comms.py ``Verbs._identity`` reads it)."""
         self.require_session = require_session
         self.verified = verified
         self.rig = rig
@@ -138,15 +139,11 @@ class ControlOwner:
     # --- requests ---------------------------------------------------------------------------------
 
     def identity(self, claim: str | None) -> str:
-        """The identity a request counts as: its claim (:func:`claim_of`), or :data:`UNNAMED`; on a
-        verified link only a claim a present token of that identity backs."""
-        if claim is None:
-            return UNNAMED
-        if self.verified:
-            with self._lock:
-                hosts = list(self._sessions)
-            return attribute_command(claim, hosts) or UNNAMED
-        return claim
+        """The identity an unsecured request counts as: the name it states (its key's, else its
+        attachment's: :func:`claim_of`), or :data:`UNNAMED`. A ``verified`` (secured) target takes
+        only the name in the key, which the access control vouches for (target/comms.py
+        ``Verbs._identity``), and never asks this."""
+        return UNNAMED if claim is None else claim
 
     def authorize(self, verb: str, identity: str, has_args: bool = True) -> tuple[bool, str | None]:
         """Check one request before it is applied. Returns ``(acquired, previous)``: ``acquired`` is

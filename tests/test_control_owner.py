@@ -124,9 +124,7 @@ def test_claims():
         with pytest.raises(ProtocolError) as ei:
             claim_of(bad)
         assert ei.value.code == "bad_value" and "attachment" in ei.value.message
-    unsecured, secured = owner(A1), owner(A1, verified=True)
-    assert unsecured.identity("mallory") == "mallory"  # unsecured: what the host says
-    assert secured.identity("mallory") == UNNAMED and secured.identity("alice") == "alice"  # token-backed
+    assert owner(A1).identity("mallory") == "mallory"  # unsecured: what the host says
     assert is_guarded("arm") and not is_guarded("estop") and not is_guarded("gains", has_args=False)
 
 

@@ -147,7 +147,7 @@ def test_acl_is_default_deny_and_names_every_identity(lab: Path) -> None:
         security.access_control({"x": "admin"}, RIG)
 
 
-def test_listen_refusals_and_attribution() -> None:
+def test_listen_refusals_and_token_identities() -> None:
     assert security.listen_refusal(["tcp/127.0.0.1:7447"], secured=False) is None
     line = security.listen_refusal(["tcp/0.0.0.0:7447"], secured=False)
     assert line and "--security DIR" in line and "--insecure" in line and "\n" not in line
@@ -157,8 +157,7 @@ def test_listen_refusals_and_attribution() -> None:
     assert security.listen_refusal(["tls/0.0.0.0:7447"], secured=True) is None
     assert "tls/HOST:PORT" in security.listen_refusal(["tcp/127.0.0.1:7447"], secured=True)
     held = {security.operator_host_id("alice", "pc-1-ab"), "pc-2-cd"}
-    assert security.attribute_command("alice", held) == "alice"
-    assert security.attribute_command("bob", held) is None and security.attribute_command(None, held) is None
+    assert {security.token_identity(h) for h in held} == {"alice", None}
     with pytest.raises(ValueError):
         security.operator_host_id("al_ice", "x")
     long = security.operator_host_id("a" * 50, "1234-abcdef12-workstation")
@@ -295,11 +294,9 @@ def test_operator_is_answered_and_holds_a_token(lab: Path, target: FakeTarget) -
         time.sleep(0.2)
         assert target.operators == {mine}
         assert security.token_identity(mine.rsplit("/", 1)[1]) == "alice"
-        ops = [k.rsplit("/", 1)[1] for k in target.operators]
         start = keys.cmd(RIG, "start", "alice")
         assert [r.ok for r in s.get(start, attachment=b"alice", timeout=DENIED_WAIT)]
-        assert security.attribute_command(target.claims[-1], ops) == "alice"
-        assert security.attribute_command("bob", ops) is None  # a claim no token of bob backs
+        assert (target.named[-1], target.claims[-1]) == ("alice", "alice")
         forged.undeclare()
         bare.undeclare()
         replies = s.liveliness().get(f"hsa/{RIG}/alive", timeout=DENIED_WAIT)
