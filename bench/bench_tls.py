@@ -3,11 +3,12 @@
 TCP, over mutual TLS, and over mutual TLS with the access control a target applies, in one run.
 
 Each mode runs a "target" process (this script with ``--serve``) that listens on 127.0.0.1, answers
-``hsa/rig1/cmd/*`` with a 200-byte reply and, on ``cmd/pub``, publishes telemetry-sized samples
+``hsa/rig1/cmd/**`` with a 200-byte reply and, on ``cmd/pub``, publishes telemetry-sized samples
 (1200 bytes, express, congestion BLOCK, as target/daemon.py does) carrying their CLOCK_MONOTONIC
-send time; this process is the host (an operator identity). Latency of a sample = receive time -
-send time (same machine, same clock). Modes run in order tcp, tls, tls+acl, twice (ABCABC), so a
-slow stretch of the shared machine shows as a spread between the rounds rather than as a mode's cost.
+send time; this process is the host (operator identity ``alice``, which asks on ``cmd/<verb>/alice``
+as a secured host does: protocol/keys.py cmd). Latency of a sample = receive time - send time (same
+machine, same clock). Modes run in order tcp, tls, tls+acl, twice (ABCABC), so a slow stretch of the
+shared machine shows as a spread between the rounds rather than as a mode's cost.
 
     .venv/bin/python bench/bench_tls.py [--queries 3000] [--samples 2000] [--rate 500] [--json OUT]
 """
@@ -26,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 from hsa_rig.host import pki
-from hsa_rig.protocol import security
+from hsa_rig.protocol import keys, security
 
 RIG = "rig1"
+HOST = "alice"  # the host's operator identity (a certificate of the temporary lab)
 MODES = ("tcp", "tls", "tls+acl")
 REPLY = b"r" * 200
 SAMPLE = 1200
@@ -68,7 +70,7 @@ def serve(mode: str, sec_dir: Path, port: int) -> None:
             pub.put(bytes(body))
 
     def on_query(q: zenoh.Query) -> None:
-        verb = str(q.key_expr).rsplit("/", 1)[1]
+        verb = (keys.command_of(RIG, str(q.key_expr)) or ("?", None))[0]
         if verb == "pub":
             n, rate = json.loads(q.payload.to_bytes())
             threading.Thread(target=publish, args=(n, rate), daemon=True).start()
@@ -76,7 +78,7 @@ def serve(mode: str, sec_dir: Path, port: int) -> None:
             done.set()
         q.reply(q.key_expr, REPLY)
 
-    qa = s.declare_queryable(f"hsa/{RIG}/cmd/*", on_query)
+    qa = s.declare_queryable(keys.cmd_all(RIG), on_query)
     print("ready", flush=True)
     done.wait(120)
     qa.undeclare()
@@ -100,13 +102,13 @@ def measure(mode: str, sec_dir: Path, queries: int, samples: int, rate: float) -
         if srv.stdout.readline().strip() != "ready":
             raise RuntimeError(f"{mode} server did not start")
         proto = "tcp" if mode == "tcp" else "tls"
-        s = zenoh.open(_conf(mode, sec_dir, "alice", connect=f"{proto}/127.0.0.1:{port}"))
+        s = zenoh.open(_conf(mode, sec_dir, HOST, connect=f"{proto}/127.0.0.1:{port}"))
         deadline = time.monotonic() + 5
         while not list(s.info.peers_zid()):
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{mode}: no link")
             time.sleep(0.01)
-        key = f"hsa/{RIG}/cmd/status"
+        key = keys.cmd(RIG, "status", HOST)
         q = s.declare_querier(key, timeout=2.0) if hasattr(s, "declare_querier") else None
         get = (lambda: q.get()) if q is not None else (lambda: s.get(key, timeout=2.0))
         for _ in range(200):  # warm up: routes, caches
@@ -127,12 +129,12 @@ def measure(mode: str, sec_dir: Path, queries: int, samples: int, rate: float) -
 
         sub = s.declare_subscriber(f"hsa/{RIG}/telemetry", on_sample)
         time.sleep(0.3)
-        list(s.get(f"hsa/{RIG}/cmd/pub", payload=json.dumps([samples, rate]), timeout=2.0))
+        list(s.get(keys.cmd(RIG, "pub", HOST), payload=json.dumps([samples, rate]), timeout=2.0))
         deadline = time.monotonic() + samples / rate + 3.0
         while len(lat) < samples and time.monotonic() < deadline:
             time.sleep(0.05)
         sub.undeclare()
-        list(s.get(f"hsa/{RIG}/cmd/quit", timeout=2.0))
+        list(s.get(keys.cmd(RIG, "quit", HOST), timeout=2.0))
         s.close()
         if len(lat) != samples:
             raise RuntimeError(f"{mode}: {len(lat)} of {samples} samples arrived")
@@ -160,7 +162,7 @@ def main() -> int:
         d = Path(tmp) / "sec"
         pki.init_ca(d)
         pki.issue(d, "rig1", "target")
-        pki.issue(d, "alice", "operator")
+        pki.issue(d, HOST, "operator")
         pooled: dict[str, dict[str, list[np.ndarray]]] = {m: {"rtt": [], "pub": []} for m in MODES}
         rounds = []
         for rnd in range(args.rounds):
