@@ -117,19 +117,22 @@ class Safety:
 
     # --- detectors ---------------------------------------------------------------------------------
 
-    def _edge(self, name: str, on: bool, detail: str, out: list[tuple[str, str]]) -> None:
-        """Fire on a rising edge; re-arm only once the condition has been clear for REARM_S (an
-        oscillation through a limit is one excursion, not an event per period)."""
+    def _fires(self, name: str, on: bool) -> bool:
+        """True on a rising edge; re-arm only once the condition has been clear for REARM_S (an
+        oscillation through a limit is one excursion, not an event per period). The caller formats
+        the detail only when it fires (an f-string per detector per cycle was a third of this
+        module's cost)."""
         if on:
             self._clear[name] = 0
             if name not in self._on:
                 self._on.add(name)
-                out.append((name, detail))
+                return True
         elif name in self._on:
             n = self._clear.get(name, 0) + 1
             self._clear[name] = n
             if n >= self.rearm_cycles:
                 self._on.discard(name)
+        return False
 
     def detect_reading(self, r: Reading) -> list[tuple[str, str]]:
         """Position, velocity and load-pressure detectors on a valid reading: ``(detector, detail)``
@@ -141,22 +144,22 @@ class Safety:
         if self.allowance > self.position_limit:  # homing from beyond the limit: the bound follows it in
             self.allowance = max(self.position_limit, min(self.allowance, ay + POSITION_MARGIN))
         bound = self.allowance
-        self._edge("position", ay > bound,
-                   f"|y| = {ay * 1e3:.1f} mm > {bound * 1e3:.1f} mm", out)
+        if self._fires("position", ay > bound):
+            out.append(("position", f"|y| = {ay * 1e3:.1f} mm > {bound * 1e3:.1f} mm"))
         v = self.velocity
-        self._edge("velocity", v == v and abs(v) > self.velocity_limit,
-                   f"|v| = {abs(v):.3f} m/s > {self.velocity_limit:.3f} m/s", out)
+        if self._fires("velocity", v == v and abs(v) > self.velocity_limit):
+            out.append(("velocity", f"|v| = {abs(v):.3f} m/s > {self.velocity_limit:.3f} m/s"))
         ap = abs(r.p_load)
-        self._edge("load_pressure", ap > self.load_pressure_limit,
-                   f"|p_L| = {ap / 1e6:.2f} MPa > {self.load_pressure_limit / 1e6:.2f} MPa", out)
+        if self._fires("load_pressure", ap > self.load_pressure_limit):
+            out.append(("load_pressure",
+                        f"|p_L| = {ap / 1e6:.2f} MPa > {self.load_pressure_limit / 1e6:.2f} MPa"))
         return out
 
     def detect_error(self, e: float) -> list[tuple[str, str]]:
         """The error detector on this cycle's |x_d - y| (NaN, a lost sample: no decision)."""
         out: list[tuple[str, str]] = []
-        if e == e:
-            self._edge("error", abs(e) > self.error_limit,
-                       f"|x_d - y| = {abs(e) * 1e3:.2f} mm > {self.error_limit * 1e3:.2f} mm", out)
+        if e == e and self._fires("error", abs(e) > self.error_limit):
+            out.append(("error", f"|x_d - y| = {abs(e) * 1e3:.2f} mm > {self.error_limit * 1e3:.2f} mm"))
         return out
 
     def detect_command(self, u: float, at_rest: bool = False) -> list[tuple[str, str]]:
@@ -174,9 +177,10 @@ class Safety:
                 self._u2n += 1
             full = self._u2n == len(b)
             ms = self._u2sum / len(b)
-            self._edge("oscillation", full and ms > self.osc_ms,
-                       f"u rms {math.sqrt(max(ms, 0.0)):.2f} V over {len(b) * self.dt:.2f} s holding still "
-                       f"> {math.sqrt(self.osc_ms):.2f} V", out)
+            if self._fires("oscillation", full and ms > self.osc_ms):
+                out.append(("oscillation", f"u rms {math.sqrt(max(ms, 0.0)):.2f} V over "
+                                           f"{len(b) * self.dt:.2f} s holding still > "
+                                           f"{math.sqrt(self.osc_ms):.2f} V"))
         elif self._u2n:
             self._u2n, self._u2sum, self._u2i = 0, 0.0, 0
             self._u2[:] = [0.0] * len(self._u2)
@@ -184,8 +188,9 @@ class Safety:
             self.sat_count = min(self.sat_count + 1, self.sat_cycles)
         elif self.sat_count > 0:
             self.sat_count -= 1
-        self._edge("saturation", self.sat_count >= self.sat_cycles,
-                   f"|u| >= {self.u_sat:.2f} V for a net {self.sat_cycles * self.dt:.3f} s", out)
+        if self._fires("saturation", self.sat_count >= self.sat_cycles):
+            out.append(("saturation",
+                        f"|u| >= {self.u_sat:.2f} V for a net {self.sat_cycles * self.dt:.3f} s"))
         return out
 
     def clear_active(self) -> None:
