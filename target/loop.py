@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import struct
 from collections.abc import Callable
 from typing import Any
 
@@ -87,6 +88,7 @@ class Loop:
         self._comms_beat = int(shm.words[W.COMMS_BEAT])
         self._comms_beat_k = 0
         self._stop = False
+        self._tet_prev = 0.0  # the last cycle's TET (us), for the final row
         self.before_step: Callable[[Cycle], None] | None = None  # test hook (forced slow cycles)
         self.outbox_full = 0  # records dropped because the outbox was full (comms not reading)
         self.comms_died = False  # the communication process is gone (its lifeline pipe hit EOF)
@@ -260,22 +262,39 @@ class Loop:
 
     def run(self) -> None:
         cycle, shm = self.cycle, self.shm
-        words, ring = shm.words, shm.ring
-        cap = shm.layout.ring_rows
-        lat_w, tet_w = shm.lateness_us, shm.tet_us
+        # The per-cycle shared-memory writes go through memoryviews with plain int indices and the
+        # row through one struct.pack_into: a numpy scalar store indexed by an IntEnum costs ~0.3 us,
+        # a numpy row from a tuple ~1.4 us (pack_into: 0.4 us). The same bytes land in the region.
+        with (memoryview(shm.words) as words, memoryview(shm.ring).cast("B") as ring,
+              memoryview(shm.lateness_us) as lat_w, memoryview(shm.tet_us) as tet_w):
+            self._run(cycle, words, ring, lat_w, tet_w)
+        self._finish(self._tet_prev)
+
+    def _run(self, cycle: Cycle, words: memoryview, ring: memoryview, lat_w: memoryview,
+             tet_w: memoryview) -> None:
+        ncols = self.shm.layout.ncols
+        cap = self.shm.layout.ring_rows
+        pack_row = struct.Struct(f"{ncols}d").pack_into  # the row, then t_mono
+        row_bytes = ncols * 8
+        READY, SHUTDOWN, ESTOP_REQ = int(W.READY), int(W.SHUTDOWN), int(W.ESTOP_REQ)
+        TEL_HEAD, MODE, SEQ, RT_BEAT = int(W.TEL_HEAD), int(W.MODE), int(W.SEQ), int(W.RT_BEAT)
+        OVERRUNS, MAX_LATE_NS, MAX_TET_NS, MISSED = int(W.OVERRUNS), int(W.MAX_LATE_NS), int(W.MAX_TET_NS), \
+            int(W.MISSED)
         Wn = STATS_WINDOW
         period = self.period_ns
         sleeper = rt.Sleeper()
         waker = rt.WakeableSleeper(self.wake) if self.wake is not None else None
         now = rt.now_ns
         events = cycle.events
+        step = cycle.step
         tet_prev = 0.0
         max_late = max_tet = 0
         self._comms_beat_k = 0
+        head = words[TEL_HEAD]  # only this loop writes it
         deadline = now()
         self._post(("snapshot", self.snapshot()))
-        words[W.READY] = 1
-        while not self._stop and not words[W.SHUTDOWN]:
+        words[READY] = 1
+        while not self._stop and not words[SHUTDOWN]:
             if waker is not None and self.wake is not None:
                 while not waker.until(deadline) and self.wake is not None:
                     self._woken(deadline)
@@ -286,17 +305,17 @@ class Loop:
             start = now()
             late_ns = start - deadline
             late = late_ns * 1e-3  # us
-            self._boundary()
+            if words[ESTOP_REQ] != self._estop_seen:  # the urgent channel (inline: read every cycle)
+                self._boundary()
             if self.before_step is not None:
                 self.before_step(cycle)
-            row = cycle.step(late, tet_prev)
-            head = int(words[W.TEL_HEAD])
-            ring[head % cap, :-1] = row
-            ring[head % cap, -1] = start * 1e-9
-            words[W.TEL_HEAD] = head + 1
+            row = step(late, tet_prev)
+            pack_row(ring, (head % cap) * row_bytes, *row, start * 1e-9)
+            head += 1
+            words[TEL_HEAD] = head
             k = cycle.k
-            words[W.MODE] = int(cycle.mode)
-            words[W.SEQ] = k - 1
+            words[MODE] = int(cycle.mode)
+            words[SEQ] = k - 1
             if events:
                 for e in events:
                     self._post(("event", e))
@@ -309,17 +328,17 @@ class Loop:
             lat_w[i] = late
             tet_w[i] = tet
             self.cycles += 1
-            words[W.RT_BEAT] = self.cycles
+            words[RT_BEAT] = self.cycles
             if late_ns > max_late:
                 max_late = late_ns
-                words[W.MAX_LATE_NS] = late_ns
+                words[MAX_LATE_NS] = late_ns
             if tet_ns > max_tet:
                 max_tet = tet_ns
-                words[W.MAX_TET_NS] = tet_ns
+                words[MAX_TET_NS] = tet_ns
             tet_prev = tet
             if late_ns > period:
                 self.overruns += 1
-                words[W.OVERRUNS] = self.overruns
+                words[OVERRUNS] = self.overruns
                 self._miss(k)
                 if k - self._late_event_k >= 1000:  # at most one such event per 1000 cycles
                     self._late_event_k = k
@@ -331,11 +350,11 @@ class Loop:
                 m = behind // period
                 deadline += m * period
                 self.missed += m
-                words[W.MISSED] = self.missed
+                words[MISSED] = self.missed
                 self._miss(k, int(min(m, len(self._miss_at))))
         if waker is not None:
             waker.close()
-        self._finish(tet_prev)
+        self._tet_prev = tet_prev
 
     def _finish(self, tet_prev: float) -> None:
         """Last act: valve to null, state IDLE (a FAULT stays latched), one final cycle so that the
