@@ -406,3 +406,33 @@ def test_seed_zero_is_the_stated_disturbance_and_other_seeds_reproducible():
         for pl in (a, b, c):
             pl.step(0.2, DT)
     assert (b.y, b.p_L) == (c.y, c.p_L) != (a.y, a.p_L)
+
+
+@pytest.mark.parametrize("rig", [BENCH, PAPER], ids=["bench", "paper"])
+def test_step_delayed_is_two_steps_bit_for_bit(rig) -> None:
+    """``step_delayed(u_old, d, u, dt)`` (one call, drivers/sim/backend.py) gives exactly the numbers of
+    ``step(u_old, d)`` then ``step(u, dt - d)``, through end stops and pressure saturation too."""
+    a, b = Plant(rig, seed=3), Plant(rig, seed=3)
+    dt, d = 1e-3, 0.4e-3
+    u_old = 0.0
+    at_stop = 0
+    for k in range(3000):
+        u = 3.0 * math.sin(2 * math.pi * 7 * k * dt) + (9.0 if 1000 <= k < 1400 else 0.0)
+        a.step(u_old, d)
+        a.step(u, dt - d)
+        b.step_delayed(u_old, d, u, dt)
+        u_old = u
+        sa = (a.t, a.y, a.v, a.p_L, a.u_applied, a.xv_rate, a.u_cmd)
+        assert sa == (b.t, b.y, b.v, b.p_L, b.u_applied, b.xv_rate, b.u_cmd), k
+        assert a.truth() == b.truth(), k
+        at_stop += abs(a.y) == a.hs
+    assert at_stop > 10  # the 9 V push drove the piston into its end stop
+
+
+def test_step_delayed_refuses_bad_input() -> None:
+    p = Plant(BENCH)
+    for args in ((math.nan, 0.4e-3, 0.0, 1e-3), (0.0, 0.4e-3, math.inf, 1e-3), (0.0, 0.0, 0.0, 1e-3),
+                 (0.0, 1e-3, 0.0, 1e-3), (0.0, 2e-3, 0.0, 1e-3)):
+        with pytest.raises(ValueError, match="Plant.step"):
+            p.step_delayed(*args)
+    assert (p.t, p.y, p.v) == (0.0, 0.0, 0.0)

@@ -81,8 +81,7 @@ class SimBackend(HALBase):
         if 0.0 < d < dt:
             # the D/A takes the new command command_delay after the sample (computation + transport,
             # as on a rig's I/O bus): the last period's command holds until then
-            self.plant.step(self._u_prev, d)
-            self.plant.step(self._u, dt - d)
+            self.plant.step_delayed(self._u_prev, d, self._u, dt)
         else:
             self.plant.step(self._u, dt)
         self._u_prev = self._u

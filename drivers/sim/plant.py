@@ -239,31 +239,115 @@ class Plant:
             raise ValueError(f"Plant.step: valve command u must be finite, got {u!r}")
         if not 0.0 < dt <= 1.0:
             raise ValueError(f"Plant.step: dt must be in (0, 1] s, got {dt!r}")
-        if dt == self._cache_dt:
-            n, h, spool = self._cache
-        else:
-            n, h, spool = self._constants(dt)
+        self._integrate(u, dt, u, 0.0)
+
+    def step_delayed(self, u_old: float, d: float, u: float, dt: float) -> None:
+        """Advance by ``dt`` seconds with ``u_old`` (V) held for the first ``d`` s, then ``u``: the same
+        numbers as ``step(u_old, d)`` followed by ``step(u, dt - d)`` (a D/A taking the new command
+        ``d`` after the sample, drivers/sim/backend.py), in one call (the per-call setup once)."""
+        for v in (u_old, u):
+            if not -1e300 < v < 1e300:
+                raise ValueError(f"Plant.step: valve command u must be finite, got {v!r}")
+        rest = dt - d
+        for h in (d, rest):
+            if not 0.0 < h <= 1.0:
+                raise ValueError(f"Plant.step: dt must be in (0, 1] s, got {h!r}")
+        self._integrate(u_old, d, u, rest)
+
+    def _integrate(self, u: float, dt: float, u2: float, dt2: float) -> None:
+        """``u`` over ``dt``, then (if ``dt2`` > 0) ``u2`` over ``dt2``: each segment exactly what one
+        :meth:`step` call does (its own substeps, opening and closing half kicks, beta at its own
+        midpoint), with the parameters loaded into locals once for both."""
         t, y, v, p = self.t, self.y, self.v, self.p_L
         ps = self._ps
         m, A, B, Ct, kt, hs = self.m, self.A, self.B, self.Ct, self.kt, self.hs
         Fc, Fs, inv_vs, inv_band = self.Fc, self.Fs, self.inv_vs, self.inv_band
         F0, F1, wf, phf = self.F0, self.F1, self.wf, self.phf
         Q0, Q1, wq, phq = self.Q0, self.Q1, self.wq, self.phq
+        beta0, drift, wb, phb, Vt = self.beta, self.drift, self.wb, self.phb, self.Vt
         sin, tanh, exp, sqrt = math.sin, math.tanh, math.exp, math.sqrt
         fric = Fc > 0.0 or Fs > 0.0
         inv_m = 1.0 / m
-        # slow drift: beta at the step midpoint
-        beta = self.beta * (1.0 + self.drift * sin(self.wb * (t + 0.5 * dt) + self.phb))
-        c = h * 4.0 * beta / self.Vt
-        xv = u
-        if spool is not None:
-            e00, e01, e10, e11, g0, g1 = spool
-            e, ed = self.u_applied - u, self.xv_rate
-        hk = 0.5 * h  # kick length: half at the ends of dt, full in between (fused half kicks)
-        tk = t
-        for k in range(n):
-            # --- kick: v over hk at time tk, theta-linearised in viscous + friction slope (Eq. 1)
+        u_applied, xv_rate = self.u_applied, self.xv_rate
+        while True:
+            if dt == self._cache_dt:
+                n, h, spool = self._cache
+            else:
+                n, h, spool = self._constants(dt)
+            # slow drift: beta at the step midpoint
+            beta = beta0 * (1.0 + drift * sin(wb * (t + 0.5 * dt) + phb))
+            c = h * 4.0 * beta / Vt
+            xv = u
+            if spool is not None:
+                e00, e01, e10, e11, g0, g1 = spool
+                e, ed = u_applied - u, xv_rate
+            hk = 0.5 * h  # kick length: half at the ends of dt, full in between (fused half kicks)
+            tk = t
+            for k in range(n):
+                # --- kick: v over hk at time tk, theta-linearised in viscous + friction slope (Eq. 1)
+                f = F0 + F1 * sin(wf * tk + phf)
+                if fric:
+                    x = v * inv_vs
+                    st = Fc + Fs * exp(-x * x)
+                    th = tanh(v * inv_band)
+                    z = hk * inv_m * (B + st * (1.0 - th * th) * inv_band)
+                    dv = hk * inv_m * (A * p - B * v - st * th - f)
+                else:
+                    z = hk * inv_m * B
+                    dv = hk * inv_m * (A * p - B * v - f)
+                v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
+                if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
+                    v = 0.0  # pressed into a stop: the stop force balances
+                # --- drift: position over h with the mid-substep velocity
+                y += h * v
+                if y > hs:
+                    y = hs
+                    if v > 0.0:
+                        v = 0.0
+                elif y < -hs:
+                    y = -hs
+                    if v < 0.0:
+                        v = 0.0
+                # --- spool (exact) and load pressure over h (Eqs. 2-3), theta-method in p_L
+                if spool is not None:
+                    xv = u + g0 * e + g1 * ed  # mean spool position over the substep
+                    e, ed = e00 * e + e01 * ed, e10 * e + e11 * ed
+                q = Q0 + Q1 * sin(wq * (tk + 0.5 * h) + phq)
+                r = p + c * (q - A * v)
+                if xv == 0.0:
+                    cl = c * Ct
+                    th_p = 0.5 if cl <= 2.0 else 1.0 - 1.0 / cl
+                    p = (r - (1.0 - th_p) * cl * p) / (1.0 + th_p * cl)
+                else:
+                    if xv > 0.0:
+                        sg, ax, dp0 = 1.0, xv, ps - p
+                    else:
+                        sg, ax, dp0 = -1.0, -xv, ps + p
+                    if dp0 > 0.0:
+                        w0 = sqrt(dp0)
+                        z = c * (kt * ax * 0.5 / w0 + Ct)  # local stiffness of the self terms
+                        th_p = 0.5 if z <= 2.0 else 1.0 - 1.0 / z
+                        r += (1.0 - th_p) * c * (kt * xv * w0 - Ct * p)
+                    else:
+                        th_p = 1.0
+                    ct = c * th_p
+                    ca = 1.0 + ct * Ct
+                    c0 = sg * r - ca * ps
+                    if c0 < 0.0:
+                        b = ct * kt * ax
+                        w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
+                        p = sg * (ps - w * w)
+                    else:
+                        p = r / ca
+                if p > ps:
+                    p = ps
+                elif p < -ps:
+                    p = -ps
+                tk = t + (k + 1) * h
+                hk = h
+            # --- closing half kick at t + dt: v synchronised with y and p_L again
             f = F0 + F1 * sin(wf * tk + phf)
+            hk = 0.5 * h
             if fric:
                 x = v * inv_vs
                 st = Fc + Fs * exp(-x * x)
@@ -275,76 +359,19 @@ class Plant:
                 dv = hk * inv_m * (A * p - B * v - f)
             v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
             if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
-                v = 0.0  # pressed into a stop: the stop force balances
-            # --- drift: position over h with the mid-substep velocity
-            y += h * v
-            if y > hs:
-                y = hs
-                if v > 0.0:
-                    v = 0.0
-            elif y < -hs:
-                y = -hs
-                if v < 0.0:
-                    v = 0.0
-            # --- spool (exact) and load pressure over h (Eqs. 2-3), theta-method in p_L
+                v = 0.0
             if spool is not None:
-                xv = u + g0 * e + g1 * ed  # mean spool position over the substep
-                e, ed = e00 * e + e01 * ed, e10 * e + e11 * ed
-            q = Q0 + Q1 * sin(wq * (tk + 0.5 * h) + phq)
-            r = p + c * (q - A * v)
-            if xv == 0.0:
-                cl = c * Ct
-                th_p = 0.5 if cl <= 2.0 else 1.0 - 1.0 / cl
-                p = (r - (1.0 - th_p) * cl * p) / (1.0 + th_p * cl)
+                u_applied = u + e
+                xv_rate = ed
             else:
-                if xv > 0.0:
-                    sg, ax, dp0 = 1.0, xv, ps - p
-                else:
-                    sg, ax, dp0 = -1.0, -xv, ps + p
-                if dp0 > 0.0:
-                    w0 = sqrt(dp0)
-                    z = c * (kt * ax * 0.5 / w0 + Ct)  # local stiffness of the self terms
-                    th_p = 0.5 if z <= 2.0 else 1.0 - 1.0 / z
-                    r += (1.0 - th_p) * c * (kt * xv * w0 - Ct * p)
-                else:
-                    th_p = 1.0
-                ct = c * th_p
-                ca = 1.0 + ct * Ct
-                c0 = sg * r - ca * ps
-                if c0 < 0.0:
-                    b = ct * kt * ax
-                    w = -2.0 * c0 / (b + sqrt(b * b - 4.0 * ca * c0))
-                    p = sg * (ps - w * w)
-                else:
-                    p = r / ca
-            if p > ps:
-                p = ps
-            elif p < -ps:
-                p = -ps
-            tk = t + (k + 1) * h
-            hk = h
-        # --- closing half kick at t + dt: v synchronised with y and p_L again
-        f = F0 + F1 * sin(wf * tk + phf)
-        hk = 0.5 * h
-        if fric:
-            x = v * inv_vs
-            st = Fc + Fs * exp(-x * x)
-            th = tanh(v * inv_band)
-            z = hk * inv_m * (B + st * (1.0 - th * th) * inv_band)
-            dv = hk * inv_m * (A * p - B * v - st * th - f)
-        else:
-            z = hk * inv_m * B
-            dv = hk * inv_m * (A * p - B * v - f)
-        v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
-        if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
-            v = 0.0
-        if spool is not None:
-            self.u_applied = u + e
-            self.xv_rate = ed
-        else:
-            self.u_applied = u
+                u_applied = u
+            t = t + dt
+            if dt2 <= 0.0:
+                break
+            u, dt, dt2 = u2, dt2, 0.0  # the second segment (step_delayed)
+        self.u_applied, self.xv_rate = u_applied, xv_rate
         self.u_cmd = u
-        self.t = t + dt
+        self.t = t
         self.y, self.v, self.p_L = y, v, p
 
     # --- derived quantities (computed on access) -------------------------------------------------
@@ -353,27 +380,35 @@ class Plant:
         """(a, jerk): true acceleration y'' (Eq. 1) and its derivative at the current state.
 
         At an end stop with the net force pushing into it, the stop force balances it: a = jerk = 0.
+        (Called every cycle through :meth:`truth`: f(t), beta(t) and q(t) are written out here, the
+        same expressions as :meth:`load_force_at`, :meth:`bulk_modulus_at` and
+        :meth:`flow_disturbance_at`, on locals.)
         """
         t, y, v, p = self.t, self.y, self.v, self.p_L
-        ps = self.p_s
-        f = self.load_force_at(t)
-        fd = self.F1 * self.wf * math.cos(self.wf * t + self.phf)
-        xr = v * self.inv_vs
+        ps = self._ps
+        F1, wf, phf, A, m, hs, inv_vs = self.F1, self.wf, self.phf, self.A, self.m, self.hs, self.inv_vs
+        f = self.F0 + F1 * math.sin(wf * t + phf)
+        fd = F1 * wf * math.cos(wf * t + phf)
+        xr = v * inv_vs
         ex = math.exp(-xr * xr)
-        st = self.Fc + self.Fs * ex
-        th = math.tanh(v * self.inv_band)
+        Fs = self.Fs
+        st = self.Fc + Fs * ex
+        inv_band = self.inv_band
+        th = math.tanh(v * inv_band)
         fr = st * th
-        net = self.A * p - self.B * v - fr - f
-        if (y >= self.hs and net >= 0.0 and v >= 0.0) or (y <= -self.hs and net <= 0.0 and v <= 0.0):
+        B = self.B
+        net = A * p - B * v - fr - f
+        if (y >= hs and net >= 0.0 and v >= 0.0) or (y <= -hs and net <= 0.0 and v <= 0.0):
             return 0.0, 0.0
-        a = net / self.m
+        a = net / m
         xv = self.u_applied
         arg = ps - p if xv >= 0.0 else ps + p
         Q = self.kt * xv * math.sqrt(arg) if arg > 0.0 else 0.0
-        beta = self.bulk_modulus_at(t)
-        pd = 4.0 * beta / self.Vt * (Q - self.A * v - self.Ct * p + self.flow_disturbance_at(t))
-        dfr = st * (1.0 - th * th) * self.inv_band - 2.0 * self.Fs * ex * xr * self.inv_vs * th
-        jerk = (self.A * pd - (self.B + dfr) * a - fd) / self.m
+        beta = self.beta * (1.0 + self.drift * math.sin(self.wb * t + self.phb))
+        q = self.Q0 + self.Q1 * math.sin(self.wq * t + self.phq)
+        pd = 4.0 * beta / self.Vt * (Q - A * v - self.Ct * p + q)
+        dfr = st * (1.0 - th * th) * inv_band - 2.0 * Fs * ex * xr * inv_vs * th
+        jerk = (A * pd - (B + dfr) * a - fd) / m
         return a, jerk
 
     @property
@@ -389,9 +424,13 @@ class Plant:
         return f1 * u - self.n_f2 * v - self.n_f3 * a
 
     def truth(self) -> tuple[float, float, float, float]:
-        """(y, v, a, d_true) of the current state, SI."""
+        """(y, v, a, d_true) of the current state, SI (:meth:`nominal_model` written out: every cycle)."""
         a, jerk = self.derivatives()
-        return self.y, self.v, a, jerk - self.nominal_model(self.u_cmd, self.v, a)
+        v, u = self.v, self.u_cmd
+        ps, p = self._ps, self.p_L
+        arg = ps - p if u >= 0.0 else ps + p
+        f1 = self.n_f1 * math.sqrt(arg) if arg > 0.0 else 0.0
+        return self.y, v, a, jerk - (f1 * u - self.n_f2 * v - self.n_f3 * a)
 
     @property
     def d_true(self) -> float:
