@@ -124,6 +124,8 @@ class BadValue(ValueError):
 
 
 _NAN4 = (math.nan,) * 4
+_ARMED, _RUNNING, _FAULT = Mode.ARMED, Mode.RUNNING, Mode.FAULT
+_ACTIVE = (Mode.ARMED, Mode.RUNNING)  # the valve under closed-loop control
 
 
 class Cycle:
@@ -453,34 +455,38 @@ class Cycle:
 
     def step(self, lateness_us: float = 0.0, tet_us: float = 0.0) -> tuple:
         """Run one period at ``self.t``; return the telemetry row (protocol.fields order)."""
+        # The modes as module constants (_ARMED...): an Enum member lookup costs ~70 ns, and the
+        # cycle makes a dozen (target/loop.py measures this whole method in the TET).
         t = self.t
         mode = self.mode
+        hal = self.hal
         try:
-            rd = self.hal.read(t)
+            rd = hal.read(t)
         except HALError as exc:
             rd = Reading(t, math.nan, math.nan, math.nan, ok=False, fault=str(exc))
             self._hal_fault(str(exc))
             mode = self.mode
         self._last = rd
-        active = mode == Mode.ARMED or mode == Mode.RUNNING
+        active = mode in _ACTIVE
         sf = self.safety
-        fault = sf.check_reading(rd, active)
+        valid = rd.ok and rd.finite()
+        fault = sf.check_reading(rd, active, valid)
         g = self._good
-        if rd.ok and rd.finite():
+        if valid:
             g.t, g.y, g.p_L, g.p_s = t, rd.position, rd.p_load, rd.p_supply
             g.fresh = True
             self._good_seen = True
             self._hal_error = ""
         else:
             g.fresh = False  # the controller gets the last good values, marked as held
-        if fault is not None and mode != Mode.FAULT:
+        if fault is not None and mode != _FAULT:
             self.trip(fault, sf.last_detail)
-        elif mode != Mode.FAULT:
-            fired = sf.detect_reading(rd)
+        elif mode != _FAULT:
+            fired = sf.detect_reading(rd, valid)
             if fired:
                 self._detected(fired)
         mode = self.mode
-        active = mode == Mode.ARMED or mode == Mode.RUNNING
+        active = mode in _ACTIVE
 
         u = 0.0
         if active:
@@ -491,29 +497,30 @@ class Cycle:
                 if fired:
                     self._detected(fired)
                     mode = self.mode
-                    active = mode == Mode.ARMED or mode == Mode.RUNNING
-                    ref = self._ref if mode == Mode.ARMED and self._landing is None else self._reference(t)
+                    active = mode in _ACTIVE
+                    ref = self._ref if mode == _ARMED and self._landing is None else self._reference(t)
+        ctrl = self.controller
         if active:
             self._ref = ref
-            u = self.controller.step(self._good, ref)
+            u = ctrl.step(g, ref)
             if sf.check_command(u) is not None:
                 self.trip("nonfinite_command")
                 u = 0.0
             else:
-                fired = sf.detect_command(u, mode == Mode.ARMED and self._landing is None)
+                fired = sf.detect_command(u, mode == _ARMED and self._landing is None)
                 if fired:
                     self._detected(fired)
             mode = self.mode
-            if mode == Mode.FAULT:
+            if mode == _FAULT:
                 u = 0.0
         try:
-            u_w = self.hal.write(u, t) if mode != Mode.FAULT else self.hal.write(0.0, t)
+            u_w = hal.write(u, t) if mode != _FAULT else hal.write(0.0, t)
         except HALError as exc:
             self._hal_fault(str(exc))
             u_w = 0.0
         if active:
-            self.controller.applied(u_w)
-            sig = self._sig(self.controller.signal_values())
+            ctrl.applied(u_w)
+            sig = self._sig(ctrl.signal_values())
         else:
             sig = self._nan_sig
         xd = self._ref.x if active else math.nan
@@ -524,10 +531,11 @@ class Cycle:
                *sig, *truth, self.gains_version, lateness_us, tet_us)
         if active and self._landing is None and self._move_then_idle:
             self._disarm()  # a jog from IDLE has arrived: back to IDLE (the row above was its last ARMED one)
-        self.hal.advance(self.dt)
-        self.k += 1
+        hal.advance(self.dt)
+        k = self.k + 1
+        self.k = k
         # k * dt, not t += dt: no drift of the cycle clock over long runs
-        self.t = self.k * self.dt
+        self.t = k * self.dt
         return row
 
     def _reference(self, t: float) -> Reference:

@@ -86,15 +86,18 @@ class Safety:
 
     # --- sensor checks (always interlock) --------------------------------------------------------
 
-    def check_reading(self, r: Reading, active: bool) -> str | None:
+    def check_reading(self, r: Reading, active: bool, valid: bool | None = None) -> str | None:
         """Check one A/D sample. ``active``: the valve is under closed-loop control (ARMED/RUNNING).
+        ``valid``: ``r.ok and r.finite()`` when the caller has it already (the cycle does).
 
         A single invalid reading is tolerated (the controller keeps the last good one); ``stale_max``
         in a row is a fault while the loop is closed. In IDLE (valve at null) they are counted only:
         ``arm`` needs a valid reading anyway, and a latched fault from a bus's first cycles would
         only make the operator reset.
         """
-        if not r.ok or not r.finite():
+        if valid is None:
+            valid = r.ok and r.finite()
+        if not valid:
             self.bad_in_row += 1
             self._push(math.nan)
             if active and self.bad_in_row >= self.stale_max:
@@ -134,11 +137,11 @@ class Safety:
                 self._on.discard(name)
         return False
 
-    def detect_reading(self, r: Reading) -> list[tuple[str, str]]:
+    def detect_reading(self, r: Reading, valid: bool | None = None) -> list[tuple[str, str]]:
         """Position, velocity and load-pressure detectors on a valid reading: ``(detector, detail)``
-        for each that fires this cycle."""
+        for each that fires this cycle. ``valid``: as :meth:`check_reading`."""
         out: list[tuple[str, str]] = []
-        if not (r.ok and r.finite()):
+        if not (r.ok and r.finite() if valid is None else valid):
             return out
         ay = abs(r.position)
         if self.allowance > self.position_limit:  # homing from beyond the limit: the bound follows it in
