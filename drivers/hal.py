@@ -262,12 +262,21 @@ class HALBase:
     def write(self, u: float, t: float) -> float:
         if self._closed:
             raise self._closed_error("write")
-        spec = self.valve
-        c = safe_command(u, spec, self.stats)
+        # safe_command and ChannelSpec.clamp written out (called every cycle): the same rule
+        spec, st = self.valve, self.stats
+        lo, hi = spec.lo, spec.hi
+        if not _isfinite(u):
+            st.nonfinite_writes += 1
+            c = 0.0
+        else:
+            c = lo if u < lo else hi if u > hi else u
+            if c != u:
+                st.clamped_writes += 1
         res = spec.resolution
         if res > 0.0:
-            c = spec.clamp(round(c / res) * res)
-        self.stats.writes += 1
+            c = round(c / res) * res
+            c = lo if c < lo else hi if c > hi else c
+        st.writes += 1
         return self._write(c, t)
 
     def advance(self, dt: float) -> None:

@@ -541,7 +541,7 @@ class Cycle:
     def _reference(self, t: float) -> Reference:
         """This cycle's reference: the running trajectory, else the ARMED hold (through a landing or
         a move while one lasts). Ends a finished trajectory (RUNNING -> ARMED, landing)."""
-        if self.mode == Mode.RUNNING:
+        if self.mode == _RUNNING:
             traj = self.trajectory
             tau = t - self._t0
             if tau < traj.duration:
