@@ -268,6 +268,7 @@ class Plant:
         sin, tanh, exp, sqrt = math.sin, math.tanh, math.exp, math.sqrt
         fric = Fc > 0.0 or Fs > 0.0
         inv_m = 1.0 / m
+        nhs = -hs
         u_applied, xv_rate = self.u_applied, self.xv_rate
         while True:
             if dt == self._cache_dt:
@@ -281,7 +282,12 @@ class Plant:
             if spool is not None:
                 e00, e01, e10, e11, g0, g1 = spool
                 e, ed = u_applied - u, xv_rate
-            hk = 0.5 * h  # kick length: half at the ends of dt, full in between (fused half kicks)
+            # kick length hk: half at the ends of dt, full in between (fused half kicks); km = hk / m
+            # and hh are hoisted with the same rounding as written inline ((hk * inv_m) * ...)
+            hh = 0.5 * h
+            km_half = hh * inv_m
+            km_full = h * inv_m
+            km = km_half
             tk = t
             for k in range(n):
                 # --- kick: v over hk at time tk, theta-linearised in viscous + friction slope (Eq. 1)
@@ -290,13 +296,13 @@ class Plant:
                     x = v * inv_vs
                     st = Fc + Fs * exp(-x * x)
                     th = tanh(v * inv_band)
-                    z = hk * inv_m * (B + st * (1.0 - th * th) * inv_band)
-                    dv = hk * inv_m * (A * p - B * v - st * th - f)
+                    z = km * (B + st * (1.0 - th * th) * inv_band)
+                    dv = km * (A * p - B * v - st * th - f)
                 else:
-                    z = hk * inv_m * B
-                    dv = hk * inv_m * (A * p - B * v - f)
+                    z = km * B
+                    dv = km * (A * p - B * v - f)
                 v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
-                if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
+                if (y >= hs and v > 0.0) or (y <= nhs and v < 0.0):
                     v = 0.0  # pressed into a stop: the stop force balances
                 # --- drift: position over h with the mid-substep velocity
                 y += h * v
@@ -304,15 +310,15 @@ class Plant:
                     y = hs
                     if v > 0.0:
                         v = 0.0
-                elif y < -hs:
-                    y = -hs
+                elif y < nhs:
+                    y = nhs
                     if v < 0.0:
                         v = 0.0
                 # --- spool (exact) and load pressure over h (Eqs. 2-3), theta-method in p_L
                 if spool is not None:
                     xv = u + g0 * e + g1 * ed  # mean spool position over the substep
                     e, ed = e00 * e + e01 * ed, e10 * e + e11 * ed
-                q = Q0 + Q1 * sin(wq * (tk + 0.5 * h) + phq)
+                q = Q0 + Q1 * sin(wq * (tk + hh) + phq)
                 r = p + c * (q - A * v)
                 if xv == 0.0:
                     cl = c * Ct
@@ -344,21 +350,20 @@ class Plant:
                 elif p < -ps:
                     p = -ps
                 tk = t + (k + 1) * h
-                hk = h
+                km = km_full
             # --- closing half kick at t + dt: v synchronised with y and p_L again
             f = F0 + F1 * sin(wf * tk + phf)
-            hk = 0.5 * h
             if fric:
                 x = v * inv_vs
                 st = Fc + Fs * exp(-x * x)
                 th = tanh(v * inv_band)
-                z = hk * inv_m * (B + st * (1.0 - th * th) * inv_band)
-                dv = hk * inv_m * (A * p - B * v - st * th - f)
+                z = km_half * (B + st * (1.0 - th * th) * inv_band)
+                dv = km_half * (A * p - B * v - st * th - f)
             else:
-                z = hk * inv_m * B
-                dv = hk * inv_m * (A * p - B * v - f)
+                z = km_half * B
+                dv = km_half * (A * p - B * v - f)
             v += dv / (1.0 + (0.5 if z <= 2.0 else 1.0 - 1.0 / z) * z)
-            if (y >= hs and v > 0.0) or (y <= -hs and v < 0.0):
+            if (y >= hs and v > 0.0) or (y <= nhs and v < 0.0):
                 v = 0.0
             if spool is not None:
                 u_applied = u + e
