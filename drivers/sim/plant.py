@@ -270,11 +270,11 @@ class Plant:
         inv_m = 1.0 / m
         nhs = -hs
         u_applied, xv_rate = self.u_applied, self.xv_rate
+        caches = self._caches
         while True:
-            if dt == self._cache_dt:
-                n, h, spool = self._cache
-            else:
-                n, h, spool = self._constants(dt)
+            # per-dt constants: one dict lookup (the backend's two segments alternate between two dt)
+            hit = caches.get(dt)
+            n, h, spool = hit if hit is not None else self._constants(dt)
             # slow drift: beta at the step midpoint
             beta = beta0 * (1.0 + drift * sin(wb * (t + 0.5 * dt) + phb))
             c = h * 4.0 * beta / Vt
