@@ -124,7 +124,8 @@ class Safety:
         """True on a rising edge; re-arm only once the condition has been clear for REARM_S (an
         oscillation through a limit is one excursion, not an event per period). The caller formats
         the detail only when it fires (an f-string per detector per cycle was a third of this
-        module's cost)."""
+        module's cost). With ``on`` false and no detector latched (``_on`` empty, the usual cycle) it
+        does nothing: the detectors skip the call then."""
         if on:
             self._clear[name] = 0
             if name not in self._on:
@@ -147,13 +148,17 @@ class Safety:
         if self.allowance > self.position_limit:  # homing from beyond the limit: the bound follows it in
             self.allowance = max(self.position_limit, min(self.allowance, ay + POSITION_MARGIN))
         bound = self.allowance
-        if self._fires("position", ay > bound):
+        latched = self._on
+        hit = ay > bound
+        if (hit or latched) and self._fires("position", hit):
             out.append(("position", f"|y| = {ay * 1e3:.1f} mm > {bound * 1e3:.1f} mm"))
         v = self.velocity
-        if self._fires("velocity", v == v and abs(v) > self.velocity_limit):
+        hit = v == v and abs(v) > self.velocity_limit
+        if (hit or latched) and self._fires("velocity", hit):
             out.append(("velocity", f"|v| = {abs(v):.3f} m/s > {self.velocity_limit:.3f} m/s"))
         ap = abs(r.p_load)
-        if self._fires("load_pressure", ap > self.load_pressure_limit):
+        hit = ap > self.load_pressure_limit
+        if (hit or latched) and self._fires("load_pressure", hit):
             out.append(("load_pressure",
                         f"|p_L| = {ap / 1e6:.2f} MPa > {self.load_pressure_limit / 1e6:.2f} MPa"))
         return out
@@ -161,7 +166,8 @@ class Safety:
     def detect_error(self, e: float) -> list[tuple[str, str]]:
         """The error detector on this cycle's |x_d - y| (NaN, a lost sample: no decision)."""
         out: list[tuple[str, str]] = []
-        if e == e and self._fires("error", abs(e) > self.error_limit):
+        hit = abs(e) > self.error_limit
+        if e == e and (hit or self._on) and self._fires("error", hit):
             out.append(("error", f"|x_d - y| = {abs(e) * 1e3:.2f} mm > {self.error_limit * 1e3:.2f} mm"))
         return out
 
@@ -180,7 +186,8 @@ class Safety:
                 self._u2n += 1
             full = self._u2n == len(b)
             ms = self._u2sum / len(b)
-            if self._fires("oscillation", full and ms > self.osc_ms):
+            hit = full and ms > self.osc_ms
+            if (hit or self._on) and self._fires("oscillation", hit):
                 out.append(("oscillation", f"u rms {math.sqrt(max(ms, 0.0)):.2f} V over "
                                            f"{len(b) * self.dt:.2f} s holding still > "
                                            f"{math.sqrt(self.osc_ms):.2f} V"))
@@ -191,7 +198,8 @@ class Safety:
             self.sat_count = min(self.sat_count + 1, self.sat_cycles)
         elif self.sat_count > 0:
             self.sat_count -= 1
-        if self._fires("saturation", self.sat_count >= self.sat_cycles):
+        hit = self.sat_count >= self.sat_cycles
+        if (hit or self._on) and self._fires("saturation", hit):
             out.append(("saturation",
                         f"|u| >= {self.u_sat:.2f} V for a net {self.sat_cycles * self.dt:.3f} s"))
         return out

@@ -341,3 +341,34 @@ def test_start_checks_the_fade_in_again_from_the_hold_position():
         assert feas["duration"] == pytest.approx(0.25) and not feas["ok"]
     finally:
         h.close()
+
+
+def test_a_detector_fires_once_per_excursion_and_rearms_after_rearm_s() -> None:
+    """target/safety.py: a detector fires on the cycle its condition becomes true, not again while it
+    holds nor when it returns within REARM_S of clearing, and again once it stayed clear that long;
+    with another detector latched meanwhile (the cycle's fast path skips the bookkeeping only when
+    none is)."""
+    from hsa_rig.target.safety import Safety
+
+    sf = Safety(load_rig("bench"))
+    big, small = 2.0 * sf.error_limit, 0.5 * sf.error_limit
+    n = sf.rearm_cycles
+
+    def err(e: float) -> list[str]:
+        return [d for d, _ in sf.detect_error(e)]
+
+    def sat(u: float) -> list[str]:
+        return [d for d, _ in sf.detect_command(u)]
+
+    assert err(small) == [] and err(big) == ["error"]
+    assert all(err(big) == [] for _ in range(5))  # still beyond: one excursion
+    assert all(err(small) == [] for _ in range(n - 1))
+    assert err(big) == []  # back within REARM_S of clearing: the same excursion
+    assert all(err(small) == [] for _ in range(n))
+    assert err(big) == ["error"]  # clear for REARM_S: a new excursion fires
+    # the saturation monitor latched while the error detector re-arms: each keeps its own count
+    fired = [d for _ in range(sf.sat_cycles) for d in sat(sf.u_sat)]
+    assert fired == ["saturation"]
+    assert all(err(small) == [] for _ in range(n))
+    assert err(big) == ["error"]
+    assert sat(sf.u_sat) == []  # still saturated: latched, no second firing
