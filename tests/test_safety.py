@@ -163,10 +163,16 @@ def test_velocity_and_load_pressure_detectors():
     try:
         assert h.req("trajectory", spec=SINE)[0] and h.req("arm")[0]
         time.sleep(0.2)
+        k0 = h.link.seq()  # before start: the rows begin ARMED, then RUNNING, then ARMED (stopped)
+
+        def stopped(a: np.ndarray) -> int:  # the first ARMED row after a RUNNING one, -1 if none yet
+            r = first(a, a[:, F["state"]] == RUNNING)
+            j = first(a[r:], a[r:, F["state"]] == ARMED) if r >= 0 else -1
+            return r + j if j >= 0 else -1
+
         assert h.req("start")[0]
-        k0 = h.link.seq()
-        rows = Rows(h, k0).until(lambda a: (a[:, F["state"]] == ARMED).any(), 3.0)
-        j = first(rows, rows[:, F["state"]] == ARMED)
+        rows = Rows(h, k0).until(lambda a: stopped(a) > 0, 3.0)
+        j = stopped(rows)
         assert j > 0 and h.wait(lambda: h.verbs.status()["state"] == "ARMED", 1.0)  # the snapshot follows
         y = rows[:, F["y"]]
         v_est = (y[j] - y[j - 5]) / (5 * h.rig.dt)
