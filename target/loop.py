@@ -218,9 +218,9 @@ class Loop:
 
     def _woken(self, deadline: int) -> None:
         """The communication process rang between two cycles: an estop trips now (valve to null at
-        once, not at the next boundary), and a command is applied now if at least half a period is
-        left before the deadline (``EARLY_GUARD_NS``, at most half a period; else at the next slack, as
-        without the wake pipe). Both are
+        once, not at the next boundary; the doorbell tells the link at once too), and a command is
+        applied now if at least ``early_guard_ns`` (``EARLY_GUARD_NS``, at most half a period) is
+        left before the deadline, else at the next slack as without the wake pipe. Both land
         between the step just done and the next one, exactly as at a boundary."""
         try:
             rung = os.read(self.wake, 4096)
@@ -237,6 +237,8 @@ class Loop:
                 self._post(("event", e))
             cycle.events.clear()
             self._post(("snapshot", self.snapshot()))
+            if self.doorbell is not None:
+                self._ring()
         if shm.inbox.pending() and deadline - rt.now_ns() >= self.early_guard_ns:
             self.early += 1
             self._take_one()
@@ -321,6 +323,8 @@ class Loop:
                     self._post(("event", e))
                 events.clear()
                 self._post(("snapshot", self.snapshot()))
+                if self.doorbell is not None:  # a state change (a trip): the status follows at once
+                    self._ring()
             end = now()
             tet_ns = end - start
             tet = tet_ns * 1e-3
