@@ -3,9 +3,10 @@
 :class:`RtLink` creates the shared memory (target/shm.py), starts ``python -m
 hsa_rig.target.rtproc`` on it with a :class:`hsa_rig.target.rtproc.Startup` record, and runs one
 thread (``hsa-rtlink``) that serves the outbox: command results to the waiting callers, events
-and status snapshots to their consumers. It wakes every millisecond, and at once when the real-time
-process rings the doorbell (one byte on a pipe, written in the loop's slack after it posted a command
-result), so an answer does not wait for the next millisecond. Each pass also bumps the comms heartbeat
+and status snapshots to their consumers. It wakes at once when the real-time process rings the
+doorbell (one byte on a pipe, written after it posted a command result or a state change), else
+every ``POLL_S`` (5 ms: events and the periodic snapshot; fewer wake-ups take the communication
+process's GIL less often from the workers answering requests). Each pass also bumps the comms heartbeat
 that the loop watches, so a communication process that dies, is stopped or stops serving the mailbox
 is noticed by the real-time process within ``comms_timeout``.
 
@@ -40,6 +41,7 @@ from hsa_rig.target.shm import Shm, W, remove_stale
 log = logging.getLogger("hsa.target.rtlink")
 
 LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead
+POLL_S = 0.005  # s between two passes of the link thread when the doorbell does not ring
 
 
 class LinkError(RuntimeError):
@@ -69,7 +71,7 @@ class RtLink:
         self._lifeline: int | None = None  # write end of the pipe the real-time process watches
         self._bell: int | None = None  # read end of the doorbell pipe the real-time process rings
         self._wake: int | None = None  # write end of the pipe that wakes the loop for a command
-        self.poll_s = 0.001  # the link thread serves the outbox and beats this often
+        self.poll_s = POLL_S  # the link thread serves the outbox and beats at least this often
         self.cycle: Any = None  # start_in_thread only (tests)
         self.loop: Any = None
 
@@ -112,8 +114,6 @@ class RtLink:
         self.loop.wake, self._wake = os.pipe()
         os.set_blocking(self.loop.wake, False)
         os.set_blocking(self._wake, False)
-        # in one process the link thread takes the GIL from the loop each time it wakes: less often
-        self.poll_s = 0.005
         self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
         self._wait_ready(timeout)
         self._thread_start()
