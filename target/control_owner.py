@@ -185,7 +185,8 @@ class ControlOwner:
     def still_holds(self, identity: str) -> bool:
         """True if ``identity`` holds control and has a session (or sessions are not required):
         asked after an arm, jog or start was applied, since its last session may have gone while
-        the command was on its way to the loop."""
+        the command was on its way to the loop. (A ``take_over`` cannot slip in between: it,
+        arm, jog and start are served one at a time by the daemon's commands worker.)"""
         if not self.require_session:
             return True
         with self._lock:

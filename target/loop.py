@@ -6,7 +6,7 @@ logging I/O. Per period:
 
 1. sleep to the absolute CLOCK_MONOTONIC deadline (``clock_nanosleep(TIMER_ABSTIME)``,
    :class:`hsa_rig.target.rt.Sleeper`; with a wake pipe, a timerfd at the same deadline and
-   ``select`` on both, :class:`hsa_rig.target.rt.WakeableSleeper`): computation time never
+   ``poll`` on both, :class:`hsa_rig.target.rt.WakeableSleeper`): computation time never
    accumulates into drift. Woken early by the communication process, the loop takes an estop at
    once and a command if at least 0.4 ms (at most half a period) is left, then sleeps on to the same deadline;
 2. the boundary: an ``estop`` request in the header (urgent channel, never queued behind anything)
@@ -30,6 +30,7 @@ period behind skips the lost deadlines instead of running a burst of catch-up cy
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import pickle
@@ -44,6 +45,7 @@ from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.shm import STATS_WINDOW, Shm, W
 
 EARLY_GUARD_NS = 400_000  # a command woken for is applied at once only this long before a deadline
+EARLY_MAX_BYTES = 16 << 10  # ... and only if its record is at most this large (else at the slack)
 
 
 class Envelope:
@@ -97,6 +99,7 @@ class Loop:
         self.wake: int | None = None  # read end of the pipe the communication process rings for a command
         self.early = 0  # commands and estops taken between two cycles on a wake (not at the next slack)
         self.early_guard_ns = min(EARLY_GUARD_NS, self.period_ns // 2)
+        self._waker: rt.WakeableSleeper | None = None
 
     def stop(self) -> None:
         """Ask the loop to end (e.g. from a signal handler); it disarms in its last cycle."""
@@ -176,13 +179,13 @@ class Loop:
             self._post(("snapshot", self.snapshot()))
             for r in results:
                 self._post(r)
-            if results and self.doorbell is not None:
+            if self.doorbell is not None:  # results, or a state change of a command sent without one
                 self._ring()
 
     def _ring(self) -> None:
         """Wake the communication process's link thread now (one write(2) in the slack, about a
-        microsecond) instead of at its next millisecond poll. A full pipe has been rung already; a
-        closed one means the communication process is gone, which the lifeline reports."""
+        microsecond) instead of at its next pass (target/rtlink.py POLL_S). A full pipe has been
+        rung already; a closed one means the communication process is gone (the lifeline says so)."""
         try:
             os.write(self.doorbell, b"\x01")
         except BlockingIOError:
@@ -226,8 +229,10 @@ class Loop:
             rung = os.read(self.wake, 4096)
         except BlockingIOError:
             rung = b"\x01"
+        except OSError:  # the pipe failed: as at EOF, plain deadlines from now on
+            rung = b""
         if not rung:  # EOF: the communication process is gone; the lifeline says so in the slack
-            self.wake = None
+            self._drop_wake()
             return
         shm, cycle = self.shm, self.cycle
         if int(shm.words[W.ESTOP_REQ]) != self._estop_seen:
@@ -239,9 +244,17 @@ class Loop:
             self._post(("snapshot", self.snapshot()))
             if self.doorbell is not None:
                 self._ring()
-        if shm.inbox.pending() and deadline - rt.now_ns() >= self.early_guard_ns:
+        # a large record (a points trajectory: milliseconds to unpickle) waits for the slack
+        if 0 <= shm.inbox.next_len() <= EARLY_MAX_BYTES and deadline - rt.now_ns() >= self.early_guard_ns:
             self.early += 1
             self._take_one()
+
+    def _drop_wake(self) -> None:
+        if self._waker is not None:
+            self._waker.forget()
+        with contextlib.suppress(OSError):
+            os.close(self.wake)
+        self.wake = None
 
     def _slack(self, k: int) -> None:
         shm = self.shm
@@ -269,7 +282,12 @@ class Loop:
         # a numpy row from a tuple ~1.4 us (pack_into: 0.4 us). The same bytes land in the region.
         with (memoryview(shm.words) as words, memoryview(shm.ring).cast("B") as ring,
               memoryview(shm.lateness_us) as lat_w, memoryview(shm.tet_us) as tet_w):
-            self._run(cycle, words, ring, lat_w, tet_w)
+            try:
+                self._run(cycle, words, ring, lat_w, tet_w)
+            finally:
+                if self._waker is not None:
+                    self._waker.close()
+                    self._waker = None
         self._finish(self._tet_prev)
 
     def _run(self, cycle: Cycle, words: memoryview, ring: memoryview, lat_w: memoryview,
@@ -285,7 +303,14 @@ class Loop:
         Wn = STATS_WINDOW
         period = self.period_ns
         sleeper = rt.Sleeper()
-        waker = rt.WakeableSleeper(self.wake) if self.wake is not None else None
+        waker = None
+        if self.wake is not None:
+            try:
+                waker = rt.WakeableSleeper(self.wake)
+            except OSError as exc:  # no timerfd: plain deadlines, commands at the next slack
+                self._post(("event", _info(cycle.t, f"wake pipe not used: {exc}")))
+                self.wake = None
+        self._waker = waker
         now = rt.now_ns
         events = cycle.events
         step = cycle.step
@@ -356,8 +381,6 @@ class Loop:
                 self.missed += m
                 words[MISSED] = self.missed
                 self._miss(k, int(min(m, len(self._miss_at))))
-        if waker is not None:
-            waker.close()
         self._tet_prev = tet_prev
 
     def _finish(self, tet_prev: float) -> None:

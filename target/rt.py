@@ -7,6 +7,7 @@ rights still runs, with worse timing, and says so.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
@@ -82,7 +83,7 @@ class Sleeper:
 class WakeableSleeper:
     """Sleep until an absolute CLOCK_MONOTONIC deadline, or until ``fd`` becomes readable, whichever
     comes first: a timerfd armed at the deadline (``TFD_TIMER_ABSTIME``: the same hrtimer as
-    ``clock_nanosleep``, so the wake at the deadline is as precise) and ``select(2)`` on both.
+    ``clock_nanosleep``, so the wake at the deadline is as precise) and ``poll(2)`` on both.
     :meth:`until` returns True at the deadline, False when ``fd`` woke it first (call it again with
     the same deadline to go on sleeping). OSError if the kernel has no timerfd."""
 
@@ -107,13 +108,25 @@ class WakeableSleeper:
             v.tv_sec, v.tv_nsec = divmod(deadline_ns, 1_000_000_000)
             # arming also clears an earlier expiry (the kernel zeroes the tick count), so the timer
             # is never read: one syscall less between the wake and the cycle
-            _timerfd_settime(self.tfd, TFD_TIMER_ABSTIME, self._ref, None)
+            if _timerfd_settime(self.tfd, TFD_TIMER_ABSTIME, self._ref, None) != 0:
+                e = ctypes.get_errno()
+                raise OSError(e, f"timerfd_settime: {os.strerror(e)}")
             self._armed = deadline_ns
-        for fd, _ev in self._poll.poll():  # EINTR is retried by Python (PEP 475)
+        # a backstop at least 1 ms past the deadline: a timer that never fired cannot hang the loop
+        ready = self._poll.poll(max(0, (deadline_ns - now_ns()) // 1_000_000 + 2))
+        if not ready:  # the backstop expired: the deadline has passed
+            self._armed = -1
+            return True
+        for fd, _ev in ready:  # EINTR is retried by Python (PEP 475)
             if fd == self.tfd:
                 self._armed = -1
                 return True
         return False
+
+    def forget(self) -> None:
+        """Stop watching ``fd`` (it hit EOF or failed): from now on only the deadline wakes."""
+        with contextlib.suppress(KeyError, ValueError, OSError):
+            self._poll.unregister(self.fd)
 
     def close(self) -> None:
         os.close(self.tfd)

@@ -70,6 +70,7 @@ class RtLink:
         self._startup_error: str | None = None
         self._lifeline: int | None = None  # write end of the pipe the real-time process watches
         self._bell: int | None = None  # read end of the doorbell pipe the real-time process rings
+        self._bell_poll: tuple[int, Any] | None = None
         self._wake: int | None = None  # write end of the pipe that wakes the loop for a command
         self.poll_s = POLL_S  # the link thread serves the outbox and beats at least this often
         self.cycle: Any = None  # start_in_thread only (tests)
@@ -163,8 +164,8 @@ class RtLink:
             os.close(self._bell)
             self._bell = None
         if self._wake is not None:
-            os.close(self._wake)
-            self._wake = None
+            fd, self._wake = self._wake, None  # None first: a late _ring then writes nowhere
+            os.close(fd)
         if self.loop is not None:  # start_in_thread: the loop's ends of the pipes are ours too
             for name in ("doorbell", "wake"):
                 fd = getattr(self.loop, name)
@@ -231,7 +232,11 @@ class RtLink:
         if bell is None:
             time.sleep(self.poll_s)
             return
-        if select.select([bell], [], [], self.poll_s)[0]:
+        if self._bell_poll is None or self._bell_poll[0] != bell:
+            pl = select.poll()  # not select(): no limit on the fd's number
+            pl.register(bell, select.POLLIN)
+            self._bell_poll = (bell, pl)
+        if self._bell_poll[1].poll(self.poll_s * 1e3):
             try:
                 rung = os.read(bell, 4096)
             except OSError:

@@ -20,7 +20,7 @@ What ends it, always with the valve at null (the loop's last cycle disarms and w
 
 It holds the write end of a second pipe, the doorbell: after posting a command result it writes one
 byte (non-blocking, in the slack) so that the communication process's link thread hands the answer
-over at once instead of at its next millisecond poll. The read end of a third, the wake pipe, is
+over at once instead of at its next pass (target/rtlink.py POLL_S). The read end of a third, the wake pipe, is
 rung by the communication process after it puts a command in the inbox or raises an estop: the loop
 sleeps on it as well as on its deadline (target/loop.py).
 

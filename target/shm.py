@@ -158,6 +158,13 @@ class ByteRing:
     def pending(self) -> bool:
         return int(self.w[self.h]) != int(self.w[self.t])
 
+    def next_len(self) -> int:
+        """Bytes of the oldest record (-1 if none), without taking it."""
+        tail = int(self.w[self.t])
+        if int(self.w[self.h]) == tail:
+            return -1
+        return _LEN.unpack(self._copy_out(tail, _LEN.size))[0]
+
     def put_obj(self, obj: Any) -> bool:
         return self.put(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
 

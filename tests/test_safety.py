@@ -173,7 +173,7 @@ def test_velocity_and_load_pressure_detectors():
         assert h.req("start")[0]
         rows = Rows(h, k0).until(lambda a: stopped(a) > 0, 3.0)
         j = stopped(rows)
-        assert j > 0 and h.wait(lambda: h.verbs.status()["state"] == "ARMED", 1.0)  # the snapshot follows
+        assert j >= 6 and h.wait(lambda: h.verbs.status()["state"] == "ARMED", 1.0)  # the snapshot follows
         y = rows[:, F["y"]]
         v_est = (y[j] - y[j - 5]) / (5 * h.rig.dt)
         assert abs(v_est) > 0.1 and abs((y[j - 1] - y[j - 6]) / (5 * h.rig.dt)) <= 0.1

@@ -475,3 +475,14 @@ def test_a_command_and_an_estop_wake_the_loop_between_two_cycles():
         assert hh.cycle.mode == Mode.FAULT and hh.hal.u == 0.0  # nulled at the trip, not the next cycle
     finally:
         hh.close()
+
+
+def test_loop_keeps_its_period_when_the_wake_pipe_is_gone(h):
+    """EOF on the wake pipe (its write end closed): the loop stops watching it and keeps running on
+    plain deadlines; commands are still taken, at the slack."""
+    fd, h.link._wake = h.link._wake, None
+    os.close(fd)
+    assert h.wait(lambda: h.loop.wake is None, 1.0)
+    k = h.link.seq()
+    assert h.wait(lambda: h.link.seq() > k + 100, 2.0)  # still cycling
+    assert h.link.call(SetGains(gains={"k1": 71000.0})).ok
