@@ -128,13 +128,26 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
 
 
 STALL_US = 2000.0  # a target cycle this late: the VM took the loop's CPU for 2 periods (2.47 ms threw ASTSMC)
+HOLE_CYCLES = 3  # this many readings missing in a row: the VM took the emulator's CPU (a 5-cycle hole threw
+# ASTSMC to Me 12 mm in a soak round, its loop never more than 1.3 ms late); real I/O nodes answer in µs
+
+
+def _longest_hole(valid: np.ndarray) -> int:
+    """The longest run of cycles without a valid reading (False in ``valid``)."""
+    best = cur = 0
+    for v in valid:
+        cur = 0 if v else cur + 1
+        best = max(best, cur)
+    return best
 
 
 def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench") -> None:
     """:func:`run_both`, then ``check(can_row, sim_row)`` (the test's tolerances, AssertionError
     when missed). A pair that fails (a faulted CAN run included) is taken again, at most 3 times in
-    all, only if its CAN recording shows this VM stalling the loop by more than STALL_US while
-    RUNNING; a failure without such a stall, or on the last attempt, fails the test."""
+    all, only if its CAN recording shows this VM stalling a process while RUNNING: the loop more
+    than STALL_US late, or the emulator's answers missing for HOLE_CYCLES cycles in a row (a
+    reading without a measured error, ``e`` NaN). A failure without such a stall, or on the last
+    attempt, fails the test."""
     for attempt in range(3):
         d = tmp_path / f"attempt{attempt}"
         d.mkdir()
@@ -147,10 +160,13 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
             if attempt == 2 or not mcap.is_file():
                 raise
             rec = read_recording(mcap)
-            late = np.asarray(rec.data["lateness_us"])[np.asarray(rec.data["state"]) == 2]  # RUNNING
+            running = np.asarray(rec.data["state"]) == 2
+            late = np.asarray(rec.data["lateness_us"])[running]
             worst = float(np.max(late)) if len(late) else 0.0
-            print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us; {exc}")
-            if worst <= STALL_US:
+            hole = _longest_hole(np.isfinite(np.asarray(rec.data["e"])[running]))
+            print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us, "
+                  f"longest run of missing readings {hole} cycles; {exc}")
+            if worst <= STALL_US and hole < HOLE_CYCLES:
                 raise  # no stall: the failure is the CAN path's or the controller's
 
 
@@ -167,10 +183,11 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     for a command landing later than its model says. PID (test above) is held to 15 %.
 
     A pair that misses them after this VM took the target loop's CPU for more than STALL_US (the
-    loop records its lateness every cycle) is taken again, at most 3 times in all: one such stall
-    (3.6 ms, in a 20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock
-    (56 mm), the machine's doing, not the CAN path's. A miss or fault without such a stall, or on
-    the third pair, fails the test."""
+    loop records its lateness every cycle), or the emulator's for HOLE_CYCLES readings in a row, is
+    taken again, at most 3 times in all: one such stall (3.6 ms, in a 20-round soak) threw ASTSMC
+    to Me 13 mm, another to a tracking_error interlock (56 mm), a 5-reading hole to Me 12 mm: the
+    machine's doing, not the CAN path's. A miss or fault without such a stall, or on the third
+    pair, fails the test (:func:`undisturbed`)."""
 
     def check(can_row: dict, sim_row: dict) -> None:
         assert sim_row["mean_abs_error"] < 1e-3
