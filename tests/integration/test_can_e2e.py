@@ -144,7 +144,7 @@ def _longest_hole(valid: np.ndarray) -> int:
 def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench") -> None:
     """:func:`run_both`, then ``check(can_row, sim_row)`` (the test's tolerances, AssertionError
     when missed). A pair that fails (a faulted CAN run included) is taken again, at most 3 times in
-    all, only if its CAN recording shows this VM stalling a process while RUNNING: the loop more
+    all, only if its CAN recording shows this VM stalling a process while ARMED or RUNNING: the loop more
     than STALL_US late, or the emulator's answers missing for HOLE_CYCLES cycles in a row (a
     reading without a measured error, ``e`` NaN). A failure without such a stall, or on the last
     attempt, fails the test."""
@@ -160,7 +160,9 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
             if attempt == 2 or not mcap.is_file():
                 raise
             rec = read_recording(mcap)
-            running = np.asarray(rec.data["state"]) == 2
+            # under control: ARMED (the hold after arm; one soak round diverged there, 3 readings
+            # missing in a row) or RUNNING
+            running = np.isin(np.asarray(rec.data["state"]), (1, 2))
             late = np.asarray(rec.data["lateness_us"])[running]
             worst = float(np.max(late)) if len(late) else 0.0
             hole = _longest_hole(np.isfinite(np.asarray(rec.data["e"])[running]))
