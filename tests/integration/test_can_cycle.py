@@ -194,9 +194,13 @@ FAULTS = {
 
 
 def _stall_reason(why: str) -> bool:
-    """Every frame of the cycle missing at the deadline: the emulator did not answer at all."""
+    """A VM stall of the emulator: every frame of the cycle missing at the deadline (it did not
+    answer at all), or a frame answering an earlier SYNC after its deadline (it answered late; a soak
+    round saw one among a ``stop`` injection's readings). Callers count it only where the injected
+    fault cannot give that reason (``delay`` gives late frames itself)."""
     parts = [p.strip() for p in why.split(";") if p.strip()]
-    return len(parts) > 1 and all("missing" in p for p in parts)
+    return (len(parts) > 1 and all("missing" in p for p in parts)) or any(
+        "late (answer to SYNC" in p for p in parts)
 
 
 def _inject(r: Runner, stale_max: int) -> tuple[int, int, list[int], dict, list]:
