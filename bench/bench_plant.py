@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     rig = load_rig(a.rig)
     pl = Plant(rig)
     pl.step(0.0, rig.dt)
-    n_sub = pl._cache[0]
+    n_sub = pl._constants(rig.dt)[0]
     res = {
         "rig": rig.name,
         "dt_s": rig.dt,

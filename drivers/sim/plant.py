@@ -109,7 +109,7 @@ class Plant:
         "spool_w", "spool_z",
         # nominal parameters (for d_true)
         "n_f1", "n_f2", "n_f3",
-        "_cache_dt", "_cache", "_caches",
+        "_caches",
     )
 
     def __init__(self, rig: RigConfig, seed: int = 0, *, max_substep: float = 2e-4,
@@ -156,8 +156,6 @@ class Plant:
         self.n_f1 = g * p.piston_area * p.flow_gain
         self.n_f2 = g * (p.piston_area**2 + p.viscous_friction * p.leakage)
         self.n_f3 = g * (p.leakage * p.mass + p.viscous_friction * p.total_volume / (4.0 * p.bulk_modulus))
-        self._cache_dt = -1.0
-        self._cache: tuple = ()
         self._caches: dict[float, tuple] = {}
         self.reset(0.0)
 
@@ -210,7 +208,6 @@ class Plant:
         """Per-dt constants (substep count, spool transition matrix), cached per dt (a few kept)."""
         hit = self._caches.get(dt)
         if hit is not None:
-            self._cache_dt, self._cache = dt, hit
             return hit
         n = max(1, math.ceil(dt / self.max_substep - 1e-9))
         h = dt / n
@@ -226,12 +223,10 @@ class Plant:
             spool = (e00, e01, e10, e11, g0, g1)
         else:
             spool = None
-        self._cache_dt = dt
-        self._cache = (n, h, spool)
         if len(self._caches) >= 16:
             self._caches.clear()
-        self._caches[dt] = self._cache
-        return self._cache
+        const = self._caches[dt] = (n, h, spool)
+        return const
 
     def step(self, u: float, dt: float) -> None:
         """Advance by ``dt`` seconds with the valve command ``u`` (V) held (zero-order hold)."""
