@@ -182,6 +182,17 @@ class Loop:
             if self.doorbell is not None:  # results, or a state change of a command sent without one
                 self._ring()
 
+    def _publish_change(self) -> None:
+        """The cycle's events, then a snapshot (a state change: a trip, say), and the doorbell so
+        that the status follows at once."""
+        cycle = self.cycle
+        for e in cycle.events:
+            self._post(("event", e))
+        cycle.events.clear()
+        self._post(("snapshot", self.snapshot()))
+        if self.doorbell is not None:
+            self._ring()
+
     def _ring(self) -> None:
         """Wake the communication process's link thread now (one write(2) in the slack, about a
         microsecond) instead of at its next pass (target/rtlink.py POLL_S). A full pipe has been
@@ -234,16 +245,11 @@ class Loop:
         if not rung:  # EOF: the communication process is gone; the lifeline says so in the slack
             self._drop_wake()
             return
-        shm, cycle = self.shm, self.cycle
+        shm = self.shm
         if int(shm.words[W.ESTOP_REQ]) != self._estop_seen:
             self._boundary()
             self.early += 1
-            for e in cycle.events:
-                self._post(("event", e))
-            cycle.events.clear()
-            self._post(("snapshot", self.snapshot()))
-            if self.doorbell is not None:
-                self._ring()
+            self._publish_change()
         # a large record (a points trajectory: milliseconds to unpickle) waits for the slack
         if 0 <= shm.inbox.next_len() <= EARLY_MAX_BYTES and deadline - rt.now_ns() >= self.early_guard_ns:
             self.early += 1
@@ -344,12 +350,7 @@ class Loop:
             words[MODE] = int(cycle.mode)
             words[SEQ] = k - 1
             if events:
-                for e in events:
-                    self._post(("event", e))
-                events.clear()
-                self._post(("snapshot", self.snapshot()))
-                if self.doorbell is not None:  # a state change (a trip): the status follows at once
-                    self._ring()
+                self._publish_change()
             end = now()
             tet_ns = end - start
             tet = tet_ns * 1e-3
