@@ -235,3 +235,47 @@ def test_spool_eso_is_exact_on_its_sampled_model_with_delay() -> None:
     est = np.array([eso.x1, eso.x2, eso.x3, eso.x4, eso.q])
     scale = np.array([1e-3, 1e-1, 1e2, 1e4, 1e5])
     assert np.all(np.abs(est - x) / scale < 1e-6), (est, x)
+
+
+@pytest.mark.parametrize("spool", [False, True])
+def test_alternate_lost_samples_converge_with_the_two_period_gain(spool: bool) -> None:
+    """Every other sample lost (predict, then the next sample): with ``update_after_loss`` (the gain
+    placed on the two-period map) the estimates converge on the exact sampled model; with the
+    one-period ``update`` they diverge (the error map's spectral radius is 4.5 at bench ASTSMC's
+    w0 = 6941 rad/s). Poles of the two-period map at exp(-2 w0 dt) (and exp(-2 dt / tau))."""
+    from hsa_rig.target.control.eso import SpoolESO, delayed_inputs, spool_discretise, spool_time_constant
+
+    dt, delay, w0 = 1e-3, 4e-4, 6940.6
+    tau = spool_time_constant(RIG.valve.spool_bandwidth_hz, RIG.valve.spool_damping)
+    if spool:
+        phi, g_new, g_old, _, _ = spool_discretise(MODEL, tau, w0, dt, delay)
+        make = lambda: SpoolESO(MODEL, w0, dt, tau, delay=delay)  # noqa: E731
+        n, poles = 5, [math.exp(-2 * w0 * dt)] * 4 + [math.exp(-2 * dt / tau)]
+    else:
+        phi, g_new, g_old = delayed_inputs(MODEL, dt, delay)
+        make = lambda: ESO(MODEL, w0, dt, matched=True, delay=delay)  # noqa: E731
+        n, poles = 4, [math.exp(-2 * w0 * dt)] * 4
+    lg2 = np.array(make()._l2)
+    err = (np.eye(n) - np.outer(lg2, np.eye(n)[0])) @ phi @ phi
+    assert np.allclose(np.poly(err), np.poly(poles), atol=1e-9)
+
+    def run(after_loss: bool) -> float:
+        rng = np.random.default_rng(3)
+        x = np.zeros(n)
+        x[3] = 3.0e4
+        eso = make()
+        eso.reset(1e-4)  # 0.1 mm off: the initial error the observer has to remove
+        w_prev = w_prev2 = 0.0
+        for k in range(200):
+            x = phi @ x + g_new * w_prev + g_old * w_prev2
+            if k % 2:
+                eso.predict(w_prev)
+            elif k and after_loss:
+                eso.update_after_loss(float(x[0]), w_prev)
+            else:
+                eso.update(float(x[0]), w_prev)
+            w_prev2, w_prev = w_prev, float(rng.normal(0.0, 2e5))
+        return abs(eso.x4 - x[3]) / 3.0e4
+
+    assert run(True) < 1e-6
+    assert run(False) > 1e3

@@ -89,18 +89,23 @@ def _end_rest(r: SimResult) -> tuple[float, float]:
     return float(np.sqrt(np.mean((u - u.mean()) ** 2))), float(np.sqrt(np.mean(np.diff(u) ** 2)))
 
 
-def lost_sample_effect(gains: str, controller: str, delay: float, kind: str, t_lost: float) -> dict:
-    """The figures the bound is on: Me with and without the miss, the largest departure of the true
-    error from the no-miss run's (over the run and from LATE_S after the miss), the command ripple at
-    rest at the end of both runs."""
+def lost_sample_effect(gains: str, controller: str, delay: float, kind: str,
+                       t_lost: float | tuple[float, ...]) -> dict:
+    """The figures the bound is on: Me with and without the miss (or misses), the largest departure
+    of the true error from the no-miss run's (over the run and from LATE_S after the last miss), the
+    command ripple at rest at the end of both runs."""
+    lost = t_lost if isinstance(t_lost, tuple) else (t_lost,)
     r0 = _run(gains, controller, delay)
-    r1 = _run(gains, controller, delay, (t_lost,), kind)
+    r1 = _run(gains, controller, delay, lost, kind)
     e0, e1 = _true_error(r0), _true_error(r1)
     n = min(len(e0), len(e1))
-    late = slice(round((t_lost + LATE_S) / r0.data["t"][1]), n)
+    late = slice(round((max(lost) + LATE_S) / r0.data["t"][1]), n)
     dev = np.abs(np.nan_to_num(e1[:n] - e0[:n]))
+    t = r1.data["t"]
+    near = (t >= min(lost)) & (t <= max(lost) + LATE_S)
     return {"fault": r1.fault, "me0": _me_true(r0), "me1": _me_true(r1) if r1.fault is None else np.inf,
             "dev": float(dev.max()), "late": float(dev[late].max()) if r1.fault is None else np.inf,
+            "u_peak": float(np.max(np.abs(r1.data["u"][near]))),
             "rest0": _end_rest(r0), "rest1": _end_rest(r1) if r1.fault is None else (np.inf, np.inf)}
 
 
@@ -147,3 +152,46 @@ if __name__ == "__main__":  # the figures of the README's lost-sample table
                           f"{f['late'] * 1e3:.3f} mm, rest u {f['rest1'][0]:.4f} V rms, step "
                           f"{f['rest1'][1]:.4f} V rms "
                           f"(no miss {f['rest0'][0]:.4f}, {f['rest0'][1]:.4f}) fault {f['fault']}")
+
+
+# every other reading missing for 20 ms, as the CAN path showed it (issue 8): in the hold after arm
+# and through paper-sine's peak velocity
+BURSTS = tuple(tuple(t0 + 2e-3 * i for i in range(10)) for t0 in LOST_AT[:2])
+ESO_CASES = [c for c in CASES if c[1] in ("smc", "astsmc")]
+
+
+def _check_burst(f: dict, in_motion: bool) -> None:
+    """No fault and a quiet rest at the end; in the hold, Me within ME_REL and the command off the
+    valve's rail (under half of u_max from the first miss to LATE_S after the last). Through the
+    peak velocity half the samples of 20 ms are gone and Me may grow: up to 2.6x (0.64 -> 1.68 mm)
+    for bench's ASTSMC. The pointwise ``late`` bound is not applied: the bench SMC's error pattern
+    shifts by up to 0.7 mm after a burst at an unchanged Me, and its command reaches 1.4 V in the
+    hold (0.13 V without the burst); with the one-period gain every case but two railed at 10 V."""
+    assert f["fault"] is None, f
+    if not in_motion:
+        assert abs(f["me1"] - f["me0"]) <= ME_REL * f["me0"], f
+        assert f["u_peak"] < 0.5 * _rig(0.0).valve.u_max, f
+    for a, b in zip(f["rest1"], f["rest0"], strict=True):
+        assert a < HOLD_CHATTER_V or a <= (1 + REST_REL) * b, f
+
+
+@pytest.mark.parametrize("gains,controller,delay", ESO_CASES)
+def test_alternate_lost_samples_do_not_diverge_the_observer(gains: str, controller: str,
+                                                            delay: float) -> None:
+    """Ten samples lost, each after one good one. (With the one-period gain after a lost sample
+    the observer's error map is unstable for that pattern: target/control/eso.py
+    ESO.update_after_loss.)"""
+    for burst, in_motion in zip(BURSTS, (False, True), strict=True):
+        _check_burst(lost_sample_effect(gains, controller, delay, "held", burst), in_motion)
+
+
+def test_alternate_lost_samples_diverge_with_the_one_period_gain(monkeypatch) -> None:
+    """The check above can fail: with the one-period gain after every lost sample (as before), bench's
+    ASTSMC drives the valve to its rail in the hold after arm (2.3 mm off the no-miss run)."""
+    from hsa_rig.target.control.eso import ESO
+
+    monkeypatch.setattr(ESO, "update_after_loss", ESO.update)
+    f = lost_sample_effect("bench", "astsmc", 0.4e-3, "held", BURSTS[0])
+    assert f["u_peak"] >= 0.5 * _rig(0.0).valve.u_max, f
+    with pytest.raises(AssertionError):
+        _check_burst(f, False)

@@ -126,21 +126,27 @@ def _zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarra
     return e[:4, :4] * d[:, None] / d[None, :], e[:4, 4] * d
 
 
-def discrete_gain(model: NominalModel, w0: float, dt: float, matched: bool = False) -> np.ndarray:
+def discrete_gain(model: NominalModel, w0: float, dt: float, matched: bool = False, periods: int = 1
+                  ) -> np.ndarray:
     """Current-estimator gain L: eigenvalues of (I - L C) Phi_g all at exp(-w0 dt) (Ackermann on the
-    pair (Phi_g, C Phi_g)); Phi_g from A_m (matched) or from the chain of integrators (Eq. 9's A)."""
+    pair (Phi_g, C Phi_g)); Phi_g from A_m (matched) or from the chain of integrators (Eq. 9's A).
+
+    ``periods = n > 1``: the gain for a sample that follows n - 1 lost ones, placed on the n-period
+    map Phi_g^n (eigenvalues of (I - L_n C) Phi_g^n at exp(-w0 n dt), the same continuous poles).
+    Not in the paper: see :meth:`ESO.correct`."""
     a_m, b = model_matrices(model)
     if not matched:
         a_m = a_m.copy()
         a_m[2, 1] = a_m[2, 2] = 0.0
-    phi, _ = _zoh(a_m, b, dt)
-    # balanced: xi = D^-1 x with D = diag(1, c, c^2, c^3), c = 1/dt
-    c = 1.0 / dt
+    h = dt * periods
+    phi, _ = _zoh(a_m, b, h)
+    # balanced: xi = D^-1 x with D = diag(1, c, c^2, c^3), c = 1/h
+    c = 1.0 / h
     d = np.array([1.0, c, c * c, c ** 3])
     ph = phi * d[None, :] / d[:, None]
     cc = ph[0, :]  # C Phi (C = e1) in balanced coordinates
     obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(4)])
-    z0 = math.exp(-w0 * dt)
+    z0 = math.exp(-w0 * h)
     coef = np.poly([z0] * 4)  # (z - z0)^4
     p_of = sum(coef[i] * np.linalg.matrix_power(ph, 4 - i) for i in range(5))
     l_bal = p_of @ np.linalg.solve(obs, np.array([0.0, 0.0, 0.0, 1.0]))
@@ -186,7 +192,7 @@ class ESO:
     m, m/s, m/s^2, m/s^3.
     """
 
-    __slots__ = ("model", "dt", "delay", "w0", "matched", "x1", "x2", "x3", "x4", "_c", "_p", "_wold")
+    __slots__ = ("model", "dt", "delay", "w0", "matched", "x1", "x2", "x3", "x4", "_c", "_p", "_wold", "_l2")
 
     def __init__(self, model: NominalModel, w0: float, dt: float, matched: bool = False,
                  delay: float = 0.0) -> None:
@@ -213,6 +219,7 @@ class ESO:
         if not all(math.isfinite(v) for v in c):
             raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
         self._c = c
+        self._l2 = tuple(float(v) for v in discrete_gain(self.model, w0, self.dt, matched, periods=2))
         self.w0 = w0
         self.matched = matched
 
@@ -241,6 +248,24 @@ class ESO:
         self.x3 = p31 * x1 + p32 * x2 + p33 * x3 + p34 * x4 + g3 * w + o3 * wo
         self.x4 = p41 * x1 + p42 * x2 + p43 * x3 + p44 * x4 + g4 * w + o4 * wo
         self._wold = w
+
+    def update_after_loss(self, y: float, w: float) -> None:
+        """Advance one period to the sample y that follows exactly one lost one (whose period was
+        :meth:`predict`-ed), correcting with the gain placed for the two-period map.
+
+        Not in the paper (it samples without loss). The one-period gain L after a period without a
+        correction makes the error map (I - L C) Phi^2, which is unstable: spectral radius 4.5 at the
+        bench ASTSMC's w0 = 6941 rad/s, 2.0 at its SMC's 1347 rad/s, so readings missing every other
+        cycle grow the error 2.2x per cycle (over CAN: x4_hat at 2e8 in 20 ms, ``hold_oscillation``).
+        With L_2 (:func:`discrete_gain`, ``periods=2``) the poles of that map are exp(-2 w0 dt), the
+        image of the same (s + w0)^4 (tests/test_eso.py)."""
+        self.predict(w)
+        l1, l2, l3, l4 = self._l2
+        e = y - self.x1
+        self.x1 += l1 * e
+        self.x2 += l2 * e
+        self.x3 += l3 * e
+        self.x4 += l4 * e
 
     def update(self, y: float, w: float) -> None:
         """Advance one period to the current sample y. ``w = f1 u`` of the last command (m/s^3); with
@@ -319,15 +344,32 @@ def spool_discretise(model: NominalModel, tau: float, w0: float, dt: float, dela
         g_new, g_old = g_rest, phi_rest @ g_first
     else:
         g_new, g_old = g, np.zeros(5)
-    ph = phi * d[None, :] / d[:, None]
-    cc = ph[0, :]
-    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(5)])
-    coef = np.poly([math.exp(-w0 * dt)] * 4 + [math.exp(-dt / tau)])
-    p_of = sum(coef[i] * np.linalg.matrix_power(ph, 5 - i) for i in range(6))
-    lg = (p_of @ np.linalg.solve(obs, np.eye(5)[4])) * d
+    lg = _spool_gain(phi, d, math.exp(-w0 * dt), math.exp(-dt / tau))
     ilc = np.eye(5)
     ilc[:, 0] -= lg
     return phi, g_new, g_old, lg, ilc @ phi
+
+
+def _spool_gain(phi: np.ndarray, d: np.ndarray, z_eso: float, z_spool: float) -> np.ndarray:
+    """Ackermann on (phi, C phi) for the 5-state map phi (balanced by diag(d)): four poles at z_eso,
+    the fifth at z_spool."""
+    ph = phi * d[None, :] / d[:, None]
+    cc = ph[0, :]
+    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(5)])
+    coef = np.poly([z_eso] * 4 + [z_spool])
+    p_of = sum(coef[i] * np.linalg.matrix_power(ph, 5 - i) for i in range(6))
+    return (p_of @ np.linalg.solve(obs, np.eye(5)[4])) * d
+
+
+def spool_gain_after_loss(model: NominalModel, tau: float, w0: float, dt: float) -> np.ndarray:
+    """:class:`SpoolESO`'s gain for a sample after one lost one: poles of (I - L_2 C) Phi^2 at
+    exp(-2 w0 dt) (four) and exp(-2 dt / tau) (as :meth:`ESO.update_after_loss`)."""
+    a, b = spool_model_matrices(model, tau)
+    h = 2.0 * dt
+    c = 1.0 / h
+    d = np.array([1.0, c, c * c, c ** 3, c ** 3])
+    phi, _ = _zoh_n(a, b, h, d)
+    return _spool_gain(phi, d, math.exp(-w0 * h), math.exp(-h / tau))
 
 
 class SpoolESO:
@@ -337,7 +379,7 @@ class SpoolESO:
     (m/s^3), the flow term the valve delivers now; x4_hat no longer has to absorb the spool's lag."""
 
     __slots__ = ("model", "dt", "delay", "tau", "w0", "matched", "x1", "x2", "x3", "x4", "q", "_cu", "_cp",
-                 "_wold")
+                 "_wold", "_l2")
 
     def __init__(self, model: NominalModel, w0: float, dt: float, tau: float, delay: float = 0.0) -> None:
         self.model, self.dt, self.delay, self.tau = model, float(dt), float(delay), float(tau)
@@ -363,6 +405,10 @@ class SpoolESO:
         self._cu = tuple(flat)  # corrected step: M, (I - L C) G_new, (I - L C) G_old, L
         self._cp = tuple([float(v) for v in phi.ravel()] + [float(v) for x in (g_new, g_old) for v in x]
                          + [0.0] * 5)  # model step alone: Phi, G_new, G_old, no L
+        l2 = spool_gain_after_loss(self.model, self.tau, w0, self.dt)
+        if not np.isfinite(l2).all():
+            raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
+        self._l2 = tuple(float(v) for v in l2)
         self.w0 = w0
 
     def reset(self, y: float) -> None:
@@ -390,6 +436,17 @@ class SpoolESO:
     def predict(self, w: float) -> None:
         """One period on the model alone (a missing or invalid sample), as :meth:`ESO.predict`."""
         self._step(self._cp, w, 0.0)
+
+    def update_after_loss(self, y: float, w: float) -> None:
+        """One period to the sample after one lost one, as :meth:`ESO.update_after_loss`."""
+        self._step(self._cp, w, 0.0)
+        l0, l1, l2, l3, l4 = self._l2
+        e = y - self.x1
+        self.x1 += l0 * e
+        self.x2 += l1 * e
+        self.x3 += l2 * e
+        self.x4 += l3 * e
+        self.q += l4 * e
 
     def update(self, y: float, w: float) -> None:
         """One period to the current sample y, ``w = f1 u`` of the last command (m/s^3)."""

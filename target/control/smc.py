@@ -59,6 +59,11 @@ K2_MAX = 5e3
 # repeats do occur where the piston sticks at a reversal (Stribeck friction) while x2_hat lags: there
 # x2_hat and v_d had opposite signs, or |x2_hat| under 0.03 m/s, in every case found over seeds 1-10.
 STALE_DY = 50e-6
+# A sample after one lost one takes the ESO's two-period gain when the run of lost samples before
+# it began at most this many cycles after the previous run began (losses recurring): with the
+# one-period gain, a loss every 2, 3 or 4 cycles grows the observer's error by 2.1, 1.5 and 0.98
+# per period at bench ASTSMC's w0 = 6941 rad/s (with the two-period gain 0.01, 0.92, 0.76).
+RECUR_CYCLES = 4
 
 ESO_GAINS = {
     "w0": GainSpec(1.0, 1e5, "rad/s", "ESO bandwidth, poles at -w0 (Eq. 10)", tunable=True),
@@ -97,7 +102,8 @@ class ESOController(Controller):
     """
 
     __slots__ = ("model", "eso", "delay", "c1", "a2", "a3", "min_drop", "h", "_w", "_gap", "_pL", "_ps",
-                 "_u_raw", "_tol", "_s", "spool_tau", "_comp", "_spool", "_y_prev")
+                 "_u_raw", "_tol", "_s", "spool_tau", "_comp", "_spool", "_y_prev", "_since",
+                 "_spacing")
     # gains added after gain files existed: absent from a file, they take these (paper) values
     OPTIONAL: dict[str, float] = {"eso_spool": 0.0, "spool_comp": 0.0}
 
@@ -116,6 +122,7 @@ class ESOController(Controller):
                            delay=self.delay)
         self._w = 0.0  # f1 u of the command applied over the last period (ESO input, m/s^3)
         self._gap = 0
+        self._since = self._spacing = RECUR_CYCLES + 1
         self._pL = 0.0
         self._ps = 0.0
         self._u_raw = 0.0
@@ -156,6 +163,8 @@ class ESOController(Controller):
     def _reset_common(self, m: Measurement) -> None:
         self.eso.reset(m.y)
         self._gap = 0  # consecutive lost samples just before this one
+        # cycles since the last lost sample; cycles between the last two runs of lost samples
+        self._since = self._spacing = RECUR_CYCLES + 1
         self._y_prev = math.nan  # the last sample's y (for the stale-sample check of _surface)
         self._w = 0.0
         self._pL, self._ps = m.p_L, m.p_s
@@ -181,8 +190,17 @@ class ESOController(Controller):
             # over for ever).
             fresh = False
         self._y_prev = m.y
-        if fresh and self._gap < 2:
+        if fresh and self._gap == 0:
             eso.update(m.y, self._w)
+            y = m.y
+        elif fresh and self._gap == 1:
+            # after one lost sample: the one-period gain after an isolated loss (as without the
+            # loss, one bounded transient), the two-period gain once losses recur within
+            # RECUR_CYCLES, where the one-period gain's error map is unstable (ESO.update_after_loss)
+            if self._spacing <= RECUR_CYCLES:
+                eso.update_after_loss(m.y, self._w)
+            else:
+                eso.update(m.y, self._w)
             y = m.y
         elif fresh:
             # the first sample after two or more lost ones: the prediction has drifted open loop
@@ -195,6 +213,10 @@ class ESOController(Controller):
         else:  # held sample: predict, and take the position from the prediction too
             eso.predict(self._w)
             y = eso.x1
+        if not fresh and self._gap == 0:
+            self._spacing = self._since
+            self._since = 0
+        self._since += 1
         self._gap = 0 if fresh else self._gap + 1
         x2, x3 = eso.x2, eso.x3
         self._pL, self._ps = m.p_L, m.p_s
