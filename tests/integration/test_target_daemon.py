@@ -147,6 +147,14 @@ def test_every_verb(target, client):
     assert tel.contiguous()
 
 
+# The period is judged by episodes of late cycles (a run of cycles more than one period late counts
+# once), not by a lateness percentile: one vCPU stall of a few ms, which cyclictest sees too, makes
+# several cycles in a row late as the loop catches up, and was enough to put the p99 of a short run
+# over a period. A command that stalled the loop would make an episode of its own: 60 here.
+ROUNDS = 3
+MAX_LATE_EPISODES = 5
+
+
 def test_every_malformed_command_is_answered_and_the_loop_keeps_its_period(target, client):
     c = client
     tel = Telemetry(c.s, target.rig)
@@ -172,19 +180,23 @@ def test_every_malformed_command_is_answered_and_the_loop_keeps_its_period(targe
         ("start", P.encode({"v": 1}), "bad_state"), ("stop", P.encode({"v": 1}), "bad_state"),
         ("fly", P.encode({"v": 1}), "unknown_verb"),
     ]
-    for verb, payload, code in cases:
-        ok, r = c.q(verb, payload, raw=True)
-        assert not ok, (verb, payload)
-        assert r["v"] == 1 and r["ok"] is False and r["error"] == code, (verb, payload, r)
-        assert r["message"]
+    for _ in range(ROUNDS):
+        for verb, payload, code in cases:
+            ok, r = c.q(verb, payload, raw=True)
+            assert not ok, (verb, payload)
+            assert r["v"] == 1 and r["ok"] is False and r["error"] == code, (verb, payload, r)
+            assert r["message"]
     after = c.ok("status")
     assert after["state"] == before["state"] == "IDLE"
     assert c.ok("gains") == g_before
     tel.wait_seq(after["seq"])
     seqs = tel.column("seq")
     assert tel.contiguous() and np.all(np.diff(seqs) == 1) and len(seqs) > 100
-    lat = tel.column("lateness_us")
-    assert np.percentile(lat, 99) < 1000.0, f"lateness p99 {np.percentile(lat, 99):.0f} us"
+    late = tel.column("lateness_us") > 1000.0  # a cycle starting more than one period late
+    episodes = int(np.count_nonzero(late[1:] & ~late[:-1]) + late[0])
+    assert episodes <= MAX_LATE_EPISODES, (
+        f"{episodes} episodes of late cycles during {ROUNDS * len(cases)} malformed commands "
+        f"({np.count_nonzero(late)} of {len(late)} cycles late)")
 
 
 def _wait_fault(c: Raw, timeout: float) -> tuple[str | None, float]:
