@@ -237,27 +237,27 @@ def test_spool_eso_is_exact_on_its_sampled_model_with_delay() -> None:
     assert np.all(np.abs(est - x) / scale < 1e-6), (est, x)
 
 
-@pytest.mark.parametrize("spool", [False, True])
-def test_alternate_lost_samples_converge_with_the_two_period_gain(spool: bool) -> None:
+@pytest.mark.parametrize("spool,matched,w0", [(False, True, 6940.6), (False, False, 2000.0),
+                                             (True, True, 6940.6)])
+def test_alternate_lost_samples_converge_with_the_two_period_gain(spool: bool, matched: bool,
+                                                                  w0: float) -> None:
     """Every other sample lost (predict, then the next sample): with ``update_after_loss`` (the gain
-    placed on the two-period map) the estimates converge on the exact sampled model; with the
-    one-period ``update`` they diverge (the error map's spectral radius is 4.5 at bench ASTSMC's
-    w0 = 6941 rad/s). Poles of the two-period map at exp(-2 w0 dt) (and exp(-2 dt / tau))."""
+    placed on the model's two-period map) the estimates converge on the exact sampled model; with
+    the one-period ``update`` they diverge (the error map's spectral radius is 4.5 at bench ASTSMC's
+    w0 = 6941 rad/s). ``matched=False`` (the one-period gain on the chain of integrators) too: the
+    gain after a loss is placed on the model that predict() steps."""
     from hsa_rig.target.control.eso import SpoolESO, delayed_inputs, spool_discretise, spool_time_constant
 
-    dt, delay, w0 = 1e-3, 4e-4, 6940.6
+    dt, delay = 1e-3, 4e-4
     tau = spool_time_constant(RIG.valve.spool_bandwidth_hz, RIG.valve.spool_damping)
     if spool:
         phi, g_new, g_old, _, _ = spool_discretise(MODEL, tau, w0, dt, delay)
         make = lambda: SpoolESO(MODEL, w0, dt, tau, delay=delay)  # noqa: E731
-        n, poles = 5, [math.exp(-2 * w0 * dt)] * 4 + [math.exp(-2 * dt / tau)]
+        n = 5
     else:
         phi, g_new, g_old = delayed_inputs(MODEL, dt, delay)
-        make = lambda: ESO(MODEL, w0, dt, matched=True, delay=delay)  # noqa: E731
-        n, poles = 4, [math.exp(-2 * w0 * dt)] * 4
-    lg2 = np.array(make()._l2)
-    err = (np.eye(n) - np.outer(lg2, np.eye(n)[0])) @ phi @ phi
-    assert np.allclose(np.poly(err), np.poly(poles), atol=1e-9)
+        make = lambda: ESO(MODEL, w0, dt, matched=matched, delay=delay)  # noqa: E731
+        n = 4
 
     def run(after_loss: bool) -> float:
         rng = np.random.default_rng(3)
@@ -279,3 +279,26 @@ def test_alternate_lost_samples_converge_with_the_two_period_gain(spool: bool) -
 
     assert run(True) < 1e-6
     assert run(False) > 1e3
+
+
+@pytest.mark.parametrize("spool", [False, True])
+def test_two_period_gain_places_the_poles_of_the_two_period_map(spool: bool) -> None:
+    """Poles of (I - L_2 C) Phi^2 at exp(-2 w0 dt) (and the spool's exp(-2 dt / tau)), Phi the
+    model's own (with a2, a3) for both settings of ``matched``; at w0 = 1347 rad/s (bench SMC) the
+    poles (0.068) are large enough for the coefficients to test them."""
+    from hsa_rig.target.control.eso import SpoolESO, delayed_inputs, spool_discretise, spool_time_constant
+
+    dt, w0 = 1e-3, 1347.0
+    tau = spool_time_constant(RIG.valve.spool_bandwidth_hz, RIG.valve.spool_damping)
+    if spool:
+        phi = spool_discretise(MODEL, tau, w0, dt)[0]
+        observers = [SpoolESO(MODEL, w0, dt, tau)]
+        poles = [math.exp(-2 * w0 * dt)] * 4 + [math.exp(-2 * dt / tau)]
+    else:
+        phi = delayed_inputs(MODEL, dt, 0.0)[0]
+        observers = [ESO(MODEL, w0, dt, matched=m) for m in (False, True)]
+        poles = [math.exp(-2 * w0 * dt)] * 4
+    n = len(poles)
+    for eso in observers:
+        err = (np.eye(n) - np.outer(np.array(eso._l2), np.eye(n)[0])) @ phi @ phi
+        assert np.allclose(np.poly(err), np.poly(poles), rtol=1e-6, atol=1e-9)

@@ -158,17 +158,21 @@ if __name__ == "__main__":  # the figures of the README's lost-sample table
 # and through paper-sine's peak velocity
 BURSTS = tuple(tuple(t0 + 2e-3 * i for i in range(10)) for t0 in LOST_AT[:2])
 ESO_CASES = [c for c in CASES if c[1] in ("smc", "astsmc")]
+BURST_ME_MAX = 3.0  # Me through the peak velocity with a burst, at most this many times without
 
 
 def _check_burst(f: dict, in_motion: bool) -> None:
     """No fault and a quiet rest at the end; in the hold, Me within ME_REL and the command off the
     valve's rail (under half of u_max from the first miss to LATE_S after the last). Through the
-    peak velocity half the samples of 20 ms are gone and Me may grow: up to 2.6x (0.64 -> 1.68 mm)
-    for bench's ASTSMC. The pointwise ``late`` bound is not applied: the bench SMC's error pattern
-    shifts by up to 0.7 mm after a burst at an unchanged Me, and its command reaches 1.4 V in the
-    hold (0.13 V without the burst); with the one-period gain every case but two railed at 10 V."""
+    peak velocity half the samples of 20 ms are gone and Me may grow, at most BURST_ME_MAX times: up
+    to 2.6x (0.64 -> 1.68 mm) for bench's ASTSMC. The pointwise ``late`` bound is not applied: the
+    bench SMC's error pattern shifts by up to 0.7 mm after a burst at an unchanged Me, and its
+    command reaches 1.4 V in the hold (0.13 V without the burst); with the one-period gain every
+    case but two railed at 10 V."""
     assert f["fault"] is None, f
-    if not in_motion:
+    if in_motion:
+        assert f["me1"] <= BURST_ME_MAX * f["me0"], f
+    else:
         assert abs(f["me1"] - f["me0"]) <= ME_REL * f["me0"], f
         assert f["u_peak"] < 0.5 * _rig(0.0).valve.u_max, f
     for a, b in zip(f["rest1"], f["rest0"], strict=True):
@@ -192,6 +196,4 @@ def test_alternate_lost_samples_diverge_with_the_one_period_gain(monkeypatch) ->
 
     monkeypatch.setattr(ESO, "update_after_loss", ESO.update)
     f = lost_sample_effect("bench", "astsmc", 0.4e-3, "held", BURSTS[0])
-    assert f["u_peak"] >= 0.5 * _rig(0.0).valve.u_max, f
-    with pytest.raises(AssertionError):
-        _check_burst(f, False)
+    assert f["u_peak"] >= 0.5 * _rig(0.0).valve.u_max, f  # the check's rail bound is what catches it

@@ -133,7 +133,7 @@ def discrete_gain(model: NominalModel, w0: float, dt: float, matched: bool = Fal
 
     ``periods = n > 1``: the gain for a sample that follows n - 1 lost ones, placed on the n-period
     map Phi_g^n (eigenvalues of (I - L_n C) Phi_g^n at exp(-w0 n dt), the same continuous poles).
-    Not in the paper: see :meth:`ESO.correct`."""
+    Not in the paper: see :meth:`ESO.update_after_loss`."""
     a_m, b = model_matrices(model)
     if not matched:
         a_m = a_m.copy()
@@ -216,10 +216,13 @@ class ESO:
         matched = self.matched if matched is None else bool(matched)
         mm, nn, no, ll = discretise(self.model, w0, self.dt, matched, self.delay)
         c = tuple(float(v) for v in (*mm.ravel(), *nn, *no, *ll))
-        if not all(math.isfinite(v) for v in c):
+        # the gain after a lost sample is placed on the model's own two-period map whatever
+        # `matched` says: predict() steps that model, and on the bench rig (a2 (2 dt)^2 = 2.4) the
+        # chain of integrators' placement left the alternating-loss error map unstable (1.4)
+        l2 = tuple(float(v) for v in discrete_gain(self.model, w0, self.dt, True, periods=2))
+        if not all(math.isfinite(v) for v in (*c, *l2)):
             raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
-        self._c = c
-        self._l2 = tuple(float(v) for v in discrete_gain(self.model, w0, self.dt, matched, periods=2))
+        self._c, self._l2 = c, l2
         self.w0 = w0
         self.matched = matched
 
@@ -256,9 +259,10 @@ class ESO:
         Not in the paper (it samples without loss). The one-period gain L after a period without a
         correction makes the error map (I - L C) Phi^2, which is unstable: spectral radius 4.5 at the
         bench ASTSMC's w0 = 6941 rad/s, 2.0 at its SMC's 1347 rad/s, so readings missing every other
-        cycle grow the error 2.2x per cycle (over CAN: x4_hat at 2e8 in 20 ms, ``hold_oscillation``).
-        With L_2 (:func:`discrete_gain`, ``periods=2``) the poles of that map are exp(-2 w0 dt), the
-        image of the same (s + w0)^4 (tests/test_eso.py)."""
+        cycle grow the error 2.1x per cycle (over CAN: x4_hat at 2e8 in 20 ms, ``hold_oscillation``).
+        With L_2 (:func:`discrete_gain`, ``periods=2``, always on the model with its a2, a3, which
+        predict() steps) the poles of that map are exp(-2 w0 dt), the image of the same
+        (s + w0)^4 (tests/test_eso.py)."""
         self.predict(w)
         l1, l2, l3, l4 = self._l2
         e = y - self.x1
@@ -398,16 +402,14 @@ class SpoolESO:
         phi, g_new, g_old, lg, mm = spool_discretise(self.model, self.tau, w0, self.dt, self.delay)
         ilc = np.eye(5)
         ilc[:, 0] -= lg
-        parts = (mm, ilc @ g_new, ilc @ g_old, lg, phi, g_new, g_old)
+        l2 = spool_gain_after_loss(self.model, self.tau, w0, self.dt)
+        parts = (mm, ilc @ g_new, ilc @ g_old, lg, phi, g_new, g_old, l2)
         if not all(np.isfinite(x).all() for x in parts):
             raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
         flat = [float(v) for v in mm.ravel()] + [float(v) for x in parts[1:4] for v in x]
         self._cu = tuple(flat)  # corrected step: M, (I - L C) G_new, (I - L C) G_old, L
         self._cp = tuple([float(v) for v in phi.ravel()] + [float(v) for x in (g_new, g_old) for v in x]
                          + [0.0] * 5)  # model step alone: Phi, G_new, G_old, no L
-        l2 = spool_gain_after_loss(self.model, self.tau, w0, self.dt)
-        if not np.isfinite(l2).all():
-            raise ValueError(f"ESO: discretisation at w0 = {w0:g} rad/s, dt = {self.dt:g} s is not finite")
         self._l2 = tuple(float(v) for v in l2)
         self.w0 = w0
 

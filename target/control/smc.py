@@ -62,7 +62,7 @@ STALE_DY = 50e-6
 # A sample after one lost one takes the ESO's two-period gain when the run of lost samples before
 # it began at most this many cycles after the previous run began (losses recurring): with the
 # one-period gain, a loss every 2, 3 or 4 cycles grows the observer's error by 2.1, 1.5 and 0.98
-# per period at bench ASTSMC's w0 = 6941 rad/s (with the two-period gain 0.01, 0.92, 0.76).
+# per period at bench ASTSMC's w0 = 6941 rad/s (with the two-period gain 0.001, 0.92, 0.76).
 RECUR_CYCLES = 4
 
 ESO_GAINS = {
@@ -163,7 +163,7 @@ class ESOController(Controller):
     def _reset_common(self, m: Measurement) -> None:
         self.eso.reset(m.y)
         self._gap = 0  # consecutive lost samples just before this one
-        # cycles since the last lost sample; cycles between the last two runs of lost samples
+        # cycles since the last run of lost samples began; cycles between the starts of the last two
         self._since = self._spacing = RECUR_CYCLES + 1
         self._y_prev = math.nan  # the last sample's y (for the stale-sample check of _surface)
         self._w = 0.0

@@ -147,12 +147,13 @@ def test_every_verb(target, client):
     assert tel.contiguous()
 
 
-# The period is judged by episodes of late cycles (a run of cycles more than one period late counts
-# once), not by a lateness percentile: one vCPU stall of a few ms, which cyclictest sees too, makes
-# several cycles in a row late as the loop catches up, and was enough to put the p99 of a short run
-# over a period. A command that stalled the loop would make an episode of its own: 60 here.
+# The period is judged by cause, not by a lateness percentile: a late cycle (more than one period
+# late) is laid at the door of the command whose window (from the status seq just before it to the
+# one before the next) it falls in, and a command class fails when it has a late cycle in every one
+# of ROUNDS rounds. A stall the commands cause recurs with them; this VM's vCPU stalls of a few ms,
+# which cyclictest sees too, fall on random commands (one of them put the p99 of a 0.5 s run at
+# 1011 us before).
 ROUNDS = 3
-MAX_LATE_EPISODES = 5
 
 
 def test_every_malformed_command_is_answered_and_the_loop_keeps_its_period(target, client):
@@ -180,23 +181,31 @@ def test_every_malformed_command_is_answered_and_the_loop_keeps_its_period(targe
         ("start", P.encode({"v": 1}), "bad_state"), ("stop", P.encode({"v": 1}), "bad_state"),
         ("fly", P.encode({"v": 1}), "unknown_verb"),
     ]
+    starts = []  # per round, per case: the status seq just before the command
     for _ in range(ROUNDS):
+        row = []
         for verb, payload, code in cases:
+            row.append(c.ok("status")["seq"])
             ok, r = c.q(verb, payload, raw=True)
             assert not ok, (verb, payload)
             assert r["v"] == 1 and r["ok"] is False and r["error"] == code, (verb, payload, r)
             assert r["message"]
+        starts.append(row)
     after = c.ok("status")
     assert after["state"] == before["state"] == "IDLE"
     assert c.ok("gains") == g_before
     tel.wait_seq(after["seq"])
     seqs = tel.column("seq")
     assert tel.contiguous() and np.all(np.diff(seqs) == 1) and len(seqs) > 100
-    late = tel.column("lateness_us") > 1000.0  # a cycle starting more than one period late
-    episodes = int(np.count_nonzero(late[1:] & ~late[:-1]) + late[0])
-    assert episodes <= MAX_LATE_EPISODES, (
-        f"{episodes} episodes of late cycles during {ROUNDS * len(cases)} malformed commands "
-        f"({np.count_nonzero(late)} of {len(late)} cycles late)")
+    late_seqs = seqs[tel.column("lateness_us") > 1000.0]  # cycles starting more than a period late
+    bounds = np.append(np.ravel(starts), after["seq"] + 1)
+    hit = np.zeros((ROUNDS, len(cases)), dtype=bool)
+    for k in np.searchsorted(bounds, late_seqs, side="right") - 1:
+        if 0 <= k < ROUNDS * len(cases):
+            hit[k // len(cases), k % len(cases)] = True
+    always = [cases[i][:1] + cases[i][2:] for i in np.flatnonzero(hit.all(axis=0))]
+    assert not always, (f"late cycles while these commands were handled, in every one of {ROUNDS} "
+                        f"rounds: {always} ({len(late_seqs)} late cycles of {len(seqs)})")
 
 
 def _wait_fault(c: Raw, timeout: float) -> tuple[str | None, float]:
