@@ -139,21 +139,6 @@ def test_the_check_fails_on_a_ringing_loop() -> None:
         _check(f)
 
 
-if __name__ == "__main__":  # the figures of the README's lost-sample table
-    for g, c in [(g, c) for g in ("bench-rest", "bench") for c in ("pid", "pid_ff", "smc", "astsmc")] + [
-            ("bench-spool", "smc"), ("bench-spool", "astsmc")]:
-        for d in DELAYS:
-            for kind in ("held", "repeated"):
-                for t in LOST_AT:
-                    f = lost_sample_effect(g, c, d, kind, t)
-                    print(f"{g:11s} {c:7s} delay {d * 1e3:.1f} ms {kind:8s} t {t:.3f} s: Me "
-                          f"{f['me0'] * 1e3:.3f} -> {f['me1'] * 1e3:.3f} mm, departure max "
-                          f"{f['dev'] * 1e3:.3f} mm, after 50 ms "
-                          f"{f['late'] * 1e3:.3f} mm, rest u {f['rest1'][0]:.4f} V rms, step "
-                          f"{f['rest1'][1]:.4f} V rms "
-                          f"(no miss {f['rest0'][0]:.4f}, {f['rest0'][1]:.4f}) fault {f['fault']}")
-
-
 # every other reading missing for 20 ms, as the CAN path showed it (issue 8): in the hold after arm
 # and through paper-sine's peak velocity
 BURSTS = tuple(tuple(t0 + 2e-3 * i for i in range(10)) for t0 in LOST_AT[:2])
@@ -197,3 +182,25 @@ def test_alternate_lost_samples_diverge_with_the_one_period_gain(monkeypatch) ->
     monkeypatch.setattr(ESO, "update_after_loss", ESO.update)
     f = lost_sample_effect("bench", "astsmc", 0.4e-3, "held", BURSTS[0])
     assert f["u_peak"] >= 0.5 * _rig(0.0).valve.u_max, f  # the check's rail bound is what catches it
+
+
+if __name__ == "__main__":  # the figures of the README's lost-sample table
+    for g, c in [(g, c) for g in ("bench-rest", "bench") for c in ("pid", "pid_ff", "smc", "astsmc")] + [
+            ("bench-spool", "smc"), ("bench-spool", "astsmc")]:
+        for d in DELAYS:
+            for kind in ("held", "repeated"):
+                for t in LOST_AT:
+                    f = lost_sample_effect(g, c, d, kind, t)
+                    print(f"{g:11s} {c:7s} delay {d * 1e3:.1f} ms {kind:8s} t {t:.3f} s: Me "
+                          f"{f['me0'] * 1e3:.3f} -> {f['me1'] * 1e3:.3f} mm, departure max "
+                          f"{f['dev'] * 1e3:.3f} mm, after 50 ms "
+                          f"{f['late'] * 1e3:.3f} mm, rest u {f['rest1'][0]:.4f} V rms, step "
+                          f"{f['rest1'][1]:.4f} V rms "
+                          f"(no miss {f['rest0'][0]:.4f}, {f['rest0'][1]:.4f}) fault {f['fault']}")
+    for g, c, d in ESO_CASES:  # the README's burst figures
+        for burst in BURSTS:
+            f = lost_sample_effect(g, c, d, "held", burst)
+            print(f"{g:11s} {c:7s} delay {d * 1e3:.1f} ms burst at {burst[0]:.3f} s: Me "
+                  f"{f['me0'] * 1e3:.3f} -> {f['me1'] * 1e3:.3f} mm, after 50 ms {f['late'] * 1e3:.3f} mm, "
+                  f"|u| peak {f['u_peak']:.3f} V, rest u {f['rest1'][0]:.4f} V rms (no miss "
+                  f"{f['rest0'][0]:.4f}) fault {f['fault']}")
