@@ -9,11 +9,16 @@
   :class:`~hsa_rig.host.launch.TargetProcess` (``.endpoint``, ``.rig``, ``.proc``, ``.log_path``,
   ``.log()``, ``.stop() -> exit code``). Every process it started is killed at teardown.
 - fixture ``zenoh_connect``: a factory of raw sessions (:func:`zenoh_session`), closed at teardown.
+- :func:`reap_orphans`, at every session start: processes left running by an earlier test run that
+  was killed (no teardown ran) are ended; tests/test_conftest_reaper.py.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
+import time
 import uuid
 from pathlib import Path
 
@@ -29,6 +34,52 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 REPO = Path(__file__).resolve().parent.parent
+
+# Every process a test starts inherits this, naming the pytest process that ran it. A run that is
+# killed (SIGKILL, a CI timeout) runs no teardown, and its targets and emulators would run on at
+# SCHED_FIFO and distort every later timing and CAN test on the machine (seen: two for 40 min).
+SESSION_ENV = "HSA_TEST_SESSION"
+os.environ[SESSION_ENV] = str(os.getpid())
+
+
+def reap_orphans(proc: Path = Path("/proc"), grace: float = 2.0) -> list[int]:
+    """End (SIGTERM, then SIGKILL after ``grace`` s) the processes whose SESSION_ENV names a
+    pytest process that is gone; those of a session still running are left alone. Returns the
+    pids it signalled."""
+    mine, found = os.getpid(), []
+    for d in proc.glob("[0-9]*"):
+        try:
+            env = (d / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        tag = next((e[len(SESSION_ENV) + 1:] for e in env if e.startswith(SESSION_ENV.encode() + b"=")), None)
+        if tag is None or not tag.isdigit() or int(d.name) == mine:
+            continue
+        owner = int(tag)
+        if owner == mine or (proc / str(owner)).exists():
+            continue
+        with contextlib.suppress(OSError):
+            os.kill(int(d.name), signal.SIGTERM)
+            found.append(int(d.name))
+    def alive(pid: int) -> bool:  # a zombie has ended: only its parent's wait is missing
+        try:
+            return (proc / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (OSError, IndexError):
+            return False
+
+    end = time.monotonic() + grace
+    for pid in found:
+        while alive(pid) and time.monotonic() < end:
+            time.sleep(0.05)
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    return found
+
+
+def pytest_sessionstart(session) -> None:
+    left = reap_orphans()
+    if left:
+        print(f"conftest: ended {len(left)} processes an earlier, killed test run left running: {left}")
 
 
 def zenoh_session(endpoint: str):
