@@ -46,27 +46,25 @@ def reap_orphans(proc: Path = Path("/proc"), grace: float = 2.0) -> list[int]:
     """End (SIGTERM, then SIGKILL after ``grace`` s) the processes whose SESSION_ENV names a
     pytest process that is gone; those of a session still running are left alone. Returns the
     pids it signalled."""
-    mine, found = os.getpid(), []
-    for d in proc.glob("[0-9]*"):
-        try:
-            env = (d / "environ").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        tag = next((e[len(SESSION_ENV) + 1:] for e in env if e.startswith(SESSION_ENV.encode() + b"=")), None)
-        if tag is None or not tag.isdigit() or int(d.name) == mine:
-            continue
-        owner = int(tag)
-        if owner == mine or (proc / str(owner)).exists():
-            continue
-        with contextlib.suppress(OSError):
-            os.kill(int(d.name), signal.SIGTERM)
-            found.append(int(d.name))
     def alive(pid: int) -> bool:  # a zombie has ended: only its parent's wait is missing
         try:
             return (proc / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
         except (OSError, IndexError):
             return False
 
+    prefix, found = SESSION_ENV.encode() + b"=", []
+    for d in proc.glob("[0-9]*"):
+        try:
+            env = (d / "environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        tag = next((e[len(prefix):] for e in env if e.startswith(prefix)), b"")
+        # this session's own processes, and those of any session still running, name a live pid
+        if not tag.isdigit() or (proc / tag.decode()).exists():
+            continue
+        with contextlib.suppress(OSError):
+            os.kill(int(d.name), signal.SIGTERM)
+            found.append(int(d.name))
     end = time.monotonic() + grace
     for pid in found:
         while alive(pid) and time.monotonic() < end:
