@@ -181,6 +181,41 @@ def test_write_quantises_clamps_and_nulls(rig_node) -> None:
     assert be.stats.clamped_writes == 1 and be.stats.nonfinite_writes == 1
 
 
+@pytest.mark.parametrize("echoes", [True, False])
+def test_a_command_s_own_echo_is_taken_at_the_write(echoes: bool) -> None:
+    """On a bus that hands our own frames back (udp_multicast always; here the virtual bus with
+    receive_own_messages), the write takes the echo of its command, and handles what came before it
+    (a heartbeat here), so the next read does not spend its deadline on them. Without echoes the
+    write leaves the bus alone."""
+    ch = f"hsa-{uuid.uuid4().hex[:8]}"
+    rig = slow_rig()
+    node = Node(ch)
+    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE,
+                          "options": {"receive_own_messages": echoes}})
+    try:
+        assert be._echoes is echoes
+        assert be.read(0.0).ok
+        time.sleep(0.02)  # the node's answers are in; drain the read's own SYNC echo, if any
+        while be.bus.recv(0.0) is not None:
+            pass
+        c = node.codec
+        node.send(c.hb_id["valve"], c.encode_heartbeat("valve", C.NMT_OPERATIONAL, applied=1.5))
+        time.sleep(0.02)
+        rx = be.stats.extra["rx"]
+        be.write(1.0, 0.0)
+        left = []
+        while (m := be.bus.recv(0.0)) is not None:
+            left.append(m.arbitration_id)
+        if echoes:
+            assert left == [] and be.stats.extra["rx"] == rx + 2  # the heartbeat, then the echo
+            assert be.stats.extra["da_applied"] == pytest.approx(1.5)
+        else:
+            assert left == [c.hb_id["valve"]] and be.stats.extra["rx"] == rx
+    finally:
+        be.close()
+        node.close()
+
+
 def test_hal_errors(rig_node) -> None:
     rig, node, be = rig_node
     c = node.codec

@@ -17,7 +17,9 @@ One control cycle (drivers/hal.py contract):
    ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.
 2. ``write(u, t)`` (HALBase has applied :func:`drivers.hal.safe_command`: non-finite -> 0 V, clamp
    to +-u_max, and quantised to the 1 mV the frame carries) sends the valve command (RPDO1 of the D/A
-   node) carrying this cycle's SYNC counter. Returns the voltage sent.
+   node) carrying this cycle's SYNC counter. Returns the voltage sent. On a bus that hands our own
+   frames back (udp_multicast), the write then receives the command's echo (and what came before
+   it): otherwise the next read would spend part of its deadline on it.
 3. ``advance(dt)``: nothing; real time passes on its own. ``null()`` sends a 0 V command (mode Null)
    at once.
 
@@ -78,6 +80,7 @@ CAN_ERR_RESTARTED = 0x100
 LATENCY_RING = 1 << 16
 _LATE_WINDOW = 16  # SYNCs for which a late answer is still recognised as late (not out of sequence)
 _SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is a HAL error
+_ECHO_MAX = 8  # frames :meth:`CanBackend._take_echo` receives at most after a command
 
 
 class CanStats(HALStats):
@@ -210,6 +213,9 @@ class CanBackend(HALBase):
         self._err_times: list[float] = []
         self._hb_seen: float | None = None  # clock time of the last D/A heartbeat
         self._hb_timeout = 4.0 * self.cfg.heartbeat_period
+        # does the bus hand our own frames back? udp_multicast always (every member of the group gets
+        # every datagram), python-can's other interfaces when asked to (receive_own_messages)
+        self._echoes = self.cfg.interface == "udp_multicast" or bool(self.cfg.options.get("receive_own_messages"))
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -377,12 +383,31 @@ class CanBackend(HALBase):
         if c != 0.0:
             self._nulled = False
         self._send_command(c, MODE_NULL if self._nulled else MODE_CLOSED_LOOP)
+        self._take_echo(self.codec.cmd_id)  # (not in null: that must not raise for what it receives)
         return c
 
     def _send_command(self, u: float, mode: int) -> None:
         self._cmd_counter = (self._cmd_counter + 1) & 0xF
         self._send(self.codec.cmd_id, self.codec.encode_command(u, self._sync, mode, self._cmd_counter),
                    "valve command")
+
+    def _take_echo(self, arb_id: int) -> None:
+        """On a bus that hands our own frames back (``_echoes``), receive the copy of the frame just
+        sent, and what came in before it, now: otherwise the next read receives it after its SYNC,
+        inside the deadline window (one python-can receive: 30-45 us on this VM, of the 500 us).
+        Never waits; at most ``_ECHO_MAX`` frames. Frames other than the echo are handled as in a
+        read (heartbeats, EMCY, late A/D frames)."""
+        if not self._echoes:
+            return
+        now = self.clock.now
+        for _ in range(_ECHO_MAX):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            if msg.arbitration_id == arb_id and not msg.is_error_frame:
+                self._x["rx"] += 1
+                return
+            self._on_frame(msg, now())
 
     def _null(self) -> None:
         """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null until activate.
