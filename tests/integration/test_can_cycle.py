@@ -66,6 +66,16 @@ class Runner:
     telemetry ring. The overrun policy is relaxed to 900 missed in 1000 cycles: the loop's timing is
     measured in bench/bench_can.py, not asserted here."""
 
+    # The loop shares this process's GIL with the test's threads (the daemon's real-time process has
+    # no other thread): the RtLink thread, this thread's polling, the emulator's output reader. A
+    # loop whose A/D frame is in waits for whichever holds the GIL, and on this VM the hand-over
+    # itself (a futex wake across vCPUs) costs tens of us of the 500 us read deadline. So the others
+    # wake rarely (POLL_S, LINK_POLL_S), and the collector is frozen while the loop runs, as the
+    # real-time process freezes it (target/rt.py freeze_gc): a full collection of the test process's
+    # heap held the GIL 16 ms here, 16 bad readings in a row.
+    POLL_S = 0.02
+    LINK_POLL_S = 0.05
+
     def __init__(self, tr: canenv.Transport, emu_args: list[str], stale_max: int | None = None) -> None:
         self.tr = tr
         raw = load_toml(resolve_preset("rig", "bench"))
@@ -93,7 +103,9 @@ class Runner:
                          overrun_window=1000, overrun_max=900)
         self.cycle = holder["cycle"] = self.h.cycle
         self.link = self.h.link
+        self.link.poll_s = self.LINK_POLL_S  # its comms heartbeat stays far inside comms_timeout (0.5 s)
         self.spurious: list[str] = []
+        rt.freeze_gc()  # thawed by close()
 
     def state(self, k: int) -> int:
         return self.h.state(k)
@@ -103,7 +115,7 @@ class Runner:
         while time.monotonic() < end:
             if pred(self.cycle):
                 return True
-            time.sleep(0.005)
+            time.sleep(self.POLL_S)
         return pred(self.cycle)
 
     def arm(self, hold: float = 0.3) -> None:
@@ -121,8 +133,11 @@ class Runner:
         raise AssertionError(f"could not hold ARMED; spurious trips: {self.spurious}")
 
     def close(self) -> str:
-        self.h.close()
-        return self.tr.stop(self.emu)
+        try:
+            self.h.close()
+            return self.tr.stop(self.emu)
+        finally:
+            rt.thaw_gc()
 
 
 def _sim_errors(rig, traj) -> np.ndarray:
