@@ -215,7 +215,8 @@ class CanBackend(HALBase):
         self._hb_timeout = 4.0 * self.cfg.heartbeat_period
         # does the bus hand our own frames back? udp_multicast always (every member of the group gets
         # every datagram), python-can's other interfaces when asked to (receive_own_messages)
-        self._echoes = self.cfg.interface == "udp_multicast" or bool(self.cfg.options.get("receive_own_messages"))
+        self._echoes = (self.cfg.interface == "udp_multicast"
+                        or bool(self.cfg.options.get("receive_own_messages")))
 
     # --- frames ----------------------------------------------------------------------------------
 
