@@ -12,6 +12,7 @@ from hsa_rig import protocol as P
 from hsa_rig.drivers.config import load_rig
 from hsa_rig.drivers.sim.backend import SimBackend
 from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.target import rt
 from hsa_rig.target.comms import Verbs
 from hsa_rig.target.control import make_controller
 from hsa_rig.target.control_owner import ControlOwner
@@ -43,6 +44,9 @@ class Harness:
         self.loop = self.link.start_in_thread(self.hal)
         self.cycle = self.link.cycle
         self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, control=self.control)
+        # as the real-time process does (target/rtproc.py): no collection pause of this process's
+        # large heap (16 ms measured with gc.callbacks) lands in a cycle; close() thaws
+        rt.freeze_gc()
 
     def req(self, verb: str, **args) -> tuple[bool, dict]:
         ok, payload = self.verbs.handle(verb, P.encode({"v": 1, **args}))
@@ -72,5 +76,8 @@ class Harness:
         return int(shm.ring[k % shm.layout.ring_rows, FIELD_INDEX["state"]])
 
     def close(self) -> None:
-        self.link.close()
-        self.link.release()
+        try:
+            self.link.close()
+            self.link.release()
+        finally:
+            rt.thaw_gc()

@@ -70,9 +70,8 @@ class Runner:
     # no other thread): the RtLink thread, this thread's polling, the emulator's output reader. A
     # loop whose A/D frame is in waits for whichever holds the GIL, and on this VM the hand-over
     # itself (a futex wake across vCPUs) costs tens of us of the 500 us read deadline. So the others
-    # wake rarely (POLL_S, LINK_POLL_S), and the collector is frozen while the loop runs, as the
-    # real-time process freezes it (target/rt.py freeze_gc): a full collection of the test process's
-    # heap held the GIL 16 ms here, 16 bad readings in a row.
+    # wake rarely (POLL_S, LINK_POLL_S). (The Harness freezes the collector, as the real-time process
+    # does: a full collection of the test process's heap held the GIL 16 ms.)
     POLL_S = 0.02
     LINK_POLL_S = 0.05
 
@@ -105,7 +104,6 @@ class Runner:
         self.link = self.h.link
         self.link.poll_s = self.LINK_POLL_S  # its comms heartbeat stays far inside comms_timeout (0.5 s)
         self.spurious: list[str] = []
-        rt.freeze_gc()  # thawed by close()
 
     def state(self, k: int) -> int:
         return self.h.state(k)
@@ -133,11 +131,8 @@ class Runner:
         raise AssertionError(f"could not hold ARMED; spurious trips: {self.spurious}")
 
     def close(self) -> str:
-        try:
-            self.h.close()
-            return self.tr.stop(self.emu)
-        finally:
-            rt.thaw_gc()
+        self.h.close()
+        return self.tr.stop(self.emu)
 
 
 def _sim_errors(rig, traj) -> np.ndarray:
