@@ -447,7 +447,10 @@ def test_a_command_and_an_estop_wake_the_loop_between_two_cycles():
     """The communication side rings the wake pipe after it puts a command in the inbox or raises an
     estop: on a 10 Hz loop (100 ms periods) both are taken within a few milliseconds, not at the
     next cycle (20 calls at the next cycle would wait 50 ms on average each); the command still
-    lands between two cycles, and the estop nulls the valve at once."""
+    lands between two cycles, and the estop nulls the valve at once. Each call is sent 5 ms after a
+    cycle began: by design a command that comes while a step runs, or within ``EARLY_GUARD_NS``
+    (0.4 ms) of a deadline, is taken at the slack instead (target/loop.py), and unaligned calls fell
+    there now and then (19 of 20 early)."""
     from hsa_rig.drivers.config import load_toml, resolve_preset, rig_from_dict
 
     raw = load_toml(resolve_preset("rig", "bench"))
@@ -457,6 +460,9 @@ def test_a_command_and_an_estop_wake_the_loop_between_two_cycles():
         time.sleep(0.25)
         worst = 0.0
         for i in range(20):
+            k0 = hh.link.seq()
+            assert hh.wait(lambda k0=k0: hh.link.seq() != k0, 1.0)
+            time.sleep(0.005)
             t0 = time.monotonic()
             res = hh.link.call(SetGains(gains={"k1": 70000.0 + i}))
             worst = max(worst, time.monotonic() - t0)
@@ -466,7 +472,8 @@ def test_a_command_and_an_estop_wake_the_loop_between_two_cycles():
         v = res.fields["gains_version"]
         k = res.fields["applied_at_seq"]
         b = hh.rows(k + 1, timeout=2.0)
-        # between two cycles, as at a boundary (all 20 came within one 100 ms period: row k-1 has none)
+        # between two cycles, as at a boundary (it came 5 ms after row k-1 began: row k-1 has the
+        # version before it)
         assert b[k - 1, GV] < v and b[k, GV] == v and b[k, SEQ] == k
         assert hh.link.call(Arm()).ok
         t0 = time.monotonic()
