@@ -216,6 +216,30 @@ def test_a_command_s_own_echo_is_taken_at_the_write(echoes: bool) -> None:
         node.close()
 
 
+def test_an_answer_after_the_deadline_taken_at_the_write_is_late() -> None:
+    """An answer to this read's SYNC that misses the deadline but comes before the write is
+    received with the command's echo: it is late (and was missing), never a good frame."""
+    ch = f"hsa-{uuid.uuid4().hex[:8]}"
+    rig = slow_rig()
+    node = Node(ch)
+    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE,
+                          "options": {"receive_own_messages": True}})
+    try:
+        assert be.read(0.0).ok
+        be.write(0.0, 0.0)
+        frames = be.stats.extra["frames"]
+        node.script = lambda s: [(i, d, DEADLINE + 0.01) for i, d, _ in node.good(s)]
+        r = be.read(0.05)
+        assert not r.ok and be.stats.extra["missing"] == 2
+        time.sleep(0.03)  # both answers are in now, after the deadline
+        be.write(0.0, 0.05)
+        x = be.stats.extra
+        assert x["late"] == 2 and x["frames"] == frames and x["out_of_sequence"] == 0, x
+    finally:
+        be.close()
+        node.close()
+
+
 def test_hal_errors(rig_node) -> None:
     rig, node, be = rig_node
     c = node.codec

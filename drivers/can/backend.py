@@ -18,7 +18,8 @@ One control cycle (drivers/hal.py contract):
 2. ``write(u, t)`` (HALBase has applied :func:`drivers.hal.safe_command`: non-finite -> 0 V, clamp
    to +-u_max, and quantised to the 1 mV the frame carries) sends the valve command (RPDO1 of the D/A
    node) carrying this cycle's SYNC counter. Returns the voltage sent. On a bus that hands our own
-   frames back (udp_multicast), the write then receives the command's echo (and what came before
+   frames back (udp_multicast; another interface with ``receive_own_messages``), the write then
+   receives the command's echo (and what came before
    it): otherwise the next read would spend part of its deadline on it.
 3. ``advance(dt)``: nothing; real time passes on its own. ``null()`` sends a 0 V command (mode Null)
    at once.
@@ -215,8 +216,10 @@ class CanBackend(HALBase):
         self._hb_timeout = 4.0 * self.cfg.heartbeat_period
         # does the bus hand our own frames back? udp_multicast always (every member of the group gets
         # every datagram), python-can's other interfaces when asked to (receive_own_messages)
-        self._echoes = (self.cfg.interface == "udp_multicast"
-                        or bool(self.cfg.options.get("receive_own_messages")))
+        # (SocketCAN's kernel filter, drivers/can/bus.py, keeps our command's id out: no echo there)
+        self._echoes = self.cfg.interface == "udp_multicast" or (
+            self.cfg.interface != "socketcan" and bool(self.cfg.options.get("receive_own_messages")))
+        self._open = False  # inside a read's deadline window (frames may answer its SYNC in time)
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -251,8 +254,8 @@ class CanBackend(HALBase):
             self._why[k] = str(exc)
             return
         pend = self._pending[k]
-        if smp.sync != self._sync or self._fresh[k] is not None:
-            if pend[smp.sync] and smp.sync != self._sync:
+        if smp.sync != self._sync or self._fresh[k] is not None or not self._open:
+            if pend[smp.sync] and (smp.sync != self._sync or not self._open):
                 pend[smp.sync] = 0
                 x["late"] += 1
                 self._last_counter[k] = smp.counter
@@ -348,15 +351,19 @@ class CanBackend(HALBase):
         self._send(self.codec.sync_id, self.codec.encode_sync(s), "SYNC")
         end = t_sync + self.deadline
         t_last = t_sync
-        while fresh[0] is None or fresh[1] is None:
-            left = end - now()
-            if left <= 0.0:
-                break
-            msg = self._recv(left)
-            if msg is None:
-                break
-            t_last = now()
-            self._on_frame(msg, t_last)
+        self._open = True
+        try:
+            while fresh[0] is None or fresh[1] is None:
+                left = end - now()
+                if left <= 0.0:
+                    break
+                msg = self._recv(left)
+                if msg is None:
+                    break
+                t_last = now()
+                self._on_frame(msg, t_last)
+        finally:
+            self._open = False  # an answer to this SYNC that comes later (at the write) is late
         if self._hb_seen is not None and t_last - self._hb_seen > self._hb_timeout:
             raise HALError(f"CAN {self.cfg.label}: D/A node heartbeat lost for "
                            f"{(t_last - self._hb_seen) * 1e3:.0f} ms")
@@ -395,9 +402,10 @@ class CanBackend(HALBase):
     def _take_echo(self, arb_id: int) -> None:
         """On a bus that hands our own frames back (``_echoes``), receive the copy of the frame just
         sent, and what came in before it, now: otherwise the next read receives it after its SYNC,
-        inside the deadline window (one python-can receive: 30-45 us on this VM, of the 500 us).
+        inside the deadline window (one python-can receive: 22-86 us on this VM, of the 500 us).
         Never waits; at most ``_ECHO_MAX`` frames. Frames other than the echo are handled as in a
-        read (heartbeats, EMCY, late A/D frames)."""
+        read (heartbeats, EMCY, late A/D frames: the read's window is closed, so an answer to its
+        SYNC is counted late); an EMCY or bus error among them raises HALError from the write."""
         if not self._echoes:
             return
         now = self.clock.now
