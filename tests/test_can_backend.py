@@ -9,6 +9,7 @@ under the GIL; the 1 kHz timing is the job of tests/integration/test_can_*.py an
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import threading
@@ -81,15 +82,25 @@ class Node:
         self.bus.shutdown()
 
 
-@pytest.fixture
-def rig_node():
+@contextlib.contextmanager
+def open_rig_node(**options):
+    """(rig, scripted node, backend) on a fresh virtual channel; ``options``: python-can's."""
     ch = f"hsa-{uuid.uuid4().hex[:8]}"
     rig = slow_rig()
     node = Node(ch)
-    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE})
-    yield rig, node, be
-    be.close()
-    node.close()
+    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE,
+                          "options": options})
+    try:
+        yield rig, node, be
+    finally:
+        be.close()
+        node.close()
+
+
+@pytest.fixture
+def rig_node():
+    with open_rig_node() as rn:
+        yield rn
 
 
 def test_is_a_hal_and_reads_good_frames(rig_node) -> None:
@@ -187,12 +198,7 @@ def test_a_command_s_own_echo_is_taken_at_the_write(echoes: bool) -> None:
     receive_own_messages), the write takes the echo of its command, and handles what came before it
     (a heartbeat here), so the next read does not spend its deadline on them. Without echoes the
     write leaves the bus alone."""
-    ch = f"hsa-{uuid.uuid4().hex[:8]}"
-    rig = slow_rig()
-    node = Node(ch)
-    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE,
-                          "options": {"receive_own_messages": echoes}})
-    try:
+    with open_rig_node(receive_own_messages=echoes) as (_rig, node, be):
         assert be._echoes is echoes
         assert be.read(0.0).ok
         time.sleep(0.02)  # the node's answers are in; drain the read's own SYNC echo, if any
@@ -211,20 +217,12 @@ def test_a_command_s_own_echo_is_taken_at_the_write(echoes: bool) -> None:
             assert be.stats.extra["da_applied"] == pytest.approx(1.5)
         else:
             assert left == [c.hb_id["valve"]] and be.stats.extra["rx"] == rx
-    finally:
-        be.close()
-        node.close()
 
 
 def test_an_answer_after_the_deadline_taken_at_the_write_is_late() -> None:
     """An answer to this read's SYNC that misses the deadline but comes before the write is
     received with the command's echo: it is late (and was missing), never a good frame."""
-    ch = f"hsa-{uuid.uuid4().hex[:8]}"
-    rig = slow_rig()
-    node = Node(ch)
-    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE,
-                          "options": {"receive_own_messages": True}})
-    try:
+    with open_rig_node(receive_own_messages=True) as (_rig, node, be):
         assert be.read(0.0).ok
         be.write(0.0, 0.0)
         frames = be.stats.extra["frames"]
@@ -235,9 +233,6 @@ def test_an_answer_after_the_deadline_taken_at_the_write_is_late() -> None:
         be.write(0.0, 0.05)
         x = be.stats.extra
         assert x["late"] == 2 and x["frames"] == frames and x["out_of_sequence"] == 0, x
-    finally:
-        be.close()
-        node.close()
 
 
 def test_hal_errors(rig_node) -> None:
