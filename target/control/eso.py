@@ -142,15 +142,19 @@ def discrete_gain(model: NominalModel, w0: float, dt: float, matched: bool = Fal
     phi, _ = _zoh(a_m, b, h)
     # balanced: xi = D^-1 x with D = diag(1, c, c^2, c^3), c = 1/h
     c = 1.0 / h
-    d = np.array([1.0, c, c * c, c ** 3])
+    return _current_gain(phi, np.array([1.0, c, c * c, c ** 3]), [math.exp(-w0 * h)] * 4)
+
+
+def _current_gain(phi: np.ndarray, d: np.ndarray, poles: list[float]) -> np.ndarray:
+    """Current-estimator gain L with the eigenvalues of (I - L C) phi at ``poles`` (C = e1):
+    Ackermann on the pair (phi, C phi), in the coordinates balanced by diag(d)."""
+    n = len(d)
     ph = phi * d[None, :] / d[:, None]
-    cc = ph[0, :]  # C Phi (C = e1) in balanced coordinates
-    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(4)])
-    z0 = math.exp(-w0 * h)
-    coef = np.poly([z0] * 4)  # (z - z0)^4
-    p_of = sum(coef[i] * np.linalg.matrix_power(ph, 4 - i) for i in range(5))
-    l_bal = p_of @ np.linalg.solve(obs, np.array([0.0, 0.0, 0.0, 1.0]))
-    return l_bal * d
+    cc = ph[0, :]  # C Phi in balanced coordinates
+    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(n)])
+    coef = np.poly(poles)
+    p_of = sum(coef[i] * np.linalg.matrix_power(ph, n - i) for i in range(n + 1))
+    return (p_of @ np.linalg.solve(obs, np.eye(n)[n - 1])) * d
 
 
 def delayed_inputs(model: NominalModel, dt: float, delay: float
@@ -355,14 +359,9 @@ def spool_discretise(model: NominalModel, tau: float, w0: float, dt: float, dela
 
 
 def _spool_gain(phi: np.ndarray, d: np.ndarray, z_eso: float, z_spool: float) -> np.ndarray:
-    """Ackermann on (phi, C phi) for the 5-state map phi (balanced by diag(d)): four poles at z_eso,
-    the fifth at z_spool."""
-    ph = phi * d[None, :] / d[:, None]
-    cc = ph[0, :]
-    obs = np.vstack([cc @ np.linalg.matrix_power(ph, i) for i in range(5)])
-    coef = np.poly([z_eso] * 4 + [z_spool])
-    p_of = sum(coef[i] * np.linalg.matrix_power(ph, 5 - i) for i in range(6))
-    return (p_of @ np.linalg.solve(obs, np.eye(5)[4])) * d
+    """The gain for the 5-state map phi (balanced by diag(d)): four poles at z_eso, the fifth at
+    z_spool."""
+    return _current_gain(phi, d, [z_eso] * 4 + [z_spool])
 
 
 def spool_gain_after_loss(model: NominalModel, tau: float, w0: float, dt: float) -> np.ndarray:
