@@ -413,10 +413,9 @@ class CanBackend(HALBase):
             msg = self._recv(0.0)
             if msg is None:
                 return
+            self._on_frame(msg, now())  # (our own id: only counted in rx)
             if msg.arbitration_id == arb_id and not msg.is_error_frame:
-                self._x["rx"] += 1
                 return
-            self._on_frame(msg, now())
 
     def _null(self) -> None:
         """Send 0 V (mode Null) now; later writes of exactly 0 V keep mode Null until activate.
