@@ -12,6 +12,8 @@ One control cycle (drivers/hal.py contract):
    inside the 1 ms cycle; bench/bench_can.py measures the latency it has to cover). The clock is
    the one given to ``configure`` (drivers/hal.py): real time on the target, a test's
    VirtualClock in tests/test_can_backend.py, so a test that owns the clock does not depend on load.
+   It waits for the frames as ``[can] wait`` says: sleeping in the bus's receive, or polling it
+   without sleeping (the default on udp_multicast: drivers/can/bus.py ``CanConfig.spins``).
    The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
    of this cycle, a rolling counter that moved, A/D status ok and values inside the rig's converter
    ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.
@@ -51,6 +53,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 from array import array
 from collections import deque
 from collections.abc import Mapping
@@ -194,6 +197,7 @@ class CanBackend(HALBase):
         super().__init__(CanStats(self.cfg.deadline))
         self.stats.extra.update(
             interface=self.cfg.interface, channel=self.cfg.channel, deadline_us=self.cfg.deadline * 1e6,
+            wait="spin" if self.cfg.spins else "block",
             frames=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
             bus_errors=0, emcy=0, last_emcy=None, da_applied=None, da_timeout=None,
             heartbeats={"valve": None, "position": None, "pressure": None})
@@ -220,6 +224,7 @@ class CanBackend(HALBase):
         self._echoes = self.cfg.interface == "udp_multicast" or (
             self.cfg.interface != "socketcan" and bool(self.cfg.options.get("receive_own_messages")))
         self._open = False  # inside a read's deadline window (frames may answer its SYNC in time)
+        self._spin = self.cfg.spins
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -353,15 +358,25 @@ class CanBackend(HALBase):
         t_last = t_sync
         self._open = True
         try:
-            while fresh[0] is None or fresh[1] is None:
-                left = end - now()
-                if left <= 0.0:
-                    break
-                msg = self._recv(left)
-                if msg is None:
-                    break
-                t_last = now()
-                self._on_frame(msg, t_last)
+            if self._spin:  # poll without sleeping (CanConfig.spins); also bounded in real time, in
+                rt_end = time.perf_counter() + self.deadline  # case the clock stands still (a test's)
+                while fresh[0] is None or fresh[1] is None:
+                    if now() >= end or time.perf_counter() >= rt_end:
+                        break
+                    msg = self._recv(0.0)
+                    if msg is not None:
+                        t_last = now()
+                        self._on_frame(msg, t_last)
+            else:
+                while fresh[0] is None or fresh[1] is None:
+                    left = end - now()
+                    if left <= 0.0:
+                        break
+                    msg = self._recv(left)
+                    if msg is None:
+                        break
+                    t_last = now()
+                    self._on_frame(msg, t_last)
         finally:
             self._open = False  # an answer to this SYNC that comes later (at the write) is late
         if self._hb_seen is not None and t_last - self._hb_seen > self._hb_timeout:

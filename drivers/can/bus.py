@@ -6,6 +6,8 @@ Schema (rig config ``[can]``, or a file given to ``hsa-rig-emulator --config``; 
     interface = "socketcan"      # any python-can interface: socketcan, udp_multicast, virtual, ...
     channel = "vcan0"            # its channel: vcan0 / can0, a multicast group such as 239.74.163.2, ...
     deadline = "500 us"          # after SYNC, how long read() waits for the A/D frames (inside the cycle)
+    wait = "auto"                # how read() waits: block (sleep in the bus's receive), spin (poll it
+                                 # without sleeping), auto = spin on udp_multicast, block elsewhere
     bus_error_max = 10           # error frames within 1 s that the backend turns into a HAL error
     command_timeout = "20 ms"    # D/A node (emulator): no valid command for this long -> 0 V
     heartbeat_period = "50 ms"   # I/O node heartbeats (emulator)
@@ -36,7 +38,9 @@ DEFAULTS: dict[str, Any] = {
     "bus_error_max": 10,
     "command_timeout": 20e-3,
     "heartbeat_period": 50e-3,
+    "wait": "auto",
 }
+WAITS = ("auto", "block", "spin")
 _KEYS = set(DEFAULTS) | {"nodes", "options"}
 
 
@@ -48,12 +52,28 @@ class CanConfig:
     bus_error_max: int = DEFAULTS["bus_error_max"]
     command_timeout: float = DEFAULTS["command_timeout"]  # s
     heartbeat_period: float = DEFAULTS["heartbeat_period"]  # s
+    wait: str = DEFAULTS["wait"]  # auto | block | spin (see spins)
     nodes: Nodes = field(default_factory=Nodes)
     options: dict = field(default_factory=dict)
 
     @property
     def label(self) -> str:
         return f"{self.interface}:{self.channel}"
+
+    @property
+    def spins(self) -> bool:
+        """Whether a node waiting for a frame polls the bus instead of sleeping in its receive.
+
+        ``auto`` spins on udp_multicast: there every frame is a datagram through the host's network
+        stack, and on a VM waking a process that sleeps for it costs an inter-processor interrupt
+        (a VM exit) in the sender's send and a vCPU wake-up in the receiver; measured on this
+        project's 2-vCPU VM (README, CAN timing), polling both ends cut the bad readings at the
+        500 us deadline by about half. Elsewhere (SocketCAN: a frame is an interrupt, and a
+        real-time kernel wakes the reader in microseconds) ``auto`` blocks. Spinning costs the
+        waiting process's CPU for the wait (the target's read: SYNC to the last A/D frame)."""
+        if self.wait == "auto":
+            return self.interface == "udp_multicast"
+        return self.wait == "spin"
 
 
 def _time(raw: dict, key: str, where: str, lo: float, hi: float) -> float:
@@ -80,6 +100,9 @@ def parse_can_config(raw: dict | None, where: str = "[can]", *, period: float | 
         raise ConfigError(f"{where}.bus_error_max: expected an integer >= 1, got {bem!r}")
     cmd_to = _time(raw, "command_timeout", where, 1e-3, 10.0)
     hb = _time(raw, "heartbeat_period", where, 1e-3, 10.0)
+    wait = raw.get("wait", DEFAULTS["wait"])
+    if wait not in WAITS:
+        raise ConfigError(f"{where}.wait: expected one of {', '.join(WAITS)}, got {wait!r}")
     nraw = raw.get("nodes", {})
     if not isinstance(nraw, dict):
         raise ConfigError(f"{where}.nodes: expected a table")
@@ -100,7 +123,7 @@ def parse_can_config(raw: dict | None, where: str = "[can]", *, period: float | 
             raise ConfigError(f"{where}.options.{k}: value must be finite")
     return CanConfig(raw.get("interface", DEFAULTS["interface"]).strip(),
                      raw.get("channel", DEFAULTS["channel"]).strip(),
-                     deadline, bem, cmd_to, hb, nodes, dict(opts))
+                     deadline, bem, cmd_to, hb, wait, nodes, dict(opts))
 
 
 def load_can_file(path: str) -> dict:
