@@ -7,10 +7,14 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   (SYNC, command, a tick 0.6 periods after each SYNC, idle ticks of at most 5 ms) it is advanced to
   *now* in fixed substeps of ``--substep-us`` (default 200 us, the plant's own integration step),
   ``round(elapsed / h)`` of them, so plant time follows wall time within half a substep and a late
-  target does not slow the physics. The mid-cycle tick does most of the stepping off the SYNC's
-  critical path. Before the first SYNC the plant rests, valve null. This is the physics of a rig
-  whose SYNC comes from the target's software loop: the loop's timing jitter is real (a SYNC 0.3 ms
-  late is a plant step 0.3 ms longer than the controller assumes), and so is a stall of this process
+  target does not slow the physics. Once the period's valve voltage is known (its command has
+  landed), the plant is stepped to the next SYNC's due time (the last SYNC's arrival + a period)
+  and the A/D frames are sampled and encoded there, ahead of that SYNC (``Emulator.prepare``): a
+  SYNC is then answered by sending them, as a node sampling on its own clock synchronised to the
+  SYNC period does. A SYNC more than half a period late is sampled when it comes. Before the first
+  SYNC the plant rests, valve null. This is the physics of a rig whose SYNC comes from the target's
+  software loop: the loop's timing jitter is real (a SYNC 0.3 ms late reads a sample 0.3 ms old, and
+  its command lands 0.3 ms later than the controller assumes), and so is a stall of this process
   (the plant runs on with the held command, as a rig's does when its controller stops). ``sync``:
   each SYNC period advances the plant by exactly one period (rig.dt), as if a hardware timer
   produced the SYNC; a command arriving d after its SYNC (emulator clock) takes effect d into that
@@ -39,6 +43,8 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   its length or CRC check is ignored (EMCY 0x8210, at most once per 100 ms).
 * **Heartbeats** every ``heartbeat_period`` (50 ms) from all three nodes; the D/A's carries the
   voltage it is applying and its timeout flag, so a test (or ``cantools monitor``) sees the valve.
+  While SYNCs come, a round goes right after the A/D answer to the first SYNC past its time, so the
+  target takes it after its read, not inside the next read's deadline.
 
 Fault injection (what), active inside an injection window (when: from ``--fault-after S`` seconds
 after the first SYNC, default 0, or from SIGUSR1 with ``--fault-on-signal``; SIGUSR2 closes the window,
@@ -61,7 +67,14 @@ Scheduling (real I/O nodes answer a SYNC in microseconds; at normal priority thi
 miss the target's 500 us read deadline often enough to trip ``stale_sensor``): by default SCHED_FIFO
 70 (``--priority``; below the target's loop at 80), falling back to normal scheduling with a WARNING
 when not permitted, and pinned off the CPU the target's loop takes by default (``--cpu auto``: every
-allowed CPU but the last; ``none`` leaves the affinity alone).
+allowed CPU but the last; ``none`` leaves the affinity alone). ``[can] wait`` (``--wait``) ``spin``,
+the default on udp_multicast, polls the bus from 150 us before a SYNC is due until it comes (600 us
+at most) instead of sleeping for it (drivers/can/bus.py ``CanConfig.spins``: on a VM a wake-up costs
+tens of microseconds). Frames are taken from the socket 32 at most between the loop's periodic
+duties (heartbeats, command timeout, tick), and of several SYNCs queued at once (after a stall of
+this process) only the newest is answered: answers to the older ones would come after their
+deadline and cost the target's next read, and answering all of them kept this process behind for
+good (``skipped`` in the status line).
 """
 
 from __future__ import annotations
@@ -81,6 +94,7 @@ from array import array
 
 import can
 from hsa_rig.drivers.can.bus import (
+    WAITS,
     CanConfig,
     describe_error,
     load_can_file,
@@ -108,6 +122,9 @@ from hsa_rig.drivers.sim.sensors import SensorModel
 from hsa_rig.protocol.exitcodes import EPILOG, version
 
 log = logging.getLogger("hsa.emulator")
+_BATCH = 32  # frames the run loop takes from the socket before its periodic duties
+SPIN_BEFORE = 150e-6  # s before the next SYNC is due that a spinning emulator starts polling
+SPIN_WINDOW = 600e-6  # s it polls at most for that SYNC (then it sleeps until the next event)
 
 DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
 CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
@@ -207,6 +224,7 @@ class Emulator:
         self.faults = faults or Faults()
         self.actuation = actuation
         self.plant_clock = plant_clock
+        self.spins = cfg.spins  # poll the bus around the SYNC's due time ([can] wait)
         self.h = substep
         self.steps_per_sync = max(1, round(rig.dt / substep))
         # actuation latch: a hardware-timed output stage applies the command at SYNC + the rig's
@@ -252,6 +270,7 @@ class Emulator:
         self.n_dropped = 0
         self.n_garbage = 0
         self.n_cmd_stale = 0  # commands that arrived after the SYNC following theirs
+        self.n_sync_skipped = 0  # SYNCs not answered: a newer one was queued behind (run loop)
         self._sync_seen = -1
         self.n_stalls = 0  # loop iterations that woke > 3 ms later than asked (scheduling stalls)
         # the CAN path's timing as the nodes see it (emulator clock): a command answering the current
@@ -263,8 +282,9 @@ class Emulator:
         self._next_hb = 0.0
         self._next_status = 0.0
         self._tick_at = math.inf  # mid-cycle plant tick
-        self._cmd_in_period = False  # sync clock: this SYNC's command has arrived (and landed)
+        self._cmd_in_period = False  # this SYNC's command has arrived (and landed)
         self._request: str | None = None
+        self._prepared: tuple | None = None  # (sync, t, sample, counters, frames): prepare
         self.rt: dict = {}  # what _rt_setup applied (main)
         self.trace: list[tuple] | None = None  # per SYNC: (sync, wall s, plant t, y, y measured, p_L, u)
 
@@ -350,8 +370,60 @@ class Emulator:
         b[3 if k == 0 else 4] = (sync + r.randrange(100, 200)) & 0xFF
         return c._seal(c.pos_id if k == 0 else c.pres_id, bytes(b))
 
-    def on_sync(self, sync: int, now: float) -> None:
+    def _measure(self) -> tuple:
+        """The A/D nodes' sample of the plant now: (plant t, y, y measured, p_L, p_L measured, p_s
+        measured, position status, pressure status, applied V)."""
+        pl = self.plant
+        y, p_L, p_s = pl.y, pl.p_L, pl.p_s
+        ym, plm, psm = self.sensors.measure(y, p_L, p_s)
+        s = self.rig.sensors
+        st_y = STATUS_OVER_RANGE if abs(y) > s.position_range else STATUS_OK
+        st_p = STATUS_OVER_RANGE if (abs(p_L) > s.pressure_range or p_s > s.pressure_range) else STATUS_OK
+        return (pl.t, y, ym, p_L, plm, psm, st_y, st_p, self.applied)
+
+    def _encode(self, m: tuple, sync: int, counters: tuple[int, int]) -> list[tuple[int, bytes]]:
+        c = self.codec
+        return [(c.pos_id, c.encode_position(m[2], sync, m[6], counters[0])),
+                (c.pres_id, c.encode_pressure(m[4], m[5], sync, m[7], counters[1]))]
+
+    def prepare(self) -> None:
+        """Sample the plant for the next SYNC ahead of it, once this period's valve voltage is known
+        (the command has landed, or actuation sync), and encode the two TPDOs, so that the SYNC is
+        answered by sending them: a real node's answer takes microseconds, this process's stepping
+        and encoding ~60-200 us on this VM, which came off the read's 500 us deadline.
+
+        Plant clock ``sync``: the rest of the period is stepped (as before, at the tick), so the
+        sample is the one the SYNC would take. Plant clock ``wall``: the plant is stepped to the
+        expected SYNC time (the last SYNC's arrival + one period) and sampled there, as an A/D node
+        sampling on its own clock synchronised to the SYNC period does; :meth:`on_sync` uses the
+        sample only for the SYNC counter it was encoded for and a SYNC at most half a period after
+        that time (later: the plant is stepped on and sampled at the SYNC, as without this). A
+        command landing after the sample takes effect from the sample's time on."""
+        if self._prepared is not None or self._t0 is None:
+            return
+        if self.plant_clock == "sync":
+            step, u, h = self.plant.step, self.applied, self.h
+            n = self.steps_per_sync - self._done
+            for _ in range(n):
+                step(u, h)
+            self._steps += max(0, n)
+            self._done = self.steps_per_sync
+            t_next = self._sync_wall + self.rig.dt
+        else:
+            t_next = self._sync_wall + self.rig.dt
+            self.advance_to(t_next)
+        m = self._measure()
+        sync = (self._sync_seen + 1) & 0xFF
+        ctr = ((self._counter[0] + 1) & 0xF, (self._counter[1] + 1) & 0xF)
+        self._prepared = (sync, t_next, m, ctr, self._encode(m, sync, ctr))
+
+    def on_sync(self, sync: int, now: float, answer: bool = True) -> None:
+        """SYNC ``sync`` received at ``now``: sample and answer (``answer=False``: a newer SYNC is
+        queued behind it, so only its period is accounted, counted in ``n_sync_skipped``)."""
         t_in = time.perf_counter()
+        prep, self._prepared = self._prepared, None
+        fast = (prep is not None and prep[0] == sync
+                and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
         if self._t0 is None:
             self._t0 = now
             self._next_hb = now
@@ -361,30 +433,42 @@ class Emulator:
             n = self.steps_per_sync - self._done
             for _ in range(n):
                 step(u, h)
-            self._steps += n
+            self._steps += max(0, n)
             self._done = 0
+        if not answer:
+            self.n_sync_skipped += 1
+        elif fast:
+            _, _, m, ctr, frames = prep
+        else:
+            self.advance_to(now)
+            if self.actuation == "sync" and self._pending_u is not None:
+                self.applied = self._pending_u
+                self._pending_u = None
+            m = self._measure()
+            ctr = ((self._counter[0] + 1) & 0xF, (self._counter[1] + 1) & 0xF)
+            frames = self._encode(m, sync, ctr)
+        if answer:
+            self._counter[0], self._counter[1] = ctr
+            self._answer(frames, sync, now)
+            self.answer.add(time.perf_counter() - t_in)
+        # the rest is off the answer's critical path
         self._sync_wall = now
-        self.advance_to(now)
+        self.advance_to(now)  # (wall clock: a prepared sample's SYNC came late, or was skipped)
+        if self.actuation == "sync" and self._pending_u is not None:
+            self.applied = self._pending_u
+            self._pending_u = None
         self._tick_at = now + 0.6 * self.rig.dt
         self._cmd_in_period = False
         self.n_sync += 1
         self._sync_seen = sync
-        if self.actuation == "sync" and self._pending_u is not None:
-            self.applied = self._pending_u
-            self._pending_u = None
-        pl = self.plant
-        y, p_L, p_s = pl.y, pl.p_L, pl.p_s
-        ym, plm, psm = self.sensors.measure(y, p_L, p_s)
-        if self.trace is not None:
-            self.trace.append((sync, now, pl.t, y, ym, p_L, self.applied))
-        s = self.rig.sensors
-        st_y = STATUS_OVER_RANGE if abs(y) > s.position_range else STATUS_OK
-        st_p = STATUS_OVER_RANGE if (abs(p_L) > s.pressure_range or p_s > s.pressure_range) else STATUS_OK
-        c = self.codec
-        self._counter[0] = (self._counter[0] + 1) & 0xF
-        self._counter[1] = (self._counter[1] + 1) & 0xF
-        frames = [(c.pos_id, c.encode_position(ym, sync, st_y, self._counter[0])),
-                  (c.pres_id, c.encode_pressure(plm, psm, sync, st_p, self._counter[1]))]
+        if answer:
+            if self.trace is not None:
+                self.trace.append((sync, now, m[0], m[1], m[2], m[3], m[8]))
+            if now >= self._next_hb:
+                self._heartbeat_round(now)
+
+    def _answer(self, frames: list[tuple[int, bytes]], sync: int, now: float) -> None:
+        """Send the TPDOs answering SYNC ``sync``, through the injected faults."""
         inj = self.injecting(now)
         f = self.faults
         if inj and f.stop_after is not None and now - self._window_open >= f.stop_after:
@@ -404,7 +488,6 @@ class Emulator:
                     continue
             self._last_frame[k] = data
             self._emit(now, arb_id, out)
-        self.answer.add(time.perf_counter() - t_in)
 
     def on_command(self, data: bytes, now: float) -> None:
         try:
@@ -446,26 +529,18 @@ class Emulator:
                 self._done = max(self._done, k)
             else:
                 self.advance_to(now)
+                self._cmd_in_period = self._cmd_in_period or cmd.sync == self._sync_seen
             self.applied = u
         else:
             self._pending_u = u
+        if self._cmd_in_period or self.actuation == "sync":
+            self.prepare()  # this period's voltage is known: sample for the next SYNC now
 
-    def _pre_step(self) -> None:
-        """Sync plant clock, at the mid-cycle tick: once nothing can change the rest of the period's
-        valve voltage (actuation sync: it holds until the next SYNC; arrival: this SYNC's command has
-        landed), step the rest of the period now, off the next SYNC's critical path, so that SYNC is
-        answered without first stepping the plant (~4 substeps of ~10-25 us each). A later command in
-        the same period then lands at the period's end, as it does when it arrives after the SYNC."""
-        if self.plant_clock != "sync" or self._t0 is None:
-            return
-        if self.actuation in ("arrival", "latch") and not self._cmd_in_period:
-            return
-        step, u, h = self.plant.step, self.applied, self.h
-        n = self.steps_per_sync - self._done
-        for _ in range(n):
-            step(u, h)
-        self._steps += max(0, n)
-        self._done = self.steps_per_sync
+    def _tick(self) -> None:
+        """The mid-cycle tick: :meth:`prepare` if this period's valve voltage is known by now
+        (actuation sync, or this SYNC's command has landed: it normally did, at its arrival)."""
+        if self._t0 is not None and (self.actuation == "sync" or self._cmd_in_period):
+            self.prepare()
 
     def _check_timeout(self, now: float) -> None:
         if self._last_cmd is None or self._timed_out:
@@ -489,6 +564,22 @@ class Emulator:
                                       injecting=inj)
             self._send(c.hb_id[node], data)
 
+    def _hb_due(self) -> float:
+        """When the run loop sends the next heartbeat round itself: while SYNCs come,
+        :meth:`on_sync` sends it right after the first answer past its time (on the target's side
+        it is then queued behind that read's A/D frames and taken at the write; sent between a write
+        and the next SYNC, its three frames came first in that read's window, inside the deadline);
+        the loop only when no SYNC came for half a heartbeat period."""
+        if self._t0 is None:
+            return math.inf
+        return max(self._next_hb, self._sync_wall + 0.5 * self.cfg.heartbeat_period)
+
+    def _heartbeat_round(self, now: float) -> None:
+        self._heartbeats(now)
+        self._next_hb += self.cfg.heartbeat_period
+        if self._next_hb < now:
+            self._next_hb = now + self.cfg.heartbeat_period
+
     # --- main loop -------------------------------------------------------------------------------
 
     def run(self) -> None:
@@ -506,10 +597,21 @@ class Emulator:
             if self._queue:
                 wait = min(wait, self._queue[0][0] - t)
             if self._t0 is not None:
-                wait = min(wait, self._next_hb - t, self._tick_at - t)
+                wait = min(wait, self._hb_due() - t, self._tick_at - t)
+            # spinning ([can] wait, CanConfig.spins): poll from SPIN_BEFORE before the next SYNC is
+            # due (the last one's arrival + a period) for at most SPIN_WINDOW, else sleep
+            spin_from = (self._sync_wall + self.rig.dt - SPIN_BEFORE if (self.spins and self._t0 is not None)
+                         else math.inf)
             try:
                 wait = max(wait, 0.0)
-                msg = self.bus.recv(wait)
+                if spin_from <= t < spin_from + SPIN_WINDOW:
+                    end = min(t + wait, spin_from + SPIN_WINDOW)
+                    while True:
+                        msg = self.bus.recv(0.0)
+                        if msg is not None or now() >= end:
+                            break
+                else:
+                    msg = self.bus.recv(min(wait, max(0.0, spin_from - t)))
             except (can.CanError, OSError) as exc:
                 raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
                                f"{describe_error(exc)}") from None
@@ -517,18 +619,33 @@ class Emulator:
             if t - t_prev > wait + 0.003:
                 self.n_stalls += 1
                 log.debug("stalled: woke %.1f ms after a %.1f ms wait", (t - t_prev) * 1e3, wait * 1e3)
-            # everything already queued is handled before the timeout check: after a stall of this
-            # process, commands waiting in the socket must not count as missing
+            # everything already queued (up to _BATCH frames) is handled before the timeout check:
+            # after a stall of this process, commands waiting in the socket must not count as
+            # missing. Of several SYNCs queued only the newest is answered: the older ones' answers
+            # would come after their deadline (the target counts them late, and receiving them costs
+            # its next read time), and answering them all keeps this process behind for good. The
+            # bound keeps the heartbeats and the command timeout going when frames never stop.
+            batch = []
             while msg is not None:
                 if not msg.is_error_frame:
-                    if msg.arbitration_id == sync_id:
-                        try:
-                            self.on_sync(c.decode_sync(msg.data), t)
-                        except FrameError:
-                            self.n_rejected += 1
-                    elif msg.arbitration_id == cmd_id:
-                        self.on_command(bytes(msg.data), t)
+                    batch.append(msg)
+                if len(batch) >= _BATCH:
+                    break
                 msg = self._recv_nowait()
+            t = now()
+            last_sync = -1
+            for i, m in enumerate(batch):
+                if m.arbitration_id == sync_id:
+                    last_sync = i
+            for i, m in enumerate(batch):
+                if m.arbitration_id == sync_id:
+                    try:
+                        self.on_sync(c.decode_sync(m.data), t, answer=i == last_sync)
+                    except FrameError:
+                        self.n_rejected += 1
+                elif m.arbitration_id == cmd_id:
+                    self.on_command(bytes(m.data), t)
+            if batch:
                 t = now()
             q = self._queue
             while q and q[0][0] <= t:
@@ -539,12 +656,9 @@ class Emulator:
                 self.advance_to(t)
                 if t >= self._tick_at:
                     self._tick_at = math.inf
-                    self._pre_step()
-                if t >= self._next_hb:
-                    self._heartbeats(t)
-                    self._next_hb += self.cfg.heartbeat_period
-                    if self._next_hb < t:
-                        self._next_hb = t + self.cfg.heartbeat_period
+                    self._tick()
+                if t >= self._hb_due():
+                    self._heartbeat_round(t)
             if self._request is not None:
                 r, self._request = self._request, None
                 self.open_window() if r == "open" else self.close_window()
@@ -565,10 +679,11 @@ class Emulator:
     def log_status(self) -> None:
         log.info("status: syncs %d, commands %d (rejected %d, late %d), frames sent %d (dropped %d, "
                  "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s; command after "
-                 "SYNC %s; SYNC answered in %s", self.n_sync,
+                 "SYNC %s; SYNC answered in %s, skipped %d", self.n_sync,
                  self.n_cmd, self.n_rejected, self.n_cmd_stale, self.n_sent, self.n_dropped, self.n_garbage,
                  self.n_stalls, self.plant.t, self.plant.y, self.applied,
-                 " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.answer.text())
+                 " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.answer.text(),
+                 self.n_sync_skipped)
 
     def stats(self) -> dict:
         """Counters and timings (us) for ``--stats-json``."""
@@ -578,7 +693,8 @@ class Emulator:
                 "actuation": self.actuation, "substep_us": self.h * 1e6,
                 "command_after_sync_us": self.cmd_offset.summary(),
                 "command_applied_after_sync_us": self.cmd_applied.summary(),
-                "sync_answer_us": self.answer.summary(), "rt": dict(getattr(self, "rt", {}))}
+                "sync_answer_us": self.answer.summary(), "syncs_skipped": self.n_sync_skipped,
+                "rt": dict(getattr(self, "rt", {}))}
 
     def write_stats(self, path: str) -> None:
         with open(path, "w") as f:
@@ -711,6 +827,10 @@ def _build_parser() -> argparse.ArgumentParser:
                    help=f"SCHED_FIFO priority of the emulator (real I/O nodes answer in microseconds; "
                         f"default {DEFAULT_PRIORITY}, below the target's loop at 80; falls back to normal "
                         f"scheduling with a warning when not permitted; 0 = normal scheduling)")
+    p.add_argument("--wait", choices=WAITS, metavar="auto|block|spin",
+                   help="how the nodes wait for the next SYNC (overrides [can] wait; auto, the "
+                        "default, spins on udp_multicast from 150 us before it is due for at most "
+                        "600 us, and sleeps elsewhere)")
     p.add_argument("--cpu", default=CPU_DEFAULT, metavar="auto|none|N",
                    help="CPU affinity: auto = every CPU but the one hsa-target's loop takes by default "
                         f"(the last), none = no pinning, N = that CPU (default {CPU_DEFAULT})")
@@ -737,6 +857,8 @@ def main(argv: list[str] | None = None) -> int:
             raw["nodes"] = dict(zip(("valve", "position", "pressure"), args.node_ids, strict=True))
         if args.command_timeout_ms is not None:
             raw["command_timeout"] = args.command_timeout_ms * 1e-3
+        if args.wait is not None:
+            raw["wait"] = args.wait
         cfg = parse_can_config(raw, f"{args.config or rig.source}: [can]", period=rig.dt)
         faults = Faults(args.drop_rate, args.delay_us, args.freeze_sensor, args.stop_after,
                         args.garbage_rate, args.fault_after, args.fault_on_signal)

@@ -1,0 +1,183 @@
+"""The rig emulator's own loop and answers (drivers/can/emulator.py), in this process on python-can's
+``virtual`` bus: a backlog of SYNCs, a stream of frames that never stops, heartbeats behind the A/D
+answers, and the sample prepared ahead of a SYNC, which must be the sample taken at it.
+
+The emulator's run loop runs in a thread here; the 1 kHz timing over udp_multicast is the job of
+tests/integration/test_can_*.py and bench/bench_can.py."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+import uuid
+
+import can
+import pytest
+from hsa_rig.drivers.can.bus import parse_can_config
+from hsa_rig.drivers.can.codec import MODE_CLOSED_LOOP, RigCodec
+from hsa_rig.drivers.can.emulator import Emulator
+from hsa_rig.drivers.config import ConfigError, load_rig
+
+RIG = load_rig("bench")
+
+
+@contextlib.contextmanager
+def running_emulator(**kw):
+    """(emulator, the test's bus, channel): the emulator's run loop in a thread on a fresh virtual channel,
+    with frames already sent by ``kw.pop("before")(bus)`` queued before it starts."""
+    before = kw.pop("before", None)
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
+    bus = can.Bus(interface="virtual", channel=ch)
+    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), **kw)
+    if before is not None:
+        before(bus)
+    th = threading.Thread(target=emu.run, daemon=True)
+    th.start()
+    try:
+        yield emu, bus, ch
+    finally:
+        emu.stop()
+        th.join(5)
+        bus.shutdown()
+        emu.bus.shutdown()
+
+
+def _frames(bus: can.BusABC, seconds: float) -> list[can.Message]:
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = bus.recv(0.01)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_a_backlog_of_syncs_is_answered_once_for_the_newest() -> None:
+    """Three SYNCs queued before the emulator looks (it stalled): one answer, to the newest; an
+    answer to the older two would come after their deadline and cost the target's next read."""
+    c = RigCodec()
+
+    def before(bus):
+        for s in (1, 2, 3):
+            bus.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(s), is_extended_id=False))
+
+    with running_emulator(before=before) as (emu, bus, ch):
+        got = _frames(bus, 0.3)
+    answers = [c.decode_position(m.data).sync for m in got if m.arbitration_id == c.pos_id]
+    assert answers == [3]
+    assert [c.decode_pressure(m.data).sync for m in got if m.arbitration_id == c.pres_id] == [3]
+    assert emu.n_sync == 3 and emu.n_sync_skipped == 2
+
+
+def test_heartbeats_keep_their_period_when_frames_never_stop() -> None:
+    """A stream of frames faster than the emulator takes them (here: valve commands sent in a tight
+    loop) must not stop its heartbeats (the target faults when the D/A's is missing for 4 periods):
+    the run loop takes at most a bounded batch of frames between its periodic duties."""
+    c = RigCodec()
+    stop = threading.Event()
+
+    def flood(bus):
+        k = 0
+        while not stop.is_set():
+            k += 1
+            bus.send(can.Message(arbitration_id=c.cmd_id, is_extended_id=False,
+                                 data=c.encode_command(0.0, 1, MODE_CLOSED_LOOP, k & 0xF)))
+
+    def before(bus):
+        bus.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(1), is_extended_id=False))
+
+    with running_emulator(before=before) as (emu, bus, ch):
+        listen = can.Bus(interface="virtual", channel=ch)
+        sender = can.Bus(interface="virtual", channel=ch)
+        th = threading.Thread(target=flood, args=(sender,), daemon=True)
+        th.start()
+        try:
+            time.sleep(0.05)
+            got = _frames(listen, 0.6)
+            n_cmd = emu.n_cmd
+        finally:
+            stop.set()
+            th.join(5)
+            sender.shutdown()
+            listen.shutdown()
+    valve_hb = [m for m in got if m.arbitration_id == c.hb_id["valve"]]
+    assert n_cmd > 1000  # the stream did reach the emulator
+    assert len(valve_hb) >= 8, f"{len(valve_hb)} D/A heartbeats in 0.6 s (period 50 ms)"
+
+
+def test_heartbeats_follow_an_a_d_answer_while_syncs_come() -> None:
+    """With SYNCs coming, a heartbeat round goes right after an A/D answer, before the target's
+    command, so on the target's side it is queued behind that read's frames (and taken at the write)
+    instead of ahead of the next read's, where its three frames cost the deadline. The test plays the
+    target: SYNC, the two answers, its command, the rest of the 1 ms period."""
+    c = RigCodec()
+    with running_emulator() as (emu, bus, ch):
+        got = []
+        for s in range(1, 401):
+            t0 = time.monotonic()
+            bus.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(s & 0xFF),
+                                 is_extended_id=False))
+            seen: set = set()
+            while not {c.pos_id, c.pres_id} <= seen and time.monotonic() < t0 + 0.1:
+                m = bus.recv(0.01)
+                if m is not None:
+                    got.append(m.arbitration_id)
+                    seen.add(m.arbitration_id)
+            time.sleep(1e-4)  # (the target's control law)
+            while (m := bus.recv(0.0)) is not None:
+                got.append(m.arbitration_id)
+            bus.send(can.Message(arbitration_id=c.cmd_id, is_extended_id=False,
+                                 data=c.encode_command(0.0, s & 0xFF, MODE_CLOSED_LOOP, s & 0xF)))
+            got.append("command")
+            time.sleep(max(0.0, t0 + 1e-3 - time.monotonic()))  # (sleeping: the emulator runs)
+            while (m := bus.recv(0.0)) is not None:
+                got.append(m.arbitration_id)
+    hb = [i for i, a in enumerate(got) if a == c.hb_id["valve"]]
+    assert len(hb) >= 6, got[:50]
+    for i in hb:
+        assert got[i - 2:i] == [c.pos_id, c.pres_id], got[i - 4:i + 4]
+
+
+@pytest.mark.parametrize("plant_clock", ["wall", "sync"])
+def test_the_sample_prepared_ahead_is_the_sample_at_the_sync(plant_clock: str) -> None:
+    """The A/D sample prepared when the period's command has landed (Emulator.prepare) equals the
+    one taken at the SYNC, for SYNCs on time: 300 cycles on the same clock times, one emulator
+    preparing, one not (its prepare disabled); every A/D frame byte for byte the same."""
+    c = RigCodec()
+    out = []
+    for prepare in (True, False):
+        ch = f"emu-{uuid.uuid4().hex[:8]}"
+        cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
+        bus = can.Bus(interface="virtual", channel=ch)
+        emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock=plant_clock,
+                       actuation="arrival")
+        if not prepare:
+            emu.prepare = lambda: None
+        frames = []
+        try:
+            for k in range(300):
+                t = 100.0 + k * RIG.dt
+                emu.on_sync((k + 1) & 0xFF, t)
+                u = 2.0 if (k // 50) % 2 else -1.5  # a square wave: the plant moves
+                emu.on_command(c.encode_command(u, (k + 1) & 0xFF, MODE_CLOSED_LOOP, k & 0xF), t + 4e-4)
+                while (m := bus.recv(0.0)) is not None:
+                    if m.arbitration_id in (c.pos_id, c.pres_id):
+                        frames.append(bytes(m.data))
+        finally:
+            bus.shutdown()
+            emu.bus.shutdown()
+        out.append(frames)
+    assert len(out[0]) == 600
+    assert out[0] == out[1]
+    assert len(set(out[0])) > 100  # the plant did move
+
+
+def test_wait_is_validated() -> None:
+    base = {"interface": "udp_multicast", "channel": "239.74.163.2"}
+    assert parse_can_config(base).spins
+    assert not parse_can_config({**base, "wait": "block"}).spins
+    assert not parse_can_config({"interface": "socketcan", "channel": "vcan0"}).spins
+    assert parse_can_config({"interface": "socketcan", "channel": "vcan0", "wait": "spin"}).spins
+    with pytest.raises(ConfigError, match=r"\[can\]\.wait: expected one of auto, block, spin"):
+        parse_can_config({**base, "wait": "busy"})
