@@ -173,6 +173,34 @@ def test_the_sample_prepared_ahead_is_the_sample_at_the_sync(plant_clock: str) -
     assert len(set(out[0])) > 100  # the plant did move
 
 
+def test_a_spinning_emulator_sleeps_once_the_syncs_stop() -> None:
+    """``wait = "spin"`` polls the bus around a SYNC's due time only: once the SYNCs stop (the
+    target stopped), the run loop sleeps again; a loop that kept polling took a CPU at SCHED_FIFO
+    70 from every other process on it. Measured as this process's CPU time over 0.5 s with the
+    test's thread asleep: polling is a whole CPU (~0.5 s), sleeping a few ms (heartbeats, ticks)."""
+    c = RigCodec()
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch, "wait": "spin"}, period=RIG.dt)
+    bus = can.Bus(interface="virtual", channel=ch)
+    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch))
+    assert emu.spins
+    th = threading.Thread(target=emu.run, daemon=True)
+    th.start()
+    try:
+        bus.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(1), is_extended_id=False))
+        time.sleep(0.1)
+        assert emu.n_sync == 1
+        cpu0 = time.process_time()
+        time.sleep(0.5)
+        cpu = time.process_time() - cpu0
+    finally:
+        emu.stop()
+        th.join(5)
+        bus.shutdown()
+        emu.bus.shutdown()
+    assert cpu < 0.1, f"{cpu:.3f} s of CPU in 0.5 s without SYNCs"
+
+
 def test_wait_is_validated() -> None:
     base = {"interface": "udp_multicast", "channel": "239.74.163.2"}
     assert parse_can_config(base).spins

@@ -610,8 +610,8 @@ class Emulator:
                         msg = self.bus.recv(0.0)
                         if msg is not None or now() >= end:
                             break
-                else:
-                    msg = self.bus.recv(min(wait, max(0.0, spin_from - t)))
+                else:  # (sleep at most until the spin begins; past its window, as without it)
+                    msg = self.bus.recv(min(wait, spin_from - t) if t < spin_from else wait)
             except (can.CanError, OSError) as exc:
                 raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
                                f"{describe_error(exc)}") from None
