@@ -234,7 +234,7 @@ class Emulator:
         if plant_clock == "sync" and abs(self.steps_per_sync * substep - rig.dt) > 1e-9:
             raise ValueError(f"with --plant-clock sync the substep must divide the period {rig.dt:g} s")
         self.codec = c = RigCodec(cfg.nodes)
-        self.plant = Plant(rig, seed)
+        self.plant = Plant(rig, seed, max_substep=substep)  # integration step = the substep
         self.sensors = SensorModel(rig, seed)
         self.rng = random.Random(seed * 7919 + 17)
         self.u_max = rig.valve.u_max
@@ -332,10 +332,15 @@ class Emulator:
             log.warning("plant clock stalled %.2f s; stepping 1 s of it", n * self.h)
             self._steps = target - 5000
             n = 5000
-        step, u, h = self.plant.step, self.applied, self.h
-        for _ in range(n):
-            step(u, h)
+        self._step(self.applied, n)
         self._steps = target
+
+    def _step(self, u: float, n: int) -> None:
+        """``n`` substeps with ``u`` held, in one Plant.step call (n substeps of ``h``: the plant's
+        max_substep is the emulator's default substep), as the sim backend steps a period: one call
+        costs the plant's setup once instead of once per substep (~half of a 200 us substep's cost)."""
+        if n > 0:
+            self.plant.step(u, n * self.h)
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -402,10 +407,8 @@ class Emulator:
         if self._prepared is not None or self._t0 is None:
             return
         if self.plant_clock == "sync":
-            step, u, h = self.plant.step, self.applied, self.h
             n = self.steps_per_sync - self._done
-            for _ in range(n):
-                step(u, h)
+            self._step(self.applied, n)
             self._steps += max(0, n)
             self._done = self.steps_per_sync
             t_next = self._sync_wall + self.rig.dt
@@ -429,10 +432,8 @@ class Emulator:
             self._next_hb = now
             log.info("first SYNC: plant clock started")
         elif self.plant_clock == "sync":  # the rest of the period that this SYNC ends
-            step, u, h = self.plant.step, self.applied, self.h
             n = self.steps_per_sync - self._done
-            for _ in range(n):
-                step(u, h)
+            self._step(self.applied, n)
             self._steps += max(0, n)
             self._done = 0
         if not answer:
@@ -522,9 +523,7 @@ class Emulator:
                 if cmd.sync == self._sync_seen:
                     self.cmd_applied.add(max(k, self._done) * self.h)
                     self._cmd_in_period = True
-                step, held, h = self.plant.step, self.applied, self.h
-                for _ in range(k - self._done):
-                    step(held, h)
+                self._step(self.applied, k - self._done)
                 self._steps += max(0, k - self._done)
                 self._done = max(self._done, k)
             else:
