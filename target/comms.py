@@ -11,8 +11,8 @@ Bounds (stated in protocol/__init__.py, refused with ``bad_value`` beyond them):
 ``MAX_PAYLOAD`` bytes, nesting ``MAX_DEPTH``, ``MAX_POINTS`` points, ``MAX_COMPONENTS`` sine
 components, frequencies below half the loop rate, finite durations up to ``MAX_DURATION`` (a periodic
 reference may be endless), and the feasibility check samples at most ``FEAS_HORIZON`` s of a periodic
-reference. Inputs that made Python raise (RecursionError, OverflowError, a math domain error) are
-``bad_value`` naming the input, never ``internal``.
+reference (of a sine: its fade-in and two periods). Inputs that made Python raise (RecursionError,
+OverflowError, a math domain error) are ``bad_value`` naming the input, never ``internal``.
 """
 
 from __future__ import annotations
@@ -329,6 +329,11 @@ class Verbs:
             x0 = self._last_row("y")
         horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
             hasattr(traj, "components") else None
+        if hasattr(traj, "frequency") and traj.frequency > 0.0:
+            # a sine's peaks repeat every period once the fade-in is over: two periods after it are
+            # the whole story (a 1 Hz sine: 4500 samples, not FEAS_HORIZON's 120 000, which took
+            # 1-3 s of this process's CPU on this VM and timed out a client's 3 s request)
+            horizon = min(horizon, effective_fade(traj) + 2.0 / traj.frequency)
         if span is not None:
             horizon = min(span, traj.duration, horizon if horizon is not None else math.inf)
         probe = _Horizon(traj, horizon) if horizon is not None and horizon < traj.duration else traj

@@ -275,6 +275,31 @@ def test_infeasible_has_numbers_and_force_accepts():
         h.close()
 
 
+def test_an_endless_sine_is_checked_over_its_fade_in_and_two_periods():
+    """The feasibility of a sine is checked over its fade-in and two periods (its peaks repeat),
+    not FEAS_HORIZON's 60 s (120 000 samples took 1-3 s of the communication process on this VM):
+    the peaks the request reports are those of a 60 s check, to the sampling grid's 1e-4."""
+    from hsa_rig.target import comms
+    from hsa_rig.target.control.feasibility import check
+    from hsa_rig.target.control.trajectory import trajectory_from_dict
+    from hsa_rig.target.cycle import effective_fade
+
+    spec = {"type": "sine", "amplitude": "5 mm", "frequency": 0.7, "phase": 0.3, "duration": "inf"}
+    h = Harness()
+    try:
+        ok, r = h.req("trajectory", spec=spec)
+        assert ok, r
+        feas = r["feasibility"]
+        traj = trajectory_from_dict(spec, "spec", None)
+        full = check(comms._Horizon(traj, comms.FEAS_HORIZON), h.rig, fade=effective_fade(traj),
+                     x0=feas["x0"], rate=2000.0)
+    finally:
+        h.close()
+    for k, v in vars(full).items():
+        if k.startswith("peak_"):
+            assert math.isclose(feas[k], v, rel_tol=1e-4, abs_tol=1e-9), (k, feas[k], v)
+
+
 def test_overrun_policy_trips_on_forced_slow_cycles():
     # threshold well above what this VM's own stalls produce in normal scheduling (a 10 ms stall skips
     # ~10 deadlines); 40 forced slow cycles of 2.5 periods produce ~2 misses each
