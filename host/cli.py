@@ -486,7 +486,7 @@ def cmd_demo(args) -> int:
             print(text, flush=True)
 
     with prog:
-        res = run_demo(args.out, progress=cb, log=log, timeout=args.timeout)
+        res = run_demo(args.out, progress=cb, log=log, timeout=args.timeout, rig_config=args.rig_config)
     if args.json:
         print_json(res)
     if res.get("end") != "state":  # say why, as `run` does: the recording ended before the trajectory did
@@ -596,6 +596,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("demo", cmd_demo, "start a sim target, run ASTSMC on exp-40mm-5hz, record, print indices, plot, "
                               "stop the target")
     p.add_argument("--out", default="demo-out", metavar="DIR", help="output directory (default demo-out)")
+    p.add_argument("--rig-config", metavar="NAME", default="bench",
+                   help="the target's rig preset or file (default bench; the gains stay "
+                        "configs/gains/bench.toml)")
     from hsa_rig.host import foxglove_bridge  # the live Foxglove bridge (its options are its own)
 
     for name in TAKE_OVER_COMMANDS:

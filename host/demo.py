@@ -24,14 +24,17 @@ DEMO_TRAJECTORY = "exp-40mm-5hz"
 DEMO_GAINS = "bench"
 
 
-def run_demo(out_dir: str | Path, progress=None, log=print, timeout: float = 3.0) -> dict[str, Any]:
-    """The demo; returns the run's result row plus ``target_exit``. Raises RigError on failure."""
+def run_demo(out_dir: str | Path, progress=None, log=print, timeout: float = 3.0,
+             rig_config: str = "bench") -> dict[str, Any]:
+    """The demo; returns the run's result row plus ``target_exit``. Raises RigError on failure.
+    ``rig_config``: the target's rig preset or file (``hsa-target --rig-config``)."""
     from hsa_rig.host.analysis import format_table
 
     require_plotting("demo (it writes plots)")  # before the target starts
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tp = TargetProcess(rig=f"demo-{uuid.uuid4().hex[:8]}", log_path=out / "target.log")
+    tp = TargetProcess(["--rig-config", str(rig_config)], rig=f"demo-{uuid.uuid4().hex[:8]}",
+                       log_path=out / "target.log")
     log(f"starting hsa-target (sim backend) on {tp.endpoint}, rig id {tp.rig} (log: {tp.log_path})")
     tp.start()
     try:

@@ -308,9 +308,16 @@ def test_monitor_runs_for_its_duration(target):
 
 
 def test_demo_end_to_end(tmp_path):
+    """The README's demo, on the tolerant bench rig (tests/rigfiles.py, as the other host tests):
+    with the bench rig's own policy a ~50 ms stall of this VM (CI, and one suite run in six here)
+    ended it with ``overrun``, as it should on a rig; the policy is tested in test_target_loop.py
+    and the loop's timing measured in bench/."""
+    from rigfiles import tolerant_rig
+
     out = tmp_path / "demo"
-    r = subprocess.run([*HOST, "demo", "--out", str(out), "--json"], capture_output=True, text=True,
-                       timeout=120)
+    rig = tolerant_rig(tmp_path)
+    r = subprocess.run([*HOST, "demo", "--out", str(out), "--json", "--rig-config", str(rig)],
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert res["target_exit"] == 0 and res["end"] == "state" and res["lost"] == 0
