@@ -83,12 +83,13 @@ class Node:
 
 
 @contextlib.contextmanager
-def open_rig_node(**options):
-    """(rig, scripted node, backend) on a fresh virtual channel; ``options``: python-can's."""
+def open_rig_node(wait: str = "block", **options):
+    """(rig, scripted node, backend) on a fresh virtual channel; ``wait``: the backend's ``[can]
+    wait``; ``options``: python-can's."""
     ch = f"hsa-{uuid.uuid4().hex[:8]}"
     rig = slow_rig()
     node = Node(ch)
-    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE,
+    be = CanBackend(rig, {"interface": "virtual", "channel": ch, "deadline": DEADLINE, "wait": wait,
                           "options": options})
     try:
         yield rig, node, be
@@ -97,9 +98,11 @@ def open_rig_node(**options):
         node.close()
 
 
-@pytest.fixture
-def rig_node():
-    with open_rig_node() as rn:
+@pytest.fixture(params=["block", "spin"])
+def rig_node(request):
+    """Both ways a read waits for its frames ([can] wait): sleeping in the bus's receive, polling it."""
+    with open_rig_node(request.param) as rn:
+        assert rn[2].stats.extra["wait"] == request.param
         yield rn
 
 

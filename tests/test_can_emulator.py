@@ -113,9 +113,10 @@ def test_heartbeats_follow_an_a_d_answer_while_syncs_come() -> None:
     target: SYNC, the two answers, its command, the rest of the 1 ms period."""
     c = RigCodec()
     with running_emulator() as (emu, bus, ch):
-        got = []
+        got: list = []
         for s in range(1, 401):
             t0 = time.monotonic()
+            got.append(("SYNC", t0))
             bus.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(s & 0xFF),
                                  is_extended_id=False))
             seen: set = set()
@@ -133,10 +134,18 @@ def test_heartbeats_follow_an_a_d_answer_while_syncs_come() -> None:
             time.sleep(max(0.0, t0 + 1e-3 - time.monotonic()))  # (sleeping: the emulator runs)
             while (m := bus.recv(0.0)) is not None:
                 got.append(m.arbitration_id)
-    hb = [i for i, a in enumerate(got) if a == c.hb_id["valve"]]
-    assert len(hb) >= 6, got[:50]
-    for i in hb:
-        assert got[i - 2:i] == [c.pos_id, c.pres_id], got[i - 4:i + 4]
+    # a round due while this thread stalled >= 25 ms (half a heartbeat period without a SYNC) is the
+    # loop's own: only rounds whose SYNC came within 10 ms of the one before count
+    syncs = [(i, g[1]) for i, g in enumerate(got) if isinstance(g, tuple)]
+    checked = 0
+    for i, a in enumerate(got):
+        if a != c.hb_id["valve"]:
+            continue
+        before = [t for j, t in syncs if j < i][-2:]
+        if len(before) == 2 and before[1] - before[0] < 0.01:
+            checked += 1
+            assert got[i - 2:i] == [c.pos_id, c.pres_id], got[i - 4:i + 4]
+    assert checked >= 5, got[:50]
 
 
 @pytest.mark.parametrize("plant_clock", ["wall", "sync"])
@@ -145,7 +154,7 @@ def test_the_sample_prepared_ahead_is_the_sample_at_the_sync(plant_clock: str) -
     one taken at the SYNC, for SYNCs on time: 300 cycles on the same clock times, one emulator
     preparing, one not (its prepare disabled); every A/D frame byte for byte the same."""
     c = RigCodec()
-    out = []
+    out, prepared = [], []
     for prepare in (True, False):
         ch = f"emu-{uuid.uuid4().hex[:8]}"
         cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
@@ -168,9 +177,42 @@ def test_the_sample_prepared_ahead_is_the_sample_at_the_sync(plant_clock: str) -
             bus.shutdown()
             emu.bus.shutdown()
         out.append(frames)
+        prepared.append(emu.n_prepared)
+    assert prepared == [299, 0]  # every SYNC but the first answered with the prepared sample
     assert len(out[0]) == 600
     assert out[0] == out[1]
     assert len(set(out[0])) > 100  # the plant did move
+
+
+def test_a_prepared_sample_is_never_from_after_its_sync() -> None:
+    """Wall plant clock: the sample prepared for a SYNC is taken no later than that SYNC arrives,
+    also for the SYNC after a late one (the target's loop keeps absolute deadlines, so that one comes
+    on time; preparing at the late SYNC's arrival + a period answered it with a sample 0.3 ms ahead
+    of it). SYNCs on a 1 ms grid with a 20 us jitter, every 50th 0.3 ms late; the trace's plant time
+    of each answered sample against the SYNC's arrival, on the emulator's clock."""
+    import random
+
+    c = RigCodec()
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
+    bus = can.Bus(interface="virtual", channel=ch)
+    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock="wall")
+    emu.trace = []
+    rnd = random.Random(3)
+    try:
+        t0 = 100.0
+        for k in range(400):
+            t = t0 + k * RIG.dt + rnd.uniform(0.0, 20e-6) + (3e-4 if k % 50 == 49 else 0.0)
+            emu.on_sync((k + 1) & 0xFF, t)
+            emu.on_command(c.encode_command(0.5, (k + 1) & 0xFF, MODE_CLOSED_LOOP, k & 0xF), t + 3e-4)
+            while bus.recv(0.0) is not None:
+                pass
+    finally:
+        bus.shutdown()
+        emu.bus.shutdown()
+    assert emu.n_prepared > 350
+    ahead = [(row[2] - (row[1] - t0)) for row in emu.trace]  # plant time - wall time since the first SYNC
+    assert max(ahead) <= 0.5 * emu.h + 1e-9, max(ahead)
 
 
 def test_a_spinning_emulator_sleeps_once_the_syncs_stop() -> None:

@@ -295,6 +295,7 @@ def test_an_endless_sine_is_checked_over_its_fade_in_and_two_periods():
                      x0=feas["x0"], rate=2000.0)
     finally:
         h.close()
+    assert feas["duration"] <= effective_fade(traj) + 2.0 / 0.7 + 1e-9 and full.duration == comms.FEAS_HORIZON
     for k, v in vars(full).items():
         if k.startswith("peak_"):
             assert math.isclose(feas[k], v, rel_tol=1e-4, abs_tol=1e-9), (k, feas[k], v)

@@ -6,9 +6,10 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   paper Eqs. 1-3) runs on the emulator's own wall clock from the first SYNC on: at every event
   (SYNC, command, a tick 0.6 periods after each SYNC, idle ticks of at most 5 ms) it is advanced to
   *now* in fixed substeps of ``--substep-us`` (default 200 us, the plant's own integration step),
-  ``round(elapsed / h)`` of them, so plant time follows wall time within half a substep and a late
-  target does not slow the physics. Once the period's valve voltage is known (its command has
-  landed), the plant is stepped to the next SYNC's due time (the last SYNC's arrival + a period)
+  ``round(elapsed / h)`` of them, so plant time follows wall time within half a substep (up to the
+  next SYNC's sample time once that is prepared) and a late target does not slow the physics. Once
+  the period's valve voltage is known (its command has landed), the plant is stepped to the next
+  SYNC's earliest plausible arrival (on the first SYNC's period grid, plus the smallest lead seen)
   and the A/D frames are sampled and encoded there, ahead of that SYNC (``Emulator.prepare``): a
   SYNC is then answered by sending them, as a node sampling on its own clock synchronised to the
   SYNC period does. A SYNC more than half a period late is sampled when it comes. Before the first
@@ -19,12 +20,12 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
   each SYNC period advances the plant by exactly one period (rig.dt), as if a hardware timer
   produced the SYNC; a command arriving d after its SYNC (emulator clock) takes effect d into that
   period (``--actuation arrival``, rounded to the substep, at most one period) or at the next SYNC
-  (``--actuation sync``); the rest of the period is stepped at the mid-cycle tick once that
-  command has landed, so the next SYNC is answered without stepping the plant first (a command
-  arriving after that lands at the period's end). A stall of either process then delays the
-  physics instead of running it with a stale command: a run differs from the sim backend's by the
-  real actuation delay, the 1 mV command LSB and readings missed on the bus (the sensor noise
-  sequence is the same per seed).
+  (``--actuation sync``); the rest of the period is stepped once that command has landed (at its
+  arrival, else at the mid-cycle tick), and the next SYNC's sample taken, so that SYNC is answered
+  without stepping the plant first (a command arriving after that lands at the period's end). A
+  stall of either process then delays the physics instead of running it with a stale command: a run
+  differs from the sim backend's by the real actuation delay, the 1 mV command LSB and readings
+  missed on the bus (the sensor noise sequence is the same per seed).
 * **A/D nodes** (position 2, pressure 3): on each SYNC they sample the plant through the sensor model
   (drivers/sim/sensors.py: noise, quantisation 1 um / 10 kPa, range) and answer with their TPDOs,
   echoing the SYNC counter, with a rolling counter and CRC. Status ``OverRange`` when the true value
@@ -44,7 +45,9 @@ A separate process on the bus (frames: configs/rig.dbc, drivers/can/codec.py):
 * **Heartbeats** every ``heartbeat_period`` (50 ms) from all three nodes; the D/A's carries the
   voltage it is applying and its timeout flag, so a test (or ``cantools monitor``) sees the valve.
   While SYNCs come, a round goes right after the A/D answer to the first SYNC past its time, so the
-  target takes it after its read, not inside the next read's deadline.
+  target takes it after its read, not inside the next read's deadline. This is the emulator's
+  choice, for this VM's slow frames: real nodes send heartbeats on their own timers, so on a rig one
+  can land in a read's window (three frames: ~0.4 ms of a 500 kbit/s bus).
 
 Fault injection (what), active inside an injection window (when: from ``--fault-after S`` seconds
 after the first SYNC, default 0, or from SIGUSR1 with ``--fault-on-signal``; SIGUSR2 closes the window,
@@ -59,8 +62,9 @@ SIGUSR1 opens it again):
 
 SIGTERM / SIGINT: the D/A goes to 0 V, a last heartbeat (state Stopped) is sent, the bus is closed,
 exit 0. Every 5 s (``--status-period``) an INFO line reports SYNCs, commands, the applied voltage and
-the CAN path's timing as the nodes see it: how long after its SYNC each command arrived (the real
-command delay: from the A/D sample to the D/A, on the emulator's clock) and how long the nodes took
+the CAN path's timing as the nodes see it: how long after its SYNC arrived each command arrived
+(the command delay from the A/D sample to the D/A, on the emulator's clock, the prepared sample
+being taken at most a few tens of us before the SYNC's arrival) and how long the nodes took
 to answer a SYNC, p50/p99/max over the last 65536; ``--stats-json FILE`` writes them at exit.
 
 Scheduling (real I/O nodes answer a SYNC in microseconds; at normal priority this process's answers
@@ -125,6 +129,7 @@ log = logging.getLogger("hsa.emulator")
 _BATCH = 32  # frames the run loop takes from the socket before its periodic duties
 SPIN_BEFORE = 150e-6  # s before the next SYNC is due that a spinning emulator starts polling
 SPIN_WINDOW = 600e-6  # s it polls at most for that SYNC (then it sleeps until the next event)
+# (both at most 0.15 / 0.6 of the rig's period)
 
 DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
 CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
@@ -225,6 +230,8 @@ class Emulator:
         self.actuation = actuation
         self.plant_clock = plant_clock
         self.spins = cfg.spins  # poll the bus around the SYNC's due time ([can] wait)
+        self._spin_before = min(SPIN_BEFORE, 0.15 * rig.dt)
+        self._spin_window = min(SPIN_WINDOW, 0.6 * rig.dt)
         self.h = substep
         self.steps_per_sync = max(1, round(rig.dt / substep))
         # actuation latch: a hardware-timed output stage applies the command at SYNC + the rig's
@@ -234,7 +241,7 @@ class Emulator:
         if plant_clock == "sync" and abs(self.steps_per_sync * substep - rig.dt) > 1e-9:
             raise ValueError(f"with --plant-clock sync the substep must divide the period {rig.dt:g} s")
         self.codec = c = RigCodec(cfg.nodes)
-        self.plant = Plant(rig, seed, max_substep=substep)  # integration step = the substep
+        self.plant = Plant(rig, seed, max_substep=min(substep, 2e-4))  # (see _step)
         self.sensors = SensorModel(rig, seed)
         self.rng = random.Random(seed * 7919 + 17)
         self.u_max = rig.valve.u_max
@@ -245,7 +252,10 @@ class Emulator:
         # plant clock
         self._t0: float | None = None  # perf_counter of the first SYNC
         self._steps = 0
-        self._sync_wall = 0.0  # sync clock: perf_counter of the last SYNC
+        self._sync_wall = 0.0  # perf_counter of the last SYNC
+        self._lead = 0.0  # wall clock: earliest SYNC arrival seen, relative to the SYNC grid (prepare)
+        self._in_backlog = False  # run loop: a newer SYNC is queued behind the frame being handled
+        self.n_prepared = 0  # SYNCs answered with the sample prepared ahead of them
         self._done = 0  # sync clock: substeps of the current period already stepped
         # D/A
         self.applied = 0.0  # V on the valve now
@@ -274,7 +284,7 @@ class Emulator:
         self._sync_seen = -1
         self.n_stalls = 0  # loop iterations that woke > 3 ms later than asked (scheduling stalls)
         # the CAN path's timing as the nodes see it (emulator clock): a command answering the current
-        # SYNC arrived this long after that SYNC was handled (= after the A/D sample); with the sync
+        # SYNC arrived this long after that SYNC was handled (~ the A/D sample); with the sync
         # plant clock and arrival actuation it takes effect at that offset rounded to the substep
         self.cmd_offset = Timings()
         self.cmd_applied = Timings()
@@ -336,11 +346,15 @@ class Emulator:
         self._steps = target
 
     def _step(self, u: float, n: int) -> None:
-        """``n`` substeps with ``u`` held, in one Plant.step call (n substeps of ``h``: the plant's
-        max_substep is the emulator's default substep), as the sim backend steps a period: one call
-        costs the plant's setup once instead of once per substep (~half of a 200 us substep's cost)."""
-        if n > 0:
-            self.plant.step(u, n * self.h)
+        """``n`` substeps of ``h`` with ``u`` held, in one Plant.step call per second of them (its
+        limit), as the sim backend steps a period: one call costs the plant's setup once instead of
+        once per substep (~half of a 200 us substep's cost). The plant integrates in steps of
+        ``min(h, 200 us)``, as it did stepping one substep a call."""
+        per = max(1, int(1.0 / self.h))
+        while n > 0:
+            k = min(n, per)
+            self.plant.step(u, k * self.h)
+            n -= k
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -404,16 +418,21 @@ class Emulator:
         sample only for the SYNC counter it was encoded for and a SYNC at most half a period after
         that time (later: the plant is stepped on and sampled at the SYNC, as without this). A
         command landing after the sample takes effect from the sample's time on."""
-        if self._prepared is not None or self._t0 is None:
+        if self._prepared is not None or self._t0 is None or self._in_backlog:
             return
+        dt = self.rig.dt
         if self.plant_clock == "sync":
             n = self.steps_per_sync - self._done
             self._step(self.applied, n)
             self._steps += max(0, n)
             self._done = self.steps_per_sync
-            t_next = self._sync_wall + self.rig.dt
+            t_next = self._sync_wall + dt
         else:
-            t_next = self._sync_wall + self.rig.dt
+            # the next SYNC's earliest plausible arrival: on the grid of the first SYNC's period
+            # (the target's loop keeps absolute deadlines) plus the smallest lead seen, so a SYNC on
+            # time is not answered with a sample from after it, nor one after a late SYNC
+            k = round((self._sync_wall - self._t0) / dt) + 1
+            t_next = self._t0 + k * dt + self._lead
             self.advance_to(t_next)
         m = self._measure()
         sync = (self._sync_seen + 1) & 0xFF
@@ -436,10 +455,15 @@ class Emulator:
             self._step(self.applied, n)
             self._steps += max(0, n)
             self._done = 0
+        elif answer:  # wall clock: the SYNC grid's lead (prepare); a skipped SYNC was late anyway
+            dt = self.rig.dt
+            r = now - self._t0 - round((now - self._t0) / dt) * dt  # arrival relative to the grid
+            self._lead = min(r, self._lead + 5e-8)  # the earliest, forgotten at 50 us/s
         if not answer:
             self.n_sync_skipped += 1
         elif fast:
             _, _, m, ctr, frames = prep
+            self.n_prepared += 1
         else:
             self.advance_to(now)
             if self.actuation == "sync" and self._pending_u is not None:
@@ -599,12 +623,12 @@ class Emulator:
                 wait = min(wait, self._hb_due() - t, self._tick_at - t)
             # spinning ([can] wait, CanConfig.spins): poll from SPIN_BEFORE before the next SYNC is
             # due (the last one's arrival + a period) for at most SPIN_WINDOW, else sleep
-            spin_from = (self._sync_wall + self.rig.dt - SPIN_BEFORE if (self.spins and self._t0 is not None)
-                         else math.inf)
+            spin_from = (self._sync_wall + self.rig.dt - self._spin_before
+                         if (self.spins and self._t0 is not None) else math.inf)
             try:
                 wait = max(wait, 0.0)
-                if spin_from <= t < spin_from + SPIN_WINDOW:
-                    end = min(t + wait, spin_from + SPIN_WINDOW)
+                if spin_from <= t < spin_from + self._spin_window:
+                    end = min(t + wait, spin_from + self._spin_window)
                     while True:
                         msg = self.bus.recv(0.0)
                         if msg is not None or now() >= end:
@@ -631,19 +655,24 @@ class Emulator:
                 if len(batch) >= _BATCH:
                     break
                 msg = self._recv_nowait()
+            cut = msg is not None  # more is queued: even the newest SYNC here may be stale
             t = now()
-            last_sync = -1
-            for i, m in enumerate(batch):
-                if m.arbitration_id == sync_id:
-                    last_sync = i
+            syncs: dict[int, int] = {}  # batch index -> decoded SYNC counter
             for i, m in enumerate(batch):
                 if m.arbitration_id == sync_id:
                     try:
-                        self.on_sync(c.decode_sync(m.data), t, answer=i == last_sync)
+                        syncs[i] = c.decode_sync(m.data)
                     except FrameError:
                         self.n_rejected += 1
+            newest = max(syncs, default=-1)
+            last_sync = -1 if cut else newest
+            for i, m in enumerate(batch):
+                self._in_backlog = i < newest
+                if i in syncs:
+                    self.on_sync(syncs[i], t, answer=i == last_sync)
                 elif m.arbitration_id == cmd_id:
                     self.on_command(bytes(m.data), t)
+            self._in_backlog = False
             if batch:
                 t = now()
             q = self._queue
