@@ -336,7 +336,7 @@ def test_start_checks_the_fade_in_again_from_the_hold_position():
                 "duration": 30.0}
         ok, r = h.req("trajectory", spec=spec)
         assert ok and r["feasibility"]["ok"], r
-        assert r["feasibility"]["duration"] == pytest.approx(30.0)
+        assert r["feasibility"]["duration"] == pytest.approx(0.2 + 2.0)  # a sine: fade-in + 2 periods
         assert h.req("jog", target=0.1, speed=0.0, stay_armed=True)[0]
         assert h.wait(lambda: h.req("start")[1].get("error") != "bad_state", 6.0)
         ok, r = h.req("start")
