@@ -11,9 +11,10 @@ that the loop watches, so a communication process that dies, is stopped or stops
 is noticed by the real-time process within ``comms_timeout``.
 
 The same thread watches the other way: a real-time process that exits, or whose cycle counter stops
-for ``loop_timeout``, is fault ``loop_died`` (reported through :attr:`died` and an event); a stalled
-one is then killed, so that it cannot resume with a stale state (on CAN the D/A's own command
-timeout has nulled the valve meanwhile; that timeout is the last line).
+for ``loop_timeout`` (0.3 s, and at least 10 periods), is fault ``loop_died`` (reported through
+:attr:`died` and an event); a stalled one is then killed, so that it cannot resume with a stale
+state (on CAN the D/A's own command timeout has nulled the valve meanwhile; that timeout is the
+last line).
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from hsa_rig.target.shm import Shm, W, remove_stale
 
 log = logging.getLogger("hsa.target.rtlink")
 
-LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead
+LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead (and at least
+LOOP_TIMEOUT_PERIODS = 10  # this many of its periods: at 10 Hz 0.3 s was only 3 cycles)
 POLL_S = 0.005  # s between two passes of the link thread when the doorbell does not ring
 
 
@@ -52,7 +54,7 @@ class RtLink:
     def __init__(self, startup: Startup, rig_id: str, loop_timeout: float = LOOP_TIMEOUT,
                  on_event: Callable[[Event], None] | None = None) -> None:
         self.startup = startup
-        self.loop_timeout = float(loop_timeout)
+        self.loop_timeout = max(float(loop_timeout), LOOP_TIMEOUT_PERIODS * startup.rig.dt)
         for path in remove_stale(rig_id):
             log.info("removed %s, left by a target that was killed", path)
         self.shm = Shm.create(f"hsa-{rig_id}-{os.getpid()}")

@@ -483,6 +483,9 @@ def test_a_command_and_an_estop_wake_the_loop_between_two_cycles():
     raw["loop"]["rate_hz"] = 10
     hh = Harness(rig=rig_from_dict(raw, "bench@10Hz"), gains="bench", overrun_window=1000, overrun_max=1000)
     try:
+        # a stall of 0.3 s was "no cycle for 0.3 s" (3 periods here): loop_died (a suite run beside a
+        # CPU-bound process); the link waits 10 periods at least
+        assert hh.link.loop_timeout == pytest.approx(1.0)
         time.sleep(0.25)
         worst = 0.0
         for i in range(20):
