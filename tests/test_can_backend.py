@@ -48,6 +48,7 @@ class Node:
         self.codec = RigCodec()
         self.script = self.good
         self.commands: list[C.Command] = []
+        self.sent = 0  # frames sent (the delayed ones when their timer fired)
         self.ctr = 0
         self.stop = False
         self.t = threading.Thread(target=self._run, daemon=True)
@@ -61,6 +62,7 @@ class Node:
 
     def send(self, arb_id: int, data: bytes, **kw) -> None:
         self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False, **kw))
+        self.sent += 1
 
     def _run(self) -> None:
         while not self.stop:
@@ -121,12 +123,16 @@ def test_missing_then_late(rig_node) -> None:
     rig, node, be = rig_node
     be.read(0.0)  # one good reading: values to hold
     node.script = lambda s: [(i, d, DEADLINE + 0.02) for i, d, _ in node.good(s, y=0.02)]
+    n = node.sent
     t0 = time.perf_counter()
     r = be.read(0.05)
     assert time.perf_counter() - t0 >= DEADLINE * 0.9  # waited for the deadline
     assert not r.ok and "missing" in r.fault and r.position == pytest.approx(0.01)  # last good held
     assert be.stats.extra["missing"] == 2 and be.stats.bad_reads == 1
-    time.sleep(0.05)
+    end = time.monotonic() + 2.0  # the late answers are out (their timers fire 20 ms after the deadline;
+    while node.sent < n + 2 and time.monotonic() < end:  # later on a loaded machine)
+        time.sleep(0.005)
+    assert node.sent >= n + 2
     node.script = node.good
     r = be.read(0.1)  # the late answers of the previous SYNC arrive first, then this one's
     assert r.ok
