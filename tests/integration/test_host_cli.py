@@ -308,16 +308,12 @@ def test_monitor_runs_for_its_duration(target):
 
 
 def test_demo_end_to_end(tmp_path):
-    """The README's demo, on the tolerant bench rig (tests/rigfiles.py, as the other host tests):
-    with the bench rig's own policy a ~50 ms stall of this VM (CI, and one suite run in six here)
-    ended it with ``overrun``, as it should on a rig; the policy is tested in test_target_loop.py
-    and the loop's timing measured in bench/."""
-    from rigfiles import tolerant_rig
-
+    """The README's demo as written. It runs the bench rig with overrun_max 900 (host/demo.py
+    demo_rig): with the rig's own 50 a ~50 ms stall of this VM ended a demo now and then with
+    ``overrun``, as it should on a rig (that policy: tests/test_target_loop.py)."""
     out = tmp_path / "demo"
-    rig = tolerant_rig(tmp_path)
-    r = subprocess.run([*HOST, "demo", "--out", str(out), "--json", "--rig-config", str(rig)],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run([*HOST, "demo", "--out", str(out), "--json"], capture_output=True, text=True,
+                       timeout=120)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert res["target_exit"] == 0 and res["end"] == "state" and res["lost"] == 0
@@ -326,3 +322,4 @@ def test_demo_end_to_end(tmp_path):
     assert (out / "demo.mcap").stat().st_size > 10_000
     assert {p.name for p in out.glob("*.png")} == {f"bench-exp-40mm-5hz-astsmc-{n}.png" for n in PLOTS}
     assert "exit status 0" in r.stderr and "[mm]" in r.stderr  # the human log goes to stderr with --json
+    assert "overrun_max = 900" in (out / "demo-rig.toml").read_text() and "overrun_max 900" in r.stderr
