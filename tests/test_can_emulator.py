@@ -215,6 +215,38 @@ def test_a_prepared_sample_is_never_from_after_its_sync() -> None:
     assert max(ahead) <= 0.5 * emu.h + 1e-9, max(ahead)
 
 
+@pytest.mark.parametrize("plant_clock", ["wall", "sync"])
+def test_the_sync_grid_follows_the_target_not_its_first_sync(plant_clock: str) -> None:
+    """The target's first SYNC came half a period off the grid its loop then keeps (a late first
+    cycle; here 0.49 ms), and the rest on that grid with a 20 us jitter either side. The grid the
+    emulator expects SYNCs on (its spin window, its prepared sample) moves to the earliest arrivals:
+    every later SYNC is due within the jitter, and answered from the prepared sample. (Kept as an
+    offset from the first SYNC, the grid's lead sat at -dt/2 and every other SYNC was due a period
+    away: measured over udp_multicast, 64 of 2920 SYNCs answered from the prepared sample.)"""
+    c = RigCodec()
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
+    bus = can.Bus(interface="virtual", channel=ch)
+    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock=plant_clock)
+    dt, t0 = RIG.dt, 100.0
+    off = []
+    try:
+        emu.on_sync(1, t0)
+        for k in range(1, 400):
+            t = t0 + 0.49 * dt + k * dt + (20e-6 if k % 2 else -20e-6)
+            if k > 5:
+                off.append(t - emu._next_due())
+            emu.on_sync((k + 1) & 0xFF, t)
+            emu.on_command(c.encode_command(0.5, (k + 1) & 0xFF, MODE_CLOSED_LOOP, k & 0xF), t + 3e-4)
+            while bus.recv(0.0) is not None:
+                pass
+    finally:
+        bus.shutdown()
+        emu.bus.shutdown()
+    assert max(abs(x) for x in off) <= 40e-6 + 1e-9, (min(off), max(off))
+    assert emu.n_prepared >= 398, emu.n_prepared  # every SYNC but the first two
+
+
 def test_a_spinning_emulator_sleeps_once_the_syncs_stop() -> None:
     """``wait = "spin"`` polls the bus around a SYNC's due time only: once the SYNCs stop (the
     target stopped), the run loop sleeps again; a loop that kept polling took a CPU at SCHED_FIFO

@@ -64,8 +64,10 @@ SIGTERM / SIGINT: the D/A goes to 0 V, a last heartbeat (state Stopped) is sent,
 exit 0. Every 5 s (``--status-period``) an INFO line reports SYNCs, commands, the applied voltage and
 the CAN path's timing as the nodes see it: how long after its SYNC arrived each command arrived
 (the command delay from the A/D sample to the D/A, on the emulator's clock, the prepared sample
-being taken at most a few tens of us before the SYNC's arrival) and how long the nodes took
-to answer a SYNC, p50/p99/max over the last 65536; ``--stats-json FILE`` writes them at exit.
+being taken at most a few tens of us before the SYNC's arrival), how late this process took a SYNC
+after it arrived (the bus's receive stamp) and how long the nodes then took to answer it,
+p50/p99/max over the last 65536; ``--stats-json FILE`` writes them at exit, with the SYNCs answered
+from a prepared sample and those taken while polling.
 
 Scheduling (real I/O nodes answer a SYNC in microseconds; at normal priority this process's answers
 miss the target's 500 us read deadline often enough to trip ``stale_sensor``): by default SCHED_FIFO
@@ -73,9 +75,11 @@ miss the target's 500 us read deadline often enough to trip ``stale_sensor``): b
 when not permitted, and pinned off the CPU the target's loop takes by default (``--cpu auto``: every
 allowed CPU but the last; ``none`` leaves the affinity alone). ``[can] wait`` (``--wait``) ``spin``,
 the default on udp_multicast, polls the bus from 150 us before a SYNC is due until it comes (600 us
-at most) instead of sleeping for it (drivers/can/bus.py ``CanConfig.spins``: on a VM a wake-up costs
-tens of microseconds). Frames are taken from the socket 32 at most between the loop's periodic
-duties (heartbeats, command timeout, tick), and of several SYNCs queued at once (after a stall of
+at most) instead of sleeping for it (drivers/can/bus.py ``CanConfig.spins``: on a VM a wake-up
+costs tens of microseconds); a SYNC is due on the grid of the SYNC period kept at the earliest
+arrivals seen (``Emulator._next_due``: the target's loop keeps absolute deadlines). Frames are
+taken from the socket 32 at most between the loop's periodic duties (heartbeats, command timeout,
+tick), and of several SYNCs queued at once (after a stall of
 this process) only the newest is answered: answers to the older ones would come after their
 deadline and cost the target's next read, and answering all of them kept this process behind for
 good (``skipped`` in the status line).
@@ -127,6 +131,7 @@ from hsa_rig.protocol.exitcodes import EPILOG, version
 
 log = logging.getLogger("hsa.emulator")
 _BATCH = 32  # frames the run loop takes from the socket before its periodic duties
+GRID_GAP_PERIODS = 50  # no SYNC for this many periods: the SYNC grid is anchored anew (_next_due)
 SPIN_BEFORE = 150e-6  # s before the next SYNC is due that a spinning emulator starts polling
 SPIN_WINDOW = 600e-6  # s it polls at most for that SYNC (then it sleeps until the next event)
 # (both at most 0.15 / 0.6 of the rig's period)
@@ -248,14 +253,17 @@ class Emulator:
         self.da_res = rig.valve.resolution
         self.bus = bus if bus is not None else open_bus(cfg, [c.sync_id, c.cmd_id], "rig emulator")
         self._own_bus = bus is None
+        self._send_frame = getattr(self.bus, "send_frame", None)
         self._running = True
         # plant clock
         self._t0: float | None = None  # perf_counter of the first SYNC
         self._steps = 0
         self._sync_wall = 0.0  # perf_counter of the last SYNC
-        self._lead = 0.0  # wall clock: earliest SYNC arrival seen, relative to the SYNC grid (prepare)
+        # the SYNC grid (_next_due): a perf_counter time on it, kept at the earliest arrivals seen
+        self._phase = 0.0
         self._in_backlog = False  # run loop: a newer SYNC is queued behind the frame being handled
         self.n_prepared = 0  # SYNCs answered with the sample prepared ahead of them
+        self.n_spun = 0  # batches with a SYNC that the loop received while polling (spinning)
         self._done = 0  # sync clock: substeps of the current period already stepped
         # D/A
         self.applied = 0.0  # V on the valve now
@@ -289,6 +297,10 @@ class Emulator:
         self.cmd_offset = Timings()
         self.cmd_applied = Timings()
         self.answer = Timings()  # SYNC handled -> both A/D frames handed to the bus (this process's share)
+        # SYNC arrival (the bus's receive stamp, time.time() clock) -> handled here: how late this
+        # process took it (its wake-ups, its backlog); only on buses that stamp on that clock
+        self.taken = Timings()
+        self._stamped = cfg.interface in ("socketcan", "udp_multicast", "virtual")
         self._next_hb = 0.0
         self._next_status = 0.0
         self._tick_at = math.inf  # mid-cycle plant tick
@@ -360,7 +372,11 @@ class Emulator:
 
     def _send(self, arb_id: int, data: bytes) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False), timeout=0.01)
+            if self._send_frame is not None:  # (drivers/can/leanudp.py: no can.Message to build)
+                self._send_frame(arb_id, data, 0.01)
+            else:
+                self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False),
+                              timeout=0.01)
             self.n_sent += 1
         except (can.CanError, OSError) as exc:
             raise HALError(f"rig emulator: send on {self.cfg.label} failed: {describe_error(exc)}") from None
@@ -413,7 +429,7 @@ class Emulator:
 
         Plant clock ``sync``: the rest of the period is stepped (as before, at the tick), so the
         sample is the one the SYNC would take. Plant clock ``wall``: the plant is stepped to the
-        expected SYNC time (the last SYNC's arrival + one period) and sampled there, as an A/D node
+        expected SYNC time (on the SYNC grid: :meth:`_next_due`) and sampled there, as an A/D node
         sampling on its own clock synchronised to the SYNC period does; :meth:`on_sync` uses the
         sample only for the SYNC counter it was encoded for and a SYNC at most half a period after
         that time (later: the plant is stepped on and sampled at the SYNC, as without this). A
@@ -428,16 +444,25 @@ class Emulator:
             self._done = self.steps_per_sync
             t_next = self._sync_wall + dt
         else:
-            # the next SYNC's earliest plausible arrival: on the grid of the first SYNC's period
-            # (the target's loop keeps absolute deadlines) plus the smallest lead seen, so a SYNC on
-            # time is not answered with a sample from after it, nor one after a late SYNC
-            k = round((self._sync_wall - self._t0) / dt) + 1
-            t_next = self._t0 + k * dt + self._lead
+            # the next SYNC's earliest plausible arrival (_next_due), so a SYNC on time is not
+            # answered with a sample from after it, nor the one after a late SYNC
+            t_next = self._next_due()
             self.advance_to(t_next)
         m = self._measure()
         sync = (self._sync_seen + 1) & 0xFF
         ctr = ((self._counter[0] + 1) & 0xF, (self._counter[1] + 1) & 0xF)
         self._prepared = (sync, t_next, m, ctr, self._encode(m, sync, ctr))
+
+    def _next_due(self) -> float:
+        """The next SYNC's earliest plausible arrival (perf_counter): on the grid of the SYNC period
+        (the target's loop keeps absolute deadlines), kept at the earliest arrivals seen
+        (:meth:`on_sync`), not the last SYNC's arrival plus a period. A SYNC taken late (this
+        process woke late) would otherwise push the next spin window and sample late too, so that
+        the next SYNC came before the window, was taken late again, and the answers trailed the
+        target's deadline for cycles on end (measured: runs of 5-10 answers 640-750 us after their
+        SYNC, each a bad reading)."""
+        dt = self.rig.dt
+        return self._phase + (round((self._sync_wall - self._phase) / dt) + 1) * dt
 
     def on_sync(self, sync: int, now: float, answer: bool = True) -> None:
         """SYNC ``sync`` received at ``now``: sample and answer (``answer=False``: a newer SYNC is
@@ -446,19 +471,26 @@ class Emulator:
         prep, self._prepared = self._prepared, None
         fast = (prep is not None and prep[0] == sync
                 and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
+        dt = self.rig.dt
         if self._t0 is None:
-            self._t0 = now
+            self._t0 = self._phase = now
             self._next_hb = now
             log.info("first SYNC: plant clock started")
-        elif self.plant_clock == "sync":  # the rest of the period that this SYNC ends
-            n = self.steps_per_sync - self._done
-            self._step(self.applied, n)
-            self._steps += max(0, n)
-            self._done = 0
-        elif answer:  # wall clock: the SYNC grid's lead (prepare); a skipped SYNC was late anyway
-            dt = self.rig.dt
-            r = now - self._t0 - round((now - self._t0) / dt) * dt  # arrival relative to the grid
-            self._lead = min(r, self._lead + 5e-8)  # the earliest, forgotten at 50 us/s
+        else:
+            if self.plant_clock == "sync":  # the rest of the period that this SYNC ends
+                n = self.steps_per_sync - self._done
+                self._step(self.applied, n)
+                self._steps += max(0, n)
+                self._done = 0
+            if now - self._sync_wall > GRID_GAP_PERIODS * dt:  # the target paused or restarted
+                self._phase = now
+            elif answer:  # (a skipped SYNC was late anyway)
+                r = now - self._phase - round((now - self._phase) / dt) * dt  # off the grid, +-dt/2
+                # an earlier arrival moves the grid to it; a later one, by 50 ns (forgotten at 50
+                # us/s). The grid is where the earliest arrivals are, so residuals stay small: one
+                # kept as an offset from a first SYNC that came half a period off the target's
+                # grid sat at -dt/2, and round() put every other next SYNC a period away.
+                self._phase += r if r < 0.0 else min(r, 5e-8)
         if not answer:
             self.n_sync_skipped += 1
         elif fast:
@@ -622,12 +654,13 @@ class Emulator:
             if self._t0 is not None:
                 wait = min(wait, self._hb_due() - t, self._tick_at - t)
             # spinning ([can] wait, CanConfig.spins): poll from SPIN_BEFORE before the next SYNC is
-            # due (the last one's arrival + a period) for at most SPIN_WINDOW, else sleep
-            spin_from = (self._sync_wall + self.rig.dt - self._spin_before
+            # due (on the SYNC grid: _next_due) for at most SPIN_WINDOW, else sleep
+            spin_from = (self._next_due() - self._spin_before
                          if (self.spins and self._t0 is not None) else math.inf)
             try:
                 wait = max(wait, 0.0)
-                if spin_from <= t < spin_from + self._spin_window:
+                spun = spin_from <= t < spin_from + self._spin_window
+                if spun:
                     end = min(t + wait, spin_from + self._spin_window)
                     while True:
                         msg = self.bus.recv(0.0)
@@ -666,6 +699,10 @@ class Emulator:
                         self.n_rejected += 1
             newest = max(syncs, default=-1)
             last_sync = -1 if cut else newest
+            if newest >= 0:
+                self.n_spun += spun
+                if self._stamped:
+                    self.taken.add(time.time() - batch[newest].timestamp)
             for i, m in enumerate(batch):
                 self._in_backlog = i < newest
                 if i in syncs:
@@ -707,11 +744,11 @@ class Emulator:
     def log_status(self) -> None:
         log.info("status: syncs %d, commands %d (rejected %d, late %d), frames sent %d (dropped %d, "
                  "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s; command after "
-                 "SYNC %s; SYNC answered in %s, skipped %d", self.n_sync,
+                 "SYNC %s; SYNC taken %s after arrival, answered in %s, skipped %d", self.n_sync,
                  self.n_cmd, self.n_rejected, self.n_cmd_stale, self.n_sent, self.n_dropped, self.n_garbage,
                  self.n_stalls, self.plant.t, self.plant.y, self.applied,
-                 " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.answer.text(),
-                 self.n_sync_skipped)
+                 " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.taken.text(),
+                 self.answer.text(), self.n_sync_skipped)
 
     def stats(self) -> dict:
         """Counters and timings (us) for ``--stats-json``."""
@@ -721,7 +758,9 @@ class Emulator:
                 "actuation": self.actuation, "substep_us": self.h * 1e6,
                 "command_after_sync_us": self.cmd_offset.summary(),
                 "command_applied_after_sync_us": self.cmd_applied.summary(),
+                "sync_taken_us": self.taken.summary(),
                 "sync_answer_us": self.answer.summary(), "syncs_skipped": self.n_sync_skipped,
+                "syncs_prepared": self.n_prepared, "syncs_while_spinning": self.n_spun,
                 "rt": dict(getattr(self, "rt", {}))}
 
     def write_stats(self, path: str) -> None:
