@@ -8,6 +8,9 @@ Schema (rig config ``[can]``, or a file given to ``hsa-rig-emulator --config``; 
     deadline = "500 us"          # after SYNC, how long read() waits for the A/D frames (inside the cycle)
     wait = "auto"                # how read() waits: block (sleep in the bus's receive), spin (poll it
                                  # without sleeping), auto = spin on udp_multicast, block elsewhere
+    io = "auto"                  # frame I/O: auto = drivers/can/leanudp.py on udp_multicast (python-can's
+                                 # socket and wire format, 3x cheaper per frame), python-can elsewhere;
+                                 # "python-can" = python-can's own recv/send everywhere
     bus_error_max = 10           # error frames within 1 s that the backend turns into a HAL error
     command_timeout = "20 ms"    # D/A node (emulator): no valid command for this long -> 0 V
     heartbeat_period = "50 ms"   # I/O node heartbeats (emulator)
@@ -39,8 +42,10 @@ DEFAULTS: dict[str, Any] = {
     "command_timeout": 20e-3,
     "heartbeat_period": 50e-3,
     "wait": "auto",
+    "io": "auto",
 }
 WAITS = ("auto", "block", "spin")
+IOS = ("auto", "python-can")
 _KEYS = set(DEFAULTS) | {"nodes", "options"}
 
 
@@ -53,12 +58,18 @@ class CanConfig:
     command_timeout: float = DEFAULTS["command_timeout"]  # s
     heartbeat_period: float = DEFAULTS["heartbeat_period"]  # s
     wait: str = DEFAULTS["wait"]  # auto | block | spin (see spins)
+    io: str = DEFAULTS["io"]  # auto | python-can (see lean)
     nodes: Nodes = field(default_factory=Nodes)
     options: dict = field(default_factory=dict)
 
     @property
     def label(self) -> str:
         return f"{self.interface}:{self.channel}"
+
+    @property
+    def lean(self) -> bool:
+        """Whether frames go through drivers/can/leanudp.py instead of python-can's recv/send."""
+        return self.io == "auto" and self.interface == "udp_multicast"
 
     @property
     def spins(self) -> bool:
@@ -103,6 +114,9 @@ def parse_can_config(raw: dict | None, where: str = "[can]", *, period: float | 
     wait = raw.get("wait", DEFAULTS["wait"])
     if wait not in WAITS:
         raise ConfigError(f"{where}.wait: expected one of {', '.join(WAITS)}, got {wait!r}")
+    io = raw.get("io", DEFAULTS["io"])
+    if io not in IOS:
+        raise ConfigError(f"{where}.io: expected one of {', '.join(IOS)}, got {io!r}")
     nraw = raw.get("nodes", {})
     if not isinstance(nraw, dict):
         raise ConfigError(f"{where}.nodes: expected a table")
@@ -123,7 +137,7 @@ def parse_can_config(raw: dict | None, where: str = "[can]", *, period: float | 
             raise ConfigError(f"{where}.options.{k}: value must be finite")
     return CanConfig(raw.get("interface", DEFAULTS["interface"]).strip(),
                      raw.get("channel", DEFAULTS["channel"]).strip(),
-                     deadline, bem, cmd_to, hb, wait, nodes, dict(opts))
+                     deadline, bem, cmd_to, hb, wait, io, nodes, dict(opts))
 
 
 def load_can_file(path: str) -> dict:
@@ -161,7 +175,16 @@ def open_bus(cfg: CanConfig, receive_ids: list[int], who: str) -> can.BusABC:
     if cfg.interface == "socketcan":
         filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive_ids]
     try:
-        return can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters, **cfg.options)
+        bus = can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters, **cfg.options)
+        if cfg.lean:
+            from hsa_rig.drivers.can.leanudp import LeanUdpMulticast
+
+            try:
+                return LeanUdpMulticast(bus)
+            except BaseException:
+                bus.shutdown()
+                raise
+        return bus
     except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
         cause = f" ({exc.__cause__})" if exc.__cause__ else ""
         raise HALError(f"{who}: cannot open CAN bus {cfg.label} with options {cfg.options}: "
