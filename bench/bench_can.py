@@ -227,14 +227,15 @@ def where_me(mcap: Path, skip: float, late_us: float) -> dict:
 
 
 def hal_delta(h0: dict, h1: dict) -> dict:
-    keys = ("reads", "bad_reads", "frames", "missing", "late", "out_of_sequence", "out_of_range",
-            "malformed", "bus_errors")
+    keys = ("reads", "bad_reads", "frames", "drained", "missing", "late", "out_of_sequence",
+            "out_of_range", "malformed", "bus_errors")
     d = {k: int(h1.get(k, 0) or 0) - int(h0.get(k, 0) or 0) for k in keys}
     n = max(d["reads"], 1)
     d["bad_pct"] = 100.0 * d["bad_reads"] / n
     d["missing_per_10k"] = 1e4 * d["missing"] / n
     d["late_per_10k"] = 1e4 * d["late"] / n
     d["latency_us"] = h1.get("latency_us")
+    d["io"] = h1.get("io")
     return d
 
 
@@ -372,14 +373,19 @@ def report_long(rows: list[dict], a: argparse.Namespace) -> None:
         print(f"  SYNC -> last A/D frame p50/p99/max (us): {_p(h['latency_us'])}  (target's hal, last 65536)")
         print(f"  per 10 000 cycles: missing frames {h['missing_per_10k']:.1f}, of which late "
               f"{h['late_per_10k']:.1f}; out of sequence {h['out_of_sequence']}, out of range "
-              f"{h['out_of_range']}, malformed {h['malformed']}, bus errors {h['bus_errors']}")
+              f"{h['out_of_range']}, malformed {h['malformed']}, bus errors {h['bus_errors']}; "
+              f"readings completed after the deadline from frames stamped in time {h.get('drained')}; "
+              f"frame I/O {h.get('io')}")
         print(f"  loop lateness p50/p99/max (us): {_p(lp['lateness_us'])}, cycles > 1 ms late "
               f"{lp['late_over_1ms']} of {lp['cycles']};  TET p50/p99/max (us): {_p(lp['tet_us'])}")
         print(f"  emulator (SCHED_FIFO {rt.get('priority', '?')}, CPUs {rt.get('cpus')}): command after "
               f"SYNC p50/p99/max (us) {_p(em.get('command_after_sync_us'))}, applied "
-              f"{_p(em.get('command_applied_after_sync_us'))}; SYNC answered in "
-              f"{_p(em.get('sync_answer_us'))}; late commands {em.get('commands_late')}, stalls "
-              f"{em.get('stalls')}" + (f"; {em['rt_warnings']}" if em.get("rt_warnings") else ""))
+              f"{_p(em.get('command_applied_after_sync_us'))}; SYNC taken after its arrival "
+              f"{_p(em.get('sync_taken_us'))}, answered in {_p(em.get('sync_answer_us'))}; SYNCs "
+              f"answered from a prepared sample {em.get('syncs_prepared')} of {em.get('syncs')}, taken "
+              f"while polling {em.get('syncs_while_spinning')}, skipped {em.get('syncs_skipped')}; "
+              f"late commands {em.get('commands_late')}, stalls {em.get('stalls')}"
+              + (f"; {em['rt_warnings']}" if em.get("rt_warnings") else ""))
     if len(rows) > 1:
         bad = [r["hal"]["bad_pct"] for r in rows]
         print(f"over {len(rows)} runs: bad readings % median [range] {_mr(bad, '{:.2f}')}, stale_sensor "

@@ -122,15 +122,17 @@ def test_is_a_hal_and_reads_good_frames(rig_node) -> None:
 def test_missing_then_late(rig_node) -> None:
     rig, node, be = rig_node
     be.read(0.0)  # one good reading: values to hold
-    node.script = lambda s: [(i, d, DEADLINE + 0.02) for i, d, _ in node.good(s, y=0.02)]
+    # (the answers come 100 ms after the deadline: a read that took them after a stall of this
+    # process would find them in the socket, stamped late, and call them late, not missing)
+    node.script = lambda s: [(i, d, DEADLINE + 0.1) for i, d, _ in node.good(s, y=0.02)]
     n = node.sent
     t0 = time.perf_counter()
     r = be.read(0.05)
     assert time.perf_counter() - t0 >= DEADLINE * 0.9  # waited for the deadline
     assert not r.ok and "missing" in r.fault and r.position == pytest.approx(0.01)  # last good held
     assert be.stats.extra["missing"] == 2 and be.stats.bad_reads == 1
-    end = time.monotonic() + 2.0  # the late answers are out (their timers fire 20 ms after the deadline;
-    while node.sent < n + 2 and time.monotonic() < end:  # later on a loaded machine)
+    end = time.monotonic() + 2.0  # the late answers are out (their timers fire 100 ms after the
+    while node.sent < n + 2 and time.monotonic() < end:  # deadline; later on a loaded machine)
         time.sleep(0.005)
     assert node.sent >= n + 2
     node.script = node.good
@@ -242,6 +244,57 @@ def test_an_answer_after_the_deadline_taken_at_the_write_is_late() -> None:
         be.write(0.0, 0.05)
         x = be.stats.extra
         assert x["late"] == 2 and x["frames"] == frames and x["out_of_sequence"] == 0, x
+
+
+class _StallingBus:
+    """A bus whose next receive stands for a stall of the reading process: it sleeps ``stall`` s,
+    past the read's deadline, and returns nothing; then the bus behaves as before."""
+
+    def __init__(self, bus) -> None:
+        self.bus, self.stall = bus, 0.0
+
+    def recv(self, timeout=None):
+        if self.stall:
+            time.sleep(self.stall)
+            self.stall = 0.0
+            return None
+        return self.bus.recv(timeout)
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+@pytest.mark.parametrize("answer_after", [0.0, DEADLINE + 0.01])
+def test_a_frame_stamped_in_time_but_taken_after_the_deadline(rig_node, answer_after: float) -> None:
+    """The reading process stalls through the whole window (its receive returns only after the
+    deadline). Answers already in the socket then are judged by their arrival stamp: in time ->
+    a good reading, counted ``drained``; stamped after the deadline -> late, not ok."""
+    rig, node, be = rig_node
+    assert be.read(0.0).ok
+    frames = be.stats.extra["frames"]
+    be.bus = stalling = _StallingBus(be.bus)
+    node.script = lambda s: [(i, d, answer_after) for i, d, _ in node.good(s, y=0.02)]
+    stalling.stall = DEADLINE + 0.1  # the answers (due at 0 or 10 ms after the deadline) are in by then
+    r = be.read(0.05)
+    x = be.stats.extra
+    if answer_after == 0.0:
+        assert r.ok and r.position == pytest.approx(0.02) and x["drained"] == 1, (r, x)
+        assert be.stats.as_dict()["latency_us"]["max"] > DEADLINE * 1e6  # when it was taken
+    else:
+        assert not r.ok and x["drained"] == 0 and "late" in r.fault, (r, x)
+        assert x["late"] == 2 and x["frames"] == frames
+
+
+def test_no_drain_on_a_virtual_clock() -> None:
+    """On a test's VirtualClock the deadline is the clock's own: no arrival stamps are consulted
+    (tests/test_can_backend.py's virtual-time runs must not depend on the machine's timing)."""
+    with open_rig_node() as (_rig, node, be):
+        clock = VirtualClock()
+        be.configure(clock)
+        be.bus = stalling = _StallingBus(be.bus)
+        stalling.stall = 0.01
+        r = be.read(0.0)  # the stalled receive returned nothing: the read ends without a drain
+        assert not r.ok and "missing" in r.fault and be.stats.extra["drained"] == 0, r
 
 
 def test_hal_errors(rig_node) -> None:

@@ -14,6 +14,11 @@ One control cycle (drivers/hal.py contract):
    VirtualClock in tests/test_can_backend.py, so a test that owns the clock does not depend on load.
    It waits for the frames as ``[can] wait`` says: sleeping in the bus's receive, or polling it
    without sleeping (the default on udp_multicast: drivers/can/bus.py ``CanConfig.spins``).
+   On real time, with a bus that stamps frames on arrival (``STAMPED_INTERFACES``), a frame still
+   in the socket at the deadline counts when its stamp is within the deadline: it came in time and
+   only this process was late to take it (a vCPU stall, python-can's 50-100 us per receive here);
+   the read takes at most ``_DRAIN_MAX`` such frames and counts the readings they completed as
+   ``drained``. A frame stamped after the deadline is late, as one taken after it always was.
    The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
    of this cycle, a rolling counter that moved, A/D status ok and values inside the rig's converter
    ranges. Otherwise ok=False with the reason, holding the last good values, and the cause counted.
@@ -39,13 +44,15 @@ transmit buffer full), a bus-off error frame, more than ``bus_error_max`` error 
 EMCY from the D/A node (it rejected or stopped getting commands), and the D/A heartbeat missing for
 4 heartbeat periods after it was seen once.
 
-Counters in ``stats.extra`` (status): ``frames`` (A/D frames accepted), ``rx`` (all frames received),
+Counters in ``stats.extra`` (status): ``frames`` (A/D frames accepted), ``drained`` (good readings
+completed after the deadline from frames stamped in time), ``rx`` (all frames received),
 ``missing`` (A/D frames not in by the deadline, counted per frame), ``late`` (frames that then arrived
 after their deadline, a subset of missing), ``out_of_sequence`` (SYNC echo of no outstanding SYNC,
 repeated rolling counter: duplicated or frozen frames), ``out_of_range`` (A/D status not ok or value
 outside the converter range), ``malformed`` (wrong length or CRC), ``bus_errors`` (error frames),
 ``emcy``, ``last_emcy``, ``da_applied`` (the voltage the D/A reports applying, from its heartbeat),
-and SYNC-to-last-A/D-frame latency percentiles ``latency_us`` over the last 65536 good readings
+and SYNC-to-last-A/D-frame latency percentiles (to when the frame was taken: past the deadline for a
+drained reading) ``latency_us`` over the last 65536 good readings
 (:class:`CanStats`).
 """
 
@@ -74,7 +81,7 @@ from hsa_rig.drivers.can.codec import (
     Sample,
 )
 from hsa_rig.drivers.config import RigConfig
-from hsa_rig.drivers.hal import ChannelSpec, HALBase, HALError, HALStats, Reading
+from hsa_rig.drivers.hal import ChannelSpec, HALBase, HALError, HALStats, MonotonicClock, Reading
 from hsa_rig.drivers.registry import BackendOption
 
 # socketcan error-frame classes (linux/can/error.h)
@@ -85,6 +92,11 @@ LATENCY_RING = 1 << 16
 _LATE_WINDOW = 16  # SYNCs for which a late answer is still recognised as late (not out of sequence)
 _SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is a HAL error
 _ECHO_MAX = 8  # frames :meth:`CanBackend._take_echo` receives at most after a command
+_DRAIN_MAX = 4  # frames :meth:`CanBackend._drain` receives at most after a read's deadline
+# interfaces whose received frames carry their arrival time on time.time()'s clock: the kernel's
+# receive stamp (SO_TIMESTAMPNS) on socketcan and udp_multicast, the send time on virtual. (Others
+# may stamp with an adapter's own clock.)
+STAMPED_INTERFACES = ("socketcan", "udp_multicast", "virtual")
 
 
 class CanStats(HALStats):
@@ -197,8 +209,8 @@ class CanBackend(HALBase):
         super().__init__(CanStats(self.cfg.deadline))
         self.stats.extra.update(
             interface=self.cfg.interface, channel=self.cfg.channel, deadline_us=self.cfg.deadline * 1e6,
-            wait="spin" if self.cfg.spins else "block",
-            frames=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
+            wait="spin" if self.cfg.spins else "block", io="lean" if self.cfg.lean else "python-can",
+            frames=0, drained=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
             bus_errors=0, emcy=0, last_emcy=None, da_applied=None, da_timeout=None,
             heartbeats={"valve": None, "position": None, "pressure": None})
         self._x = self.stats.extra
@@ -225,13 +237,20 @@ class CanBackend(HALBase):
             self.cfg.interface != "socketcan" and bool(self.cfg.options.get("receive_own_messages")))
         self._open = False  # inside a read's deadline window (frames may answer its SYNC in time)
         self._spin = self.cfg.spins
+        # judge a frame taken after the deadline by its arrival stamp (real time only: a test's
+        # VirtualClock keeps the deadline on its own timeline)
+        self._stamped = self.cfg.interface in STAMPED_INTERFACES
+        self._send_frame = getattr(self.bus, "send_frame", None)
 
     # --- frames ----------------------------------------------------------------------------------
 
     def _send(self, arb_id: int, data: bytes, what: str) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False),
-                          timeout=_SEND_TIMEOUT)
+            if self._send_frame is not None:  # (drivers/can/leanudp.py: no can.Message to build)
+                self._send_frame(arb_id, data, _SEND_TIMEOUT)
+            else:
+                self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False),
+                              timeout=_SEND_TIMEOUT)
         except (can.CanError, OSError) as exc:
             raise HALError(f"CAN {self.cfg.label}: sending {what} failed: {describe_error(exc)} "
                            f"(interface down or gone, or no node acknowledging)") from None
@@ -352,6 +371,8 @@ class CanBackend(HALBase):
         why = self._why
         why[0] = why[1] = None
         now = self.clock.now
+        stamped = self._stamped and type(self.clock) is MonotonicClock
+        t_wall = time.time() if stamped else 0.0  # (the arrival stamps' clock; before the send)
         t_sync = now()
         self._send(self.codec.sync_id, self.codec.encode_sync(s), "SYNC")
         end = t_sync + self.deadline
@@ -377,6 +398,11 @@ class CanBackend(HALBase):
                         break
                     t_last = now()
                     self._on_frame(msg, t_last)
+            if stamped and (fresh[0] is None or fresh[1] is None):
+                self._drain(t_wall + self.deadline)
+                if fresh[0] is not None and fresh[1] is not None:
+                    t_last = now()
+                    self._x["drained"] += 1
         finally:
             self._open = False  # an answer to this SYNC that comes later (at the write) is late
         if self._hb_seen is not None and t_last - self._hb_seen > self._hb_timeout:
@@ -400,6 +426,22 @@ class CanBackend(HALBase):
         if q is not None:
             g[1], g[2] = q.values
         return Reading(t, g[0], g[1], g[2], ok=False, fault="; ".join(reasons))
+
+    def _drain(self, limit: float) -> None:
+        """After the deadline, the frames already in the socket: an answer stamped on arrival by
+        ``limit`` (``time.time()`` clock) came in time, and only this process was late to take it (a
+        vCPU stall, a slow receive), so it counts; one stamped later is late. Never waits; at most
+        ``_DRAIN_MAX`` frames, so a flooded bus costs a bounded few receives."""
+        fresh = self._fresh
+        now = self.clock.now
+        for _ in range(_DRAIN_MAX):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            self._open = msg.timestamp <= limit
+            self._on_frame(msg, now())
+            if fresh[0] is not None and fresh[1] is not None:
+                return
 
     def _write(self, u: float, t: float) -> float:
         c = self.valve.clamp(round(u / VOLTAGE_LSB) * VOLTAGE_LSB)  # the frame's LSB (a no-op at 1 mV)
