@@ -4,6 +4,7 @@ Verbs): what the daemon runs, without zenoh and without a second process."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
@@ -19,6 +20,31 @@ from hsa_rig.target.control_owner import ControlOwner
 from hsa_rig.target.rtlink import EventQueue, RtLink
 from hsa_rig.target.rtproc import Startup
 from hsa_rig.target.shm import W
+
+
+def pin_other_threads(cpu: int | None, keep: int):
+    """Move every thread of this process but ``keep`` (a native thread id) to ``cpu``; returns a
+    function that moves them back. A loop thread shares this process's GIL with the test's threads;
+    one of them preempted while it holds the GIL stalls the loop until it runs again, and on
+    another CPU the emulator's SCHED_FIFO polling can keep it from running for its whole window
+    (600 us). On the loop's own CPU only the loop can preempt it, and the loop, waiting for the
+    GIL, gives the CPU straight back. (The daemon's real-time process has no other thread.)"""
+    if cpu is None:
+        return lambda: None
+    saved = {}
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        if tid == keep:
+            continue
+        with contextlib.suppress(OSError):  # (a thread that ended meanwhile)
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {cpu})
+
+    def restore() -> None:
+        for tid, cpus in saved.items():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(tid, cpus)
+
+    return restore
 
 
 class Harness:

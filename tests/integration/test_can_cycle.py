@@ -36,7 +36,7 @@ from hsa_rig.target.commands import Arm, Reset, SetTrajectory, Start
 from hsa_rig.target.control import make_controller
 from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.safety import Safety
-from rtharness import Harness
+from rtharness import Harness, pin_other_threads
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
 
@@ -102,6 +102,8 @@ class Runner:
                          overrun_window=1000, overrun_max=900)
         self.cycle = holder["cycle"] = self.h.cycle
         self.link = self.h.link
+        # the test's threads wait on the loop's CPU, not beside the emulator (tests/rtharness.py)
+        self._unpin = pin_other_threads(rt.default_cpu(), self.link.proc.t.native_id)
         self.link.poll_s = self.LINK_POLL_S  # its comms heartbeat stays far inside comms_timeout (0.5 s)
         self.spurious: list[str] = []
 
@@ -131,6 +133,7 @@ class Runner:
         raise AssertionError(f"could not hold ARMED; spurious trips: {self.spurious}")
 
     def close(self) -> str:
+        self._unpin()
         self.h.close()
         return self.tr.stop(self.emu)
 

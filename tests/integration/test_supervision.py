@@ -158,9 +158,15 @@ def test_estop_and_status_answered_while_a_long_request_runs(start_target, zenoh
     t, c, tel, bb, tok = _running(start_target, zenoh_connect, rig_file, tmp_path)
     n = 50_000
     pts = {"t": list(np.linspace(0.0, 3600.0, n)), "x": [0.0] * n}
-    long = {}
-    th = threading.Thread(target=lambda: long.update(r=c.q("trajectory", {"points": pts}, timeout=60)),
-                          daemon=True)
+    long, cut = {}, []
+
+    def long_request() -> None:
+        try:
+            long.update(r=c.q("trajectory", {"points": pts}, timeout=60))
+        except AssertionError as exc:  # no reply: the target was stopped at the end of the test
+            cut.append(exc)
+
+    th = threading.Thread(target=long_request, daemon=True)
     th.start()
     time.sleep(0.5)  # the worker is inside the feasibility check now
     times = []
