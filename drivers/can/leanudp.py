@@ -7,8 +7,9 @@ own peers (``can.Bus(interface="udp_multicast")``, ``can.viewer``, loggers) inte
 per-frame machinery: a received frame is one ``select`` (skipped when not waiting), ``recvmsg``
 with its kernel stamp and ``msgpack.unpackb`` into a small :class:`Frame`, not a validated
 ``can.Message`` through ``BusABC.recv``; a sent frame is one ``msgpack.packb`` of the same map and
-``sendto``. bench/bench_can.py ``--io`` measures both paths; on this project's 2-vCPU VM one
-receive took 15-18 us against python-can's 46-51 us, one send 10-12 us against 22-23 us. On
+``sendto``. bench/bench_can_io.py measures both paths; on this project's 2-vCPU VM, in a quiet
+spell, one receive took 13 us against python-can's 22 us, one send 14 us against 17 us (medians
+of 20 rounds; a probe in a noisy spell saw python-can's receive at 46-51 us, this one's at 15). On
 udp_multicast every member of the group receives every frame, its own too, so a node pays a
 receive for each of its own sends as well: the CAN backend three in each read's 500 us window
 (its SYNC's echo, then the two A/D frames), the emulator one for the SYNC it answers.
