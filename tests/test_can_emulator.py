@@ -234,7 +234,7 @@ def test_the_sync_grid_follows_the_target_not_its_first_sync(plant_clock: str) -
         emu.on_sync(1, t0)
         for k in range(1, 400):
             t = t0 + 0.49 * dt + k * dt + (20e-6 if k % 2 else -20e-6)
-            if k > 5:
+            if k > 12:  # (the grid relocks after GRID_RELOCK = 8 SYNCs far off it)
                 off.append(t - emu._next_due())
             emu.on_sync((k + 1) & 0xFF, t)
             emu.on_command(c.encode_command(0.5, (k + 1) & 0xFF, MODE_CLOSED_LOOP, k & 0xF), t + 3e-4)
@@ -244,7 +244,57 @@ def test_the_sync_grid_follows_the_target_not_its_first_sync(plant_clock: str) -
         bus.shutdown()
         emu.bus.shutdown()
     assert max(abs(x) for x in off) <= 40e-6 + 1e-9, (min(off), max(off))
-    assert emu.n_prepared >= 398, emu.n_prepared  # every SYNC but the first two
+    assert emu.n_prepared >= 390, emu.n_prepared  # every SYNC after the grid relocked
+
+
+def test_the_sync_grid_keeps_to_arrivals_not_to_handling() -> None:
+    """Arrival stamps on the grid: a SYNC handled 0.55 of a period late (this process woke late), a
+    60 ms stall of this process (60 SYNCs queued, the older ones skipped) and a SYNC that arrived 0.8
+    of a period late (the target's cycle was late) all leave the grid where the arrivals are: the
+    next SYNC is due on its slot, to within the jitter. After a 60 ms pause of the target, whose
+    first SYNC then came 0.3 of a period late (the grid is anchored anew on it), the grid is back on
+    the target's within GRID_RELOCK SYNCs."""
+    c = RigCodec()
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
+    bus = can.Bus(interface="virtual", channel=ch)
+    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock="wall")
+    dt, t0 = RIG.dt, 100.0
+    off = []
+    try:
+        k = 0
+        while k < 500:
+            arr = t0 + k * dt + (10e-6 if k % 3 else 0.0)
+            handled = arr + 30e-6
+            if k == 100:
+                handled = arr + 0.55 * dt
+            if k == 300:
+                arr = handled = t0 + k * dt + 0.8 * dt
+            if 350 <= k < 410:  # the target pauses
+                k += 1
+                continue
+            if k == 410:
+                arr = handled = t0 + k * dt + 0.3 * dt
+            if k == 200:  # a 60 ms stall: SYNCs 200..259 handled at once, only the newest answered
+                end = t0 + 260 * dt + 20e-6
+                for j in range(200, 260):
+                    emu.on_sync((j + 1) & 0xFF, end, answer=j == 259, arrival=t0 + j * dt)
+                k = 260
+                continue
+            if k > 30 and not 410 <= k < 420:
+                off.append((k, arr - emu._next_due()))
+            emu.on_sync((k + 1) & 0xFF, handled, arrival=arr)
+            emu.on_command(c.encode_command(0.5, (k + 1) & 0xFF, MODE_CLOSED_LOOP, k & 0xF), handled + 3e-4)
+            while bus.recv(0.0) is not None:
+                pass
+            k += 1
+    finally:
+        bus.shutdown()
+        emu.bus.shutdown()
+    worst = max(off, key=lambda x: abs(x[1] if x[0] != 300 else 0.0))
+    assert abs(worst[1]) <= 12e-6, worst  # every SYNC but the late one due on its slot
+    late = dict(off)[300]
+    assert abs(late - 0.8 * dt) <= 12e-6, late  # the late one: on its slot, 0.8 of a period after
 
 
 def test_a_spinning_emulator_sleeps_once_the_syncs_stop() -> None:

@@ -16,7 +16,7 @@ One control cycle (drivers/hal.py contract):
    without sleeping (the default on udp_multicast: drivers/can/bus.py ``CanConfig.spins``).
    On real time, with a bus that stamps frames on arrival (``STAMPED_INTERFACES``), a frame still
    in the socket at the deadline counts when its stamp is within the deadline: it came in time and
-   only this process was late to take it (a vCPU stall, python-can's 50-100 us per receive here);
+   only this process was late to take it (a vCPU stall, python-can's 22-50 us per receive here);
    the read takes at most ``_DRAIN_MAX`` such frames and counts the readings they completed as
    ``drained``. A frame stamped after the deadline is late, as one taken after it always was.
    The Reading is ok only if both frames arrived in time, with a good CRC and length, the SYNC echo
@@ -209,7 +209,7 @@ class CanBackend(HALBase):
         super().__init__(CanStats(self.cfg.deadline))
         self.stats.extra.update(
             interface=self.cfg.interface, channel=self.cfg.channel, deadline_us=self.cfg.deadline * 1e6,
-            wait="spin" if self.cfg.spins else "block", io="lean" if self.cfg.lean else "python-can",
+            wait="spin" if self.cfg.spins else "block", io=None,
             frames=0, drained=0, rx=0, missing=0, late=0, out_of_sequence=0, out_of_range=0, malformed=0,
             bus_errors=0, emcy=0, last_emcy=None, da_applied=None, da_timeout=None,
             heartbeats={"valve": None, "position": None, "pressure": None})
@@ -239,8 +239,10 @@ class CanBackend(HALBase):
         self._spin = self.cfg.spins
         # judge a frame taken after the deadline by its arrival stamp (real time only: a test's
         # VirtualClock keeps the deadline on its own timeline)
-        self._stamped = self.cfg.interface in STAMPED_INTERFACES
+        self._stamped = (self.cfg.interface in STAMPED_INTERFACES
+                         and not self.cfg.options.get("preserve_timestamps"))
         self._send_frame = getattr(self.bus, "send_frame", None)
+        self._x["io"] = "python-can" if self._send_frame is None else "lean"  # (drivers/can/leanudp.py)
 
     # --- frames ----------------------------------------------------------------------------------
 
@@ -376,9 +378,12 @@ class CanBackend(HALBase):
         t_sync = now()
         self._send(self.codec.sync_id, self.codec.encode_sync(s), "SYNC")
         end = t_sync + self.deadline
+        limit = t_wall + self.deadline
         t_last = t_sync
         self._open = True
         try:
+            # a frame a receive returns after the deadline (this process stalled inside it) is in
+            # time only if its arrival stamp says so, as in the drain
             if self._spin:  # poll without sleeping (CanConfig.spins); also bounded in real time, in
                 rt_end = time.perf_counter() + self.deadline  # case the clock stands still (a test's)
                 while fresh[0] is None or fresh[1] is None:
@@ -387,6 +392,8 @@ class CanBackend(HALBase):
                     msg = self._recv(0.0)
                     if msg is not None:
                         t_last = now()
+                        if t_last > end:
+                            self._open = stamped and t_wall <= msg.timestamp <= limit
                         self._on_frame(msg, t_last)
             else:
                 while fresh[0] is None or fresh[1] is None:
@@ -397,9 +404,11 @@ class CanBackend(HALBase):
                     if msg is None:
                         break
                     t_last = now()
+                    if t_last > end:
+                        self._open = stamped and t_wall <= msg.timestamp <= limit
                     self._on_frame(msg, t_last)
             if stamped and (fresh[0] is None or fresh[1] is None):
-                self._drain(t_wall + self.deadline)
+                self._drain(t_wall, limit)
                 if fresh[0] is not None and fresh[1] is not None:
                     t_last = now()
                     self._x["drained"] += 1
@@ -427,18 +436,20 @@ class CanBackend(HALBase):
             g[1], g[2] = q.values
         return Reading(t, g[0], g[1], g[2], ok=False, fault="; ".join(reasons))
 
-    def _drain(self, limit: float) -> None:
-        """After the deadline, the frames already in the socket: an answer stamped on arrival by
-        ``limit`` (``time.time()`` clock) came in time, and only this process was late to take it (a
-        vCPU stall, a slow receive), so it counts; one stamped later is late. Never waits; at most
-        ``_DRAIN_MAX`` frames, so a flooded bus costs a bounded few receives."""
+    def _drain(self, t_wall: float, limit: float) -> None:
+        """After the deadline, the frames already in the socket: an answer stamped on arrival
+        between the SYNC's send (``t_wall``) and ``limit`` (``time.time()`` clock) came in time, and
+        only this process was late to take it (a vCPU stall, a slow receive), so it counts; one
+        stamped later is late, and so is one whose stamp is no arrival (before the SYNC: a bus that
+        keeps senders' stamps). Never waits; at most ``_DRAIN_MAX`` frames, so a flooded bus costs a
+        bounded few receives."""
         fresh = self._fresh
         now = self.clock.now
         for _ in range(_DRAIN_MAX):
             msg = self._recv(0.0)
             if msg is None:
                 return
-            self._open = msg.timestamp <= limit
+            self._open = t_wall <= msg.timestamp <= limit
             self._on_frame(msg, now())
             if fresh[0] is not None and fresh[1] is not None:
                 return

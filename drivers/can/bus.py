@@ -9,7 +9,7 @@ Schema (rig config ``[can]``, or a file given to ``hsa-rig-emulator --config``; 
     wait = "auto"                # how read() waits: block (sleep in the bus's receive), spin (poll it
                                  # without sleeping), auto = spin on udp_multicast, block elsewhere
     io = "auto"                  # frame I/O: auto = drivers/can/leanudp.py on udp_multicast (python-can's
-                                 # socket and wire format, 3x cheaper per frame), python-can elsewhere;
+                                 # socket and wire format, cheaper per frame), python-can elsewhere;
                                  # "python-can" = python-can's own recv/send everywhere
     bus_error_max = 10           # error frames within 1 s that the backend turns into a HAL error
     command_timeout = "20 ms"    # D/A node (emulator): no valid command for this long -> 0 V
@@ -25,6 +25,7 @@ An unknown key, a wrong type or an out-of-range value is refused with a ConfigEr
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -181,6 +182,9 @@ def open_bus(cfg: CanConfig, receive_ids: list[int], who: str) -> can.BusABC:
 
             try:
                 return LeanUdpMulticast(bus)
+            except TypeError as exc:  # another python-can's internals: its own path, said so
+                logging.getLogger("hsa.can").warning("%s: %s; frames go through python-can's own "
+                                                     "receive and send", who, exc)
             except BaseException:
                 bus.shutdown()
                 raise

@@ -132,6 +132,9 @@ from hsa_rig.protocol.exitcodes import EPILOG, version
 log = logging.getLogger("hsa.emulator")
 _BATCH = 32  # frames the run loop takes from the socket before its periodic duties
 GRID_GAP_PERIODS = 50  # no SYNC for this many periods: the SYNC grid is anchored anew (_next_due)
+GRID_EARLY = 0.1  # of a period: how far before its slot on the grid a SYNC is still taken as early
+GRID_FAR = 0.25  # of a period: a SYNC later than this after its slot is far off the grid
+GRID_RELOCK = 8  # SYNCs in a row far off the grid move it to them
 SPIN_BEFORE = 150e-6  # s before the next SYNC is due that a spinning emulator starts polling
 SPIN_WINDOW = 600e-6  # s it polls at most for that SYNC (then it sleeps until the next event)
 # (both at most 0.15 / 0.6 of the rig's period)
@@ -258,7 +261,10 @@ class Emulator:
         # plant clock
         self._t0: float | None = None  # perf_counter of the first SYNC
         self._steps = 0
-        self._sync_wall = 0.0  # perf_counter of the last SYNC
+        self._sync_wall = 0.0  # perf_counter of the last SYNC (when it was handled)
+        self._sync_arrival = 0.0  # perf_counter of the last SYNC's arrival (the bus's stamp)
+        self._far = 0  # SYNCs in a row far later than the grid (on_sync), and the least of them
+        self._far_min = 0.0
         # the SYNC grid (_next_due): a perf_counter time on it, kept at the earliest arrivals seen
         self._phase = 0.0
         self._in_backlog = False  # run loop: a newer SYNC is queued behind the frame being handled
@@ -462,18 +468,23 @@ class Emulator:
         target's deadline for cycles on end (measured: runs of 5-10 answers 640-750 us after their
         SYNC, each a bad reading)."""
         dt = self.rig.dt
-        return self._phase + (round((self._sync_wall - self._phase) / dt) + 1) * dt
+        return self._phase + (math.floor((self._sync_arrival - self._phase) / dt + GRID_EARLY) + 1) * dt
 
-    def on_sync(self, sync: int, now: float, answer: bool = True) -> None:
-        """SYNC ``sync`` received at ``now``: sample and answer (``answer=False``: a newer SYNC is
-        queued behind it, so only its period is accounted, counted in ``n_sync_skipped``)."""
+    def on_sync(self, sync: int, now: float, answer: bool = True, arrival: float | None = None) -> None:
+        """SYNC ``sync`` handled at ``now``: sample and answer (``answer=False``: a newer SYNC is
+        queued behind it, so only its period is accounted, counted in ``n_sync_skipped``).
+        ``arrival``: when it arrived (perf_counter; the bus's stamp), else ``now``."""
         t_in = time.perf_counter()
         prep, self._prepared = self._prepared, None
         fast = (prep is not None and prep[0] == sync
                 and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
         dt = self.rig.dt
+        # (a stamp more than 1 s old, or from the future, is not an arrival: a bus keeping senders'
+        # stamps, python-can's virtual with preserve_timestamps)
+        arr = arrival if arrival is not None and now - 1.0 <= arrival <= now else now
         if self._t0 is None:
-            self._t0 = self._phase = now
+            self._t0 = now
+            self._phase, self._far = arr, 0
             self._next_hb = now
             log.info("first SYNC: plant clock started")
         else:
@@ -482,15 +493,32 @@ class Emulator:
                 self._step(self.applied, n)
                 self._steps += max(0, n)
                 self._done = 0
-            if now - self._sync_wall > GRID_GAP_PERIODS * dt:  # the target paused or restarted
-                self._phase = now
-            elif answer:  # (a skipped SYNC was late anyway)
-                r = now - self._phase - round((now - self._phase) / dt) * dt  # off the grid, +-dt/2
-                # an earlier arrival moves the grid to it; a later one, by 50 ns (forgotten at 50
-                # us/s). The grid is where the earliest arrivals are, so residuals stay small: one
-                # kept as an offset from a first SYNC that came half a period off the target's
-                # grid sat at -dt/2, and round() put every other next SYNC a period away.
-                self._phase += r if r < 0.0 else min(r, 5e-8)
+            if arr - self._sync_arrival > GRID_GAP_PERIODS * dt:  # the target paused or restarted
+                self._phase, self._far = arr, 0
+            elif answer or arrival is not None:  # (a skipped SYNC's handling time says nothing)
+                # the SYNC grid: where the earliest arrivals are. This one's slot on it is the one at
+                # most GRID_EARLY of a period before it (the target's loop starts a cycle late, never
+                # early: a SYNC up to 0.9 of a period late keeps its slot). An earlier arrival moves
+                # the grid to it, a later one by 50 ns (forgotten at 50 us/s); GRID_RELOCK SYNCs in a
+                # row more than GRID_FAR of a period late move it to the earliest of them: the grid
+                # was off (anchored on a late first cycle: kept as an offset from a first SYNC half a
+                # period off the target's grid, it sat at -dt/2 and every other SYNC was due a period
+                # away), or the target's cadence moved.
+                q = (arr - self._phase) / dt
+                r = (q - math.floor(q + GRID_EARLY)) * dt  # in [-GRID_EARLY, 1 - GRID_EARLY) periods
+                if r < 0.0:
+                    self._phase += r
+                    self._far = 0
+                elif r > GRID_FAR * dt:  # late, or the grid is off: GRID_RELOCK in a row say which
+                    self._far_min = r if self._far == 0 else min(self._far_min, r)
+                    self._far += 1
+                    if self._far >= GRID_RELOCK:
+                        self._phase += self._far_min
+                        self._far = 0
+                else:
+                    self._phase += min(r, 5e-8)
+                    self._far = 0
+        self._sync_arrival = max(self._sync_arrival, arr)
         if not answer:
             self.n_sync_skipped += 1
         elif fast:
@@ -699,14 +727,19 @@ class Emulator:
                         self.n_rejected += 1
             newest = max(syncs, default=-1)
             last_sync = -1 if cut else newest
+            off = None  # perf_counter - time.time(): a frame's receive stamp on this clock
             if newest >= 0:
                 self.n_spun += spun
                 if self._stamped:
-                    self.taken.add(time.time() - batch[newest].timestamp)
+                    off = t - time.time()
+                    lag = t - (batch[newest].timestamp + off)
+                    if 0.0 <= lag <= 1.0:  # (see on_sync: a stamp that is no arrival)
+                        self.taken.add(lag)
             for i, m in enumerate(batch):
                 self._in_backlog = i < newest
                 if i in syncs:
-                    self.on_sync(syncs[i], t, answer=i == last_sync)
+                    self.on_sync(syncs[i], t, answer=i == last_sync,
+                                 arrival=None if off is None else m.timestamp + off)
                 elif m.arbitration_id == cmd_id:
                     self.on_command(bytes(m.data), t)
             self._in_backlog = False
@@ -744,11 +777,12 @@ class Emulator:
     def log_status(self) -> None:
         log.info("status: syncs %d, commands %d (rejected %d, late %d), frames sent %d (dropped %d, "
                  "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s; command after "
-                 "SYNC %s; SYNC taken %s after arrival, answered in %s, skipped %d", self.n_sync,
+                 "SYNC %s; SYNC taken %s after arrival, answered in %s, skipped %d, prepared %d, taken while "
+                 "polling %d", self.n_sync,
                  self.n_cmd, self.n_rejected, self.n_cmd_stale, self.n_sent, self.n_dropped, self.n_garbage,
                  self.n_stalls, self.plant.t, self.plant.y, self.applied,
                  " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.taken.text(),
-                 self.answer.text(), self.n_sync_skipped)
+                 self.answer.text(), self.n_sync_skipped, self.n_prepared, self.n_spun)
 
     def stats(self) -> dict:
         """Counters and timings (us) for ``--stats-json``."""

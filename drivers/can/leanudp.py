@@ -67,6 +67,8 @@ class LeanUdpMulticast:
         dest = getattr(mc, "_send_destination", None)
         if not isinstance(sock, socket.socket) or dest is None:
             raise TypeError(f"not a python-can udp_multicast bus with the expected internals: {bus!r}")
+        if not getattr(mc, "timestamp_nanosecond", False):  # (python-can's receive stamps another way)
+            raise TypeError("python-can's udp_multicast socket has no SO_TIMESTAMPNS receive stamps")
         self._bus = bus
         self._sock = sock
         self._dest = dest
@@ -86,25 +88,36 @@ class LeanUdpMulticast:
         return self._sock.fileno()
 
     def recv(self, timeout: float | None = None) -> Frame | None:
-        """The next frame, or None after ``timeout`` s (0: do not wait; None: wait for one)."""
-        if timeout != 0:
+        """The next frame, or None after ``timeout`` s (0: do not wait; None: wait for one). A
+        datagram that is skipped (a CAN FD frame on a bus without FD) does not end the wait."""
+        if timeout == 0:
+            return self._take()
+        end = None if timeout is None else time.perf_counter() + timeout
+        while True:
+            left = None if end is None else max(0.0, end - time.perf_counter())
             try:
-                if not select.select([self._rsock], [], [], timeout)[0]:
-                    return None
+                ready = select.select([self._rsock], [], [], left)[0]
             except OSError as exc:
                 raise can.CanOperationError(f"Failed to wait for IP/UDP socket: {exc}") from exc
-        return self._take()
+            if ready:
+                f = self._take()
+                if f is not None:
+                    return f
+            if end is not None and time.perf_counter() >= end:
+                return None
 
     def _take(self) -> Frame | None:
         try:
-            raw, anc, _flags, _addr = self._rsock.recvmsg(self._max, self._anc, socket.MSG_DONTWAIT)
+            raw, anc, flags, _addr = self._rsock.recvmsg(self._max, self._anc, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return None
         except OSError as exc:
             raise can.CanOperationError(f"failed to receive via socket: {exc}") from exc
+        if flags & socket.MSG_TRUNC:
+            raise can.CanOperationError(f"received datagram longer than {self._max} bytes (truncated)")
         ts = 0.0
         for level, kind, cdata in anc:
-            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
                 sec, ns = _TIMESPEC.unpack(cdata[:_TIMESPEC.size])
                 ts = sec + ns * 1e-9
         if not ts:  # (no kernel stamp: python-can asks for it; as its fallback, the time taken)
@@ -113,9 +126,11 @@ class LeanUdpMulticast:
             d = msgpack.unpackb(raw, raw=False)
             if d.get("is_fd") and not self._fd_ok:
                 return None
-            data = d["data"]
-            return Frame(int(d["arbitration_id"]), bytes(data), ts, bool(d["is_error_frame"]),
-                         bool(d["is_extended_id"]), bool(d["is_remote_frame"]), int(d["dlc"]))
+            data = bytes(d.get("data") or b"")  # (defaults as can.Message's, as python-can's unpack)
+            dlc = d.get("dlc")
+            return Frame(int(d.get("arbitration_id", 0)), data, ts, bool(d.get("is_error_frame", False)),
+                         bool(d.get("is_extended_id", True)), bool(d.get("is_remote_frame", False)),
+                         len(data) if dlc is None else int(dlc))
         except Exception as exc:
             raise can.CanOperationError("could not unpack received message") from exc
 

@@ -20,6 +20,7 @@ Python spin loop, for that reason.
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 
@@ -102,8 +103,11 @@ class Runner:
                          overrun_window=1000, overrun_max=900)
         self.cycle = holder["cycle"] = self.h.cycle
         self.link = self.h.link
-        # the test's threads wait on the loop's CPU, not beside the emulator (tests/rtharness.py)
-        self._unpin = pin_other_threads(rt.default_cpu(), self.link.proc.t.native_id)
+        # the test's threads wait on the loop's CPU, not beside the emulator (tests/rtharness.py;
+        # only when the loop is real-time: a loop at normal priority would share its CPU with them)
+        tid = self.link.proc.t.native_id
+        self._unpin = pin_other_threads(
+            rt.default_cpu() if os.sched_getscheduler(tid) == os.SCHED_FIFO else None, tid)
         self.link.poll_s = self.LINK_POLL_S  # its comms heartbeat stays far inside comms_timeout (0.5 s)
         self.spurious: list[str] = []
 

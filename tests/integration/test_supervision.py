@@ -163,7 +163,7 @@ def test_estop_and_status_answered_while_a_long_request_runs(start_target, zenoh
     def long_request() -> None:
         try:
             long.update(r=c.q("trajectory", {"points": pts}, timeout=60))
-        except AssertionError as exc:  # no reply: the target was stopped at the end of the test
+        except Exception as exc:  # no reply: the target was stopped at the end of the test
             cut.append(exc)
 
     th = threading.Thread(target=long_request, daemon=True)
