@@ -104,7 +104,12 @@ def test_the_holder_commands_from_one_shots_beside_its_monitor(tmp_path):
                                stderr=subprocess.DEVNULL)
         try:
             assert wait_for(lambda: "alice" in obs.status()["operator_identities"], timeout=20.0)
-            for args in (("trajectory", "set", "exp-40mm-5hz"), ("arm",), ("start",), ("stop",)):
+            # a run that outlasts the one-shot hosts' start-up (a 2 s preset ended before `stop` on a
+            # loaded machine, each host process taking over a second to start)
+            long = tmp_path / "long-sine.toml"
+            long.write_text('type = "sine"\namplitude = "20 mm"\nfrequency = "1 Hz"\nduration = "120 s"\n'
+                            'fade_in = "0.25 s"\n')
+            for args in (("trajectory", "set", str(long)), ("arm",), ("start",), ("stop",)):
                 r = host(tp, *args, operator="alice")
                 assert r.returncode == 0, (args, r.stderr)
             st = obs.wait_state("ARMED", timeout=5.0)
