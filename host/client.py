@@ -66,6 +66,9 @@ from hsa_rig.protocol.session import DEFAULT_ENDPOINT, config_from_items
 DEFAULT_CONNECT = DEFAULT_ENDPOINT
 
 
+NO_ROUTE_S = 0.05  # a query that ends this soon without a reply reached no queryable (_query)
+NO_ROUTE_RETRY_S = 0.1  # such a query is asked again after this long, until its timeout
+
 class RigError(Exception):
     """Base of the client's errors; ``str()`` is one line for a person."""
 
@@ -402,14 +405,23 @@ class RigClient:
         t0 = time.monotonic()
         extra = {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE} \
             if every else {}
-        try:
-            replies = self.session.get(key, payload=payload, attachment=self.identity.encode(), timeout=to,
-                                       **extra)
-            reply = next(iter(replies), None)
-        except zenoh.ZError as exc:
-            raise RigUnreachable(f"{verb}: {self.where()}: {exc}") from None
-        if reply is not None and reply.ok is None and _is_timeout(reply.err.payload.to_bytes()):
-            reply = None  # zenoh's own "Timeout" error reply: nobody answered
+        while True:
+            t_try = time.monotonic()
+            try:
+                replies = self.session.get(key, payload=payload, attachment=self.identity.encode(),
+                                           timeout=max(0.01, to - (t_try - t0)), **extra)
+                reply = next(iter(replies), None)
+            except zenoh.ZError as exc:
+                raise RigUnreachable(f"{verb}: {self.where()}: {exc}") from None
+            if reply is not None and reply.ok is None and _is_timeout(reply.err.payload.to_bytes()):
+                reply = None  # zenoh's own "Timeout" error reply: nobody answered
+            # no reply at once: the session knows no queryable for the key (none reached the
+            # request), e.g. while its link to the target is being re-established after a lease
+            # ran out on a loaded machine; asked again until the timeout
+            now = time.monotonic()
+            if reply is not None or now - t_try > NO_ROUTE_S or now - t0 + NO_ROUTE_RETRY_S >= to:
+                break
+            time.sleep(NO_ROUTE_RETRY_S)
         if reply is None:
             waited = time.monotonic() - t0
             if self.secured:

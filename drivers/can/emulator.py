@@ -74,7 +74,7 @@ miss the target's 500 us read deadline often enough to trip ``stale_sensor``): b
 70 (``--priority``; below the target's loop at 80), falling back to normal scheduling with a WARNING
 when not permitted, and pinned off the CPU the target's loop takes by default (``--cpu auto``: every
 allowed CPU but the last; ``none`` leaves the affinity alone). ``[can] wait`` (``--wait``) ``spin``,
-the default on udp_multicast, polls the bus from 150 us before a SYNC is due until it comes (600 us
+the default on udp_multicast, polls the bus from 150 us before a SYNC is due until it comes (400 us
 at most) instead of sleeping for it (drivers/can/bus.py ``CanConfig.spins``: on a VM a wake-up
 costs tens of microseconds); a SYNC is due on the grid of the SYNC period kept at the earliest
 arrivals seen (``Emulator._next_due``: the target's loop keeps absolute deadlines). Frames are
@@ -136,8 +136,11 @@ GRID_EARLY = 0.1  # of a period: how far before its slot on the grid a SYNC is s
 GRID_FAR = 0.25  # of a period: a SYNC later than this after its slot is far off the grid
 GRID_RELOCK = 8  # SYNCs in a row far off the grid move it to them
 SPIN_BEFORE = 150e-6  # s before the next SYNC is due that a spinning emulator starts polling
-SPIN_WINDOW = 600e-6  # s it polls at most for that SYNC (then it sleeps until the next event)
-# (both at most 0.15 / 0.6 of the rig's period)
+# s it polls at most for that SYNC (then it sleeps until the next event): to 250 us after its due
+# time on the grid, where all but the late SYNCs come; every us of it is CPU that the target's
+# communication process on the same CPU does not get (600 us left a test's zenoh session short)
+SPIN_WINDOW = 400e-6
+# (both at most 0.15 / 0.4 of the rig's period)
 
 DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
 CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
@@ -239,7 +242,7 @@ class Emulator:
         self.plant_clock = plant_clock
         self.spins = cfg.spins  # poll the bus around the SYNC's due time ([can] wait)
         self._spin_before = min(SPIN_BEFORE, 0.15 * rig.dt)
-        self._spin_window = min(SPIN_WINDOW, 0.6 * rig.dt)
+        self._spin_window = min(SPIN_WINDOW, 0.4 * rig.dt)
         self.h = substep
         self.steps_per_sync = max(1, round(rig.dt / substep))
         # actuation latch: a hardware-timed output stage applies the command at SYNC + the rig's
@@ -931,7 +934,7 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", choices=WAITS, metavar="auto|block|spin",
                    help="how the nodes wait for the next SYNC (overrides [can] wait; auto, the "
                         "default, spins on udp_multicast from 150 us before it is due for at most "
-                        "600 us, and sleeps elsewhere)")
+                        "400 us, and sleeps elsewhere)")
     p.add_argument("--cpu", default=CPU_DEFAULT, metavar="auto|none|N",
                    help="CPU affinity: auto = every CPU but the one hsa-target's loop takes by default "
                         f"(the last), none = no pinning, N = that CPU (default {CPU_DEFAULT})")
