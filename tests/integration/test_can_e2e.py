@@ -213,7 +213,12 @@ with RigClient(connect=ep, timeout=3.0) as client:
     for _attempt in range(4):  # a VM stall can trip stale_sensor before the injection: reset, retry
         st = client.status()
         if st["state"] == "FAULT":
-            client.reset()
+            try:  # (refused while a stall keeps the readings bad: "no valid sensor reading")
+                client.reset()
+            except CommandRefused as exc:
+                out.setdefault("reset_refusals", []).append(str(exc))
+                time.sleep(0.2)
+                continue
         try:
             client.arm()
         except Exception as exc:
@@ -248,7 +253,12 @@ with RigClient(connect=ep, timeout=3.0) as client:
     for _attempt in range(4):  # as above: a VM stall may trip stale_sensor again during the hold
         if client.status()["state"] == "FAULT":
             time.sleep(0.1)
-            client.reset()
+            try:  # (refused while a stall keeps the readings bad: "no valid sensor reading")
+                client.reset()
+            except CommandRefused as exc:
+                out.setdefault("reset_refusals", []).append(str(exc))
+                time.sleep(0.2)
+                continue
         try:
             client.arm()  # needs a valid reading within stale_max cycles, as arm always does
         except Exception:
@@ -289,5 +299,5 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     assert out["fault"] == "stale_sensor", out
     assert "missing" in out["detail"]
     assert out["da_applied"] == 0.0, out
-    assert out["rearmed"] == "ARMED", out
+    assert out.get("rearmed") == "ARMED", out
     assert "fault injection ON" in log and "fault injection OFF" in log
