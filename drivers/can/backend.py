@@ -411,7 +411,8 @@ class CanBackend(HALBase):
                 self._drain(t_wall, limit)
                 if fresh[0] is not None and fresh[1] is not None:
                     t_last = now()
-                    self._x["drained"] += 1
+            if t_last > end and fresh[0] is not None and fresh[1] is not None:
+                self._x["drained"] += 1  # (taken after the deadline, stamped in time)
         finally:
             self._open = False  # an answer to this SYNC that comes later (at the write) is late
         if self._hb_seen is not None and t_last - self._hb_seen > self._hb_timeout:
