@@ -22,6 +22,15 @@ from hsa_rig.drivers.config import ConfigError, load_rig
 RIG = load_rig("bench")
 
 
+def direct_emulator(**kw) -> tuple[RigCodec, can.BusABC, Emulator]:
+    """(codec, the test's bus, emulator) on a fresh virtual channel, for a test that drives the
+    emulator's on_sync / on_command itself (no run loop); ``kw``: Emulator's."""
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
+    return RigCodec(), can.Bus(interface="virtual", channel=ch), Emulator(
+        RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), **kw)
+
+
 @contextlib.contextmanager
 def running_emulator(**kw):
     """(emulator, the test's bus, channel): the emulator's run loop in a thread on a fresh virtual channel,
@@ -192,11 +201,7 @@ def test_a_prepared_sample_is_never_from_after_its_sync() -> None:
     of each answered sample against the SYNC's arrival, on the emulator's clock."""
     import random
 
-    c = RigCodec()
-    ch = f"emu-{uuid.uuid4().hex[:8]}"
-    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
-    bus = can.Bus(interface="virtual", channel=ch)
-    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock="wall")
+    c, bus, emu = direct_emulator(plant_clock="wall")
     emu.trace = []
     rnd = random.Random(3)
     try:
@@ -223,11 +228,7 @@ def test_the_sync_grid_follows_the_target_not_its_first_sync(plant_clock: str) -
     every later SYNC is due within the jitter, and answered from the prepared sample. (Kept as an
     offset from the first SYNC, the grid's lead sat at -dt/2 and every other SYNC was due a period
     away: measured over udp_multicast, 64 of 2920 SYNCs answered from the prepared sample.)"""
-    c = RigCodec()
-    ch = f"emu-{uuid.uuid4().hex[:8]}"
-    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
-    bus = can.Bus(interface="virtual", channel=ch)
-    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock=plant_clock)
+    c, bus, emu = direct_emulator(plant_clock=plant_clock)
     dt, t0 = RIG.dt, 100.0
     off = []
     try:
@@ -254,11 +255,7 @@ def test_the_sync_grid_keeps_to_arrivals_not_to_handling() -> None:
     next SYNC is due on its slot, to within the jitter. After a 60 ms pause of the target, whose
     first SYNC then came 0.3 of a period late (the grid is anchored anew on it), the grid is back on
     the target's within GRID_RELOCK SYNCs."""
-    c = RigCodec()
-    ch = f"emu-{uuid.uuid4().hex[:8]}"
-    cfg = parse_can_config({"interface": "virtual", "channel": ch}, period=RIG.dt)
-    bus = can.Bus(interface="virtual", channel=ch)
-    emu = Emulator(RIG, cfg, bus=can.Bus(interface="virtual", channel=ch), plant_clock="wall")
+    c, bus, emu = direct_emulator(plant_clock="wall")
     dt, t0 = RIG.dt, 100.0
     off = []
     try:

@@ -4,6 +4,7 @@ arrival stamp; a receive that must not wait does not; what python-can refuses is
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import can
@@ -22,13 +23,18 @@ def udp():
     tr.close()
 
 
+@contextlib.contextmanager
 def _pair(tr):
-    """(lean bus, python-can bus) on the transport's group."""
+    """(lean bus, python-can bus) on the transport's group, both shut down at the end."""
     with tr.inside():
         lean = open_bus(parse_can_config(tr.can_cfg()), [], "test")
         plain = can.Bus(interface=tr.interface, channel=tr.channel, **tr.options)
-    assert isinstance(lean, LeanUdpMulticast)
-    return lean, plain
+    try:
+        assert isinstance(lean, LeanUdpMulticast)
+        yield lean, plain
+    finally:
+        lean.shutdown()
+        plain.shutdown()
 
 
 def _recv_id(bus, arb_id: int, timeout: float = 1.0):
@@ -42,8 +48,7 @@ def _recv_id(bus, arb_id: int, timeout: float = 1.0):
 
 
 def test_frames_cross_both_ways_unchanged(udp) -> None:
-    lean, plain = _pair(udp)
-    try:
+    with _pair(udp) as (lean, plain):
         t0 = time.time()
         plain.send(can.Message(arbitration_id=0x182, data=bytes([1, 2, 3, 4, 5, 6, 7, 8]),
                                is_extended_id=False))
@@ -59,14 +64,10 @@ def test_frames_cross_both_ways_unchanged(udp) -> None:
         m = _recv_id(plain, 0x1ABCDE)
         assert m.is_extended_id and bytes(m.data) == b"\xff"
         assert _recv_id(lean, 0x1ABCDE).is_extended_id  # its own frame comes back, as on python-can
-    finally:
-        lean.shutdown()
-        plain.shutdown()
 
 
 def test_receive_waits_only_as_asked(udp) -> None:
-    lean, plain = _pair(udp)
-    try:
+    with _pair(udp) as (lean, plain):
         while lean.recv(0.0) is not None:  # (nothing left over)
             pass
         t = time.perf_counter()
@@ -75,14 +76,10 @@ def test_receive_waits_only_as_asked(udp) -> None:
         t = time.perf_counter()
         assert lean.recv(0.03) is None
         assert time.perf_counter() - t >= 0.029
-    finally:
-        lean.shutdown()
-        plain.shutdown()
 
 
 def test_refusals(udp) -> None:
-    lean, plain = _pair(udp)
-    try:
+    with _pair(udp) as (lean, plain):
         with pytest.raises(ValueError, match="at most 8 data bytes"):
             lean.send_frame(0x100, bytes(9))
         # an undecodable datagram on the group: python-can refuses it the same way
@@ -95,9 +92,6 @@ def test_refusals(udp) -> None:
             s.close()
         with pytest.raises(can.CanOperationError, match="could not unpack"):
             lean.recv(1.0)
-    finally:
-        lean.shutdown()
-        plain.shutdown()
 
 
 def test_python_can_io_keeps_python_can(udp) -> None:

@@ -14,7 +14,7 @@ One control cycle (drivers/hal.py contract):
    VirtualClock in tests/test_can_backend.py, so a test that owns the clock does not depend on load.
    It waits for the frames as ``[can] wait`` says: sleeping in the bus's receive, or polling it
    without sleeping (the default on udp_multicast: drivers/can/bus.py ``CanConfig.spins``).
-   On real time, with a bus that stamps frames on arrival (``STAMPED_INTERFACES``), a frame still
+   On real time, with a bus that stamps frames on arrival (``CanConfig.arrival_stamps``), a frame still
    in the socket at the deadline counts when its stamp is within the deadline: it came in time and
    only this process was late to take it (a vCPU stall, python-can's 22-50 us per receive here);
    the read takes at most ``_DRAIN_MAX`` such frames and counts the readings they completed as
@@ -93,10 +93,6 @@ _LATE_WINDOW = 16  # SYNCs for which a late answer is still recognised as late (
 _SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is a HAL error
 _ECHO_MAX = 8  # frames :meth:`CanBackend._take_echo` receives at most after a command
 _DRAIN_MAX = 4  # frames :meth:`CanBackend._drain` receives at most after a read's deadline
-# interfaces whose received frames carry their arrival time on time.time()'s clock: the kernel's
-# receive stamp (SO_TIMESTAMPNS) on socketcan and udp_multicast, the send time on virtual. (Others
-# may stamp with an adapter's own clock.)
-STAMPED_INTERFACES = ("socketcan", "udp_multicast", "virtual")
 
 
 class CanStats(HALStats):
@@ -239,8 +235,7 @@ class CanBackend(HALBase):
         self._spin = self.cfg.spins
         # judge a frame taken after the deadline by its arrival stamp (real time only: a test's
         # VirtualClock keeps the deadline on its own timeline)
-        self._stamped = (self.cfg.interface in STAMPED_INTERFACES
-                         and not self.cfg.options.get("preserve_timestamps"))
+        self._stamped = self.cfg.arrival_stamps
         self._send_frame = getattr(self.bus, "send_frame", None)
         self._x["io"] = "python-can" if self._send_frame is None else "lean"  # (drivers/can/leanudp.py)
 

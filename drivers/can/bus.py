@@ -47,6 +47,7 @@ DEFAULTS: dict[str, Any] = {
 }
 WAITS = ("auto", "block", "spin")
 IOS = ("auto", "python-can")
+STAMPED_INTERFACES = ("socketcan", "udp_multicast", "virtual")  # (CanConfig.arrival_stamps)
 _KEYS = set(DEFAULTS) | {"nodes", "options"}
 
 
@@ -66,6 +67,15 @@ class CanConfig:
     @property
     def label(self) -> str:
         return f"{self.interface}:{self.channel}"
+
+    @property
+    def arrival_stamps(self) -> bool:
+        """Whether received frames carry their arrival time on time.time()'s clock: the kernel's
+        receive stamp (SO_TIMESTAMPNS) on socketcan and udp_multicast, the send time on virtual
+        unless it keeps the senders' stamps (``preserve_timestamps``). Other interfaces may stamp
+        with an adapter's own clock."""
+        return (self.interface in STAMPED_INTERFACES
+                and not self.options.get("preserve_timestamps"))
 
     @property
     def lean(self) -> bool:

@@ -309,7 +309,7 @@ class Emulator:
         # SYNC arrival (the bus's receive stamp, time.time() clock) -> handled here: how late this
         # process took it (its wake-ups, its backlog); only on buses that stamp on that clock
         self.taken = Timings()
-        self._stamped = cfg.interface in ("socketcan", "udp_multicast", "virtual")
+        self._stamped = cfg.arrival_stamps
         self._next_hb = 0.0
         self._next_status = 0.0
         self._tick_at = math.inf  # mid-cycle plant tick

@@ -209,16 +209,23 @@ import json, signal, os, sys, time
 from hsa_rig.host.client import CommandRefused, RigClient
 ep, emu_pid = sys.argv[1], int(sys.argv[2])
 out = {}
+
+
+def reset():
+    try:
+        client.reset()
+        return True
+    except CommandRefused as exc:  # refused while a stall keeps the readings bad: an attempt failed
+        out.setdefault("reset_refusals", []).append(str(exc))
+        time.sleep(0.2)
+        return False
+
+
 with RigClient(connect=ep, timeout=3.0) as client:
     for _attempt in range(4):  # a VM stall can trip stale_sensor before the injection: reset, retry
         st = client.status()
-        if st["state"] == "FAULT":
-            try:  # (refused while a stall keeps the readings bad: "no valid sensor reading")
-                client.reset()
-            except CommandRefused as exc:
-                out.setdefault("reset_refusals", []).append(str(exc))
-                time.sleep(0.2)
-                continue
+        if st["state"] == "FAULT" and not reset():
+            continue
         try:
             client.arm()
         except Exception as exc:
@@ -253,11 +260,7 @@ with RigClient(connect=ep, timeout=3.0) as client:
     for _attempt in range(4):  # as above: a VM stall may trip stale_sensor again during the hold
         if client.status()["state"] == "FAULT":
             time.sleep(0.1)
-            try:  # (refused while a stall keeps the readings bad: "no valid sensor reading")
-                client.reset()
-            except CommandRefused as exc:
-                out.setdefault("reset_refusals", []).append(str(exc))
-                time.sleep(0.2)
+            if not reset():
                 continue
         try:
             client.arm()  # needs a valid reading within stale_max cycles, as arm always does
