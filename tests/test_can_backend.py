@@ -502,7 +502,7 @@ def test_latency_percentiles_from_the_histogram_match_a_sort() -> None:
     win = np.sort(second[-LATENCY_RING:]) * 1e6
     d = st.as_dict()["latency_us"]
     assert d["n"] == LATENCY_RING and d["max"] == win[-1]
-    assert int(np.frombuffer(st.counts, dtype=np.int64).sum()) == LATENCY_RING
+    assert int(np.frombuffer(st.window.counts, dtype=np.int64).sum()) == LATENCY_RING
     for k, i in (("p50", LATENCY_RING // 2), ("p99", int(LATENCY_RING * 0.99))):
         assert win[i] <= d[k] <= win[i] + 1.0, (k, d[k], win[i])
     assert sorted(st.latencies()) == sorted(second[-LATENCY_RING:].tolist())
@@ -511,6 +511,6 @@ def test_latency_percentiles_from_the_histogram_match_a_sort() -> None:
         st.record(x)
     win = np.sort(third) * 1e6
     d = st.as_dict()["latency_us"]
-    assert len(st._over) == 0 and d["n"] == LATENCY_RING
+    assert st.window.overflow == 0 and d["n"] == LATENCY_RING
     for k, i in (("p50", LATENCY_RING // 2), ("p99", int(LATENCY_RING * 0.99)), ("max", LATENCY_RING - 1)):
         assert win[i] <= d[k] <= win[i] + 1.0, (k, d[k], win[i])

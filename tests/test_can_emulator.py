@@ -330,3 +330,44 @@ def test_wait_is_validated() -> None:
     assert parse_can_config({"interface": "socketcan", "channel": "vcan0", "wait": "spin"}).spins
     with pytest.raises(ConfigError, match=r"\[can\]\.wait: expected one of auto, block, spin"):
         parse_can_config({**base, "wait": "busy"})
+
+
+def test_timings_percentiles_cost_no_sort_and_match_one() -> None:
+    """The emulator's status timings (a LatencyWindow, drivers/can/timings.py): p50 / p99 within the
+    1 us bin of the sorted order statistic, exact beyond TIMINGS_TOP, n counting every value seen;
+    sorting the window for every status line stalled the SYNC answers for up to 78 ms."""
+    import numpy as np
+    from hsa_rig.drivers.can.emulator import TIMINGS_TOP, Timings
+    from hsa_rig.drivers.can.timings import LatencyWindow
+
+    t = Timings()
+    assert t.summary() == {"n": 0, "p50": None, "p99": None, "max": None} and t.text() == "-"
+    rng = np.random.default_rng(5)
+    v = rng.lognormal(np.log(120e-6), 0.5, t.size + 500)
+    v[::1000] = TIMINGS_TOP * 3  # stalls: beyond the bins
+    for x in v.tolist():
+        t.add(x)
+    d = t.summary()
+    win = np.sort(v[-t.size:]) * 1e6
+    assert d["n"] == len(v) and d["max"] == win[-1]
+    for k, i in (("p50", t.size // 2), ("p99", int(t.size * 0.99))):
+        assert win[i] <= d[k] <= win[i] + 1.0, (k, d[k], win[i])
+    with pytest.raises(ValueError, match="power of two"):
+        LatencyWindow(1e-3, 1000)
+
+
+def test_the_status_line_waits_for_the_slack_after_a_sync() -> None:
+    """The status line (~0.2 ms here) goes right after a SYNC's answer or while no SYNCs come,
+    never in the part of the period where the next SYNC may arrive."""
+    c, bus, emu = direct_emulator()
+    try:
+        dt = RIG.dt
+        assert emu._status_slot(5.0)  # no SYNC yet
+        emu.on_sync(1, 10.0)
+        assert emu._status_slot(10.0 + 0.1 * dt)
+        assert not emu._status_slot(10.0 + 0.6 * dt) and not emu._status_slot(10.0 + 1.5 * dt)
+        assert emu._status_slot(10.0 + 3 * dt)  # the SYNCs stopped
+    finally:
+        bus.shutdown()
+        emu.bus.shutdown()
+

@@ -59,15 +59,11 @@ drained reading) ``latency_us`` over the last 65536 good readings
 from __future__ import annotations
 
 import contextlib
-import math
 import time
-from array import array
-from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
 import can
-import numpy as np
 from hsa_rig.drivers.can.bus import CanConfig, describe_error, open_bus, parse_can_config
 from hsa_rig.drivers.can.codec import (
     EMCY_NO_ERROR,
@@ -80,6 +76,7 @@ from hsa_rig.drivers.can.codec import (
     RigCodec,
     Sample,
 )
+from hsa_rig.drivers.can.timings import WINDOW, LatencyWindow
 from hsa_rig.drivers.config import RigConfig
 from hsa_rig.drivers.hal import ChannelSpec, HALBase, HALError, HALStats, MonotonicClock, Reading
 from hsa_rig.drivers.registry import BackendOption
@@ -88,7 +85,7 @@ from hsa_rig.drivers.registry import BackendOption
 CAN_ERR_BUSOFF = 0x40
 CAN_ERR_RESTARTED = 0x100
 
-LATENCY_RING = 1 << 16
+LATENCY_RING = WINDOW
 _LATE_WINDOW = 16  # SYNCs for which a late answer is still recognised as late (not out of sequence)
 _SEND_TIMEOUT = 1e-3  # s a send may block on a full transmit queue before it is a HAL error
 _ECHO_MAX = 8  # frames :meth:`CanBackend._take_echo` receives at most after a command
@@ -97,72 +94,29 @@ _DRAIN_MAX = 4  # frames :meth:`CanBackend._drain` receives at most after a read
 
 class CanStats(HALStats):
     """HALStats whose dict adds the SYNC-to-last-frame latency percentiles (us) of the last
-    LATENCY_RING good readings.
+    LATENCY_RING good readings: a :class:`~hsa_rig.drivers.can.timings.LatencyWindow` whose 1 us bins
+    reach the deadline, so :meth:`record` is O(1) per reading and a status query (:meth:`as_dict`,
+    also posted by the real-time loop's snapshot, target/loop.py) reads the percentiles off ~500
+    cumulative counts instead of sorting 65536 values (bench/bench_can_stats.py measures both); p50,
+    p99 and max are the upper edge of their bin, exact beyond the deadline."""
 
-    :meth:`record` is O(1) per reading: the value goes into a ring and its 1 us bin (0 .. deadline,
-    plus one overflow bin) into a histogram, the value it overwrites leaves its bin; values in the
-    overflow bin (beyond the deadline: rare) are also kept, in order, in a small FIFO. A status
-    query (:meth:`as_dict`, also posted by the real-time loop's snapshot, target/loop.py) then reads
-    the percentiles off the cumulative counts of ~500 bins instead of sorting 65536 values under the
-    GIL (bench/bench_can_stats.py measures both). p50, p99 and max are the upper edge of their bin
-    (1 us resolution, rounded up); in the overflow bin they are exact."""
-
-    __slots__ = ("latency", "n_latency", "counts", "_top", "_over")
+    __slots__ = ("window",)
 
     def __init__(self, deadline: float = 1e-3) -> None:
         super().__init__()
-        self.latency = array("d", bytes(8 * LATENCY_RING))
-        self.n_latency = 0
-        self._top = max(1, math.ceil(deadline * 1e6))  # the overflow bin: >= deadline (whole us)
-        self.counts = array("q", bytes(8 * (self._top + 1)))
-        self._over: deque[float] = deque()  # the window's overflow values, oldest first
+        self.window = LatencyWindow(deadline, LATENCY_RING)
 
     def record(self, x: float) -> None:
         """One good reading's SYNC-to-last-frame latency, s."""
-        i = self.n_latency & (LATENCY_RING - 1)
-        top = self._top
-        c = self.counts
-        if self.n_latency >= LATENCY_RING:
-            b = int(self.latency[i] * 1e6)
-            if b >= top:
-                c[top] -= 1
-                self._over.popleft()  # FIFO: the oldest value in the window is the oldest overflow
-            else:
-                c[b if b > 0 else 0] -= 1
-        self.latency[i] = x
-        b = int(x * 1e6)
-        if b >= top:
-            c[top] += 1
-            self._over.append(x)
-        else:
-            c[b if b > 0 else 0] += 1
-        self.n_latency += 1
+        self.window.add(x)
 
     def latencies(self) -> list[float]:
         """The recorded latencies (s), oldest first (at most the last 65536)."""
-        n = self.n_latency
-        if n <= LATENCY_RING:
-            return self.latency[:n].tolist()
-        k = n % LATENCY_RING
-        return (self.latency[k:] + self.latency[:k]).tolist()
+        return self.window.ordered()
 
     def percentiles_us(self) -> dict:
         """{"n", "p50", "p99", "max"} over the window, us (None when empty)."""
-        counts = np.frombuffer(self.counts, dtype=np.int64)
-        cum = np.cumsum(counts)
-        n = int(cum[-1])
-        if n <= 0:
-            return {"n": 0, "p50": None, "p99": None, "max": None}
-        top = self._top
-        over = sorted(self._over.copy())  # copy(): atomic under the GIL, whoever records meanwhile
-        below = int(cum[top - 1])
-
-        def at(rank: int) -> float:
-            if rank < below or not over:
-                return float(np.searchsorted(cum, min(rank, below - 1), side="right") + 1)
-            return over[min(rank - below, len(over) - 1)] * 1e6
-
-        return {"n": n, "p50": at(n // 2), "p99": at(min(n - 1, int(n * 0.99))), "max": at(n - 1)}
+        return self.window.percentiles_us()
 
     def as_dict(self) -> dict:
         d = super().as_dict()

@@ -98,7 +98,6 @@ import random
 import signal
 import sys
 import time
-from array import array
 
 import can
 from hsa_rig.drivers.can.bus import (
@@ -123,6 +122,7 @@ from hsa_rig.drivers.can.codec import (
     Nodes,
     RigCodec,
 )
+from hsa_rig.drivers.can.timings import LatencyWindow
 from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
 from hsa_rig.drivers.hal import HALError
 from hsa_rig.drivers.sim.plant import Plant
@@ -143,30 +143,25 @@ SPIN_WINDOW = 400e-6
 # (both at most 0.15 / 0.4 of the rig's period)
 
 DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
+TIMINGS_TOP = 5e-3  # s: the emulator's timings are binned to 1 us up to here, exact beyond (stalls)
 CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
 
 
-class Timings:
-    """The last 65536 values of one interval (s), for percentiles in the status line and the stats file."""
+class Timings(LatencyWindow):
+    """The last 65536 values of one interval (s), for percentiles in the status line and the stats
+    file, with 1 us bins up to TIMINGS_TOP (drivers/can/timings.py): a status line costs a cumsum,
+    not three sorts of the window (those stalled the SYNC answers up to 78 ms at SCHED_FIFO)."""
 
-    SIZE = 65536
+    __slots__ = ()
 
     def __init__(self) -> None:
-        self.buf = array("d", bytes(8 * self.SIZE))
-        self.n = 0
-
-    def add(self, v: float) -> None:
-        self.buf[self.n % self.SIZE] = v
-        self.n += 1
+        super().__init__(TIMINGS_TOP)
 
     def summary(self) -> dict:
         """n (all values seen), p50, p99, max (us) over the kept window; None when empty."""
-        m = min(self.n, self.SIZE)
-        if m == 0:
-            return {"n": 0, "p50": None, "p99": None, "max": None}
-        v = sorted(self.buf[:m])
-        return {"n": self.n, "p50": v[m // 2] * 1e6, "p99": v[min(m - 1, int(m * 0.99))] * 1e6,
-                "max": v[-1] * 1e6}
+        d = self.percentiles_us()
+        d["n"] = self.n
+        return d
 
     def text(self) -> str:
         d = self.summary()
@@ -763,12 +758,18 @@ class Emulator:
             if self._request is not None:
                 r, self._request = self._request, None
                 self.open_window() if r == "open" else self.close_window()
-            if t >= self._next_status:
+            if t >= self._next_status and self._status_slot(t):
                 self._next_status = t + self.status_period
                 self.log_status()
         self.shutdown()
 
     status_period = 5.0
+
+    def _status_slot(self, t: float) -> bool:
+        """May the status line (~0.2 ms of formatting and a write) go now? Right after a SYNC's
+        answer (the next SYNC is most of a period away), or while no SYNCs come."""
+        since = t - self._sync_wall
+        return self._t0 is None or since < 0.3 * self.rig.dt or since > 2.0 * self.rig.dt
 
     def _recv_nowait(self) -> can.Message | None:
         try:
