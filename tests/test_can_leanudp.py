@@ -102,3 +102,67 @@ def test_python_can_io_keeps_python_can(udp) -> None:
         assert not isinstance(bus, LeanUdpMulticast)
     finally:
         bus.shutdown()
+
+
+def test_a_packed_frame_is_the_frame_send_frame_sends(udp) -> None:
+    """``pack`` + ``send_packed`` (the emulator's prepared answers) put the same datagram on the
+    group as ``send_frame``: python-can reads both as the same frame."""
+    with _pair(udp) as (lean, plain):
+        lean.send_packed(lean.pack(0x183, b"\x01\x02\x03\x04\x05\x06\x07\x08"))
+        a = _recv_id(plain, 0x183)
+        lean.send_frame(0x183, b"\x01\x02\x03\x04\x05\x06\x07\x08")
+        b = _recv_id(plain, 0x183)
+        assert (bytes(a.data), a.dlc, a.is_extended_id) == (bytes(b.data), b.dlc, b.is_extended_id)
+        with pytest.raises(ValueError, match="at most 8 data bytes"):
+            lean.pack(0x100, bytes(9))
+
+
+def test_the_emulator_answers_a_prepared_sync_with_the_same_frames(udp) -> None:
+    """Emulator._fast_answer (the SYNC answered with its prepared, packed frames before anything
+    else) sends byte for byte what the ordinary path sends: 200 periods of SYNC + command on the same
+    clock times through two emulators, one on the lean bus (fast path), one on python-can's
+    ``virtual`` bus (no packing: the ordinary path); rolling counters go on across both paths; an
+    open injection window takes the ordinary path (faults apply)."""
+    import uuid
+
+    from hsa_rig.drivers.can.codec import MODE_CLOSED_LOOP, RigCodec
+    from hsa_rig.drivers.can.emulator import Emulator, Faults
+    from hsa_rig.drivers.config import load_rig
+
+    rig = load_rig("bench")
+    c = RigCodec()
+    ch = f"emu-{uuid.uuid4().hex[:8]}"
+    twin_bus = can.Bus(interface="virtual", channel=ch)
+    twin = Emulator(rig, parse_can_config({"interface": "virtual", "channel": ch}, period=rig.dt),
+                    bus=can.Bus(interface="virtual", channel=ch))
+    with _pair(udp) as (lean, plain):
+        emu = Emulator(rig, parse_can_config(udp.can_cfg(), period=rig.dt), bus=lean,
+                       faults=Faults(drop_rate=1.0, on_signal=True))
+        got, want, fast = [], [], 0
+        try:
+            for k in range(200):
+                t = 100.0 + k * rig.dt
+                s = (k + 1) & 0xFF
+                plain.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(s), is_extended_id=False))
+                msg = _recv_id(lean, c.sync_id)
+                sent = emu._fast_answer(msg, t)
+                fast += sent
+                emu.on_sync(s, t, sent=sent)
+                twin.on_sync(s, t)
+                u = 2.0 if (k // 40) % 2 else -1.5  # a square wave: the plant moves
+                cmd = c.encode_command(u, s, MODE_CLOSED_LOOP, k & 0xF)
+                emu.on_command(cmd, t + 4e-4)
+                twin.on_command(cmd, t + 4e-4)
+                for bus, out in ((plain, got), (twin_bus, want)):
+                    for arb_id in (c.pos_id, c.pres_id):
+                        out.append(bytes(_recv_id(bus, arb_id).data))
+            assert fast == 199  # every SYNC but the first (nothing prepared yet)
+            assert got == want and len(set(got)) > 100
+            emu.open_window()  # drop every A/D frame: the fast path must not answer
+            plain.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(201), is_extended_id=False))
+            assert not emu._fast_answer(_recv_id(lean, c.sync_id), 100.2)
+            emu.on_sync(201, 100.2)
+            assert emu.n_dropped == 2
+        finally:
+            twin_bus.shutdown()
+            twin.bus.shutdown()

@@ -255,6 +255,10 @@ class Emulator:
         self.bus = bus if bus is not None else open_bus(cfg, [c.sync_id, c.cmd_id], "rig emulator")
         self._own_bus = bus is None
         self._send_frame = getattr(self.bus, "send_frame", None)
+        # prepared answers packed ahead when the bus can (drivers/can/leanudp.py): the SYNC is then
+        # answered by two sendto calls before anything else is done (_fast_answer)
+        self._pack = getattr(self.bus, "pack", None)
+        self._send_packed = getattr(self.bus, "send_packed", None)
         self._running = True
         # plant clock
         self._t0: float | None = None  # perf_counter of the first SYNC
@@ -310,7 +314,7 @@ class Emulator:
         self._tick_at = math.inf  # mid-cycle plant tick
         self._cmd_in_period = False  # this SYNC's command has arrived (and landed)
         self._request: str | None = None
-        self._prepared: tuple | None = None  # (sync, t, sample, counters, frames): prepare
+        self._prepared: tuple | None = None  # (sync, t, sample, counters, frames, packed): prepare
         self.rt: dict = {}  # what _rt_setup applied (main)
         self.trace: list[tuple] | None = None  # per SYNC: (sync, wall s, plant t, y, y measured, p_L, u)
 
@@ -455,7 +459,10 @@ class Emulator:
         m = self._measure()
         sync = (self._sync_seen + 1) & 0xFF
         ctr = ((self._counter[0] + 1) & 0xF, (self._counter[1] + 1) & 0xF)
-        self._prepared = (sync, t_next, m, ctr, self._encode(m, sync, ctr))
+        frames = self._encode(m, sync, ctr)
+        packed = (tuple(self._pack(a, d) for a, d in frames)
+                  if self._pack is not None and self._send_packed is not None else None)
+        self._prepared = (sync, t_next, m, ctr, frames, packed)
 
     def _next_due(self) -> float:
         """The next SYNC's earliest plausible arrival (perf_counter): on the grid of the SYNC period
@@ -468,14 +475,16 @@ class Emulator:
         dt = self.rig.dt
         return self._phase + (math.floor((self._sync_arrival - self._phase) / dt + GRID_EARLY) + 1) * dt
 
-    def on_sync(self, sync: int, now: float, answer: bool = True, arrival: float | None = None) -> None:
+    def on_sync(self, sync: int, now: float, answer: bool = True, arrival: float | None = None,
+                sent: bool = False) -> None:
         """SYNC ``sync`` handled at ``now``: sample and answer (``answer=False``: a newer SYNC is
         queued behind it, so only its period is accounted, counted in ``n_sync_skipped``).
-        ``arrival``: when it arrived (perf_counter; the bus's stamp), else ``now``."""
+        ``arrival``: when it arrived (perf_counter; the bus's stamp), else ``now``. ``sent``: the
+        prepared answer already went out (:meth:`_fast_answer`); the rest is accounted here."""
         t_in = time.perf_counter()
         prep, self._prepared = self._prepared, None
-        fast = (prep is not None and prep[0] == sync
-                and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
+        fast = sent or (prep is not None and prep[0] == sync
+                        and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
         dt = self.rig.dt
         # (a stamp more than 1 s old, or from the future, is not an arrival: a bus keeping senders'
         # stamps, python-can's virtual with preserve_timestamps)
@@ -520,7 +529,7 @@ class Emulator:
         if not answer:
             self.n_sync_skipped += 1
         elif fast:
-            _, _, m, ctr, frames = prep
+            _, _, m, ctr, frames, _ = prep
             self.n_prepared += 1
         else:
             self.advance_to(now)
@@ -532,8 +541,9 @@ class Emulator:
             frames = self._encode(m, sync, ctr)
         if answer:
             self._counter[0], self._counter[1] = ctr
-            self._answer(frames, sync, now)
-            self.answer.add(time.perf_counter() - t_in)
+            if not sent:
+                self._answer(frames, sync, now)
+                self.answer.add(time.perf_counter() - t_in)
         # the rest is off the answer's critical path
         self._sync_wall = now
         self.advance_to(now)  # (wall clock: a prepared sample's SYNC came late, or was skipped)
@@ -549,6 +559,33 @@ class Emulator:
                 self.trace.append((sync, now, m[0], m[1], m[2], m[3], m[8]))
             if now >= self._next_hb:
                 self._heartbeat_round(now)
+
+    def _fast_answer(self, msg: can.Message, now: float) -> bool:
+        """Answer a SYNC just received at ``now`` with its prepared, packed frames before anything
+        else (decoding the batch, the grid, the counters: :meth:`on_sync` does those after, with
+        ``sent=True``). Only for the SYNC the sample was prepared for, on time for it (as on_sync's
+        rule), outside an injection (faults go through :meth:`_answer`). -> whether it answered."""
+        prep = self._prepared
+        if prep is None or prep[5] is None or msg.arbitration_id != self.codec.sync_id:
+            return False
+        try:
+            sync = self.codec.decode_sync(msg.data)
+        except FrameError:
+            return False
+        if (sync != prep[0] or (self.plant_clock != "sync" and now - prep[1] > 0.5 * self.rig.dt)
+                or self.injecting(now)):
+            return False
+        send = self._send_packed
+        try:
+            for packed in prep[5]:
+                send(packed, 0.01)
+                self.n_sent += 1
+        except (can.CanError, OSError) as exc:
+            raise HALError(f"rig emulator: send on {self.cfg.label} failed: {describe_error(exc)}") from None
+        for k, (_, data) in enumerate(prep[4]):
+            self._last_frame[k] = data
+        self.answer.add(time.perf_counter() - now)
+        return True
 
     def _answer(self, frames: list[tuple[int, bytes]], sync: int, now: float) -> None:
         """Send the TPDOs answering SYNC ``sync``, through the injected faults."""
@@ -698,6 +735,7 @@ class Emulator:
                 raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
                                f"{describe_error(exc)}") from None
             t_prev, t = t, now()
+            fast = msg is not None and self._prepared is not None and self._fast_answer(msg, t)
             if t - t_prev > wait + 0.003:
                 self.n_stalls += 1
                 log.debug("stalled: woke %.1f ms after a %.1f ms wait", (t - t_prev) * 1e3, wait * 1e3)
@@ -736,8 +774,9 @@ class Emulator:
             for i, m in enumerate(batch):
                 self._in_backlog = i < newest
                 if i in syncs:
-                    self.on_sync(syncs[i], t, answer=i == last_sync,
-                                 arrival=None if off is None else m.timestamp + off)
+                    sent = fast and i == 0  # (batch[0] is the frame _fast_answer answered)
+                    self.on_sync(syncs[i], t, answer=sent or i == last_sync,
+                                 arrival=None if off is None else m.timestamp + off, sent=sent)
                 elif m.arbitration_id == cmd_id:
                     self.on_command(bytes(m.data), t)
             self._in_backlog = False

@@ -142,22 +142,31 @@ class LeanUdpMulticast:
     def send_frame(self, arbitration_id: int, data: bytes, timeout: float | None = None,
                    msg: can.Message | None = None) -> None:
         """Send a classic standard-id data frame (or ``msg``'s fields when given)."""
-        if msg is not None:
-            if msg.is_fd and not self._fd_ok:
-                raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
-            d = {"timestamp": msg.timestamp, "arbitration_id": msg.arbitration_id,
-                 "is_extended_id": msg.is_extended_id, "is_remote_frame": msg.is_remote_frame,
-                 "is_error_frame": msg.is_error_frame, "channel": msg.channel, "dlc": msg.dlc,
-                 "data": bytes(msg.data), "is_fd": msg.is_fd, "bitrate_switch": msg.bitrate_switch,
-                 "error_state_indicator": msg.error_state_indicator}
-        else:
-            data = bytes(data)
-            if len(data) > 8:
-                raise ValueError(f"a classic CAN frame carries at most 8 data bytes, got {len(data)}")
-            d = {"timestamp": 0.0, "arbitration_id": arbitration_id, "is_extended_id": False,
-                 "is_remote_frame": False, "is_error_frame": False, "channel": None, "dlc": len(data),
-                 "data": data, "is_fd": False, "bitrate_switch": False, "error_state_indicator": False}
-        packed = msgpack.packb(d, use_bin_type=True)
+        if msg is None:
+            self.send_packed(self.pack(arbitration_id, data), timeout)
+            return
+        if msg.is_fd and not self._fd_ok:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        d = {"timestamp": msg.timestamp, "arbitration_id": msg.arbitration_id,
+             "is_extended_id": msg.is_extended_id, "is_remote_frame": msg.is_remote_frame,
+             "is_error_frame": msg.is_error_frame, "channel": msg.channel, "dlc": msg.dlc,
+             "data": bytes(msg.data), "is_fd": msg.is_fd, "bitrate_switch": msg.bitrate_switch,
+             "error_state_indicator": msg.error_state_indicator}
+        self.send_packed(msgpack.packb(d, use_bin_type=True), timeout)
+
+    def pack(self, arbitration_id: int, data: bytes) -> bytes:
+        """The datagram :meth:`send_frame` would send for a classic standard-id data frame, packed
+        ahead (the rig emulator's prepared answers: sending it is then one ``sendto``)."""
+        data = bytes(data)
+        if len(data) > 8:
+            raise ValueError(f"a classic CAN frame carries at most 8 data bytes, got {len(data)}")
+        return msgpack.packb({"timestamp": 0.0, "arbitration_id": arbitration_id, "is_extended_id": False,
+                              "is_remote_frame": False, "is_error_frame": False, "channel": None,
+                              "dlc": len(data), "data": data, "is_fd": False, "bitrate_switch": False,
+                              "error_state_indicator": False}, use_bin_type=True)
+
+    def send_packed(self, packed: bytes, timeout: float | None = None) -> None:
+        """Send a datagram of :meth:`pack` (``timeout`` as :meth:`send`'s)."""
         if self._sock.gettimeout() != timeout:
             self._sock.settimeout(timeout)
         try:
