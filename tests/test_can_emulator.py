@@ -371,3 +371,51 @@ def test_the_status_line_waits_for_the_slack_after_a_sync() -> None:
         bus.shutdown()
         emu.bus.shutdown()
 
+
+def test_keep_awake_children_idle_on_their_cpu_and_die_with_the_emulator(tmp_path) -> None:
+    """keep_awake: one SCHED_IDLE busy child per CPU, pinned to it; stop_keep_awake reaps them, and a
+    SIGKILLed parent takes them along (PR_SET_PDEATHSIG)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from hsa_rig.drivers.can.emulator import keep_awake, stop_keep_awake
+
+    cpu = max(os.sched_getaffinity(0))
+    pids = keep_awake({cpu})
+    try:
+        assert len(pids) == 1
+        assert os.sched_getscheduler(pids[0]) == os.SCHED_IDLE
+        assert os.sched_getaffinity(pids[0]) == {cpu}
+    finally:
+        stop_keep_awake(pids)
+    with pytest.raises(ProcessLookupError):
+        os.kill(pids[0], 0)
+    out = tmp_path / "pids"
+    p = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\nfrom hsa_rig.drivers.can.emulator import keep_awake\n"
+        f"p = keep_awake({{{cpu}}})\nopen({str(out)!r}, 'w').write(str(p[0]))\ntime.sleep(60)\n")])
+    end = time.monotonic() + 20
+    while not (out.exists() and out.read_text()) and time.monotonic() < end:
+        time.sleep(0.05)
+    child = int(out.read_text())
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(10)
+    end = time.monotonic() + 5
+    while time.monotonic() < end:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        # (a zombie until init reaps it: gone from the scheduler once its state is Z)
+        try:
+            with open(f"/proc/{child}/stat") as f:
+                if f.read().split(") ")[1].startswith("Z"):
+                    break
+        except FileNotFoundError:
+            break
+        time.sleep(0.02)
+    else:
+        stop_keep_awake([child])
+        raise AssertionError("the keep-awake child outlived its SIGKILLed parent")

@@ -73,11 +73,14 @@ Scheduling (real I/O nodes answer a SYNC in microseconds; at normal priority thi
 miss the target's 500 us read deadline often enough to trip ``stale_sensor``): by default SCHED_FIFO
 70 (``--priority``; below the target's loop at 80), falling back to normal scheduling with a WARNING
 when not permitted, and pinned off the CPU the target's loop takes by default (``--cpu auto``: every
-allowed CPU but the last; ``none`` leaves the affinity alone). ``[can] wait`` (``--wait``) ``spin``,
-the default on udp_multicast, polls the bus from 150 us before a SYNC is due until it comes (400 us
-at most) instead of sleeping for it (drivers/can/bus.py ``CanConfig.spins``: on a VM a wake-up
-costs tens of microseconds); a SYNC is due on the grid of the SYNC period kept at the earliest
-arrivals seen (``Emulator._next_due``: the target's loop keeps absolute deadlines). Frames are
+allowed CPU but the last; ``none`` leaves the affinity alone). Its CPUs are kept from idling
+(``--keep-awake on``, the default: a SCHED_IDLE busy child per CPU, :func:`keep_awake`), because a
+halted vCPU takes the host tens of microseconds to milliseconds to wake for a SYNC; so kept awake,
+the nodes sleep in the bus's receive for the SYNC (``[can] wait`` ``auto``) and leave the CPU to the
+target's communication process. ``--wait spin`` (the ``auto`` of ``--keep-awake off`` on
+udp_multicast, drivers/can/bus.py ``CanConfig.spins``) polls the bus from 150 us before a SYNC is
+due until it comes (400 us at most) instead; a SYNC is due on the grid of the SYNC period kept at
+the earliest arrivals seen (``Emulator._next_due``: the target's loop keeps absolute deadlines). Frames are
 taken from the socket 32 at most between the loop's periodic duties (heartbeats, command timeout,
 tick), and of several SYNCs queued at once (after a stall of
 this process) only the newest is answered: answers to the older ones would come after their
@@ -144,6 +147,7 @@ SPIN_WINDOW = 400e-6
 
 DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
 TIMINGS_TOP = 5e-3  # s: the emulator's timings are binned to 1 us up to here, exact beyond (stalls)
+KEEP_AWAKE_DEFAULT = "on"  # --keep-awake: see keep_awake
 CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
 
 
@@ -220,7 +224,7 @@ class Emulator:
 
     def __init__(self, rig: RigConfig, cfg: CanConfig, seed: int = 0, faults: Faults | None = None,
                  actuation: str = "arrival", substep: float = 200e-6, bus: can.BusABC | None = None,
-                 plant_clock: str = "wall") -> None:
+                 plant_clock: str = "wall", spins: bool | None = None) -> None:
         if actuation not in ("sync", "arrival", "latch"):
             raise ValueError(f"actuation must be sync, arrival or latch, got {actuation!r}")
         if actuation == "latch" and plant_clock != "sync":
@@ -235,7 +239,8 @@ class Emulator:
         self.faults = faults or Faults()
         self.actuation = actuation
         self.plant_clock = plant_clock
-        self.spins = cfg.spins  # poll the bus around the SYNC's due time ([can] wait)
+        # poll the bus around the SYNC's due time ([can] wait; ``spins``: main's choice for auto)
+        self.spins = cfg.spins if spins is None else spins
         self._spin_before = min(SPIN_BEFORE, 0.15 * rig.dt)
         self._spin_window = min(SPIN_WINDOW, 0.4 * rig.dt)
         self.h = substep
@@ -735,6 +740,7 @@ class Emulator:
                 raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
                                f"{describe_error(exc)}") from None
             t_prev, t = t, now()
+            t_rx = t  # (batch[0] taken)
             fast = msg is not None and self._prepared is not None and self._fast_answer(msg, t)
             if t - t_prev > wait + 0.003:
                 self.n_stalls += 1
@@ -768,7 +774,7 @@ class Emulator:
                 self.n_spun += spun
                 if self._stamped:
                     off = t - time.time()
-                    lag = t - (batch[newest].timestamp + off)
+                    lag = (t_rx if newest == 0 else t) - (batch[newest].timestamp + off)
                     if 0.0 <= lag <= 1.0:  # (see on_sync: a stamp that is no arrival)
                         self.taken.add(lag)
             for i, m in enumerate(batch):
@@ -892,6 +898,62 @@ def parse_cpu(text: str) -> set[int] | None:
     return {n}
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def keep_awake(cpus: set[int]) -> list[int]:
+    """Keep ``cpus`` from idling: one child process per CPU, pinned to it at SCHED_IDLE, busy in a
+    loop (the user-space form of ``idle=poll``), killed with this process (PR_SET_PDEATHSIG).
+
+    Why: on a VM an idle vCPU halts, and the host then takes tens of us to milliseconds to run it
+    again when an interrupt comes (the SYNC's wake-up IPI): cyclictest on this project's VM gave avg
+    47-62 us / max 0.7-3.4 ms on an idle CPU, 12-29 us / 0.14-0.46 ms beside such a loop; the
+    emulator's answers trailed the target's deadline for whole seconds in such spells. At SCHED_IDLE
+    the loop yields to every other task at once (it only replaces the idle loop), so it costs others
+    nothing but the CPU's power. -> the children's pids (none where fork or the affinity fails:
+    logged)."""
+    import ctypes
+
+    pids: list[int] = []
+    parent = os.getpid()
+    for cpu in sorted(cpus):
+        try:
+            pid = os.fork()
+        except OSError as exc:
+            log.warning("rt: keep-awake on CPU %d not started: %s", cpu, exc)
+            continue
+        if pid == 0:  # the child: never returns, never touches what it inherited
+            try:
+                for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2):
+                    signal.signal(sig, signal.SIG_DFL)
+                ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+                if os.getppid() == parent:
+                    while True:
+                        pass
+            finally:
+                os._exit(0)
+        try:  # (set by the parent, so that a failure is reported)
+            os.sched_setaffinity(pid, {cpu})
+            os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))
+        except (OSError, ValueError, AttributeError) as exc:
+            log.warning("rt: keep-awake on CPU %d not started: %s", cpu, exc)
+            stop_keep_awake([pid])
+            continue
+        pids.append(pid)
+    if pids:
+        log.info("rt: CPU %s kept awake (SCHED_IDLE busy loop; --keep-awake off to save the CPU)",
+                 ",".join(map(str, sorted(cpus))))
+    return pids
+
+
+def stop_keep_awake(pids: list[int]) -> None:
+    for pid in pids:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+        with contextlib.suppress(OSError):
+            os.waitpid(pid, 0)
+
+
 def _rt_setup(priority: int, cpus: set[int] | None) -> dict:
     """Real-time scheduling for the I/O nodes; each step logged, a refused one as a WARNING that says
     what it costs (never fatal: a desk without the capability still gets an emulator). Returns what
@@ -973,8 +1035,13 @@ def _build_parser() -> argparse.ArgumentParser:
                         f"scheduling with a warning when not permitted; 0 = normal scheduling)")
     p.add_argument("--wait", choices=WAITS, metavar="auto|block|spin",
                    help="how the nodes wait for the next SYNC (overrides [can] wait; auto, the "
-                        "default, spins on udp_multicast from 150 us before it is due for at most "
-                        "400 us, and sleeps elsewhere)")
+                        "default: block where its CPUs are kept awake (--keep-awake), else as [can] "
+                        "wait's auto: spin on udp_multicast from 150 us before it is due for at most "
+                        "400 us, sleep elsewhere)")
+    p.add_argument("--keep-awake", choices=("on", "off"), default=KEEP_AWAKE_DEFAULT,
+                   help="keep this process's CPUs from idling with a SCHED_IDLE busy loop per CPU, "
+                        "so that a SYNC's wake-up is not delayed by a halted (virtual) CPU "
+                        f"(default {KEEP_AWAKE_DEFAULT})")
     p.add_argument("--cpu", default=CPU_DEFAULT, metavar="auto|none|N",
                    help="CPU affinity: auto = every CPU but the one hsa-target's loop takes by default "
                         f"(the last), none = no pinning, N = that CPU (default {CPU_DEFAULT})")
@@ -1014,15 +1081,30 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--priority must be 0 (normal scheduling) or a SCHED_FIFO priority 1-99, "
                              f"got {args.priority}")
         cpus = parse_cpu(args.cpu)
+        awake = args.keep_awake == "on"
+        # kept awake, a CPU wakes for the SYNC in microseconds: the nodes sleep for it ([can] wait
+        # auto) and leave the CPU to the target's communication process, instead of polling
+        spins = False if (awake and cfg.wait == "auto") else None
         emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6,
-                       plant_clock=args.plant_clock)
+                       plant_clock=args.plant_clock, spins=spins)
     except (ConfigError, ValueError, HALError) as exc:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 2
+    awake_cpus = (cpus or set(os.sched_getaffinity(0))) if awake else set()
+    pids = keep_awake(awake_cpus)
+    try:
+        return _serve(emu, args, cpus, sorted(awake_cpus) if pids else [])
+    finally:
+        stop_keep_awake(pids)
+
+
+def _serve(emu: Emulator, args: argparse.Namespace, cpus: set[int] | None, awake: list[int]) -> int:
     emu.status_period = args.status_period
     if args.trace:
         emu.trace = []
     emu.rt = _rt_setup(args.priority, cpus)
+    emu.rt["keep_awake"] = awake
+    emu.rt["wait"] = "spin" if emu.spins else "block"
     signal.signal(signal.SIGTERM, emu.stop)
     signal.signal(signal.SIGINT, emu.stop)
     signal.signal(signal.SIGUSR1, emu.request)
