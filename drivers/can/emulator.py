@@ -1081,18 +1081,22 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--priority must be 0 (normal scheduling) or a SCHED_FIFO priority 1-99, "
                              f"got {args.priority}")
         cpus = parse_cpu(args.cpu)
-        awake = args.keep_awake == "on"
-        # kept awake, a CPU wakes for the SYNC in microseconds: the nodes sleep for it ([can] wait
-        # auto) and leave the CPU to the target's communication process, instead of polling
-        spins = False if (awake and cfg.wait == "auto") else None
-        emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6,
-                       plant_clock=args.plant_clock, spins=spins)
     except (ConfigError, ValueError, HALError) as exc:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 2
-    awake_cpus = (cpus or set(os.sched_getaffinity(0))) if awake else set()
+    # (forked before the bus is opened: the children hold none of its sockets)
+    awake_cpus = (cpus or set(os.sched_getaffinity(0))) if args.keep_awake == "on" else set()
     pids = keep_awake(awake_cpus)
     try:
+        try:
+            # kept awake, a CPU wakes for the SYNC in microseconds: the nodes sleep for it ([can]
+            # wait auto) and leave the CPU to the target's communication process, instead of polling
+            spins = False if (pids and cfg.wait == "auto") else None
+            emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6,
+                           plant_clock=args.plant_clock, spins=spins)
+        except (ConfigError, ValueError, HALError) as exc:
+            print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
+            return 2
         return _serve(emu, args, cpus, sorted(awake_cpus) if pids else [])
     finally:
         stop_keep_awake(pids)
