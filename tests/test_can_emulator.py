@@ -419,3 +419,38 @@ def test_keep_awake_children_idle_on_their_cpu_and_die_with_the_emulator(tmp_pat
     else:
         stop_keep_awake([child])
         raise AssertionError("the keep-awake child outlived its SIGKILLed parent")
+
+
+def test_a_keep_awake_child_is_busy_only_inside_its_window() -> None:
+    """With a window (awake_window), the child never sleeps while the window covers now and naps
+    while it lies in the past: counted by its voluntary context switches (/proc, each sleep is one;
+    a busy loop makes none)."""
+    import os
+    import struct
+
+    from hsa_rig.drivers.can.emulator import awake_window, keep_awake, stop_keep_awake
+
+    def sleeps(pid: int) -> int:
+        with open(f"/proc/{pid}/status") as f:
+            return next(int(ln.split()[1]) for ln in f if ln.startswith("voluntary_ctxt_switches"))
+
+    win = awake_window()
+    pids = keep_awake({max(os.sched_getaffinity(0))}, win)
+    try:
+        # at normal priority for this test: at SCHED_IDLE beside a busy process it would hardly run
+        # (that it is SCHED_IDLE is the test above's)
+        os.sched_setscheduler(pids[0], os.SCHED_OTHER, os.sched_param(0))
+        now = time.perf_counter()
+        struct.pack_into("dd", win, 0, now - 1.0, now + 60.0)  # the window covers now: busy
+        time.sleep(0.1)
+        n0 = sleeps(pids[0])
+        time.sleep(0.3)
+        busy = sleeps(pids[0]) - n0
+        struct.pack_into("dd", win, 0, now - 2.0, now - 1.0)  # in the past: 1 ms naps
+        time.sleep(0.1)
+        n0 = sleeps(pids[0])
+        time.sleep(0.5)
+        idle = sleeps(pids[0]) - n0
+    finally:
+        stop_keep_awake(pids)
+    assert busy == 0 and idle > 0, (busy, idle)

@@ -96,9 +96,11 @@ import heapq
 import json
 import logging
 import math
+import mmap
 import os
 import random
 import signal
+import struct
 import sys
 import time
 
@@ -148,6 +150,10 @@ SPIN_WINDOW = 400e-6
 DEFAULT_PRIORITY = 70  # SCHED_FIFO of the I/O nodes: below the target's loop (80), above everything else
 TIMINGS_TOP = 5e-3  # s: the emulator's timings are binned to 1 us up to here, exact beyond (stalls)
 KEEP_AWAKE_DEFAULT = "on"  # --keep-awake: see keep_awake
+# the keep-awake window around the next SYNC's due time (at most 0.2 / 0.45 of the period): the
+# CPU is kept busy only there, where SYNCs come (arrival - due on this VM: p90 120-310 us)
+AWAKE_BEFORE = 200e-6
+AWAKE_AFTER = 450e-6
 CPU_DEFAULT = "auto"  # --cpu: off the loop's CPU (see loop_cpu)
 
 
@@ -241,6 +247,9 @@ class Emulator:
         self.plant_clock = plant_clock
         # poll the bus around the SYNC's due time ([can] wait; ``spins``: main's choice for auto)
         self.spins = cfg.spins if spins is None else spins
+        self.awake: mmap.mmap | None = None  # keep-awake window (main: awake_window), set per SYNC
+        self._awake_before = min(AWAKE_BEFORE, 0.2 * rig.dt)
+        self._awake_after = min(AWAKE_AFTER, 0.45 * rig.dt)
         self._spin_before = min(SPIN_BEFORE, 0.15 * rig.dt)
         self._spin_window = min(SPIN_WINDOW, 0.4 * rig.dt)
         self.h = substep
@@ -531,6 +540,9 @@ class Emulator:
                     self._phase += min(r, 5e-8)
                     self._far = 0
         self._sync_arrival = max(self._sync_arrival, arr)
+        if self.awake is not None:  # the keep-awake children: busy around the next SYNC's due time
+            due = self._next_due()
+            _WINDOW.pack_into(self.awake, 0, due - self._awake_before, due + self._awake_after)
         if not answer:
             self.n_sync_skipped += 1
         elif fast:
@@ -901,9 +913,38 @@ def parse_cpu(text: str) -> set[int] | None:
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def keep_awake(cpus: set[int]) -> list[int]:
+_WINDOW = struct.Struct("dd")
+
+
+def awake_window() -> mmap.mmap:
+    """The window (two doubles, perf_counter s: from, until) in which :func:`keep_awake`'s children
+    keep their CPUs busy; shared with them (anonymous shared memory, inherited across fork). The
+    emulator sets it around each next SYNC's due time (:meth:`Emulator.on_sync`)."""
+    return mmap.mmap(-1, _WINDOW.size)
+
+
+def _awake_loop(window: mmap.mmap | None) -> None:
+    """A keep-awake child's loop: busy inside the window, asleep before it (or, no window yet or
+    past it, in 1 ms naps); without a window, always busy."""
+    if window is None:
+        while True:
+            pass
+    unpack, clock, nap = _WINDOW.unpack_from, time.perf_counter, time.sleep
+    while True:
+        a, b = unpack(window, 0)
+        t = clock()
+        if t < a:
+            nap(min(a - t, 0.005))
+        elif t >= b:
+            nap(0.001)
+
+
+def keep_awake(cpus: set[int], window: mmap.mmap | None = None) -> list[int]:
     """Keep ``cpus`` from idling: one child process per CPU, pinned to it at SCHED_IDLE, busy in a
-    loop (the user-space form of ``idle=poll``), killed with this process (PR_SET_PDEATHSIG).
+    loop (the user-space form of ``idle=poll``), killed with this process (PR_SET_PDEATHSIG); with a
+    ``window`` (:func:`awake_window`) only inside it, as KVM's halt-polling does around an expected
+    interrupt: on this VM two busy vCPUs take each other's host time (a busy loop on CPU 1 saw 9-12
+    gaps > 0.5 ms in 8 s with CPU 0 busy too, none with CPU 0 idle).
 
     Why: on a VM an idle vCPU halts, and the host then takes tens of us to milliseconds to run it
     again when an interrupt comes (the SYNC's wake-up IPI): cyclictest on this project's VM gave avg
@@ -915,6 +956,7 @@ def keep_awake(cpus: set[int]) -> list[int]:
     import ctypes
 
     pids: list[int] = []
+    started: list[int] = []
     parent = os.getpid()
     for cpu in sorted(cpus):
         try:
@@ -928,8 +970,7 @@ def keep_awake(cpus: set[int]) -> list[int]:
                     signal.signal(sig, signal.SIG_DFL)
                 ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
                 if os.getppid() == parent:
-                    while True:
-                        pass
+                    _awake_loop(window)
             finally:
                 os._exit(0)
         try:  # (set by the parent, so that a failure is reported)
@@ -940,13 +981,15 @@ def keep_awake(cpus: set[int]) -> list[int]:
             stop_keep_awake([pid])
             continue
         pids.append(pid)
+        started.append(cpu)
     if pids:
-        log.info("rt: CPU %s kept awake (SCHED_IDLE busy loop; --keep-awake off to save the CPU)",
-                 ",".join(map(str, sorted(cpus))))
+        log.info("rt: CPU %s kept awake (a SCHED_IDLE busy loop%s; --keep-awake off to save the CPU)",
+                 ",".join(map(str, started)), " around each SYNC's due time" if window is not None else "")
     return pids
 
 
 def stop_keep_awake(pids: list[int]) -> None:
+    """Kill and reap :func:`keep_awake`'s children."""
     for pid in pids:
         with contextlib.suppress(OSError):
             os.kill(pid, signal.SIGKILL)
@@ -1086,7 +1129,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # (forked before the bus is opened: the children hold none of its sockets)
     awake_cpus = (cpus or set(os.sched_getaffinity(0))) if args.keep_awake == "on" else set()
-    pids = keep_awake(awake_cpus)
+    window = awake_window()
+    pids = keep_awake(awake_cpus, window)
     try:
         try:
             # kept awake, a CPU wakes for the SYNC in microseconds: the nodes sleep for it ([can]
@@ -1094,6 +1138,7 @@ def main(argv: list[str] | None = None) -> int:
             spins = False if (pids and cfg.wait == "auto") else None
             emu = Emulator(rig, cfg, args.seed, faults, args.actuation, args.substep_us * 1e-6,
                            plant_clock=args.plant_clock, spins=spins)
+            emu.awake = window if pids else None
         except (ConfigError, ValueError, HALError) as exc:
             print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
             return 2
