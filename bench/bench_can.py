@@ -24,7 +24,7 @@ Two parts, each repeated ``--runs`` times (a fresh namespace, emulator and targe
    nearest bad reading, the worst lateness in the 10 cycles before it), and Me again without the
    samples within 10 cycles after a bad reading or a cycle later than ``--late-us`` (``Me clean``).
 
-The emulator runs with its defaults (SCHED_FIFO 70 when permitted, off the loop's CPU) unless
+The emulator runs with its defaults (SCHED_FIFO 70 when permitted, off the loop's CPU, kept awake) unless
 ``--emulator-priority`` / ``--emulator-cpu`` say otherwise; ``--emulator-arg`` passes anything else.
 Its plant clock is ``sync`` by default here (one plant period per SYNC, the command landing when it
 arrives, rounded to the 200 us substep): this VM stalls processes for milliseconds now and then, and
