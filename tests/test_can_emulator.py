@@ -383,9 +383,10 @@ def test_keep_awake_children_idle_on_their_cpu_and_die_with_the_emulator(tmp_pat
     from hsa_rig.drivers.can.emulator import keep_awake, stop_keep_awake
 
     cpu = max(os.sched_getaffinity(0))
-    pids = keep_awake({cpu})
+    kids = keep_awake({cpu})
+    pids = list(kids.values())
     try:
-        assert len(pids) == 1
+        assert list(kids) == [cpu] and len(pids) == 1
         assert os.sched_getscheduler(pids[0]) == os.SCHED_IDLE
         assert os.sched_getaffinity(pids[0]) == {cpu}
     finally:
@@ -395,13 +396,15 @@ def test_keep_awake_children_idle_on_their_cpu_and_die_with_the_emulator(tmp_pat
     out = tmp_path / "pids"
     p = subprocess.Popen([sys.executable, "-c", (
         "import sys, time\nfrom hsa_rig.drivers.can.emulator import keep_awake\n"
-        f"p = keep_awake({{{cpu}}})\nopen({str(out)!r}, 'w').write(str(p[0]))\ntime.sleep(60)\n")])
-    end = time.monotonic() + 20
-    while not (out.exists() and out.read_text()) and time.monotonic() < end:
-        time.sleep(0.05)
-    child = int(out.read_text())
-    os.kill(p.pid, signal.SIGKILL)
-    p.wait(10)
+        f"p = keep_awake({{{cpu}}})\nopen({str(out)!r}, 'w').write(str(p[{cpu}]))\ntime.sleep(60)\n")])
+    try:
+        end = time.monotonic() + 20
+        while not (out.exists() and out.read_text()) and time.monotonic() < end:
+            time.sleep(0.05)
+        child = int(out.read_text())
+    finally:
+        os.kill(p.pid, signal.SIGKILL)  # (also when the child never came: no busy parent left over)
+        p.wait(10)
     end = time.monotonic() + 5
     while time.monotonic() < end:
         try:
@@ -435,11 +438,14 @@ def test_a_keep_awake_child_is_busy_only_inside_its_window() -> None:
             return next(int(ln.split()[1]) for ln in f if ln.startswith("voluntary_ctxt_switches"))
 
     win = awake_window()
-    pids = keep_awake({max(os.sched_getaffinity(0))}, win)
+    pids = list(keep_awake({max(os.sched_getaffinity(0))}, win).values())
     try:
         # at normal priority for this test: at SCHED_IDLE beside a busy process it would hardly run
-        # (that it is SCHED_IDLE is the test above's)
-        os.sched_setscheduler(pids[0], os.SCHED_OTHER, os.sched_param(0))
+        # (that it is SCHED_IDLE is the test above's); leaving SCHED_IDLE needs CAP_SYS_NICE (root)
+        try:
+            os.sched_setscheduler(pids[0], os.SCHED_OTHER, os.sched_param(0))
+        except PermissionError:
+            pytest.skip("leaving SCHED_IDLE needs CAP_SYS_NICE")
         now = time.perf_counter()
         struct.pack_into("dd", win, 0, now - 1.0, now + 60.0)  # the window covers now: busy
         time.sleep(0.1)

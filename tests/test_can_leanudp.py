@@ -105,14 +105,18 @@ def test_python_can_io_keeps_python_can(udp) -> None:
 
 
 def test_a_packed_frame_is_the_frame_send_frame_sends(udp) -> None:
-    """``pack`` + ``send_packed`` (the emulator's prepared answers) put the same datagram on the
-    group as ``send_frame``: python-can reads both as the same frame."""
+    """``pack`` (the emulator's prepared answers, sent with ``send_packed``) is byte for byte the
+    datagram python-can itself packs for that frame (its ``pack_message``, timestamp 0), and
+    python-can's bus reads it as that frame."""
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    data = b"\x01\x02\x03\x04\x05\x06\x07\x08"
     with _pair(udp) as (lean, plain):
-        lean.send_packed(lean.pack(0x183, b"\x01\x02\x03\x04\x05\x06\x07\x08"))
+        ref = pack_message(can.Message(timestamp=0.0, arbitration_id=0x183, data=data, is_extended_id=False))
+        assert lean.pack(0x183, data) == ref
+        lean.send_packed(lean.pack(0x183, data))
         a = _recv_id(plain, 0x183)
-        lean.send_frame(0x183, b"\x01\x02\x03\x04\x05\x06\x07\x08")
-        b = _recv_id(plain, 0x183)
-        assert (bytes(a.data), a.dlc, a.is_extended_id) == (bytes(b.data), b.dlc, b.is_extended_id)
+        assert (bytes(a.data), a.dlc, a.is_extended_id) == (data, 8, False)
         with pytest.raises(ValueError, match="at most 8 data bytes"):
             lean.pack(0x100, bytes(9))
 
@@ -166,3 +170,49 @@ def test_the_emulator_answers_a_prepared_sync_with_the_same_frames(udp) -> None:
         finally:
             twin_bus.shutdown()
             twin.bus.shutdown()
+
+
+def test_the_emulator_run_loop_answers_only_the_newest_of_stale_syncs(udp) -> None:
+    """Emulator.run with its fast path on the lean bus: two SYNCs that waited in the socket (this
+    process stalled) get one answer, the newest's, not the older one's with its prepared sample
+    (which the fast path would send at once if it did not look at the SYNC's arrival)."""
+    import threading
+
+    from hsa_rig.drivers.can.codec import MODE_CLOSED_LOOP, RigCodec
+    from hsa_rig.drivers.can.emulator import Emulator
+    from hsa_rig.drivers.config import load_rig
+
+    rig = load_rig("bench")
+    c = RigCodec()
+
+    def answers(bus, timeout: float) -> list[int]:
+        """The SYNC echoes of the position frames received within ``timeout``."""
+        got, end = [], time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = bus.recv(0.02)
+            if m is not None and m.arbitration_id == c.pos_id:
+                got.append(c.decode_position(bytes(m.data)).sync)
+        return got
+
+    def sync(bus, s: int) -> None:
+        bus.send(can.Message(arbitration_id=c.sync_id, data=c.encode_sync(s), is_extended_id=False))
+
+    with _pair(udp) as (lean, plain):
+        emu = Emulator(rig, parse_can_config(udp.can_cfg(), period=rig.dt), bus=lean, plant_clock="sync")
+        t = time.perf_counter()
+        emu.on_sync(1, t)  # primed by hand: SYNC 1 answered, its command in, SYNC 2's sample prepared
+        emu.on_command(c.encode_command(0.5, 1, MODE_CLOSED_LOOP, 0), t + 4e-4)
+        assert emu._prepared is not None and emu._prepared[0] == 2
+        for bus in (plain, lean):  # (SYNC 1's answer and its echoes: the SYNCs come first below)
+            while bus.recv(0.05) is not None:
+                pass
+        sync(plain, 2)
+        sync(plain, 3)
+        time.sleep(0.005)  # both wait in the socket for 5 periods
+        th = threading.Thread(target=emu.run, daemon=True)
+        th.start()
+        try:
+            assert answers(plain, 0.3) == [3]
+        finally:
+            emu.stop()
+            th.join(5)

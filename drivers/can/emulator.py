@@ -74,7 +74,8 @@ miss the target's 500 us read deadline often enough to trip ``stale_sensor``): b
 70 (``--priority``; below the target's loop at 80), falling back to normal scheduling with a WARNING
 when not permitted, and pinned off the CPU the target's loop takes by default (``--cpu auto``: every
 allowed CPU but the last; ``none`` leaves the affinity alone). Its CPUs are kept from idling
-(``--keep-awake on``, the default: a SCHED_IDLE busy child per CPU, :func:`keep_awake`), because a
+around each SYNC's due time (``--keep-awake on``, the default: a SCHED_IDLE busy child per CPU,
+:func:`keep_awake`; with ``--cpu none`` every CPU but the target loop's), because a
 halted vCPU takes the host tens of microseconds to milliseconds to wake for a SYNC; so kept awake,
 the nodes sleep in the bus's receive for the SYNC (``[can] wait`` ``auto``) and leave the CPU to the
 target's communication process. ``--wait spin`` (the ``auto`` of ``--keep-awake off`` on
@@ -85,7 +86,10 @@ taken from the socket 32 at most between the loop's periodic duties (heartbeats,
 tick), and of several SYNCs queued at once (after a stall of
 this process) only the newest is answered: answers to the older ones would come after their
 deadline and cost the target's next read, and answering all of them kept this process behind for
-good (``skipped`` in the status line).
+good (``skipped`` in the status line). A SYNC with a sample prepared for it is answered with its
+prepared, packed frames as soon as it is received, before the rest of the batch is read
+(``Emulator._fast_answer``), unless it arrived more than 0.4 period before (then newer ones may be
+queued: the batch decides) or a fault injection is on.
 """
 
 from __future__ import annotations
@@ -496,6 +500,7 @@ class Emulator:
         ``arrival``: when it arrived (perf_counter; the bus's stamp), else ``now``. ``sent``: the
         prepared answer already went out (:meth:`_fast_answer`); the rest is accounted here."""
         t_in = time.perf_counter()
+        answer = answer or sent
         prep, self._prepared = self._prepared, None
         fast = sent or (prep is not None and prep[0] == sync
                         and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
@@ -583,14 +588,21 @@ class Emulator:
         ``sent=True``). Only for the SYNC the sample was prepared for, on time for it (as on_sync's
         rule), outside an injection (faults go through :meth:`_answer`). -> whether it answered."""
         prep = self._prepared
-        if prep is None or prep[5] is None or msg.arbitration_id != self.codec.sync_id:
+        if (prep is None or prep[5] is None or msg.arbitration_id != self.codec.sync_id
+                or msg.is_error_frame or msg.is_remote_frame):
             return False
         try:
             sync = self.codec.decode_sync(msg.data)
         except FrameError:
             return False
-        if (sync != prep[0] or (self.plant_clock != "sync" and now - prep[1] > 0.5 * self.rig.dt)
-                or self.injecting(now)):
+        dt = self.rig.dt
+        late = now - prep[1] > 0.5 * dt  # taken more than half a period after the sample's time
+        if sync != prep[0] or (late and self.plant_clock != "sync") or self.injecting(now):
+            return False  # (on_sync's rule: the wall clock's sample would be too old)
+        # nor a SYNC that came long before it was taken (this process stalled): newer ones may be
+        # queued behind it, and the run loop answers only the newest of those (by its arrival stamp
+        # where the bus stamps arrivals, else by when it is taken)
+        if not (time.time() - msg.timestamp <= 0.4 * dt) if self._stamped else late:
             return False
         send = self._send_packed
         try:
@@ -752,7 +764,7 @@ class Emulator:
                 raise HALError(f"rig emulator: receive on {self.cfg.label} failed: "
                                f"{describe_error(exc)}") from None
             t_prev, t = t, now()
-            t_rx = t  # (batch[0] taken)
+            t_rx, first = t, msg  # (taken: the first frame of the batch)
             fast = msg is not None and self._prepared is not None and self._fast_answer(msg, t)
             if t - t_prev > wait + 0.003:
                 self.n_stalls += 1
@@ -781,18 +793,20 @@ class Emulator:
                         self.n_rejected += 1
             newest = max(syncs, default=-1)
             last_sync = -1 if cut else newest
+            if fast and newest > 0 and syncs.get(0) == syncs[newest]:
+                last_sync = -1  # (the same SYNC again, a duplicated datagram: answered once, above)
             off = None  # perf_counter - time.time(): a frame's receive stamp on this clock
             if newest >= 0:
                 self.n_spun += spun
                 if self._stamped:
                     off = t - time.time()
-                    lag = (t_rx if newest == 0 else t) - (batch[newest].timestamp + off)
+                    lag = (t_rx if batch[newest] is first else t) - (batch[newest].timestamp + off)
                     if 0.0 <= lag <= 1.0:  # (see on_sync: a stamp that is no arrival)
                         self.taken.add(lag)
             for i, m in enumerate(batch):
                 self._in_backlog = i < newest
                 if i in syncs:
-                    sent = fast and i == 0  # (batch[0] is the frame _fast_answer answered)
+                    sent = fast and m is first  # (the frame _fast_answer answered)
                     self.on_sync(syncs[i], t, answer=sent or i == last_sync,
                                  arrival=None if off is None else m.timestamp + off, sent=sent)
                 elif m.arbitration_id == cmd_id:
@@ -939,7 +953,7 @@ def _awake_loop(window: mmap.mmap | None) -> None:
             nap(0.001)
 
 
-def keep_awake(cpus: set[int], window: mmap.mmap | None = None) -> list[int]:
+def keep_awake(cpus: set[int], window: mmap.mmap | None = None) -> dict[int, int]:
     """Keep ``cpus`` from idling: one child process per CPU, pinned to it at SCHED_IDLE, busy in a
     loop (the user-space form of ``idle=poll``), killed with this process (PR_SET_PDEATHSIG); with a
     ``window`` (:func:`awake_window`) only inside it, as KVM's halt-polling does around an expected
@@ -951,28 +965,35 @@ def keep_awake(cpus: set[int], window: mmap.mmap | None = None) -> list[int]:
     47-62 us / max 0.7-3.4 ms on an idle CPU, 12-29 us / 0.14-0.46 ms beside such a loop; the
     emulator's answers trailed the target's deadline for whole seconds in such spells. At SCHED_IDLE
     the loop yields to every other task at once (it only replaces the idle loop), so it costs others
-    nothing but the CPU's power. -> the children's pids (none where fork or the affinity fails:
-    logged)."""
+    little: a small share beside a CPU-bound task, and the CPU's power. -> {cpu: child pid} of
+    those started (a CPU whose fork or affinity fails is logged and left out; a child whose
+    PR_SET_PDEATHSIG fails ends at once)."""
     import ctypes
 
-    pids: list[int] = []
-    started: list[int] = []
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # (looked up here: the child only calls it)
+    sigs = {signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2}
+    started: dict[int, int] = {}
     parent = os.getpid()
     for cpu in sorted(cpus):
+        # signals blocked over the fork: one delivered to the child before it resets its handlers
+        # would run the parent's handler (or raise KeyboardInterrupt) in the child's copy of main
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
         try:
             pid = os.fork()
         except OSError as exc:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
             log.warning("rt: keep-awake on CPU %d not started: %s", cpu, exc)
             continue
         if pid == 0:  # the child: never returns, never touches what it inherited
             try:
-                for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2):
+                for sig in sigs:
                     signal.signal(sig, signal.SIG_DFL)
-                ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-                if os.getppid() == parent:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
+                if prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL)) == 0 and os.getppid() == parent:
                     _awake_loop(window)
             finally:
                 os._exit(0)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
         try:  # (set by the parent, so that a failure is reported)
             os.sched_setaffinity(pid, {cpu})
             os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))
@@ -980,12 +1001,11 @@ def keep_awake(cpus: set[int], window: mmap.mmap | None = None) -> list[int]:
             log.warning("rt: keep-awake on CPU %d not started: %s", cpu, exc)
             stop_keep_awake([pid])
             continue
-        pids.append(pid)
-        started.append(cpu)
-    if pids:
+        started[cpu] = pid
+    if started:
         log.info("rt: CPU %s kept awake (a SCHED_IDLE busy loop%s; --keep-awake off to save the CPU)",
                  ",".join(map(str, started)), " around each SYNC's due time" if window is not None else "")
-    return pids
+    return started
 
 
 def stop_keep_awake(pids: list[int]) -> None:
@@ -1082,8 +1102,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         "wait's auto: spin on udp_multicast from 150 us before it is due for at most "
                         "400 us, sleep elsewhere)")
     p.add_argument("--keep-awake", choices=("on", "off"), default=KEEP_AWAKE_DEFAULT,
-                   help="keep this process's CPUs from idling with a SCHED_IDLE busy loop per CPU, "
-                        "so that a SYNC's wake-up is not delayed by a halted (virtual) CPU "
+                   help="keep this process's CPUs from idling around each SYNC's due time (200 us "
+                        "before to 450 us after) with a SCHED_IDLE busy loop per CPU, so that a "
+                        "SYNC's wake-up is not delayed by a halted (virtual) CPU "
                         f"(default {KEEP_AWAKE_DEFAULT})")
     p.add_argument("--cpu", default=CPU_DEFAULT, metavar="auto|none|N",
                    help="CPU affinity: auto = every CPU but the one hsa-target's loop takes by default "
@@ -1128,9 +1149,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
         return 2
     # (forked before the bus is opened: the children hold none of its sockets)
-    awake_cpus = (cpus or set(os.sched_getaffinity(0))) if args.keep_awake == "on" else set()
+    if args.keep_awake == "on":
+        # unpinned (--cpu none): every CPU but the target loop's (busy, it would take the loop's
+        # host time: keep_awake)
+        awake_cpus = cpus or (set(os.sched_getaffinity(0)) - {loop_cpu()})
+    else:
+        awake_cpus = set()
     window = awake_window()
-    pids = keep_awake(awake_cpus, window)
+    kids = keep_awake(awake_cpus, window)
+    pids = list(kids.values())
     try:
         try:
             # kept awake, a CPU wakes for the SYNC in microseconds: the nodes sleep for it ([can]
@@ -1142,7 +1169,7 @@ def main(argv: list[str] | None = None) -> int:
         except (ConfigError, ValueError, HALError) as exc:
             print(f"hsa-rig-emulator: {exc}", file=sys.stderr)
             return 2
-        return _serve(emu, args, cpus, sorted(awake_cpus) if pids else [])
+        return _serve(emu, args, cpus, sorted(kids))
     finally:
         stop_keep_awake(pids)
 

@@ -43,7 +43,9 @@ class LatencyWindow:
         self._over: deque[float] = deque()  # the window's overflow values, oldest first
 
     def add(self, x: float) -> None:
-        """One value, s."""
+        """One value, s (a NaN or infinite one is not a duration: ignored)."""
+        if not math.isfinite(x):
+            return
         i = self.n & self._mask
         top = self._top
         c = self.counts
