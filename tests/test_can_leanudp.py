@@ -142,6 +142,9 @@ def test_the_emulator_answers_a_prepared_sync_with_the_same_frames(udp) -> None:
     with _pair(udp) as (lean, plain):
         emu = Emulator(rig, parse_can_config(udp.can_cfg(), period=rig.dt), bus=lean,
                        faults=Faults(drop_rate=1.0, on_signal=True))
+        # this test's clock is its own (t below): the fast path judges a SYNC's age on it, not on
+        # the arrival stamps, which a loaded machine would make late (the next test has those)
+        emu._stamped = False
         got, want, fast = [], [], 0
         try:
             for k in range(200):
