@@ -396,9 +396,12 @@ class Emulator:
 
     # --- frames ----------------------------------------------------------------------------------
 
-    def _send(self, arb_id: int, data: bytes) -> None:
+    def _send(self, arb_id: int, data: bytes, packed: bytes | None = None) -> None:
+        """Send one frame (``packed``: its datagram from :meth:`prepare`, sent as it is)."""
         try:
-            if self._send_frame is not None:  # (drivers/can/leanudp.py: no can.Message to build)
+            if packed is not None:
+                self._send_packed(packed, 0.01)
+            elif self._send_frame is not None:  # (drivers/can/leanudp.py: no can.Message to build)
                 self._send_frame(arb_id, data, 0.01)
             else:
                 self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False),
@@ -502,8 +505,7 @@ class Emulator:
         t_in = time.perf_counter()
         answer = answer or sent
         prep, self._prepared = self._prepared, None
-        fast = sent or (prep is not None and prep[0] == sync
-                        and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
+        fast = sent or self._fits(prep, sync, now)
         dt = self.rig.dt
         # (a stamp more than 1 s old, or from the future, is not an arrival: a bus keeping senders'
         # stamps, python-can's virtual with preserve_timestamps)
@@ -582,6 +584,13 @@ class Emulator:
             if now >= self._next_hb:
                 self._heartbeat_round(now)
 
+    def _fits(self, prep: tuple | None, sync: int, now: float) -> bool:
+        """May SYNC ``sync``, taken at ``now``, be answered with the prepared sample ``prep``? It
+        was prepared for that SYNC and, on the wall plant clock, for a time at most half a period
+        before ``now`` (later: the sample would be too old; the plant is sampled at the SYNC)."""
+        return (prep is not None and prep[0] == sync
+                and (self.plant_clock == "sync" or now - prep[1] <= 0.5 * self.rig.dt))
+
     def _fast_answer(self, msg: can.Message, now: float) -> bool:
         """Answer a SYNC just received at ``now`` with its prepared, packed frames before anything
         else (decoding the batch, the grid, the counters: :meth:`on_sync` does those after, with
@@ -595,23 +604,16 @@ class Emulator:
             sync = self.codec.decode_sync(msg.data)
         except FrameError:
             return False
-        dt = self.rig.dt
-        late = now - prep[1] > 0.5 * dt  # taken more than half a period after the sample's time
-        if sync != prep[0] or (late and self.plant_clock != "sync") or self.injecting(now):
-            return False  # (on_sync's rule: the wall clock's sample would be too old)
+        if not self._fits(prep, sync, now) or self.injecting(now):
+            return False
         # nor a SYNC that came long before it was taken (this process stalled): newer ones may be
         # queued behind it, and the run loop answers only the newest of those (by its arrival stamp
         # where the bus stamps arrivals, else by when it is taken)
-        if not (time.time() - msg.timestamp <= 0.4 * dt) if self._stamped else late:
+        dt = self.rig.dt
+        if not (time.time() - msg.timestamp <= 0.4 * dt) if self._stamped else now - prep[1] > 0.5 * dt:
             return False
-        send = self._send_packed
-        try:
-            for packed in prep[5]:
-                send(packed, 0.01)
-                self.n_sent += 1
-        except (can.CanError, OSError) as exc:
-            raise HALError(f"rig emulator: send on {self.cfg.label} failed: {describe_error(exc)}") from None
-        for k, (_, data) in enumerate(prep[4]):
+        for k, ((arb_id, data), packed) in enumerate(zip(prep[4], prep[5], strict=True)):
+            self._send(arb_id, data, packed)
             self._last_frame[k] = data
         self.answer.add(time.perf_counter() - now)
         return True
