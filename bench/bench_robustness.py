@@ -32,6 +32,7 @@ import multiprocessing
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from hsa_rig.drivers.config import RigConfig, load_rig
@@ -74,14 +75,14 @@ def run_one(spec: dict) -> dict:
     return spec | {"me": r.indices["max_abs_error"], "mu": r.indices["mean_abs_error"], "fault": r.fault}
 
 
-def run_all(specs: list[dict], jobs: int) -> list[dict]:
-    """Rows in the order of ``specs``; with jobs = 2 one worker process takes every second spec and
-    this process the others."""
+def run_all(specs: list[dict], jobs: int, fn: Callable[[dict], dict] = run_one) -> list[dict]:
+    """``fn`` of every spec, in the order of ``specs``; with jobs = 2 one worker process takes every
+    second spec and this process the others."""
     if jobs < 2 or len(specs) < 2:
-        return [run_one(s) for s in specs]
+        return [fn(s) for s in specs]
     with multiprocessing.get_context("fork").Pool(1) as pool:
-        theirs = pool.map_async(run_one, specs[1::2], chunksize=1)
-        mine = [run_one(s) for s in specs[0::2]]
+        theirs = pool.map_async(fn, specs[1::2], chunksize=1)
+        mine = [fn(s) for s in specs[0::2]]
         other = theirs.get()
     out = []
     for i in range(len(specs)):

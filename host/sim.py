@@ -36,6 +36,7 @@ PAPER_TABLE2: dict[str, dict[str, tuple[float, float, float]]] = {
 
 HOLD_S = 0.5  # s ARMED at rest before the trajectory starts (observer and adaptation settle)
 REST_S = 0.5  # s ARMED at rest after the landing when a run measures rest ripple (``rest=True``)
+MAX_REST_S = 60.0  # s: the longest hold ``simulate(rest_s=...)`` takes
 PERIODIC = (Sine, MultiSine)  # references that may run for any duration (issue 11 point 2)
 
 
@@ -83,15 +84,16 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
              settle: float = HOLD_S, backend: str = "sim",
              backend_options: Mapping[str, object] | None = None, windows: float | None = None,
              rest: bool = False, plant_rig: RigConfig | None = None, lost: Sequence[float] = (),
-             lost_kind: str = "held") -> SimResult:
+             lost_kind: str = "held", rest_s: float = REST_S) -> SimResult:
     """Run one closed loop: ``settle`` s ARMED at rest, then the trajectory to its end.
 
     The indices are taken over RUNNING samples after the trajectory's fade-in. A fault ends the
     run early; the result then carries it and infinite indices. A periodic reference runs for any
     ``duration`` (:func:`extended`). ``windows`` (s): also the indices per window of that length
     from the end of the fade-in (``SimResult.windows``, host/analysis.py ``window_indices``).
-    ``rest``: after the trajectory, the landing and REST_S s of hold are simulated too, and the
-    ripple of every hold is measured (``SimResult.rest``, host/analysis.py ``rest_ripple``).
+    ``rest``: after the trajectory, the landing and ``rest_s`` (default REST_S) s of hold are
+    simulated too, and the ripple of every hold is measured (``SimResult.rest``, host/analysis.py
+    ``rest_ripple``).
 
     ``plant_rig``: the rig the backend simulates (a perturbed plant, bench/bench_robustness.py); the
     controller, its nominal model and the safety limits stay those of ``rig``. ``lost``: times (s on
@@ -101,6 +103,8 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
     """
     if lost_kind not in LOST_KINDS:
         raise ValueError(f"lost_kind must be one of {', '.join(LOST_KINDS)}, got {lost_kind!r}")
+    if not (math.isfinite(rest_s) and 0.0 < rest_s <= MAX_REST_S):
+        raise ValueError(f"rest_s must be in (0, {MAX_REST_S:g}] s, got {rest_s!r}")
     trajectory = extended(trajectory, duration)
     dt = rig.dt
     fade = float(getattr(trajectory, "fade_in", 0.0))
@@ -135,7 +139,7 @@ def simulate(rig: RigConfig, controller: str, gains: Mapping[str, float], trajec
         if cycle.mode == Mode.RUNNING:  # cut short by ``duration``: stopped as an operator would
             _must(cycle.apply(Stop()), Stop())
         # the landing (as long as the fade-in, else LANDING_S; target/cycle.py), then the hold
-        for _ in range(round(((fade if fade > 0 else LANDING_S) + REST_S) / dt)):
+        for _ in range(round(((fade if fade > 0 else LANDING_S) + rest_s) / dt)):
             rows.append(step())
             if cycle.mode == Mode.FAULT:
                 break

@@ -169,6 +169,42 @@ def test_rest_ripple_measured_in_both_holds() -> None:
     assert bad.rest and max(h["u_rms"] for h in bad.rest) > 10 * max(h["u_rms"] for h in r.rest)
 
 
+def test_rest_hold_length_is_stated_and_checked() -> None:
+    """rest_s sets the hold after the landing (bench/bench_rest.py's long hold); out of (0, 60] s it is
+    refused with a message naming it, before anything runs."""
+    rig = load_rig("bench")
+    traj = load_trajectory("exp-40mm-5hz")
+    g = load_gains("bench", "smc")
+    short = simulate(rig, "smc", g, traj, duration=0.3, seed=1, rest=True)
+    long = simulate(rig, "smc", g, traj, duration=0.3, seed=1, rest=True, rest_s=1.5)
+    hold = [h["t1"] - h["t0"] for r in (short, long) for h in r.rest if h["hold"] == "landing"]
+    assert hold[1] - hold[0] == pytest.approx(1.0, abs=2 * rig.dt)
+    for bad in (0.0, -1.0, math.inf, math.nan, 61.0):
+        with pytest.raises(ValueError, match="rest_s"):
+            simulate(rig, "smc", g, traj, duration=0.3, seed=1, rest=True, rest_s=bad)
+
+
+def test_bench_rest_attributes_the_ripple(tmp_path) -> None:
+    """bench/bench_rest.py runs, and for bench-rest's SMC the flow disturbance is what moves the
+    piston at rest: its hold ripple falls several-fold without it, and to a few um with no excitation."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    out = tmp_path / "rest.json"
+    p = subprocess.run([sys.executable, str(repo / "bench" / "bench_rest.py"), "--gains", "bench-rest",
+                        "--controllers", "smc", "--seeds", "1", "--jobs", "1", "--long-hold", "1",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "| bench-rest | smc | nominal |" in p.stdout
+    rows = {r["variant"]: r for r in json.loads(out.read_text())["holds"]}
+    assert rows["no flow dist."]["y_pp"] < rows["nominal"]["y_pp"] / 2
+    assert rows["none"]["y_pp"] < 10e-6 < rows["nominal"]["y_pp"]
+    long = json.loads(out.read_text())["long_hold"]
+    assert len(long) == 2 and all(math.isnan(r["pp"][-1]) for r in long)  # 1 s: no 2.5-3 s window
+
+
 def test_rest_penalty_is_the_relative_excess_over_the_goals() -> None:
     from hsa_rig.host.tune import rest_penalty
 
