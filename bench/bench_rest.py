@@ -21,7 +21,8 @@ spectrum in the landing hold (median over the seeds).
 Then, over a longer hold after the landing (``--long-hold``, default 3 s; nominal plant and
 ``none``): the true position's peak to peak in successive windows from 0.1 s into that hold, and
 for ASTSMC its adaptive gain alpha at the hold's start and end: does the motion die out, and how
-fast. One worker process besides this one.
+fast. One worker process besides this one. ``--json OUT``: ``{"holds": [...], "long_hold": [...]}``,
+one row per run (a faulted run's figures are written as Infinity, which Python's json reads).
 
     .venv/bin/python bench/bench_rest.py [--gains bench,bench-rest,bench-spool] [--seeds 1-10]
         [--controllers pid,pid_ff,smc,astsmc] [--long-hold 3] [--json OUT]
@@ -110,14 +111,21 @@ def run_long(spec: dict) -> dict:
     out = spec | {"fault": r.fault, "pp": [float("inf")] * len(LONG_WINDOWS), "alpha": None}
     land = [h for h in (r.rest or ()) if h["hold"] == "landing"]
     if r.fault is None and land:
-        t, yt = r.data["t"], np.asarray(r.data["y_true"])
-        t_hold = land[-1]["t0"] - REST_SETTLE_S  # where x_d stopped moving
-        out["pp"] = [float(np.ptp(yt[(t >= t_hold + a) & (t < t_hold + b)]))
-                     if t_hold + b <= t[-1] + rig.dt else float("nan") for a, b in LONG_WINDOWS]
+        t, yt, dt = r.data["t"], np.asarray(r.data["y_true"]), rig.dt
+        # sample indices, not times: where x_d stopped moving (rest_ripple's t0 less its settle)
+        i0 = int(np.searchsorted(t, land[-1]["t0"] - REST_SETTLE_S - dt / 2))
+        out["pp"] = [float(np.ptp(yt[i0 + round(a / dt):i0 + round(b / dt)]))
+                     if i0 + round(b / dt) <= t.size else float("nan") for a, b in LONG_WINDOWS]
         al = np.asarray(r.data["alpha"]) if "alpha" in r.data else None
         if al is not None and np.isfinite(al[-1]):  # (a column of NaN for the other controllers)
-            out["alpha"] = (float(al[np.searchsorted(t, t_hold)]), float(al[-1]))
+            out["alpha"] = (float(al[i0]), float(al[-1]))
     return out
+
+
+def _median(vals) -> float:
+    """Median of the values that are not NaN (NaN: nothing measured there); NaN if none are."""
+    v = [x for x in vals if not np.isnan(x)]
+    return statistics.median(v) if v else float("nan")
 
 
 def _cell(vals: list[float], scale: float) -> str:
@@ -160,9 +168,10 @@ def main() -> int:
             cells = []
             for v in VARIANTS:
                 sel = [r for r in rows if r["gains"] == g and r["controller"] == c and r["variant"] == v]
-                hz = statistics.median(r["hz"] for r in sel)
+                hz = _median(r["hz"] for r in sel if r["fault"] is None)
+                hz_txt = "-" if np.isnan(hz) else f"{hz:.0f} Hz"
                 cells.append(f"{_cell([r['y_pp'] for r in sel], 1e6)} um, "
-                             f"{_cell([r['u_rms'] for r in sel], 1e3)} mV, {hz:.0f} Hz")
+                             f"{_cell([r['u_rms'] for r in sel], 1e3)} mV, {hz_txt}")
             print(f"| {g} | {c} | " + " | ".join(cells) + " |")
     for r in rows:
         if r["fault"]:
@@ -189,11 +198,13 @@ def main() -> int:
                            if r["gains"] == g and r["controller"] == c and r["variant"] == v]
                     cells = []
                     for i in range(len(LONG_WINDOWS)):
-                        med = statistics.median(r["pp"][i] for r in sel)
+                        med = _median(r["pp"][i] for r in sel)  # a faulted run: inf
                         cells.append("-" if np.isnan(med) else f"{med * 1e6:.0f}")
                     al = [r["alpha"] for r in sel if r["alpha"]]
                     alpha = "-" if not al else (f"{statistics.median(x[0] for x in al):.0f} -> "
                                                 f"{statistics.median(x[1] for x in al):.0f}")
+                    if any(r["fault"] for r in sel):
+                        alpha += f" ({sum(bool(r['fault']) for r in sel)} faulted)"
                     print(f"| {g} | {c} | {v} | " + " | ".join(cells) + f" | {alpha} |")
     if a.json:
         Path(a.json).write_text(json.dumps({"holds": rows, "long_hold": long_rows}, indent=1, default=str))
