@@ -19,7 +19,8 @@ mV), median [min-max] over the seeds, and the frequency of the largest peak of t
 spectrum in the landing hold (median over the seeds).
 
 Then, over a longer hold after the landing (``--long-hold``, default 3 s; nominal plant and
-``none``): the true position's peak to peak in successive windows from 0.1 s into that hold, and
+``none``): the true position's peak to peak in successive windows from 0.1 s to 3 s into that hold
+(``LONG_WINDOWS``; a window past the hold's end shows as "-"), and
 for ASTSMC its adaptive gain alpha at the hold's start and end: does the motion die out, and how
 fast. One worker process besides this one. ``--json OUT``: ``{"holds": [...], "long_hold": [...]}``,
 one row per run (a faulted run's figures are written as Infinity, which Python's json reads).
@@ -40,10 +41,11 @@ from pathlib import Path
 
 import numpy as np
 from bench_robustness import run_all
-from hsa_rig.drivers.config import RigConfig, load_rig
+from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
 from hsa_rig.host.analysis import REST_SETTLE_S, REST_U_RMS, REST_Y_PP
+from hsa_rig.host.cliutil import CliError
 from hsa_rig.host.offline import parse_seeds
-from hsa_rig.host.sim import simulate
+from hsa_rig.host.sim import MAX_REST_S, simulate
 from hsa_rig.target.control import load_gains
 from hsa_rig.target.control.trajectory import load_trajectory
 
@@ -147,9 +149,18 @@ def main() -> int:
                     help="s of the long hold after the landing (default 3; 0: skip that part)")
     ap.add_argument("--json", help="write every run's row here")
     a = ap.parse_args()
-    seeds = parse_seeds(a.seeds)
+    if not 0.0 <= a.long_hold <= MAX_REST_S:
+        ap.error(f"--long-hold {a.long_hold:g}: must be 0 (skip) to {MAX_REST_S:g} s")
     ctrls = [c.strip() for c in a.controllers.split(",") if c.strip()]
     sets = [g.strip() for g in a.gains.split(",") if g.strip()]
+    try:  # bad input: one line naming it, before any run
+        seeds = parse_seeds(a.seeds)
+        load_rig(a.rig)
+        for g in sets:
+            for c in ctrls:
+                load_gains(g, c)
+    except (CliError, ConfigError) as exc:
+        ap.error(str(exc))
     specs = [{"rig": a.rig, "gains": g, "controller": c, "variant": v, "seed": s}
              for g in sets for c in ctrls for v in VARIANTS for s in seeds]
     t0 = time.perf_counter()

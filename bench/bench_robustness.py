@@ -35,7 +35,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from hsa_rig.drivers.config import RigConfig, load_rig
+from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
+from hsa_rig.host.cliutil import CliError
 from hsa_rig.host.offline import parse_seeds
 from hsa_rig.host.sim import simulate
 from hsa_rig.target.control import load_gains
@@ -109,8 +110,14 @@ def main() -> int:
                     help="processes (2: one worker besides this one)")
     ap.add_argument("--json", help="write every run's row here")
     a = ap.parse_args()
-    seeds = parse_seeds(a.seeds)
     ctrls = [c.strip() for c in a.controllers.split(",") if c.strip()]
+    try:  # bad input: one line naming it, before any run
+        seeds = parse_seeds(a.seeds)
+        load_rig(a.rig)
+        for c in ctrls:
+            load_gains(a.gains, c)
+    except (CliError, ConfigError) as exc:
+        ap.error(str(exc))
     specs = [{"rig": a.rig, "gains": a.gains, "controller": c, "reference": ref, "perturbation": p,
               "seed": s} for ref in REFERENCES for c in ctrls for p in PERTURBATIONS for s in seeds]
     t0 = time.perf_counter()

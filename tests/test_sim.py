@@ -205,6 +205,23 @@ def test_bench_rest_attributes_the_ripple(tmp_path) -> None:
     assert len(long) == 2 and all(math.isnan(r["pp"][-1]) for r in long)  # 1 s: no 2.5-3 s window
 
 
+@pytest.mark.parametrize("args, named", [
+    (["--seeds", "abc"], "--seeds"), (["--gains", "nosuch"], "nosuch"),
+    (["--controllers", "nosuch"], "nosuch"), (["--rig", "nosuch"], "nosuch"),
+    (["--long-hold", "99"], "--long-hold")])
+def test_bench_rest_refuses_bad_input_before_any_run(args, named) -> None:
+    """bench/bench_rest.py: bad input is one usage error naming it (exit 2), no traceback, no run."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    p = subprocess.run([sys.executable, str(repo / "bench" / "bench_rest.py"), *args],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and named in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert p.stdout == ""
+
+
 def test_rest_penalty_is_the_relative_excess_over_the_goals() -> None:
     from hsa_rig.host.tune import rest_penalty
 
