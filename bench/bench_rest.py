@@ -40,16 +40,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_robustness import run_all
-from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
+from bench_robustness import add_run_options, checked_inputs, run_all
+from hsa_rig.drivers.config import RigConfig, load_rig
 from hsa_rig.host.analysis import REST_SETTLE_S, REST_U_RMS, REST_Y_PP
-from hsa_rig.host.cliutil import CliError
-from hsa_rig.host.offline import parse_seeds
 from hsa_rig.host.sim import MAX_REST_S, simulate
 from hsa_rig.target.control import load_gains
 from hsa_rig.target.control.trajectory import load_trajectory
 
-CONTROLLERS = ("pid", "pid_ff", "smc", "astsmc")
 VARIANTS = ("nominal", "no flow dist.", "no load ripple", "no noise", "none")
 REFERENCE = "paper-sine"
 
@@ -139,28 +136,15 @@ def _cell(vals: list[float], scale: float) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rig", default="bench")
-    ap.add_argument("--gains", default="bench,bench-rest,bench-spool", help="gain sets, comma separated")
-    ap.add_argument("--seeds", default="1-10", help="disturbance seeds, e.g. 1-10 (default)")
-    ap.add_argument("--controllers", default=",".join(CONTROLLERS))
-    ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
-                    help="processes (2: one worker besides this one)")
+    add_run_options(ap, "bench,bench-rest,bench-spool", "gain sets, comma separated")
     ap.add_argument("--long-hold", type=float, default=3.0,
                     help="s of the long hold after the landing (default 3; 0: skip that part)")
     ap.add_argument("--json", help="write every run's row here")
     a = ap.parse_args()
     if not 0.0 <= a.long_hold <= MAX_REST_S:
         ap.error(f"--long-hold {a.long_hold:g}: must be 0 (skip) to {MAX_REST_S:g} s")
-    ctrls = [c.strip() for c in a.controllers.split(",") if c.strip()]
     sets = [g.strip() for g in a.gains.split(",") if g.strip()]
-    try:  # bad input: one line naming it, before any run
-        seeds = parse_seeds(a.seeds)
-        load_rig(a.rig)
-        for g in sets:
-            for c in ctrls:
-                load_gains(g, c)
-    except (CliError, ConfigError) as exc:
-        ap.error(str(exc))
+    seeds, ctrls = checked_inputs(ap, a, sets)
     specs = [{"rig": a.rig, "gains": g, "controller": c, "variant": v, "seed": s}
              for g in sets for c in ctrls for v in VARIANTS for s in seeds]
     t0 = time.perf_counter()

@@ -100,24 +100,39 @@ def _cell(vals: list[float]) -> str:
     return txt + (f" ({n_inf} faulted)" if n_inf else "")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_run_options(ap: argparse.ArgumentParser, gains: str, gains_help: str) -> None:
+    """The options every offline bench here takes (bench_rest.py too): rig, gains, seeds,
+    controllers, worker processes."""
     ap.add_argument("--rig", default="bench")
-    ap.add_argument("--gains", default="bench", help="gain set (default bench)")
+    ap.add_argument("--gains", default=gains, help=gains_help)
     ap.add_argument("--seeds", default="1-10", help="disturbance seeds, e.g. 1-10 (default)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
     ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
                     help="processes (2: one worker besides this one)")
-    ap.add_argument("--json", help="write every run's row here")
-    a = ap.parse_args()
+
+
+def checked_inputs(ap: argparse.ArgumentParser, a: argparse.Namespace,
+                   gain_sets: list[str]) -> tuple[list[int], list[str]]:
+    """(seeds, controllers) of :func:`add_run_options`' arguments, the rig and every gain set
+    loaded once for each controller: bad input is one usage error naming it, before any run."""
     ctrls = [c.strip() for c in a.controllers.split(",") if c.strip()]
-    try:  # bad input: one line naming it, before any run
+    try:
         seeds = parse_seeds(a.seeds)
         load_rig(a.rig)
-        for c in ctrls:
-            load_gains(a.gains, c)
+        for g in gain_sets:
+            for c in ctrls:
+                load_gains(g, c)
     except (CliError, ConfigError) as exc:
         ap.error(str(exc))
+    return seeds, ctrls
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_options(ap, "bench", "gain set (default bench)")
+    ap.add_argument("--json", help="write every run's row here")
+    a = ap.parse_args()
+    seeds, ctrls = checked_inputs(ap, a, [a.gains])
     specs = [{"rig": a.rig, "gains": a.gains, "controller": c, "reference": ref, "perturbation": p,
               "seed": s} for ref in REFERENCES for c in ctrls for p in PERTURBATIONS for s in seeds]
     t0 = time.perf_counter()
