@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +17,8 @@ from hsa_rig.host.tune import cost_of, tune, write_gain_section
 from hsa_rig.target.control import load_gains
 from hsa_rig.target.control.trajectory import Sine, load_trajectory
 from hsa_rig.target.cycle import Mode
+
+BENCH_REST = Path(__file__).resolve().parent.parent / "bench" / "bench_rest.py"
 
 
 def test_offline_run_goes_through_the_state_machine() -> None:
@@ -187,13 +192,8 @@ def test_rest_hold_length_is_stated_and_checked() -> None:
 def test_bench_rest_attributes_the_ripple(tmp_path) -> None:
     """bench/bench_rest.py runs, and for bench-rest's SMC the flow disturbance is what moves the
     piston at rest: its hold ripple falls several-fold without it, and to a few um with no excitation."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    repo = Path(__file__).resolve().parent.parent
     out = tmp_path / "rest.json"
-    p = subprocess.run([sys.executable, str(repo / "bench" / "bench_rest.py"), "--gains", "bench-rest",
+    p = subprocess.run([sys.executable, str(BENCH_REST), "--gains", "bench-rest",
                         "--controllers", "smc", "--seeds", "1", "--jobs", "1", "--long-hold", "1",
                         "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
@@ -211,12 +211,7 @@ def test_bench_rest_attributes_the_ripple(tmp_path) -> None:
     (["--long-hold", "99"], "--long-hold")])
 def test_bench_rest_refuses_bad_input_before_any_run(args, named) -> None:
     """bench/bench_rest.py: bad input is one usage error naming it (exit 2), no traceback, no run."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    repo = Path(__file__).resolve().parent.parent
-    p = subprocess.run([sys.executable, str(repo / "bench" / "bench_rest.py"), *args],
+    p = subprocess.run([sys.executable, str(BENCH_REST), *args],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and named in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert p.stdout == ""
