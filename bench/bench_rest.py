@@ -43,7 +43,7 @@ import numpy as np
 from bench_robustness import add_run_options, checked_inputs, run_all
 from hsa_rig.drivers.config import RigConfig, load_rig
 from hsa_rig.host.analysis import REST_SETTLE_S, REST_U_RMS, REST_Y_PP
-from hsa_rig.host.sim import MAX_REST_S, simulate
+from hsa_rig.host.sim import MAX_REST_S, REST_S, SimResult, simulate
 from hsa_rig.target.control import load_gains
 from hsa_rig.target.control.trajectory import load_trajectory
 
@@ -80,11 +80,16 @@ def peak_hz(y: np.ndarray, dt: float) -> float:
     return float(np.fft.rfftfreq(n, dt)[int(np.argmax(spec))])
 
 
-def run_rest(spec: dict) -> dict:
+def _simulate(spec: dict, rest_s: float = REST_S) -> tuple[RigConfig, SimResult]:
+    """One paper-sine run of ``spec`` with the rest check, the plant as ``spec["variant"]`` says."""
     rig = load_rig(spec["rig"])
     c = spec["controller"]
-    r = simulate(rig, c, load_gains(spec["gains"], c), load_trajectory(REFERENCE), seed=spec["seed"],
-                 rest=True, plant_rig=variant(rig, spec["variant"]))
+    return rig, simulate(rig, c, load_gains(spec["gains"], c), load_trajectory(REFERENCE),
+                         seed=spec["seed"], rest=True, rest_s=rest_s, plant_rig=variant(rig, spec["variant"]))
+
+
+def run_rest(spec: dict) -> dict:
+    rig, r = _simulate(spec)
     out = spec | {"fault": r.fault, "y_pp": float("inf"), "u_rms": float("inf"), "hz": float("nan")}
     if r.fault is None and r.rest:
         out["y_pp"] = max(h["y_pp"] for h in r.rest)
@@ -103,10 +108,7 @@ LONG_WINDOWS = ((0.1, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 2.5), (2.5
 def run_long(spec: dict) -> dict:
     """The hold after the landing, ``spec["hold"]`` s long: y_true peak to peak per LONG_WINDOWS
     window inside it, alpha (ASTSMC) at its start and end."""
-    rig = load_rig(spec["rig"])
-    c = spec["controller"]
-    r = simulate(rig, c, load_gains(spec["gains"], c), load_trajectory(REFERENCE), seed=spec["seed"],
-                 rest=True, rest_s=spec["hold"], plant_rig=variant(rig, spec["variant"]))
+    rig, r = _simulate(spec, spec["hold"])
     out = spec | {"fault": r.fault, "pp": [float("inf")] * len(LONG_WINDOWS), "alpha": None}
     land = [h for h in (r.rest or ()) if h["hold"] == "landing"]
     if r.fault is None and land:
