@@ -79,6 +79,7 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
     "cpu_affinity": "the loop is not pinned: it shares its CPU with everything else",
     "comms_off_loop_cpu": "the communication process may run on the loop's CPU",
     "timer_slack": "wake-ups may be up to 50 us later",
+    "keep_awake": "the loop's CPU may halt between cycles: on a VM its wake-ups can come milliseconds late",
 }
 FAST_VERBS = frozenset({"status", "config"})  # never wait behind a command
 # an estop has a worker of its own: never queued behind the 200 status queries/s a monitor may send
@@ -106,6 +107,7 @@ CONFIG_KEYS = {
     "comms_timeout",
     "blackbox_dir",
     "blackbox_s",
+    "keep_awake",
 }
 CONFIG_KEYS |= set(backend_option_keys())  # each backend's options: can_interface, can_channel, ...
 CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "blackbox_s": float,
@@ -276,7 +278,7 @@ class Daemon:
                           backend_options={k: getattr(o, k) for k in backend_option_keys([o.backend])},
                           seed=o.seed, controller=self.controller, priority=o.priority, cpu=self.cpu,
                           comms_timeout=o.comms_timeout, blackbox_dir=o.blackbox_dir or "",
-                          blackbox_s=o.blackbox_s, ppid=os.getpid())
+                          blackbox_s=o.blackbox_s, ppid=os.getpid(), keep_awake=o.keep_awake == "on")
         self.link = link = RtLink(startup, rig_id, on_event=self.events.put)
         try:
             link.start()
@@ -422,6 +424,10 @@ def _parser() -> argparse.ArgumentParser:
         help=f"SCHED_FIFO priority of the loop, 0 = normal scheduling (default {DEFAULT_PRIORITY})",
     )
     p.add_argument("--cpu", type=int, help="CPU to pin the loop to, -1 = none (default: the last CPU)")
+    p.add_argument("--keep-awake", choices=("on", "off"),
+                   help="keep the loop's CPU from idling from 200 us before each deadline (a SCHED_IDLE "
+                        "busy child; only for a loop pinned at SCHED_FIFO; default off: beside the CAN "
+                        "emulator's own keep-awake it made the loop later on this project's VM)")
     p.add_argument("--comms-timeout", type=float, metavar="S",
                    help=f"the loop trips comms_lost when the communication process gives no heartbeat for "
                         f"this long while ARMED/RUNNING (default {COMMS_TIMEOUT:g} s)")
@@ -443,6 +449,8 @@ def _parser() -> argparse.ArgumentParser:
         help="measure the loop's scheduling lateness without control",
         description="Runs the loop's sleeper and RT setup without control and prints a lateness "
         "histogram and p50/p99/p99.9/max, like cyclictest.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     lt.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds (default 10)")
     lt.add_argument("--interval-us", type=int, default=1000, metavar="N", help="period in us (default 1000)")
@@ -487,6 +495,7 @@ DEFAULTS = {
     "blackbox_dir": str(Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")
                         / "hsa-rig" / "blackbox"),
     "blackbox_s": BLACKBOX_S,
+    "keep_awake": "off",
 }
 
 
@@ -509,6 +518,13 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
                 f"--config {args.config}: unknown key {unknown[0]!r} "
                 f"(known: {', '.join(sorted(CONFIG_KEYS))})"
             )
+        if "keep_awake" in table:  # on/off, or a TOML boolean
+            ka = table["keep_awake"]
+            if isinstance(ka, bool):
+                table["keep_awake"] = "on" if ka else "off"
+            elif ka not in ("on", "off"):
+                raise StartupError(f"--config {args.config}: keep_awake must be on, off, true or false, "
+                                   f"got {ka!r}")
         if isinstance(table.get("zenoh_config"), str):  # one item: a json5 file or KEY=VALUE
             table["zenoh_config"] = [table["zenoh_config"]]
         for k, v in table.items():

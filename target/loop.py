@@ -39,6 +39,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from hsa_rig.drivers.keepawake import WINDOW
 from hsa_rig.target import rt
 from hsa_rig.target.commands import Command, Disarm, Result
 from hsa_rig.target.cycle import Cycle, Mode
@@ -46,6 +47,12 @@ from hsa_rig.target.shm import STATS_WINDOW, Shm, W
 
 EARLY_GUARD_NS = 400_000  # a command woken for is applied at once only this long before a deadline
 EARLY_MAX_BYTES = 16 << 10  # ... and only if its record is at most this large (else at the slack)
+# The keep-awake window (drivers/keepawake.py, target/rtproc.py): the loop's CPU is kept busy from
+# this long before each deadline until the loop runs (at the latest this long after it). On this VM
+# a halted vCPU took the timer's wake-up to p99 196-242 us, max 1.6-1.8 ms (hsa-target latency-test,
+# 8 s); beside a SCHED_IDLE busy loop p99 47-134 us, max 0.24-0.43 ms.
+AWAKE_BEFORE_NS = 200_000
+AWAKE_AFTER_NS = 300_000
 
 
 class Envelope:
@@ -100,6 +107,7 @@ class Loop:
         self.early = 0  # commands and estops taken between two cycles on a wake (not at the next slack)
         self.early_guard_ns = min(EARLY_GUARD_NS, self.period_ns // 2)
         self._waker: rt.WakeableSleeper | None = None
+        self.awake: Any = None  # the keep-awake window (an mmap, target/rtproc.py), moved every period
 
     def stop(self) -> None:
         """Ask the loop to end (e.g. from a signal handler); it disarms in its last cycle."""
@@ -325,6 +333,9 @@ class Loop:
         self._comms_beat_k = 0
         head = words[TEL_HEAD]  # only this loop writes it
         deadline = now()
+        awake = self.awake
+        put_awake = WINDOW.pack_into  # (from, until), CLOCK_MONOTONIC s
+        before_s, after_s = AWAKE_BEFORE_NS * 1e-9, AWAKE_AFTER_NS * 1e-9
         self._post(("snapshot", self.snapshot()))
         words[READY] = 1
         while not self._stop and not words[SHUTDOWN]:
@@ -382,6 +393,9 @@ class Loop:
                 self.missed += m
                 words[MISSED] = self.missed
                 self._miss(k, int(min(m, len(self._miss_at))))
+            if awake is not None:  # the CPU kept busy from AWAKE_BEFORE_NS before the next deadline
+                d = deadline * 1e-9
+                put_awake(awake, 0, d - before_s, d + after_s)
         self._tet_prev = tet_prev
 
     def _finish(self, tet_prev: float) -> None:

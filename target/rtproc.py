@@ -6,6 +6,14 @@ the backend (the HAL lives here: a CAN socket or the simulated plant cannot cros
 its real-time steps (mlockall, SCHED_FIFO, CPU pinning, timer slack, gc freeze; each reported "ok"
 or why not) and runs :class:`hsa_rig.target.loop.Loop` until told to stop.
 
+Beyond those (``Startup.keep_awake``, hsa-target ``--keep-awake on``; off by default, and only for a
+loop pinned at SCHED_FIFO): one child process, forked before the backend opens anything, pinned to
+the loop's CPU at SCHED_IDLE, busy from ``AWAKE_BEFORE_NS`` before each deadline until the loop runs
+(drivers/keepawake.py; the loop moves the window every period, target/loop.py). A VM halts an idle
+vCPU and wakes it late for the timer; the child keeps it from halting just then, and yields to
+everything else at once. It dies with this process (PR_SET_PDEATHSIG: it is forked by this process's
+main thread, which lives as long as the process).
+
 What ends it, always with the valve at null (the loop's last cycle disarms and writes 0 V):
 
 - the header's SHUTDOWN word (the communication process's orderly stop);
@@ -39,8 +47,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from hsa_rig.drivers.keepawake import awake_window, keep_awake, stop_keep_awake
 from hsa_rig.target import rt
 from hsa_rig.target.shm import Shm, W
+
+_AWAKE_NOT_RT = "skipped (the loop is not pinned at SCHED_FIFO)"
 
 
 @dataclass
@@ -61,6 +72,9 @@ class Startup:
     ppid: int  # the communication process (informational; its death is seen through the lifeline pipe)
     freeze_gc: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
+    # keep the loop's CPU from idling before each deadline (drivers/keepawake.py; hsa-target
+    # --keep-awake, default off): only for a pinned loop at SCHED_FIFO (tests' loops: off)
+    keep_awake: bool = False
 
 
 def _wait_startup(shm: Shm, timeout: float = 30.0) -> Startup:
@@ -104,17 +118,30 @@ def run(shm_path: str, lifeline: int | None = None, doorbell: int | None = None,
     signal.signal(signal.SIGINT, lambda s, f: stop.update(sig=s))
     signal.signal(signal.SIGHUP, lambda s, f: stop.update(sig=s))
     steps: dict[str, str] = {}
+    window, awake = None, []
     try:
         st = _wait_startup(shm)
+        if st.keep_awake and st.priority > 0 and st.cpu is not None:
+            # forked now, before the backend opens a bus (the child holds none of its sockets) and
+            # before mlockall (after it, copy-on-write faults would land in the loop's cycles);
+            # stopped below if the loop then does not get SCHED_FIFO and its CPU
+            window = awake_window()
+            awake = list(keep_awake({st.cpu}, window).values())
+            # (a child that could not start is logged to stderr by keep_awake)
+            steps["keep_awake"] = "ok" if awake else "not started"
+        else:
+            steps["keep_awake"] = "skipped (off)" if not st.keep_awake else _AWAKE_NOT_RT
         from hsa_rig.target.backends import make_backend
 
         hal = make_backend(st.backend, st.rig, st.backend_options, st.seed)
     except Exception as exc:
+        stop_keep_awake(awake)
         _post(shm, ("startup_failed", f"{exc}"))
         shm.words[W.READY] = -1
         shm.words[W.EXIT_CODE] = 2
         return 2
     cycle, loop = build(st, hal, shm)
+    loop.awake = window if awake else None
     if lifeline is not None:
         os.set_blocking(lifeline, False)
         loop.lifeline = lifeline
@@ -139,11 +166,16 @@ def run(shm_path: str, lifeline: int | None = None, doorbell: int | None = None,
     steps["cpu_affinity"] = rt.pin_cpu(st.cpu)
     steps["timer_slack"] = rt.timer_slack(1)
     steps["gc_freeze"] = rt.freeze_gc() if st.freeze_gc else "skipped"
+    if awake and (steps["sched_fifo"] != "ok" or steps["cpu_affinity"] != "ok"):
+        stop_keep_awake(awake)  # (forked early, before it was known that the loop is real-time)
+        awake, loop.awake = [], None
+        steps["keep_awake"] = _AWAKE_NOT_RT
     _post(shm, ("rt", steps))
     comms_gone = False
     try:
         loop.run()
     finally:
+        stop_keep_awake(awake)
         comms_gone = loop.comms_died
         try:
             hal.close()

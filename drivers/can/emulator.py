@@ -65,7 +65,8 @@ exit 0. Every 5 s (``--status-period``) an INFO line reports SYNCs, commands, th
 the CAN path's timing as the nodes see it: how long after its SYNC arrived each command arrived
 (the command delay from the A/D sample to the D/A, on the emulator's clock, the prepared sample
 being taken at most a few tens of us before the SYNC's arrival), how late this process took a SYNC
-after it arrived (the bus's receive stamp) and how long the nodes then took to answer it,
+after it arrived (the bus's receive stamp; ``late``: how many it took later than the [can]
+deadline, whose answers could not be in time) and how long the nodes then took to answer it,
 p50/p99/max over the last 65536; ``--stats-json FILE`` writes them at exit, with the SYNCs answered
 from a prepared sample and those taken while polling.
 
@@ -104,7 +105,6 @@ import mmap
 import os
 import random
 import signal
-import struct
 import sys
 import time
 
@@ -134,6 +134,8 @@ from hsa_rig.drivers.can.codec import (
 from hsa_rig.drivers.can.timings import LatencyWindow
 from hsa_rig.drivers.config import ConfigError, RigConfig, load_rig
 from hsa_rig.drivers.hal import HALError
+from hsa_rig.drivers.keepawake import WINDOW as _WINDOW
+from hsa_rig.drivers.keepawake import awake_window, keep_awake, stop_keep_awake
 from hsa_rig.drivers.sim.plant import Plant
 from hsa_rig.drivers.sim.sensors import SensorModel
 from hsa_rig.protocol.exitcodes import EPILOG, version
@@ -315,6 +317,7 @@ class Emulator:
         self.n_garbage = 0
         self.n_cmd_stale = 0  # commands that arrived after the SYNC following theirs
         self.n_sync_skipped = 0  # SYNCs not answered: a newer one was queued behind (run loop)
+        self.n_taken_late = 0  # SYNCs this process took more than the [can] deadline after they arrived
         self._sync_seen = -1
         self.n_stalls = 0  # loop iterations that woke > 3 ms later than asked (scheduling stalls)
         # the CAN path's timing as the nodes see it (emulator clock): a command answering the current
@@ -805,6 +808,8 @@ class Emulator:
                     lag = (t_rx if batch[newest] is first else t) - (batch[newest].timestamp + off)
                     if 0.0 <= lag <= 1.0:  # (see on_sync: a stamp that is no arrival)
                         self.taken.add(lag)
+                        if lag > self.cfg.deadline:  # its answer cannot be in by the target's deadline
+                            self.n_taken_late += 1
             for i, m in enumerate(batch):
                 self._in_backlog = i < newest
                 if i in syncs:
@@ -854,12 +859,12 @@ class Emulator:
     def log_status(self) -> None:
         log.info("status: syncs %d, commands %d (rejected %d, late %d), frames sent %d (dropped %d, "
                  "garbage %d), stalls %d, plant t %.3f s y %.6f m, D/A applied %.3f V%s; command after "
-                 "SYNC %s; SYNC taken %s after arrival, answered in %s, skipped %d, prepared %d, taken while "
-                 "polling %d", self.n_sync,
+                 "SYNC %s; SYNC taken %s after arrival (late %d), answered in %s, skipped %d, prepared %d, "
+                 "taken while polling %d", self.n_sync,
                  self.n_cmd, self.n_rejected, self.n_cmd_stale, self.n_sent, self.n_dropped, self.n_garbage,
                  self.n_stalls, self.plant.t, self.plant.y, self.applied,
                  " (command timeout)" if self._timed_out else "", self.cmd_offset.text(), self.taken.text(),
-                 self.answer.text(), self.n_sync_skipped, self.n_prepared, self.n_spun)
+                 self.n_taken_late, self.answer.text(), self.n_sync_skipped, self.n_prepared, self.n_spun)
 
     def stats(self) -> dict:
         """Counters and timings (us) for ``--stats-json``."""
@@ -871,6 +876,7 @@ class Emulator:
                 "command_applied_after_sync_us": self.cmd_applied.summary(),
                 "sync_taken_us": self.taken.summary(),
                 "sync_answer_us": self.answer.summary(), "syncs_skipped": self.n_sync_skipped,
+                "syncs_taken_late": self.n_taken_late,
                 "syncs_prepared": self.n_prepared, "syncs_while_spinning": self.n_spun,
                 "rt": dict(getattr(self, "rt", {}))}
 
@@ -924,99 +930,6 @@ def parse_cpu(text: str) -> set[int] | None:
     if n < 0 or n >= (os.cpu_count() or 1):
         raise ValueError(f"--cpu {n}: no such CPU (this machine has {os.cpu_count()})")
     return {n}
-
-
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-_WINDOW = struct.Struct("dd")
-
-
-def awake_window() -> mmap.mmap:
-    """The window (two doubles, perf_counter s: from, until) in which :func:`keep_awake`'s children
-    keep their CPUs busy; shared with them (anonymous shared memory, inherited across fork). The
-    emulator sets it around each next SYNC's due time (:meth:`Emulator.on_sync`)."""
-    return mmap.mmap(-1, _WINDOW.size)
-
-
-def _awake_loop(window: mmap.mmap | None) -> None:
-    """A keep-awake child's loop: busy inside the window, asleep before it (or, no window yet or
-    past it, in 1 ms naps); without a window, always busy."""
-    if window is None:
-        while True:
-            pass
-    unpack, clock, nap = _WINDOW.unpack_from, time.perf_counter, time.sleep
-    while True:
-        a, b = unpack(window, 0)
-        t = clock()
-        if t < a:
-            nap(min(a - t, 0.005))
-        elif t >= b:
-            nap(0.001)
-
-
-def keep_awake(cpus: set[int], window: mmap.mmap | None = None) -> dict[int, int]:
-    """Keep ``cpus`` from idling: one child process per CPU, pinned to it at SCHED_IDLE, busy in a
-    loop (the user-space form of ``idle=poll``), killed with this process (PR_SET_PDEATHSIG); with a
-    ``window`` (:func:`awake_window`) only inside it, as KVM's halt-polling does around an expected
-    interrupt: on this VM two busy vCPUs take each other's host time (a busy loop on CPU 1 saw 9-12
-    gaps > 0.5 ms in 8 s with CPU 0 busy too, none with CPU 0 idle).
-
-    Why: on a VM an idle vCPU halts, and the host then takes tens of us to milliseconds to run it
-    again when an interrupt comes (the SYNC's wake-up IPI): cyclictest on this project's VM gave avg
-    47-62 us / max 0.7-3.4 ms on an idle CPU, 12-29 us / 0.14-0.46 ms beside such a loop; the
-    emulator's answers trailed the target's deadline for whole seconds in such spells. At SCHED_IDLE
-    the loop yields to every other task at once (it only replaces the idle loop), so it costs others
-    little: a small share beside a CPU-bound task, and the CPU's power. -> {cpu: child pid} of
-    those started (a CPU whose fork or affinity fails is logged and left out; a child whose
-    PR_SET_PDEATHSIG fails ends at once)."""
-    import ctypes
-
-    prctl = ctypes.CDLL(None, use_errno=True).prctl  # (looked up here: the child only calls it)
-    sigs = {signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2}
-    started: dict[int, int] = {}
-    parent = os.getpid()
-    for cpu in sorted(cpus):
-        # signals blocked over the fork: one delivered to the child before it resets its handlers
-        # would run the parent's handler (or raise KeyboardInterrupt) in the child's copy of main
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-        try:
-            pid = os.fork()
-        except OSError as exc:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
-            log.warning("rt: keep-awake on CPU %d not started: %s", cpu, exc)
-            continue
-        if pid == 0:  # the child: never returns, never touches what it inherited
-            try:
-                for sig in sigs:
-                    signal.signal(sig, signal.SIG_DFL)
-                signal.pthread_sigmask(signal.SIG_SETMASK, old)
-                if prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL)) == 0 and os.getppid() == parent:
-                    _awake_loop(window)
-            finally:
-                os._exit(0)
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-        try:  # (set by the parent, so that a failure is reported)
-            os.sched_setaffinity(pid, {cpu})
-            os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))
-        except (OSError, ValueError, AttributeError) as exc:
-            log.warning("rt: keep-awake on CPU %d not started: %s", cpu, exc)
-            stop_keep_awake([pid])
-            continue
-        started[cpu] = pid
-    if started:
-        log.info("rt: CPU %s kept awake (a SCHED_IDLE busy loop%s; --keep-awake off to save the CPU)",
-                 ",".join(map(str, started)), " around each SYNC's due time" if window is not None else "")
-    return started
-
-
-def stop_keep_awake(pids: list[int]) -> None:
-    """Kill and reap :func:`keep_awake`'s children."""
-    for pid in pids:
-        with contextlib.suppress(OSError):
-            os.kill(pid, signal.SIGKILL)
-        with contextlib.suppress(OSError):
-            os.waitpid(pid, 0)
 
 
 def _rt_setup(priority: int, cpus: set[int] | None) -> dict:

@@ -346,9 +346,13 @@ def test_latency_test_json():
 def test_bad_options_exit_2_with_the_reason(tmp_path):
     cfg = tmp_path / "t.toml"
     cfg.write_text('[target]\npriority = "high"\n')
+    awake = tmp_path / "a.toml"
+    awake.write_text('[target]\nkeep_awake = "maybe"\n')
     for args, words in ((["--config", str(cfg)], "priority"), (["--rig-config", "nosuch"], "nosuch"),
+                        (["--config", str(awake)], "keep_awake must be on, off, true or false, got 'maybe'"),
                         (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch"),
                         (["--priority", "200"], "1..99"), (["--cpu", "99"], "--cpu 99"),
-                        (["--comms-timeout", "0"], "--comms-timeout"), (["--blackbox-s", "60"], "16")):
+                        (["--comms-timeout", "0"], "--comms-timeout"), (["--blackbox-s", "60"], "16"),
+                        (["--keep-awake", "maybe"], "--keep-awake")):
         out = subprocess.run([*target_command(), *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
