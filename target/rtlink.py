@@ -44,6 +44,29 @@ log = logging.getLogger("hsa.target.rtlink")
 LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead (and at least
 LOOP_TIMEOUT_PERIODS = 10  # this many of its periods: at 10 Hz 0.3 s was only 3 cycles)
 POLL_S = 0.005  # s between two passes of the link thread when the doorbell does not ring
+# s: CPython's GIL hand-over interval while a loop runs in a thread of this process (start_in_thread).
+# The real-time process has no other thread; a loop thread shares the GIL with the test's, and at
+# CPython's default of 5 ms another thread's Python run may hold the loop for 5 ms: five reads,
+# a CAN rig's stale_max (tests/integration/test_can_cycle.py). At 100 us the loop, waiting, has the
+# holder drop the GIL after 100 us.
+THREAD_GIL_SWITCH_S = 1e-4
+_switch = {"users": 0, "saved": 0.0}  # in-thread loops running, and the interval to restore after the last
+_switch_lock = threading.Lock()
+
+
+def _thread_loop_begins() -> None:
+    with _switch_lock:
+        if _switch["users"] == 0:
+            _switch["saved"] = sys.getswitchinterval()
+            sys.setswitchinterval(min(_switch["saved"], THREAD_GIL_SWITCH_S))
+        _switch["users"] += 1
+
+
+def _thread_loop_ends() -> None:
+    with _switch_lock:
+        _switch["users"] -= 1
+        if _switch["users"] == 0:
+            sys.setswitchinterval(_switch["saved"])
 
 
 class LinkError(RuntimeError):
@@ -77,6 +100,7 @@ class RtLink:
         self.poll_s = POLL_S  # the link thread serves the outbox and beats at least this often
         self.cycle: Any = None  # start_in_thread only (tests)
         self.loop: Any = None
+        self._switch_held = False  # start_in_thread: this link's loop counts in _switch
 
     # --- lifecycle -------------------------------------------------------------------------------
 
@@ -117,7 +141,14 @@ class RtLink:
         self.loop.wake, self._wake = os.pipe()
         os.set_blocking(self.loop.wake, False)
         os.set_blocking(self._wake, False)
-        self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
+        _thread_loop_begins()
+        self._switch_held = True
+        try:
+            self.proc = _Thread(self.loop, hal, self.startup.priority, self.startup.cpu)
+        except BaseException:
+            self._switch_held = False
+            _thread_loop_ends()
+            raise
         self._wait_ready(timeout)
         self._thread_start()
         return self.loop
@@ -156,6 +187,9 @@ class RtLink:
             self._thread.join(2.0)
         if words is not None:
             self._serve()  # the last events and snapshot
+        if self._switch_held:  # start_in_thread's loop has stopped
+            self._switch_held = False
+            _thread_loop_ends()
         return code
 
     def release(self) -> None:
