@@ -32,7 +32,8 @@ def write(directory: str | os.PathLike, rig_id: str, rows: np.ndarray, fault: st
         f.write(f"# hsa-rig black box: rig {rig_id}, fault {fault}: {detail}\n")
         f.write(f"# {len(rows)} cycles, SI units (protocol/fields.py), t_mono = CLOCK_MONOTONIC s\n")
         f.write(",".join((*telemetry_layout().fields, "t_mono")) + "\n")
-        np.savetxt(f, rows, delimiter=",", fmt="%.9g")
+        # t_mono to the microsecond: at %.9g it kept 1 ms once the clock passed 1e5 s (28 h of uptime)
+        np.savetxt(f, rows, delimiter=",", fmt=["%.9g"] * (rows.shape[1] - 1) + ["%.6f"])
     os.replace(tmp, path)
     return path
 

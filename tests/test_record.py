@@ -195,3 +195,18 @@ def test_recorder_process_killed_leaves_an_analysable_file(tmp_path):
     assert rec.samples >= 500  # 25 batches announced, flushed every 50 ms
     assert np.array_equal(rec.data["seq"], np.arange(rec.samples))
     assert rec.run["controller"] == "pid"
+
+
+def test_black_box_keeps_t_mono_to_the_microsecond(tmp_path):
+    """target/blackbox.py: a CLOCK_MONOTONIC of days (here 1e6 s) still reads back to 1 us; at the
+    other columns' %.9g it would keep 10 ms, and a test judging stalls by it would see 10 ms gaps."""
+    from hsa_rig.target import blackbox
+    from hsa_rig.target.control.registry import telemetry_layout
+
+    fields = telemetry_layout().fields
+    rows = np.zeros((5, len(fields) + 1))
+    rows[:, -1] = 1e6 + np.arange(5) * 1.001e-3
+    rows[:, fields.index("lateness_us")] = 12.345
+    box = blackbox.read(blackbox.write(tmp_path, "rig1", rows, "overrun", "test"))
+    assert np.allclose(np.diff(box["t_mono"]), 1.001e-3, atol=2e-6)
+    assert np.allclose(box["lateness_us"], 12.345)
