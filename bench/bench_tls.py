@@ -4,11 +4,12 @@ TCP, over mutual TLS, and over mutual TLS with the access control a target appli
 
 Each mode runs a "target" process (this script with ``--serve``) that listens on 127.0.0.1, answers
 ``hsa/rig1/cmd/**`` with a 200-byte reply and, on ``cmd/pub``, publishes telemetry-sized samples
-(1200 bytes, express, congestion BLOCK, as target/daemon.py does) carrying their CLOCK_MONOTONIC
-send time; this process is the host (operator identity ``alice``, which asks on ``cmd/<verb>/alice``
-as a secured host does: protocol/keys.py cmd). Latency of a sample = receive time - send time (same
-machine, same clock). Modes run in order tcp, tls, tls+acl, twice (ABCABC), so a slow stretch of the
-shared machine shows as a spread between the rounds rather than as a mode's cost.
+(1200 bytes, express, congestion BLOCK so that none is dropped; the target publishes with DROP,
+protocol/streams.py) carrying their CLOCK_MONOTONIC send time; this process is the host (operator
+identity ``alice``, which asks on ``cmd/<verb>/alice`` as a secured host does: protocol/keys.py cmd).
+Latency of a sample = receive time - send time (same machine, same clock). Modes run in order tcp,
+tls, tls+acl, twice (ABCABC), so a slow stretch of the shared machine shows as a spread between the
+rounds rather than as a mode's cost.
 
     .venv/bin/python bench/bench_tls.py [--queries 3000] [--samples 2000] [--rate 500] [--json OUT]
 """

@@ -14,7 +14,7 @@ An endpoint beyond this machine without ``--security`` is refused (exit 2) unles
 
 The ``zenohd`` binary instead: ``hsa-router ... --print-config > router.json5`` writes this same
 configuration (JSON, which json5 reads) and exits; ``zenohd --config router.json5`` runs it (a
-zenohd of the eclipse-zenoh version this package pins, README "Securing a lab").
+zenohd of the same eclipse-zenoh version as the installed Python package, README "Securing a lab").
 """
 
 from __future__ import annotations

@@ -60,6 +60,12 @@ two), ``bad_state`` (not allowed in this state), ``infeasible`` (trajectory exce
 in the message), ``unknown_verb``, ``internal``, ``not_in_control`` (another identity holds control;
 named).
 
+Bounds, each refused with ``bad_value`` naming it (protocol/codec.py, protocol/messages.py,
+target/comms.py): a payload of at most 8 MiB (``MAX_PAYLOAD``, checked before decoding), maps and
+lists nested at most 16 deep (``MAX_NESTING``; a trajectory spec 6, ``MAX_DEPTH``), at most 64 gains,
+100 000 trajectory points, 64 multi-sine components, texts of 1-256 characters, frequencies below
+half the loop rate, finite durations up to 3600 s (a sine or multi-sine may be endless).
+
 Verbs (arguments -> reply fields besides ``v`` and ``ok``):
 
 =============  ============================================  =======================================
