@@ -35,7 +35,7 @@ unless ``--deadline-us`` says otherwise (written into the rig file's ``[can]`` s
     sudo .venv/bin/python bench/bench_can.py [--seconds 60] [--runs 5] [--controller astsmc]
         [--controllers pid,smc,astsmc] [--trajectory exp-40mm-5hz] [--no-long] [--no-compare]
         [--deadline-us 500] [--emulator-priority P] [--emulator-cpu auto|none|N]
-        [--plant-clock sync|wall] [--emulator-arg=ARG ...] [--json OUT]
+        [--plant-clock sync|wall] [--emulator-arg=ARG ...] [--target-arg=ARG ...] [--json OUT]
 
 Needs root (network namespaces). Prints tables; ``--json OUT`` writes every figure. Nothing is
 asserted: the goals are printed beside the figures.
@@ -101,7 +101,10 @@ class Bench:
             if old not in src:
                 raise RuntimeError(f"configs/rig/bench.toml has no line {old!r} to replace")
             src = src.replace(old, f'command_delay = "{self.a.command_delay_us:g} us"')
-        can = self.tr.toml().replace("[can]\n", f'[can]\ndeadline = "{self.a.deadline_us:g} us"\n', 1)
+        head = f'[can]\ndeadline = "{self.a.deadline_us:g} us"\n'
+        if self.a.can_wait is not None:
+            head += f'wait = "{self.a.can_wait}"\n'
+        can = self.tr.toml().replace("[can]\n", head, 1)
         p = self.tmp / "bench-can.toml"
         p.write_text(src + "\n" + can)
         return str(p)
@@ -135,7 +138,7 @@ class Bench:
     def target(self, backend: str) -> tuple[object, str]:
         ep = f"tcp/127.0.0.1:{PORTS[backend]}"
         p = self.tr.popen([str(B / "hsa-target"), "--backend", backend, "--rig-config", self.rig,
-                           "--listen", ep])
+                           "--listen", ep, *self.a.target_arg])
         canenv.wait_for_line(p, "hsa-target ready", 30)
         self.targets[ep] = p
         return p, ep
@@ -461,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--deadline-us", type=float, default=500.0, help="A/D read deadline after SYNC (500)")
     ap.add_argument("--emulator-priority", type=int, default=None,
                     help="emulator --priority (default: the emulator's own default)")
+    ap.add_argument("--can-wait", choices=("auto", "block", "spin"), default=None,
+                    help="[can] wait of the rig file (target and emulator; default: the rig's auto)")
     ap.add_argument("--emulator-cpu", default=None, help="emulator --cpu (default: the emulator's own)")
     ap.add_argument("--plant-clock", choices=("sync", "wall"), default="sync", help="emulator plant clock")
     ap.add_argument("--emulator-arg", action="append", default=[], metavar="ARG",
@@ -470,6 +475,8 @@ def main(argv: list[str] | None = None) -> int:
                          "0.4 ms): the sim backend's delay and the controllers' model of it")
     ap.add_argument("--late-us", type=float, default=250.0,
                     help="a cycle later than this counts as late for 'Me clean' (default 250 us)")
+    ap.add_argument("--target-arg", action="append", default=[], metavar="ARG",
+                    help="pass ARG to every hsa-target, e.g. --target-arg=--keep-awake=off")
     ap.add_argument("--json", metavar="OUT", help="write every figure as JSON")
     a = ap.parse_args(argv)
     if a.runs < 1 or not (a.seconds >= 5.0):
