@@ -7,11 +7,12 @@ loading and feasibility-checking a trajectory. What reaches the real-time proces
 command (target/commands.py) applied at a cycle boundary by ``Cycle.apply``; ``estop`` takes the
 urgent channel of the shared memory instead (never queued behind another command).
 
-Bounds (stated in protocol/__init__.py, refused with ``bad_value`` beyond them): request payload
-``MAX_PAYLOAD`` bytes, nesting ``MAX_DEPTH``, ``MAX_POINTS`` points, ``MAX_COMPONENTS`` sine
-components, frequencies below half the loop rate, finite durations up to ``MAX_DURATION`` (a periodic
-reference may be endless), and the feasibility check samples at most ``FEAS_HORIZON`` s of a periodic
-reference (of a sine: its fade-in and two periods). Inputs that made Python raise (RecursionError,
+Bounds (protocol/codec.py, protocol/messages.py, this module; refused with ``bad_value`` beyond them):
+request payload ``MAX_PAYLOAD`` bytes, nesting ``MAX_NESTING`` (a trajectory spec ``MAX_DEPTH``),
+``MAX_POINTS`` points, ``MAX_COMPONENTS`` sine components, frequencies below half the loop rate,
+finite durations up to ``MAX_DURATION`` (a periodic reference may be endless), and the feasibility
+check samples at most ``FEAS_HORIZON`` s of a periodic reference (of a sine: its fade-in and two
+periods). Inputs that made Python raise (RecursionError,
 OverflowError, a math domain error) are ``bad_value`` naming the input, never ``internal``.
 """
 
@@ -312,12 +313,15 @@ class Verbs:
             raise ProtocolError("bad_value", f"trajectory: duration {d:g} s (finite, > 0 and at most "
                                              f"{MAX_DURATION:g} s; only a periodic reference may be endless)")
 
-    def _last_row(self, name: str, back: int = 1) -> float:
-        """Field ``name`` of the ``back``-th last telemetry row (NaN before there is one)."""
+    def _last_row(self, name: str, n: int = 1) -> tuple[float, ...]:
+        """Field ``name`` of the last ``n`` telemetry rows, newest first (NaN where there is none yet).
+        One read of the ring's head for all of them: two reads could straddle a cycle and return the
+        same row twice (a moving reference would then look still)."""
         shm = self.link.shm
         head = int(shm.words[W.TEL_HEAD])
-        return float(shm.ring[(head - back) % shm.layout.ring_rows, FIELD_INDEX[name]]) if head >= back \
-            else math.nan
+        col, rows = FIELD_INDEX[name], shm.layout.ring_rows
+        return tuple(float(shm.ring[(head - b) % rows, col]) if head >= b else math.nan
+                     for b in range(1, n + 1))
 
     def _feasibility(self, traj: Any, x0: float | None = None, span: float | None = None) -> dict:
         """target.control.feasibility.check with the fade-in ``start`` applies (target/cycle.py
@@ -326,7 +330,7 @@ class Verbs:
         from hsa_rig.target.control.feasibility import check
 
         if x0 is None:
-            x0 = self._last_row("y")
+            (x0,) = self._last_row("y")
         horizon = min(FEAS_HORIZON, traj.duration) if hasattr(traj, "frequency") or \
             hasattr(traj, "components") else None
         if hasattr(traj, "frequency") and traj.frequency > 0.0:
@@ -362,8 +366,7 @@ class Verbs:
         snap = self.link.snapshot
         if self._loaded is not None and snap.get("state") == "ARMED":
             traj, force = self._loaded
-            xd = self._last_row("x_d")
-            prev = self._last_row("x_d", back=2)
+            xd, prev = self._last_row("x_d", 2)
             if math.isfinite(prev) and xd != prev:  # a landing or a jog still moves the reference
                 raise ProtocolError("bad_state", "start: the reference is still moving (a landing or a "
                                                  "move); start from ARMED at rest")

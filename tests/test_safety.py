@@ -349,6 +349,22 @@ def test_start_checks_the_fade_in_again_from_the_hold_position():
         h.close()
 
 
+def test_the_start_check_reads_two_consecutive_rows() -> None:
+    """start's "still moving" check compares the last two telemetry rows (target/comms.py _last_row):
+    read under one head, they are always consecutive, however the loop advances between the reads
+    (two reads of the head could return one row twice, and a moving jog then looked still: CI saw a
+    start answered ``infeasible`` mid-jog, then ``bad_state``)."""
+    h = Harness(overrun_window=1000, overrun_max=1000)
+    try:
+        assert h.wait(lambda: h.cycle.k > 10, 5.0)
+        k0 = h.cycle.k
+        while h.cycle.k < k0 + 300:  # 0.3 s of loop time, reading as fast as this thread can
+            newest, prev = h.verbs._last_row("seq", 2)
+            assert newest == prev + 1, (newest, prev)
+    finally:
+        h.close()
+
+
 def test_a_detector_fires_once_per_excursion_and_rearms_after_rearm_s() -> None:
     """target/safety.py: a detector fires on the cycle its condition becomes true, not again while it
     holds nor when it returns within REARM_S of clearing, and again once it stayed clear that long;
