@@ -47,6 +47,32 @@ def pin_other_threads(cpu: int | None, keep: int):
     return restore
 
 
+WALL_CAP_S = 120.0  # a wait raises after this long on the wall clock: the loop stopped, or nearly
+
+
+def wait_loop(pred, timeout: float, cycles, dt: float, poll: float = 0.005) -> bool:
+    """Poll ``pred()`` every ``poll`` s until it holds -> True. False only when ``timeout`` s have
+    passed on the wall clock *and* the loop has run ``timeout / dt`` cycles since the call
+    (``cycles()``: its cycle count). A loaded machine slows the loop (it skips the deadlines it
+    missed, and a reference advances per cycle run), so a timeout in wall seconds alone would end a
+    wait that the loop's own clock has not reached: the tests state their timeouts in loop time.
+    AssertionError after max(WALL_CAP_S, 20 x timeout) on the wall clock: a wait that expects False
+    (a hold without a trip) must not pass on a stopped loop."""
+    k0 = cycles()
+    t0 = time.monotonic()
+    need = timeout / dt
+    cap = t0 + max(WALL_CAP_S, 20.0 * timeout)
+    while not pred():
+        now = time.monotonic()
+        if now - t0 > timeout and cycles() - k0 >= need:
+            return pred()
+        if now > cap:
+            raise AssertionError(f"the loop ran {cycles() - k0} of the {need:.0f} cycles of a {timeout} s "
+                                 f"wait in {now - t0:.0f} s")
+        time.sleep(poll)
+    return True
+
+
 class Harness:
     OPERATOR = "harness-1"  # host id of the harness's operator session (no identity in front)
 
@@ -89,12 +115,9 @@ class Harness:
         return block
 
     def wait(self, pred, timeout: float = 3.0) -> bool:
-        end = time.monotonic() + timeout
-        while not pred():
-            if time.monotonic() > end:
-                return False
-            time.sleep(0.005)
-        return True
+        """Poll ``pred`` until it holds; False once ``timeout`` s of the loop's own time have passed:
+        see :func:`wait_loop`."""
+        return wait_loop(pred, timeout, lambda: self.cycle.k, self.rig.dt)
 
     def state(self, k: int) -> int:
         """The state column of telemetry row ``k`` (still in the shared ring)."""

@@ -345,8 +345,10 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
 
 def test_comms_silence_trips_comms_lost_while_armed():
     """The loop watches the comms heartbeat: silence for comms_timeout while ARMED trips comms_lost,
-    valve to null; in IDLE it trips nothing."""
-    h = Harness(comms_timeout=0.1)
+    valve to null; in IDLE it trips nothing. The overrun policy is relaxed (1000 missed in 1000
+    cycles), as in the other harness tests that are not about loop timing: a fresh-clone suite run
+    saw this VM trip the bench rig's 50 in 1000 while ARMED, before comms_lost."""
+    h = Harness(comms_timeout=0.1, overrun_window=1000, overrun_max=1000)
     try:
         h.link._stop.set()  # the link thread stops serving the outbox and beating
         h.link._thread.join(1.0)
@@ -522,3 +524,43 @@ def test_loop_keeps_its_period_when_the_wake_pipe_is_gone(h):
     k = h.link.seq()
     assert h.wait(lambda: h.link.seq() > k + 100, 2.0)  # still cycling
     assert h.link.call(SetGains(gains={"k1": 71000.0})).ok
+
+
+def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch):
+    """With a keep-awake window (target/rtproc.py gives the loop one: drivers/keepawake.py), the loop
+    sets it at the end of every period to [next deadline - AWAKE_BEFORE_NS, + AWAKE_AFTER_NS]: the
+    windows seen lie on the period grid, each at most a period ahead of when it was read, and they
+    move."""
+    from hsa_rig.drivers.keepawake import WINDOW, awake_window
+    from hsa_rig.target import rtproc
+    from hsa_rig.target.loop import AWAKE_AFTER_NS, AWAKE_BEFORE_NS
+
+    window = awake_window()
+    real = rtproc.build
+
+    def build(st, hal, shm):
+        cycle, loop = real(st, hal, shm)
+        loop.awake = window
+        return cycle, loop
+
+    monkeypatch.setattr(rtproc, "build", build)  # (RtLink.start_in_thread imports it at the call)
+    h = Harness()
+    try:
+        assert h.wait(lambda: WINDOW.unpack_from(window, 0)[1] > 0.0)  # the first period has ended
+        seen = []
+        for _ in range(40):
+            a, b = WINDOW.unpack_from(window, 0)
+            seen.append((time.perf_counter(), a, b))
+            time.sleep(0.0037)
+    finally:
+        h.close()
+    period = 1.0 / h.rig.loop.rate_hz
+    deadlines = []
+    for now, a, b in seen:
+        assert b - a == pytest.approx((AWAKE_BEFORE_NS + AWAKE_AFTER_NS) * 1e-9, abs=1e-9)
+        d = a + AWAKE_BEFORE_NS * 1e-9
+        assert d <= now + period + 1e-4, (d - now)  # never more than the next deadline ahead
+        deadlines.append(d)
+    steps = np.diff(deadlines) / period
+    assert np.all(np.abs(steps - np.round(steps)) < 1e-3), steps  # on the grid of the period
+    assert len(set(deadlines)) > 30  # it moves
