@@ -22,6 +22,7 @@ import contextlib
 import ctypes
 import itertools
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -32,12 +33,132 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parent.parent
 VENV_BIN = Path(sys.executable).parent
 UDP_GROUP = "239.74.163.2"
 CLONE_NEWNET = 0x40000000
 _counter = itertools.count()
 _libc = ctypes.CDLL(None, use_errno=True)
+
+
+# Evidence that this VM stalled a process under control (ARMED or RUNNING), independent of the
+# readings a test checks:
+STALL_US = 2000.0  # a target cycle this late: the VM took the loop's CPU for 2 periods (2.47 ms threw ASTSMC)
+# and the emulator's own account (:func:`emulator_stalls`): SYNCs it took later than the read deadline
+# after their arrival, and SYNCs it skipped (it was behind).
+# For a miss of tracking (not of readings), also the loop's jitter or a hole in the readings:
+JITTER_US = 500.0  # tracking miss: the loop's lateness p99 above this (cyclictest's, idle VM: 80-430 us)
+HOLE_CYCLES = 3  # this many readings missing in a row: the VM took the emulator's CPU (a 5-cycle hole threw
+# ASTSMC to Me 12 mm in a soak round, its loop never more than 1.3 ms late); real I/O nodes answer in µs
+
+_EMU_STATUS = re.compile(r"SYNC taken .* after arrival \(late (\d+)\), .* skipped (\d+),")
+
+
+def emulator_stalls(lines: list[str]) -> tuple[int, int] | None:
+    """(index of the emulator's latest status line in ``lines``, its count of stall marks: SYNCs
+    taken later than the deadline after their arrival + SYNCs skipped), or None before its first
+    status line."""
+    for i in range(len(lines) - 1, -1, -1):
+        m = _EMU_STATUS.search(lines[i])
+        if m:
+            return i, sum(int(g) for g in m.groups())
+    return None
+
+
+def emulator_marks(bad: int) -> int:
+    """How many of the emulator's stall marks make the evidence for ``bad`` bad readings: enough to
+    account for half of them, and at least HOLE_CYCLES (a few late SYNCs happen in any run here)."""
+    return max(HOLE_CYCLES, (bad + 1) // 2)
+
+
+def emulator_marks_since(p: subprocess.Popen, mark: tuple[int, int] | None, timeout: float = 3.0) -> int:
+    """The emulator's stall marks (``p``, started with ``--status-period 1``) since ``mark``
+    (:func:`emulator_stalls` taken earlier; None: since it started), up to now: it waits for a
+    status line written after this call. The count so covers from the last status line before the
+    mark (up to a status period earlier) to the first after the call. 0 if no such line comes."""
+    n0 = len(p.lines)
+    end = time.monotonic() + timeout
+    while True:
+        now = emulator_stalls(p.lines)
+        if now is not None and now[0] >= n0:
+            return now[1] - (mark[1] if mark is not None else 0)
+        if time.monotonic() > end:
+            return 0
+        time.sleep(0.05)
+
+
+def emulator_stalled_since(p: subprocess.Popen, mark: tuple[int, int] | None, bad: int = 0) -> bool:
+    """Whether the emulator reports emulator_marks(bad) stall marks since ``mark``
+    (:func:`emulator_marks_since`)."""
+    return emulator_marks_since(p, mark) >= emulator_marks(bad)
+
+
+def longest_hole(valid) -> int:
+    """The longest run of cycles without a valid reading (False in ``valid``)."""
+    best = cur = 0
+    for v in valid:
+        cur = 0 if v else cur + 1
+        best = max(best, cur)
+    return best
+
+
+def stall_evidence(lateness_us, valid=None) -> str | None:
+    """What in these cycles shows a VM stall, or None: a cycle more than STALL_US late; with
+    ``valid`` (reading valid per cycle; only for a miss of tracking), HOLE_CYCLES readings missing in
+    a row, or the loop's lateness p99 above JITTER_US (its timing is the plant's physics where the
+    emulator's plant runs on wall time)."""
+    late = np.asarray(lateness_us, dtype=float)
+    worst = float(late.max()) if late.size else 0.0
+    p99 = float(np.percentile(late, 99)) if late.size and valid is not None else 0.0
+    hole = longest_hole(valid) if valid is not None else 0
+    if worst <= STALL_US and hole < HOLE_CYCLES and p99 <= JITTER_US:
+        return None
+    return (f"worst cycle lateness {worst:.0f} us, p99 {p99:.0f} us, longest run of missing readings "
+            f"{hole} cycles")
+
+
+# How long a CAN test goes on retrying an attempt that this VM spoiled (each test states the evidence
+# it takes for a stall): the VM has phases of tens of seconds to minutes in which its vCPUs stall for
+# 5-10 ms several times a second (cyclictest sees them), and a count of tries alone was used up
+# inside one such phase. One budget per test: nested retries share its deadline.
+STALL_RETRY_S = 150.0
+
+
+class Retries:
+    """Attempts of one test step: iterate for attempt numbers 0, 1, ...; the body breaks (or
+    returns) when an attempt succeeds, and after one that failed asks :meth:`more`, which allows
+    another only with evidence of a stall: ``min_tries`` attempts in all, and more after those
+    until ``deadline`` (monotonic time; default STALL_RETRY_S after the first attempt began)."""
+
+    def __init__(self, min_tries: int, deadline: float | None = None) -> None:
+        self.min_tries = min_tries
+        self.deadline = deadline
+        self.n = 0
+        self.t0: float | None = None
+
+    def __iter__(self) -> Iterator[int]:
+        self.t0 = time.monotonic()
+        if self.deadline is None:
+            self.deadline = self.t0 + STALL_RETRY_S
+        while True:
+            yield self.n
+            self.n += 1
+
+    def more(self, stalled: bool) -> bool:
+        """Whether another attempt may follow the current, failed one; ``stalled``: it has the
+        evidence of a stall (the caller's rule), without which none may."""
+        assert self.t0 is not None and self.deadline is not None
+        return stalled and (self.n + 1 < self.min_tries or time.monotonic() < self.deadline)
+
+    def within_count(self) -> bool:
+        """Whether the current attempt is one of the first ``min_tries - 1``: where a test took a
+        count of tries without evidence before these budgets existed, it keeps that count."""
+        return self.n + 1 < self.min_tries
+
+    def __str__(self) -> str:
+        return f"{self.n + 1} attempts in {time.monotonic() - (self.t0 or time.monotonic()):.0f} s"
 
 
 class Unavailable(RuntimeError):

@@ -9,9 +9,10 @@ readings carry the fault's own reason, the D/A node then reports 0 V in its hear
 injection ends a reset and arm recover.
 
 This VM stalls processes for up to ~10 ms now and then (cyclictest at SCHED_FIFO 90 sees it), which
-can trip stale_sensor before a fault is injected. Such a trip is reset and the arm retried (at most
-8 times, listed in the assertion message); it is never taken for the injected fault, because the
-injected run of bad readings must begin after the signal.
+can trip stale_sensor before a fault is injected. Such a trip is reset and the arm retried (8 tries,
+as before the retry budgets, and more within the test's budget canenv.STALL_RETRY_S on evidence of
+a stall, :meth:`Runner.stalled`; listed in the assertion message); it is never taken for the
+injected fault, because the injected run of bad readings must begin after the signal.
 
 The emulator's plant runs on wall time, so the loop's timing jitter is real physics here (a late
 SYNC is a longer plant step than the controller assumes): these tests use the real RT loop, not a
@@ -33,11 +34,11 @@ from hsa_rig.drivers.can.backend import CanBackend
 from hsa_rig.drivers.config import load_rig, load_toml, resolve_preset, rig_from_dict
 from hsa_rig.protocol.fields import FIELD_INDEX
 from hsa_rig.target import rt
-from hsa_rig.target.commands import Arm, Reset, SetTrajectory, Start
+from hsa_rig.target.commands import Arm, Disarm, Reset, SetTrajectory, Start, Stop
 from hsa_rig.target.control import make_controller
 from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.safety import Safety
-from rtharness import Harness, pin_other_threads
+from rtharness import Harness, pin_other_threads, wait_loop
 
 pytestmark = [pytest.mark.integration, pytest.mark.can]
 
@@ -109,32 +110,65 @@ class Runner:
         self._unpin = pin_other_threads(
             rt.default_cpu() if os.sched_getscheduler(tid) == os.SCHED_FIFO else None, tid)
         self.link.poll_s = self.LINK_POLL_S  # its comms heartbeat stays far inside comms_timeout (0.5 s)
-        self.spurious: list[str] = []
+        self.spurious: list[str] = []  # attempts set aside, and why
+        self.deadline = time.monotonic() + canenv.STALL_RETRY_S  # one retry budget for the whole test
 
     def state(self, k: int) -> int:
         return self.h.state(k)
 
     def wait(self, pred, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if pred(self.cycle):
-                return True
-            time.sleep(self.POLL_S)
-        return pred(self.cycle)
+        """``pred(cycle)`` within ``timeout`` s of the loop's own time (tests/rtharness.py wait_loop)."""
+        return wait_loop(lambda: pred(self.cycle), timeout, lambda: self.cycle.k, self.rig.dt, self.POLL_S)
+
+    def mark(self) -> tuple:
+        """Where a search for a stall's evidence begins: (cycle, the emulator's status mark)."""
+        return self.cycle.k, canenv.emulator_stalls(self.emu.lines)
+
+    def stalled(self, mark: tuple, valid=None) -> str | None:
+        """Evidence that this VM stalled a process since ``mark``, independent of the readings (with
+        ``valid``, a tracking miss: also a hole in them): a cycle more than canenv.STALL_US late in
+        the telemetry, or the emulator's own stall marks, enough to account for half of the bad
+        readings since ``mark`` (canenv.emulator_marks); None if none."""
+        k0, emu = mark
+        k1 = self.cycle.k
+        rows = self.link.shm.read_rows(k0, max_rows=max(0, k1 - k0))[0]
+        why = canenv.stall_evidence(rows[:, FIELD_INDEX["lateness_us"]], valid)
+        bad = sum(not ok for k, ok, _ in self.reads if k0 <= k <= k1)
+        if why is None and canenv.emulator_stalled_since(self.emu, emu, bad):
+            why = f"the emulator took or skipped SYNCs late, at least {canenv.emulator_marks(bad)}"
+        return why
 
     def arm(self, hold: float = 0.3) -> None:
-        """Arm and hold for ``hold`` s; a spurious trip (VM stall) is reset and retried (8 times)."""
-        for _attempt in range(8):
+        """From any state, arm and hold ARMED for ``hold`` s of loop time. A failed attempt (no valid
+        reading, arm refused, a trip in the hold) is taken again: 8 tries in all, as before this
+        test had a budget, and more while the test's budget (``deadline``, canenv.STALL_RETRY_S)
+        lasts when :meth:`stalled` finds a stall in the attempt."""
+        tries = canenv.Retries(8, self.deadline)
+        for _attempt in tries:
+            m = self.mark()
+            if self.cycle.mode == Mode.RUNNING:
+                self.link.call(Stop())
+                self.wait(lambda c: c.mode != Mode.RUNNING, 3.0)
             if self.cycle.mode == Mode.FAULT:
                 self.spurious.append(f"{self.cycle.fault}: {self.cycle.fault_detail}")
-                self.link.call(Reset())
-            if not self.wait(lambda c: c._last.ok, 1.0):
-                continue
-            if not self.link.call(Arm()).ok:
-                continue
-            if not self.wait(lambda c: c.mode == Mode.FAULT, hold):
-                return
-        raise AssertionError(f"could not hold ARMED; spurious trips: {self.spurious}")
+                res = self.link.call(Reset())
+                if not res.ok:
+                    self.spurious.append(f"reset refused: {res.code}: {res.message}")
+            elif self.cycle.mode == Mode.ARMED:
+                self.link.call(Disarm())  # arm is taken from IDLE only
+            if self.wait(lambda c: c._last.ok, 1.0):
+                res = self.link.call(Arm())
+                if res.ok and not self.wait(lambda c: c.mode == Mode.FAULT, hold):
+                    return
+                if not res.ok:
+                    self.spurious.append(f"arm refused: {res.code}: {res.message}")
+            else:
+                self.spurious.append("no valid reading within 1 s")
+            # (8 tries without evidence, as this test took before it had a budget)
+            if not tries.more(tries.within_count() or self.stalled(m) is not None):
+                raise AssertionError(
+                    f"could not hold ARMED in {tries}; set aside: {self.spurious[-8:]}; "
+                    f"the emulator's last lines: {[ln.strip() for ln in self.emu.lines[-3:]]}")
 
     def close(self) -> str:
         self._unpin()
@@ -164,39 +198,65 @@ def test_closed_loop_over_can(transport):
     the loop's timing jitter and the 1 mV command LSB. The maximum is only checked against the
     amplitude (measured 5.8-13 mm against the sim's 5.6): the plant runs on wall time, and a 10 ms
     stall of this VM at the sine's 0.25 m/s leaves the valve at its last command for 2.5 mm of travel.
-    A/D frames arrive in time, the D/A heartbeat follows the commands. stale_max is 20 here, not the
-    bench's 5: this test is about tracking, and a ~10 ms VM
-    stall must not end it (the fault tests use 5)."""
+    A/D frames arrive in time (over the run's ~1000 cycles: more than 2 x 900 frames, under 5 % of its
+    readings bad), the D/A heartbeat follows the commands. stale_max is 20 here, not the
+    bench's 5: this test is about tracking, and a ~10 ms VM stall must not end it (the fault tests
+    use 5). A run that misses these is taken again (3 runs at least, more within the test's budget,
+    canenv.STALL_RETRY_S) only when :meth:`Runner.stalled` finds this VM stalling a process in it
+    (once such a stall threw the wall-clock plant to a 52 mm tracking_error); a miss without one
+    fails the test."""
     from hsa_rig.target.control.trajectory import trajectory_from_dict
 
     traj = trajectory_from_dict({"type": "sine", "amplitude": "20 mm", "frequency": "2 Hz",
                                  "duration": "1 s"}, "test")
     r = Runner(transport, [], stale_max=20)
+    b = np.mean(_sim_errors(r.rig, traj))
+    applied: set = set()
     try:
-        r.arm()
-        assert r.link.call(SetTrajectory(trajectory=traj)).ok
-        k0 = r.link.call(Start()).fields["seq"]
-        applied = set()
-        end = time.monotonic() + 3.0
-        while r.cycle.mode == Mode.RUNNING and time.monotonic() < end:
-            applied.add(r.be.stats.extra["da_applied"])
-            time.sleep(0.01)
-        assert r.cycle.mode == Mode.ARMED, (r.cycle.fault, r.cycle.fault_detail, r.spurious)
-        k1 = r.cycle.k
-        rows = r.link.shm.read_rows(k0, max_rows=k1 - k0)[0]
-        run = rows[rows[:, STATE] == int(Mode.RUNNING)]
-        e = np.abs(run[:, FIELD_INDEX["e"]])
-        e = e[np.isfinite(e)]  # a cycle whose reading was lost has no error value (NaN)
-        x = r.be.stats.as_dict()
+        tries = canenv.Retries(3, r.deadline)
+        for attempt in tries:
+            r.arm()
+            m = r.mark()
+            k_a = m[0]
+            assert r.link.call(SetTrajectory(trajectory=traj)).ok
+            frames0 = r.be.stats.extra["frames"]
+            started = r.link.call(Start())  # (refused when a stall tripped stale_sensor since the arm)
+            k0 = started.fields.get("seq", r.cycle.k)
+            applied.clear()
+            r.wait(lambda c: applied.add(r.be.stats.extra["da_applied"]) or c.mode != Mode.RUNNING, 3.0)
+            k1 = r.cycle.k
+            rows = r.link.shm.read_rows(k_a, max_rows=k1 - k_a)[0]
+            run = rows[rows[:, STATE] == int(Mode.RUNNING)]
+            e = np.abs(run[:, FIELD_INDEX["e"]])
+            e = e[np.isfinite(e)]  # a cycle whose reading was lost has no error value (NaN)
+            reads = [ok for k, ok, _ in r.reads if k0 <= k < k1]
+            frames = r.be.stats.extra["frames"] - frames0
+            # a miss of the readings (their evidence must not be a hole in them), or of tracking
+            miss, tracking = None, False
+            if not started.ok:
+                miss = f"start refused: {started.code}: {started.message}"
+            elif r.cycle.mode != Mode.ARMED:
+                miss = f"ended {r.cycle.mode.name}: {r.cycle.fault}: {r.cycle.fault_detail}"
+                tracking = r.cycle.fault != "stale_sensor"
+            elif not len(run) > 900:
+                miss = f"{len(run)} cycles RUNNING"
+            elif not abs(np.mean(e) - b) <= 0.15 * b:
+                miss, tracking = f"mean |e|: CAN {np.mean(e) * 1e3:.2f} mm vs sim {b * 1e3:.2f} mm", True
+            elif not np.max(e) < 0.020:  # the amplitude
+                miss, tracking = f"max |e| {np.max(e) * 1e3:.2f} mm: tracking lost", True
+            elif not (frames > 2 * 900 and len(reads) - sum(reads) < 0.05 * len(reads)):
+                miss = f"{frames} frames, {len(reads) - sum(reads)} of {len(reads)} readings bad"
+            if miss is None:
+                break
+            under = np.isin(rows[:, STATE], (int(Mode.ARMED), int(Mode.RUNNING)))
+            stall = r.stalled(m, np.isfinite(rows[under, FIELD_INDEX["e"]]) if tracking else None)
+            r.spurious.append(f"run {attempt}: {miss}; {stall or 'no stall'}")
+            if not tries.more(stall is not None):
+                raise AssertionError(f"{miss} (in {tries}: {r.spurious})")
+        print(f"closed loop over CAN: {tries}; runs set aside: {r.spurious}")
+        assert len(applied) > 5  # the D/A heartbeat follows the commands
     finally:
         out = r.close()
-    sim = _sim_errors(r.rig, traj)
-    assert len(run) > 900
-    a, b = np.mean(e), np.mean(sim)
-    assert abs(a - b) <= 0.15 * b, f"mean |e|: CAN {a * 1e3:.2f} mm vs sim {b * 1e3:.2f} mm"
-    assert np.max(e) < 0.020, f"max |e| {np.max(e) * 1e3:.2f} mm: tracking lost"  # the amplitude
-    assert x["frames"] > 2 * 1200 and x["bad_reads"] < 0.05 * x["reads"], x
-    assert len(applied) > 5  # the D/A heartbeat follows the commands
     assert "emulator stopped: D/A at 0 V" in out
 
 
@@ -224,13 +284,18 @@ def _inject(r: Runner, stale_max: int) -> tuple[int, int, list[int], dict, list]
     """Hold ARMED with the D/A driven, inject the fault (SIGUSR1), wait for the stale_sensor trip;
     -> (injection cycle, trip cycle, the run of bad readings ending at the trip, reading log, the
     readings around the trip)."""
-    for _attempt in range(4):  # steady ARMED with the D/A driven (a VM stall may trip it first)
+    tries = canenv.Retries(4, r.deadline)
+    for _attempt in tries:  # steady ARMED with the D/A driven (a VM stall may trip it first)
         r.arm()
+        m = r.mark()
         seen_applied = set()
         for _ in range(20):
             seen_applied.add(r.be.stats.extra["da_applied"])
             time.sleep(0.01)
         if r.cycle.mode == Mode.ARMED:
+            break
+        r.spurious.append(f"tripped before the injection: {r.cycle.fault}: {r.cycle.fault_detail}")
+        if not tries.more(tries.within_count() or r.stalled(m) is not None):
             break
     assert r.cycle.mode == Mode.ARMED, (r.cycle.fault_detail, r.spurious)
     assert any(v not in (None, 0.0) for v in seen_applied), "the D/A never reported a non-zero command"
@@ -262,11 +327,12 @@ def test_injected_fault_trips_within_stale_max_and_recovers(transport, fault):
         # an attempt is taken again only when a VM stall (every frame of a cycle missing, which
         # this fault cannot cause) is among the readings that tripped: then the trip is not the
         # fault's alone. Everything is asserted on the attempt that was not disturbed.
-        for _injection in range(3):
+        tries = canenv.Retries(3, r.deadline)
+        for _injection in tries:
             k_sig, k_trip, run, log, around = _inject(r, stale_max)
             stalled = [k for k in run if k >= k_sig and not any(x in log[k][1] for x in reasons)
                        and _stall_reason(log[k][1])]
-            if not stalled:
+            if not stalled or not tries.more(True):  # (the stall among the readings is the evidence)
                 break
             r.spurious.append(f"{fault}: a VM stall among the tripping readings: {log[stalled[0]][1]}")
             r.emu.send_signal(signal.SIGUSR2)
@@ -279,15 +345,27 @@ def test_injected_fault_trips_within_stale_max_and_recovers(transport, fault):
         # valve at null: the D/A reports applying 0 V (heartbeat every 50 ms)
         time.sleep(0.15)
         assert r.be.stats.extra["da_applied"] == 0.0
-        # injection ends -> reset -> arm recovers
+        # injection ends -> reset -> arm recovers: more than 80 % of the readings in the 0.2 s (loop
+        # time) after the arm are good. A window that misses it is measured again after a new arm
+        # (3 windows at least) only while Runner.stalled finds a stall in it that the readings do
+        # not show themselves (a cycle late by canenv.STALL_US, the emulator's own stall marks),
+        # within the test's budget; a fault still injected spoils every window and fails the test.
         r.emu.send_signal(signal.SIGUSR2)
         time.sleep(0.05)
-        r.arm(hold=0.3)
-        assert r.cycle.mode == Mode.ARMED
-        k_armed = r.cycle.k
-        time.sleep(0.2)
-        after = [ok for k, ok, _ in r.reads if k > k_armed]
-        assert len(after) > 100 and sum(after) > 0.8 * len(after), f"{sum(after)} of {len(after)} readings ok"
+        tries = canenv.Retries(3, r.deadline)
+        for window in tries:
+            r.arm(hold=0.3)
+            assert r.cycle.mode == Mode.ARMED
+            m = r.mark()
+            r.wait(lambda c: c.mode != Mode.ARMED, 0.2)  # 0.2 s of loop time, unless it trips
+            after = [ok for k, ok, _ in r.reads if m[0] < k <= r.cycle.k]
+            if len(after) > 100 and sum(after) > 0.8 * len(after):
+                break
+            stall = r.stalled(m)
+            r.spurious.append(f"window {window} after the injection: {sum(after)} of {len(after)} "
+                              f"readings ok; {stall or 'no stall'}")
+            if not tries.more(stall is not None):
+                raise AssertionError(f"{sum(after)} of {len(after)} readings ok ({tries}: {r.spurious})")
     finally:
         out = r.close()
     assert "fault injection ON" in out and "fault injection OFF" in out

@@ -53,11 +53,11 @@ def start(tr, argv, ready, timeout=20.0):
     return p
 
 
-def start_can_target(tr, backend: str, rig: str, tmp, name: str):
+def start_can_target(tr, backend: str, rig: str, tmp, name: str, extra: tuple[str, ...] = ()):
     """hsa-target inside the namespace (host/launch.py, ``ip netns exec`` as its prefix) on the
     fixed port ``PORTS[name]`` with the default rig id (the host commands here name no --rig)."""
-    return start_target(["--backend", backend, "--rig-config", rig], port=PORTS[name], rig=DEFAULT_RIG,
-                        prefix=tr.wrap([]), log_path=tmp / f"target-{name}.log")
+    return start_target(["--backend", backend, "--rig-config", rig, *extra], port=PORTS[name],
+                        rig=DEFAULT_RIG, prefix=tr.wrap([]), log_path=tmp / f"target-{name}.log")
 
 
 def run_both(transport, tmp_path, controller: str, gains: str = "bench") -> tuple[dict, dict, dict, str]:
@@ -68,7 +68,7 @@ def run_both(transport, tmp_path, controller: str, gains: str = "bench") -> tupl
     # On the wall clock a stall of this VM (tens of ms, now and then) runs the plant on with a held
     # command, which a rig's hardware-timed I/O would not do, and that, not the CAN path, then sets Me
     emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
-                            "--plant-clock", "sync"], "emulator ready")
+                            "--plant-clock", "sync", "--status-period", "1"], "emulator ready")
     out = {}
     try:
         for backend in ("can", "sim"):
@@ -76,16 +76,21 @@ def run_both(transport, tmp_path, controller: str, gains: str = "bench") -> tupl
             ep = tgt.endpoint
             try:
                 mcap = tmp_path / f"run-{controller}-{backend}.mcap"
+                mark = canenv.emulator_stalls(emu.lines)
                 r = transport.run([str(B / "hsa-host"), "--connect", ep, "run", "--json", "--controller",
                                    controller, "--gains", gains, "--trajectory", "exp-40mm-5hz", "--out",
                                    str(mcap)],
                                   timeout=90)
+                if backend == "can":  # the emulator's stall marks over the experiment
+                    (tmp_path / "emulator-marks").write_text(str(canenv.emulator_marks_since(emu, mark)))
                 st = transport.run([str(B / "hsa-host"), "--connect", ep, "status", "--json"])
                 st = json.loads(st.stdout)
                 assert r.returncode == 0, (f"{backend}: exit {r.returncode}: {r.stderr[-1000:]}; "
                                            f"fault {st['fault']}: {st['fault_detail']}")
                 assert st["fault"] is None, (backend, st["fault"], st["fault_detail"])
                 out[backend] = (json.loads(r.stdout), st["hal"], str(mcap))
+            except AssertionError as exc:
+                raise AssertionError(f"{backend} run: {exc}") from None
             finally:
                 tgt.stop()
     finally:
@@ -95,8 +100,8 @@ def run_both(transport, tmp_path, controller: str, gains: str = "bench") -> tupl
     report["can_bus"] = {k: hal.get(k) for k in ("reads", "bad_reads", "missing", "late", "latency_us")}
     print(f"CAN vs sim, {controller}:", json.dumps(report))
     rec = read_recording(mcap)
-    assert rec.complete and rec.lost == 0 and not rec.gaps
-    assert np.all(np.diff(np.asarray(rec.data["seq"])) == 1)
+    assert rec.complete and rec.lost == 0 and not rec.gaps, f"{NO_RETRY}: the CAN recording {mcap}"
+    assert np.all(np.diff(np.asarray(rec.data["seq"])) == 1), f"{NO_RETRY}: the CAN recording's seq"
     assert hal["frames"] > 2 * 2000 and hal["bad_reads"] < 0.05 * hal["reads"], hal
     for k in KEYS:
         assert np.isfinite(can_row[k]) and np.isfinite(sim_row[k])
@@ -104,6 +109,9 @@ def run_both(transport, tmp_path, controller: str, gains: str = "bench") -> tupl
 
 
 KEYS = ("max_abs_error", "mean_abs_error", "std_error")
+NO_RETRY = "not a stall's"  # a failure that no stall can excuse (the recording's integrity, the sim's sanity)
+# what a stall can do to the sim target (its plant steps once per cycle run, whenever that runs)
+SIM_STALL_FAULTS = ("overrun", "comms_lost")
 
 
 def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
@@ -127,49 +135,50 @@ def test_experiment_pid_on_can_matches_sim(transport, tmp_path):
     undisturbed(transport, tmp_path, "pid", check, gains="bench-rest")
 
 
-STALL_US = 2000.0  # a target cycle this late: the VM took the loop's CPU for 2 periods (2.47 ms threw ASTSMC)
-HOLE_CYCLES = 3  # this many readings missing in a row: the VM took the emulator's CPU (a 5-cycle hole threw
-# ASTSMC to Me 12 mm in a soak round, its loop never more than 1.3 ms late); real I/O nodes answer in µs
-
-
-def _longest_hole(valid: np.ndarray) -> int:
-    """The longest run of cycles without a valid reading (False in ``valid``)."""
-    best = cur = 0
-    for v in valid:
-        cur = 0 if v else cur + 1
-        best = max(best, cur)
-    return best
-
-
 def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench") -> None:
     """:func:`run_both`, then ``check(can_row, sim_row)`` (the test's tolerances, AssertionError
-    when missed). A pair that fails (a faulted CAN run included) is taken again, at most 3 times in
-    all, only if its CAN recording shows this VM stalling a process while ARMED or RUNNING: the loop more
-    than STALL_US late, or the emulator's answers missing for HOLE_CYCLES cycles in a row (a
-    reading without a measured error, ``e`` NaN). A failure without such a stall, or on the last
-    attempt, fails the test."""
-    for attempt in range(3):
+    when missed). A pair that fails is taken again (up to 3 pairs, more while canenv.STALL_RETRY_S
+    have not passed) only on evidence of a VM stall that the failed check does not supply itself:
+    the CAN loop more than canenv.STALL_US late while ARMED or RUNNING (its recording; the sim
+    target's, when that run faulted on what a stall can do to it: SIM_STALL_FAULTS), or the
+    emulator's own stall marks over the CAN experiment (its status lines: SYNCs it took after the
+    deadline, or skipped), enough to
+    account for half of the recording's bad readings (canenv.emulator_marks); for a miss of
+    ``check`` (tracking, not the readings) also canenv.HOLE_CYCLES readings missing in a row (``e``
+    NaN). The recording's integrity and the sim's sanity (NO_RETRY) are never retried. A failure
+    without such evidence, or after the budget, fails the test."""
+    tries = canenv.Retries(3)
+    for attempt in tries:
         d = tmp_path / f"attempt{attempt}"
         d.mkdir()
         mcap = d / f"run-{controller}-can.mcap"
+        tracking = False
         try:
             can_row, sim_row, _, _ = run_both(transport, d, controller, gains)
+            tracking = True
             check(can_row, sim_row)
             return
         except AssertionError as exc:
-            if attempt == 2 or not mcap.is_file():
+            if not mcap.is_file() or NO_RETRY in str(exc):
                 raise
-            rec = read_recording(mcap)
+            sim = str(exc).startswith("sim run:")  # the sim target's run failed: its own recording
+            sim_mcap = d / f"run-{controller}-sim.mcap"
+            if sim and (not sim_mcap.is_file() or not any(f in str(exc) for f in SIM_STALL_FAULTS)):
+                raise
+            rec = read_recording(sim_mcap if sim else mcap)
             # under control: ARMED (the hold after arm; one soak round diverged there, 3 readings
             # missing in a row) or RUNNING
             running = np.isin(np.asarray(rec.data["state"]), (1, 2))
-            late = np.asarray(rec.data["lateness_us"])[running]
-            worst = float(np.max(late)) if len(late) else 0.0
-            hole = _longest_hole(np.isfinite(np.asarray(rec.data["e"])[running]))
-            print(f"{controller} over CAN, attempt {attempt}: worst cycle lateness {worst:.0f} us, "
-                  f"longest run of missing readings {hole} cycles; {exc}")
-            if worst <= STALL_US and hole < HOLE_CYCLES:
-                raise  # no stall: the failure is the CAN path's or the controller's
+            valid = np.isfinite(np.asarray(rec.data["e"])[running]) if tracking and not sim else None
+            stall = canenv.stall_evidence(np.asarray(rec.data["lateness_us"])[running], valid)
+            marks_file = d / "emulator-marks"
+            marks = int(marks_file.read_text()) if marks_file.is_file() and not sim else 0
+            bad = int(np.sum(~np.isfinite(np.asarray(rec.data["e"])[running])))
+            if stall is None and not sim and marks >= canenv.emulator_marks(bad):
+                stall = f"the emulator took or skipped {marks} SYNCs late ({bad} readings bad)"
+            print(f"{controller} over CAN, attempt {attempt}: {stall or 'no stall'}; {exc}")
+            if not tries.more(stall is not None):
+                raise  # no stall: the failure is the CAN path's or the controller's; or no budget left
 
 
 def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
@@ -184,15 +193,16 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     transients come from the delay's spread: the tuned ASTSMC (ESO w0 ~4400 rad/s) has little margin
     for a command landing later than its model says. PID (test above) is held to 15 %.
 
-    A pair that misses them after this VM took the target loop's CPU for more than STALL_US (the
-    loop records its lateness every cycle), or the emulator's for HOLE_CYCLES readings in a row, is
-    taken again, at most 3 times in all: one such stall (3.6 ms, in a 20-round soak) threw ASTSMC
-    to Me 13 mm, another to a tracking_error interlock (56 mm), a 5-reading hole to Me 12 mm: the
-    machine's doing, not the CAN path's. A miss or fault without such a stall, or on the third
-    pair, fails the test (:func:`undisturbed`)."""
+    A pair that misses them after this VM took the target loop's CPU for more than canenv.STALL_US
+    (the loop records its lateness every cycle), or the emulator's (its own stall marks; for a miss
+    of tracking also canenv.HOLE_CYCLES readings missing in a row), is taken again
+    (:func:`undisturbed`: 3 pairs, more within canenv.STALL_RETRY_S): one such stall (3.6 ms, in a
+    20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock (56 mm), a
+    5-reading hole to Me 12 mm: the machine's doing, not the CAN path's. A miss or fault without
+    such a stall, or after the budget, fails the test."""
 
     def check(can_row: dict, sim_row: dict) -> None:
-        assert sim_row["mean_abs_error"] < 1e-3
+        assert sim_row["mean_abs_error"] < 1e-3, f"{NO_RETRY}: the sim's mu_e {sim_row}"
         d_mu = abs(can_row["mean_abs_error"] - sim_row["mean_abs_error"])
         assert d_mu <= 1.5 * sim_row["mean_abs_error"], (can_row, sim_row)
         assert can_row["std_error"] <= 10.0 * sim_row["std_error"], (can_row, sim_row)
@@ -207,8 +217,15 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
 FAULT_DRIVER = r"""
 import json, signal, os, sys, time
 from hsa_rig.host.client import CommandRefused, RigClient
-ep, emu_pid = sys.argv[1], int(sys.argv[2])
+ep, emu_pid, budget = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
 out = {}
+
+
+def attempts(n):  # n attempts, and more until budget s (canenv.STALL_RETRY_S) have passed
+    t0, i = time.monotonic(), 0
+    while i < n or time.monotonic() - t0 < budget:
+        yield i
+        i += 1
 
 
 def reset():
@@ -222,10 +239,14 @@ def reset():
 
 
 with RigClient(connect=ep, timeout=3.0) as client:
-    for _attempt in range(4):  # a VM stall can trip stale_sensor before the injection: reset, retry
+    # a VM stall can trip stale_sensor before the injection: nothing is injected yet, so any failed
+    # attempt is the VM's: reset, retry (4 at least, more for canenv.STALL_RETRY_S)
+    for _attempt in attempts(4):
         st = client.status()
         if st["state"] == "FAULT" and not reset():
             continue
+        if st["state"] == "ARMED":  # (the last try's hold never drove the D/A) arm is from IDLE only
+            client.disarm()
         try:
             client.arm()
         except Exception as exc:
@@ -257,26 +278,27 @@ with RigClient(connect=ep, timeout=3.0) as client:
     out["da_applied"] = client.status()["hal"]["da_applied"]
     os.kill(emu_pid, signal.SIGUSR2)
     time.sleep(0.2)  # the A/D nodes answer again
-    for _attempt in range(4):  # as above: a VM stall may trip stale_sensor again during the hold
+print(json.dumps(out))
+"""
+
+# One attempt of the recovery (reset, arm, hold 0.3 s), as its own process like the driver above;
+# the test takes another only on the emulator's evidence of a stall (its status lines are the test's).
+REARM_DRIVER = r"""
+import json, sys, time
+from hsa_rig.host.client import RigClient
+out = {}
+with RigClient(connect=sys.argv[1], timeout=3.0) as client:
+    try:
         if client.status()["state"] == "FAULT":
-            time.sleep(0.1)
-            if not reset():
-                continue
-        try:
-            client.arm()  # needs a valid reading within stale_max cycles, as arm always does
-        except Exception:
-            time.sleep(0.2)
-            continue
-        time.sleep(0.3)
-        st = client.status()
-        out["rearmed"], out["rearm_fault"] = st["state"], st["fault"]
-        if st["state"] == "ARMED":
-            break
-    if client.status()["state"] != "IDLE":
-        try:
-            client.disarm()
-        except CommandRefused:  # FAULT: a stall tripped stale_sensor again since that status
             client.reset()
+        client.arm()  # needs a valid reading within stale_max cycles, as arm always does
+        time.sleep(0.3)
+    except Exception as exc:
+        out["error"] = f"{type(exc).__name__}: {exc}"
+    st = client.status()
+    out["state"], out["fault"], out["detail"] = st["state"], st["fault"], st["fault_detail"]
+    if st["state"] == "ARMED":
+        client.disarm()
 print(json.dumps(out))
 """
 
@@ -284,16 +306,34 @@ print(json.dumps(out))
 def test_fault_end_to_end_and_reset(transport, tmp_path):
     """Target + emulator + host client: the A/D nodes stop answering while ARMED -> FAULT stale_sensor
     (stale_max 5), the valve at null (the D/A's own heartbeat, relayed in status, reports 0 V),
-    events name the fault; answers back -> reset -> arm works again."""
+    events name the fault; answers back -> reset -> arm works again (4 tries, as before the retry
+    budgets; more within canenv.STALL_RETRY_S only when the emulator's status lines show it taking
+    or skipping SYNCs late in the failed try: canenv.emulator_stalled_since)."""
     rig = rig_file(transport, tmp_path, stale_max=5)
     emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
-                            "--fault-on-signal", "--stop-after", "0"], "emulator ready")
-    tgt = start_can_target(transport, "can", rig, tmp_path, "fault")  # emu: stopped by the fixture if not
+                            "--fault-on-signal", "--stop-after", "0", "--status-period", "1"],
+                "emulator ready")
+    # PID with bench-rest's gains, as the CAN kill test: this test is about the fault path, and
+    # bench.toml's ASTSMC holding over CAN beside two CPU-bound processes rang to hold_oscillation
+    # (10 V rms) before the injection's stale_sensor could trip (its margin: the ASTSMC experiment)
+    tgt = start_can_target(transport, "can", rig, tmp_path, "fault",
+                           ("--controller", "pid", "--gains", "bench-rest"))
     ep = tgt.endpoint
     try:
-        r = transport.run([str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid)], timeout=60)
+        r = transport.run([str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid),
+                           str(canenv.STALL_RETRY_S)], timeout=60 + 2 * canenv.STALL_RETRY_S)
         assert r.returncode == 0, r.stderr[-2000:]
         out = json.loads(r.stdout.strip().splitlines()[-1])
+        rearms = []
+        tries = canenv.Retries(4)
+        for _attempt in tries if out["armed"] else ():
+            mark = canenv.emulator_stalls(emu.lines)
+            rr = transport.run([str(B / "python"), "-c", REARM_DRIVER, ep], timeout=60)
+            assert rr.returncode == 0, rr.stderr[-2000:]
+            rearms.append(json.loads(rr.stdout.strip().splitlines()[-1]))
+            if rearms[-1]["state"] == "ARMED" or not tries.more(
+                    tries.within_count() or canenv.emulator_stalled_since(emu, mark, bad=5)):
+                break
     finally:
         tgt.stop()
         log = transport.stop(emu)
@@ -302,5 +342,5 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     assert out["fault"] == "stale_sensor", out
     assert "missing" in out["detail"]
     assert out["da_applied"] == 0.0, out
-    assert out.get("rearmed") == "ARMED", out
+    assert rearms and rearms[-1]["state"] == "ARMED", (out, rearms)
     assert "fault injection ON" in log and "fault injection OFF" in log

@@ -30,8 +30,10 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hsa_rig.host.launch import READY, free_port
+from hsa_rig.target import blackbox
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 
 pytestmark = pytest.mark.integration
@@ -149,19 +151,54 @@ def test_readme_has_console_blocks_worth_running():
     assert any(c.startswith("hsa-target") for c in commands) and any("hsa-host run" in c for c in commands)
 
 
+OVERRUN = re.compile(r"(FAULT|faulted:) overrun: ")
+def machine_stalled(cwd: Path) -> str | None:
+    """Evidence in a block's ``overrun`` black box (target/blackbox.py) that the machine, not the
+    target's work, made the loop miss its deadlines: in the last 1000 cycles before the trip (the
+    overrun window), ARMED or RUNNING, the cycles that started late after a cycle whose own work
+    took under half a period (a row's tet_us is the cycle before it) account for at least half of
+    the tolerant rig's 900 missed deadlines (a cycle L late misses floor(L / period) of them)."""
+    for path in sorted((cwd / "blackbox").glob("blackbox-*-overrun*.csv")):
+        box = blackbox.read(path)
+        state, late, tet = box["state"], box["lateness_us"], box["tet_us"]
+        fault = np.flatnonzero(state == 3)
+        end = int(fault[0]) if len(fault) else len(state)
+        i = np.arange(max(1, end - 1000), end)
+        i = i[np.isin(state[i], (1, 2)) & (tet[i] < 500.0)]
+        missed = int(np.sum(np.floor(late[i] / 1000.0)))
+        if missed >= 450:
+            return f"{path.name}: {missed} deadlines missed after cycles whose work took < 0.5 ms"
+    return None
+
+
 def test_readme_console_blocks_run_as_written(tmp_path):
-    t0 = time.monotonic()
+    """Every block runs as written. A block whose rig tripped ``overrun`` is run again (3 runs in
+    all) when its black box shows the machine holding the loop (:func:`machine_stalled`; seen
+    beside two CPU-bound processes, beyond even the tolerant rig's 900 missed deadlines in 1000
+    cycles): the test is about the commands. Any other failure, an overrun without that evidence, or
+    a third overrun, fails it. The 90 s bound counts the runs that passed."""
+    spent = 0.0
     for k, steps in enumerate(console_blocks(README.read_text())):
-        cwd = tmp_path / f"block{k}"
-        cwd.mkdir()
-        run_block(steps, cwd)
+        for attempt in range(3):
+            cwd = tmp_path / f"block{k}-{attempt}"
+            cwd.mkdir()
+            t0 = time.monotonic()
+            try:
+                run_block(steps, cwd)
+                break
+            except AssertionError as exc:
+                stall = machine_stalled(cwd) if OVERRUN.search(str(exc)) else None
+                if attempt == 2 or stall is None:
+                    raise
+                print(f"block {k}, run {attempt}: overrun, {stall}; run again: {str(exc)[:300]}")
+        spent += time.monotonic() - t0
         if any("monitor > monitor.log" in s.command for s in steps):  # the README's promise for it
             text = (cwd / "monitor.log").read_text()
             assert "\x1b[" not in text and re.search(r"samples/s \d+", text), text[-2000:]
         if any("--out run.mcap" in s.command for s in steps):
             assert (cwd / "run.mcap").stat().st_size > 10_000
             assert len(list((cwd / "out/run").glob("*.png"))) >= 1
-    assert time.monotonic() - t0 < 90  # bounded: a README session is short
+    assert spent < 90  # bounded: a README session is short
 
 
 def test_readme_paper_rig_figures_are_what_check_computes():

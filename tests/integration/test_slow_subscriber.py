@@ -1,7 +1,8 @@
 """Issue 9 point 5 with real processes: a host that sleeps 100 ms per telemetry batch
 (tests/slow_subscriber.py, its own process, as a second host would be) loses only its own samples;
 beside it the recorder (``hsa-host record``, its own process) records every sample and another
-subscriber (this process) gets every batch with no gap over 50 ms (protocol/streams.py says how).
+subscriber (this process) gets every batch with no gap over 50 ms beyond a stall of the target's
+own loop, which its recorded lateness shows (protocol/streams.py says how).
 Measured: 13.5-20.8 ms on a quiet machine (5 runs), 15.3-19.2 ms with a busy process on each CPU
 (3 runs); 12-694 ms only when several other targets' real-time loops shared the machine.
 
@@ -24,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
 from hsa_rig.host.record import read_recording
@@ -68,6 +70,8 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
         time.sleep(LEAD_S)
         with RigClient(target.endpoint, target.rig, operator=False) as other, \
                 other.subscribe_telemetry(on_batch):
+            # a loop at SCHED_FIFO cannot be held by the communication process's publishing
+            fifo = other.status()["rt"].get("sched_fifo") == "ok"
             r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
                                 "--duration", str(RECORD_S), "--json"],
                                capture_output=True, text=True, timeout=60)
@@ -97,11 +101,26 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
     assert res["lost"] == 0 and res["end"] == "duration", res
     assert rec.samples == res["last_seq"] - res["first_seq"] + 1 >= RECORD_S * 1000
 
-    # the other subscriber: every batch, no gap over 50 ms. A batch of many more than 10 samples after
-    # the gap says the target published late (its publisher thread had no CPU), not that a link stalled.
+    # the other subscriber: every batch, no gap over 50 ms beyond a stall of the target's own loop.
+    # When this VM takes the loop's CPU, the loop makes nothing meanwhile (no subscriber can get
+    # what was not made) and its first cycle after starts that late: the largest lateness_us among
+    # the samples of the batch after a gap is a stall of the loop inside it (a stall during a
+    # cycle's step is not seen that way, so a gap is excused less, never more). Only a loop at
+    # SCHED_FIFO is excused: at normal priority a busy publisher could be what held it. (A batch
+    # of many more than 10 samples after a gap with no such stall says the publisher was late; it
+    # counts against the bound.)
     assert other_lost == 0, f"the other subscriber lost {other_lost} samples"
-    assert gaps[i] <= MAX_GAP_S, (f"the other subscriber's largest gap: {gaps[i] * 1e3:.1f} ms, then a "
-                                  f"batch of {arrivals[i + 1][2]} samples")
+    seq = np.asarray(rec.data["seq"], dtype=np.int64)
+    late_s = np.asarray(rec.data["lateness_us"], dtype=float) * 1e-6
+    worst_j, worst = 0, -1.0
+    for j, (a, b) in enumerate(zip(arrivals, arrivals[1:], strict=False)):
+        lo, hi = np.searchsorted(seq, [a[1] + a[2], b[1] + b[2]])  # the samples of batch b
+        stall = float(np.max(late_s[lo:hi])) if hi > lo and fifo else 0.0
+        if gaps[j] - stall > worst:
+            worst_j, worst = j, gaps[j] - stall
+    assert worst <= MAX_GAP_S, (f"the other subscriber's gap beyond the loop's own stall: {worst * 1e3:.1f} "
+                                f"ms (gap {gaps[worst_j] * 1e3:.1f} ms, then a batch of "
+                                f"{arrivals[worst_j + 1][2]} samples)")
 
     # and the slow host was congested meanwhile: the target dropped batches for it (BLOCK would not)
     assert slow_lost > 0 and slow_first_lost is not None and slow_first_lost < res["last_seq"], \

@@ -193,7 +193,7 @@ import json, os, signal, sys, time
 import can
 from hsa_rig.drivers.can import codec as C
 from hsa_rig.host.client import RigClient
-ep, rt_pid, iface, chan = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+ep, rt_pid, iface, chan, budget = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4], float(sys.argv[5])
 codec = C.RigCodec()
 bus = can.Bus(interface=iface, channel=chan, hop_limit=0) if iface == "udp_multicast" else \
     can.Bus(interface=iface, channel=chan)
@@ -201,17 +201,24 @@ out = {}
 with RigClient(connect=ep, timeout=3.0) as client:
     client.set_trajectory(spec={"type": "sine", "amplitude": "5 mm", "frequency": 1.0, "duration": "inf"})
     tries = []
-    for _ in range(6):  # a VM stall can trip stale_sensor before the kill: reset, arm and start again
-        st = client.status()
-        if st["state"] == "FAULT":
-            time.sleep(0.1)
-            client.reset()
+    st = client.status()
+    t0, i = time.monotonic(), 0
+    # a VM stall can trip stale_sensor before the kill: reset, arm and start again (6 tries at least,
+    # more until ``budget`` s, canenv.STALL_RETRY_S, have passed)
+    while i < 6 or time.monotonic() - t0 < budget:
+        i += 1
         try:
+            # (inside the try: a reset in the same stall is refused, no valid reading yet: try again)
+            st = client.status()
+            if st["state"] == "FAULT":
+                time.sleep(0.1)
+                client.reset()
             if client.status()["state"] == "IDLE":
                 client.arm()
-            client.start()
+            if client.status()["state"] == "ARMED":  # (RUNNING already: the D/A is checked again)
+                client.start()
         except Exception as exc:
-            tries.append(f"start: {exc}")
+            tries.append(f"reset/arm/start: {exc}")
             time.sleep(0.2)
             continue
         time.sleep(0.5)
@@ -220,10 +227,10 @@ with RigClient(connect=ep, timeout=3.0) as client:
         end = time.monotonic() + 1.0
         while time.monotonic() < end:
             st = client.status()
-            if st["state"] != "RUNNING" or st["hal"]["da_applied"] != 0.0:
+            if st["state"] != "RUNNING" or st["hal"]["da_applied"] not in (None, 0.0):
                 break
             time.sleep(0.02)
-        if st["state"] == "RUNNING" and st["hal"]["da_applied"] != 0.0:
+        if st["state"] == "RUNNING" and st["hal"]["da_applied"] not in (None, 0.0):
             break
         tries.append(f"{st['state']} {st['fault']} da {st['hal']['da_applied']}")
     out["tries"] = tries
@@ -253,19 +260,26 @@ def transport():
 
 def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_path):
     """The last line: the D/A node's own command timeout (20 ms) puts the valve at 0 V when the
-    process that commands it is killed; its heartbeat (every 50 ms) says so."""
+    process that commands it is killed; its heartbeat (every 50 ms) says so. The loop runs PID with
+    configs/gains/bench-rest.toml's gains, as test_can_e2e's PID experiment does: this test is about
+    the kill, and bench.toml's ASTSMC tripped tracking_error over this VM's CAN path before the kill
+    in 3 of 4 tries of a CI run (its delay margin: tests/integration/test_can_e2e.py). Nothing is
+    wrong before the kill but this VM's stalls, so every try that could not hold RUNNING with the
+    D/A driven is taken again (6 at least, more for canenv.STALL_RETRY_S)."""
     B = canenv.VENV_BIN
     rig = transport.rig_config("bench", tmp_path / "bench-can.toml")
     emu = transport.popen([str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70"])
     canenv.wait_for_line(emu, "emulator ready", 20)
     ep = "tcp/127.0.0.1:7450"
     tgt = transport.popen([str(B / "hsa-target"), "--backend", "can", "--rig-config", rig, "--listen", ep,
+                           "--controller", "pid", "--gains", "bench-rest",
                            "--blackbox-dir", str(tmp_path / "bb")])
     line = canenv.wait_for_line(tgt, "hsa-target ready", 20)
     rt = int(re.search(r"rt_pid=(\d+)", line).group(1))
     try:
         r = transport.run([str(B / "python"), "-c", DRIVER, ep, str(rt), transport.interface,
-                           transport.channel], timeout=60)
+                           transport.channel, str(canenv.STALL_RETRY_S)],
+                          timeout=60 + 2 * canenv.STALL_RETRY_S)
         assert r.returncode == 0, r.stderr[-2000:]
         out = json.loads(r.stdout.strip().splitlines()[-1])
     finally:
@@ -278,3 +292,40 @@ def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_pat
     first_zero = min(d for d, a, _ in out["after"] if a == 0.0)
     assert first_zero < 0.02 + 0.05 + 0.02, out  # D/A timeout + one heartbeat period + margin
     assert out["fault"] == "loop_died", out
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(x) for x in f.read().split()]
+    except FileNotFoundError:
+        return []
+
+
+@pytest.mark.parametrize("keep_awake", ["on", "off"])
+def test_the_loops_keep_awake_child_idles_on_its_cpu_and_dies_with_it(start_target, zenoh_connect, rig_file,
+                                                                        keep_awake):
+    """--keep-awake on: the real-time process has one child, SCHED_IDLE, pinned to the
+    loop's CPU (drivers/keepawake.py), reported as the rt step ``keep_awake``; SIGKILL of the
+    real-time process takes the child with it (PR_SET_PDEATHSIG). Off: no child, "skipped (off)".
+    (A loop that is not real-time, where SCHED_FIFO is not permitted, has no child either.)"""
+    t = start_target("--rig-config", rig_file, "--keep-awake", keep_awake)
+    c = Raw(zenoh_connect(t.endpoint), t.rig)
+    rt_steps = c.ok("status")["rt"]
+    rt = _rt_pid(t)
+    kids = _children(rt)
+    if keep_awake == "off":
+        assert rt_steps["keep_awake"] == "skipped (off)" and kids == [], (rt_steps, kids)
+        return
+    if rt_steps["sched_fifo"] != "ok":
+        assert rt_steps["keep_awake"].startswith("skipped") and kids == [], (rt_steps, kids)
+        return
+    assert rt_steps["keep_awake"] == "ok" and len(kids) == 1, (rt_steps, kids)
+    (kid,) = kids
+    assert os.sched_getscheduler(kid) == os.SCHED_IDLE
+    assert os.sched_getaffinity(kid) == os.sched_getaffinity(rt) and len(os.sched_getaffinity(rt)) == 1
+    os.kill(rt, signal.SIGKILL)
+    end = time.monotonic() + 5
+    while _alive(kid) and time.monotonic() < end:
+        time.sleep(0.01)
+    assert not _alive(kid), "the keep-awake child outlived the real-time process"
