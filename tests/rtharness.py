@@ -93,12 +93,18 @@ class Harness:
                      freeze_gc=False, extra=extra)
         self.link = RtLink(st, f"test{os.getpid()}x{id(self) % 100000}", on_event=self.events.put)
         self.hal = hal if hal is not None else SimBackend(rig, seed=seed)
-        self.loop = self.link.start_in_thread(self.hal)
+        # as the real-time process does (target/rtproc.py): no collection pause of this process's
+        # large heap lands in a cycle; close() thaws. Collected before the loop starts: the full
+        # collection holds the GIL throughout (16 ms idle; late in the suite beside two CPU-bound
+        # processes the loop thread, started first, ran no cycle for 0.39-0.5 s behind it)
+        rt.freeze_gc()
+        try:
+            self.loop = self.link.start_in_thread(self.hal)
+        except BaseException:
+            rt.thaw_gc()
+            raise
         self.cycle = self.link.cycle
         self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, control=self.control)
-        # as the real-time process does (target/rtproc.py): no collection pause of this process's
-        # large heap (16 ms measured with gc.callbacks) lands in a cycle; close() thaws
-        rt.freeze_gc()
 
     def req(self, verb: str, **args) -> tuple[bool, dict]:
         ok, payload = self.verbs.handle(verb, P.encode({"v": 1, **args}))
