@@ -27,7 +27,8 @@ WINDOW = struct.Struct("dd")
 
 
 def awake_window() -> mmap.mmap:
-    """The window (two doubles, perf_counter s: from, until) in which :func:`keep_awake`'s children
+    """The window (two doubles, CLOCK_MONOTONIC s: from, until; ``time.monotonic``, which on Linux
+    is also ``time.perf_counter``, the emulator's clock) in which :func:`keep_awake`'s children
     keep their CPUs busy; shared with them (anonymous shared memory, inherited across fork). Its
     owner moves it: the emulator around each next SYNC's due time (drivers/can/emulator.py
     ``Emulator.on_sync``), the real-time loop before each next deadline (target/loop.py)."""
@@ -40,7 +41,7 @@ def _awake_loop(window: mmap.mmap | None) -> None:
     if window is None:
         while True:
             pass
-    unpack, clock, nap = WINDOW.unpack_from, time.perf_counter, time.sleep
+    unpack, clock, nap = WINDOW.unpack_from, time.monotonic, time.sleep
     while True:
         a, b = unpack(window, 0)
         t = clock()

@@ -335,7 +335,10 @@ class Loop:
         deadline = now()
         awake = self.awake
         put_awake = WINDOW.pack_into  # (from, until), CLOCK_MONOTONIC s
-        before_s, after_s = AWAKE_BEFORE_NS * 1e-9, AWAKE_AFTER_NS * 1e-9
+        # at most half the period together (as the emulator clamps its own): a faster loop's CPU
+        # would otherwise be kept busy all the time
+        before_s = min(AWAKE_BEFORE_NS, self.period_ns // 5) * 1e-9
+        after_s = min(AWAKE_AFTER_NS, self.period_ns * 3 // 10) * 1e-9
         self._post(("snapshot", self.snapshot()))
         words[READY] = 1
         while not self._stop and not words[SHUTDOWN]:

@@ -176,20 +176,22 @@ class RtLink:
         if words is not None:
             words[W.SHUTDOWN] = 1
         code = None
-        if self.proc is not None:
-            try:
-                code = self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                code = self.proc.wait(5)
-        self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(2.0)
-        if words is not None:
-            self._serve()  # the last events and snapshot
-        if self._switch_held:  # start_in_thread's loop has stopped
-            self._switch_held = False
-            _thread_loop_ends()
+        try:
+            if self.proc is not None:
+                try:
+                    code = self.proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    code = self.proc.wait(5)
+            self._stop.set()
+            if self._thread is not None and self._thread is not threading.current_thread():
+                self._thread.join(2.0)
+            if words is not None:
+                self._serve()  # the last events and snapshot
+        finally:
+            if self._switch_held:  # start_in_thread's loop has stopped (or will not be waited for)
+                self._switch_held = False
+                _thread_loop_ends()
         return code
 
     def release(self) -> None:

@@ -550,7 +550,7 @@ def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch)
         seen = []
         for _ in range(40):
             a, b = WINDOW.unpack_from(window, 0)
-            seen.append((time.perf_counter(), a, b))
+            seen.append((time.monotonic(), a, b))
             time.sleep(0.0037)
     finally:
         h.close()
