@@ -21,6 +21,7 @@ import atexit
 import contextlib
 import ctypes
 import itertools
+import json
 import os
 import re
 import shutil
@@ -159,6 +160,72 @@ class Retries:
 
     def __str__(self) -> str:
         return f"{self.n + 1} attempts in {time.monotonic() - (self.t0 or time.monotonic()):.0f} s"
+
+
+# A driver (a host-side script run with Transport.popen) that takes attempts of one test step leaves
+# the decision to take another to the test, which holds the evidence (the emulator's output): it says
+# ATTEMPT_LINE as each attempt begins, FAILED_LINE + a JSON reason after one failed, then reads
+# "again" or "stop" from stdin; its result is its last line, a JSON object. DRIVER_ASK is the
+# driver's side, to paste into its source.
+ATTEMPT_LINE = "ATTEMPT"
+FAILED_LINE = "FAILED "
+DRIVER_ASK = r"""
+def attempt_begins():
+    print("ATTEMPT", flush=True)
+
+
+def again(why):  # the test answers "again" only on evidence of a stall (tests/canenv.py drive)
+    print("FAILED " + json.dumps(why), flush=True)
+    return sys.stdin.readline().strip() == "again"
+"""
+
+
+def drive(tr: Transport, argv: list[str], emu: subprocess.Popen, tries: Retries, bad: int,
+          slack: float = 60.0) -> tuple[dict, list]:
+    """Run a driver (see DRIVER_ASK) in ``tr``'s namespace and answer it: after a failed attempt
+    another is allowed by ``tries`` (Retries: its first ``min_tries`` on the count, as the drivers
+    took before there were budgets; beyond them only with the emulator's stall marks in the failed
+    attempt, :func:`emulator_stalled_since` with ``bad`` readings). The emulator must write status
+    lines (``--status-period``). -> (the driver's result, the reasons of the failed attempts, each
+    with the evidence found). AssertionError if it ends without a result, or is still running
+    ``slack`` s after the budget's deadline."""
+    p = tr.popen(argv, stdin=subprocess.PIPE)  # (stderr into p.lines too: a pipe nobody reads fills)
+    failed: list = []
+    it = iter(tries)
+    mark = None
+    i = 0
+    try:
+        while True:
+            assert tries.deadline is None or time.monotonic() < tries.deadline + slack, \
+                f"the driver still runs {slack:g} s after the retry budget: {failed}"
+            lines = p.lines
+            if i >= len(lines):
+                if p.poll() is not None and not p.reader.is_alive():
+                    break
+                time.sleep(0.02)
+                continue
+            line = lines[i].rstrip("\n")
+            i += 1
+            if line == ATTEMPT_LINE:
+                next(it)
+                mark = emulator_stalls(emu.lines)
+            elif line.startswith(FAILED_LINE):
+                counted = tries.within_count()
+                stalled = counted or emulator_stalled_since(emu, mark, bad)
+                why = "counted try" if counted else ("emulator stall marks" if stalled else "no stall")
+                failed.append((json.loads(line[len(FAILED_LINE):]), why))
+                go = tries.more(stalled)
+                p.stdin.write("again\n" if go else "stop\n")
+                p.stdin.flush()
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            tr.stop(p)
+    out = "".join(p.lines)
+    assert p.returncode == 0, f"driver exit {p.returncode}: {out[-2000:]}"
+    results = [ln for ln in p.lines if ln.startswith("{")]
+    assert results, f"the driver printed no result: {out[-2000:]}"
+    return json.loads(results[-1]), failed
 
 
 class Unavailable(RuntimeError):

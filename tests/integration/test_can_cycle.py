@@ -60,6 +60,14 @@ def transport(request):
     tr.close()
 
 
+def bench_rig(stale_max: int | None = None):
+    """The bench rig, with ``stale_max`` if given."""
+    raw = load_toml(resolve_preset("rig", "bench"))
+    if stale_max is not None:
+        raw["loop"]["stale_max"] = stale_max
+    return rig_from_dict(raw, f"bench (stale_max {raw['loop']['stale_max']})")
+
+
 class Runner:
     """The target's own loop (target/loop.py: absolute deadlines, on the shared memory of
     target/shm.py, driven through target/rtlink.py as the daemon does) in a thread of this process at
@@ -79,10 +87,7 @@ class Runner:
 
     def __init__(self, tr: canenv.Transport, emu_args: list[str], stale_max: int | None = None) -> None:
         self.tr = tr
-        raw = load_toml(resolve_preset("rig", "bench"))
-        if stale_max is not None:
-            raw["loop"]["stale_max"] = stale_max
-        self.rig = rig_from_dict(raw, f"bench (stale_max {raw['loop']['stale_max']})")
+        self.rig = bench_rig(stale_max)
         self.emu = tr.popen([EMU, "--config", tr.write_config(), "--status-period", "1",
                              "--priority", str(EMU_PRIORITY), *emu_args])
         canenv.wait_for_line(self.emu, "emulator ready", 15)
@@ -166,6 +171,8 @@ class Runner:
                 self.spurious.append("no valid reading within 1 s")
             # (8 tries without evidence, as this test took before it had a budget)
             if not tries.more(tries.within_count() or self.stalled(m) is not None):
+                if self.cycle.mode == Mode.FAULT:  # the trip that ended the last hold
+                    self.spurious.append(f"{self.cycle.fault}: {self.cycle.fault_detail}")
                 raise AssertionError(
                     f"could not hold ARMED in {tries}; set aside: {self.spurious[-8:]}; "
                     f"the emulator's last lines: {[ln.strip() for ln in self.emu.lines[-3:]]}")
@@ -201,16 +208,17 @@ def test_closed_loop_over_can(transport):
     A/D frames arrive in time (over the run's ~1000 cycles: more than 2 x 900 frames, under 5 % of its
     readings bad), the D/A heartbeat follows the commands. stale_max is 20 here, not the
     bench's 5: this test is about tracking, and a ~10 ms VM stall must not end it (the fault tests
-    use 5). A run that misses these is taken again (3 runs at least, more within the test's budget,
-    canenv.STALL_RETRY_S) only when :meth:`Runner.stalled` finds this VM stalling a process in it
-    (once such a stall threw the wall-clock plant to a 52 mm tracking_error); a miss without one
-    fails the test."""
+    use 5). A run that misses these is taken again only when :meth:`Runner.stalled` finds this VM
+    stalling a process in it (once such a stall threw the wall-clock plant to a 52 mm
+    tracking_error): up to 3 runs, more within the test's budget (canenv.STALL_RETRY_S); a miss
+    without such evidence fails the test at once."""
     from hsa_rig.target.control.trajectory import trajectory_from_dict
 
     traj = trajectory_from_dict({"type": "sine", "amplitude": "20 mm", "frequency": "2 Hz",
                                  "duration": "1 s"}, "test")
+    # the sim's reference first: computed beside the running loop it would share its CPU and GIL
+    b = np.mean(_sim_errors(bench_rig(20), traj))
     r = Runner(transport, [], stale_max=20)
-    b = np.mean(_sim_errors(r.rig, traj))
     applied: set = set()
     try:
         tries = canenv.Retries(3, r.deadline)

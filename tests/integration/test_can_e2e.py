@@ -13,6 +13,7 @@ The fault test keeps the bench's stale_max = 5 and the D/A command timeout 20 ms
 from __future__ import annotations
 
 import json
+import time
 
 import canenv
 import numpy as np
@@ -217,16 +218,9 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
 FAULT_DRIVER = r"""
 import json, signal, os, sys, time
 from hsa_rig.host.client import CommandRefused, RigClient
-ep, emu_pid, budget = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+ep, emu_pid = sys.argv[1], int(sys.argv[2])
 out = {}
-
-
-def attempts(n):  # n attempts, and more until budget s (canenv.STALL_RETRY_S) have passed
-    t0, i = time.monotonic(), 0
-    while i < n or time.monotonic() - t0 < budget:
-        yield i
-        i += 1
-
+""" + canenv.DRIVER_ASK + r"""
 
 def reset():
     try:
@@ -239,12 +233,14 @@ def reset():
 
 
 with RigClient(connect=ep, timeout=3.0) as client:
-    # a VM stall can trip stale_sensor before the injection: nothing is injected yet, so any failed
-    # attempt is the VM's: reset, retry (4 at least, more for canenv.STALL_RETRY_S)
-    for _attempt in attempts(4):
+    # a VM stall can trip stale_sensor before the injection: the test says whether to try again
+    while True:
+        attempt_begins()
         st = client.status()
         if st["state"] == "FAULT" and not reset():
-            continue
+            if again("reset refused"):
+                continue
+            break
         if st["state"] == "ARMED":  # (the last try's hold never drove the D/A) arm is from IDLE only
             client.disarm()
         try:
@@ -252,7 +248,9 @@ with RigClient(connect=ep, timeout=3.0) as client:
         except Exception as exc:
             out.setdefault("arm_errors", []).append(f"{type(exc).__name__}: {exc}")
             time.sleep(0.2)
-            continue
+            if again(f"arm: {exc}"):
+                continue
+            break
         time.sleep(0.3)
         st = client.status()
         end = time.monotonic() + 1.0  # a hold's command can sit below the D/A's 1 mV for a while
@@ -260,13 +258,16 @@ with RigClient(connect=ep, timeout=3.0) as client:
             time.sleep(0.05)
             st = client.status()
         if st["state"] == "ARMED" and st["hal"]["da_applied"] not in (None, 0.0):
+            out["armed"] = True
             break
-    else:
+        if not again(f"hold: {st['state']} {st['fault']}: {st['fault_detail']}"):
+            break
+    if not out.get("armed"):
+        st = client.status()
         print(json.dumps({"armed": False, "state": st["state"], "fault": st["fault"],
                           "detail": st["fault_detail"], "da_applied": st["hal"].get("da_applied"),
                           "arm_errors": out.get("arm_errors", [])}))
         sys.exit(0)
-    out["armed"] = True
     t_sig = time.monotonic()
     os.kill(emu_pid, signal.SIGUSR1)
     while client.status()["state"] != "FAULT" and time.monotonic() - t_sig < 5.0:
@@ -306,12 +307,13 @@ print(json.dumps(out))
 def test_fault_end_to_end_and_reset(transport, tmp_path):
     """Target + emulator + host client: the A/D nodes stop answering while ARMED -> FAULT stale_sensor
     (stale_max 5), the valve at null (the D/A's own heartbeat, relayed in status, reports 0 V),
-    events name the fault; answers back -> reset -> arm works again (4 tries, as before the retry
-    budgets; more within canenv.STALL_RETRY_S only when the emulator's status lines show it taking
-    or skipping SYNCs late in the failed try: canenv.emulator_stalled_since)."""
+    events name the fault; answers back -> reset -> arm works again. Holding ARMED before the
+    injection and the re-arm after it: 4 tries each, as before the retry budgets; more only when
+    the emulator's status lines show it taking or skipping SYNCs late in the failed try
+    (canenv.emulator_stalled_since), within one canenv.STALL_RETRY_S for the test."""
     rig = rig_file(transport, tmp_path, stale_max=5)
     emu = start(transport, [str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
-                            "--fault-on-signal", "--stop-after", "0", "--status-period", "1"],
+                            "--fault-on-signal", "--stop-after", "0", "--status-period", "0.5"],
                 "emulator ready")
     # PID with bench-rest's gains, as the CAN kill test: this test is about the fault path, and
     # bench.toml's ASTSMC holding over CAN beside two CPU-bound processes rang to hold_oscillation
@@ -319,13 +321,13 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     tgt = start_can_target(transport, "can", rig, tmp_path, "fault",
                            ("--controller", "pid", "--gains", "bench-rest"))
     ep = tgt.endpoint
+    deadline = time.monotonic() + canenv.STALL_RETRY_S  # one retry budget for the test
     try:
-        r = transport.run([str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid),
-                           str(canenv.STALL_RETRY_S)], timeout=60 + 2 * canenv.STALL_RETRY_S)
-        assert r.returncode == 0, r.stderr[-2000:]
-        out = json.loads(r.stdout.strip().splitlines()[-1])
+        out, set_aside = canenv.drive(transport, [str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid)],
+                                      emu, canenv.Retries(4, deadline), bad=5)
+        print(f"holds set aside before the injection: {set_aside}")
         rearms = []
-        tries = canenv.Retries(4)
+        tries = canenv.Retries(4, deadline)
         for _attempt in tries if out["armed"] else ():
             mark = canenv.emulator_stalls(emu.lines)
             rr = transport.run([str(B / "python"), "-c", REARM_DRIVER, ep], timeout=60)
@@ -337,7 +339,7 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     finally:
         tgt.stop()
         log = transport.stop(emu)
-    assert out["armed"], f"could not hold ARMED: {out}"
+    assert out["armed"], f"could not hold ARMED: {out}; set aside: {set_aside}"
     assert out["fault_after_s"] < 2.0, f"no fault within 2 s: {out}"
     assert out["fault"] == "stale_sensor", out
     assert "missing" in out["detail"]

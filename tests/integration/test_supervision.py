@@ -12,7 +12,6 @@ loop_timeout (0.3 s) of a dead or stalled real-time process."""
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import signal
@@ -193,20 +192,21 @@ import json, os, signal, sys, time
 import can
 from hsa_rig.drivers.can import codec as C
 from hsa_rig.host.client import RigClient
-ep, rt_pid, iface, chan, budget = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4], float(sys.argv[5])
+ep, rt_pid, iface, chan = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
 codec = C.RigCodec()
 bus = can.Bus(interface=iface, channel=chan, hop_limit=0) if iface == "udp_multicast" else \
     can.Bus(interface=iface, channel=chan)
 out = {}
+""" + canenv.DRIVER_ASK + r"""
+
 with RigClient(connect=ep, timeout=3.0) as client:
     client.set_trajectory(spec={"type": "sine", "amplitude": "5 mm", "frequency": 1.0, "duration": "inf"})
     tries = []
     st = client.status()
-    t0, i = time.monotonic(), 0
-    # a VM stall can trip stale_sensor before the kill: reset, arm and start again (6 tries at least,
-    # more until ``budget`` s, canenv.STALL_RETRY_S, have passed)
-    while i < 6 or time.monotonic() - t0 < budget:
-        i += 1
+    # a VM stall can trip stale_sensor before the kill: reset, arm and start again when the test
+    # says so (it decides on the emulator's evidence)
+    while True:
+        attempt_begins()
         try:
             # (inside the try: a reset in the same stall is refused, no valid reading yet: try again)
             st = client.status()
@@ -220,7 +220,9 @@ with RigClient(connect=ep, timeout=3.0) as client:
         except Exception as exc:
             tries.append(f"reset/arm/start: {exc}")
             time.sleep(0.2)
-            continue
+            if again(tries[-1]):
+                continue
+            break
         time.sleep(0.5)
         # the valve must be driven at the kill: RUNNING and a D/A command above its 1 mV step (the
         # sine's command crosses 0 V twice a second); up to 1 s for that, else (a trip) again
@@ -233,6 +235,8 @@ with RigClient(connect=ep, timeout=3.0) as client:
         if st["state"] == "RUNNING" and st["hal"]["da_applied"] not in (None, 0.0):
             break
         tries.append(f"{st['state']} {st['fault']} da {st['hal']['da_applied']}")
+        if not again(tries[-1]):
+            break
     out["tries"] = tries
     out["before"] = st["hal"]["da_applied"] if st["state"] == "RUNNING" else None
     t_kill = time.monotonic()
@@ -264,11 +268,14 @@ def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_pat
     configs/gains/bench-rest.toml's gains, as test_can_e2e's PID experiment does: this test is about
     the kill, and bench.toml's ASTSMC tripped tracking_error over this VM's CAN path before the kill
     in 3 of 4 tries of a CI run (its delay margin: tests/integration/test_can_e2e.py). Nothing is
-    wrong before the kill but this VM's stalls, so every try that could not hold RUNNING with the
-    D/A driven is taken again (6 at least, more for canenv.STALL_RETRY_S)."""
+    wrong before the kill but this VM's stalls, so a try that could not hold RUNNING with the D/A
+    driven is taken again: 6 tries, as before the retry budgets, and more only when the emulator's
+    status lines show it taking or skipping SYNCs late in the failed try (canenv.drive), within
+    canenv.STALL_RETRY_S."""
     B = canenv.VENV_BIN
     rig = transport.rig_config("bench", tmp_path / "bench-can.toml")
-    emu = transport.popen([str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70"])
+    emu = transport.popen([str(B / "hsa-rig-emulator"), "--rig-config", rig, "--priority", "70",
+                           "--status-period", "0.5"])
     canenv.wait_for_line(emu, "emulator ready", 20)
     ep = "tcp/127.0.0.1:7450"
     tgt = transport.popen([str(B / "hsa-target"), "--backend", "can", "--rig-config", rig, "--listen", ep,
@@ -277,11 +284,10 @@ def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_pat
     line = canenv.wait_for_line(tgt, "hsa-target ready", 20)
     rt = int(re.search(r"rt_pid=(\d+)", line).group(1))
     try:
-        r = transport.run([str(B / "python"), "-c", DRIVER, ep, str(rt), transport.interface,
-                           transport.channel, str(canenv.STALL_RETRY_S)],
-                          timeout=60 + 2 * canenv.STALL_RETRY_S)
-        assert r.returncode == 0, r.stderr[-2000:]
-        out = json.loads(r.stdout.strip().splitlines()[-1])
+        out, set_aside = canenv.drive(transport, [str(B / "python"), "-c", DRIVER, ep, str(rt),
+                                                  transport.interface, transport.channel],
+                                      emu, canenv.Retries(6), bad=5)
+        out["set_aside"] = set_aside
     finally:
         transport.stop(tgt)
         transport.stop(emu)
@@ -295,11 +301,12 @@ def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_pat
 
 
 def _children(pid: int) -> list[int]:
-    try:
-        with open(f"/proc/{pid}/task/{pid}/children") as f:
-            return [int(x) for x in f.read().split()]
-    except FileNotFoundError:
-        return []
+    path = f"/proc/{pid}/task/{pid}/children"
+    assert os.path.exists(f"/proc/{pid}"), f"process {pid} is gone"
+    if not os.path.exists(path):  # a kernel without CONFIG_PROC_CHILDREN: nothing to count with
+        pytest.skip(f"{path} is not available on this kernel")
+    with open(path) as f:
+        return [int(x) for x in f.read().split()]
 
 
 @pytest.mark.parametrize("keep_awake", ["on", "off"])
@@ -319,7 +326,7 @@ def test_the_loops_keep_awake_child_idles_on_its_cpu_and_dies_with_it(start_targ
         return
     if rt_steps["sched_fifo"] != "ok":
         assert rt_steps["keep_awake"].startswith("skipped") and kids == [], (rt_steps, kids)
-        return
+        pytest.skip(f"the loop is not at SCHED_FIFO ({rt_steps['sched_fifo']}): no keep-awake child to check")
     assert rt_steps["keep_awake"] == "ok" and len(kids) == 1, (rt_steps, kids)
     (kid,) = kids
     assert os.sched_getscheduler(kid) == os.SCHED_IDLE
