@@ -335,8 +335,8 @@ class Loop:
         deadline = now()
         awake = self.awake
         put_awake = WINDOW.pack_into  # (from, until), CLOCK_MONOTONIC s
-        # at most half the period together (as the emulator clamps its own): a faster loop's CPU
-        # would otherwise be kept busy all the time
+        # at most half the period together (the emulator clamps its own to 0.2 and 0.45 of its
+        # period): a faster loop's CPU would otherwise be kept busy all the time
         before_s = min(AWAKE_BEFORE_NS, self.period_ns // 5) * 1e-9
         after_s = min(AWAKE_AFTER_NS, self.period_ns * 3 // 10) * 1e-9
         self._post(("snapshot", self.snapshot()))

@@ -194,9 +194,11 @@ def drive(tr: Transport, argv: list[str], emu: subprocess.Popen, tries: Retries,
     it = iter(tries)
     mark = None
     i = 0
+    start = time.monotonic()  # (the budget's deadline is set at the first attempt: a driver may hang before)
     try:
         while True:
-            assert tries.deadline is None or time.monotonic() < tries.deadline + slack, \
+            end = (tries.deadline if tries.deadline is not None else start + STALL_RETRY_S) + slack
+            assert time.monotonic() < end, \
                 f"the driver still runs {slack:g} s after the retry budget: {failed}"
             lines = p.lines
             if i >= len(lines):
@@ -215,12 +217,15 @@ def drive(tr: Transport, argv: list[str], emu: subprocess.Popen, tries: Retries,
                 why = "counted try" if counted else ("emulator stall marks" if stalled else "no stall")
                 failed.append((json.loads(line[len(FAILED_LINE):]), why))
                 go = tries.more(stalled)
-                p.stdin.write("again\n" if go else "stop\n")
-                p.stdin.flush()
+                with contextlib.suppress(BrokenPipeError):  # (a driver that died: its exit says why)
+                    p.stdin.write("again\n" if go else "stop\n")
+                    p.stdin.flush()
         p.wait(10)
     finally:
         if p.poll() is None:
             tr.stop(p)
+        with contextlib.suppress(OSError):
+            p.stdin.close()
     out = "".join(p.lines)
     assert p.returncode == 0, f"driver exit {p.returncode}: {out[-2000:]}"
     results = [ln for ln in p.lines if ln.startswith("{")]

@@ -104,7 +104,11 @@ class Harness:
             rt.thaw_gc()
             raise
         self.cycle = self.link.cycle
-        self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, control=self.control)
+        try:
+            self.verbs = Verbs(self.link, rig, "rig1", "sim", gains, control=self.control)
+        except BaseException:
+            self.close()  # (the loop runs: stop it, thaw)
+            raise
 
     def req(self, verb: str, **args) -> tuple[bool, dict]:
         ok, payload = self.verbs.handle(verb, P.encode({"v": 1, **args}))

@@ -25,10 +25,10 @@ print(json.dumps({"attempts": n}))
 """
 
 # a stand-in for the emulator's status lines (the format of drivers/can/emulator.py's, read by
-# canenv.emulator_stalls): ``step`` more SYNCs taken late every 0.1 s
+# canenv.emulator_stalls): ``n0`` SYNCs taken late at first, ``step`` more every 0.1 s
 STATUS = r"""
 import sys, time
-step, n = int(sys.argv[1]), 0
+step, n = int(sys.argv[1]), int(sys.argv[2])
 print("emulator ready", flush=True)
 while True:
     n += step
@@ -57,22 +57,26 @@ def test_the_emulators_status_line_gives_its_stall_marks(transport, tmp_path):
         transport.stop(emu)
 
 
-@pytest.mark.parametrize("step", [0, 10])
-def test_a_drivers_attempts_go_beyond_their_count_only_on_stall_marks(transport, step):
-    """Without marks: the count (4 attempts), then the driver is told to stop. With 10 marks per
-    0.1 s (each failed attempt has them): more attempts, until the budget's deadline."""
-    emu = transport.popen([sys.executable, "-c", STATUS, str(step)])
+@pytest.mark.parametrize("case", ["no marks", "old marks only", "marks", "counted after the deadline"])
+def test_a_drivers_attempts_go_beyond_their_count_only_on_stall_marks(transport, case):
+    """The count (4 attempts), then stop: without marks; with many marks from before the attempts
+    but none new in them (the evidence is counted from each attempt's start); and with the budget's
+    deadline already past (the counted tries do not depend on it). With 10 new marks per 0.1 s
+    (each failed attempt has them): more attempts, until the deadline."""
+    step, n0, budget = {"no marks": (0, 0, 5.0), "old marks only": (0, 100, 5.0), "marks": (10, 0, 5.0),
+                        "counted after the deadline": (0, 0, -1.0)}[case]
+    emu = transport.popen([sys.executable, "-c", STATUS, str(step), str(n0)])
     try:
         canenv.wait_for_line(emu, "after arrival", 10)
         t0 = time.monotonic()
-        tries = canenv.Retries(4, t0 + 2.0)
+        tries = canenv.Retries(4, t0 + budget)
         out, failed = canenv.drive(transport, [sys.executable, "-c", FAILING], emu, tries, bad=5)
     finally:
         transport.stop(emu)
     assert out["attempts"] == len(failed)
     assert [why for _, why in failed[:3]] == ["counted try"] * 3
-    if step == 0:
+    if case != "marks":
         assert out["attempts"] == 4 and failed[-1][1] == "no stall", failed
     else:
         assert out["attempts"] > 4 and failed[-1][1] == "emulator stall marks", failed
-        assert time.monotonic() - t0 < 2.0 + 5.0  # ended at the deadline (+ one attempt's evidence)
+        assert time.monotonic() - t0 < budget + 5.0  # ended at the deadline (+ one attempt's evidence)
