@@ -177,12 +177,21 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     assert 0 < row["mean_abs_error"] <= row["max_abs_error"] < 4e-3
     assert 0 < row["std_abs_error"] < row["max_abs_error"] and 0 < row["std_error"] < row["max_abs_error"]
     assert row["evaluated"] == pytest.approx(1750, abs=5)  # 2 s RUNNING minus the 0.25 s fade-in
-    # the same experiment offline (same cycle code, virtual clock): the rig run differs only by the
-    # time spent ARMED before the start and so the noise/disturbance phase, not by much
-    from hsa_rig.host.sim import simulate_named
+    # the same experiment offline (same cycle code, virtual clock), held ARMED as long as the rig run
+    # was before its start: ASTSMC's alpha falls during the hold, and the rig's 0.2 s (run --settle)
+    # against the offline default 0.5 s (host/sim.py HOLD_S) put the rig's Me below every offline
+    # seed's (0.153 mm against 0.218-0.278 over seeds 0-19; held 0.2 s: 0.170-0.211 over 0-9)
+    from hsa_rig.drivers.config import load_rig
+    from hsa_rig.host.sim import load_gains, load_trajectory, simulate
 
+    rec = read_recording(out)
+    t, state = np.asarray(rec.data["t"]), np.asarray(rec.data["state"])
+    assert (state == 1).any() and (state == 2).any(), "the recording has no hold before the run"
+    held = float(t[np.argmax(state == 2)] - t[np.argmax(state == 1)])
+    assert 0.1 <= held <= 5.0, held
+    rig, gains, traj = load_rig("bench"), load_gains("bench", "astsmc"), load_trajectory("exp-40mm-5hz")
     # the rig run is one draw of the disturbance phase: within 30 % of the offline runs' span over seeds
-    offs = [simulate_named("bench", "astsmc", "exp-40mm-5hz", gains="bench", seed=s).row() for s in range(5)]
+    offs = [simulate(rig, "astsmc", gains, traj, seed=s, settle=held).row() for s in range(5)]
     for k in ("max_abs_error", "mean_abs_error"):
         lo, hi = min(o[k] for o in offs), max(o[k] for o in offs)
         assert 0.7 * lo <= row[k] <= 1.3 * hi, (k, row[k], lo, hi)
@@ -191,7 +200,6 @@ def test_run_full_experiment_then_analyze(target, tmp_path):
     st = json.loads(host(target, "status", "--json").stdout)
     assert st["state"] == "IDLE"  # disarmed at the end: valve at null
     # the recording: contiguous seq, RUNNING from start to the trajectory's end, schema present
-    rec = read_recording(out)
     assert rec.complete and rec.gaps == []
     assert np.all(np.diff(rec.data["seq"]) == 1)
     assert (rec.data["state"] == 2).sum() == pytest.approx(2000, abs=2)
