@@ -451,6 +451,20 @@ def pytest_transport(kind: str):
         pytest.skip(f"{kind} unavailable: {exc}")
 
 
+def transport_fixture(*kinds: str, name: str = "transport"):
+    """A module-scoped pytest fixture ``name`` giving a transport of each of ``kinds`` in turn
+    (parametrised when there are several), through :func:`pytest_transport`; closed after the module."""
+    import pytest
+
+    def fixture(request):
+        tr = pytest_transport(request.param if len(kinds) > 1 else kinds[0])
+        yield tr
+        tr.close()
+
+    params = list(kinds) if len(kinds) > 1 else None
+    return pytest.fixture(scope="module", params=params, name=name)(fixture)
+
+
 def wait_for_line(p: subprocess.Popen, needle: str, timeout: float, start: int = 0) -> str:
     """Wait until a line containing ``needle`` appears in ``p.lines`` (from index ``start``) of a
     process started with :meth:`Transport.popen`; return it. TimeoutError shows the output so far."""

@@ -16,11 +16,7 @@ from hsa_rig.drivers.can.leanudp import Frame, LeanUdpMulticast
 pytestmark = [pytest.mark.can]
 
 
-@pytest.fixture(scope="module")
-def udp():
-    tr = canenv.pytest_transport("udp_multicast")
-    yield tr
-    tr.close()
+udp = canenv.transport_fixture("udp_multicast", name="udp")
 
 
 @contextlib.contextmanager

@@ -38,11 +38,7 @@ while True:
 """
 
 
-@pytest.fixture(scope="module")
-def transport():
-    tr = canenv.pytest_transport("udp_multicast")
-    yield tr
-    tr.close()
+transport = canenv.transport_fixture("udp_multicast")
 
 
 def test_the_emulators_status_line_gives_its_stall_marks(transport, tmp_path):

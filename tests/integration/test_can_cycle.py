@@ -53,11 +53,7 @@ CTRL = "pid"
 STATE = FIELD_INDEX["state"]
 
 
-@pytest.fixture(scope="module", params=["udp_multicast", "socketcan"])
-def transport(request):
-    tr = canenv.pytest_transport(request.param)
-    yield tr
-    tr.close()
+transport = canenv.transport_fixture("udp_multicast", "socketcan")
 
 
 def bench_rig(stale_max: int | None = None):

@@ -28,11 +28,7 @@ B = canenv.VENV_BIN
 PORTS = {"can": 7447, "sim": 7448, "fault": 7449}  # inside the private namespace: nobody else listens there
 
 
-@pytest.fixture(scope="module", params=["udp_multicast", "socketcan"])
-def transport(request):
-    tr = canenv.pytest_transport(request.param)
-    yield tr
-    tr.close()
+transport = canenv.transport_fixture("udp_multicast", "socketcan")
 
 
 def rig_file(tr: canenv.Transport, tmp, stale_max: int) -> str:

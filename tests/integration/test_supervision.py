@@ -255,11 +255,7 @@ bus.shutdown()
 """
 
 
-@pytest.fixture(scope="module")
-def transport():
-    tr = canenv.pytest_transport("udp_multicast")
-    yield tr
-    tr.close()
+transport = canenv.transport_fixture("udp_multicast")
 
 
 def test_real_time_process_killed_on_can_leaves_the_d_a_at_0v(transport, tmp_path):
