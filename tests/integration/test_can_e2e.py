@@ -278,24 +278,30 @@ with RigClient(connect=ep, timeout=3.0) as client:
 print(json.dumps(out))
 """
 
-# One attempt of the recovery (reset, arm, hold 0.3 s), as its own process like the driver above;
-# the test takes another only on the emulator's evidence of a stall (its status lines are the test's).
+# The recovery (reset, arm, hold 0.3 s), as its own process like the driver above; the test takes
+# another attempt only as canenv.drive allows (its count, then the emulator's evidence of a stall).
 REARM_DRIVER = r"""
 import json, sys, time
 from hsa_rig.host.client import RigClient
-out = {}
+""" + canenv.DRIVER_ASK + r"""
 with RigClient(connect=sys.argv[1], timeout=3.0) as client:
-    try:
-        if client.status()["state"] == "FAULT":
-            client.reset()
-        client.arm()  # needs a valid reading within stale_max cycles, as arm always does
-        time.sleep(0.3)
-    except Exception as exc:
-        out["error"] = f"{type(exc).__name__}: {exc}"
-    st = client.status()
-    out["state"], out["fault"], out["detail"] = st["state"], st["fault"], st["fault_detail"]
-    if st["state"] == "ARMED":
-        client.disarm()
+    while True:
+        attempt_begins()
+        out = {}
+        try:
+            if client.status()["state"] == "FAULT":
+                client.reset()
+            client.arm()  # needs a valid reading within stale_max cycles, as arm always does
+            time.sleep(0.3)
+        except Exception as exc:
+            out["error"] = f"{type(exc).__name__}: {exc}"
+        st = client.status()
+        out["state"], out["fault"], out["detail"] = st["state"], st["fault"], st["fault_detail"]
+        if st["state"] == "ARMED":
+            client.disarm()
+            break
+        if not again(out):
+            break
 print(json.dumps(out))
 """
 
@@ -322,16 +328,10 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
         out, set_aside = canenv.drive(transport, [str(B / "python"), "-c", FAULT_DRIVER, ep, str(emu.pid)],
                                       emu, canenv.Retries(4, deadline), bad=5)
         print(f"holds set aside before the injection: {set_aside}")
-        rearms = []
-        tries = canenv.Retries(4, deadline)
-        for _attempt in tries if out["armed"] else ():
-            mark = canenv.emulator_stalls(emu.lines)
-            rr = transport.run([str(B / "python"), "-c", REARM_DRIVER, ep], timeout=60)
-            assert rr.returncode == 0, rr.stderr[-2000:]
-            rearms.append(json.loads(rr.stdout.strip().splitlines()[-1]))
-            if rearms[-1]["state"] == "ARMED" or not tries.more(
-                    tries.within_count() or canenv.emulator_stalled_since(emu, mark, bad=5)):
-                break
+        rearm, rearms_failed = None, []
+        if out["armed"]:
+            rearm, rearms_failed = canenv.drive(transport, [str(B / "python"), "-c", REARM_DRIVER, ep], emu,
+                                                canenv.Retries(4, deadline), bad=5)
     finally:
         tgt.stop()
         log = transport.stop(emu)
@@ -340,5 +340,5 @@ def test_fault_end_to_end_and_reset(transport, tmp_path):
     assert out["fault"] == "stale_sensor", out
     assert "missing" in out["detail"]
     assert out["da_applied"] == 0.0, out
-    assert rearms and rearms[-1]["state"] == "ARMED", (out, rearms)
+    assert rearm is not None and rearm["state"] == "ARMED", (out, rearm, rearms_failed)
     assert "fault injection ON" in log and "fault injection OFF" in log
