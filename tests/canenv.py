@@ -75,7 +75,7 @@ def emulator_marks(bad: int) -> int:
 
 
 def emulator_marks_since(p: subprocess.Popen, mark: tuple[int, int] | None, timeout: float = 3.0) -> int:
-    """The emulator's stall marks (``p``, started with ``--status-period 1``) since ``mark``
+    """The emulator's stall marks (``p``, started with ``--status-period``) since ``mark``
     (:func:`emulator_stalls` taken earlier; None: since it started), up to now: it waits for a
     status line written after this call. The count so covers from the last status line before the
     mark (up to a status period earlier) to the first after the call. 0 if no such line comes."""
@@ -169,13 +169,13 @@ class Retries:
 # driver's side, to paste into its source.
 ATTEMPT_LINE = "ATTEMPT"
 FAILED_LINE = "FAILED "
-DRIVER_ASK = r"""
+DRIVER_ASK = f"""
 def attempt_begins():
-    print("ATTEMPT", flush=True)
+    print({ATTEMPT_LINE!r}, flush=True)
 
 
 def again(why):  # the test answers "again" only on evidence of a stall (tests/canenv.py drive)
-    print("FAILED " + json.dumps(why), flush=True)
+    print({FAILED_LINE!r} + json.dumps(why), flush=True)
     return sys.stdin.readline().strip() == "again"
 """
 
