@@ -120,6 +120,16 @@ def stall_evidence(lateness_us, valid=None) -> str | None:
             f"{hole} cycles")
 
 
+def stall_found(lateness_us, valid, marks: int, bad: int) -> str | None:
+    """The evidence of a stall in an attempt, or None: :func:`stall_evidence` in the loop's cycles,
+    else the emulator's ``marks`` since the attempt began when they account for ``bad`` bad
+    readings (:func:`emulator_marks`)."""
+    why = stall_evidence(lateness_us, valid)
+    if why is None and marks >= emulator_marks(bad):
+        why = f"the emulator took or skipped {marks} SYNCs late ({bad} readings bad)"
+    return why
+
+
 # How long a CAN test goes on retrying an attempt that this VM spoiled (each test states the evidence
 # it takes for a stall): the VM has phases of tens of seconds to minutes in which its vCPUs stall for
 # 5-10 ms several times a second (cyclictest sees them), and a count of tries alone was used up

@@ -133,11 +133,9 @@ class Runner:
         k0, emu = mark
         k1 = self.cycle.k
         rows = self.link.shm.read_rows(k0, max_rows=max(0, k1 - k0))[0]
-        why = canenv.stall_evidence(rows[:, FIELD_INDEX["lateness_us"]], valid)
         bad = sum(not ok for k, ok, _ in self.reads if k0 <= k <= k1)
-        if why is None and canenv.emulator_stalled_since(self.emu, emu, bad):
-            why = f"the emulator took or skipped SYNCs late, at least {canenv.emulator_marks(bad)}"
-        return why
+        return canenv.stall_found(rows[:, FIELD_INDEX["lateness_us"]], valid,
+                                  canenv.emulator_marks_since(self.emu, emu), bad)
 
     def arm(self, hold: float = 0.3) -> None:
         """From any state, arm and hold ARMED for ``hold`` s of loop time. A failed attempt (no valid

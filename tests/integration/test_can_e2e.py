@@ -167,12 +167,10 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
             # missing in a row) or RUNNING
             running = np.isin(np.asarray(rec.data["state"]), (1, 2))
             valid = np.isfinite(np.asarray(rec.data["e"])[running]) if tracking and not sim else None
-            stall = canenv.stall_evidence(np.asarray(rec.data["lateness_us"])[running], valid)
             marks_file = d / "emulator-marks"
-            marks = int(marks_file.read_text()) if marks_file.is_file() and not sim else 0
+            marks = int(marks_file.read_text()) if marks_file.is_file() and not sim else 0  # (sim: none)
             bad = int(np.sum(~np.isfinite(np.asarray(rec.data["e"])[running])))
-            if stall is None and not sim and marks >= canenv.emulator_marks(bad):
-                stall = f"the emulator took or skipped {marks} SYNCs late ({bad} readings bad)"
+            stall = canenv.stall_found(np.asarray(rec.data["lateness_us"])[running], valid, marks, bad)
             print(f"{controller} over CAN, attempt {attempt}: {stall or 'no stall'}; {exc}")
             if not tries.more(stall is not None):
                 raise  # no stall: the failure is the CAN path's or the controller's; or no budget left
