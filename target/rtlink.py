@@ -11,7 +11,8 @@ that the loop watches, so a communication process that dies, is stopped or stops
 is noticed by the real-time process within ``comms_timeout``.
 
 The same thread watches the other way: a real-time process that exits, or whose cycle counter stops
-for ``loop_timeout`` (0.3 s, and at least 10 periods), is fault ``loop_died`` (reported through
+for ``loop_timeout`` (0.3 s, and at least 10 periods) of the thread's own awake time (:class:`LoopWatch`),
+is fault ``loop_died`` (reported through
 :attr:`died` and an event); a stalled one is then killed, so that it cannot resume with a stale
 state (on CAN the D/A's own command timeout has nulled the valve meanwhile; that timeout is the
 last line).
@@ -44,6 +45,9 @@ log = logging.getLogger("hsa.target.rtlink")
 LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead (and at least
 LOOP_TIMEOUT_PERIODS = 10  # this many of its periods: at 10 Hz 0.3 s was only 3 cycles)
 POLL_S = 0.005  # s between two passes of the link thread when the doorbell does not ring
+PASS_CAP_S = 0.05  # s: the most one pass of the link thread counts as the loop's silence (and
+# at least two polls): a pass that comes late (this process or the VM stalled) counts its own
+# stall no further, since the loop could not be seen meanwhile (LoopWatch)
 # s: CPython's GIL hand-over interval while a loop runs in a thread of this process (start_in_thread).
 # The real-time process has no other thread; a loop thread shares the GIL with the test's, and at
 # CPython's default of 5 ms another thread's Python run may hold the loop for 5 ms: five reads,
@@ -52,6 +56,32 @@ POLL_S = 0.005  # s between two passes of the link thread when the doorbell does
 THREAD_GIL_SWITCH_S = 1e-4
 _switch = {"users": 0, "saved": 0.0}  # in-thread loops running, and the interval to restore after the last
 _switch_lock = threading.Lock()
+
+
+class LoopWatch:
+    """How long the real-time process's cycle counter has stood still, as its observer saw it.
+
+    Only the observer's awake time counts: each pass adds the time since the previous pass, but at
+    most ``cap`` (``PASS_CAP_S``, and at least two polls). A pass that came late because the observer
+    itself was stalled (its process stopped, its GIL held, the VM's vCPU away) cannot tell whether
+    the loop ran meanwhile, and on wake-up the observer may well run before a loop that was stalled
+    with it: counted in full, such a stall of ``timeout`` was a live loop declared dead. A loop that
+    is really stopped is still found within ``timeout`` of passes at the usual pace.
+    """
+
+    def __init__(self, beat: int, now: float, timeout: float, cap: float = PASS_CAP_S) -> None:
+        self.timeout, self.cap = float(timeout), float(cap)
+        self.beat, self.last, self.silent = beat, now, 0.0
+
+    def observe(self, beat: int, now: float) -> bool:
+        """One pass at ``now`` (time.monotonic) that read ``beat``; True once the counted silence
+        exceeds ``timeout``."""
+        step, self.last = now - self.last, now
+        if beat != self.beat:
+            self.beat, self.silent = beat, 0.0
+        else:
+            self.silent += min(max(step, 0.0), self.cap)
+        return self.silent > self.timeout
 
 
 def _thread_loop_begins() -> None:
@@ -246,20 +276,19 @@ class RtLink:
 
     def _run(self) -> None:
         words = self.shm.words
-        last_beat, last_change = int(words[W.RT_BEAT]), time.monotonic()
+        watch = LoopWatch(int(words[W.RT_BEAT]), time.monotonic(), self.loop_timeout,
+                          max(PASS_CAP_S, 2 * self.poll_s))
         while not self._stop.is_set():
             self._serve()
             words[W.COMMS_BEAT] += 1
-            now = time.monotonic()
-            beat = int(words[W.RT_BEAT])
-            if beat != last_beat:
-                last_beat, last_change = beat, now
+            watch.cap = max(PASS_CAP_S, 2 * self.poll_s)  # poll_s may be changed while running
+            silent = watch.observe(int(words[W.RT_BEAT]), time.monotonic())
             if self.died is None and not words[W.SHUTDOWN]:
                 if self.proc.poll() is not None:
                     self._declare_dead(f"the real-time process exited with {self.proc.returncode}")
-                elif now - last_change > self.loop_timeout:
-                    self._declare_dead(f"the real-time process ran no cycle for {now - last_change:.2f} s "
-                                       "(stopped or hung); killed")
+                elif silent:
+                    self._declare_dead(f"the real-time process ran no cycle for {watch.silent:.2f} s "
+                                       "of this link's watch (stopped or hung); killed")
                     self.proc.send_signal(signal.SIGKILL)
             self._wait_bell()
 

@@ -564,3 +564,20 @@ def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch)
     steps = np.diff(deadlines) / period
     assert np.all(np.abs(steps - np.round(steps)) < 1e-3), steps  # on the grid of the period
     assert len(set(deadlines)) > 30  # it moves
+
+
+def test_the_loop_watch_counts_only_the_time_its_observer_was_awake():
+    """LoopWatch (target/rtlink.py): passes every 5 ms over a counter that stands still reach the
+    timeout after 0.3 s; one pass that comes 1 s late (the observer stalled with the loop) counts
+    the cap only, and a counter that moves clears the count."""
+    from hsa_rig.target.rtlink import LoopWatch
+
+    w = LoopWatch(beat=7, now=100.0, timeout=0.3, cap=0.05)
+    dead = [w.observe(7, 100.0 + 0.005 * i) for i in range(1, 61)]  # 0.30 s of passes
+    assert not any(dead) and w.silent == pytest.approx(0.3)
+    assert w.observe(7, 100.305)  # past 0.3 s of watched silence: dead
+    w = LoopWatch(beat=7, now=100.0, timeout=0.3, cap=0.05)
+    assert not w.observe(7, 101.0) and w.silent == pytest.approx(0.05)  # a 1 s stall of its own
+    assert not w.observe(8, 101.005) and w.silent == 0.0  # the loop ran
+    assert not w.observe(8, 100.0)  # a clock read out of order counts nothing
+    assert w.silent == 0.0

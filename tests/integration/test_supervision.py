@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from hsa_rig.protocol import keys
 from hsa_rig.target import blackbox
+from hsa_rig.target.shm import W
 from rigfiles import tolerant_rig  # tests/rigfiles.py
 from test_target_daemon import ENDLESS, Raw, Telemetry
 
@@ -135,6 +136,49 @@ def test_real_time_process_dying_is_loop_died(start_target, zenoh_connect, rig_f
     assert not _alive(rt)
     assert t.stop(signal.SIGTERM) == 1
     assert "loop_died" in t.log()
+
+
+def test_both_processes_stopped_together_is_not_loop_died(start_target, zenoh_connect, rig_file, tmp_path):
+    """A stall of the whole machine stops both processes. The communication process may run again
+    first: its link then reads a cycle counter that stood still for the whole stall, though the
+    real-time process was only stopped with it. The link counts only the silence it was awake for
+    (target/rtlink.py LoopWatch): the loop, resumed after three more passes of the link, is not
+    declared dead. Counted in full, the 0.8 s was loop_died and the real-time process killed."""
+    from hsa_rig.target.shm import Shm, shm_dir
+
+    t = start_target("--rig-config", rig_file, "--blackbox-dir", str(tmp_path / "bb"))
+    c = Raw(zenoh_connect(t.endpoint), t.rig)
+    rt = _rt_pid(t)
+    shm = Shm.attach(shm_dir() / f"hsa-{t.rig}-{t.proc.pid}")
+    try:
+        k0 = c.ok("status")["loop"]["cycles"]
+
+        def passes(n: int) -> int:  # wait for n passes of the link (at most 2 s) -> how many ran
+            beat, end = int(shm.words[W.COMMS_BEAT]), time.monotonic() + 2.0
+            while int(shm.words[W.COMMS_BEAT]) - beat < n and time.monotonic() < end:
+                time.sleep(0.002)
+            return int(shm.words[W.COMMS_BEAT]) - beat
+
+        os.kill(rt, signal.SIGSTOP)
+        try:
+            before = passes(2)  # the link has read the loop's last cycle count
+            os.kill(t.proc.pid, signal.SIGSTOP)
+            time.sleep(0.8)  # beyond loop_timeout (0.3 s), within zenoh's 1 s lease
+            os.kill(t.proc.pid, signal.SIGCONT)
+            after = passes(3)  # the link's passes over the loop still stopped
+        finally:
+            os.kill(t.proc.pid, signal.SIGCONT)
+            os.kill(rt, signal.SIGCONT)
+        assert before >= 2 and after >= 3, f"the link ran {before} and {after} passes"
+        time.sleep(0.3)
+        st = c.ok("status")
+        assert st["fault"] != "loop_died" and _alive(rt), st
+        k1 = st["loop"]["cycles"]
+        time.sleep(0.2)
+        assert c.ok("status")["loop"]["cycles"] > k1 > k0  # the loop runs on
+        assert "loop_died" not in t.log(), t.log()[-2000:]
+    finally:
+        shm.close()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
