@@ -97,8 +97,13 @@ def _starter(directory: Path):
         return t.start() if ready else t.launch()
 
     def cleanup() -> None:
+        from hsa_rig.target.shm import remove_stale
+
         for t in started:
             t.kill()
+            # a test that killed the real-time process first leaves no one to unlink the region
+            # (a rig restarted under the same id would: target/shm.py remove_stale); 24 MB each
+            remove_stale(t.rig)
 
     return start, cleanup
 
