@@ -526,11 +526,15 @@ def test_loop_keeps_its_period_when_the_wake_pipe_is_gone(h):
     assert h.link.call(SetGains(gains={"k1": 71000.0})).ok
 
 
-def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch):
+@pytest.mark.parametrize("rate_hz", [1000, 2500])
+def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch, rate_hz):
     """With a keep-awake window (target/rtproc.py gives the loop one: drivers/keepawake.py), the loop
-    sets it at the end of every period to [next deadline - AWAKE_BEFORE_NS, + AWAKE_AFTER_NS]: the
+    sets it at the end of every period to [next deadline - before, + after], before =
+    min(AWAKE_BEFORE_NS, period / 5) and after = min(AWAKE_AFTER_NS, 0.3 period): at 1 kHz 200 and
+    300 us, at 2.5 kHz (0.4 ms periods) 80 and 120 us, so the window never spans a whole period. The
     windows seen lie on the period grid, each at most a period ahead of when it was read, and they
     move."""
+    from hsa_rig.drivers.config import load_toml, resolve_preset, rig_from_dict
     from hsa_rig.drivers.keepawake import WINDOW, awake_window
     from hsa_rig.target import rtproc
     from hsa_rig.target.loop import AWAKE_AFTER_NS, AWAKE_BEFORE_NS
@@ -544,7 +548,10 @@ def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch)
         return cycle, loop
 
     monkeypatch.setattr(rtproc, "build", build)  # (RtLink.start_in_thread imports it at the call)
-    h = Harness()
+    raw = load_toml(resolve_preset("rig", "bench"))
+    raw["loop"]["rate_hz"] = rate_hz
+    raw["valve"]["command_delay"] = f"{min(0.4, 500 / rate_hz):g} ms"  # bench's 0.4 ms, under a period
+    h = Harness(rig=rig_from_dict(raw, f"bench@{rate_hz}Hz"), overrun_window=1000, overrun_max=1000)
     try:
         assert h.wait(lambda: WINDOW.unpack_from(window, 0)[1] > 0.0)  # the first period has ended
         seen = []
@@ -554,11 +561,15 @@ def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch)
             time.sleep(0.0037)
     finally:
         h.close()
-    period = 1.0 / h.rig.loop.rate_hz
+    period_ns = round(1e9 / rate_hz)
+    before_ns, after_ns = min(AWAKE_BEFORE_NS, period_ns // 5), min(AWAKE_AFTER_NS, period_ns * 3 // 10)
+    assert (before_ns, after_ns) == ((200_000, 300_000) if rate_hz == 1000 else (80_000, 120_000))
+    before, after = before_ns * 1e-9, after_ns * 1e-9
+    period = period_ns * 1e-9
     deadlines = []
     for now, a, b in seen:
-        assert b - a == pytest.approx((AWAKE_BEFORE_NS + AWAKE_AFTER_NS) * 1e-9, abs=1e-9)
-        d = a + AWAKE_BEFORE_NS * 1e-9
+        assert b - a == pytest.approx(before + after, abs=1e-9)
+        d = a + before
         assert d <= now + period + 1e-4, (d - now)  # never more than the next deadline ahead
         deadlines.append(d)
     steps = np.diff(deadlines) / period
