@@ -51,6 +51,8 @@ STALL_US = 2000.0  # a target cycle this late: the VM took the loop's CPU for 2 
 # after their arrival, and SYNCs it skipped (it was behind).
 # For a miss of tracking (not of readings), also the loop's jitter or a hole in the readings:
 JITTER_US = 500.0  # tracking miss: the loop's lateness p99 above this (cyclictest's, idle VM: 80-430 us)
+TRACK_CYCLES = 200  # tracking miss: its evidence lies in these cycles up to the largest error (0.2 s
+# at 1 kHz, several periods of the slowest transient these loops ring down with)
 HOLE_CYCLES = 3  # this many readings missing in a row: the VM took the emulator's CPU (a 5-cycle hole threw
 # ASTSMC to Me 12 mm in a soak round, its loop never more than 1.3 ms late); real I/O nodes answer in µs
 
@@ -120,10 +122,39 @@ def stall_evidence(lateness_us, valid=None) -> str | None:
             f"{hole} cycles")
 
 
-def stall_found(lateness_us, valid, marks: int, bad: int) -> str | None:
-    """The evidence of a stall in an attempt, or None: :func:`stall_evidence` in the loop's cycles,
-    else the emulator's ``marks`` since the attempt began when they account for ``bad`` bad
-    readings (:func:`emulator_marks`)."""
+def tracking_stall(lateness_us, valid, err) -> str | None:
+    """The evidence of a stall behind a miss of tracking, or None. It must lie in the TRACK_CYCLES
+    cycles up to the largest error (``err``: |e| per cycle, NaN where the reading was lost): a cycle
+    more than STALL_US late there, HOLE_CYCLES readings missing in a row, or HOLE_CYCLES readings
+    missing in all; or, over the whole attempt, the loop's lateness p99 above JITTER_US. Stall marks
+    of the emulator anywhere in the attempt are not evidence here: beside CPU-bound work they come
+    more than 10 times a second, so nearly every attempt of a second or more had some, and a real
+    regression of tracking would have passed on a retry."""
+    late = np.asarray(lateness_us, dtype=float)
+    valid = np.asarray(valid, dtype=bool)
+    err = np.asarray(err, dtype=float)
+    if not (late.size == valid.size == err.size):
+        raise ValueError(f"lateness, valid and err differ in length: {late.size}, {valid.size}, {err.size}")
+    if late.size and float(np.percentile(late, 99)) > JITTER_US:
+        return f"the loop's lateness p99 {float(np.percentile(late, 99)):.0f} us over the attempt"
+    if not np.any(np.isfinite(err)):
+        return stall_evidence(late, valid)  # no error value at all: judged on the whole attempt
+    k = int(np.nanargmax(err))
+    w = slice(max(0, k - TRACK_CYCLES + 1), k + 1)
+    worst, hole, lost = float(late[w].max()), longest_hole(valid[w]), int(np.sum(~valid[w]))
+    if worst <= STALL_US and hole < HOLE_CYCLES and lost < HOLE_CYCLES:
+        return None
+    return (f"in the {w.stop - w.start} cycles up to the largest error: worst lateness {worst:.0f} us, "
+            f"{lost} readings missing, {hole} in a row")
+
+
+def stall_found(lateness_us, valid, marks: int, bad: int, err=None) -> str | None:
+    """The evidence of a stall in an attempt, or None. For a miss of the readings (``valid`` None):
+    :func:`stall_evidence` in the loop's cycles, else the emulator's ``marks`` since the attempt
+    began when they account for ``bad`` bad readings (:func:`emulator_marks`). For a miss of
+    tracking (``valid`` and ``err`` given): :func:`tracking_stall`, local to the largest error."""
+    if valid is not None and err is not None:
+        return tracking_stall(lateness_us, valid, err)
     why = stall_evidence(lateness_us, valid)
     if why is None and marks >= emulator_marks(bad):
         why = f"the emulator took or skipped {marks} SYNCs late ({bad} readings bad)"

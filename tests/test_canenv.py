@@ -1,5 +1,6 @@
-"""The CAN tests' retry rule (tests/canenv.py): a driver's failed attempt is taken again beyond its
-count only on the emulator's stall marks, and the marks are read from the real emulator's status line."""
+"""The CAN tests' retry rules (tests/canenv.py): a driver's failed attempt is taken again beyond its
+count only on the emulator's stall marks, the marks are read from the real emulator's status line,
+and a miss of tracking takes only evidence near its largest error."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import sys
 import time
 
 import canenv
+import numpy as np
 import pytest
 
 B = canenv.VENV_BIN
@@ -76,3 +78,56 @@ def test_a_drivers_attempts_go_beyond_their_count_only_on_stall_marks(transport,
     else:
         assert out["attempts"] > 4 and failed[-1][1] == "emulator stall marks", failed
         assert time.monotonic() - t0 < budget + 5.0  # ended at the deadline (+ one attempt's evidence)
+
+
+def _attempt(n: int = 2000):
+    """An undisturbed attempt's lateness (us), validity and |e| (m): the largest error at cycle 1500."""
+    late = np.full(n, 40.0)
+    valid = np.ones(n, dtype=bool)
+    err = np.full(n, 1e-4)
+    err[1500] = 5e-3
+    return late, valid, err
+
+
+@pytest.mark.parametrize("where, evidence", [
+    ("none", None),
+    ("late cycle before the worst error", "late"), ("late cycle long before it", None),
+    ("late cycle after it", None),
+    ("hole before it", "hole"), ("hole long before it", None),
+    ("scattered losses before it", "lost"), ("two losses before it", None),
+    ("jitter over the attempt", "p99"),
+])
+def test_a_tracking_miss_takes_only_evidence_near_its_largest_error(where, evidence):
+    """canenv.tracking_stall: a stall counts for a miss of tracking only in the TRACK_CYCLES cycles
+    up to the largest error (or as the loop's lateness p99 over the whole attempt); the same stall
+    long before or after it is no evidence, and the emulator's marks are not asked at all."""
+    late, valid, err = _attempt()
+    if where == "late cycle before the worst error":
+        late[1450] = 2500.0
+    elif where == "late cycle long before it":
+        late[1200] = 2500.0
+    elif where == "late cycle after it":
+        late[1510] = 2500.0
+    elif where == "hole before it":
+        valid[1400:1403] = False
+    elif where == "hole long before it":
+        valid[1000:1010] = False
+    elif where == "scattered losses before it":
+        valid[[1350, 1400, 1450]] = False
+    elif where == "two losses before it":
+        valid[[1350, 1450]] = False
+    elif where == "jitter over the attempt":
+        late[::50] = 800.0  # 2 % of the cycles 0.8 ms late: p99 above JITTER_US, none above STALL_US
+    err[~valid] = np.nan
+    why = canenv.tracking_stall(late, valid, err)
+    assert (why is None) == (evidence is None), why
+    # stall_found hands a tracking miss to tracking_stall: many marks change nothing
+    assert canenv.stall_found(late, valid, 10_000, 0, err) == why
+    if evidence is None:  # the readings' rule (no err) would have taken the marks
+        assert canenv.stall_found(late, None, 10_000, 0) is not None
+
+
+def test_tracking_stall_refuses_arrays_of_different_lengths():
+    late, valid, err = _attempt()
+    with pytest.raises(ValueError, match="differ in length"):
+        canenv.tracking_stall(late, valid[:-1], err)

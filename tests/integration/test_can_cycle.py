@@ -125,16 +125,20 @@ class Runner:
         """Where a search for a stall's evidence begins: (cycle, the emulator's status mark)."""
         return self.cycle.k, canenv.emulator_stalls(self.emu.lines)
 
-    def stalled(self, mark: tuple, valid=None) -> str | None:
-        """Evidence that this VM stalled a process since ``mark``, independent of the readings (with
-        ``valid``, a tracking miss: also a hole in them): a cycle more than canenv.STALL_US late in
-        the telemetry, or the emulator's own stall marks, enough to account for half of the bad
-        readings since ``mark`` (canenv.emulator_marks); None if none."""
+    def stalled(self, mark: tuple, tracking=None) -> str | None:
+        """Evidence that this VM stalled a process since ``mark``, independent of the readings: a
+        cycle more than canenv.STALL_US late in the telemetry, or the emulator's own stall marks,
+        enough to account for half of the bad readings since ``mark`` (canenv.emulator_marks); None
+        if none. For a tracking miss, ``tracking`` holds the telemetry rows under control, and the
+        evidence must lie near the largest error in them (canenv.tracking_stall)."""
+        if tracking is not None:
+            e = tracking[:, FIELD_INDEX["e"]]
+            return canenv.tracking_stall(tracking[:, FIELD_INDEX["lateness_us"]], np.isfinite(e), np.abs(e))
         k0, emu = mark
         k1 = self.cycle.k
         rows = self.link.shm.read_rows(k0, max_rows=max(0, k1 - k0))[0]
         bad = sum(not ok for k, ok, _ in self.reads if k0 <= k <= k1)
-        return canenv.stall_found(rows[:, FIELD_INDEX["lateness_us"]], valid,
+        return canenv.stall_found(rows[:, FIELD_INDEX["lateness_us"]], None,
                                   canenv.emulator_marks_since(self.emu, emu), bad)
 
     def arm(self, hold: float = 0.3) -> None:
@@ -251,7 +255,7 @@ def test_closed_loop_over_can(transport):
             if miss is None:
                 break
             under = np.isin(rows[:, STATE], (int(Mode.ARMED), int(Mode.RUNNING)))
-            stall = r.stalled(m, np.isfinite(rows[under, FIELD_INDEX["e"]]) if tracking else None)
+            stall = r.stalled(m, rows[under] if tracking else None)
             r.spurious.append(f"run {attempt}: {miss}; {stall or 'no stall'}")
             if not tries.more(stall is not None):
                 raise AssertionError(f"{miss} (in {tries}: {r.spurious})")

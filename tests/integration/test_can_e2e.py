@@ -139,11 +139,12 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
     the CAN loop more than canenv.STALL_US late while ARMED or RUNNING (its recording; the sim
     target's, when that run faulted on what a stall can do to it: SIM_STALL_FAULTS), or the
     emulator's own stall marks over the CAN experiment (its status lines: SYNCs it took after the
-    deadline, or skipped), enough to
-    account for half of the recording's bad readings (canenv.emulator_marks); for a miss of
-    ``check`` (tracking, not the readings) also canenv.HOLE_CYCLES readings missing in a row (``e``
-    NaN). The recording's integrity and the sim's sanity (NO_RETRY) are never retried. A failure
-    without such evidence, or after the budget, fails the test."""
+    deadline, or skipped), enough to account for half of the recording's bad readings
+    (canenv.emulator_marks). For a miss of ``check`` (tracking, not the readings) the evidence must
+    lie in the cycles up to the largest error instead: a cycle that late, canenv.HOLE_CYCLES
+    readings missing (``e`` NaN), or the loop's lateness p99 over canenv.JITTER_US
+    (canenv.tracking_stall). The recording's integrity and the sim's sanity (NO_RETRY) are never
+    retried. A failure without such evidence, or after the budget, fails the test."""
     tries = canenv.Retries(3)
     for attempt in tries:
         d = tmp_path / f"attempt{attempt}"
@@ -166,11 +167,12 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
             # under control: ARMED (the hold after arm; one soak round diverged there, 3 readings
             # missing in a row) or RUNNING
             running = np.isin(np.asarray(rec.data["state"]), (1, 2))
-            valid = np.isfinite(np.asarray(rec.data["e"])[running]) if tracking and not sim else None
+            e = np.asarray(rec.data["e"])[running]
+            valid, err = (np.isfinite(e), np.abs(e)) if tracking and not sim else (None, None)
             marks_file = d / "emulator-marks"
             marks = int(marks_file.read_text()) if marks_file.is_file() and not sim else 0  # (sim: none)
-            bad = int(np.sum(~np.isfinite(np.asarray(rec.data["e"])[running])))
-            stall = canenv.stall_found(np.asarray(rec.data["lateness_us"])[running], valid, marks, bad)
+            bad = int(np.sum(~np.isfinite(e)))
+            stall = canenv.stall_found(np.asarray(rec.data["lateness_us"])[running], valid, marks, bad, err)
             print(f"{controller} over CAN, attempt {attempt}: {stall or 'no stall'}; {exc}")
             if not tries.more(stall is not None):
                 raise  # no stall: the failure is the CAN path's or the controller's; or no budget left
@@ -189,8 +191,8 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
     for a command landing later than its model says. PID (test above) is held to 15 %.
 
     A pair that misses them after this VM took the target loop's CPU for more than canenv.STALL_US
-    (the loop records its lateness every cycle), or the emulator's (its own stall marks; for a miss
-    of tracking also canenv.HOLE_CYCLES readings missing in a row), is taken again
+    (the loop records its lateness every cycle), or the emulator's (canenv.HOLE_CYCLES readings
+    missing), in the cycles up to the largest error, is taken again
     (:func:`undisturbed`: 3 pairs, more within canenv.STALL_RETRY_S): one such stall (3.6 ms, in a
     20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock (56 mm), a
     5-reading hole to Me 12 mm: the machine's doing, not the CAN path's. A miss or fault without
