@@ -11,15 +11,16 @@ that the loop watches, so a communication process that dies, is stopped or stops
 is noticed by the real-time process within ``comms_timeout``.
 
 The same thread watches the other way: a real-time process that exits, or whose cycle counter stops
-for ``loop_timeout`` (0.3 s, and at least 10 periods) of the thread's own awake time (:class:`LoopWatch`),
-is fault ``loop_died`` (reported through
-:attr:`died` and an event); a stalled one is then killed, so that it cannot resume with a stale
-state (on CAN the D/A's own command timeout has nulled the valve meanwhile; that timeout is the
-last line).
+for ``loop_timeout`` (0.3 s, and at least 10 periods) of the time this thread was awake to see it
+(:class:`LoopWatch`: a stall of this process, or of the whole VM, is not counted against the loop),
+is fault ``loop_died`` (reported through :attr:`died` and an event); a stalled one is then killed,
+so that it cannot resume with a stale state (on CAN the D/A's own command timeout has nulled the
+valve meanwhile; that timeout is the last line).
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import itertools
 import logging
@@ -45,9 +46,9 @@ log = logging.getLogger("hsa.target.rtlink")
 LOOP_TIMEOUT = 0.3  # s without a cycle before the real-time process counts as dead (and at least
 LOOP_TIMEOUT_PERIODS = 10  # this many of its periods: at 10 Hz 0.3 s was only 3 cycles)
 POLL_S = 0.005  # s between two passes of the link thread when the doorbell does not ring
-PASS_CAP_S = 0.05  # s: the most one pass of the link thread counts as the loop's silence (and
-# at least two polls): a pass that comes late (this process or the VM stalled) counts its own
-# stall no further, since the loop could not be seen meanwhile (LoopWatch)
+PASS_CAP_S = 0.05  # s: the most one pass of the link thread counts as the loop's silence (and at
+# least two polls, or twice its usual interval): a pass that comes late (this process or the VM
+# stalled) counts its own stall no further, since the loop could not be seen meanwhile (LoopWatch)
 # s: CPython's GIL hand-over interval while a loop runs in a thread of this process (start_in_thread).
 # The real-time process has no other thread; a loop thread shares the GIL with the test's, and at
 # CPython's default of 5 ms another thread's Python run may hold the loop for 5 ms: five reads,
@@ -62,25 +63,34 @@ class LoopWatch:
     """How long the real-time process's cycle counter has stood still, as its observer saw it.
 
     Only the observer's awake time counts: each pass adds the time since the previous pass, but at
-    most ``cap`` (``PASS_CAP_S``, and at least two polls). A pass that came late because the observer
-    itself was stalled (its process stopped, its GIL held, the VM's vCPU away) cannot tell whether
-    the loop ran meanwhile, and on wake-up the observer may well run before a loop that was stalled
-    with it: counted in full, such a stall of ``timeout`` was a live loop declared dead. A loop that
-    is really stopped is still found within ``timeout`` of passes at the usual pace.
+    most ``cap``: ``PASS_CAP_S`` (and at least two polls: the caller's floor), or twice the median of
+    the last ``HISTORY`` pass intervals when that is longer. A pass that came late because the
+    observer itself was stalled (its process stopped, its GIL held, the VM's vCPU away) cannot tell
+    whether the loop ran meanwhile, and on wake-up the observer may well run before a loop that was
+    stalled with it: counted in full, such a stall of ``timeout`` was a live loop declared dead. An
+    observer whose passes are slow all along (GIL contention) counts them in full again after a few
+    passes, so a loop that really stopped is still found within ``timeout`` plus about two passes.
     """
+
+    HISTORY = 8
 
     def __init__(self, beat: int, now: float, timeout: float, cap: float = PASS_CAP_S) -> None:
         self.timeout, self.cap = float(timeout), float(cap)
         self.beat, self.last, self.silent = beat, now, 0.0
+        self._steps: collections.deque[float] = collections.deque(maxlen=self.HISTORY)
 
     def observe(self, beat: int, now: float) -> bool:
         """One pass at ``now`` (time.monotonic) that read ``beat``; True once the counted silence
         exceeds ``timeout``."""
-        step, self.last = now - self.last, now
+        step, self.last = max(now - self.last, 0.0), now
+        steps = sorted(self._steps)
+        usual = steps[len(steps) // 2] if steps else 0.0
+        cap = max(self.cap, 2.0 * usual)
+        self._steps.append(step)
         if beat != self.beat:
             self.beat, self.silent = beat, 0.0
         else:
-            self.silent += min(max(step, 0.0), self.cap)
+            self.silent += min(step, cap)
         return self.silent > self.timeout
 
 

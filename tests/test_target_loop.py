@@ -580,7 +580,8 @@ def test_the_loop_moves_the_keep_awake_window_to_each_next_deadline(monkeypatch,
 def test_the_loop_watch_counts_only_the_time_its_observer_was_awake():
     """LoopWatch (target/rtlink.py): passes every 5 ms over a counter that stands still reach the
     timeout after 0.3 s; one pass that comes 1 s late (the observer stalled with the loop) counts
-    the cap only, and a counter that moves clears the count."""
+    the cap only, and a counter that moves clears the count; an observer whose passes are slow all
+    along counts them in full after its first."""
     from hsa_rig.target.rtlink import LoopWatch
 
     w = LoopWatch(beat=7, now=100.0, timeout=0.3, cap=0.05)
@@ -592,3 +593,18 @@ def test_the_loop_watch_counts_only_the_time_its_observer_was_awake():
     assert not w.observe(8, 101.005) and w.silent == 0.0  # the loop ran
     assert not w.observe(8, 100.0)  # a clock read out of order counts nothing
     assert w.silent == 0.0
+    # an observer slow all along (passes 150 ms apart, its GIL contended): the cap follows its usual
+    # interval, and a loop that stopped is found after 0.45 s, not after 0.3 / 0.05 passes (0.9 s)
+    w = LoopWatch(beat=7, now=100.0, timeout=0.3, cap=0.05)
+    t, found = 100.0, None
+    for _ in range(20):
+        t += 0.15
+        if w.observe(7, t):
+            found = t - 100.0
+            break
+    assert found == pytest.approx(0.45)
+    # ... and a stall of its own still counts little once its passes are quick again
+    w = LoopWatch(beat=7, now=100.0, timeout=0.3, cap=0.05)
+    for i in range(1, 9):
+        w.observe(i, 100.0 + 0.005 * i)  # the loop runs: 8 quick passes
+    assert not w.observe(8, 100.04 + 0.8) and w.silent == pytest.approx(0.05)

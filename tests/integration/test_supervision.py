@@ -8,10 +8,12 @@ test_can_e2e.py style: emulator, target and a driver script in a private network
 
 Stated bounds (target/daemon.py): comms_lost within ``--comms-timeout`` (0.5 s here) of a silent
 communication process, at once when it dies (PR_SET_PDEATHSIG); loop_died within the link's
-loop_timeout (0.3 s) of a dead or stalled real-time process."""
+loop_timeout (0.3 s of the link's own awake time, target/rtlink.py LoopWatch) of a dead or stalled
+real-time process."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -143,7 +145,7 @@ def test_both_processes_stopped_together_is_not_loop_died(start_target, zenoh_co
     first: its link then reads a cycle counter that stood still for the whole stall, though the
     real-time process was only stopped with it. The link counts only the silence it was awake for
     (target/rtlink.py LoopWatch): the loop, resumed after three more passes of the link, is not
-    declared dead. Counted in full, the 0.8 s was loop_died and the real-time process killed."""
+    declared dead. Counted in full, the 0.6 s was loop_died and the real-time process killed."""
     from hsa_rig.target.shm import Shm, shm_dir
 
     t = start_target("--rig-config", rig_file, "--blackbox-dir", str(tmp_path / "bb"))
@@ -163,16 +165,17 @@ def test_both_processes_stopped_together_is_not_loop_died(start_target, zenoh_co
         try:
             before = passes(2)  # the link has read the loop's last cycle count
             os.kill(t.proc.pid, signal.SIGSTOP)
-            time.sleep(0.8)  # beyond loop_timeout (0.3 s), within zenoh's 1 s lease
+            time.sleep(0.6)  # twice loop_timeout (0.3 s), well within zenoh's 1 s lease
             os.kill(t.proc.pid, signal.SIGCONT)
             after = passes(3)  # the link's passes over the loop still stopped
         finally:
-            os.kill(t.proc.pid, signal.SIGCONT)
-            os.kill(rt, signal.SIGCONT)
+            for pid in (t.proc.pid, rt):  # never leave either stopped
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
         assert before >= 2 and after >= 3, f"the link ran {before} and {after} passes"
         time.sleep(0.3)
         st = c.ok("status")
-        assert st["fault"] != "loop_died" and _alive(rt), st
+        assert st["state"] == "IDLE" and st["fault"] is None and _alive(rt), st
         k1 = st["loop"]["cycles"]
         time.sleep(0.2)
         assert c.ok("status")["loop"]["cycles"] > k1 > k0  # the loop runs on
