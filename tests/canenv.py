@@ -51,6 +51,8 @@ STALL_US = 2000.0  # a target cycle this late: the VM took the loop's CPU for 2 
 # after their arrival, and SYNCs it skipped (it was behind).
 # For a miss of tracking (not of readings), also the loop's jitter or a hole in the readings:
 JITTER_US = 500.0  # tracking miss: the loop's lateness p99 above this (cyclictest's, idle VM: 80-430 us)
+CONTROL_FAULTS = frozenset({"tracking_error", "hold_oscillation", "valve_saturation"})  # the control's
+# own detectors (target/safety.py): a trip of one is a miss of tracking, judged by tracking_stall
 TRACK_CYCLES = 200  # tracking miss: its evidence lies in these cycles up to the largest error (0.2 s
 # at 1 kHz, several periods of the slowest transient these loops ring down with)
 HOLE_CYCLES = 3  # this many readings missing in a row: the VM took the emulator's CPU (a 5-cycle hole threw
@@ -122,14 +124,17 @@ def stall_evidence(lateness_us, valid=None) -> str | None:
             f"{hole} cycles")
 
 
-def tracking_stall(lateness_us, valid, err) -> str | None:
+def tracking_stall(lateness_us, valid, err, tripped: bool = False) -> str | None:
     """The evidence of a stall behind a miss of tracking, or None. It must lie in the TRACK_CYCLES
-    cycles up to the largest error (``err``: |e| per cycle, NaN where the reading was lost): a cycle
-    more than STALL_US late there, HOLE_CYCLES readings missing in a row, or HOLE_CYCLES readings
-    missing in all; or, over the whole attempt, the loop's lateness p99 above JITTER_US. Stall marks
-    of the emulator anywhere in the attempt are not evidence here: beside CPU-bound work they come
-    more than 10 times a second, so nearly every attempt of a second or more had some, and a real
-    regression of tracking would have passed on a retry."""
+    cycles up to the largest error (``err``: |e| per cycle, NaN where the reading was lost), and for
+    an attempt that ended in a fault of the control's detectors (``tripped``: tracking_error,
+    hold_oscillation, valve_saturation) also in those up to the trip, its last cycle: a cycle more
+    than STALL_US late there, or HOLE_CYCLES readings missing in a row; or, over the whole attempt,
+    the loop's lateness p99 above JITTER_US. Scattered losses are no evidence (this VM's bus loses
+    1-4 % of the readings: a window of 200 cycles nearly always has a few), nor are the emulator's
+    stall marks anywhere in the attempt: beside CPU-bound work they come more than 10 times a
+    second, so nearly every attempt of a second or more had some, and a real regression of
+    tracking would have passed on a retry."""
     late = np.asarray(lateness_us, dtype=float)
     valid = np.asarray(valid, dtype=bool)
     err = np.asarray(err, dtype=float)
@@ -139,23 +144,28 @@ def tracking_stall(lateness_us, valid, err) -> str | None:
         return f"the loop's lateness p99 {float(np.percentile(late, 99)):.0f} us over the attempt"
     if not np.any(np.isfinite(err)):
         return stall_evidence(late, valid)  # no error value at all: judged on the whole attempt
-    k = int(np.nanargmax(err))
-    w = slice(max(0, k - TRACK_CYCLES + 1), k + 1)
-    worst, hole, lost = float(late[w].max()), longest_hole(valid[w]), int(np.sum(~valid[w]))
-    if worst <= STALL_US and hole < HOLE_CYCLES and lost < HOLE_CYCLES:
-        return None
-    return (f"in the {w.stop - w.start} cycles up to the largest error: worst lateness {worst:.0f} us, "
-            f"{lost} readings missing, {hole} in a row")
+    ends = {"the largest error": int(np.nanargmax(err))}
+    if tripped:
+        ends["the trip"] = late.size - 1
+    for what, k in ends.items():
+        w = slice(max(0, k - TRACK_CYCLES + 1), k + 1)
+        worst, hole = float(late[w].max()), longest_hole(valid[w])
+        if worst > STALL_US or hole >= HOLE_CYCLES:
+            return (f"in the {w.stop - w.start} cycles up to {what}: worst lateness {worst:.0f} us, "
+                    f"{hole} readings missing in a row")
+    return None
 
 
-def stall_found(lateness_us, valid, marks: int, bad: int, err=None) -> str | None:
+def stall_found(lateness_us, valid, marks: int, bad: int, err=None, tripped: bool = False) -> str | None:
     """The evidence of a stall in an attempt, or None. For a miss of the readings (``valid`` None):
     :func:`stall_evidence` in the loop's cycles, else the emulator's ``marks`` since the attempt
     began when they account for ``bad`` bad readings (:func:`emulator_marks`). For a miss of
     tracking (``valid`` and ``err`` given): :func:`tracking_stall`, local to the largest error."""
-    if valid is not None and err is not None:
-        return tracking_stall(lateness_us, valid, err)
-    why = stall_evidence(lateness_us, valid)
+    if valid is not None:
+        if err is None:
+            raise ValueError("a tracking miss needs err (|e| per cycle) beside valid")
+        return tracking_stall(lateness_us, valid, err, tripped)
+    why = stall_evidence(lateness_us, None)
     if why is None and marks >= emulator_marks(bad):
         why = f"the emulator took or skipped {marks} SYNCs late ({bad} readings bad)"
     return why

@@ -91,16 +91,20 @@ def _attempt(n: int = 2000):
 
 @pytest.mark.parametrize("where, evidence", [
     ("none", None),
-    ("late cycle before the worst error", "late"), ("late cycle long before it", None),
-    ("late cycle after it", None),
-    ("hole before it", "hole"), ("hole long before it", None),
-    ("scattered losses before it", "lost"), ("two losses before it", None),
-    ("jitter over the attempt", "p99"),
+    ("late cycle before the worst error", "worst lateness 2500 us"),
+    ("late cycle long before it", None), ("late cycle after it", None),
+    ("hole before it", "3 readings missing in a row"), ("hole long before it", None),
+    ("scattered losses before it", None),
+    ("jitter over the attempt", "p99 800 us"),
+    ("late cycle before an early worst error", "worst lateness 2500 us"),
+    ("no error value at all, a hole", "longest run of missing readings 2000"),
+    ("late cycle before the trip, not before the worst error", None),
 ])
 def test_a_tracking_miss_takes_only_evidence_near_its_largest_error(where, evidence):
     """canenv.tracking_stall: a stall counts for a miss of tracking only in the TRACK_CYCLES cycles
     up to the largest error (or as the loop's lateness p99 over the whole attempt); the same stall
-    long before or after it is no evidence, and the emulator's marks are not asked at all."""
+    long before or after it is no evidence, scattered losses are none, and the emulator's marks are
+    not asked at all. Each case names the rule that must fire."""
     late, valid, err = _attempt()
     if where == "late cycle before the worst error":
         late[1450] = 2500.0
@@ -113,18 +117,36 @@ def test_a_tracking_miss_takes_only_evidence_near_its_largest_error(where, evide
     elif where == "hole long before it":
         valid[1000:1010] = False
     elif where == "scattered losses before it":
-        valid[[1350, 1400, 1450]] = False
-    elif where == "two losses before it":
-        valid[[1350, 1450]] = False
+        valid[1310:1500:10] = False  # 19 losses in the window, never two in a row
     elif where == "jitter over the attempt":
         late[::50] = 800.0  # 2 % of the cycles 0.8 ms late: p99 above JITTER_US, none above STALL_US
+    elif where == "late cycle before an early worst error":
+        err[1500], err[50] = 1e-4, 5e-3  # the window is clipped at the attempt's start
+        late[10] = 2500.0
+    elif where == "no error value at all, a hole":
+        valid[:] = False
+    elif where == "late cycle before the trip, not before the worst error":
+        late[-5] = 2500.0
     err[~valid] = np.nan
     why = canenv.tracking_stall(late, valid, err)
-    assert (why is None) == (evidence is None), why
+    assert (why is None) == (evidence is None) and (evidence is None or evidence in why), why
     # stall_found hands a tracking miss to tracking_stall: many marks change nothing
     assert canenv.stall_found(late, valid, 10_000, 0, err) == why
     if evidence is None:  # the readings' rule (no err) would have taken the marks
         assert canenv.stall_found(late, None, 10_000, 0) is not None
+
+
+def test_a_tripped_tracking_miss_also_takes_evidence_near_the_trip():
+    """A trip of the control's detectors (tracking_error, hold_oscillation, valve_saturation) is
+    judged near the largest error and near the trip, the attempt's last cycle."""
+    late, valid, err = _attempt()
+    late[-5] = 2500.0
+    assert canenv.tracking_stall(late, valid, err) is None
+    why = canenv.tracking_stall(late, valid, err, tripped=True)
+    assert why is not None and "up to the trip" in why, why
+    assert canenv.stall_found(late, valid, 0, 0, err, tripped=True) == why
+    with pytest.raises(ValueError, match="needs err"):
+        canenv.stall_found(late, valid, 0, 0)
 
 
 def test_tracking_stall_refuses_arrays_of_different_lengths():

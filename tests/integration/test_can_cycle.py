@@ -125,15 +125,17 @@ class Runner:
         """Where a search for a stall's evidence begins: (cycle, the emulator's status mark)."""
         return self.cycle.k, canenv.emulator_stalls(self.emu.lines)
 
-    def stalled(self, mark: tuple, tracking=None) -> str | None:
+    def stalled(self, mark: tuple, tracking=None, tripped: bool = False) -> str | None:
         """Evidence that this VM stalled a process since ``mark``, independent of the readings: a
         cycle more than canenv.STALL_US late in the telemetry, or the emulator's own stall marks,
         enough to account for half of the bad readings since ``mark`` (canenv.emulator_marks); None
         if none. For a tracking miss, ``tracking`` holds the telemetry rows under control, and the
-        evidence must lie near the largest error in them (canenv.tracking_stall)."""
+        evidence must lie near the largest error in them, or for a trip of the control's detectors
+        (``tripped``) near the trip (canenv.tracking_stall)."""
         if tracking is not None:
             e = tracking[:, FIELD_INDEX["e"]]
-            return canenv.tracking_stall(tracking[:, FIELD_INDEX["lateness_us"]], np.isfinite(e), np.abs(e))
+            return canenv.tracking_stall(tracking[:, FIELD_INDEX["lateness_us"]], np.isfinite(e), np.abs(e),
+                                         tripped)
         k0, emu = mark
         k1 = self.cycle.k
         rows = self.link.shm.read_rows(k0, max_rows=max(0, k1 - k0))[0]
@@ -243,7 +245,9 @@ def test_closed_loop_over_can(transport):
                 miss = f"start refused: {started.code}: {started.message}"
             elif r.cycle.mode != Mode.ARMED:
                 miss = f"ended {r.cycle.mode.name}: {r.cycle.fault}: {r.cycle.fault_detail}"
-                tracking = r.cycle.fault != "stale_sensor"
+                # a trip of the control's detectors is a miss of tracking; any other (stale_sensor,
+                # comms_lost, overrun, ...) is judged as a miss of the readings
+                tracking = r.cycle.fault in canenv.CONTROL_FAULTS
             elif not len(run) > 900:
                 miss = f"{len(run)} cycles RUNNING"
             elif not abs(np.mean(e) - b) <= 0.15 * b:
@@ -255,7 +259,7 @@ def test_closed_loop_over_can(transport):
             if miss is None:
                 break
             under = np.isin(rows[:, STATE], (int(Mode.ARMED), int(Mode.RUNNING)))
-            stall = r.stalled(m, rows[under] if tracking else None)
+            stall = r.stalled(m, rows[under] if tracking else None, tracking and r.cycle.mode == Mode.FAULT)
             r.spurious.append(f"run {attempt}: {miss}; {stall or 'no stall'}")
             if not tries.more(stall is not None):
                 raise AssertionError(f"{miss} (in {tries}: {r.spurious})")

@@ -140,9 +140,10 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
     target's, when that run faulted on what a stall can do to it: SIM_STALL_FAULTS), or the
     emulator's own stall marks over the CAN experiment (its status lines: SYNCs it took after the
     deadline, or skipped), enough to account for half of the recording's bad readings
-    (canenv.emulator_marks). For a miss of ``check`` (tracking, not the readings) the evidence must
-    lie in the cycles up to the largest error instead: a cycle that late, canenv.HOLE_CYCLES
-    readings missing (``e`` NaN), or the loop's lateness p99 over canenv.JITTER_US
+    (canenv.emulator_marks). For a miss of ``check`` (tracking, not the readings), or a trip of the
+    control's detectors in the CAN run (canenv.CONTROL_FAULTS), the evidence must lie in the cycles
+    up to the largest error (or the trip) instead: a cycle that late, canenv.HOLE_CYCLES readings
+    missing in a row (``e`` NaN), or the loop's lateness p99 over canenv.JITTER_US
     (canenv.tracking_stall). The recording's integrity and the sim's sanity (NO_RETRY) are never
     retried. A failure without such evidence, or after the budget, fails the test."""
     tries = canenv.Retries(3)
@@ -168,11 +169,14 @@ def undisturbed(transport, tmp_path, controller: str, check, gains: str = "bench
             # missing in a row) or RUNNING
             running = np.isin(np.asarray(rec.data["state"]), (1, 2))
             e = np.asarray(rec.data["e"])[running]
-            valid, err = (np.isfinite(e), np.abs(e)) if tracking and not sim else (None, None)
+            # a trip of the control's detectors in the CAN run is a miss of tracking too, at the trip
+            tripped = not sim and any(f in str(exc) for f in canenv.CONTROL_FAULTS)
+            valid, err = (np.isfinite(e), np.abs(e)) if (tracking or tripped) and not sim else (None, None)
             marks_file = d / "emulator-marks"
             marks = int(marks_file.read_text()) if marks_file.is_file() and not sim else 0  # (sim: none)
             bad = int(np.sum(~np.isfinite(e)))
-            stall = canenv.stall_found(np.asarray(rec.data["lateness_us"])[running], valid, marks, bad, err)
+            stall = canenv.stall_found(np.asarray(rec.data["lateness_us"])[running], valid, marks, bad, err,
+                                       tripped)
             print(f"{controller} over CAN, attempt {attempt}: {stall or 'no stall'}; {exc}")
             if not tries.more(stall is not None):
                 raise  # no stall: the failure is the CAN path's or the controller's; or no budget left
@@ -192,7 +196,7 @@ def test_experiment_astsmc_on_can_matches_sim(transport, tmp_path):
 
     A pair that misses them after this VM took the target loop's CPU for more than canenv.STALL_US
     (the loop records its lateness every cycle), or the emulator's (canenv.HOLE_CYCLES readings
-    missing), in the cycles up to the largest error, is taken again
+    missing in a row), in the cycles up to the largest error or the trip, is taken again
     (:func:`undisturbed`: 3 pairs, more within canenv.STALL_RETRY_S): one such stall (3.6 ms, in a
     20-round soak) threw ASTSMC to Me 13 mm, another to a tracking_error interlock (56 mm), a
     5-reading hole to Me 12 mm: the machine's doing, not the CAN path's. A miss or fault without
