@@ -89,7 +89,7 @@ class CanConfig:
         ``auto`` spins on udp_multicast: there every frame is a datagram through the host's network
         stack, and on a VM waking a process that sleeps for it costs an inter-processor interrupt
         (a VM exit) in the sender's send and a vCPU wake-up in the receiver; measured on this
-        project's 2-vCPU VM (README, CAN timing), polling both ends cut the bad readings at the
+        project's 2-vCPU VM (docs/timing-history.md, CAN), polling both ends cut the bad readings at the
         500 us deadline by about half. Elsewhere (SocketCAN: a frame is an interrupt, and a
         real-time kernel wakes the reader in microseconds) ``auto`` blocks. Spinning costs the
         waiting process's CPU for the wait (the target's read: SYNC to the last A/D frame)."""
