@@ -286,8 +286,7 @@ class RtLink:
 
     def _run(self) -> None:
         words = self.shm.words
-        watch = LoopWatch(int(words[W.RT_BEAT]), time.monotonic(), self.loop_timeout,
-                          max(PASS_CAP_S, 2 * self.poll_s))
+        watch = LoopWatch(int(words[W.RT_BEAT]), time.monotonic(), self.loop_timeout)
         while not self._stop.is_set():
             self._serve()
             words[W.COMMS_BEAT] += 1
