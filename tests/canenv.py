@@ -140,8 +140,9 @@ def tracking_stall(lateness_us, valid, err, tripped: bool = False) -> str | None
     err = np.asarray(err, dtype=float)
     if not (late.size == valid.size == err.size):
         raise ValueError(f"lateness, valid and err differ in length: {late.size}, {valid.size}, {err.size}")
-    if late.size and float(np.percentile(late, 99)) > JITTER_US:
-        return f"the loop's lateness p99 {float(np.percentile(late, 99)):.0f} us over the attempt"
+    p99 = float(np.percentile(late, 99)) if late.size else 0.0
+    if p99 > JITTER_US:
+        return f"the loop's lateness p99 {p99:.0f} us over the attempt"
     if not np.any(np.isfinite(err)):
         return stall_evidence(late, valid)  # no error value at all: judged on the whole attempt
     ends = {"the largest error": int(np.nanargmax(err))}
