@@ -19,10 +19,11 @@ whole run is measured; overruns and missed cycles are counted) tracking an endle
 ``hsa-host record`` to an MCAP file; two more telemetry subscriber processes (bench_latency.py
 --subscribe; the first keeps every sample's lateness and TET); one client process sending 200
 ``status`` queries/s and another 20 ``gains set``/s (paced, never in bursts); ``--estops`` cycles of
-estop -> reset -> arm -> start paced through the run (estop round trip = request to the reply, which
-the target sends once its state is FAULT). Scenario ``garbage`` adds a client sending garbage payloads
-and 16 MB payloads to ``cmd/trajectory`` at ``--garbage-rate``/s each: every reply must be
-``bad_value`` or ``bad_payload`` and the loaded trajectory must not change.
+estop -> reset -> arm -> start paced through the run: estop to FAULT = from the request to the
+loop's trip (the reply's ``tripped_ns``, CLOCK_MONOTONIC of this same machine), and the round trip
+to the reply, which the target sends once its state is FAULT. Scenario ``garbage`` adds a client
+sending garbage payloads and 16 MB payloads to ``cmd/trajectory`` at ``--garbage-rate``/s each:
+every reply must be ``bad_value`` or ``bad_payload`` and the loaded trajectory must not change.
 
 Figures per run (loop figures over the cycles that started in cyclictest's window, by the telemetry's
 ``t_mono`` column, from the columns of every cycle): loop lateness p50/p99/p99.9/max, cycles > 1 ms
@@ -508,7 +509,8 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
 
                 ct_thread = threading.Thread(target=wait_ct, daemon=True)
                 ct_thread.start()
-            estop_ms: list[float] = []
+            estop_ms: list[float] = []  # request to reply
+            fault_ms: list[float] = []  # request to the loop's trip (the valve at null)
             estop_bad: list[str] = []
             period = a.duration / (a.estops + 1) if a.estops > 0 else math.inf
             k = 1
@@ -517,11 +519,16 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
                 if k <= a.estops and time.monotonic() >= t_next:
                     k += 1
                     try:
-                        t1 = time.perf_counter()
+                        t1 = time.monotonic_ns()  # the target's clock too: one machine, CLOCK_MONOTONIC
                         r = op.q("estop", reason="bench_loop estop round trip")
-                        estop_ms.append((time.perf_counter() - t1) * 1e3)
+                        estop_ms.append((time.monotonic_ns() - t1) * 1e-6)
                         if r.get("state") != "FAULT":
                             estop_bad.append(f"estop replied state {r.get('state')}")
+                        tripped = r.get("tripped_ns")
+                        if isinstance(tripped, int) and t1 <= tripped <= t1 + round(estop_ms[-1] * 1e6):
+                            fault_ms.append((tripped - t1) * 1e-6)
+                        else:
+                            estop_bad.append(f"estop's tripped_ns {tripped!r} is not within its round trip")
                         op.q("reset")
                         op.q("arm")
                         op.q("start")
@@ -596,7 +603,7 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
         "recorder": rec_info, "target_exit": rc, "final_state": st.get("state"),
         "final_fault": st.get("fault"), "overruns": st.get("loop", {}).get("overruns"),
         "missed": st.get("loop", {}).get("missed"), "rt": st.get("rt"),
-        "estop_rtt_ms": pcts(estop_ms), "estop_problems": estop_bad,
+        "estop_rtt_ms": pcts(estop_ms), "estop_fault_ms": pcts(fault_ms), "estop_problems": estop_bad,
         "gains_rtt_ms": res["clients"]["gains"].get("gains", {}).get("rtt_ms", {"n": 0}),
         "faults": [{"fault": e.get("fault"), "text": e.get("text"), "t": e.get("t")} for e in faults],
         "trajectory_unchanged": st.get("trajectory") == traj0 if st else None,
@@ -631,9 +638,10 @@ FIGURES: list[tuple[str, tuple[str, ...], str]] = [  # label, path in a run's re
     ("TET max us", ("loop", "tet_us", "max"), ".0f"),
     ("gains set p50 ms", ("gains_rtt_ms", "p50"), ".2f"),
     ("gains set p99 ms", ("gains_rtt_ms", "p99"), ".2f"),
-    ("estop->FAULT p50 ms", ("estop_rtt_ms", "p50"), ".2f"),
-    ("estop->FAULT p99 ms", ("estop_rtt_ms", "p99"), ".2f"),
-    ("estop->FAULT max ms", ("estop_rtt_ms", "max"), ".2f"),
+    ("estop->FAULT p50 ms", ("estop_fault_ms", "p50"), ".2f"),
+    ("estop->FAULT p99 ms", ("estop_fault_ms", "p99"), ".2f"),
+    ("estop->FAULT max ms", ("estop_fault_ms", "max"), ".2f"),
+    ("estop round trip p99 ms", ("estop_rtt_ms", "p99"), ".2f"),
     ("status p99 ms", ("clients", "status", "status", "rtt_ms", "p99"), ".2f"),
     ("faults (not estop)", ("n_faults",), ".0f"),
     ("overruns", ("overruns",), ".0f"),
@@ -701,7 +709,7 @@ def _fmt(v: float | None, spec: str) -> str:
 
 def print_run(i: int, r: dict) -> None:
     lo, ct, tt = r["loop"]["lateness_us"], r["cyclictest_us"], r["loop"]["tet_us"]
-    g, e = r["gains_rtt_ms"], r["estop_rtt_ms"]
+    g, e, rt_e = r["gains_rtt_ms"], r["estop_fault_ms"], r["estop_rtt_ms"]
     def quad(d: dict) -> str:
         return "/".join(_fmt(d.get(k), ".0f") for k in ("p50", "p99", "p999", "max"))
 
@@ -709,8 +717,9 @@ def print_run(i: int, r: dict) -> None:
           f"{r['loop']['over_1ms']}; cyclictest {quad(ct)} us, >1ms {ct.get('over_1ms', '-')}; "
           f"ratio {_fmt(r['ratio_p99'], '.2f')}", flush=True)
     print(f"      TET p99 {_fmt(tt.get('p99'), '.0f')} us; gains p50/p99 {_fmt(g.get('p50'), '.2f')}/"
-          f"{_fmt(g.get('p99'), '.2f')} ms (n {g.get('n', 0)}); estop p50/p99 {_fmt(e.get('p50'), '.2f')}/"
-          f"{_fmt(e.get('p99'), '.2f')} ms (n {e.get('n', 0)}); faults {r['n_faults']}; overruns "
+          f"{_fmt(g.get('p99'), '.2f')} ms (n {g.get('n', 0)}); estop->FAULT p50/p99 "
+          f"{_fmt(e.get('p50'), '.2f')}/{_fmt(e.get('p99'), '.2f')} ms (n {e.get('n', 0)}), round trip p99 "
+          f"{_fmt(rt_e.get('p99'), '.2f')} ms; faults {r['n_faults']}; overruns "
           f"{r['overruns']}; lost {r['telemetry']['lost']}; cycles {r['loop']['samples']} of "
           f"{r['loop']['periods']} periods", flush=True)
     notes = []

@@ -74,6 +74,10 @@ _PRESET = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
 PCTS_REFRESH_S = 0.05  # s: the status's lateness/TET percentiles are at most this old
 START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the hold position
+# an estop request is {"v": 1, "reason": <= 256 characters}: under 1.1 kB. One up to this size is
+# decoded in the zenoh callback (microseconds); a longer one is refused by a worker as before.
+ESTOP_FAST_BYTES = 2048
+ESTOP_REASON = "emergency stop commanded by the operator"
 
 
 class Verbs:
@@ -120,16 +124,32 @@ class Verbs:
 
     # --- entry point ---------------------------------------------------------------------------
 
+    def estop_now(self, payload: Buffer | None) -> int | None:
+        """An ``estop``'s fast path, run in the zenoh callback that received it (target/daemon.py):
+        a well-formed request of at most ESTOP_FAST_BYTES trips the loop at once, before any worker
+        wakes; :meth:`handle` with the returned request number then answers it without asking the
+        loop again. None for anything else (too long, malformed, the loop gone): :meth:`handle`
+        refuses it, or asks, exactly as without this path."""
+        try:
+            if payload is not None and len(payload) > ESTOP_FAST_BYTES:
+                return None
+            args = parse_request("estop", _bytes(payload))
+            return self.link.estop_request(args.get("reason") or ESTOP_REASON)
+        except (ProtocolError, LinkError, RecursionError):
+            return None
+
     def handle(self, verb: str, payload: Buffer | None, attachment: Buffer | None = None,
-               named: str | None = None) -> tuple[bool, bytes]:
+               named: str | None = None, estop_req: int | None = None) -> tuple[bool, bytes]:
         """``payload`` and ``attachment`` are bytes or zenoh's ``ZBytes``: a ``ZBytes`` is copied
         only once its length is within the limit (copying 16 MB holds the GIL for about 10 ms, which
         an ``estop`` on another worker would wait behind). ``named``: the identity in the request's
         key (``cmd/<verb>/<identity>``, protocol/keys.py command_of), ``attachment`` the one it
         states there (target/control_owner.py claim_of); :meth:`_identity` says which counts. The
         commanding verbs are checked against who holds control before anything is applied. The
-        ``command`` event names the identity and whether a certificate backs it (``verified``)."""
+        ``command`` event names the identity and whether a certificate backs it (``verified``).
+        ``estop_req``: the request number :meth:`estop_now` got for this estop."""
         identity = named if named and self.control.verified else "?"  # the ACL vouches for it
+        self._caller.estop_req = estop_req
         try:
             if payload is not None and len(payload) > MAX_PAYLOAD:
                 raise ProtocolError("bad_value", f"request of {len(payload)} bytes exceeds the limit of "
@@ -398,7 +418,7 @@ class Verbs:
         return {"control": identity, "previous": previous}
 
     def _v_estop(self, reason: str | None = None) -> dict:
-        return self.link.estop(reason or "emergency stop commanded by the operator")
+        return self.link.estop(reason or ESTOP_REASON, req=getattr(self._caller, "estop_req", None))
 
     # --- status --------------------------------------------------------------------------------
 

@@ -8,7 +8,9 @@
 - **The real-time process** (target/rtproc.py, SCHED_FIFO, pinned, memory locked): the Cycle, the
   HAL and the shared memory (target/shm.py), nothing else.
 
-Requests: zenoh's callbacks only enqueue. ``estop`` has a worker of its own, ``status`` and
+Requests: zenoh's callbacks only enqueue, but for ``estop``: a well-formed one trips the loop in
+the callback itself (shared-memory words and the wake pipe, microseconds), and is answered by a worker
+of its own once the loop says FAULT. ``estop`` has that worker, ``status`` and
 ``config`` a second, ``trajectory`` (the one verb whose work is long: decoding up to 100,000 points
 and a feasibility check of up to 60 s of reference, ~0.5 s) a third, every other verb a fourth, so
 ``estop`` is never queued behind a status poll, and ``estop`` and ``status`` are answered, and
@@ -188,8 +190,10 @@ class Daemon:
 
     def _on_query(self, query) -> None:
         verb = keys.verb_of(self.o.rig, str(query.key_expr))
-        (self.urgent if verb == "estop" else self.fast if verb in FAST_VERBS
-         else self.long if verb in LONG_VERBS else self.slow).put(query)
+        if verb == "estop":  # tripped here, at once; its worker answers it (target/comms.py estop_now)
+            self.urgent.put((query, self.verbs.estop_now(query.payload)))
+            return
+        (self.fast if verb in FAST_VERBS else self.long if verb in LONG_VERBS else self.slow).put(query)
 
     def _on_operator(self, sample) -> None:
         import zenoh
@@ -233,6 +237,7 @@ class Daemon:
                 query = q.get(timeout=0.2)
             except queue.Empty:
                 continue
+            query, estop_req = query if isinstance(query, tuple) else (query, None)
             try:
                 verb, named = keys.command_of(rig_id, str(query.key_expr)) or (None, None)
                 if verb is None or verb not in VERBS:
@@ -243,7 +248,8 @@ class Daemon:
                     )
                 else:
                     # ZBytes as they are: handle copies them only within its size limits
-                    ok, payload = self.verbs.handle(verb, query.payload, query.attachment, named)
+                    ok, payload = self.verbs.handle(verb, query.payload, query.attachment, named,
+                                                    estop_req=estop_req)
                 if ok:
                     query.reply(query.key_expr, payload)
                 else:

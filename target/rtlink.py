@@ -376,8 +376,10 @@ class RtLink:
             with contextlib.suppress(OSError):  # BlockingIOError (full), BrokenPipeError (gone)
                 os.write(fd, b"\x01")
 
-    def estop(self, reason: str, timeout: float = 0.5) -> dict[str, Any]:
-        """The urgent channel: never queued behind another command. Returns state, fault, seq."""
+    def estop_request(self, reason: str) -> int:
+        """Ask the loop to trip now, without waiting (from a zenoh callback: a few microseconds, no
+        lock held long): the reason, then the request word, then the wake pipe. Returns the request
+        number that :meth:`estop` waits for."""
         if self.died is not None:
             raise LinkError(f"loop_died: {self.died}")
         words = self.shm.words
@@ -385,14 +387,24 @@ class RtLink:
             self.shm.set_reason(reason)
             req = int(words[W.ESTOP_REQ]) + 1
             words[W.ESTOP_REQ] = req
-            self._ring()
-            end = time.monotonic() + timeout
-            # acknowledged in the header at the trip; the snapshot saying so follows in that cycle
-            while int(words[W.ESTOP_ACK]) < req or self.snapshot.get("state") != "FAULT":
-                if time.monotonic() > end or self.died is not None:
-                    raise LinkError(f"the control loop did not take the estop within {timeout:g} s")
-                time.sleep(0.0002)
-        return {"state": "FAULT", "fault": "estop", "seq": int(words[W.ESTOP_SEQ])}
+        self._ring()
+        return req
+
+    def estop(self, reason: str, timeout: float = 0.5, req: int | None = None) -> dict[str, Any]:
+        """The urgent channel: never queued behind another command. Returns state, fault, seq and
+        ``tripped_ns``, the CLOCK_MONOTONIC time of the trip (the valve at null from then on).
+        ``req``: an estop already requested by :meth:`estop_request` (not asked again)."""
+        if req is None:
+            req = self.estop_request(reason)
+        words = self.shm.words
+        end = time.monotonic() + timeout
+        # acknowledged in the header at the trip; the snapshot saying so follows in that cycle
+        while int(words[W.ESTOP_ACK]) < req or self.snapshot.get("state") != "FAULT":
+            if time.monotonic() > end or self.died is not None:
+                raise LinkError(f"the control loop did not take the estop within {timeout:g} s")
+            time.sleep(0.0002)
+        return {"state": "FAULT", "fault": "estop", "seq": int(words[W.ESTOP_SEQ]),
+                "tripped_ns": int(words[W.ESTOP_NS])}
 
     # --- what the status reads -------------------------------------------------------------------
 

@@ -75,6 +75,7 @@ class W(IntEnum):
     MAX_LATE_NS = 18
     MAX_TET_NS = 19
     EXIT_CODE = 20  # set by the real-time process just before it exits
+    ESTOP_NS = 21  # CLOCK_MONOTONIC ns at which the cycle tripped for ESTOP_ACK (set before it)
 
 
 class Layout:

@@ -122,6 +122,28 @@ def test_estop_is_answered_while_the_mailbox_is_busy(h):
     assert dt < 0.1, f"estop took {dt * 1e3:.1f} ms behind {n} queued commands"
 
 
+def test_estop_now_trips_before_any_worker_answers(h):
+    """target/comms.py Verbs.estop_now, the zenoh callback's part of an estop: a well-formed request
+    trips the loop with no handle() call; handle() with its request number then answers without a
+    second request. A malformed or too long one trips nothing (handle refuses it as before)."""
+    assert h.req("arm")[0]
+    words = h.link.shm.words
+    for bad in (P.encode({"v": 1, "reason": 3}), b"\xc1", None,
+                P.encode({"v": 1, "reason": "x" * 200, "pad": "y" * 4000})):
+        assert h.verbs.estop_now(bad) is None
+    time.sleep(0.05)
+    assert h.cycle.mode == Mode.ARMED and int(words[W.ESTOP_REQ]) == 0
+    payload = P.encode({"v": 1, "reason": "from the callback"})
+    t1 = time.monotonic_ns()
+    req = h.verbs.estop_now(payload)
+    assert req == 1 and h.wait(lambda: h.cycle.mode == Mode.FAULT)
+    assert "from the callback" in h.cycle.fault_detail and h.hal.u == 0.0
+    ok, raw = h.verbs.handle("estop", payload, estop_req=req)
+    r = P.decode(raw)
+    assert ok and r["state"] == "FAULT" and int(words[W.ESTOP_REQ]) == 1, r
+    assert t1 < r["tripped_ns"] == int(words[W.ESTOP_NS]) < time.monotonic_ns()
+
+
 def test_trajectory_runs_to_its_end_and_holds(h):
     assert h.req("trajectory", points={"t": [0.0, 0.05, 0.1], "x": [0.0, 0.001, 0.0]})[0]
     assert h.req("arm")[0]

@@ -147,6 +147,29 @@ def test_every_verb(target, client):
     assert tel.contiguous()
 
 
+def test_an_estop_trips_before_its_reply_and_a_malformed_one_changes_nothing(target, client):
+    """A well-formed estop trips the loop in the zenoh callback that received it (target/comms.py
+    Verbs.estop_now); the reply's ``tripped_ns``, the loop's CLOCK_MONOTONIC at the trip, lies between
+    this test's request and the reply (one machine, one clock). A malformed estop, a too long one
+    included, is refused and leaves the rig RUNNING."""
+    c = client
+    c.ok("trajectory", spec=ENDLESS)
+    c.ok("arm")
+    c.ok("start")
+    for body in (P.encode({"v": 1, "reason": 3}), P.encode({"v": 1, "reason": "x" * 300}),
+                 P.encode({"v": 1, "reason": "x" * 200, "pad": "y" * 4000}), b"\xc1"):
+        ok, r = c.q("estop", body, raw=True)
+        assert not ok and r["error"] in ("bad_value", "bad_payload", "unknown_key"), r
+        assert c.ok("status")["state"] == "RUNNING"
+    t1 = time.monotonic_ns()
+    e = c.ok("estop", reason="fast path")
+    t2 = time.monotonic_ns()
+    assert e["state"] == "FAULT" and e["fault"] == "estop", e
+    assert t1 < e["tripped_ns"] < t2, (t1, e["tripped_ns"], t2)
+    st = c.ok("status")
+    assert st["state"] == "FAULT" and st["fault"] == "estop" and "fast path" in st["fault_detail"], st
+
+
 # The period is judged by cause, not by a lateness percentile: a late cycle (more than one period
 # late) is laid at the door of the command whose window (from the status seq just before it to the
 # one before the next) it falls in, and a command class fails when it has a late cycle in every one
