@@ -75,7 +75,7 @@ FEAS_HORIZON = 60.0  # s of a periodic reference the feasibility check samples
 PCTS_REFRESH_S = 0.05  # s: the status's lateness/TET percentiles are at most this old
 START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the hold position
 # an estop request is {"v": 1, "reason": <= 256 characters}: under 1.1 kB. One up to this size is
-# decoded in the zenoh callback (microseconds); a longer one is refused by a worker as before.
+# decoded in the zenoh callback (microseconds); a longer one goes to the estop worker as before.
 ESTOP_FAST_BYTES = 2048
 ESTOP_REASON = "emergency stop commanded by the operator"
 
@@ -194,7 +194,7 @@ class Verbs:
             by = f" (by {who})" if who else ""
             self.emit("command", f"{verb}{by}: {'ok' if ok else msg['error'] + ': ' + msg['message']}",
                       **extra)
-        self._caller.identity = None
+        self._caller.identity = self._caller.estop_req = None
         return ok, encode(msg)
 
     def _identity(self, verb: str, attachment: bytes | None, has_args: bool, named: str | None) -> str:

@@ -191,7 +191,12 @@ class Daemon:
     def _on_query(self, query) -> None:
         verb = keys.verb_of(self.o.rig, str(query.key_expr))
         if verb == "estop":  # tripped here, at once; its worker answers it (target/comms.py estop_now)
-            self.urgent.put((query, self.verbs.estop_now(query.payload)))
+            try:
+                req = self.verbs.estop_now(query.payload)
+            except Exception:  # a bug: the worker still answers (and asks the loop itself)
+                log.exception("estop fast path failed")
+                req = None
+            self.urgent.put((query, req))
             return
         (self.fast if verb in FAST_VERBS else self.long if verb in LONG_VERBS else self.slow).put(query)
 

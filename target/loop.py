@@ -155,7 +155,7 @@ class Loop:
         if req != self._estop_seen:
             self._estop_seen = req
             cycle.trip("estop", self.shm.reason() or "emergency stop commanded by the operator")
-            words[W.ESTOP_NS] = rt.now_ns()  # the valve is at null from here: "estop to FAULT" ends
+            words[W.ESTOP_NS] = rt.now_ns()  # "estop to FAULT" ends here (the valve at null, if not already)
             words[W.ESTOP_SEQ] = cycle.k
             words[W.ESTOP_ACK] = req
 

@@ -384,7 +384,11 @@ class RtLink:
             raise LinkError(f"loop_died: {self.died}")
         words = self.shm.words
         with self._estop_lock:
-            self.shm.set_reason(reason)
+            # the loop reads the reason without a lock: rewritten only when no request is pending, so
+            # an estop arriving before the loop took the last one keeps that one's reason (the trip
+            # keeps its first fault anyway)
+            if int(words[W.ESTOP_REQ]) == int(words[W.ESTOP_ACK]):
+                self.shm.set_reason(reason)
             req = int(words[W.ESTOP_REQ]) + 1
             words[W.ESTOP_REQ] = req
         self._ring()
@@ -392,7 +396,8 @@ class RtLink:
 
     def estop(self, reason: str, timeout: float = 0.5, req: int | None = None) -> dict[str, Any]:
         """The urgent channel: never queued behind another command. Returns state, fault, seq and
-        ``tripped_ns``, the CLOCK_MONOTONIC time of the trip (the valve at null from then on).
+        ``tripped_ns``, the CLOCK_MONOTONIC time at which the loop took the request (it tripped then,
+        the valve at null from then on, unless the rig was in FAULT already).
         ``req``: an estop already requested by :meth:`estop_request` (not asked again)."""
         if req is None:
             req = self.estop_request(reason)

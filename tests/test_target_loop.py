@@ -144,6 +144,37 @@ def test_estop_now_trips_before_any_worker_answers(h):
     assert t1 < r["tripped_ns"] == int(words[W.ESTOP_NS]) < time.monotonic_ns()
 
 
+def test_the_daemons_zenoh_callback_trips_an_estop_before_its_worker_runs(h):
+    """target/daemon.py Daemon._on_query: an estop's query is queued for its worker with the request
+    number, and the loop is in FAULT while the query still waits in the queue (no worker reads it
+    here); a malformed one is queued with none and trips nothing."""
+    import argparse
+    import queue
+
+    from hsa_rig.protocol import keys
+    from hsa_rig.target.daemon import Daemon
+
+    d = Daemon.__new__(Daemon)  # only what _on_query uses
+    d.o = argparse.Namespace(rig=h.verbs.rig_id)
+    d.verbs = h.verbs
+    d.urgent, d.fast, d.slow, d.long = (queue.SimpleQueue() for _ in range(4))
+
+    class Query:
+        def __init__(self, payload: bytes) -> None:
+            self.key_expr, self.payload = keys.cmd(h.verbs.rig_id, "estop"), payload
+
+    assert h.req("arm")[0]
+    bad = Query(P.encode({"v": 1, "reason": 3}))
+    d._on_query(bad)
+    assert d.urgent.get_nowait() == (bad, None)
+    time.sleep(0.05)
+    assert h.cycle.mode == Mode.ARMED
+    good = Query(P.encode({"v": 1, "reason": "callback"}))
+    d._on_query(good)
+    assert h.wait(lambda: h.cycle.mode == Mode.FAULT) and "callback" in h.cycle.fault_detail
+    assert d.urgent.get_nowait() == (good, 1) and d.slow.empty() and d.fast.empty()
+
+
 def test_trajectory_runs_to_its_end_and_holds(h):
     assert h.req("trajectory", points={"t": [0.0, 0.05, 0.1], "x": [0.0, 0.001, 0.0]})[0]
     assert h.req("arm")[0]
