@@ -6,7 +6,10 @@ kept), with the pass count. Issue 8 point 5 asks for 20 consecutive passes.
 
 Each round is one ``pytest -x`` process with ``HSA_REQUIRE_CAN=1`` (an unavailable udp_multicast path
 is a failure, not a skip) and a JUnit XML report; a round passes only if every selected test ran and
-passed (none skipped, at least one selected). Each round is bounded by ``--round-timeout`` (default
+passed (none skipped, at least one selected). A test may take an attempt again only on evidence of
+a VM stall (tests/canenv.py ``Retries``), and says so in a ``CAN-RETRY:`` line of its captured
+output, which the report keeps: each round lists the tests that took attempts again and how many,
+and the summary counts them over the soak. Each round is bounded by ``--round-timeout`` (default
 600 s), the whole soak by N rounds.
 
     sudo .venv/bin/python bench/can_soak.py [-n 20] [--round-timeout 600] [--keep DIR] [-- PYTEST_ARGS]
@@ -30,23 +33,34 @@ REPO = Path(__file__).resolve().parent.parent
 TESTS = ["tests/integration/test_can_e2e.py", "tests/integration/test_can_cycle.py"]
 
 
-def summarize(xml_path: Path) -> tuple[dict, list[tuple[str, str, str]]]:
-    """Counts and the failed/errored/skipped cases (id, kind, message) of a JUnit XML report."""
+RETRY_MARK = "CAN-RETRY:"  # tests/canenv.py RETRY_MARK
+# the report keeps the captured output of every test, passed ones included
+JUNIT_OPTS = ["-o", "junit_logging=system-out", "-o", "junit_log_passing_tests=true"]
+
+
+def summarize(xml_path: Path) -> tuple[dict, list[tuple[str, str, str]], dict[str, int]]:
+    """Counts, the failed/errored/skipped cases (id, kind, message) of a JUnit XML report, and per
+    case the attempts it took again (RETRY_MARK lines in its captured output)."""
     root = ET.parse(xml_path).getroot()
     suites = [root] if root.tag == "testsuite" else list(root.iter("testsuite"))
     counts = {"tests": 0, "failures": 0, "errors": 0, "skipped": 0}
     bad: list[tuple[str, str, str]] = []
+    retried: dict[str, int] = {}
     for s in suites:
         for k in counts:
             counts[k] += int(s.get(k, 0))
         for case in s.iter("testcase"):
+            cid = f"{case.get('classname', '')}::{case.get('name', '')}"
             for kind in ("failure", "error", "skipped"):
                 el = case.find(kind)
                 if el is not None:
-                    cid = f"{case.get('classname', '')}::{case.get('name', '')}"
                     msg = (el.get("message") or el.text or "").strip()
                     bad.append((cid, kind, msg))
-    return counts, bad
+            out = "".join(el.text or "" for el in case.iter("system-out"))
+            n = sum(1 for line in out.splitlines() if line.startswith(RETRY_MARK))
+            if n:
+                retried[cid] = n
+    return counts, bad, retried
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,12 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     pytest = Path(sys.executable).parent / "pytest"
     env = dict(os.environ, HSA_REQUIRE_CAN="1")
-    passed = 0
+    passed = total_retried = rounds_retried = 0
     t_all = time.monotonic()
     for k in range(1, a.rounds + 1):
         xml = out_dir / f"round-{k}.xml"
         log = out_dir / f"round-{k}.log"
-        cmd = [str(pytest), "-q", "-x", "-rfEs", "-k", a.select, f"--junitxml={xml}", *TESTS, *a.pytest_args]
+        cmd = [str(pytest), "-q", "-x", "-rfEs", "-k", a.select, f"--junitxml={xml}", *JUNIT_OPTS, *TESTS,
+               *a.pytest_args]
         t0 = time.monotonic()
         try:
             p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True,
@@ -86,12 +101,17 @@ def main(argv: list[str] | None = None) -> int:
         if not xml.exists():
             print(f"round {k}: pytest exit {rc} without a report: {text.strip()[-1500:]}")
             return 2 if passed == 0 else 1
-        counts, bad = summarize(xml)
+        counts, bad, retried = summarize(xml)
+        n_retried = sum(retried.values())
+        total_retried += n_retried
+        rounds_retried += bool(n_retried)
+        again = ("; attempts taken again: " + ", ".join(f"{cid.rsplit('::', 1)[-1]} {n}"
+                                                        for cid, n in retried.items())) if retried else ""
         if rc == 0 and counts["tests"] > 0 and not bad:
             passed += 1
-            print(f"round {k}: {counts['tests']} passed in {dt:.0f} s", flush=True)
+            print(f"round {k}: {counts['tests']} passed in {dt:.0f} s{again}", flush=True)
             continue
-        print(f"round {k}: FAILED (pytest exit {rc}, {counts}) after {dt:.0f} s")
+        print(f"round {k}: FAILED (pytest exit {rc}, {counts}) after {dt:.0f} s{again}")
         if counts["tests"] == 0:
             print(f"  no test selected by -k {a.select!r}")
         for cid, kind, msg in bad:
@@ -99,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  whole output: {log}")
         break
     print(f"can_soak: {passed} of {a.rounds} consecutive rounds passed ({time.monotonic() - t_all:.0f} s; "
-          f"outputs in {out_dir})")
+          f"outputs in {out_dir}); {total_retried} attempt(s) taken again on evidence of a stall, in "
+          f"{rounds_retried} round(s)")
     return 0 if passed == a.rounds else 1
 
 

@@ -177,6 +177,7 @@ def stall_found(lateness_us, valid, marks: int, bad: int, err=None, tripped: boo
 # 5-10 ms several times a second (cyclictest sees them), and a count of tries alone was used up
 # inside one such phase. One budget per test: nested retries share its deadline.
 STALL_RETRY_S = 150.0
+RETRY_MARK = "CAN-RETRY:"  # starts the line Retries.more prints for each attempt it allows
 
 
 class Retries:
@@ -201,9 +202,13 @@ class Retries:
 
     def more(self, stalled: bool) -> bool:
         """Whether another attempt may follow the current, failed one; ``stalled``: it has the
-        evidence of a stall (the caller's rule), without which none may."""
+        evidence of a stall (the caller's rule), without which none may. Each attempt allowed is
+        printed as a RETRY_MARK line (bench/can_soak.py counts them in the captured output)."""
         assert self.t0 is not None and self.deadline is not None
-        return stalled and (self.n + 1 < self.min_tries or time.monotonic() < self.deadline)
+        again = stalled and (self.n + 1 < self.min_tries or time.monotonic() < self.deadline)
+        if again:
+            print(f"{RETRY_MARK} attempt {self.n + 1} failed, another follows ({self})", flush=True)
+        return again
 
     def within_count(self) -> bool:
         """Whether the current attempt is one of the first ``min_tries - 1``: where a test took a

@@ -4,8 +4,13 @@ and a miss of tracking takes only evidence near its largest error."""
 
 from __future__ import annotations
 
+import importlib.util
+import os
+import subprocess
 import sys
+import textwrap
 import time
+from pathlib import Path
 
 import canenv
 import numpy as np
@@ -153,3 +158,45 @@ def test_tracking_stall_refuses_arrays_of_different_lengths():
     late, valid, err = _attempt()
     with pytest.raises(ValueError, match="differ in length"):
         canenv.tracking_stall(late, valid[:-1], err)
+
+
+def test_the_soak_counts_the_attempts_taken_again_from_a_real_report(tmp_path):
+    """bench/can_soak.py ``summarize``: the CAN-RETRY lines Retries.more prints for each attempt it
+    allows are found in a real pytest run's JUnit report, per test, a passing test's included."""
+    t = tmp_path / "test_soaked.py"
+    t.write_text(textwrap.dedent("""
+        import canenv
+
+        def test_taken_again_twice():
+            tries = canenv.Retries(3)
+            for n in tries:
+                if n == 2:
+                    break
+                assert tries.more(True)
+
+        def test_at_the_first_attempt():
+            for _ in canenv.Retries(3):
+                break
+
+        def test_refused_without_evidence():
+            tries = canenv.Retries(3)
+            for _ in tries:
+                assert not tries.more(False)
+                break
+    """))
+    path = Path(__file__).parent.parent / "bench" / "can_soak.py"
+    spec = importlib.util.spec_from_file_location("can_soak", path)
+    soak = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(soak)
+    assert soak.RETRY_MARK == canenv.RETRY_MARK
+    xml = tmp_path / "report.xml"
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        f"--rootdir={tmp_path}", f"--junitxml={xml}", *soak.JUNIT_OPTS, str(t)],
+                       cwd=tmp_path, capture_output=True,
+                       text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(canenv.__file__).parent),
+                                                                       os.environ.get("PYTHONPATH", "")])))
+    assert p.returncode == 0, p.stdout + p.stderr
+    counts, bad, retried = soak.summarize(xml)
+    assert counts["tests"] == 3 and not bad, (counts, bad)
+    assert {cid.rsplit("::", 1)[-1]: n for cid, n in retried.items()} == {"test_taken_again_twice": 2}
