@@ -19,6 +19,7 @@ from hsa_rig.drivers.config import reference_name
 from hsa_rig.host import extras
 from hsa_rig.host.client import (
     DEFAULT_CONNECT,
+    EARLY_ENDS,
     CommandRefused,
     RigClient,
     RigConflict,
@@ -34,6 +35,7 @@ from hsa_rig.protocol.exitcodes import (  # one table for every program
     EPILOG,
     EXIT_BAD_INPUT,
     EXIT_FAILED,
+    EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_REFUSED,
     EXIT_UNREACHABLE,
@@ -83,12 +85,16 @@ def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
         print(human() if callable(human) else human)
 
 
-def _client(args) -> RigClient:
+def _client(args, check: Callable[[RigClient], None] | None = None) -> RigClient:
+    """A client for the command; ``check``: what must hold before anything is sent, run before a
+    --take-over (a command the host refuses must not have taken control from another identity)."""
     c = RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
                   zenoh_config=args.zenoh_config or (), security=args.security, identity=args.identity)
-    if getattr(args, "take_over", False):
+    if check is not None or getattr(args, "take_over", False):
         try:
-            r = c.take_over()
+            if check is not None:
+                check(c)
+            r = c.take_over() if getattr(args, "take_over", False) else {}
         except BaseException:
             c.close()
             raise
@@ -289,10 +295,12 @@ _NEEDS_OPERATOR = {"arm": "IDLE", "start": "ARMED"}  # verb -> the state it is a
 
 def _simple(verb: str) -> Callable:
     def run(args) -> int:
-        with _client(args) as c:
+        def check(c: RigClient) -> None:
             # a viewer holds no operator token and may not send it: the rig's silence says so
             if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False) and c.role != "viewer":
                 _need_other_session(c, verb)
+
+        with _client(args, check) as c:
             r = getattr(c, verb)()
         _out(args, r, lambda: f"{verb}: state {r.get('state')}"
                               + (f" ({r['message']})" if r.get("message") else ""))
@@ -332,22 +340,36 @@ def cmd_jog(args) -> int:
     speed = None if args.speed is None else args.speed * 1e-3
     if speed is not None and not (math.isfinite(speed) and speed > 0):
         raise CliError(f"{args.command}: --speed {args.speed!r}: must be a positive number of mm/s")
-    with _client(args) as c:
+    def check(c: RigClient) -> None:
         if args.stay_armed:
             c._await_own_token()
             if _own_others(c, c.status()) < 1:
                 raise CliError(f"{args.command}: --stay-armed needs another operator session of "
                                f"{c.identity} (`hsa-host monitor`), else the target trips operator_lost "
                                "when this command exits", code=4)
+
+    with _client(args, check) as c:
         r = c.jog(target, speed, stay_armed=args.stay_armed)
         then, move_s = r.get("then", "ARMED"), float(r.get("move_s", 0.0))
-        if then == "IDLE":
-            st = c.wait_state("IDLE", timeout=move_s + 5.0)
-        else:
-            time.sleep(move_s + 0.05)
-            st = c.status()
-            if st.get("state") == "FAULT":
-                raise RigFault(st.get("fault"), st.get("fault_detail", ""))
+        try:
+            if then == "IDLE":
+                st = c.wait_state("IDLE", timeout=move_s + 5.0)
+            else:
+                time.sleep(move_s + 0.05)
+                st = c.status()
+                if st.get("state") == "FAULT":
+                    raise RigFault(st.get("fault"), st.get("fault_detail", ""))
+        except KeyboardInterrupt:
+            # Ctrl-C stops the move: the valve to null (disarm), not the move run to its end unwatched
+            try:
+                state = c.disarm().get("state")
+            except RigError as exc:
+                print(f"hsa-host: {args.command}: interrupted, and the disarm that stops the move failed: "
+                      f"{exc}; stop it with hsa-host estop", file=sys.stderr)
+                return EXIT_FAILED
+            print(f"hsa-host: {args.command}: interrupted: the move was stopped (disarmed, valve at null; "
+                  f"state {state})", file=sys.stderr)
+            return EXIT_INTERRUPTED
     r["state"] = st.get("state")
     _out(args, r, lambda: f"{args.command}: moved to {target * 1e3:.2f} mm in {move_s:.2f} s; "
                           f"state {st.get('state')}")
@@ -394,12 +416,17 @@ def cmd_record(args) -> int:
         with prog:
             r = c.record(args.out, duration=args.duration, until_state=args.until,
                          progress=cb if args.duration else None, overwrite=args.overwrite,
-                         max_duration=None if (args.duration or args.until) else 3600.0)
+                         max_duration=None if (args.duration or args.until) else 3600.0,
+                         interrupt_ends=True)
     _out(args, r, lambda: f"{r['samples']} samples to {r['path']} ({r['lost']} lost in {len(r['gaps'])} "
                           f"gap(s), {r['recovered']} recovered); ended: {r['message']}")
     if r["end"] in ("target_lost", "stalled", "write_error"):
         print(f"hsa-host: record: {r['message']}", file=sys.stderr)
         return EXIT_FAILED
+    if r["end"] == "interrupted":  # Ctrl-C before the --duration or --until it was given
+        print(f"hsa-host: record: interrupted before its end; {r['path']} holds what came until then",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     return EXIT_OK
 
 
@@ -415,6 +442,9 @@ def _row_human(row: dict) -> str:
         s += f"\nFAULT {row['fault']}: {row.get('fault_detail') or ''}"
     if row.get("file_complete") is False:
         s += f"\nfile is TRUNCATED: {row.get('truncated_reason') or 'no footer'}"
+    if row.get("ended") in EARLY_ENDS:
+        s += (f"\nrecording ended early ({row['ended']}): the indices cover only what came before"
+              + (" the stop" if row["ended"] == "stopped" else ""))
     if row.get("mcap"):
         s += f"\nrecording: {row['mcap']}"
     for p in row.get("plots", []):
@@ -443,10 +473,17 @@ def cmd_run(args) -> int:
     _new_file("run", out, args.overwrite)
     with _client(args) as c:
         prog, cb = _progress_bar("run")
-        with prog:
-            row = c.run_experiment(args.controller, args.gains, args.trajectory, out, plot_dir=args.plot,
-                                   progress=cb, force=args.force, settle=args.settle,
-                                   overwrite=args.overwrite)
+        try:
+            with prog:
+                row = c.run_experiment(args.controller, args.gains, args.trajectory, out, plot_dir=args.plot,
+                                       progress=cb, force=args.force, settle=args.settle,
+                                       overwrite=args.overwrite)
+        except KeyboardInterrupt:
+            print("hsa-host: run: interrupted: the rig was brought to rest (a running trajectory stopped and "
+                  "landed) and disarmed; "
+                  + (f"{out} ends there (analyze reports it as stopped, not complete)" if Path(out).exists()
+                     else "nothing was recorded"), file=sys.stderr)
+            return EXIT_INTERRUPTED
     _out(args, row, lambda: _row_human(row))
     if _faulted("run", row):
         return EXIT_FAILED
@@ -709,7 +746,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("hsa-host: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     finally:
         sys.stdout = stdout
 

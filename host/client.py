@@ -587,7 +587,8 @@ class RigClient:
                stall: float = 2.0, started: threading.Event | None = None,
                max_duration: float | None = None, after_state: str | None = None,
                overwrite: bool = False, linger: float = 0.0,
-               cancel: threading.Event | None = None) -> dict[str, Any]:
+               cancel: threading.Event | None = None, stopped: threading.Event | None = None,
+               interrupt_ends: bool = False) -> dict[str, Any]:
         """Record telemetry, status and events to an MCAP file until the first of:
 
         - ``duration`` seconds of samples (target time) have been recorded;
@@ -602,12 +603,20 @@ class RigClient:
         ``linger``: once ``until_state`` is reached, go on for this many seconds of samples (target
         time), e.g. over the landing that follows a trajectory's end. ``cancel``: set it to end the
         recording now (``end`` "interrupted"); the file is closed with its index either way.
+        ``stopped``: set it before the rig is stopped short of the trajectory's end (Ctrl-C in
+        :meth:`run_experiment`): ``until_state`` reached then ends the recording as "stopped", which
+        the file's ``hsa-run-end`` says and :func:`analyze_file` reports as not complete.
+        ``interrupt_ends``: a KeyboardInterrupt in this call ends the recording and the result is
+        returned (``hsa-host record``), instead of the KeyboardInterrupt going on after the file is
+        closed: as "ended" where neither ``duration`` nor ``until_state`` bounds it (Ctrl-C is then
+        its normal end), else as "interrupted".
         An existing ``path`` is refused (FileExistsError) unless ``overwrite``. ``started`` is set
         once the recorder is subscribed (so a caller can then start the rig).
         Returns ``{"path", "samples", "lost", "gaps", "recovered", "end", "message", "first_seq",
         "last_seq"}`` (``recovered``: samples the target's cache delivered, protocol/streams.py);
-        ``end`` is "duration" | "state" | "fault" | "target_lost" | "stalled" | "max_duration" |
-        "write_error"; after "fault" also ``fault`` and ``fault_detail``.
+        ``end`` is "duration" | "state" | "stopped" | "fault" | "target_lost" | "stalled" |
+        "max_duration" | "write_error" | "interrupted" | "ended"; after "fault" also ``fault`` and
+        ``fault_detail``.
         """
         from hsa_rig.host.record import Recorder
 
@@ -641,6 +650,8 @@ class RigClient:
 
         def finish(kind: str, message: str) -> None:
             if not end:
+                if kind == "state" and stopped is not None and stopped.is_set():
+                    kind, message = "stopped", f"the rig was stopped before the trajectory's end; {message}"
                 end["end"], end["message"] = kind, message
                 done.set()
 
@@ -688,7 +699,8 @@ class RigClient:
             started.set()
         t_start = time.monotonic()
         try:
-            while not done.wait(0.05):
+            while not _interruptible_wait(done, 0.05, interrupt_ends, finish,
+                                          open_ended=duration is None and until_state is None):
                 now = time.monotonic()
                 if cancel is not None and cancel.is_set():
                     finish("interrupted", "recording interrupted")
@@ -720,16 +732,20 @@ class RigClient:
 
     # --- experiment ------------------------------------------------------------------------------
 
-    def _gentle_end(self, rec_done: threading.Event, cancel: threading.Event, linger: float) -> None:
+    def _gentle_end(self, rec_done: threading.Event, cancel: threading.Event, linger: float,
+                    stopped: threading.Event | None = None) -> None:
         """End a run gently: a RUNNING rig is stopped (it lands), the recorder (``rec_done`` set at
         its end) goes on over the landing (its ``linger``) and closes the file; then an ARMED rig is
         disarmed. Not RUNNING (an interrupt before the start): the recorder is cancelled. A second
         KeyboardInterrupt aborts the wait for the landing; the recording is still cancelled and
-        closed and the rig disarmed."""
+        closed and the rig disarmed. ``stopped`` is set before a RUNNING rig is stopped (the
+        recording then ends as "stopped": :meth:`record`)."""
         try:
             try:
                 st = self.status()
                 if st.get("state") == "RUNNING":
+                    if stopped is not None:
+                        stopped.set()
                     with contextlib.suppress(CommandRefused):
                         self.stop()
                 elif not rec_done.is_set():
@@ -819,6 +835,7 @@ class RigClient:
         # the landing after the trajectory's end (or a stop) lasts the fade-in (target/cycle.py)
         linger = max(fade, MIN_LANDING_S) + LANDING_MARGIN_S
         cancel = threading.Event()
+        stopped = threading.Event()  # the rig stopped before the trajectory's end: the recording says so
         started = threading.Event()
         result: dict[str, Any] = {}
         errors: list[BaseException] = []
@@ -837,7 +854,7 @@ class RigClient:
                 result.update(self.record(out_mcap, until_state="ARMED", after_state="RUNNING",
                                           metadata=meta, started=started, overwrite=overwrite,
                                           max_duration=duration + settle + linger + 30.0,
-                                          linger=linger, cancel=cancel))
+                                          linger=linger, cancel=cancel, stopped=stopped))
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 errors.append(exc)
                 started.set()
@@ -869,7 +886,7 @@ class RigClient:
         except KeyboardInterrupt:
             interrupted = True
         finally:
-            self._gentle_end(rec_done, cancel, linger)
+            self._gentle_end(rec_done, cancel, linger, stopped)
         if interrupted:
             raise KeyboardInterrupt
         if errors:
@@ -893,6 +910,22 @@ class RigClient:
         return row
 
 
+def _interruptible_wait(done: threading.Event, timeout: float, interrupt_ends: bool,
+                        finish: Callable[[str, str], None], open_ended: bool) -> bool:
+    """``done.wait(timeout)``; with ``interrupt_ends`` a KeyboardInterrupt ends the recording
+    instead of going on (RigClient.record): "ended" if ``open_ended``, else "interrupted"."""
+    try:
+        return done.wait(timeout)
+    except KeyboardInterrupt:
+        if not interrupt_ends:
+            raise
+        finish(*(("ended", "ended by Ctrl-C") if open_ended else ("interrupted", "interrupted by Ctrl-C")))
+        return True
+
+
+# recorder ends (RigClient.record) that cut what was being recorded short
+EARLY_ENDS = frozenset({"stopped", "interrupted", "target_lost", "stalled", "max_duration", "write_error",
+                        "exception"})
 MIN_LANDING_S = 0.2  # target/cycle.py MIN_FADE_S: the shortest landing the target makes
 LANDING_MARGIN_S = 0.1  # recorded after the landing's end: the rig at rest
 
@@ -921,8 +954,9 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     fade-in (``skip``; default: the ``fade_in`` of the run metadata, else 0). The row also has
     ``samples``, ``evaluated``, ``lost``, ``skip_s``, ``_data`` (the columns), ``fault`` and
     ``fault_detail`` (None unless the recording shows a fault; the indices are NaN if it came before
-    the evaluation window), ``file_complete`` (the file has its footer) and ``complete`` (that, and
-    no fault)."""
+    the evaluation window), ``ended`` (the recorder's end, ``hsa-run-end`` reason: None in a file
+    without it), ``file_complete`` (the file has its footer) and ``complete`` (that, no fault, and
+    not ended early: EARLY_ENDS, e.g. a run stopped by Ctrl-C before its trajectory's end)."""
     from hsa_rig.host.analysis import INDEX_KEYS, evaluation_mask, indices_of_run
     from hsa_rig.host.record import read_recording
 
@@ -934,6 +968,7 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     if rec.samples == 0:
         raise ValueError(f"{path}: no telemetry samples")
     fault, fault_detail = rec.fault()
+    ended = rec.metadata.get("hsa-run-end", {}).get("reason")
     try:
         idx = indices_of_run(rec.data, skip=skip)
     except ValueError:
@@ -946,7 +981,9 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
             "controller": run.get("controller"), **idx, "paper": None,
             "rig_id": run.get("rig_id", run.get("rig")), "samples": rec.samples,
             "evaluated": int(evaluation_mask(rec.data, skip).sum()), "skip_s": skip, "lost": rec.lost,
-            "gaps": len(rec.gaps), "complete": rec.complete and fault is None, "file_complete": rec.complete,
+            "gaps": len(rec.gaps), "ended": ended,
+            "complete": rec.complete and fault is None and ended not in EARLY_ENDS,
+            "file_complete": rec.complete,
             "truncated_reason": rec.truncated_reason, "fault": fault, "fault_detail": fault_detail,
             "_data": rec.data}
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import textwrap
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_UNREACHABLE, EXIT_REFUSED = 0, 1, 2, 3, 4
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a program Ctrl-C ended
 EXIT_CODES: dict[int, str] = {
     EXIT_OK: "ok",
     EXIT_FAILED: "the run ended badly or the rig faulted (the fault and its detail are printed; for "
@@ -16,6 +17,8 @@ EXIT_CODES: dict[int, str] = {
                     "cannot follow (whichever side finds it)",
     EXIT_UNREACHABLE: "target unreachable or no reply within --timeout",
     EXIT_REFUSED: "refused by the target in its state or for this operator (its code and message printed)",
+    EXIT_INTERRUPTED: "hsa-host: ended by Ctrl-C before its end (what it left the rig in and what it "
+                      "recorded is printed); an open-ended record or monitor ends with 0",
 }
 EPILOG = "exit status:\n" + "\n".join(textwrap.fill(v, 96, initial_indent=f"  {k}  ",
                                                    subsequent_indent="     ") for k, v in EXIT_CODES.items())

@@ -80,6 +80,18 @@ ESTOP_FAST_BYTES = 2048
 ESTOP_REASON = "emergency stop commanded by the operator"
 
 
+def _where_from(x0: Any, limit: float) -> str:
+    """What an infeasible trajectory's refusal says first about where the check started: the piston
+    beyond the position limit (the trajectory is not the problem: bring it back), or away from 0."""
+    if not isinstance(x0, int | float) or not math.isfinite(x0) or abs(x0) < 1e-3:
+        return ""
+    if abs(x0) >= limit:
+        return (f"the piston is at y = {x0 * 1e3:.1f} mm, beyond the position limit of {limit * 1e3:g} mm, "
+                "and the check starts there: bring it back first (hsa-host home, or jog --to MM), then "
+                "load the trajectory again.\n")
+    return f"checked from y = {x0 * 1e3:.1f} mm, where the piston is now (hsa-host home brings it to 0):\n"
+
+
 class Verbs:
     """Every verb against one real-time process (:class:`RtLink`).
 
@@ -301,8 +313,9 @@ class Verbs:
                 raise
             raise ProtocolError("bad_value", f"trajectory: {exc}") from None
         if not feas.get("ok", False) and not force:
-            raise ProtocolError("infeasible",
-                                f"{feas.get('message', '')}\n(send force: true to accept anyway)")
+            raise ProtocolError("infeasible", f"{_where_from(feas.get('x0'), self.rig.limits.position)}"
+                                              f"{feas.get('message', '')}\n(force: true accepts it anyway: "
+                                              "hsa-host trajectory set --force, or run --force)")
         info = {"name": name, "duration": float(traj.duration), "fade_in": effective_fade(traj),
                 "peaks": {k[5:]: v for k, v in feas.items() if k.startswith("peak_")}}
         with self._traj_lock:
@@ -395,7 +408,8 @@ class Verbs:
                 if not feas.get("ok", False) and not force:
                     raise ProtocolError("infeasible", f"start: from the hold at {xd * 1e3:.2f} mm: "
                                                       f"{feas.get('message', '')}\n(reload the trajectory "
-                                                      "with force: true to accept anyway)")
+                                                      "with force: true to accept anyway: hsa-host "
+                                                      "trajectory set --force)")
         return self._apply(Start())
 
     def _v_jog(self, target: float, speed: float = 0.0, stay_armed: bool = False) -> dict:

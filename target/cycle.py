@@ -224,7 +224,8 @@ class Cycle:
         if self.mode != Mode.ARMED:
             raise StateError(f"start: only from ARMED (state is {self.mode.name})")
         if self.loaded is None:
-            raise StateError("start: no trajectory loaded (send cmd/trajectory first)")
+            raise StateError("start: no trajectory loaded (load one first: hsa-host trajectory set NAME, "
+                             "or cmd/trajectory)")
         self._start(self.loaded)
 
     def _cmd_stop(self, cmd: Stop) -> None:

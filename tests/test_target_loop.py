@@ -328,6 +328,19 @@ def test_infeasible_has_numbers_and_force_accepts():
         h.close()
 
 
+def test_an_infeasible_refusal_says_where_the_check_started():
+    """target/comms.py _where_from: a piston beyond the position limit is named as the problem, with
+    how to bring it back; one away from 0 is named as the start; one at 0 adds nothing."""
+    from hsa_rig.target.comms import _where_from
+
+    beyond = _where_from(-0.1494, 0.14)
+    assert "y = -149.4 mm" in beyond and "beyond the position limit of 140 mm" in beyond
+    assert "hsa-host home" in beyond
+    assert "checked from y = 20.0 mm" in _where_from(0.02, 0.14)
+    assert _where_from(0.0002, 0.14) == "" and _where_from(float("nan"), 0.14) == ""
+    assert _where_from(None, 0.14) == ""
+
+
 def test_an_endless_sine_is_checked_over_its_fade_in_and_two_periods():
     """The feasibility of a sine is checked over its fade-in and two periods (its peaks repeat),
     not FEAS_HORIZON's 60 s (120 000 samples took 1-3 s of the communication process on this VM):

@@ -42,7 +42,7 @@ def error_line(r: subprocess.CompletedProcess, code: int) -> str:
 
 
 def test_table_in_every_help_and_version():
-    assert sorted(EXIT_CODES) == [0, 1, 2, 3, 4]
+    assert sorted(EXIT_CODES) == [0, 1, 2, 3, 4, 130]  # 130: tests/integration/test_gentle_end.py
     r = hsa("--help")
     assert r.returncode == 0 and EPILOG in r.stdout
     for cmd in COMMANDS:

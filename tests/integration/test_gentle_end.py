@@ -103,11 +103,38 @@ def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_p
     print(f"Ctrl-C: exit {p.returncode} after {t_exit:.2f} s; {err.strip()[-200:]}")
     print("events:", [e.get("text") for e in read_recording(out).events][-4:])
     assert p.returncode == 130
+    assert "interrupted" in err and str(out) in err and "disarmed" in err, err
     assert st["state"] == "IDLE" and st["fault"] is None
     info = _landing(out, 0.25)
     print("ctrl-c:", info)
     assert info["complete"] and _indexed(out)
     assert info["t_after"] >= 0.25 and info["landed_still"] == 0.0 and info["v_end"] < AT_REST
+    # the file is whole, but the run is not: the recording says it was stopped, and analyze says so
+    assert read_recording(out).metadata["hsa-run-end"]["reason"] == "stopped"
+    a = subprocess.run([*HOST, "analyze", str(out), "--json"], capture_output=True, text=True, timeout=60)
+    row = json.loads(a.stdout)
+    assert a.returncode == 0 and row["ended"] == "stopped" and row["complete"] is False, a.stdout + a.stderr
+    assert row["file_complete"] is True
+    a = subprocess.run([*HOST, "analyze", str(out)], capture_output=True, text=True, timeout=60)
+    assert "recording ended early (stopped)" in a.stdout, a.stdout
+
+
+def test_ctrl_c_ends_an_open_ended_record_as_its_normal_end(target, tmp_path):
+    """`hsa-host record OUT` has no --duration: Ctrl-C is how it ends, so it prints its summary and
+    exits 0, the file ended "ended"; with --duration, Ctrl-C before the end exits 130, "interrupted"."""
+    for extra, code, reason in (([], 0, "ended"), (["--duration", "30"], 130, "interrupted")):
+        out = tmp_path / f"record-{reason}.mcap"
+        p = subprocess.Popen([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
+                              *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        end = time.monotonic() + 20.0
+        while time.monotonic() < end and not (out.exists() and out.stat().st_size > 20_000):
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        so, se = p.communicate(timeout=20)
+        assert p.returncode == code, (extra, so, se)
+        assert "samples to" in so and "Ctrl-C" in so, (so, se)
+        rec = read_recording(out)
+        assert rec.complete and rec.samples > 0 and rec.metadata["hsa-run-end"]["reason"] == reason
 
 
 def test_home_over_the_wire_ends_idle(target):
@@ -119,3 +146,25 @@ def test_home_over_the_wire_ends_idle(target):
     assert rep["then"] == "IDLE" and rep["state"] == "IDLE" and rep["target"] == 0.0
     r = subprocess.run([*base, "jog", "--to", "500"], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "position limit" in r.stderr
+
+
+def test_ctrl_c_during_home_stops_the_move(target):
+    """SIGINT to `hsa-host jog` in the middle of a move: the CLI disarms (valve to null) and exits 130;
+    the move does not go on to its end unwatched."""
+    base = [*HOST, "--connect", target.endpoint, "--rig", target.rig, "--timeout", "3"]
+    with RigClient(target.endpoint, rig=target.rig, timeout=3.0) as c:
+        assert c.status()["state"] == "IDLE"
+        p = subprocess.Popen([*base, "jog", "--to", "60", "--speed", "20"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)  # 60 mm at 20 mm/s: about 3 s
+        end = time.monotonic() + 20.0
+        while c.status()["state"] != "ARMED" and time.monotonic() < end:
+            time.sleep(0.02)
+        time.sleep(0.5)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=20)
+        st = c.status()
+        y = st["signals"]["y"]
+        assert p.returncode == 130 and "the move was stopped" in err, err
+        assert st["state"] == "IDLE", st["state"]
+        assert y < 0.045, f"the piston went on to {y * 1e3:.1f} mm"  # stopped well short of 60 mm
+        subprocess.run([*base, "home"], capture_output=True, text=True, timeout=60)

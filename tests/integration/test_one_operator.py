@@ -159,6 +159,20 @@ def test_take_over_is_logged_naming_both_identities(tmp_path):
         bob.disarm()
 
 
+def test_an_arm_the_host_refuses_takes_no_control_with_it(tmp_path):
+    """`arm --take-over` from a one-shot command with no other session of its identity open is
+    refused by the host (exit 4) before the take-over is sent: the identity in control keeps it."""
+    with target(tmp_path) as tp, RigClient(tp.endpoint, rig=tp.rig, timeout=3.0, operator="alice") as alice:
+        assert wait_for(lambda: alice.sessions_of_identity() >= 1), alice.status()
+        alice.take_over()
+        assert alice.status()["control"] == "alice"
+        r = host(tp, "arm", "--take-over", operator="bob")
+        assert r.returncode == 4 and "no other operator session of bob" in r.stderr, r.stderr
+        assert "took control" not in r.stderr, r.stderr
+        st = alice.status()
+        assert st["control"] == "alice" and st["state"] == "IDLE", st
+
+
 def test_the_holders_last_session_killed_trips_operator_lost_while_another_identity_stays(tmp_path):
     with target(tmp_path) as tp, alice_running_bob_watching(tp) as (alice, bob):
         assert bob.status()["state"] == "RUNNING"
