@@ -8,6 +8,7 @@ target's state or operator rules refuse. Errors are one line on stderr, ``hsa-ho
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -120,7 +121,7 @@ def _fmt_status(st: dict) -> str:
         return "/".join("-" if d.get(k) is None else f"{d[k]:.0f}" for k in ("p50", "p99", "p999", "max"))
 
     lines = [
-        f"rig {st.get('rig')}: {st.get('state')}" + (f"  FAULT {st.get('fault')}: {st.get('fault_detail')}"
+        f"rig {st.get('rig')}: {st.get('state')}" + (f" {st.get('fault')}: {st.get('fault_detail')}"
                                                      if st.get("fault") else "  fault none"),
     ]
     sig = st.get("signals") or {}
@@ -246,7 +247,16 @@ def _parse_gains_args(items: list[str], controller: str) -> dict[str, float]:
             except ValueError:
                 raise CliError(f"gains: {item!r}: value is not a number") from None
         else:
-            gains.update(resolve_gains(item, controller) or {})
+            try:
+                gains.update(resolve_gains(item, controller) or {})
+            except ValueError as exc:  # ConfigError: no such preset or file
+                from hsa_rig.target.control import controller_class
+
+                with contextlib.suppress(ValueError):
+                    if item in controller_class(controller).GAINS:
+                        raise CliError(f"gains: {item!r} is a gain of {controller}, not a preset or file: "
+                                       f"give its value, {item}=VALUE", code=EXIT_BAD_INPUT) from None
+                raise exc from None
     return gains
 
 
@@ -329,8 +339,9 @@ def _need_other_session(c: RigClient, verb: str) -> None:
         raise CliError(
             f"{verb}: no other operator session of {c.identity} is open, so the target would trip "
             f"operator_lost as soon as this command exits. Keep `hsa-host monitor` open in "
-            f"another terminal (same --operator; or use `hsa-host run`); --lone sends it anyway (a target "
-            f"started with --no-operator-check)", code=4)
+            f"another terminal (same --operator; or use `hsa-host run`). --lone sends it anyway: only for "
+            f"a target started with --no-operator-check; any other trips operator_lost as this command "
+            f"exits", code=4)
 
 
 def cmd_jog(args) -> int:
@@ -542,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "recording, experiments, analysis; and offline sim/tune/check.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=f"hsa-host {_version()}")
+    ap.add_argument("--json", action="store_true", help="print JSON on stdout (also after the command)")
     ap.add_argument("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT",
                     help=f"zenoh endpoint of the target (default {DEFAULT_CONNECT})")
     ap.add_argument("--rig", dest="rig_id", default=DEFAULT_RIG, metavar="ID",
@@ -565,7 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help, description=help, epilog=EPILOG,
                            formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
         if json_flag:
-            p.add_argument("--json", action="store_true", help="print JSON on stdout")
+            p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                           help="print JSON on stdout (also before the command: hsa-host --json ...)")
         p.set_defaults(func=func)
         return p
 

@@ -376,7 +376,8 @@ def plain_help(doc: str | None) -> str:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", default="bench", help="rig preset or file (default bench)")
-    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+    p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                           help="print JSON on stdout (also before the command: hsa-host --json ...)")
 
 
 def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:

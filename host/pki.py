@@ -288,7 +288,8 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
     q = ps.add_parser("list", help="the identities of DIR with role, expiry and names", epilog=epilog,
                       formatter_class=raw)
     q.add_argument("dir", metavar="DIR")
-    q.add_argument("--json", action="store_true", help="print JSON on stdout")
+    q.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                           help="print JSON on stdout (also before the command: hsa-host --json ...)")
     q.set_defaults(func=_cmd_list)
 
 

@@ -73,7 +73,7 @@ def split_items(items: Iterable[str] | None) -> tuple[str | None, list[tuple[str
     return path, overrides
 
 
-def _zerror_text(exc: Exception) -> str:
+def zerror_text(exc: Exception) -> str:
     """zenoh's message without its Rust wrapping: a Json5Err's ``msg``, a parser's "expected ..."
     with its line:column, or the plain text."""
     s = str(exc).split(" at /", 1)[0]
@@ -95,14 +95,36 @@ def _insert(conf: zenoh.Config, key: str, value: str, what: str) -> None:
     try:
         conf.insert_json5(key, value)
     except Exception as exc:  # zenoh.ZError; its text is a Rust debug dump
-        text = _zerror_text(exc)
+        text = zerror_text(exc)
         if text == "unknown key":
             text = "not a key of zenoh's configuration (keys are paths: mode, transport/link/tx/lease, ...)"
         raise ZenohConfigError(f"{what} {key}={value}: {text}") from None
 
 
-def _endpoints(v: str | Sequence[str]) -> str:
-    return json.dumps([v] if isinstance(v, str) else list(v))
+_IP_PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws")  # endpoints of the form PROTOCOL/HOST:PORT
+
+
+def check_endpoint(ep: str, what: str) -> None:
+    """Refuse (ZenohConfigError, naming ``what``) an endpoint that is not PROTOCOL/ADDRESS, or an
+    IP protocol's whose port is not 1-65535 (zenoh's own refusal is a Rust debug dump, and an
+    out-of-range port passes it and only fails to connect)."""
+    proto, sep, rest = str(ep).partition("/")
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    if not sep or not proto or not addr:
+        raise ZenohConfigError(f"{what} {ep!r}: not a zenoh endpoint: expected PROTOCOL/ADDRESS, "
+                               "e.g. tcp/127.0.0.1:7447")
+    if proto in _IP_PROTOCOLS:
+        host, colon, port = addr.rpartition(":")
+        if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ZenohConfigError(f"{what} {ep!r}: expected {proto}/HOST:PORT with a port 1-65535, "
+                                   "e.g. tcp/127.0.0.1:7447")
+
+
+def _endpoints(v: str | Sequence[str], what: str) -> str:
+    eps = [v] if isinstance(v, str) else list(v)
+    for ep in eps:
+        check_endpoint(ep, what)
+    return json.dumps(eps)
 
 
 def session_config(*, mode: str | None = None, listen: str | Sequence[str] | None = None,
@@ -123,7 +145,7 @@ def session_config(*, mode: str | None = None, listen: str | Sequence[str] | Non
         try:
             conf = zenoh.Config.from_file(str(file))
         except Exception as exc:
-            raise ZenohConfigError(f"zenoh config file {file}: {_zerror_text(exc)}") from None
+            raise ZenohConfigError(f"zenoh config file {file}: {zerror_text(exc)}") from None
     else:
         conf = zenoh.Config()
         mode = mode or "peer"
@@ -134,9 +156,9 @@ def session_config(*, mode: str | None = None, listen: str | Sequence[str] | Non
     if mode is not None:
         _insert(conf, "mode", json.dumps(mode), "zenoh")
     if listen is not None:
-        _insert(conf, "listen/endpoints", _endpoints(listen), "zenoh")
+        _insert(conf, "listen/endpoints", _endpoints(listen, "listen endpoint"), "zenoh")
     if connect is not None:
-        _insert(conf, "connect/endpoints", _endpoints(connect), "zenoh")
+        _insert(conf, "connect/endpoints", _endpoints(connect, "connect endpoint"), "zenoh")
     if lease_ms is not None:
         _insert(conf, "transport/link/tx/lease", json.dumps(int(lease_ms)), "zenoh")
     if keep_alive is not None:

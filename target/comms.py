@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig
 from hsa_rig.protocol.codec import MAX_PAYLOAD, encode
 from hsa_rig.protocol.errors import ProtocolError
@@ -78,6 +79,24 @@ START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the ho
 # decoded in the zenoh callback (microseconds); a longer one goes to the estop worker as before.
 ESTOP_FAST_BYTES = 2048
 ESTOP_REASON = "emergency stop commanded by the operator"
+
+
+def _points_notes(traj: Any, feas: dict, limit: float) -> None:
+    """For a points trajectory (target/control/trajectory.py Points): a sample beyond the position
+    limit makes it infeasible, even where the run would never reach it (a file shorter than its
+    fade-in); and a refusal says the samples are joined by a clamped cubic spline, which can swing
+    beyond them between samples (the peaks the check reports are the spline's)."""
+    x = getattr(traj, "x", None)
+    if x is None or not hasattr(traj, "_coef"):
+        return
+    i = int(np.argmax(np.abs(x)))
+    if abs(float(x[i])) > limit:
+        feas["ok"] = False
+        feas["message"] = (f"a point lies beyond the position limit: x = {x[i] * 1e3:.1f} mm at t = "
+                           f"{float(traj.t[i]):g} s > {limit * 1e3:g} mm\n" + str(feas.get("message", "")))
+    if not feas.get("ok", False):
+        feas["message"] = (str(feas.get("message", "")) + "\n(the points are joined by a clamped cubic "
+                           "spline, which can swing beyond them between samples: add points where it does)")
 
 
 def _where_from(x0: Any, limit: float) -> str:
@@ -308,6 +327,7 @@ class Verbs:
                 traj.name = name = "points"
             self._check_bounds(traj)
             feas = self._feasibility(traj)
+            _points_notes(traj, feas, self.rig.limits.position)
         except (ValueError, ArithmeticError) as exc:  # ConfigError is a ValueError
             if isinstance(exc, ProtocolError):
                 raise

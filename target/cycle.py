@@ -204,7 +204,7 @@ class Cycle:
 
     def _cmd_controller(self, cmd: SetController) -> dict:
         if self.mode not in (Mode.IDLE, Mode.FAULT):
-            raise StateError(f"controller: change only while IDLE (state is {self.mode.name})")
+            raise StateError(f"controller: change only while IDLE or FAULT (state is {self.mode.name})")
         sig = self.layout.signal_row(type(cmd.controller))  # before anything changes
         self.controller = cmd.controller
         self._sig = sig

@@ -61,7 +61,13 @@ from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backe
 from hsa_rig.protocol import keys, streams
 from hsa_rig.protocol.exitcodes import EPILOG, version
 from hsa_rig.protocol.messages import VERBS, encode_error
-from hsa_rig.protocol.session import DEFAULT_ENDPOINT, ZenohConfigError, add_zenoh_argument, config_from_items
+from hsa_rig.protocol.session import (
+    DEFAULT_ENDPOINT,
+    ZenohConfigError,
+    add_zenoh_argument,
+    config_from_items,
+    zerror_text,
+)
 from hsa_rig.protocol.strictjson import dumps
 from hsa_rig.target import access, blackbox, rt
 from hsa_rig.target.commands import Event, Trip
@@ -280,7 +286,8 @@ class Daemon:
         try:
             self.session = session = zenoh.open(self.zenoh_conf)
         except Exception as exc:
-            raise StartupError(f"zenoh: cannot listen on {o.listen}: {exc}") from None
+            raise StartupError(f"zenoh: cannot listen on {o.listen}: {zerror_text(exc)} (another "
+                               f"process on that port? --listen tcp/127.0.0.1:PORT takes another)") from None
         refusal = duplicate_refusal(session, rig_id, self.zenoh_conf)
         if refusal is not None:
             session.close()

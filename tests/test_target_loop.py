@@ -341,6 +341,20 @@ def test_an_infeasible_refusal_says_where_the_check_started():
     assert _where_from(None, 0.14) == ""
 
 
+def test_a_points_trajectory_beyond_the_limit_or_swinging_past_it_is_refused_saying_why(h):
+    """A sample beyond the position limit is refused although a 2 ms file ends inside its fade-in
+    and would never reach it; a refusal of points names the spline that joins them (0 -> 100 -> 0 mm
+    in 0.2 s, then held, swings to about -178 mm between the samples)."""
+    ok, r = h.req("trajectory", points={"t": [0.0, 0.002], "x": [0.0, 0.5]})
+    assert not ok and r["error"] == "infeasible", r
+    assert "x = 500.0 mm at t = 0.002 s > 140 mm" in r["message"] and "cubic spline" in r["message"], r
+    ok, r = h.req("trajectory", points={"t": [0.0, 0.1, 0.2, 1.0], "x": [0.0, 0.1, 0.0, 0.0]})
+    assert not ok and r["error"] == "infeasible" and "stroke" in r["message"], r
+    assert "a point lies beyond" not in r["message"] and "cubic spline" in r["message"], r
+    ok, r = h.req("trajectory", points={"t": [0.0, 0.5, 1.0], "x": [0.0, 0.005, 0.0]})
+    assert ok and "spline" not in r["feasibility"]["message"], r
+
+
 def test_an_endless_sine_is_checked_over_its_fade_in_and_two_periods():
     """The feasibility of a sine is checked over its fade-in and two periods (its peaks repeat),
     not FEAS_HORIZON's 60 s (120 000 samples took 1-3 s of the communication process on this VM):

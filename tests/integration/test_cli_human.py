@@ -49,7 +49,7 @@ def test_status_human_shows_signals_fault_and_hal_counters(target):
     # a fault shows with its code and detail
     host(target, "estop")
     out = host(target, "status").stdout
-    assert out.splitlines()[0].startswith(f"rig {target.rig}: FAULT  FAULT estop: ")
+    assert out.splitlines()[0].startswith(f"rig {target.rig}: FAULT estop: ")
     host(target, "reset")
 
 

@@ -72,6 +72,21 @@ def test_unreachable_is_3():
     error_line(hsa("--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "1", "status"), 3)
 
 
+def test_a_malformed_endpoint_is_bad_input_naming_the_form():
+    """protocol/session.py check_endpoint: refused before zenoh sees it (its own refusal was a Rust
+    debug dump; a port beyond 65535 passed it and only failed to connect)."""
+    assert "not a zenoh endpoint" in error_line(hsa("--connect", "garbage", "status"), 2)
+    assert "port 1-65535" in error_line(hsa("--connect", "tcp/127.0.0.1:99999", "status"), 2)
+    assert "port 1-65535" in error_line(hsa("--connect", "tcp/127.0.0.1", "status"), 2)
+
+
+def test_json_also_before_the_command():
+    for args in (("--json", "check", "--rig", "bench", "--trajectory", "step-10mm"),
+                 ("check", "--rig", "bench", "--trajectory", "step-10mm", "--json")):
+        r = hsa(*args)
+        assert r.returncode == 0 and json.loads(r.stdout)["ok"] is True, (args, r.stdout, r.stderr)
+
+
 def test_online_codes(target, tmp_path):
     assert on(target, "status").returncode == 0
     assert "bad_state" in error_line(on(target, "start"), 4)  # IDLE: refused by the target's state
@@ -79,6 +94,7 @@ def test_online_codes(target, tmp_path):
     assert "bad_value" in error_line(on(target, "trajectory", "set", "no-such-trajectory"), 2)
     r = error_line(on(target, "gains", "set", "nosuch"), 2)
     assert "no preset named 'nosuch'" in r and r.count("gains:") == 1
+    assert "give its value, k1=VALUE" in error_line(on(target, "gains", "set", "k1"), 2)
     nan = tmp_path / "nan.csv"
     nan.write_text("t,x\n0,0\n0.5,nan\n1,0\n")
     error_line(on(target, "trajectory", "set", str(nan)), 2)
