@@ -360,9 +360,9 @@ def cmd_jog(args) -> int:
                                "when this command exits", code=4)
 
     with _client(args, check) as c:
-        r = c.jog(target, speed, stay_armed=args.stay_armed)
-        then, move_s = r.get("then", "ARMED"), float(r.get("move_s", 0.0))
         try:
+            r = c.jog(target, speed, stay_armed=args.stay_armed)
+            then, move_s = r.get("then", "ARMED"), float(r.get("move_s", 0.0))
             if then == "IDLE":
                 st = c.wait_state("IDLE", timeout=move_s + 5.0)
             else:
@@ -456,6 +456,8 @@ def _row_human(row: dict) -> str:
     if row.get("ended") in EARLY_ENDS:
         s += (f"\nrecording ended early ({row['ended']}): the indices cover only what came before"
               + (" the stop" if row["ended"] == "stopped" else ""))
+    elif row.get("stopped"):
+        s += f"\nthe run was stopped before its trajectory's end ({row['stopped']})"
     if row.get("mcap"):
         s += f"\nrecording: {row['mcap']}"
     for p in row.get("plots", []):
@@ -490,10 +492,7 @@ def cmd_run(args) -> int:
                                        progress=cb, force=args.force, settle=args.settle,
                                        overwrite=args.overwrite)
         except KeyboardInterrupt:
-            print("hsa-host: run: interrupted: the rig was brought to rest (a running trajectory stopped and "
-                  "landed) and disarmed; "
-                  + (f"{out} ends there (analyze reports it as stopped, not complete)" if Path(out).exists()
-                     else "nothing was recorded"), file=sys.stderr)
+            print(f"hsa-host: run: interrupted: {_after_interrupt(c, out)}", file=sys.stderr)
             return EXIT_INTERRUPTED
     _out(args, row, lambda: _row_human(row))
     if _faulted("run", row):
@@ -502,6 +501,27 @@ def cmd_run(args) -> int:
         print(f"hsa-host: run: {row.get('warning') or row.get('end_message')}", file=sys.stderr)
         return 1
     return 0
+
+
+def _after_interrupt(c: RigClient, out: str) -> str:
+    """What an interrupted ``run`` left: the rig's state and what its recording says of its end."""
+    from hsa_rig.host.record import read_recording
+
+    try:
+        state = f"the rig is {c.status()['state']}"
+    except (RigError, KeyError):
+        state = "the rig's state is unknown (no status)"
+    if not Path(out).exists():
+        return f"{state}; nothing was recorded"
+    try:
+        rec = read_recording(out)
+    except (ValueError, OSError) as exc:
+        return f"{state}; {out} cannot be read: {exc}"
+    ended = rec.metadata.get("hsa-run-end", {}).get("reason")
+    said = {"stopped": "ends after the stop's landing (analyze reports it as stopped, not complete)",
+            "state": "holds the whole trajectory and its landing",
+            "interrupted": "ends where it was interrupted (not complete)"}
+    return f"{state}; {out} " + said.get(ended, f"ends as {ended or 'unknown (no footer)'}")
 
 
 def cmd_analyze(args) -> int:

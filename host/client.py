@@ -733,23 +733,27 @@ class RigClient:
     # --- experiment ------------------------------------------------------------------------------
 
     def _gentle_end(self, rec_done: threading.Event, cancel: threading.Event, linger: float,
-                    stopped: threading.Event | None = None) -> None:
+                    stopped: threading.Event | None = None, ran: bool = False) -> None:
         """End a run gently: a RUNNING rig is stopped (it lands), the recorder (``rec_done`` set at
         its end) goes on over the landing (its ``linger``) and closes the file; then an ARMED rig is
         disarmed. Not RUNNING (an interrupt before the start): the recorder is cancelled. A second
         KeyboardInterrupt aborts the wait for the landing; the recording is still cancelled and
-        closed and the rig disarmed. ``stopped`` is set before a RUNNING rig is stopped (the
-        recording then ends as "stopped": :meth:`record`)."""
+        closed and the rig disarmed. ``stopped`` is set once a RUNNING rig's stop is accepted (the
+        recording then ends as "stopped": :meth:`record`). ``ran``: the trajectory was started, so
+        an ARMED rig is in its landing, which the recorder records to its end."""
         try:
             try:
                 st = self.status()
                 if st.get("state") == "RUNNING":
-                    if stopped is not None:
-                        stopped.set()
-                    with contextlib.suppress(CommandRefused):
+                    try:
                         self.stop()
-                elif not rec_done.is_set():
-                    cancel.set()
+                    except CommandRefused:
+                        pass  # the trajectory ended meanwhile: a natural end, not a stop
+                    else:
+                        if stopped is not None:  # before the recorder's linger ends: it says "stopped"
+                            stopped.set()
+                elif not rec_done.is_set() and not (ran and st.get("state") == "ARMED"):
+                    cancel.set()  # before the start; after it, ARMED is the landing: recorded to its end
             except RigError:
                 cancel.set()
             rec_done.wait(linger + 5.0)
@@ -863,11 +867,11 @@ class RigClient:
 
         th = threading.Thread(target=recorder, name="hsa-record", daemon=True)
         th.start()
-        started.wait(self.timeout)
-        if errors:
-            raise errors[0]
         interrupted = False
         try:
+            started.wait(self.timeout)
+            if errors:
+                raise errors[0]
             step(0.0, "arm")
             self.arm()
             time.sleep(settle)
@@ -886,7 +890,7 @@ class RigClient:
         except KeyboardInterrupt:
             interrupted = True
         finally:
-            self._gentle_end(rec_done, cancel, linger, stopped)
+            self._gentle_end(rec_done, cancel, linger, stopped, ran=running["t0"] is not None)
         if interrupted:
             raise KeyboardInterrupt
         if errors:
@@ -955,8 +959,9 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     ``samples``, ``evaluated``, ``lost``, ``skip_s``, ``_data`` (the columns), ``fault`` and
     ``fault_detail`` (None unless the recording shows a fault; the indices are NaN if it came before
     the evaluation window), ``ended`` (the recorder's end, ``hsa-run-end`` reason: None in a file
-    without it), ``file_complete`` (the file has its footer) and ``complete`` (that, no fault, and
-    not ended early: EARLY_ENDS, e.g. a run stopped by Ctrl-C before its trajectory's end)."""
+    without it), ``stopped`` (the event of a stop before the trajectory's end, by an operator or a
+    detector, else None), ``file_complete`` (the file has its footer) and ``complete`` (that, no
+    fault, not ended early, EARLY_ENDS, and not stopped)."""
     from hsa_rig.host.analysis import INDEX_KEYS, evaluation_mask, indices_of_run
     from hsa_rig.host.record import read_recording
 
@@ -969,6 +974,11 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
         raise ValueError(f"{path}: no telemetry samples")
     fault, fault_detail = rec.fault()
     ended = rec.metadata.get("hsa-run-end", {}).get("reason")
+    # the cycle's state event when a run leaves RUNNING before its end (target/cycle.py): an
+    # operator's stop, "ARMED (stopped)", or a detector's, "ARMED (stop: ...)"; "ARMED (trajectory
+    # done)" is the natural end
+    stop = next((str(e.get("text")) for e in rec.events
+                 if e.get("kind") == "state" and str(e.get("text", "")).startswith("ARMED (stop")), None)
     try:
         idx = indices_of_run(rec.data, skip=skip)
     except ValueError:
@@ -981,8 +991,8 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
             "controller": run.get("controller"), **idx, "paper": None,
             "rig_id": run.get("rig_id", run.get("rig")), "samples": rec.samples,
             "evaluated": int(evaluation_mask(rec.data, skip).sum()), "skip_s": skip, "lost": rec.lost,
-            "gaps": len(rec.gaps), "ended": ended,
-            "complete": rec.complete and fault is None and ended not in EARLY_ENDS,
+            "gaps": len(rec.gaps), "ended": ended, "stopped": stop,
+            "complete": rec.complete and fault is None and ended not in EARLY_ENDS and stop is None,
             "file_complete": rec.complete,
             "truncated_reason": rec.truncated_reason, "fault": fault, "fault_detail": fault_detail,
             "_data": rec.data}

@@ -487,6 +487,7 @@ def _guard(fn):
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry (``python -m host.offline``), used until/besides host.cli."""
     ap = argparse.ArgumentParser(prog="hsa-host")
+    ap.add_argument("--json", action="store_true", help="print JSON on stdout (also after the command)")
     register(ap.add_subparsers(dest="command", required=True))
     args = ap.parse_args(argv)
     return args.func(args)

@@ -115,9 +115,9 @@ def check_endpoint(ep: str, what: str) -> None:
                                "e.g. tcp/127.0.0.1:7447")
     if proto in _IP_PROTOCOLS:
         host, colon, port = addr.rpartition(":")
-        if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
-            raise ZenohConfigError(f"{what} {ep!r}: expected {proto}/HOST:PORT with a port 1-65535, "
-                                   "e.g. tcp/127.0.0.1:7447")
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ZenohConfigError(f"{what} {ep!r}: expected {proto}/HOST:PORT with a port 0-65535 "
+                                   "(0: any free port, to listen), e.g. tcp/127.0.0.1:7447")
 
 
 def _endpoints(v: str | Sequence[str], what: str) -> str:

@@ -84,17 +84,27 @@ ESTOP_REASON = "emergency stop commanded by the operator"
 def _points_notes(traj: Any, feas: dict, limit: float) -> None:
     """For a points trajectory (target/control/trajectory.py Points): a sample beyond the position
     limit makes it infeasible, even where the run would never reach it (a file shorter than its
-    fade-in); and a refusal says the samples are joined by a clamped cubic spline, which can swing
-    beyond them between samples (the peaks the check reports are the spline's)."""
-    x = getattr(traj, "x", None)
-    if x is None or not hasattr(traj, "_coef"):
+    fade-in); and a refusal whose peak position, from a piston at 0, lies beyond every sample says
+    the samples are joined by a clamped cubic spline, which swings beyond them between samples."""
+    from hsa_rig.target.control.trajectory import Points
+
+    if not isinstance(traj, Points):
         return
+    x = traj.x
     i = int(np.argmax(np.abs(x)))
     if abs(float(x[i])) > limit:
         feas["ok"] = False
-        feas["message"] = (f"a point lies beyond the position limit: x = {x[i] * 1e3:.1f} mm at t = "
-                           f"{float(traj.t[i]):g} s > {limit * 1e3:g} mm\n" + str(feas.get("message", "")))
-    if not feas.get("ok", False):
+        beyond = (f"a point lies beyond the position limit: x = {x[i] * 1e3:.1f} mm at t = "
+                  f"{float(traj.t[i]):g} s > {limit * 1e3:g} mm")
+        head, nl, rest = str(feas.get("message", "")).partition("\n")
+        head = head[:-len("feasible")] + "INFEASIBLE: " + beyond if head.endswith(": feasible") \
+            else f"{head}; {beyond}"
+        feas["message"] = head + nl + rest
+        feas["problems"] = [beyond, *feas.get("problems", [])]
+    x0 = feas.get("x0")
+    from_rest = isinstance(x0, int | float) and abs(x0) < 1e-3  # else the start explains the peak
+    if not feas.get("ok", False) and from_rest and \
+            float(feas.get("peak_position", 0.0)) > float(np.max(np.abs(x))) + 1e-6:
         feas["message"] = (str(feas.get("message", "")) + "\n(the points are joined by a clamped cubic "
                            "spline, which can swing beyond them between samples: add points where it does)")
 

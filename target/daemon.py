@@ -286,8 +286,10 @@ class Daemon:
         try:
             self.session = session = zenoh.open(self.zenoh_conf)
         except Exception as exc:
-            raise StartupError(f"zenoh: cannot listen on {o.listen}: {zerror_text(exc)} (another "
-                               f"process on that port? --listen tcp/127.0.0.1:PORT takes another)") from None
+            text = zerror_text(exc)
+            hint = " (another process on that port? --listen tcp/127.0.0.1:PORT takes another)" \
+                if "in use" in text else ""
+            raise StartupError(f"zenoh: cannot listen on {o.listen}: {text}{hint}") from None
         refusal = duplicate_refusal(session, rig_id, self.zenoh_conf)
         if refusal is not None:
             session.close()

@@ -347,7 +347,9 @@ def test_a_points_trajectory_beyond_the_limit_or_swinging_past_it_is_refused_say
     in 0.2 s, then held, swings to about -178 mm between the samples)."""
     ok, r = h.req("trajectory", points={"t": [0.0, 0.002], "x": [0.0, 0.5]})
     assert not ok and r["error"] == "infeasible", r
-    assert "x = 500.0 mm at t = 0.002 s > 140 mm" in r["message"] and "cubic spline" in r["message"], r
+    first = r["message"].splitlines()[0]
+    assert first.endswith("INFEASIBLE: a point lies beyond the position limit: x = 500.0 mm at t = 0.002 s "
+                          "> 140 mm") and "feasible\n" not in r["message"], r
     ok, r = h.req("trajectory", points={"t": [0.0, 0.1, 0.2, 1.0], "x": [0.0, 0.1, 0.0, 0.0]})
     assert not ok and r["error"] == "infeasible" and "stroke" in r["message"], r
     assert "a point lies beyond" not in r["message"] and "cubic spline" in r["message"], r

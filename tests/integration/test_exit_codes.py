@@ -74,10 +74,10 @@ def test_unreachable_is_3():
 
 def test_a_malformed_endpoint_is_bad_input_naming_the_form():
     """protocol/session.py check_endpoint: refused before zenoh sees it (its own refusal was a Rust
-    debug dump; a port beyond 65535 passed it and only failed to connect)."""
+    debug dump; a port beyond 65535 passed it and only failed to connect; 0 is any free port)."""
     assert "not a zenoh endpoint" in error_line(hsa("--connect", "garbage", "status"), 2)
-    assert "port 1-65535" in error_line(hsa("--connect", "tcp/127.0.0.1:99999", "status"), 2)
-    assert "port 1-65535" in error_line(hsa("--connect", "tcp/127.0.0.1", "status"), 2)
+    assert "port 0-65535" in error_line(hsa("--connect", "tcp/127.0.0.1:99999", "status"), 2)
+    assert "port 0-65535" in error_line(hsa("--connect", "tcp/127.0.0.1", "status"), 2)
 
 
 def test_json_also_before_the_command():

@@ -103,7 +103,7 @@ def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_p
     print(f"Ctrl-C: exit {p.returncode} after {t_exit:.2f} s; {err.strip()[-200:]}")
     print("events:", [e.get("text") for e in read_recording(out).events][-4:])
     assert p.returncode == 130
-    assert "interrupted" in err and str(out) in err and "disarmed" in err, err
+    assert "interrupted: the rig is IDLE" in err and f"{out} ends after the stop's landing" in err, err
     assert st["state"] == "IDLE" and st["fault"] is None
     info = _landing(out, 0.25)
     print("ctrl-c:", info)
@@ -117,6 +117,29 @@ def test_ctrl_c_during_run_stops_lands_closes_the_file_and_disarms(target, tmp_p
     assert row["file_complete"] is True
     a = subprocess.run([*HOST, "analyze", str(out)], capture_output=True, text=True, timeout=60)
     assert "recording ended early (stopped)" in a.stdout, a.stdout
+
+
+def test_a_run_another_session_stops_is_not_complete(target, tmp_path):
+    """host/client.py analyze_file: a run that left RUNNING before its trajectory's end, here by
+    another session's stop, is reported with the stop's event and complete: false, although its
+    recorder ended as at a natural end (ARMED after the landing)."""
+    import threading
+
+    out = tmp_path / "stopped-by-other.mcap"
+    spec = {"type": "sine", "amplitude": 0.02, "frequency": 2.0, "duration": 8.0, "fade_in": 0.25}
+    rows: list = []
+    with RigClient(target.endpoint, rig=target.rig, timeout=3.0) as c, \
+            RigClient(target.endpoint, rig=target.rig, timeout=3.0) as other:
+        th = threading.Thread(target=lambda: rows.append(c.run_experiment("astsmc", "bench", spec, out)))
+        th.start()
+        other.wait_state("RUNNING", timeout=20.0)
+        time.sleep(0.5)
+        other.stop()
+        th.join(30)
+    assert rows, "the run did not return"
+    row = rows[0]
+    assert row["end"] == "state" and row["stopped"] == "ARMED (stopped)", row
+    assert row["complete"] is False and row["file_complete"] is True
 
 
 def test_ctrl_c_ends_an_open_ended_record_as_its_normal_end(target, tmp_path):
