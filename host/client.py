@@ -603,8 +603,9 @@ class RigClient:
         ``linger``: once ``until_state`` is reached, go on for this many seconds of samples (target
         time), e.g. over the landing that follows a trajectory's end. ``cancel``: set it to end the
         recording now (``end`` "interrupted"); the file is closed with its index either way.
-        ``stopped``: set it before the rig is stopped short of the trajectory's end (Ctrl-C in
-        :meth:`run_experiment`): ``until_state`` reached then ends the recording as "stopped", which
+        ``stopped``: set it once the rig's stop short of the trajectory's end is accepted (Ctrl-C in
+        :meth:`run_experiment`; at the latest before the linger ends): ``until_state`` reached then
+        ends the recording as "stopped", which
         the file's ``hsa-run-end`` says and :func:`analyze_file` reports as not complete.
         ``interrupt_ends``: a KeyboardInterrupt in this call ends the recording and the result is
         returned (``hsa-host record``), instead of the KeyboardInterrupt going on after the file is
