@@ -6,11 +6,11 @@ kept), with the pass count. Issue 8 point 5 asks for 20 consecutive passes.
 
 Each round is one ``pytest -x`` process with ``HSA_REQUIRE_CAN=1`` (an unavailable udp_multicast path
 is a failure, not a skip) and a JUnit XML report; a round passes only if every selected test ran and
-passed (none skipped, at least one selected). A test may take an attempt again only on evidence of
-a VM stall (tests/canenv.py ``Retries``), and says so in a ``CAN-RETRY:`` line of its captured
-output, which the report keeps: each round lists the tests that took attempts again and how many,
-and the summary counts them over the soak. Each round is bounded by ``--round-timeout`` (default
-600 s), the whole soak by N rounds.
+passed (none skipped, at least one selected). A test takes an attempt again only within its first
+tries or on evidence of a VM stall (tests/canenv.py ``Retries``), and says so in a ``CAN-RETRY:``
+line of its captured output, which the report keeps: each round lists the tests that took
+attempts again and how many, and the summary counts them over the soak. Each round is bounded by
+``--round-timeout`` (default 600 s), the whole soak by N rounds.
 
     sudo .venv/bin/python bench/can_soak.py [-n 20] [--round-timeout 600] [--keep DIR] [-- PYTEST_ARGS]
 
@@ -119,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  whole output: {log}")
         break
     print(f"can_soak: {passed} of {a.rounds} consecutive rounds passed ({time.monotonic() - t_all:.0f} s; "
-          f"outputs in {out_dir}); {total_retried} attempt(s) taken again on evidence of a stall, in "
-          f"{rounds_retried} round(s)")
+          f"outputs in {out_dir}); {total_retried} attempt(s) taken again (Retries: within a test's "
+          f"first tries or on evidence of a stall), in {rounds_retried} round(s)")
     return 0 if passed == a.rounds else 1
 
 
