@@ -110,6 +110,9 @@ class Reset(Command):
     verb = "reset"
 
 
+ESTOP_REASON = "emergency stop commanded by the operator"  # an estop's fault detail when it names none
+
+
 @dataclass(frozen=True, slots=True)
 class Estop(Command):
     reason: str = ""

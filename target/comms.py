@@ -27,7 +27,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 from hsa_rig.drivers.config import CONFIG_DIR, ConfigError, RigConfig
 from hsa_rig.protocol.codec import MAX_PAYLOAD, encode
 from hsa_rig.protocol.errors import ProtocolError
@@ -42,6 +41,7 @@ from hsa_rig.protocol.messages import (
 )
 from hsa_rig.protocol.strictjson import plain
 from hsa_rig.target.commands import (
+    ESTOP_REASON,
     Arm,
     Command,
     Disarm,
@@ -78,41 +78,14 @@ START_MARGIN_S = 0.05  # s after the fade-in that start checks again from the ho
 # an estop request is {"v": 1, "reason": <= 256 characters}: under 1.1 kB. One up to this size is
 # decoded in the zenoh callback (microseconds); a longer one goes to the estop worker as before.
 ESTOP_FAST_BYTES = 2048
-ESTOP_REASON = "emergency stop commanded by the operator"
-
-
-def _points_notes(traj: Any, feas: dict, limit: float) -> None:
-    """For a points trajectory (target/control/trajectory.py Points): a sample beyond the position
-    limit makes it infeasible, even where the run would never reach it (a file shorter than its
-    fade-in); and a refusal whose peak position, from a piston at 0, lies beyond every sample says
-    the samples are joined by a clamped cubic spline, which swings beyond them between samples."""
-    from hsa_rig.target.control.trajectory import Points
-
-    if not isinstance(traj, Points):
-        return
-    x = traj.x
-    i = int(np.argmax(np.abs(x)))
-    if abs(float(x[i])) > limit:
-        feas["ok"] = False
-        beyond = (f"a point lies beyond the position limit: x = {x[i] * 1e3:.1f} mm at t = "
-                  f"{float(traj.t[i]):g} s > {limit * 1e3:g} mm")
-        head, nl, rest = str(feas.get("message", "")).partition("\n")
-        head = head[:-len("feasible")] + "INFEASIBLE: " + beyond if head.endswith(": feasible") \
-            else f"{head}; {beyond}"
-        feas["message"] = head + nl + rest
-        feas["problems"] = [beyond, *feas.get("problems", [])]
-    x0 = feas.get("x0")
-    from_rest = isinstance(x0, int | float) and abs(x0) < 1e-3  # else the start explains the peak
-    if not feas.get("ok", False) and from_rest and \
-            float(feas.get("peak_position", 0.0)) > float(np.max(np.abs(x))) + 1e-6:
-        feas["message"] = (str(feas.get("message", "")) + "\n(the points are joined by a clamped cubic "
-                           "spline, which can swing beyond them between samples: add points where it does)")
 
 
 def _where_from(x0: Any, limit: float) -> str:
     """What an infeasible trajectory's refusal says first about where the check started: the piston
     beyond the position limit (the trajectory is not the problem: bring it back), or away from 0."""
-    if not isinstance(x0, int | float) or not math.isfinite(x0) or abs(x0) < 1e-3:
+    from hsa_rig.target.control.feasibility import AT_ZERO_M
+
+    if not isinstance(x0, int | float) or not math.isfinite(x0) or abs(x0) < AT_ZERO_M:
         return ""
     if abs(x0) >= limit:
         return (f"the piston is at y = {x0 * 1e3:.1f} mm, beyond the position limit of {limit * 1e3:g} mm, "
@@ -337,7 +310,6 @@ class Verbs:
                 traj.name = name = "points"
             self._check_bounds(traj)
             feas = self._feasibility(traj)
-            _points_notes(traj, feas, self.rig.limits.position)
         except (ValueError, ArithmeticError) as exc:  # ConfigError is a ValueError
             if isinstance(exc, ProtocolError):
                 raise
@@ -407,7 +379,6 @@ class Verbs:
         x0 = x0 if math.isfinite(x0) else 0.0
         rep = check(probe, self.rig, fade=effective_fade(traj), x0=x0, rate=2000.0)
         d = dataclasses.asdict(rep) if dataclasses.is_dataclass(rep) else {}
-        d["x0"] = x0  # m: the position the fade-in starts from, which the peaks include
         d["ok"] = bool(rep.ok)
         d["message"] = rep.message()
         if hasattr(rep, "problems"):

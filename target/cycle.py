@@ -32,6 +32,7 @@ from typing import Protocol
 
 from hsa_rig.drivers.hal import HAL, HALError, Reading
 from hsa_rig.target.commands import (
+    ESTOP_REASON,
     Arm,
     Command,
     Disarm,
@@ -238,7 +239,7 @@ class Cycle:
         return self._reset()
 
     def _cmd_estop(self, cmd: Estop) -> dict:
-        self.trip("estop", cmd.reason or "emergency stop commanded by the operator")
+        self.trip("estop", cmd.reason or ESTOP_REASON)
         return {**self._state_fields(), "fault": self.fault}
 
     def _cmd_jog(self, cmd: Jog) -> dict:

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from hsa_rig.drivers.keepawake import WINDOW
 from hsa_rig.target import rt
-from hsa_rig.target.commands import Command, Disarm, Result
+from hsa_rig.target.commands import ESTOP_REASON, Command, Disarm, Result
 from hsa_rig.target.cycle import Cycle, Mode
 from hsa_rig.target.shm import STATS_WINDOW, Shm, W
 
@@ -154,7 +154,7 @@ class Loop:
         req = int(words[W.ESTOP_REQ])
         if req != self._estop_seen:
             self._estop_seen = req
-            cycle.trip("estop", self.shm.reason() or "emergency stop commanded by the operator")
+            cycle.trip("estop", self.shm.reason() or ESTOP_REASON)
             words[W.ESTOP_NS] = rt.now_ns()  # "estop to FAULT" ends here (the valve at null, if not already)
             words[W.ESTOP_SEQ] = cycle.k
             words[W.ESTOP_ACK] = req

@@ -77,3 +77,20 @@ def test_fade_in_included_and_sampling_rate() -> None:
         check(tr, BENCH, rate=500.0)
     endless = check(Sine(0.01, 1.0), BENCH, horizon=3.0)
     assert endless.duration == 3.0 and endless.ok
+
+
+def test_points_samples_beyond_the_limit_and_a_swinging_spline_are_named_offline_too():
+    """The check itself (hsa-host check, sim and the target alike): a sample beyond the position limit
+    is refused though a fade-in would keep the run from it; a refusal from rest whose peak lies
+    beyond every sample says the spline made it."""
+    from hsa_rig.target.control.trajectory import Points
+
+    rig = load_rig("bench")
+    far = check(Points([0.0, 0.002], [0.0, 0.5]), rig, fade=0.2)
+    assert not far.ok and far.problems()[0] == ("a point lies beyond the position limit: x = 500.0 mm at "
+                                                "t = 0.002 s > 140 mm")
+    swing = check(Points([0.0, 0.1, 0.2, 1.0], [0.0, 0.1, 0.0, 0.0]), rig)
+    assert not swing.ok and "cubic spline" in swing.message() and swing.point_peak == 0.1
+    assert "cubic spline" not in check(Points([0.0, 0.1, 0.2, 1.0], [0.0, 0.1, 0.0, 0.0]), rig,
+                                       x0=0.05).message()  # from elsewhere the start explains it
+    assert check(Points([0.0, 0.5, 1.0], [0.0, 0.005, 0.0]), rig).ok

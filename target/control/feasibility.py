@@ -22,7 +22,9 @@ import math
 from dataclasses import dataclass
 
 from hsa_rig.drivers.config import RigConfig
-from hsa_rig.target.control.trajectory import Trajectory, fade_in
+from hsa_rig.target.control.trajectory import Points, Trajectory, fade_in
+
+AT_ZERO_M = 1e-3  # m: a check from a start closer to 0 than this is a check "from rest at 0"
 
 
 class InfeasibleTrajectory(ValueError):
@@ -47,6 +49,12 @@ class FeasibilityReport:
     pressure_limit: float  # Pa
     valve_limit: float  # fraction
     supply_pressure: float  # Pa
+    x0: float = 0.0  # m, where the fade-in starts (the position the check starts from)
+    # a points trajectory's largest |x| among its samples and that sample's time (NaN otherwise): a
+    # sample beyond the position limit is refused even where the run never reaches it (a file shorter
+    # than its fade-in)
+    point_peak: float = math.nan  # m
+    point_peak_t: float = math.nan  # s
 
     @property
     def position_margin(self) -> float:
@@ -63,10 +71,14 @@ class FeasibilityReport:
 
     @property
     def ok(self) -> bool:
-        return self.position_margin >= 0.0 and self.pressure_margin >= 0.0 and self.valve_margin >= 0.0
+        return self.position_margin >= 0.0 and self.pressure_margin >= 0.0 and self.valve_margin >= 0.0 \
+            and not self.point_peak > self.position_limit
 
     def problems(self) -> list[str]:
         out = []
+        if self.point_peak > self.position_limit:
+            out.append(f"a point lies beyond the position limit: x = {self.point_peak * 1e3:.1f} mm at t = "
+                       f"{self.point_peak_t:g} s > {self.position_limit * 1e3:g} mm")
         if self.position_margin < 0.0:
             out.append(f"stroke {self.peak_position * 1e3:.1f} mm > limit {self.position_limit * 1e3:.1f} mm")
         if self.pressure_margin < 0.0:
@@ -98,7 +110,14 @@ class FeasibilityReport:
                 f"  flow      {self.peak_flow * 6e4:8.2f} L/min\n"
                 f"  valve     {vf:>8}         limit {self.valve_limit * 100:.0f} % of capacity at "
                 f"u_max\n"
-                f"  checked {self.duration:g} s at {self.samples} samples")
+                f"  checked {self.duration:g} s at {self.samples} samples"
+                + ("\n(the points are joined by a clamped cubic spline, which can swing beyond them between "
+                   "samples: add points where it does)" if self._spline_swings() else ""))
+
+    def _spline_swings(self) -> bool:
+        """A refused points trajectory, checked from rest at 0, whose peak lies beyond every sample:
+        the spline between the samples made it (from elsewhere, the start explains the peak)."""
+        return not self.ok and abs(self.x0) < AT_ZERO_M and self.peak_position > self.point_peak + 1e-6
 
     def raise_if_infeasible(self) -> FeasibilityReport:
         if not self.ok:
@@ -154,9 +173,13 @@ def check(traj: Trajectory, rig: RigConfig, *, fade: float | None = None, x0: fl
         pp = max(pp, abs(pl))
         pq = max(pq, abs(q))
         pvf = max(pvf, vf)
+    pt_peak = pt_t = math.nan
+    if isinstance(traj, Points):
+        k = max(range(len(traj.x)), key=lambda i: abs(traj.x[i]))
+        pt_peak, pt_t = abs(float(traj.x[k])), float(traj.t[k])
     return FeasibilityReport(
         rig=rig.name, trajectory=getattr(traj, "name", "") or type(traj).__name__, duration=span, samples=n,
         peak_position=px, peak_velocity=pv, peak_acceleration=pa, peak_force=pf, peak_motion_pressure=pm,
         peak_load_pressure=pp, peak_flow=pq, peak_valve_fraction=pvf, position_limit=rig.limits.position,
         pressure_limit=rig.limits.load_pressure_fraction * ps, valve_limit=rig.limits.valve_fraction,
-        supply_pressure=ps)
+        supply_pressure=ps, x0=float(x0), point_peak=pt_peak, point_peak_t=pt_t)
