@@ -2,10 +2,11 @@
 
 :meth:`Verbs.handle` takes a verb and the raw request payload and returns ``(ok, reply_bytes)``.
 Everything that parses, validates, builds or checks runs here, in the communication process, at
-normal priority: decoding (size-limited before msgpack sees it), validation, building a controller,
-loading and feasibility-checking a trajectory. What reaches the real-time process is one typed
-command (target/commands.py) applied at a cycle boundary by ``Cycle.apply``; ``estop`` takes the
-urgent channel of the shared memory instead (never queued behind another command).
+normal scheduling (SCHED_OTHER, nice -10): decoding (size-limited before msgpack sees it),
+validation, building a controller, loading and feasibility-checking a trajectory. What reaches the
+real-time process is one typed command (target/commands.py) applied at a cycle boundary by
+``Cycle.apply``; ``estop`` takes the urgent channel of the shared memory instead (never queued
+behind another command).
 
 Bounds (protocol/codec.py, protocol/messages.py, this module; refused with ``bad_value`` beyond them):
 request payload ``MAX_PAYLOAD`` bytes, nesting ``MAX_NESTING`` (a trajectory spec ``MAX_DEPTH``),

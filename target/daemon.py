@@ -1,6 +1,7 @@
 """``hsa-target``: the rig daemon, two processes (README.md, Architecture).
 
-- **The communication process** (this one, normal scheduling, kept off the loop's CPU): zenoh
+- **The communication process** (this one, normal scheduling at nice
+  ``--comms-nice``, default -10, kept off the loop's CPU): zenoh
   (queryables, publishers, liveliness), request decoding and validation, controller building,
   trajectory loading and feasibility (target/comms.py), telemetry/status/event publishing
   (target/telemetry.py), the black box on a fault (target/blackbox.py), supervision of the other
@@ -86,6 +87,8 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
     "mlockall": "pages are not locked: a page fault can stall a cycle",
     "cpu_affinity": "the loop is not pinned: it shares its CPU with everything else",
     "comms_off_loop_cpu": "the communication process may run on the loop's CPU",
+    "comms_nice": "the communication process shares a busy CPU with every other process on equal terms: "
+                  "telemetry, events and replies can come tens of ms late",
     "timer_slack": "wake-ups may be up to 50 us later",
     "keep_awake": "the loop's CPU may halt between cycles: on a VM its wake-ups can come milliseconds late",
 }
@@ -93,6 +96,11 @@ FAST_VERBS = frozenset({"status", "config"})  # never wait behind a command
 # an estop has a worker of its own: never queued behind the 200 status queries/s a monitor may send
 LONG_VERBS = frozenset({"trajectory"})  # long but bounded work: a worker of its own
 GIL_SWITCH_S = 0.0005  # s: how long a busy worker may keep the GIL from the others
+# nice of the communication process: still the normal class (it never preempts the loop at
+# SCHED_FIFO), but a CPU-bound process at nice 0 beside it gets ~1/9 of its share: beside two such
+# processes the other host's largest telemetry gap in tests/integration/test_slow_subscriber.py
+# was 41-51 ms at nice 0, 16-19 ms at -10 (README.md, Architecture)
+COMMS_NICE = -10
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
 CONFIG_KEYS = {
@@ -113,12 +121,14 @@ CONFIG_KEYS = {
     "zenoh_config",
     "no_operator_check",
     "comms_timeout",
+    "comms_nice",
     "blackbox_dir",
     "blackbox_s",
     "keep_awake",
 }
 CONFIG_KEYS |= set(backend_option_keys())  # each backend's options: can_interface, can_channel, ...
-CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "blackbox_s": float,
+CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float, "comms_nice": int,
+                "blackbox_s": float,
                 "no_operator_check": bool, "zenoh_config": list, "insecure": bool}
 
 
@@ -140,6 +150,8 @@ class Daemon:
             raise StartupError(f"--rig: {exc}") from None
         if not (math.isfinite(opts.comms_timeout) and 0.01 <= opts.comms_timeout <= 10.0):
             raise StartupError(f"--comms-timeout: {opts.comms_timeout!r} s is not in [0.01, 10] s")
+        if not -20 <= opts.comms_nice <= 19:
+            raise StartupError(f"--comms-nice: {opts.comms_nice} is not a nice value in -20..19")
         if not (math.isfinite(opts.blackbox_s) and 0.0 < opts.blackbox_s <= 16.0):
             raise StartupError(f"--blackbox-s: {opts.blackbox_s!r} s is not in (0, 16] s (the shared ring)")
         try:
@@ -278,6 +290,9 @@ class Daemon:
 
         o = self.o
         rig_id = o.rig
+        # first, so that every thread of this process inherits it (zenoh's runtime, workers,
+        # publisher); the real-time process too, until it takes SCHED_FIFO
+        self.rt_steps["comms_nice"] = rt.set_nice(o.comms_nice)
         # this process and its threads (zenoh's runtime, workers, publisher) stay off the loop's CPU
         self.rt_steps["comms_off_loop_cpu"] = rt.keep_off_cpu(self.cpu)
         self.rt_steps["comms_gil_switch"] = rt.set_switch_interval(GIL_SWITCH_S)
@@ -451,6 +466,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--comms-timeout", type=float, metavar="S",
                    help=f"the loop trips comms_lost when the communication process gives no heartbeat for "
                         f"this long while ARMED/RUNNING (default {COMMS_TIMEOUT:g} s)")
+    p.add_argument("--comms-nice", type=int, metavar="N",
+                   help=f"nice of the communication process, -20..19, 0 = leave it; still normal scheduling, "
+                        f"never above the loop (default {COMMS_NICE})")
     p.add_argument("--blackbox-dir", metavar="DIR",
                    help="where a fault's black box (the last seconds of cycles, CSV) is written "
                         "(default $XDG_STATE_HOME/hsa-rig/blackbox, i.e. ~/.local/state/...; '' = none)")
@@ -512,6 +530,7 @@ DEFAULTS = {
     **dict.fromkeys(backend_option_keys()),
     "no_operator_check": False,
     "comms_timeout": COMMS_TIMEOUT,
+    "comms_nice": COMMS_NICE,
     "blackbox_dir": str(Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state")
                         / "hsa-rig" / "blackbox"),
     "blackbox_s": BLACKBOX_S,

@@ -189,6 +189,25 @@ def keep_off_cpu(cpu: int | None) -> str:
     return "ok"
 
 
+def set_nice(nice: int) -> str:
+    """Nice ``nice`` for every thread of the calling process (on Linux niceness is per thread; the
+    threads started later inherit their creator's). Still the normal class (SCHED_OTHER): a thread at
+    SCHED_FIFO, the loop, preempts it whatever its nice. 0: left as it is."""
+    if nice == 0:
+        return "skipped (0)"
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    try:
+        for tid in tids:
+            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except OSError as exc:
+        return f"not permitted ({exc.strerror})"
+    return "ok"
+
+
 def timer_slack(ns: int = 1) -> str:
     """Timer slack of the calling thread (default 50 us on Linux for non-RT threads)."""
     if _libc is None:

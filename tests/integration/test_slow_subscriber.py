@@ -1,10 +1,17 @@
 """Issue 9 point 5 with real processes: a host that sleeps 100 ms per telemetry batch
 (tests/slow_subscriber.py, its own process, as a second host would be) loses only its own samples;
 beside it the recorder (``hsa-host record``, its own process) records every sample and another
-subscriber (this process) gets every batch with no gap over 50 ms beyond a stall of the target's
-own loop, which its recorded lateness shows (protocol/streams.py says how).
-Measured: 13.5-20.8 ms on a quiet machine (5 runs), 15.3-19.2 ms with a busy process on each CPU
-(3 runs); 12-694 ms only when several other targets' real-time loops shared the machine.
+host (the same script, not sleeping, its own process at nice -10) gets every batch with no gap over
+50 ms beyond a stall of the target's own loop, which its recorded lateness shows
+(protocol/streams.py says how). README.md (Architecture) has the figures: beside a CPU-bound
+process on each CPU the largest gap was 16.3-19.8 ms (5 runs); 32.7-36.9 ms (3 runs) with the
+target's communication process at nice 0 (``--comms-nice 0``). Before, with both at nice 0 and the
+other host in the test's own process, this test failed 4 of 10 such runs (50.1-59 ms).
+
+Why the other host runs at nice -10: beside CPU-bound processes a nice-0 host waits for a CPU
+(seen: 30 ms between the target's put and this host's callback) whatever the target does; at the
+communication process's nice (target/daemon.py ``COMMS_NICE``) its arrival times show what the
+target delivered, which is what this test is about.
 
 The target runs with a 16 KiB socket send buffer (``--zenoh-config transport/link/tcp/so_sndbuf``)
 and the slow host with an 8 KiB receive buffer: on loopback the kernel's autotuned buffers (4 MB
@@ -38,10 +45,17 @@ SMALL_SNDBUF = "transport/link/tcp/so_sndbuf=16384"
 LEAD_S = 4.0  # the slow host subscribes this long before the others: it is congested by then
 RECORD_S = 8.0
 MAX_GAP_S = 0.050  # issue 9: the other subscriber has no gap over 50 ms
+OTHER_NICE = -10  # the healthy host's nice: the target's communication process's (tests/slow_subscriber.py)
 
 
-def _batches(path: Path) -> list[tuple[int, int]]:
-    return [tuple(map(int, ln.split())) for ln in path.read_text().splitlines() if ln.strip()]
+def _batches(path: Path) -> list[tuple[int, int, float, float]]:
+    """(seq0, n, t_last, arrival) per batch, as tests/slow_subscriber.py wrote them."""
+    rows = []
+    for ln in path.read_text().splitlines():
+        if ln.strip():
+            seq0, n, t_last, arrival = ln.split()
+            rows.append((int(seq0), int(n), float(t_last), float(arrival)))
+    return rows
 
 
 def _lost(batches: list[tuple[int, int]]) -> tuple[int, int | None]:
@@ -56,34 +70,38 @@ def _lost(batches: list[tuple[int, int]]) -> tuple[int, int | None]:
 
 def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
     target = start_target("--zenoh-config", SMALL_SNDBUF)
-    slow_out = tmp_path / "slow.txt"
-    slow = subprocess.Popen([sys.executable, str(SLOW), target.endpoint, target.rig, str(slow_out)],
+    slow_out, other_out = tmp_path / "slow.txt", tmp_path / "other.txt"
+    host = [sys.executable, str(SLOW), target.endpoint, target.rig]
+    slow = subprocess.Popen([*host, str(slow_out), "--sleep", "0.1", "--rcvbuf", "8192"],
                             stdout=subprocess.PIPE, text=True)
+    other = None
     out = tmp_path / "run.mcap"
-    arrivals: list[tuple[float, int, int, float]] = []  # (monotonic s, seq0, n, last t) at the other one
-
-    def on_batch(b) -> None:
-        arrivals.append((time.monotonic(), b.seq0, b.n, b.fields["t"][-1]))
-
     try:
         assert slow.stdout.readline().strip() == "subscribed"
         time.sleep(LEAD_S)
-        with RigClient(target.endpoint, target.rig, operator=False) as other, \
-                other.subscribe_telemetry(on_batch):
+        with RigClient(target.endpoint, target.rig, operator=False) as c:
             # a loop at SCHED_FIFO cannot be held by the communication process's publishing
-            fifo = other.status()["rt"].get("sched_fifo") == "ok"
-            r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
-                                "--duration", str(RECORD_S), "--json"],
-                               capture_output=True, text=True, timeout=60)
+            fifo = c.status()["rt"].get("sched_fifo") == "ok"
+        other = subprocess.Popen([*host, str(other_out), "--nice", str(OTHER_NICE)],
+                                 stdout=subprocess.PIPE, text=True)
+        assert other.stdout.readline().strip() == "subscribed"
+        r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
+                            "--duration", str(RECORD_S), "--json"],
+                           capture_output=True, text=True, timeout=60)
     finally:
-        slow.kill()
-        slow.wait()
+        for p in (slow, other):
+            if p is not None:
+                p.kill()
+                p.wait()
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
 
     rec = read_recording(out)
     slow_batches = _batches(slow_out)
-    slow_lost, slow_first_lost = _lost(slow_batches)
+    slow_lost, slow_first_lost = _lost([(b[0], b[1]) for b in slow_batches])
+    # the other host's batches while the recorder ran (its first ones came before)
+    arrivals = [(b[3], b[0], b[1], b[2]) for b in _batches(other_out)
+                if b[0] + b[1] > res["first_seq"] and b[0] <= res["last_seq"]]
     other_lost, _ = _lost([(a[1], a[2]) for a in arrivals])
     gaps = [b[0] - a[0] for a, b in zip(arrivals, arrivals[1:], strict=False)]
     i = max(range(len(gaps)), key=gaps.__getitem__)

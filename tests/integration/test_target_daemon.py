@@ -9,13 +9,17 @@ an overrun fault in the middle of a test; the policy itself is tested in tests/t
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import re
 import signal
 import subprocess
 import sys
 import textwrap
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -366,6 +370,34 @@ def test_latency_test_json():
     assert r["rt"]["sched_fifo"].startswith("skipped")
 
 
+def _nice_of_threads(pid: int) -> dict[int, int]:
+    """{tid: nice} of every thread of ``pid`` (/proc/PID/task/TID/stat, field 19)."""
+    out = {}
+    for d in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            out[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[16])
+    return out
+
+
+def test_the_communication_process_runs_at_its_nice_and_the_loop_at_sched_fifo(start_target, zenoh_connect):
+    """--comms-nice (target/daemon.py COMMS_NICE, default -10): every thread of the communication
+    process, zenoh's included, at that nice, still SCHED_OTHER; the loop keeps SCHED_FIFO."""
+    t = start_target("--comms-nice", "-7")
+    st = Raw(zenoh_connect(t.endpoint), t.rig).ok("status")
+    if st["rt"]["comms_nice"] != "ok":
+        pytest.skip(f"a negative nice is not permitted here: {st['rt']['comms_nice']}")
+    nices = _nice_of_threads(t.proc.pid)
+    assert len(nices) > 5 and set(nices.values()) == {-7}, nices
+    assert all(os.sched_getscheduler(tid) == os.SCHED_OTHER for tid in nices)
+    rt_pid = int(re.search(r"rt_pid=(\d+)", t.log()).group(1))
+    fifo = st["rt"]["sched_fifo"] == "ok"
+    assert os.sched_getscheduler(rt_pid) == (os.SCHED_FIFO if fifo else os.SCHED_OTHER)
+    t0 = start_target("--comms-nice", "0")
+    st0 = Raw(zenoh_connect(t0.endpoint), t0.rig).ok("status")
+    assert st0["rt"]["comms_nice"] == "skipped (0)"
+    assert set(_nice_of_threads(t0.proc.pid).values()) == {os.getpriority(os.PRIO_PROCESS, 0)}
+
+
 def test_bad_options_exit_2_with_the_reason(tmp_path):
     cfg = tmp_path / "t.toml"
     cfg.write_text('[target]\npriority = "high"\n')
@@ -376,6 +408,6 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
                         (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch"),
                         (["--priority", "200"], "1..99"), (["--cpu", "99"], "--cpu 99"),
                         (["--comms-timeout", "0"], "--comms-timeout"), (["--blackbox-s", "60"], "16"),
-                        (["--keep-awake", "maybe"], "--keep-awake")):
+                        (["--keep-awake", "maybe"], "--keep-awake"), (["--comms-nice", "20"], "-20..19")):
         out = subprocess.run([*target_command(), *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
