@@ -158,6 +158,7 @@ class Cycle:
         self.loaded_info: dict | None = None
         self.trajectory: Trajectory | None = None  # the one running (fade-in applied)
         self.run_k0 = 0  # cycle at which the running trajectory started
+        self._run_done = 0.0  # fraction of its trajectory the last run reached (status after it ends)
         self._t0 = 0.0  # trajectory start time on the cycle clock
         self._fade = 0.0  # fade-in of the running trajectory (the landing takes as long)
         self._hold = Reference(0.0, 0.0, 0.0, 0.0)
@@ -216,6 +217,7 @@ class Cycle:
         if self.mode == Mode.RUNNING:
             raise StateError("trajectory: not while RUNNING (stop first)")
         self.loaded, self.loaded_info = cmd.trajectory, dict(cmd.info)
+        self._run_done = 0.0
         return {"trajectory": dict(cmd.info)}
 
     def _cmd_arm(self, cmd: Arm) -> None:
@@ -327,6 +329,7 @@ class Cycle:
         self.trajectory = fade_in(trajectory, self._fade, self._hold.x)
         self._t0 = self.t
         self.run_k0 = self.k
+        self._run_done = 0.0
         self.mode = Mode.RUNNING
         self._event("state", "RUNNING")
 
@@ -341,6 +344,7 @@ class Cycle:
     def _land(self, tau: float) -> None:
         """Leave the trajectory at its time ``tau``: the ARMED hold lands smoothly (:class:`Landing`)."""
         traj = self.trajectory
+        self._run_done = self._run_fraction()
         self._landing = Landing(traj, tau, self._fade if self._fade > 0 else LANDING_S)
         self._t_land = self.t
         self._hold = Reference(self._landing.x_end, 0.0, 0.0, 0.0)
@@ -353,6 +357,7 @@ class Cycle:
         self._move_then_idle = False
         self.safety.end_homing()
         if self.mode == Mode.RUNNING:
+            self._run_done = self._run_fraction()
             self.trajectory = None
         self.mode = Mode.IDLE
         self.hal.deactivate()
@@ -365,6 +370,8 @@ class Cycle:
         self._landing = None
         self._move_then_idle = False
         self.safety.end_homing()
+        if self.mode == Mode.RUNNING:
+            self._run_done = self._run_fraction()
         self.mode = Mode.FAULT
         self.fault = fault
         self.fault_detail = detail or FAULTS.get(fault, fault)
@@ -415,9 +422,13 @@ class Cycle:
         return out
 
     def progress(self) -> float:
-        """Fraction of the running trajectory done (0 when not RUNNING)."""
+        """Fraction of the loaded trajectory done: live while RUNNING; after a run, what it reached
+        (1 for a run to its end, less for one stopped or faulted) until the next load or start."""
+        return self._run_fraction() if self.mode == Mode.RUNNING else self._run_done
+
+    def _run_fraction(self) -> float:
         tr = self.trajectory
-        if self.mode != Mode.RUNNING or tr is None or not tr.duration > 0:
+        if tr is None or not tr.duration > 0:
             return 0.0
         return min(1.0, (self.k - self.run_k0) * self.dt / tr.duration)
 
@@ -440,6 +451,8 @@ class Cycle:
                                     f"{detail}{hint}", **extra)
             elif action == "hold":
                 y = self._good.y
+                if mode == Mode.RUNNING:
+                    self._run_done = self._run_fraction()
                 self.trajectory = None
                 self._landing = None
                 self._move_then_idle = False

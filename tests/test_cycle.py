@@ -72,6 +72,33 @@ def test_run_end_and_stop_land_without_velocity_jump() -> None:
     assert abs(np.diff(xd)[-1]) < 1e-12
 
 
+def test_progress_after_a_run_says_what_it_reached_until_the_next_load() -> None:
+    """Status's trajectory progress (Cycle.progress): live while RUNNING, then what the run reached:
+    1 for a run to its end, its fraction for one stopped, until a trajectory is loaded again."""
+    c = _cycle()
+    c.step()
+    cycles.arm(c)
+    assert c.progress() == 0.0
+    cycles.start(c, Sine(0.01, 2.0, duration=0.5), fade_in=0.25)
+    for _ in range(300):
+        c.step()
+    assert c.mode == Mode.RUNNING and 0.3 < c.progress() < 0.9
+    for _ in range(800):
+        c.step()
+    assert c.mode == Mode.ARMED and c.progress() == 1.0
+    cycles.start(c, Sine(0.01, 2.0, duration=4.0), fade_in=0.25)
+    for _ in range(1000):
+        c.step()
+    cycles.stop(c)
+    reached = c.progress()
+    assert 0.15 < reached < 0.35  # 1 s of 4.25
+    for _ in range(500):
+        c.step()
+    assert c.mode == Mode.ARMED and c.progress() == reached
+    cycles.must(c, SetTrajectory(trajectory=Sine(0.01, 2.0, duration=1.0)))
+    assert c.progress() == 0.0
+
+
 @pytest.mark.parametrize("n", [100, 20])
 def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
     """A lost sample makes the ESO predict (Measurement.fresh = False) instead of correcting with
