@@ -387,6 +387,11 @@ def test_astsmc_cross_checks_alpha_bounds_and_flags() -> None:
         ASTSMC(MODEL, dict(AST_G, alpha0=2e5), DT, UMAX)
     with pytest.raises(GainError, match="alpha_max"):
         ASTSMC(MODEL, dict(AST_G, alpha_min=50.0, alpha_max=20.0, alpha0=30.0), DT, UMAX)
+    c = ASTSMC(MODEL, AST_G, DT, UMAX)
+    with pytest.raises(GainError, match=r"'alpha_min' = 1e\+06 is above alpha_max = 100000"):
+        c.set_gains({"alpha_min": 1e6})  # the refusal names the gain the update sets
+    with pytest.raises(GainError, match=r"'alpha_max' = 5 is below alpha_min = 10"):
+        c.set_gains({"alpha_max": 5.0})
     with pytest.raises(GainError, match="eso_matched"):
         SMC(MODEL, dict(SMC_G, eso_matched=0.5), DT, UMAX)
     with pytest.raises(GainError, match="missing gain 'half_step'"):

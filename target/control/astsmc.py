@@ -113,7 +113,9 @@ class ASTSMC(ESOController):
         out = super().validate_gains(gains, partial, base)
         if {"alpha_min", "alpha0", "alpha_max"} <= set(out):
             lo, a0, hi = out["alpha_min"], out["alpha0"], out["alpha_max"]
-            if not lo <= hi:
+            if not lo <= hi:  # name the one this update sets (both, when it sets both or neither)
+                if "alpha_min" in gains and "alpha_max" not in gains:
+                    raise GainError(f"{cls.name}: gain 'alpha_min' = {lo:g} is above alpha_max = {hi:g}")
                 raise GainError(f"{cls.name}: gain 'alpha_max' = {hi:g} is below alpha_min = {lo:g}")
             if not lo <= a0 <= hi:
                 raise GainError(f"{cls.name}: gain 'alpha0' = {a0:g} is outside "
