@@ -61,7 +61,7 @@ from hsa_rig.target.control_owner import PRESENT, UNNAMED, ControlOwner, claim_o
 from hsa_rig.target.cycle import effective_fade
 from hsa_rig.target.loop import pcts
 from hsa_rig.target.rtlink import LinkError, RtLink
-from hsa_rig.target.shm import STATS_WINDOW, W
+from hsa_rig.target.shm import REASON_BYTES, STATS_WINDOW, W
 
 log = logging.getLogger("hsa.target.comms")
 
@@ -94,6 +94,17 @@ def _where_from(x0: Any, limit: float) -> str:
                 "load the trajectory again.\n")
     return f"checked from y = {x0 * 1e3:.1f} mm, where the piston is now (hsa-host home brings it to 0):\n"
 
+
+
+def _estop_reason(reason: str | None, identity: str | None) -> str:
+    """An estop's fault detail: its reason (ESTOP_REASON when it states none) and who sent it, when
+    the request names someone, cut to what the shared header holds (target/shm.py REASON_BYTES)."""
+    text = reason or ESTOP_REASON
+    if not identity or identity in ("?", UNNAMED):
+        return text
+    tail = f" (sent by {identity})".encode()
+    head = text.encode()[:max(0, REASON_BYTES - 1 - len(tail))].decode("utf-8", "ignore")
+    return head + tail.decode("utf-8", "ignore")[:REASON_BYTES - 1]
 
 class Verbs:
     """Every verb against one real-time process (:class:`RtLink`).
@@ -139,7 +150,8 @@ class Verbs:
 
     # --- entry point ---------------------------------------------------------------------------
 
-    def estop_now(self, payload: Buffer | None) -> int | None:
+    def estop_now(self, payload: Buffer | None, attachment: Buffer | None = None,
+                  named: str | None = None) -> int | None:
         """An ``estop``'s fast path, run in the zenoh callback that received it (target/daemon.py):
         a well-formed request of at most ESTOP_FAST_BYTES trips the loop at once, before any worker
         wakes; :meth:`handle` with the returned request number then answers it without asking the
@@ -149,7 +161,8 @@ class Verbs:
             if payload is not None and len(payload) > ESTOP_FAST_BYTES:
                 return None
             args = parse_request("estop", _bytes(payload))
-            return self.link.estop_request(args.get("reason") or ESTOP_REASON)
+            who = self._identity("estop", attachment, bool(args), named)  # never refuses an estop
+            return self.link.estop_request(_estop_reason(args.get("reason"), who))
         except (ProtocolError, LinkError, RecursionError):
             return None
 
@@ -434,7 +447,8 @@ class Verbs:
         return {"control": identity, "previous": previous}
 
     def _v_estop(self, reason: str | None = None) -> dict:
-        return self.link.estop(reason or ESTOP_REASON, req=getattr(self._caller, "estop_req", None))
+        return self.link.estop(_estop_reason(reason, self.identity),
+                               req=getattr(self._caller, "estop_req", None))
 
     # --- status --------------------------------------------------------------------------------
 

@@ -210,7 +210,8 @@ class Daemon:
         verb = keys.verb_of(self.o.rig, str(query.key_expr))
         if verb == "estop":  # tripped here, at once; its worker answers it (target/comms.py estop_now)
             try:
-                req = self.verbs.estop_now(query.payload)
+                named = (keys.command_of(self.o.rig, str(query.key_expr)) or (None, None))[1]
+                req = self.verbs.estop_now(query.payload, query.attachment, named)
             except Exception:  # a bug: the worker still answers (and asks the loop itself)
                 log.exception("estop fast path failed")
                 req = None

@@ -161,7 +161,7 @@ def test_the_daemons_zenoh_callback_trips_an_estop_before_its_worker_runs(h):
 
     class Query:
         def __init__(self, payload: bytes) -> None:
-            self.key_expr, self.payload = keys.cmd(h.verbs.rig_id, "estop"), payload
+            self.key_expr, self.payload, self.attachment = keys.cmd(h.verbs.rig_id, "estop"), payload, None
 
     assert h.req("arm")[0]
     bad = Query(P.encode({"v": 1, "reason": 3}))

@@ -172,6 +172,15 @@ def test_an_estop_trips_before_its_reply_and_a_malformed_one_changes_nothing(tar
     assert t1 < e["tripped_ns"] < t2, (t1, e["tripped_ns"], t2)
     st = c.ok("status")
     assert st["state"] == "FAULT" and st["fault"] == "estop" and "fast path" in st["fault_detail"], st
+    # one that names its sender (cmd/estop/<identity>) says who in the fault, with or without a reason
+    for reason, detail in (("oil on the floor", "oil on the floor (sent by alice)"),
+                           (None, "emergency stop commanded by the operator (sent by alice)")):
+        assert c.ok("reset")["state"] == "IDLE"
+        body = P.encode({"v": 1, **({"reason": reason} if reason else {})})
+        (r,) = c.s.get(keys.cmd(target.rig, "estop", "alice"), payload=body, timeout=5.0)
+        assert r.ok is not None and P.decode(r.ok.payload.to_bytes())["fault"] == "estop"
+        st = c.ok("status")
+        assert st["state"] == "FAULT" and st["fault_detail"] == detail, st
 
 
 # The period is judged by cause, not by a lateness percentile: a late cycle (more than one period
