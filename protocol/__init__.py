@@ -94,7 +94,10 @@ start          (none)                                        ``state``, ``seq``;
                                                              a trajectory)
 stop           (none)                                        ``state``; RUNNING -> ARMED
 disarm         (none)                                        ``state``; ARMED/RUNNING -> IDLE
-estop          optional ``reason``: str                      ``state`` (FAULT, fault ``estop``)
+estop          optional ``reason``: str                      ``state`` (FAULT, fault ``estop``; its
+                                                             detail: the reason, and "(sent by NAME)"
+                                                             when the request names one, ", unverified"
+                                                             on an unsecured rig), ``tripped_ns``
 reset          (none)                                        ``state``; FAULT -> IDLE; refused
                                                              (``bad_state``) while the fault's cause
                                                              persists, naming it; ``warning`` when the

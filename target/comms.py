@@ -2,7 +2,7 @@
 
 :meth:`Verbs.handle` takes a verb and the raw request payload and returns ``(ok, reply_bytes)``.
 Everything that parses, validates, builds or checks runs here, in the communication process, at
-normal scheduling (SCHED_OTHER, nice -10): decoding (size-limited before msgpack sees it),
+normal scheduling (SCHED_OTHER, nice -10 by default): decoding (size-limited before msgpack sees it),
 validation, building a controller, loading and feasibility-checking a trajectory. What reaches the
 real-time process is one typed command (target/commands.py) applied at a cycle boundary by
 ``Cycle.apply``; ``estop`` takes the urgent channel of the shared memory instead (never queued
@@ -95,16 +95,18 @@ def _where_from(x0: Any, limit: float) -> str:
     return f"checked from y = {x0 * 1e3:.1f} mm, where the piston is now (hsa-host home brings it to 0):\n"
 
 
-
-def _estop_reason(reason: str | None, identity: str | None) -> str:
+def _estop_reason(reason: str | None, identity: str | None, verified: bool = False) -> str:
     """An estop's fault detail: its reason (ESTOP_REASON when it states none) and who sent it, when
-    the request names someone, cut to what the shared header holds (target/shm.py REASON_BYTES)."""
-    text = reason or ESTOP_REASON
-    if not identity or identity in ("?", UNNAMED):
-        return text
-    tail = f" (sent by {identity})".encode()
+    the request names someone ("unverified" on a rig without security: a claim), cut on a character
+    boundary to what the shared header holds (target/shm.py REASON_BYTES). A NUL, which would end
+    the header's text there, reads as a space."""
+    text = (reason or ESTOP_REASON).replace("\0", " ")
+    tail = b""
+    if identity and identity not in ("?", UNNAMED):
+        tail = f" (sent by {identity}{'' if verified else ', unverified'})".encode()
     head = text.encode()[:max(0, REASON_BYTES - 1 - len(tail))].decode("utf-8", "ignore")
-    return head + tail.decode("utf-8", "ignore")[:REASON_BYTES - 1]
+    return head + tail.decode()
+
 
 class Verbs:
     """Every verb against one real-time process (:class:`RtLink`).
@@ -162,7 +164,7 @@ class Verbs:
                 return None
             args = parse_request("estop", _bytes(payload))
             who = self._identity("estop", attachment, bool(args), named)  # never refuses an estop
-            return self.link.estop_request(_estop_reason(args.get("reason"), who))
+            return self.link.estop_request(_estop_reason(args.get("reason"), who, self.control.verified))
         except (ProtocolError, LinkError, RecursionError):
             return None
 
@@ -447,7 +449,7 @@ class Verbs:
         return {"control": identity, "previous": previous}
 
     def _v_estop(self, reason: str | None = None) -> dict:
-        return self.link.estop(_estop_reason(reason, self.identity),
+        return self.link.estop(_estop_reason(reason, self.identity, self.control.verified),
                                req=getattr(self._caller, "estop_req", None))
 
     # --- status --------------------------------------------------------------------------------

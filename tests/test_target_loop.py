@@ -160,8 +160,9 @@ def test_the_daemons_zenoh_callback_trips_an_estop_before_its_worker_runs(h):
     d.urgent, d.fast, d.slow, d.long = (queue.SimpleQueue() for _ in range(4))
 
     class Query:
-        def __init__(self, payload: bytes) -> None:
-            self.key_expr, self.payload, self.attachment = keys.cmd(h.verbs.rig_id, "estop"), payload, None
+        def __init__(self, payload: bytes, identity: str | None = None) -> None:
+            self.key_expr, self.payload = keys.cmd(h.verbs.rig_id, "estop", identity), payload
+            self.attachment = None
 
     assert h.req("arm")[0]
     bad = Query(P.encode({"v": 1, "reason": 3}))
@@ -169,10 +170,30 @@ def test_the_daemons_zenoh_callback_trips_an_estop_before_its_worker_runs(h):
     assert d.urgent.get_nowait() == (bad, None)
     time.sleep(0.05)
     assert h.cycle.mode == Mode.ARMED
-    good = Query(P.encode({"v": 1, "reason": "callback"}))
+    good = Query(P.encode({"v": 1, "reason": "callback"}), identity="alice")
     d._on_query(good)
-    assert h.wait(lambda: h.cycle.mode == Mode.FAULT) and "callback" in h.cycle.fault_detail
+    assert h.wait(lambda: h.cycle.mode == Mode.FAULT)
+    assert h.cycle.fault_detail == "callback (sent by alice, unverified)"  # the fast path's own text
     assert d.urgent.get_nowait() == (good, 1) and d.slow.empty() and d.fast.empty()
+
+
+def test_an_estops_fault_text_names_its_sender_and_fits_the_shared_header():
+    """target/comms.py _estop_reason: who sent it (verified or a claim), nobody for an unnamed
+    request, cut on a character boundary within REASON_BYTES, a NUL read as a space."""
+    from hsa_rig.target.comms import _estop_reason
+    from hsa_rig.target.control_owner import UNNAMED
+    from hsa_rig.target.shm import REASON_BYTES
+
+    assert _estop_reason("leak", "alice", verified=True) == "leak (sent by alice)"
+    assert _estop_reason("leak", "alice") == "leak (sent by alice, unverified)"
+    assert _estop_reason(None, UNNAMED) == _estop_reason(None, "?") == _estop_reason(None, None)
+    assert _estop_reason("a\0b", None) == "a b"
+    for reason in ("é" * 256, "x" * 255 + "é"):  # two-byte characters across the limit
+        for who in (None, "alice"):
+            text = _estop_reason(reason, who)
+            raw = text.encode()
+            assert len(raw) <= REASON_BYTES - 1 and "\ufffd" not in text, (who, len(raw))
+            assert who is None or text.endswith("(sent by alice, unverified)")
 
 
 def test_trajectory_runs_to_its_end_and_holds(h):

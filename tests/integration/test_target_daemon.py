@@ -173,8 +173,9 @@ def test_an_estop_trips_before_its_reply_and_a_malformed_one_changes_nothing(tar
     st = c.ok("status")
     assert st["state"] == "FAULT" and st["fault"] == "estop" and "fast path" in st["fault_detail"], st
     # one that names its sender (cmd/estop/<identity>) says who in the fault, with or without a reason
-    for reason, detail in (("oil on the floor", "oil on the floor (sent by alice)"),
-                           (None, "emergency stop commanded by the operator (sent by alice)")):
+    # (an unsecured rig: the name is a claim)
+    for reason, detail in (("oil on the floor", "oil on the floor (sent by alice, unverified)"),
+                           (None, "emergency stop commanded by the operator (sent by alice, unverified)")):
         assert c.ok("reset")["state"] == "IDLE"
         body = P.encode({"v": 1, **({"reason": reason} if reason else {})})
         (r,) = c.s.get(keys.cmd(target.rig, "estop", "alice"), payload=body, timeout=5.0)
@@ -390,21 +391,24 @@ def _nice_of_threads(pid: int) -> dict[int, int]:
 
 def test_the_communication_process_runs_at_its_nice_and_the_loop_at_sched_fifo(start_target, zenoh_connect):
     """--comms-nice (target/daemon.py COMMS_NICE, default -10): every thread of the communication
-    process, zenoh's included, at that nice, still SCHED_OTHER; the loop keeps SCHED_FIFO."""
+    process, zenoh's included, at that nice, still SCHED_OTHER; the loop keeps SCHED_FIFO. 0 leaves
+    the process's nice as it was started."""
+    t0 = start_target("--comms-nice", "0")
+    st0 = Raw(zenoh_connect(t0.endpoint), t0.rig).ok("status")
+    assert st0["rt"]["comms_nice"] == "skipped (0)"
+    assert set(_nice_of_threads(t0.proc.pid).values()) == {os.getpriority(os.PRIO_PROCESS, 0)}
     t = start_target("--comms-nice", "-7")
     st = Raw(zenoh_connect(t.endpoint), t.rig).ok("status")
     if st["rt"]["comms_nice"] != "ok":
         pytest.skip(f"a negative nice is not permitted here: {st['rt']['comms_nice']}")
     nices = _nice_of_threads(t.proc.pid)
     assert len(nices) > 5 and set(nices.values()) == {-7}, nices
-    assert all(os.sched_getscheduler(tid) == os.SCHED_OTHER for tid in nices)
+    for tid in nices:
+        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER
     rt_pid = int(re.search(r"rt_pid=(\d+)", t.log()).group(1))
     fifo = st["rt"]["sched_fifo"] == "ok"
     assert os.sched_getscheduler(rt_pid) == (os.SCHED_FIFO if fifo else os.SCHED_OTHER)
-    t0 = start_target("--comms-nice", "0")
-    st0 = Raw(zenoh_connect(t0.endpoint), t0.rig).ok("status")
-    assert st0["rt"]["comms_nice"] == "skipped (0)"
-    assert set(_nice_of_threads(t0.proc.pid).values()) == {os.getpriority(os.PRIO_PROCESS, 0)}
 
 
 def test_bad_options_exit_2_with_the_reason(tmp_path):
@@ -417,6 +421,6 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
                         (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch"),
                         (["--priority", "200"], "1..99"), (["--cpu", "99"], "--cpu 99"),
                         (["--comms-timeout", "0"], "--comms-timeout"), (["--blackbox-s", "60"], "16"),
-                        (["--keep-awake", "maybe"], "--keep-awake"), (["--comms-nice", "20"], "-20..19")):
+                        (["--keep-awake", "maybe"], "--keep-awake"), (["--comms-nice", "5"], "-20..0")):
         out = subprocess.run([*target_command(), *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
