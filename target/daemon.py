@@ -97,9 +97,10 @@ FAST_VERBS = frozenset({"status", "config"})  # never wait behind a command
 LONG_VERBS = frozenset({"trajectory"})  # long but bounded work: a worker of its own
 GIL_SWITCH_S = 0.0005  # s: how long a busy worker may keep the GIL from the others
 # nice of the communication process: still the normal class (it never preempts the loop at
-# SCHED_FIFO), but a CPU-bound process at nice 0 beside it gets ~1/9 of its share: beside two such
-# processes the other host's largest telemetry gap in tests/integration/test_slow_subscriber.py
-# was 41-51 ms at nice 0, 16-19 ms at -10 (README.md, Architecture)
+# SCHED_FIFO), but a CPU-bound process at nice 0 in the same session gets ~1/9 of its share: beside
+# two such processes the other host's largest telemetry gap in tests/integration/test_slow_subscriber.py
+# was 32.7-36.9 ms at nice 0, 16.3-19.8 ms at -10 (README.md, Architecture). At most 0: the real-time
+# process inherits it until it takes SCHED_FIFO, and its HAL's threads keep it.
 COMMS_NICE = -10
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
@@ -150,8 +151,9 @@ class Daemon:
             raise StartupError(f"--rig: {exc}") from None
         if not (math.isfinite(opts.comms_timeout) and 0.01 <= opts.comms_timeout <= 10.0):
             raise StartupError(f"--comms-timeout: {opts.comms_timeout!r} s is not in [0.01, 10] s")
-        if not -20 <= opts.comms_nice <= 19:
-            raise StartupError(f"--comms-nice: {opts.comms_nice} is not a nice value in -20..19")
+        if not -20 <= opts.comms_nice <= 0:
+            raise StartupError(f"--comms-nice: {opts.comms_nice} is not in -20..0 (the real-time process "
+                               "inherits it: a positive nice would slow a loop without SCHED_FIFO)")
         if not (math.isfinite(opts.blackbox_s) and 0.0 < opts.blackbox_s <= 16.0):
             raise StartupError(f"--blackbox-s: {opts.blackbox_s!r} s is not in (0, 16] s (the shared ring)")
         try:
@@ -468,7 +470,7 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"the loop trips comms_lost when the communication process gives no heartbeat for "
                         f"this long while ARMED/RUNNING (default {COMMS_TIMEOUT:g} s)")
     p.add_argument("--comms-nice", type=int, metavar="N",
-                   help=f"nice of the communication process, -20..19, 0 = leave it; still normal scheduling, "
+                   help=f"nice of the communication process, -20..0, 0 = leave it; still normal scheduling, "
                         f"never above the loop (default {COMMS_NICE})")
     p.add_argument("--blackbox-dir", metavar="DIR",
                    help="where a fault's black box (the last seconds of cycles, CSV) is written "

@@ -192,7 +192,12 @@ def keep_off_cpu(cpu: int | None) -> str:
 def set_nice(nice: int) -> str:
     """Nice ``nice`` for every thread of the calling process (on Linux niceness is per thread; the
     threads started later inherit their creator's). Still the normal class (SCHED_OTHER): a thread at
-    SCHED_FIFO, the loop, preempts it whatever its nice. 0: left as it is."""
+    SCHED_FIFO, the loop, preempts it whatever its nice. 0: left as it is.
+
+    Nice weighs a thread against the others of its scheduling group: with autogroup on
+    (/proc/sys/kernel/sched_autogroup_enabled) that is its session, so a CPU hog in another session
+    shares the CPU with this session as a whole; a cpu cgroup's weight (systemd ``CPUWeight=``) is
+    what sets a service's share against the others."""
     if nice == 0:
         return "skipped (0)"
     try:

@@ -9,7 +9,7 @@ it: if the publisher falls behind by more than the ring (16 s at 1 kHz) the olde
 counted in ``lost`` and visible as a seq gap.
 The ``put_*`` callables are zenoh publishers' ``put`` in the daemon (protocol/streams.py: they never
 block on a slow subscriber) and plain functions in tests. The thread runs at normal scheduling
-(SCHED_OTHER, nice -10), as the whole communication process does (README.md, Architecture): on a
+(SCHED_OTHER, nice -10 by default), as the whole communication process does (README.md, Architecture): on a
 busy machine, at nice 0, it was measured publishing 200-600 ms late (every host sees that gap; the
 recorder still gets every sample); SCHED_FIFO 1 brought that to 12-154 ms, but nothing of that
 process runs real-time.

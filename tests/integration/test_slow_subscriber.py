@@ -6,7 +6,7 @@ host (the same script, not sleeping, its own process at nice -10) gets every bat
 (protocol/streams.py says how). README.md (Architecture) has the figures: beside a CPU-bound
 process on each CPU the largest gap was 16.3-19.8 ms (5 runs); 32.7-36.9 ms (3 runs) with the
 target's communication process at nice 0 (``--comms-nice 0``). Before, with both at nice 0 and the
-other host in the test's own process, this test failed 4 of 10 such runs (50.1-59 ms).
+other host in the test's own process, this test failed 4 of 10 such runs (gaps up to 59 ms).
 
 Why the other host runs at nice -10: beside CPU-bound processes a nice-0 host waits for a CPU
 (seen: 30 ms between the target's put and this host's callback) whatever the target does; at the
@@ -27,6 +27,7 @@ subscriber then have less room to absorb their own stalls than with the default 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -36,6 +37,7 @@ import numpy as np
 import pytest
 from hsa_rig.host.client import RigClient
 from hsa_rig.host.record import read_recording
+from hsa_rig.target.daemon import COMMS_NICE  # the healthy host's nice too (tests/slow_subscriber.py)
 
 pytestmark = pytest.mark.integration
 
@@ -45,7 +47,6 @@ SMALL_SNDBUF = "transport/link/tcp/so_sndbuf=16384"
 LEAD_S = 4.0  # the slow host subscribes this long before the others: it is congested by then
 RECORD_S = 8.0
 MAX_GAP_S = 0.050  # issue 9: the other subscriber has no gap over 50 ms
-OTHER_NICE = -10  # the healthy host's nice: the target's communication process's (tests/slow_subscriber.py)
 
 
 def _batches(path: Path) -> list[tuple[int, int, float, float]]:
@@ -80,11 +81,16 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
         assert slow.stdout.readline().strip() == "subscribed"
         time.sleep(LEAD_S)
         with RigClient(target.endpoint, target.rig, operator=False) as c:
-            # a loop at SCHED_FIFO cannot be held by the communication process's publishing
-            fifo = c.status()["rt"].get("sched_fifo") == "ok"
-        other = subprocess.Popen([*host, str(other_out), "--nice", str(OTHER_NICE)],
+            rt_steps = c.status()["rt"]
+        # a loop at SCHED_FIFO cannot be held by the communication process's publishing
+        fifo = rt_steps.get("sched_fifo") == "ok"
+        other = subprocess.Popen([*host, str(other_out), "--nice", str(COMMS_NICE)],
                                  stdout=subprocess.PIPE, text=True)
         assert other.stdout.readline().strip() == "subscribed"
+        # both as this test means them (a negative nice needs the privilege SCHED_FIFO needs): said
+        # with every result, so a run without it is not mistaken for one with it
+        nices = f"communication process nice {COMMS_NICE}: {rt_steps.get('comms_nice')}, other host's " \
+                f"nice {os.getpriority(os.PRIO_PROCESS, other.pid)}"
         r = subprocess.run([*HOST, "--connect", target.endpoint, "--rig", target.rig, "record", str(out),
                             "--duration", str(RECORD_S), "--json"],
                            capture_output=True, text=True, timeout=60)
@@ -99,9 +105,14 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
     rec = read_recording(out)
     slow_batches = _batches(slow_out)
     slow_lost, slow_first_lost = _lost([(b[0], b[1]) for b in slow_batches])
-    # the other host's batches while the recorder ran (its first ones came before)
-    arrivals = [(b[3], b[0], b[1], b[2]) for b in _batches(other_out)
-                if b[0] + b[1] > res["first_seq"] and b[0] <= res["last_seq"]]
+    # the other host's batches while the recorder ran, with the one before and the one after (it
+    # subscribed before the recorder started and was stopped after it ended)
+    every = _batches(other_out)
+    inside = [j for j, b in enumerate(every) if b[0] + b[1] > res["first_seq"] and b[0] <= res["last_seq"]]
+    assert len(inside) > 1, f"the other host got {len(inside)} batches while the recorder ran ({nices})"
+    arrivals = [(b[3], b[0], b[1], b[2]) for b in every[max(inside[0] - 1, 0):inside[-1] + 2]]
+    assert arrivals[0][1] <= res["first_seq"] and arrivals[-1][1] + arrivals[-1][2] > res["last_seq"], \
+        f"the other host's batches do not span the recording: {arrivals[0][1:3]} .. {arrivals[-1][1:3]}"
     other_lost, _ = _lost([(a[1], a[2]) for a in arrivals])
     gaps = [b[0] - a[0] for a, b in zip(arrivals, arrivals[1:], strict=False)]
     i = max(range(len(gaps)), key=gaps.__getitem__)
@@ -112,7 +123,7 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
           f"{slow_first_lost}); recording: {rec.samples} samples, {res['recovered']} recovered from the "
           f"cache, {rec.lost} lost; other: {len(arrivals)} batches, {other_lost} samples lost, largest gap "
           f"{gaps[i] * 1e3:.1f} ms (the batch after it: {arrivals[i + 1][2]} samples), at most "
-          f"{added * 1e3:.1f} ms added on the way")
+          f"{added * 1e3:.1f} ms added on the way; {nices}")
 
     # the recording has every sample
     assert rec.complete and rec.gaps == [] and rec.lost == 0, (rec.gaps, res)
@@ -138,7 +149,7 @@ def test_a_slow_subscriber_loses_only_its_own_samples(start_target, tmp_path):
             worst_j, worst = j, gaps[j] - stall
     assert worst <= MAX_GAP_S, (f"the other subscriber's gap beyond the loop's own stall: {worst * 1e3:.1f} "
                                 f"ms (gap {gaps[worst_j] * 1e3:.1f} ms, then a batch of "
-                                f"{arrivals[worst_j + 1][2]} samples)")
+                                f"{arrivals[worst_j + 1][2]} samples; {nices})")
 
     # and the slow host was congested meanwhile: the target dropped batches for it (BLOCK would not)
     assert slow_lost > 0 and slow_first_lost is not None and slow_first_lost < res["last_seq"], \
