@@ -573,7 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "recording, experiments, analysis; and offline sim/tune/check.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--version", action="version", version=f"hsa-host {_version()}")
-    ap.add_argument("--json", action="store_true", help="print JSON on stdout (also after the command)")
+    ap.add_argument("--json", action="store_true",
+                    help="print JSON on stdout, in SI units (m, s, V, Pa) where a key names no other "
+                         "(also after the command)")
     ap.add_argument("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT",
                     help=f"zenoh endpoint of the target (default {DEFAULT_CONNECT})")
     ap.add_argument("--rig", dest="rig_id", default=DEFAULT_RIG, metavar="ID",
@@ -598,7 +600,8 @@ def build_parser() -> argparse.ArgumentParser:
                            formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
         if json_flag:
             p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
-                           help="print JSON on stdout (also before the command: hsa-host --json ...)")
+                           help="print JSON on stdout, in SI units (m, s, V, Pa) where a key names no other "
+                                "(lateness_us, ...); also before the command: hsa-host --json ...")
         p.set_defaults(func=func)
         return p
 

@@ -377,7 +377,8 @@ def plain_help(doc: str | None) -> str:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", default="bench", help="rig preset or file (default bench)")
     p.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
-                           help="print JSON on stdout (also before the command: hsa-host --json ...)")
+                           help="print JSON on stdout, in SI units (m, s, V, Pa) where a key names no other "
+                                "(lateness_us, ...); also before the command: hsa-host --json ...")
 
 
 def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
@@ -487,7 +488,9 @@ def _guard(fn):
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry (``python -m host.offline``), used until/besides host.cli."""
     ap = argparse.ArgumentParser(prog="hsa-host")
-    ap.add_argument("--json", action="store_true", help="print JSON on stdout (also after the command)")
+    ap.add_argument("--json", action="store_true",
+                    help="print JSON on stdout, in SI units (m, s, V, Pa) where a key names no other "
+                         "(also after the command)")
     register(ap.add_subparsers(dest="command", required=True))
     args = ap.parse_args(argv)
     return args.func(args)
