@@ -311,7 +311,7 @@ def _simple(verb: str) -> Callable:
                 _need_other_session(c, verb)
 
         with _client(args, check) as c:
-            r = getattr(c, verb)()
+            r = c.estop(args.reason) if verb == "estop" else getattr(c, verb)()
         _out(args, r, lambda: f"{verb}: state {r.get('state')}"
                               + (f" ({r['message']})" if r.get("message") else ""))
         if r.get("warning"):
@@ -627,6 +627,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("estop", "emergency stop: FAULT estop, valve to null"),
                        ("reset", "FAULT -> IDLE (in IDLE: nothing to do, success)")):
         p = add(verb, _simple(verb), text)
+        if verb == "estop":
+            p.add_argument("--reason", metavar="TEXT",
+                           help="why, in the fault's text and the command event (at most 256 characters)")
         if verb in _NEEDS_OPERATOR:
             p.add_argument("--lone", action="store_true",
                            help="send although no other operator session holds the rig")
