@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import math
 import multiprocessing
+import os
 import re
 import shlex
 import statistics
@@ -28,6 +29,7 @@ from hsa_rig.target.control import controller_class, controller_names, load_gain
 from hsa_rig.target.control.base import GainError
 from hsa_rig.target.control.feasibility import check as feasibility_check
 from hsa_rig.target.control.trajectory import load_trajectory
+from hsa_rig.target.cycle import effective_fade
 
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
 TABLE2_CONTROLLERS = ("pid", "smc", "astsmc", "pid_ff")  # pid_ff: not in the paper (issue 11 point 5)
@@ -130,6 +132,19 @@ def _feasible_or_raise(traj, rig, force: bool, name: str) -> None:
         print(f"warning: {msg}", file=sys.stderr)
 
 
+def _check_run_args(args) -> None:
+    """Refused before any run (exit 2): a --duration that is not a positive number of seconds, and
+    --seed or --plot beside --seeds (each seed of the list is run; no plot is drawn over seeds)."""
+    d = args.duration
+    if d is not None and not (math.isfinite(d) and d > 0):
+        raise CliError(f"--duration: {d:g} s; give a positive number of seconds", code=2)
+    if args.seeds and args.seed is not None:
+        raise CliError("--seed and --seeds: give one (--seeds runs every seed of its list)", code=2)
+    if args.seeds and args.plot:
+        raise CliError("--plot and --seeds: give one (a plot shows one run; sim --seed N --plot DIR draws "
+                       "that seed's)", code=2)
+
+
 def cmd_sim(args) -> int:
     if args.scenario == "paper-table2":
         return cmd_table2(args)
@@ -139,6 +154,10 @@ def cmd_sim(args) -> int:
         require_plotting("sim --plot")
     rig, gains = _load(args, args.controller)
     traj = load_trajectory(args.trajectory)
+    fade = effective_fade(traj)
+    if args.duration is not None and args.duration <= fade:
+        raise CliError(f"--duration {args.duration:g} s ends inside the trajectory's {fade:g} s fade-in: no "
+                       "sample to evaluate", code=2)
     _feasible_or_raise(traj, rig, args.force, reference_name(args.trajectory))
     if args.seeds:
         return _sim_seeds(args, rig)
@@ -277,8 +296,6 @@ def _table2_seeds(args, rig) -> int:
     """Table 2 over seeds: every controller, reference and seed (worker processes), one row per
     reference and controller with the median and [min, max] over the seeds (:func:`aggregate`)."""
     seeds = parse_seeds(args.seeds)
-    if args.plot:
-        print("warning: --plot is ignored with --seeds", file=sys.stderr)
     specs = [_spec(args, rig, c, ref, s) for ref in TABLE2_REFERENCES for c in TABLE2_CONTROLLERS
              for s in seeds]
     flat = run_jobs(specs, args.jobs)
@@ -308,36 +325,68 @@ def cmd_tune(args) -> int:
     for traj, name in zip(trajs, names, strict=True):
         _feasible_or_raise(traj, rig, False, name)
 
+    if args.out:
+        _check_writable(Path(args.out))  # before the search, not after it
     t_start = time.monotonic()
+    tty = sys.stderr.isatty()
+    shown = [-1]
 
     def progress(i, best, sigma):
         done = tune_progress(i, args.budget, time.monotonic() - t_start)
-        print(f"\r{done}  best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="", file=sys.stderr,
-              flush=True)
+        if tty:
+            print(f"\r{done}  best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", end="", file=sys.stderr,
+                  flush=True)
+        elif 10 * i // args.budget > shown[0]:  # a log gets a line per tenth of the budget
+            shown[0] = 10 * i // args.budget
+            print(f"{done}  best cost {best * 1e3:.4f} mm  sigma {sigma:.3f}", file=sys.stderr, flush=True)
 
     dseeds = parse_seeds(args.disturbance_seeds) if args.disturbance_seeds else \
         list(range(args.seed, args.seed + args.seeds))
     start = start | _gain_overrides(args.set, args.controller)
     res = tune(rig, args.controller, start, trajs, args.budget, seed=args.seed, progress=progress,
                disturbance_seeds=dseeds)
-    print(file=sys.stderr)
+    if tty:
+        print(file=sys.stderr)
     command = "hsa-host " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     out = {"controller": args.controller, "rig": rig.name, "trajectories": names,
            "budget": args.budget, "seed": args.seed, "disturbance_seeds": dseeds,
            "start_cost": res.start_cost, "cost": res.cost, "gains": res.gains, "command": command}
+    failed = None
     if args.out:
         path = Path(args.out)
-        write_gain_section(path, args.controller, res.gains,
-                           f"tuned by `{command}`\ncost (mean over {', '.join(names)} of the worst "
-                           f"J = (mean|e| + 0.2 max|e|) (1 + rest excess) over seeds "
-                           f"{','.join(map(str, dseeds))}): "
-                           f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
+        try:
+            write_gain_section(path, args.controller, res.gains,
+                               f"tuned by `{command}`\ncost (mean over {', '.join(names)} of the worst "
+                               f"J = (mean|e| + 0.2 max|e|) (1 + rest excess) over seeds "
+                               f"{','.join(map(str, dseeds))}): "
+                               f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
+        except OSError as exc:  # the gains are printed below all the same: the search is not lost
+            failed = f"tune: --out {path}: not written ({exc.strerror or exc}); the gains are above"
+    if failed:
+        out["written"] = False
     if args.json:
         print_json(out)
+        if failed:
+            raise CliError(failed, code=1)
         return 0
     print(f"{args.controller}: J {res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm after "
           f"{res.evaluations} evaluations\n" + "\n".join(f"  {k} = {v:.6g}" for k, v in res.gains.items()))
+    if failed:
+        raise CliError(failed, code=1)
     return 0
+
+
+def _check_writable(path: Path) -> None:
+    """Refuse (exit 2) an --out that cannot be written: its directory missing or not writable, or
+    the file there and not readable and writable (its other tables are kept)."""
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise CliError(f"--out {path}: no such directory: {parent}", code=2)
+    if path.exists():
+        if path.is_dir() or not os.access(path, os.R_OK | os.W_OK):
+            raise CliError(f"--out {path}: not a file this user can read and write", code=2)
+    elif not os.access(parent, os.W_OK):
+        raise CliError(f"--out {path}: the directory {parent} is not writable", code=2)
 
 
 def cmd_check(args) -> int:
@@ -466,9 +515,13 @@ def _positive(text: str) -> float:
 
 
 def _sim_entry(args) -> int:
-    if args.seed is None:
-        args.seed = TABLE2_SEED if args.scenario == "paper-table2" else 0
-    return _guard(cmd_sim)(args)
+    def run(a) -> int:
+        _check_run_args(a)  # before --seed's default is filled in
+        if a.seed is None:
+            a.seed = TABLE2_SEED if a.scenario == "paper-table2" else 0
+        return cmd_sim(a)
+
+    return _guard(run)(args)
 
 
 def _guard(fn):

@@ -98,6 +98,34 @@ def test_bad_input_is_a_clear_error(capsys) -> None:
     assert "evaluated reference" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("args, said", [
+    (["--duration", "-1"], "--duration: -1 s; give a positive number of seconds"),
+    (["--duration", "nan"], "--duration: nan s"),
+    (["--duration", "0.1"], "ends inside the trajectory's 0.25 s fade-in"),
+    (["--seeds", "1-2", "--seed", "3"], "--seed and --seeds: give one"),
+    (["--seeds", "1-2", "--plot", "PLOTS"], "--plot and --seeds: give one"),
+])
+def test_sim_refuses_what_it_would_ignore_or_cannot_evaluate(capsys, tmp_path, args, said) -> None:
+    """Each is one line, exit 2, before any run; a refused --plot leaves no directory."""
+    args = [str(tmp_path / "plots") if a == "PLOTS" else a for a in args]
+    code = offline.main(["sim", "--controller", "pid", "--trajectory", "exp-40mm-5hz", *args])
+    err = capsys.readouterr().err
+    assert code == 2 and said in err and "Traceback" not in err, err
+    assert not (tmp_path / "plots").exists()
+    if "--plot" in args:  # and the same for paper-table2
+        assert offline.main(["sim", "paper-table2", *args]) == 2
+        assert said in capsys.readouterr().err
+
+
+def test_tune_refuses_an_out_it_cannot_write_before_the_search(capsys, tmp_path) -> None:
+    """Refused before the search: no progress line (each evaluation prints one to a log, at least
+    one per tenth of the budget) came before the refusal."""
+    code = offline.main(["tune", "--controller", "smc", "--gains", "bench-hand", "--trajectory", "train-sine",
+                         "--budget", "50", "--out", str(tmp_path / "nosuch" / "g.toml")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no such directory" in err and "best cost" not in err, err
+
+
 def test_tune_never_worsens_and_writes_a_loadable_set(tmp_path) -> None:
     rig = load_rig("bench")
     traj = load_trajectory("train-multisine")
