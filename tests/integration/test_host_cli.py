@@ -52,7 +52,7 @@ def host(target, *args, timeout: float = 60.0, check: int | None = 0) -> subproc
 HELP_SHOWS = {"pki": "init", "rigs": "--json",
               "status": "--json", "config": "--json", "gains": "--controller", "controller": "--gains",
               "trajectory": "--force", "arm": "--lone", "start": "--lone", "stop": "--json",
-              "disarm": "--json", "estop": "--json", "reset": "--json", "monitor": "--duration",
+              "disarm": "--json", "estop": "--reason", "reset": "--json", "monitor": "--duration",
               "record": "--until", "run": "--settle", "analyze": "--skip", "demo": "--out",
               "sim": "--seed", "tune": "--budget", "check": "--trajectory", "foxglove": "--port"}
 
@@ -146,9 +146,10 @@ def test_commands_and_refusals(target, tmp_path):
         host(target, "stop")
         assert json.loads(host(target, "status", "--json").stdout)["state"] == "ARMED"
         host(target, "disarm")
-    host(target, "estop")
+    host(target, "estop", "--reason", "oil on the floor")
     st = json.loads(host(target, "status", "--json").stdout)
     assert st["state"] == "FAULT" and st["fault"] == "estop"
+    assert st["fault_detail"].startswith("oil on the floor (sent by "), st["fault_detail"]  # its identity
     host(target, "arm", check=4)
     host(target, "reset")
     assert json.loads(host(target, "status", "--json").stdout)["state"] == "IDLE"
