@@ -252,6 +252,9 @@ class RigClient:
                                                  f"identity is the certificate's name ({identity})")
             inserts = security_mod.json5_inserts(security, identity, acl=False)
             operator = bool(operator) and self.role == "operator"
+        elif str(connect).startswith("tls/"):  # zenoh would try for the whole timeout, then say nothing
+            raise security_mod.SecurityError(f"--connect {connect}: a tls/ endpoint needs --security DIR "
+                                             "--identity NAME (the lab's certificates: hsa-host pki)")
         name = identity or (operator if isinstance(operator, str) else None)
         if identity and isinstance(operator, str) and operator != identity:
             raise ValueError(f"identity {identity!r} and operator {operator!r}: give one name")

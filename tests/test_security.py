@@ -164,6 +164,16 @@ def test_listen_refusals_and_token_identities() -> None:
     assert len(long) == 64 and security.token_identity(long) == "a" * 50
 
 
+def test_a_tls_endpoint_without_security_is_refused_at_once(capsys) -> None:
+    """Not a connect that waits its whole timeout and then says the rig is unreachable."""
+    from hsa_rig.host.client import RigClient
+
+    with pytest.raises(ValueError, match=r"a tls/ endpoint needs --security DIR --identity NAME"):
+        RigClient("tls/127.0.0.1:1", "rig1")
+    assert host_main(["--connect", "tls/127.0.0.1:1", "--rig", "rig1", "status"]) == 2
+    assert "needs --security" in capsys.readouterr().err
+
+
 def test_loopback_endpoints() -> None:
     for ep in ("tcp/127.0.0.1:7447", "tls/localhost:7447", "tcp/[::1]:7447", "tls/127.0.0.2:1#iface=lo"):
         assert security.is_loopback_endpoint(ep), ep
