@@ -133,6 +133,10 @@ CONFIG_TYPES = {"seed": int, "priority": int, "cpu": int, "comms_timeout": float
                 "no_operator_check": bool, "zenoh_config": list, "insecure": bool}
 
 
+_TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+               list: "a list of strings"}
+
+
 class StartupError(RuntimeError):
     """Bad option or config at startup: printed as one line, exit 2."""
 
@@ -429,8 +433,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--config",
         metavar="F",
-        help="TOML file with a [target] table of these options "
-        "(underscores for dashes); command-line options override it",
+        help="TOML file with a [target] table of these options (or the keys alone, without a table; "
+        "underscores for dashes; relative paths are read from the working directory, not the file's); "
+        "command-line options override it",
     )
     p.add_argument("--rig", metavar="ID", help="rig id in the key expressions hsa/<ID>/... (default rig1)")
     p.add_argument("--rig-config", metavar="NAME|FILE", help="rig config preset or file (default bench)")
@@ -554,11 +559,17 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
         table = raw.get("target", raw)
         if not isinstance(table, dict):
             raise StartupError(f"--config {args.config}: [target] must be a table")
+        beside = sorted(set(raw) - {"target"}) if "target" in raw else []
+        if beside:  # read from [target] only: a key beside it would be ignored without a word
+            raise StartupError(f"--config {args.config}: {beside[0]!r} is outside the [target] table; the "
+                               "file is either one [target] table or keys without a table")
         unknown = sorted(set(table) - CONFIG_KEYS)
         if unknown:
+            k = unknown[0]
+            hint = f"did you mean {k.replace('-', '_')!r}? " if k.replace("-", "_") in CONFIG_KEYS else ""
             raise StartupError(
-                f"--config {args.config}: unknown key {unknown[0]!r} "
-                f"(known: {', '.join(sorted(CONFIG_KEYS))})"
+                f"--config {args.config}: unknown key {k!r} "
+                f"({hint}known: {', '.join(sorted(CONFIG_KEYS))})"
             )
         if "keep_awake" in table:  # on/off, or a TOML boolean
             ka = table["keep_awake"]
@@ -574,7 +585,7 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
             if want is float and isinstance(v, int) and not isinstance(v, bool):
                 v = table[k] = float(v)
             if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
-                raise StartupError(f"--config {args.config}: {k} must be a {want.__name__}, got {v!r}")
+                raise StartupError(f"--config {args.config}: {k} must be {_TYPE_WORDS[want]}, got {v!r}")
         merged.update(table)
         table_zc = table.get("zenoh_config") or []
     for k in DEFAULTS:

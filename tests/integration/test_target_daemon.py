@@ -416,7 +416,14 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
     cfg.write_text('[target]\npriority = "high"\n')
     awake = tmp_path / "a.toml"
     awake.write_text('[target]\nkeep_awake = "maybe"\n')
-    for args, words in ((["--config", str(cfg)], "priority"), (["--rig-config", "nosuch"], "nosuch"),
+    beside = tmp_path / "b.toml"
+    beside.write_text('rig = "rigX"\n[target]\nseed = 1\n')  # 'rig' would be ignored
+    dashed = tmp_path / "d.toml"
+    dashed.write_text('[target]\ncomms-timeout = 0.4\n')
+    for args, words in ((["--config", str(cfg)], "priority must be an integer, got 'high'"),
+                        (["--config", str(beside)], "'rig' is outside the [target] table"),
+                        (["--config", str(dashed)], "did you mean 'comms_timeout'?"),
+                        (["--rig-config", "nosuch"], "nosuch"),
                         (["--config", str(awake)], "keep_awake must be on, off, true or false, got 'maybe'"),
                         (["--rig", "a/b"], "rig id"), (["--gains", "nosuch"], "nosuch"),
                         (["--priority", "200"], "1..99"), (["--cpu", "99"], "--cpu 99"),
