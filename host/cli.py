@@ -306,7 +306,7 @@ _NEEDS_OPERATOR = {"arm": "IDLE", "start": "ARMED"}  # verb -> the state it is a
 def _simple(verb: str) -> Callable:
     def run(args) -> int:
         def check(c: RigClient) -> None:
-            # a viewer holds no operator token and may not send it: the rig's silence says so
+            # a viewer holds no operator token and may not send it: its client refuses it (host/client.py)
             if verb in _NEEDS_OPERATOR and not getattr(args, "lone", False) and c.role != "viewer":
                 _need_other_session(c, verb)
 

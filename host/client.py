@@ -325,6 +325,12 @@ class RigClient:
             payload = make_request(verb, **args)
         except ProtocolError as exc:
             raise CommandRefused(verb, exc.code, exc.message + " (refused by the host, not sent)") from None
+        if self.role == "viewer" and verb not in security_mod.VIEWER_VERBS:
+            # the access control drops it without a word: the host would wait its whole timeout
+            raise CommandRefused(verb, "not_permitted",
+                                 f"{self.identity} is a viewer, which may send only "
+                                 f"{' and '.join(security_mod.VIEWER_VERBS)} (an operator certificate sends "
+                                 f"{verb}; refused by the host, not sent)")
         if _commands(verb, args):
             self.single_target()
         # arm/jog/take_over need a session of this identity at the target: wait (once) for the token

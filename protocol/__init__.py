@@ -58,7 +58,8 @@ keys, empty), ``bad_version`` (``v`` missing or not 1; the message names both ve
 also a commanding request that names no identity on a secured target, or whose attachment and key name
 two), ``bad_state`` (not allowed in this state), ``infeasible`` (trajectory exceeds the rig; numbers
 in the message), ``unknown_verb``, ``internal``, ``not_in_control`` (another identity holds control;
-named).
+named). Raised by clients only, never sent: ``timeout``, and ``not_permitted`` (a viewer's verb other
+than status and config: a secured target's access control drops it without a reply).
 
 Bounds, each refused with ``bad_value`` naming it (protocol/codec.py, protocol/messages.py,
 target/comms.py): a payload of at most 8 MiB (``MAX_PAYLOAD``, checked before decoding), maps and

@@ -18,6 +18,8 @@ ERROR_CODES: dict[str, str] = {
     "infeasible": "the trajectory exceeds the rig's capacity (numbers in the message)",
     "unknown_verb": "no such command verb",
     "timeout": "the target did not answer in time (raised by clients, never sent by the target)",
+    "not_permitted": "the roles file does not let this identity send the verb (raised by clients, never "
+                     "sent: a secured target's access control drops such a query unanswered)",
     "internal": "the target failed while handling the command; nothing was changed",
 }
 

@@ -342,6 +342,23 @@ def test_viewer_watches_but_cannot_arm(lab: Path, target: FakeTarget) -> None:
         s.close()
 
 
+def test_a_viewers_host_refuses_its_commands_at_once(lab: Path, target: FakeTarget, capsys) -> None:
+    """The access control drops a viewer's arm or estop without a reply: its host refuses them
+    itself (not_permitted, exit 4), naming the role, instead of waiting out its timeout."""
+    from hsa_rig.host.client import CommandRefused, RigClient
+
+    with RigClient(target.endpoint, RIG, security=lab, identity="vic", timeout=3.0) as c:
+        n = len(target.verbs)
+        for verb in ("estop", "arm", "reset"):
+            with pytest.raises(CommandRefused, match="vic is a viewer, which may send only status and") as ei:
+                c.request(verb)
+            assert ei.value.code == "not_permitted" and "not sent" in ei.value.message
+        assert target.verbs[n:] == []  # refused before anything was sent: no wait for a reply
+    assert host_main(["--connect", target.endpoint, "--rig", RIG, "--security", str(lab), "--identity", "vic",
+                      "estop"]) == 4
+    assert "not_permitted: vic is a viewer" in capsys.readouterr().err
+
+
 def test_our_ca_but_no_role_gets_nothing(lab: Path, target: FakeTarget) -> None:
     s = _open_linked(_secured(lab, "mallory", connect=target.endpoint))  # TLS accepts it: same CA
     try:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 from hsa_rig.host import pki
-from hsa_rig.host.client import CommandRefused, RigClient
+from hsa_rig.host.client import CommandRefused, NoReply, RigClient
 from hsa_rig.host.launch import TargetProcess, free_port
 from hsa_rig.host.record import read_recording
 from hsa_rig.protocol import keys, security
@@ -72,7 +72,8 @@ def test_target_is_secured(target) -> None:
     assert f"secured as {RIG}" in target.log()
 
 
-def test_viewer_watches_but_its_arm_gets_no_reply(target, sec, tmp_path) -> None:
+def test_viewer_watches_and_its_arm_is_refused_by_its_host_and_dropped_by_the_target(target, sec,
+                                                                                      tmp_path) -> None:
     r = host(target, sec, "vic", "status", "--json")
     assert r.returncode == 0, r.stderr
     st = json.loads(r.stdout)
@@ -81,19 +82,24 @@ def test_viewer_watches_but_its_arm_gets_no_reply(target, sec, tmp_path) -> None
     rec = host(target, sec, "vic", "record", str(tmp_path / "vic.mcap"), "--duration", "0.3", "--json")
     assert rec.returncode == 0, rec.stderr
     assert json.loads(rec.stdout)["samples"] >= 250  # telemetry reaches a viewer
-    t0 = time.monotonic()
-    r = host(target, sec, "vic", "arm")
-    took = time.monotonic() - t0
-    assert r.returncode == 3, (r.returncode, r.stderr)
-    assert r.stderr.count("\n") == 1 and security.no_reply_message("vic") in r.stderr, r.stderr
-    assert took < TIMEOUT + PY_START_S  # within its timeout, no hang
+    # the host knows the role from the roles file: refused there, one line, exit 4
+    for verb in ("arm", "estop"):
+        r = host(target, sec, "vic", verb)
+        assert r.returncode == 4, (r.returncode, r.stderr)
+        assert r.stderr.count("\n") == 1 and "not_permitted: vic is a viewer" in r.stderr, r.stderr
+    # sent all the same (past the host's check), the target's access control drops it: no reply
+    with RigClient(target.endpoint, RIG, security=sec, identity="vic", timeout=TIMEOUT) as c:
+        t0 = time.monotonic()
+        with pytest.raises(NoReply, match=security.no_reply_message("vic")):
+            c._query("arm", make_request("arm"), None)
+        assert time.monotonic() - t0 < TIMEOUT + PY_START_S  # within its timeout, no hang
     st = json.loads(host(target, sec, "vic", "status", "--json").stdout)
     assert st["state"] == "IDLE" and st["operators"] == 0  # nothing moved, no viewer token counted
 
 
 def test_host_without_certificate_gets_no_link(target, sec) -> None:
-    r = host(target, sec, None, "status")
-    assert r.returncode == 3 and "cannot connect" in r.stderr, r.stderr
+    r = host(target, sec, None, "status")  # refused by the host itself: no certificate, no try
+    assert r.returncode == 2 and "a tls/ endpoint needs --security DIR --identity NAME" in r.stderr, r.stderr
     plain = target.endpoint.replace("tls/", "tcp/")
     r = subprocess.run([str(BIN / "hsa-host"), "--connect", plain, "--rig", RIG, "--timeout", "1", "status"],
                        capture_output=True, text=True, timeout=30)
