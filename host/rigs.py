@@ -10,8 +10,10 @@ key a secured host asks on).
 
 Each row: ``rig``, ``state``, ``controller``, ``fault``, ``fault_detail``, ``operators`` (tokens the
 target counts), ``control`` (who holds control, when the target's status says: None otherwise),
-``security`` (the target's ``security`` status entry, if any) and ``error`` (None, or why its
-status did not come: a rig whose status is not permitted to this identity still shows as alive).
+``security`` (the target's ``security`` status entry, if any), ``targets`` (how many answered its
+status: 2 or more is two targets under one rig id, and the row then says so in ``error`` and no
+more) and ``error`` (None, or why its status did not come: a rig whose status is not permitted to
+this identity still shows as alive). ``hsa-host rigs`` exits 4 when a rig id has two targets.
 """
 
 from __future__ import annotations
@@ -20,9 +22,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import zenoh
 from hsa_rig.protocol import keys
 from hsa_rig.protocol import security as security_mod
 from hsa_rig.protocol.errors import ProtocolError
+from hsa_rig.protocol.exitcodes import EXIT_REFUSED
 from hsa_rig.protocol.messages import make_request, parse_reply
 
 LIST_S = 1.0  # s: the whole listing (liveliness, then every status), from an open session
@@ -43,15 +47,24 @@ def list_rigs(session: Any, identity: str | None = None, secured: bool = False,
     left = max(0.05, within - (time.monotonic() - t0) - 0.02)
     attachment = identity.encode() if identity else None
     named = identity if secured else None  # a secured host names itself in the key (host/client.py)
+    # every queryable of the rig id answers (two targets under one id: both are counted)
     pending = {rig: session.get(keys.cmd(rig, "status", named), payload=make_request("status"), timeout=left,
-                                attachment=attachment)
+                                attachment=attachment, target=zenoh.QueryTarget.ALL,
+                                consolidation=zenoh.ConsolidationMode.NONE)
                for rig in sorted(found) if _valid(rig)}
     rows = []
     for rig, replies in pending.items():
         row: dict[str, Any] = {"rig": rig, "state": None, "controller": None, "fault": None,
                                "fault_detail": None, "operators": None, "control": None, "security": None,
-                               "error": None}
-        reply = next(iter(replies), None)
+                               "targets": 0, "error": None}
+        got = list(replies)
+        row["targets"] = sum(r.ok is not None for r in got)
+        reply = got[0] if got else None
+        if row["targets"] > 1:
+            row["error"] = (f"{row['targets']} targets answer for this rig id: a command would reach either "
+                            "(host commands refuse it); stop one, or give each its own --rig")
+            rows.append(row)
+            continue
         try:
             raw = None if reply is None else (reply.ok or reply.err).payload.to_bytes()
             if raw is None or (reply.ok is None and raw.strip().lower() == b"timeout"):
@@ -121,7 +134,7 @@ def cmd_rigs(args) -> int:
         rows = list_rigs(c.session, c.identity, c.secured)
     _out(args, rows, lambda: format_rows(rows) if rows else
          f"no rig alive through {args.connect} (within {LIST_S:g} s)")
-    return 0
+    return EXIT_REFUSED if any(r["targets"] > 1 for r in rows) else 0
 
 
 def register(add: Callable[..., Any]) -> None:

@@ -180,6 +180,13 @@ class Daemon:
             items = [*streams.TARGET_ZENOH, *(opts.zenoh_config or [])]  # the operator's come last
             self.zenoh_conf = config_from_items(items, listen=opts.listen, connect=connect or None,
                                                 security=self.access.inserts)
+            # the duplicate check's own session: a client of what this target connects to (a peer's
+            # liveliness query through a router was answered with nothing: the router holds the
+            # other target's token, and only a client is answered from it); no access control of
+            # its own, which would apply to its own query
+            probe_security = [kv for kv in self.access.inserts if kv[0] != "access_control"]
+            self.probe_conf = config_from_items(items, mode="client", connect=connect, listen=(),
+                                                security=probe_security) if connect else None
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
         pmax = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "sched_get_priority_max") else 99
@@ -312,7 +319,7 @@ class Daemon:
             hint = " (another process on that port? --listen tcp/127.0.0.1:PORT takes another)" \
                 if "in use" in text else ""
             raise StartupError(f"zenoh: cannot listen on {o.listen}: {text}{hint}") from None
-        refusal = duplicate_refusal(session, rig_id, self.zenoh_conf)
+        refusal = duplicate_refusal(session, rig_id, self.zenoh_conf, probe_conf=self.probe_conf)
         if refusal is not None:
             session.close()
             raise StartupError(refusal)
@@ -395,11 +402,30 @@ class Daemon:
         return code
 
 
-def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0) -> str | None:
+def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0,
+                      probe_conf: Any = None) -> str | None:
     """Why this target must not serve ``rig_id`` (one line), or None: another target's ``alive``
     token of the same rig id is visible. With ``connect`` endpoints configured, the links are
-    given up to ``wait`` s to come up first (a target that only listens has no peer yet)."""
+    given up to ``wait`` s to come up first (a target that only listens has no peer yet), and
+    ``probe_conf`` (a client-mode session to the same endpoints) asks as well: through a router a
+    peer's liveliness query gets no answer, a client's gets the router's tokens."""
     import zenoh
+
+    if probe_conf is not None:
+        try:
+            probe = zenoh.open(probe_conf)
+        except zenoh.ZError:
+            probe = None  # the router is not up (yet): the peer session's own check below still runs
+        if probe is not None:
+            try:
+                if any(r.ok is not None for r in probe.liveliness().get(keys.alive(rig_id), timeout=wait)):
+                    return (f"--rig {rig_id}: another target already serves this rig id (its liveliness "
+                            f"token {keys.alive(rig_id)} is held by what this target connects to); stop it "
+                            "or give this one another --rig")
+            except zenoh.ZError:
+                pass
+            finally:
+                probe.close()
 
     try:
         connect = json.loads(conf.get_json("connect/endpoints"))  # a JSON text: '[]' is truthy

@@ -86,6 +86,49 @@ def test_router_help_and_version() -> None:
     assert r.returncode == 0 and r.stdout.startswith("hsa-router ")
 
 
+def test_a_taken_rig_id_is_refused_through_the_router(lab) -> None:
+    """A target that connects to the router with a rig id another target behind it serves is refused
+    (exit 2, one line) before it serves anything: the router holds the other's alive token, and the
+    check asks it as a client (target/daemon.py duplicate_refusal)."""
+    from hsa_rig.host.launch import target_command
+
+    router, targets = lab
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    r = subprocess.run([*target_command(), "--rig", targets[0].rig, "--listen", listen,
+                        "--connect", router.endpoint], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "another target already serves this rig id" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and "ready" not in r.stdout
+
+
+def test_rigs_counts_two_targets_under_one_rig_id(tmp_path) -> None:
+    """Two targets that came up apart under one rig id, joined later by a router that connects to
+    both: ``rigs`` says 2 targets answer for it (exit 4), as a command through the router would."""
+    twins = [TargetProcess([], rig="twin", log_path=tmp_path / f"twin{i}.log") for i in range(2)]
+    router = None
+    try:
+        for t in twins:  # each alone: no peer to see the other's token
+            t.start()
+        router = RouterProcess(tmp_path / "router.log", ("--connect", twins[0].endpoint,
+                                                          "--connect", twins[1].endpoint))
+        deadline = time.monotonic() + 10
+        while True:
+            r = host(router, "rigs", "--json")
+            rows = json.loads(r.stdout) if r.stdout else []
+            if [row.get("targets") for row in rows] == [2] or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)  # the router's links to both come up
+        assert r.returncode == 4, (r.returncode, r.stdout, r.stderr)
+        (row,) = rows
+        assert row["rig"] == "twin" and row["targets"] == 2 and "2 targets answer" in row["error"]
+        r = host(router, "--rig", "twin", "controller", "set", "pid")
+        assert r.returncode == 4 and "2 targets answer for rig 'twin'" in r.stderr, r.stderr
+    finally:
+        for t in twins:
+            t.kill()
+        if router is not None:
+            router.stop()
+
+
 def test_rigs_lists_all_three_then_notices_one_stop(lab) -> None:
     router, targets = lab
     r = host(router, "rigs", "--json")
