@@ -247,6 +247,9 @@ def role_rules(role: str, rig: str | None = None) -> list[dict[str, Any]]:
             _rule("target-subscribers", "egress", ("declare_subscriber",), streams),
             _rule("target-operators", "egress", ("liveliness_token",), [f"{r}/operator/*"]),
             _rule("target-alive-watch", "egress", ("declare_liveliness_subscriber",), [f"{r}/alive"]),
+            # its start's duplicate check (target/daemon.py duplicate_refusal): is the rig id taken?
+            _rule("target-alive-ask", "ingress", ("liveliness_query",), [f"{r}/alive"]),
+            _rule("target-alive-answer", "egress", ("liveliness_token",), [f"{r}/alive"]),
             *_recovery_rules("target", r, watcher=False),
         ]
     if role == "router":

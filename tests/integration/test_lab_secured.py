@@ -228,3 +228,29 @@ def test_insecure_warns_at_start_and_in_status(tmp_path) -> None:
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and f"WARNING INSECURE: tcp/0.0.0.0:{p}" in r.stdout, r.stdout
         assert tp.stop() == 0
+
+
+def test_a_taken_rig_id_is_refused_through_a_secured_router(tmp_path) -> None:
+    """Behind a secured router a second target certificate for a rig id already served is refused
+    at start (exit 2): the access control lets a target ask for its own rig's alive token
+    (protocol/security.py target-alive-ask) and the check asks the router as a client."""
+    from test_lab_router import RouterProcess  # tests/integration/test_lab_router.py
+
+    d = tmp_path / "sec"
+    pki.init_ca(d)
+    pki.issue(d, "hub", "router", sans=["IP:127.0.0.1"])
+    pki.issue(d, "rigA", "target")
+    pki.issue(d, "rigA2", "target", rig="rigA")
+    router = RouterProcess(tmp_path / "router.log", ("--security", str(d), "--identity", "hub"), proto="tls")
+    first = TargetProcess(["--security", str(d), "--identity", "rigA", "--connect", router.endpoint],
+                          rig="rigA", log_path=tmp_path / "first.log", proto="tls")
+    try:
+        first.start()
+        listen = f"tls/127.0.0.1:{free_port()}"
+        r = subprocess.run([str(BIN / "hsa-target"), "--rig", "rigA", "--listen", listen,
+                            "--connect", router.endpoint, "--security", str(d), "--identity", "rigA2"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and "another target already serves this rig id" in r.stderr, r.stderr
+    finally:
+        first.kill()
+        router.stop()
