@@ -629,7 +629,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = add(verb, _simple(verb), text)
         if verb == "estop":
             p.add_argument("--reason", metavar="TEXT",
-                           help="why, in the fault's text and the command event (at most 256 characters)")
+                           help="why, in the fault's text (at most 256 characters; with the sender's "
+                                "name the fault keeps the first 255 bytes)")
         if verb in _NEEDS_OPERATOR:
             p.add_argument("--lone", action="store_true",
                            help="send although no other operator session holds the rig")

@@ -18,6 +18,7 @@ import shlex
 import statistics
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 from hsa_rig.drivers.config import ConfigError, load_rig, reference_name
@@ -29,7 +30,6 @@ from hsa_rig.target.control import controller_class, controller_names, load_gain
 from hsa_rig.target.control.base import GainError
 from hsa_rig.target.control.feasibility import check as feasibility_check
 from hsa_rig.target.control.trajectory import load_trajectory
-from hsa_rig.target.cycle import effective_fade
 
 TABLE2_REFERENCES = ("paper-sine", "paper-multisine")
 TABLE2_CONTROLLERS = ("pid", "smc", "astsmc", "pid_ff")  # pid_ff: not in the paper (issue 11 point 5)
@@ -145,6 +145,15 @@ def _check_run_args(args) -> None:
                        "that seed's)", code=2)
 
 
+def _check_duration_past_fade(duration: float | None, traj, name: str) -> None:
+    """A --duration that ends inside the trajectory's fade-in leaves nothing to evaluate (the
+    indices skip the fade-in: host/sim.py)."""
+    fade = float(getattr(traj, "fade_in", 0.0) or 0.0)
+    if duration is not None and duration <= fade:
+        raise CliError(f"--duration {duration:g} s ends inside {name}'s {fade:g} s fade-in: no sample to "
+                       "evaluate", code=2)
+
+
 def cmd_sim(args) -> int:
     if args.scenario == "paper-table2":
         return cmd_table2(args)
@@ -154,10 +163,7 @@ def cmd_sim(args) -> int:
         require_plotting("sim --plot")
     rig, gains = _load(args, args.controller)
     traj = load_trajectory(args.trajectory)
-    fade = effective_fade(traj)
-    if args.duration is not None and args.duration <= fade:
-        raise CliError(f"--duration {args.duration:g} s ends inside the trajectory's {fade:g} s fade-in: no "
-                       "sample to evaluate", code=2)
+    _check_duration_past_fade(args.duration, traj, reference_name(args.trajectory))
     _feasible_or_raise(traj, rig, args.force, reference_name(args.trajectory))
     if args.seeds:
         return _sim_seeds(args, rig)
@@ -238,6 +244,7 @@ def cmd_table2(args) -> int:
     trajs = {}
     for ref in TABLE2_REFERENCES:
         trajs[ref] = load_trajectory(ref)
+        _check_duration_past_fade(args.duration, trajs[ref], ref)
         rep = feasibility_check(trajs[ref], rig)
         if not rep.ok:
             problems.append(rep.message())
@@ -360,8 +367,9 @@ def cmd_tune(args) -> int:
                                f"J = (mean|e| + 0.2 max|e|) (1 + rest excess) over seeds "
                                f"{','.join(map(str, dseeds))}): "
                                f"{res.start_cost * 1e3:.4f} mm -> {res.cost * 1e3:.4f} mm")
-        except OSError as exc:  # the gains are printed below all the same: the search is not lost
-            failed = f"tune: --out {path}: not written ({exc.strerror or exc}); the gains are above"
+        except (OSError, UnicodeError) as exc:  # the gains are printed below all the same: not lost
+            why = getattr(exc, "strerror", None) or f"{type(exc).__name__}: {exc}"
+            failed = f"tune: --out {path}: not written ({why}); the gains are above"
     if failed:
         out["written"] = False
     if args.json:
@@ -383,8 +391,15 @@ def _check_writable(path: Path) -> None:
     if not parent.is_dir():
         raise CliError(f"--out {path}: no such directory: {parent}", code=2)
     if path.exists():
-        if path.is_dir() or not os.access(path, os.R_OK | os.W_OK):
+        if path.is_dir():
+            raise CliError(f"--out {path}: is a directory; give a gain-set file (.toml)", code=2)
+        if not os.access(path, os.R_OK | os.W_OK):
             raise CliError(f"--out {path}: not a file this user can read and write", code=2)
+        try:  # its other tables are kept: it must read as a gain set
+            tomllib.loads(path.read_text())
+        except (UnicodeError, tomllib.TOMLDecodeError) as exc:
+            raise CliError(f"--out {path}: not a gain-set TOML file ({exc}); its tables would be kept, "
+                           "so it must be one", code=2) from None
     elif not os.access(parent, os.W_OK):
         raise CliError(f"--out {path}: the directory {parent} is not writable", code=2)
 

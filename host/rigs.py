@@ -59,7 +59,7 @@ def list_rigs(session: Any, identity: str | None = None, secured: bool = False,
                                "targets": 0, "error": None}
         got = list(replies)
         row["targets"] = sum(r.ok is not None for r in got)
-        reply = got[0] if got else None
+        reply = next((r for r in got if r.ok is not None), got[0] if got else None)  # an ok one first
         if row["targets"] > 1:
             row["error"] = (f"{row['targets']} targets answer for this rig id: a command would reach either "
                             "(host commands refuse it); stop one, or give each its own --rig")

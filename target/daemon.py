@@ -102,6 +102,7 @@ GIL_SWITCH_S = 0.0005  # s: how long a busy worker may keep the GIL from the oth
 # was 32.7-36.9 ms at nice 0, 16.3-19.8 ms at -10 (README.md, Architecture). At most 0: the real-time
 # process inherits it until it takes SCHED_FIFO, and its HAL's threads keep it.
 COMMS_NICE = -10
+PROBE_S = 1.0  # s: the start's duplicate check through what the target connects to (duplicate_refusal)
 COMMS_TIMEOUT = 0.5  # s without a heartbeat of this process before the loop trips comms_lost
 BLACKBOX_S = 5.0  # s of cycles in a black-box file
 CONFIG_KEYS = {
@@ -185,7 +186,13 @@ class Daemon:
             # other target's token, and only a client is answered from it); no access control of
             # its own, which would apply to its own query
             probe_security = [kv for kv in self.access.inserts if kv[0] != "access_control"]
-            self.probe_conf = config_from_items(items, mode="client", connect=connect, listen=(),
+            # last, over the operator's items: a client, and bounded (a router that is down or never
+            # completes the handshake must not hold the start: at most ~1.5 s, then the check is
+            # skipped with a warning)
+            ms = round(PROBE_S * 1e3)
+            bounded = ['mode="client"', f"connect/timeout_ms={ms}", "connect/exit_on_failure=true",
+                       f"transport/unicast/open_timeout={ms}"]
+            self.probe_conf = config_from_items([*items, *bounded], mode="client", connect=connect, listen=(),
                                                 security=probe_security) if connect else None
         except ZenohConfigError as exc:
             raise StartupError(str(exc)) from None
@@ -414,8 +421,10 @@ def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0,
     if probe_conf is not None:
         try:
             probe = zenoh.open(probe_conf)
-        except zenoh.ZError:
-            probe = None  # the router is not up (yet): the peer session's own check below still runs
+        except zenoh.ZError as exc:  # the peer session's own check below still runs
+            probe = None
+            log.warning("duplicate check through %s skipped: %s (is the router up? its certificate?)",
+                        ", ".join(json.loads(probe_conf.get_json("connect/endpoints"))), zerror_text(exc))
         if probe is not None:
             try:
                 if any(r.ok is not None for r in probe.liveliness().get(keys.alive(rig_id), timeout=wait)):

@@ -101,7 +101,7 @@ def test_bad_input_is_a_clear_error(capsys) -> None:
 @pytest.mark.parametrize("args, said", [
     (["--duration", "-1"], "--duration: -1 s; give a positive number of seconds"),
     (["--duration", "nan"], "--duration: nan s"),
-    (["--duration", "0.1"], "ends inside the trajectory's 0.25 s fade-in"),
+    (["--duration", "0.1"], "ends inside exp-40mm-5hz's 0.25 s fade-in"),
     (["--seeds", "1-2", "--seed", "3"], "--seed and --seeds: give one"),
     (["--seeds", "1-2", "--plot", "PLOTS"], "--plot and --seeds: give one"),
 ])
@@ -115,6 +115,22 @@ def test_sim_refuses_what_it_would_ignore_or_cannot_evaluate(capsys, tmp_path, a
     if "--plot" in args:  # and the same for paper-table2
         assert offline.main(["sim", "paper-table2", *args]) == 2
         assert said in capsys.readouterr().err
+
+
+def test_a_duration_inside_a_table2_references_fade_in_is_refused(capsys) -> None:
+    assert offline.main(["sim", "paper-table2", "--duration", "0.1"]) == 2
+    assert "ends inside paper-sine's 0.25 s fade-in" in capsys.readouterr().err
+
+
+def test_tune_refuses_an_out_that_is_not_a_gain_set_before_the_search(capsys, tmp_path) -> None:
+    (tmp_path / "run.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)))
+    code = offline.main(["tune", "--controller", "smc", "--gains", "bench-hand", "--trajectory", "train-sine",
+                         "--budget", "50", "--out", str(tmp_path / "run.mcap")])
+    err = capsys.readouterr().err
+    assert code == 2 and "not a gain-set TOML file" in err and "best cost" not in err, err
+    assert offline.main(["tune", "--controller", "smc", "--gains", "bench-hand", "--trajectory", "train-sine",
+                         "--budget", "50", "--out", str(tmp_path)]) == 2
+    assert "is a directory" in capsys.readouterr().err
 
 
 def test_tune_refuses_an_out_it_cannot_write_before_the_search(capsys, tmp_path) -> None:

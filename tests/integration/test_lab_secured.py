@@ -1,7 +1,8 @@
 """A secured rig end to end (issue 10): certificates from ``hsa-host pki``, a real ``hsa-target``
 with ``--security`` listening on ``tls/127.0.0.1``, hosts as separate processes. The operator runs
 an experiment (its recording and every command event name it); the viewer gets status and telemetry
-and its ``arm`` gets the no-reply line and exit 3 within its timeout; a plain host gets no link;
+and its ``arm`` is refused by its own host (not_permitted, exit 4), and sent past that check it
+gets no reply from the target's access control within its timeout; a plain host gets no link;
 an operator cannot command in another operator's name (the identity is the request key's, which
 only its certificate may query). Refusals at start: an unsecured target
 reachable beyond this machine exits 2 in one line, unless ``--insecure`` (then a warning at start
