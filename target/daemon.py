@@ -187,8 +187,8 @@ class Daemon:
             # its own, which would apply to its own query
             probe_security = [kv for kv in self.access.inserts if kv[0] != "access_control"]
             # last, over the operator's items: a client, and bounded (a router that is down or never
-            # completes the handshake must not hold the start: at most ~1.5 s, then the check is
-            # skipped with a warning)
+            # completes the handshake must not hold the start: PROBE_S to connect or open, then the
+            # check is skipped with a warning; an open probe waits up to 1 s more for its answer)
             ms = round(PROBE_S * 1e3)
             bounded = ['mode="client"', f"connect/timeout_ms={ms}", "connect/exit_on_failure=true",
                        f"transport/unicast/open_timeout={ms}"]
