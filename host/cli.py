@@ -86,11 +86,14 @@ def _out(args, obj: Any, human: Callable[[], str] | str) -> None:
         print(human() if callable(human) else human)
 
 
-def _client(args, check: Callable[[RigClient], None] | None = None) -> RigClient:
+def _client(args, check: Callable[[RigClient], None] | None = None, operator: bool = True) -> RigClient:
     """A client for the command; ``check``: what must hold before anything is sent, run before a
-    --take-over (a command the host refuses must not have taken control from another identity)."""
+    --take-over (a command the host refuses must not have taken control from another identity).
+    ``operator=False``: no operator token (a one-shot read: not counted among the operators present,
+    no joined/left event on the target)."""
     c = RigClient(args.connect, rig=args.rig_id, timeout=args.timeout, mode=args.zenoh_mode,
-                  zenoh_config=args.zenoh_config or (), security=args.security, identity=args.identity)
+                  zenoh_config=args.zenoh_config or (), security=args.security, identity=args.identity,
+                  operator=operator)
     if check is not None or getattr(args, "take_over", False):
         try:
             if check is not None:
@@ -180,7 +183,7 @@ def _fmt_counters(d: dict) -> str:
 
 
 def cmd_status(args) -> int:
-    with _client(args) as c:
+    with _client(args, operator=False) as c:  # it would count itself among the operators present
         st = c.status()
     _out(args, st, lambda: _fmt_status(st))
     return 0
@@ -223,7 +226,7 @@ def _fmt_config(cf: dict) -> str:
 
 
 def cmd_config(args) -> int:
-    with _client(args) as c:
+    with _client(args, operator=False) as c:
         cf = c.config()
     _out(args, cf, lambda: _fmt_config(cf))
     return 0

@@ -133,8 +133,12 @@ def test_commands_and_refusals(target, tmp_path):
     csv.write_text("t,x\n" + "\n".join(f"{a},{0.005 * np.sin(2 * np.pi * a / 10) ** 2}" for a in t))
     r = json.loads(host(target, "trajectory", "set", str(csv), "--json").stdout)
     assert r["trajectory"]["duration"] == pytest.approx(60.0, abs=0.05)
-    # Each hsa-host command is its own zenoh session with its own operator token; the rig stays
-    # ARMED/RUNNING only while some operator session is held open (here: this test's, as an
+    # a one-shot status or config holds no operator token: it does not count itself (nor would it
+    # keep a loop alive); nobody else is connected here
+    assert json.loads(host(target, "status", "--json").stdout)["operators"] == 0
+    assert "operators present: none" in host(target, "status").stdout
+    # Each commanding hsa-host command is its own zenoh session with its own operator token; the rig
+    # stays ARMED/RUNNING only while some operator session is held open (here: this test's, as an
     # operator's `hsa-host monitor` in another terminal would).
     with RigClient(target.endpoint, rig=target.rig) as held:
         end = time.monotonic() + 10  # the target has seen this session's token before we rely on it
