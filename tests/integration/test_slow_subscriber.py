@@ -4,7 +4,8 @@ beside it the recorder (``hsa-host record``, its own process) records every samp
 host (the same script, not sleeping, its own process at nice -10) gets every batch with no gap over
 50 ms beyond a stall of the target's own loop, which its recorded lateness shows
 (protocol/streams.py says how). README.md (Architecture) has the figures: beside a CPU-bound
-process on each CPU the largest gap was 16.3-19.8 ms (5 runs); 32.7-36.9 ms (3 runs) with the
+process on each CPU the largest gap was 14.8-21.0 ms (11 runs of this test alone), but 53.0 ms once
+in two whole-suite runs under that load (a known flake, not run down); 32.7-36.9 ms (3 runs) with the
 target's communication process at nice 0 (``--comms-nice 0``). Before, with both at nice 0 and the
 other host in the test's own process, this test failed 4 of 10 such runs (gaps up to 59 ms).
 
