@@ -562,6 +562,10 @@ class Cycle:
             if tau < traj.duration:
                 return traj.eval(tau)
             self._land(traj.duration)
+            # the trajectory ended (tau - duration) before this cycle, less than one period: the
+            # landing started then. Started now, it held x_d one cycle whenever the last RUNNING
+            # cycle fell a rounding short of the duration (seen: e = -1.34 mm at a 1.26 m/s end)
+            self._t_land -= tau - traj.duration
             self.mode = Mode.ARMED
             self._event("state", "ARMED (trajectory done)")
         landing = self._landing

@@ -99,6 +99,27 @@ def test_progress_after_a_run_says_what_it_reached_until_the_next_load() -> None
     assert c.progress() == 0.0
 
 
+@pytest.mark.parametrize("k0", [2, 20, 33, 40, 59, 100, 160])
+def test_a_run_that_ends_lands_without_holding_the_reference_a_cycle(k0: int) -> None:
+    """Whatever cycle the run starts at (so whatever float rounding its end check meets: with
+    dt = 1 ms and 0.8 s, k0 = 33-59 and 160 put the last RUNNING cycle a rounding short of the
+    duration), the landing continues the trajectory's motion: x_d never stands still for a cycle at
+    the end of a sine that ends at full speed (before: one repeated x_d there)."""
+    c = _cycle()
+    c.step()
+    cycles.arm(c)
+    while c.k < k0:
+        c.step()
+    cycles.start(c, Sine(0.04, 5.0, duration=0.8), fade_in=0.2)  # ends at x = 0 with v = 1.26 m/s
+    rows = [c.step() for _ in range(1100)]
+    xd = np.array([r[X_D] for r in rows])
+    state = np.array([r[STATE] for r in rows])
+    end = int(np.argmax(state == Mode.ARMED))
+    assert end > 0 and state[end - 1] == Mode.RUNNING
+    v = np.diff(xd[end - 5:end + 5]) / c.dt
+    assert np.all(np.abs(v) > 1.0), v  # m/s: still moving at ~1.26 m/s across the end
+
+
 @pytest.mark.parametrize("n", [100, 20])
 def test_missed_samples_do_not_kick_the_observer(n: int) -> None:
     """A lost sample makes the ESO predict (Measurement.fresh = False) instead of correcting with
