@@ -387,7 +387,7 @@ def cmd_tune(args) -> int:
 def _check_writable(path: Path) -> None:
     """Refuse (exit 2) an --out that cannot be written: its directory missing or not writable, or
     the file there and not readable and writable (its other tables are kept)."""
-    parent = path.parent if str(path.parent) else Path(".")
+    parent = path.parent  # "g.toml"'s is Path(".")
     if not parent.is_dir():
         raise CliError(f"--out {path}: no such directory: {parent}", code=2)
     if path.exists():
