@@ -140,10 +140,15 @@ than one period late), "missed": int (deadlines skipped)}, "hal": {backend count
 (operator tokens present), "rt": {step: "ok" | reason}, "security": {"tls": bool, "identity": the
 target's certificate name|null, "warning": the --insecure warning|null}, "control": identity holding
 control | null, "operator_identities": {identity: [host ids of its tokens]}, "signals": {"x_d", "y",
-"e", "u", "p_L", "p_s"}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last 4096
+"e", "u", "p_L", "p_s"}, "comms": {"gc_collections", "gc_max_ms", "gc_full", "gc_full_max_ms",
+"gc_frozen"}}`` (the ``status`` reply adds ``"ok": true``). Percentiles cover the last 4096
 cycles and are at most 50 ms old; ``max`` and the counters are of the newest cycle. ``signals``
 (added in protocol v1, optional for a reader): the newest telemetry row's values in SI (m, V, Pa),
 NaN where the cycle had no valid value (``e`` of a lost sample), absent before the first cycle.
+``comms`` (added in protocol v1, optional for a reader): the communication process's cyclic
+garbage collector since start (every thread of that process waits out a collection): how many,
+the longest (ms), how many full ones and the longest of those, and how many objects were frozen
+out of its reach at start (target/rt.py ``freeze_startup_gc``); ``{}`` where not measured.
 
 Event map (``hsa/<rig>/events``)
 --------------------------------

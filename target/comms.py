@@ -119,14 +119,16 @@ class Verbs:
     ``cmd/<verb>/<identity>``, which on a secured link only that certificate may query
     (``control.verified``), else unsecured from its query attachment (:meth:`handle`,
     :meth:`_identity`).
-    ``security``: the status map's ``security`` entry (target/access.py). :attr:`identity`: who
+    ``security``: the status map's ``security`` entry (target/access.py). ``gc_pauses``: the
+    status map's ``comms`` entry (target/rt.py ``GcPauses.summary``). :attr:`identity`: who
     sent the request being handled in this thread.
     """
 
     def __init__(self, link: RtLink, rig: RigConfig, rig_id: str, backend: str, gains_source: str,
                  emit: Callable[..., None] = lambda kind, text, **kw: None,
                  rt_steps: dict[str, str] | None = None,
-                 security: dict[str, Any] | None = None, control: ControlOwner | None = None) -> None:
+                 security: dict[str, Any] | None = None, control: ControlOwner | None = None,
+                 gc_pauses: Callable[[], dict[str, Any]] | None = None) -> None:
         self.link = link
         self.rig = rig
         self.rig_id = rig_id
@@ -143,6 +145,7 @@ class Verbs:
         self.security = security if security is not None else \
             {"tls": False, "identity": None, "warning": None}
         self._caller = threading.local()  # the workers handle requests at once (target/daemon.py)
+        self._gc_pauses = gc_pauses
 
     @property
     def identity(self) -> str | None:
@@ -496,6 +499,7 @@ class Verbs:
             "operators": self.control.count(), "rt": dict(self.rt_steps), "security": dict(self.security),
             "control": self.control.holder, "operator_identities": self.control.present(),
             "signals": self._signals(),
+            "comms": self._gc_pauses() if self._gc_pauses is not None else {},
         }
 
     STATUS_SIGNALS = ("x_d", "y", "e", "u", "p_L", "p_s")

@@ -311,6 +311,7 @@ class Daemon:
 
         o = self.o
         rig_id = o.rig
+        self.gc_pauses = rt.GcPauses()  # installed once set up (below)
         # first, so that every thread of this process inherits it (zenoh's runtime, workers,
         # publisher); the real-time process too, until it takes SCHED_FIFO
         self.rt_steps["comms_nice"] = rt.set_nice(o.comms_nice)
@@ -351,7 +352,7 @@ class Daemon:
         self.verbs = Verbs(
             link, self.rig, rig_id, o.backend, self.gains_source,
             emit=lambda *a, **k: self.publisher.emit(*a, **k), rt_steps=self.rt_steps,
-            security=self.access.status(), control=self.control,
+            security=self.access.status(), control=self.control, gc_pauses=self.gc_pauses.summary,
         )
         self.publisher = Publisher(link.shm, self.events, rig_id, pub_t.put, pub_s.put, pub_e.put,
                                    self.verbs.status, on_fault=self._on_fault,
@@ -361,6 +362,9 @@ class Daemon:
             keys.operator_all(rig_id), self._on_operator, history=True
         )
         token = session.liveliness().declare_token(keys.alive(rig_id))
+        # set up: what is alive now stays, and a full collection walks only what comes after it
+        self.rt_steps["comms_gc_freeze"] = rt.freeze_startup_gc()
+        self.gc_pauses.install()
         self.publisher.start()
         workers = [threading.Thread(target=self._worker, args=(q,), name=f"hsa-{n}", daemon=True)
                    for n, q in (("estop", self.urgent), ("fast", self.fast), ("commands", self.slow),
@@ -406,6 +410,7 @@ class Daemon:
                  int(link.shm.words[W.MISSED]))
         del st
         link.release()
+        self.gc_pauses.remove()
         return code
 
 

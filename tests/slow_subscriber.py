@@ -12,7 +12,8 @@ up to the last batch when the process is killed). The callback runs on zenoh's r
 - The healthy host beside it: no sleep, default buffers, ``--nice -10``: the same share of a busy
   CPU as the target's communication process (target/daemon.py ``COMMS_NICE``), so that what its
   arrival times show is what the target delivered, not this process's wait for a CPU beside the
-  CPU-bound processes a loaded test run adds.
+  CPU-bound processes a loaded test run adds. Its start-up objects are frozen out of the garbage
+  collector's reach, as the target's are.
 
 Prints ``subscribed`` once the subscriber is declared; runs until killed.
 """
@@ -20,6 +21,7 @@ Prints ``subscribed`` once the subscriber is declared; runs until killed.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import time
@@ -59,6 +61,10 @@ def main() -> None:
 
     handler = zenoh.handlers.Callback(on_sample, None, indirect=False)
     session.declare_subscriber(keys.telemetry(a.rig), handler)
+    # as the target's communication process does (target/rt.py freeze_startup_gc): a full collection
+    # of what importing and opening zenoh made would hold the callback for milliseconds
+    gc.collect()
+    gc.freeze()
     print("subscribed", flush=True)
     while True:
         time.sleep(1.0)

@@ -123,6 +123,12 @@ def test_every_verb(target, client):
     assert st["state"] == "IDLE" and st["rig"] == target.rig and st["loop"]["rate_hz"] == 1000.0
     assert set(P.messages.STATUS_KEYS) <= set(st)
     assert all(v == "ok" or isinstance(v, str) for v in st["rt"].values())
+    # the communication process's start-up objects are out of the collector's reach (target/rt.py
+    # freeze_startup_gc: a full collection of them held every thread of it 16 ms), and its pauses
+    # are counted
+    assert st["rt"]["comms_gc_freeze"] == "ok" and st["comms"]["gc_frozen"] > 10_000, st["comms"]
+    assert st["comms"]["gc_collections"] >= st["comms"]["gc_full"] >= 0
+    assert st["comms"]["gc_max_ms"] >= st["comms"]["gc_full_max_ms"] >= 0.0
     cfg = c.ok("config")
     assert cfg["backend"] == "sim" and cfg["rig_id"] == target.rig and cfg["rig"]["rate_hz"] == 1000.0
     g = c.ok("gains")
