@@ -423,6 +423,10 @@ def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0,
     peer's liveliness query gets no answer, a client's gets the router's tokens."""
     import zenoh
 
+    def taken(where: str) -> str:
+        return (f"--rig {rig_id}: another target already serves this rig id (its liveliness token "
+                f"{keys.alive(rig_id)} {where}); stop it or give this one another --rig")
+
     if probe_conf is not None:
         try:
             probe = zenoh.open(probe_conf)
@@ -433,9 +437,7 @@ def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0,
         if probe is not None:
             try:
                 if any(r.ok is not None for r in probe.liveliness().get(keys.alive(rig_id), timeout=wait)):
-                    return (f"--rig {rig_id}: another target already serves this rig id (its liveliness "
-                            f"token {keys.alive(rig_id)} is held by what this target connects to); stop it "
-                            "or give this one another --rig")
+                    return taken("is held by what this target connects to")
             except zenoh.ZError:
                 pass
             finally:
@@ -453,8 +455,7 @@ def duplicate_refusal(session: Any, rig_id: str, conf: Any, wait: float = 1.0,
     try:
         for r in session.liveliness().get(keys.alive(rig_id), timeout=wait):
             if r.ok is not None:
-                return (f"--rig {rig_id}: another target already serves this rig id (its liveliness token "
-                        f"{keys.alive(rig_id)} exists); stop it or give this one another --rig")
+                return taken("exists")
     except zenoh.ZError:
         return None
     return None
