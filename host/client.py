@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import getpass
+import json
 import math
 import os
 import queue
@@ -209,6 +210,19 @@ def _commands(verb: str, args: Mapping[str, Any]) -> bool:
     return verb not in ("status", "config", "estop") and not (verb == "gains" and not args)
 
 
+def _sets_tls(zenoh_config: Iterable[str] | None) -> bool:
+    """Whether ``--zenoh-config`` items (a json5 file's included, however they spell the keys) set a
+    TLS certificate or key: zenoh's ``transport/link/tls`` section with a value of that kind."""
+    if not zenoh_config:
+        return False
+    try:
+        tls = json.loads(config_from_items(zenoh_config).get_json("transport/link/tls"))
+    except Exception:  # noqa: BLE001 - a bad item: opening the session says what is wrong
+        return True
+    return any(v not in (None, "", [], {}) for k, v in (tls or {}).items()
+               if "certificate" in k or "private_key" in k)
+
+
 class RigClient:
     """One host session to one rig. Use as a context manager (or call :meth:`close`)."""
 
@@ -252,9 +266,12 @@ class RigClient:
                                                  f"identity is the certificate's name ({identity})")
             inserts = security_mod.json5_inserts(security, identity, acl=False)
             operator = bool(operator) and self.role == "operator"
-        elif str(connect).startswith("tls/"):  # zenoh would try for the whole timeout, then say nothing
+        elif str(connect).startswith("tls/") and not _sets_tls(zenoh_config):
+            # zenoh would try for the whole timeout, then say nothing
             raise security_mod.SecurityError(f"--connect {connect}: a tls/ endpoint needs --security DIR "
-                                             "--identity NAME (the lab's certificates: hsa-host pki)")
+                                             "--identity NAME (the lab's certificates: hsa-host pki), or "
+                                             "a certificate or key of your own under transport/link/tls "
+                                             "(--zenoh-config: an item, or in a json5 file)")
         name = identity or (operator if isinstance(operator, str) else None)
         if identity and isinstance(operator, str) and operator != identity:
             raise ValueError(f"identity {identity!r} and operator {operator!r}: give one name")

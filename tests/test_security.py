@@ -164,7 +164,7 @@ def test_listen_refusals_and_token_identities() -> None:
     assert len(long) == 64 and security.token_identity(long) == "a" * 50
 
 
-def test_a_tls_endpoint_without_security_is_refused_at_once(capsys) -> None:
+def test_a_tls_endpoint_without_security_is_refused_at_once(capsys, tmp_path: Path) -> None:
     """Not a connect that waits its whole timeout and then says the rig is unreachable."""
     from hsa_rig.host.client import RigClient
 
@@ -172,6 +172,24 @@ def test_a_tls_endpoint_without_security_is_refused_at_once(capsys) -> None:
         RigClient("tls/127.0.0.1:1", "rig1")
     assert host_main(["--connect", "tls/127.0.0.1:1", "--rig", "rig1", "status"]) == 2
     assert "needs --security" in capsys.readouterr().err
+    # TLS settings of one's own are not refused: zenoh gets to try them (nobody listens there)
+    from hsa_rig.host.client import RigUnreachable
+
+    ca = tmp_path / "ca.pem"
+    ca.write_text("not a certificate\n")
+    own = tmp_path / "own.json5"
+    own.write_text("{transport: {link: {tls: {root_ca_certificate: " + json.dumps(str(ca)) + "}}}}\n")
+    tuning = tmp_path / "tuning.json5"
+    tuning.write_text("{transport: {link: {tx: {lease: 2000}}}}\n")
+    for items in ([f'transport/link/tls/root_ca_certificate="{ca}"'],
+                  [f'transport/link={{tls: {{root_ca_certificate: "{ca}"}}}}'], [str(own)]):
+        with pytest.raises(RigUnreachable) as exc:
+            RigClient("tls/127.0.0.1:1", "rig1", zenoh_config=items, timeout=0.3)
+        assert "needs --security" not in str(exc.value), exc.value
+    # settings without a certificate are no TLS of one's own: refused at once, as with none
+    for items in (["transport/link/tls/enable_mtls=false"], [str(tuning)]):
+        with pytest.raises(ValueError, match=r"a tls/ endpoint needs --security"):
+            RigClient("tls/127.0.0.1:1", "rig1", zenoh_config=items, timeout=0.3)
 
 
 def test_loopback_endpoints() -> None:
