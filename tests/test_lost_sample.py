@@ -204,3 +204,12 @@ if __name__ == "__main__":  # the figures of the README's lost-sample table
                   f"{f['me0'] * 1e3:.3f} -> {f['me1'] * 1e3:.3f} mm, after 50 ms {f['late'] * 1e3:.3f} mm, "
                   f"|u| peak {f['u_peak']:.3f} V, rest u {f['rest1'][0]:.4f} V rms (no miss "
                   f"{f['rest0'][0]:.4f}) fault {f['fault']}")
+
+
+@pytest.mark.parametrize("controller", ["pid", "pid_ff"])
+def test_a_pid_keeps_its_last_error_over_a_lost_sample(controller: str) -> None:
+    """target/control/pid.py: on a missing (held) sample the PID keeps the last error and its
+    derivative. The held y lags paper-sine's peak velocity by 3.8 mm; with it the true error
+    departed 0.57 mm (PID) and 0.74 mm (PID-FF) from the no-miss run's, now 0.08 and 0.03 mm."""
+    f = lost_sample_effect("bench-rest", controller, 0.4e-3, "held", LOST_AT[1])
+    assert f["fault"] is None and f["dev"] < 0.15e-3, f

@@ -16,6 +16,13 @@ Bumpless gain changes: the integral is stored in volts (ki enters before the sum
 continuous; on a kp or kd change the integral absorbs the step (I += (kp_old - kp_new) e +
 (kd_old - kd_new) de), so u is continuous at the last error, as far as the +-u_max bound of the
 integral allows.
+
+A missing sample (``Measurement.fresh`` False: the target holds the last good y): the cycle keeps
+the last error and its filtered derivative, and the next fresh difference takes one backward-Euler
+step over the periods it spans. Not in the paper. Held as it was, y lags a moving x_d by v_d dt:
+the derivative kicked with that and back (two of five CAN runs of exp-40mm-5hz had PID-FF's largest
+error 6 cycles after a bad reading: README, CAN). A repeated sample marked good (a stale frame no
+check can tell) still reads as the piston standing still for a cycle.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ class PID(Controller):
     SIGNALS = ()  # no observer, no surface: every signal column is NaN under the PID
 
     __slots__ = ("model", "kp", "ki", "kd", "tf", "_ci", "_cd_a", "_cd_b", "integ", "de", "e_prev",
-                 "_e", "_u_raw", "_first", "_tol")
+                 "_e", "_u_raw", "_first", "_tol", "_stale")
 
     def __init__(self, model: NominalModel | None, gains: Mapping[str, float], dt: float,
                  u_max: float) -> None:
@@ -50,6 +57,7 @@ class PID(Controller):
         self._e = 0.0
         self._u_raw = 0.0
         self._first = True
+        self._stale = 0  # lost samples since the last fresh one
         super().__init__(gains, dt, u_max)
         # clamped = the written u differs from the computed one by more than D/A quantisation
         self._tol = 1e-3 * self.u_max
@@ -73,13 +81,27 @@ class PID(Controller):
         self._e = 0.0
         self._u_raw = 0.0
         self._first = True
+        self._stale = 0
 
     def step(self, m: Measurement, r: Reference) -> float:
+        if not m.fresh and not self._first:
+            # a lost sample: the last good y is held while x_d moves on, so x_d - y would be off by
+            # v_d dt (1.26 mm at exp-40mm-5hz's peak velocity) and the derivative would kick with it
+            # and back. The last error and its derivative stand for this cycle instead (not in the
+            # paper, which loses no samples; the ESO controllers predict, target/control/eso.py)
+            self._stale += 1
+            u = self.kp * self._e + self.integ + self.kd * self.de
+            self._u_raw = u
+            return u
         e = r.x - m.y
         if self._first:  # no previous error yet: no derivative kick at the first cycle
             self.e_prev = e
             self._first = False
-        self.de = self._cd_a * self.de + self._cd_b * (e - self.e_prev)
+        if self._stale:  # backward Euler over the 1 + stale periods the difference spans
+            self.de = (self.tf * self.de + (e - self.e_prev)) / (self.tf + (1 + self._stale) * self.dt)
+            self._stale = 0
+        else:
+            self.de = self._cd_a * self.de + self._cd_b * (e - self.e_prev)
         self.e_prev = e
         self._e = e
         u = self.kp * e + self.integ + self.kd * self.de
