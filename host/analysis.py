@@ -227,6 +227,9 @@ class _Run:
         state = self.d["state"]
         running = np.nonzero(state == 2)[0]
         self.t0 = float(t[running[0]]) if running.size else float(t[0])
+        # a recording with no RUNNING sample (a hold) is plotted from its first sample
+        self.xlabel = "t [s] from the trajectory's start" if running.size else \
+            "t [s] from the recording's start (no RUNNING sample: no reference, no error)"
         self.t = t - self.t0
         self.skip = float(skip)
         self.fade = (0.0, self.skip) if running.size and self.skip > 0 else None
@@ -386,13 +389,13 @@ def run_figure(data: Mapping[str, np.ndarray], title: str, skip: float = 0.0, so
     for ax, panel in zip(axs, panels, strict=True):
         panel(ax, r)
         ax.grid(True, lw=0.3, alpha=0.6)
-    _finish(fig, axs, title, source)
+    _finish(fig, axs, title, source, r.xlabel)
     return fig
 
 
-def _finish(fig, axs, title: str, source: str) -> None:
+def _finish(fig, axs, title: str, source: str, xlabel: str = "t [s] from the trajectory's start") -> None:
     axs[0].set_title(title)
-    axs[-1].set_xlabel("t [s] from the trajectory's start")
+    axs[-1].set_xlabel(xlabel)
     if source:
         fig.text(0.005, 0.002, source, fontsize=7, color="#555555", ha="left", va="bottom")
 
@@ -444,7 +447,7 @@ def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, *, rig: str | 
         ax.grid(True, lw=0.3, alpha=0.6)
         if zoom:
             _zoom(ax, az, r)
-        _finish(fig, [ax], f"{title}: {what}", source)
+        _finish(fig, [ax], f"{title}: {what}", source, r.xlabel)
         save(fig, name, what)
     if r.has("x4_hat"):
         fig, axs = plt.subplots(3, 1, figsize=(10, 7), sharex=True, layout="constrained")
@@ -454,7 +457,7 @@ def plot_run(data: Mapping[str, np.ndarray], out_dir: str | Path, *, rig: str | 
                                                strict=True):
             _panel_signal(ax, r, est, true, what, unit)
             ax.grid(True, lw=0.3, alpha=0.6)
-        _finish(fig, axs, f"{title}: ESO estimates", source)
+        _finish(fig, axs, f"{title}: ESO estimates", source, r.xlabel)
         save(fig, "eso", "ESO estimates")
     return files
 

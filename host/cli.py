@@ -534,7 +534,8 @@ def cmd_analyze(args) -> int:
         raise CliError(f"analyze: no such file: {args.file}")
     if args.plot:
         extras.require_plotting("analyze --plot")
-    row = analyze_file(args.file, skip=args.skip)
+    # a recording with no RUNNING sample (a hold, or a run that never started) is still plotted
+    row = analyze_file(args.file, skip=args.skip, allow_no_run=bool(args.plot))
     data = row.pop("_data")
     if args.plot:
         row["plots"] = [str(p) for p in plot_run(data, args.plot, rig=row.get("rig"),
@@ -542,6 +543,8 @@ def cmd_analyze(args) -> int:
                                                  controller=row.get("controller"), skip=row["skip_s"],
                                                  source=f"recording {Path(args.file).name}",
                                                  fault=row.get("fault"))]
+    if row.get("no_run"):  # no indices: the same refusal as without --plot, after the plots
+        raise ValueError(f"{row['no_run']}; plotted the whole recording: {', '.join(row['plots'])}")
     _out(args, row, lambda: _row_human(row))
     return EXIT_FAILED if _faulted("analyze", {**row, "file": args.file}) else EXIT_OK
 

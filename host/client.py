@@ -980,7 +980,8 @@ def fade_in_of(info: Mapping[str, Any], trajectory: Any) -> float:
     return 0.0
 
 
-def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
+def analyze_file(path: str | Path, skip: float | None = None, *,
+                 allow_no_run: bool = False) -> dict[str, Any]:
     """The indices of a recording (``sim --json`` row keys) over its RUNNING samples after the
     fade-in (``skip``; default: the ``fade_in`` of the run metadata, else 0). The row also has
     ``samples``, ``evaluated``, ``lost``, ``skip_s``, ``_data`` (the columns), ``fault`` and
@@ -988,7 +989,10 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     the evaluation window), ``ended`` (the recorder's end, ``hsa-run-end`` reason: None in a file
     without it), ``stopped`` (the event of a stop before the trajectory's end, by an operator or a
     detector, else None), ``file_complete`` (the file has its footer) and ``complete`` (that, no
-    fault, not ended early, EARLY_ENDS, and not stopped)."""
+    fault, not ended early, EARLY_ENDS, and not stopped). A recording with no RUNNING sample and no
+    fault raises ValueError, unless ``allow_no_run``: then its indices are NaN and ``no_run`` says
+    why, with the states the telemetry shows (a recorded hold, to be plotted); else ``no_run`` is
+    None."""
     from hsa_rig.host.analysis import INDEX_KEYS, evaluation_mask, indices_of_run
     from hsa_rig.host.record import read_recording
 
@@ -1006,12 +1010,17 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
     # done)" is the natural end
     stop = next((str(e.get("text")) for e in rec.events
                  if e.get("kind") == "state" and str(e.get("text", "")).startswith("ARMED (stop")), None)
+    no_run = None
     try:
         idx = indices_of_run(rec.data, skip=skip)
-    except ValueError:
-        if fault is None:
+    except ValueError as exc:
+        if fault is None and not allow_no_run:
             raise
         idx = dict.fromkeys(INDEX_KEYS, math.nan)  # faulted before the window: no indices (null)
+        if fault is None:
+            st = [float(v) for v in rec.data["state"]]
+            seen = sorted({int(v) for v in st if math.isfinite(v)})
+            no_run = f"{exc} (its states: {', '.join(_state_name(v) for v in seen) or 'none'})"
     rig_cfg = run.get("rig_config")
     rig_name = rig_cfg.get("name") if isinstance(rig_cfg, Mapping) else run.get("rig")
     return {"rig": rig_name, "reference": run.get("reference") or _traj_name(run.get("trajectory")),
@@ -1022,7 +1031,11 @@ def analyze_file(path: str | Path, skip: float | None = None) -> dict[str, Any]:
             "complete": rec.complete and fault is None and ended not in EARLY_ENDS and stop is None,
             "file_complete": rec.complete,
             "truncated_reason": rec.truncated_reason, "fault": fault, "fault_detail": fault_detail,
-            "_data": rec.data}
+            "no_run": no_run, "_data": rec.data}
+
+
+def _state_name(v: int) -> str:
+    return STATE_NAMES[v] if 0 <= v < len(STATE_NAMES) else str(v)
 
 
 def _traj_name(t: Any) -> str | None:

@@ -75,6 +75,15 @@ def test_target_killed_mid_recording(tmp_path):
     a = subprocess.run([*HOST, "analyze", str(out), "--json"], capture_output=True, text=True, timeout=30)
     # an IDLE recording has no RUNNING samples: analyze says so in one line, exit 2
     assert a.returncode == 2 and "RUNNING" in a.stderr
+    # ... and with --plot it says the same, after plotting the whole recording (a hold is worth a look)
+    plots = tmp_path / "plots"
+    a = subprocess.run([*HOST, "analyze", str(out), "--plot", str(plots)], capture_output=True, text=True,
+                       timeout=60)
+    msg = a.stderr.strip()
+    assert a.returncode == 2 and msg.count("\n") == 0 and "no RUNNING samples" in msg, msg
+    assert "its states: IDLE" in msg and "plotted the whole recording" in msg, msg
+    pngs = sorted(plots.glob("*.png"))
+    assert pngs and all(str(p) in msg and p.stat().st_size > 10_000 for p in pngs), (pngs, msg)
 
 
 def test_recorder_killed_mid_run_file_still_analysable(tmp_path):
