@@ -153,32 +153,6 @@ def parse_cyclictest(out: str) -> dict[str, Any]:
             "over_1ms": int(hist[1001:].sum() + overflow), "overflows_over_2ms": overflow}
 
 
-def rt_competitors(cpu: int | None, priority: int, exclude: set[int]) -> list[dict[str, Any]]:
-    """User-space SCHED_FIFO/RR threads at ``priority`` or above that may run on ``cpu`` (other than
-    ``exclude``): they share the loop's CPU at its priority, so the loop's figures then measure them
-    (cyclictest, one priority above, does not see them). Kernel threads are left out."""
-    out = []
-    for task in Path("/proc").glob("[0-9]*/task/[0-9]*"):
-        try:
-            pid, tid = int(task.parent.parent.name), int(task.name)
-            if pid in exclude or not (task.parent.parent / "cmdline").read_bytes():
-                continue
-            stat = (task / "stat").read_text()
-            f = stat[stat.rindex(")") + 2:].split()
-            prio, policy = int(f[37]), int(f[38])  # fields 40 (rt_priority) and 41 (policy)
-            if policy not in (1, 2) or prio < priority:
-                continue
-            if cpu is not None and cpu not in os.sched_getaffinity(tid):
-                continue
-            out.append({"pid": pid, "tid": tid, "priority": prio, "comm": stat[stat.index("(") + 1:
-                                                                             stat.rindex(")")],
-                        "cmd": (task.parent.parent / "cmdline").read_bytes().replace(b"\0", b" ")
-                        .decode(errors="replace")[:120].strip()})
-        except (OSError, ValueError, IndexError):
-            continue
-    return out
-
-
 # --- load client processes -----------------------------------------------------------------------
 
 
@@ -490,7 +464,7 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
             time.sleep(1.0)  # the load is running
             m = re.search(r"rt_pid=(\d+)", tgt.log())
             ours = {os.getpid(), tgt.proc.pid, *(p.pid for p in procs)} | ({int(m.group(1))} if m else set())
-            res["rt_competitors"] = rt_competitors(cpu, a.priority, ours)
+            res["rt_competitors"] = rt.rt_threads_on(cpu, a.priority, ours)
             ct = None
             ct_out: dict[str, Any] = {}
             t0 = time.monotonic()
@@ -549,7 +523,7 @@ def one_run(a: argparse.Namespace, scenario: str, cpu: int | None, ct_exe: str |
                 res["cyclictest_us"] = {"error": "cyclictest not installed"}
             seen = {c["tid"] for c in res["rt_competitors"]}
             ours |= {ct.pid} if ct is not None else set()
-            res["rt_competitors"] += [c for c in rt_competitors(cpu, a.priority, ours)
+            res["rt_competitors"] += [c for c in rt.rt_threads_on(cpu, a.priority, ours)
                                       if c["tid"] not in seen]
             t_w = time.monotonic()
             res["phase_s"] = {"window": t_w - t0}

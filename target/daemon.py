@@ -91,6 +91,7 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
                   "telemetry, events and replies can come tens of ms late",
     "timer_slack": "wake-ups may be up to 50 us later",
     "keep_awake": "the loop's CPU may halt between cycles: on a VM its wake-ups can come milliseconds late",
+    "loop_cpu_alone": "each cycle of the other real-time task can delay this loop's, and this loop's its",
 }
 FAST_VERBS = frozenset({"status", "config"})  # never wait behind a command
 # an estop has a worker of its own: never queued behind the 200 status queries/s a monitor may send
@@ -336,6 +337,8 @@ class Daemon:
                           seed=o.seed, controller=self.controller, priority=o.priority, cpu=self.cpu,
                           comms_timeout=o.comms_timeout, blackbox_dir=o.blackbox_dir or "",
                           blackbox_s=o.blackbox_s, ppid=os.getpid(), keep_awake=o.keep_awake == "on")
+        # before this target's own loop exists: another loop on its CPU (a second target on this PC)
+        self.rt_steps["loop_cpu_alone"] = rt.loop_cpu_alone(self.cpu, o.priority)
         self.link = link = RtLink(startup, rig_id, on_event=self.events.put)
         try:
             link.start()

@@ -15,6 +15,7 @@ import os
 import select
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 CLOCK_MONOTONIC = 1  # linux/time.h; time.monotonic_ns() reads the same clock
@@ -294,6 +295,50 @@ class GcPauses:
 def thaw_gc() -> None:
     gc.enable()
     gc.unfreeze()
+
+
+def rt_threads_on(cpu: int | None, priority: int, exclude: set[int]) -> list[dict[str, Any]]:
+    """User-space SCHED_FIFO/RR threads at ``priority`` or above that may run on ``cpu`` (any CPU if
+    None), other than those of the processes ``exclude``: they share a loop's CPU at its priority
+    (another target's loop, a test tool). Kernel threads are left out. Each: pid, tid, priority,
+    comm, cmd (the command line, 120 characters at most)."""
+    out = []
+    for task in Path("/proc").glob("[0-9]*/task/[0-9]*"):
+        try:
+            pid, tid = int(task.parent.parent.name), int(task.name)
+            if pid in exclude or not (task.parent.parent / "cmdline").read_bytes():
+                continue
+            stat = (task / "stat").read_text()
+            f = stat[stat.rindex(")") + 2:].split()
+            prio, policy = int(f[37]), int(f[38])  # fields 40 (rt_priority) and 41 (policy)
+            if policy not in (1, 2) or prio < priority:
+                continue
+            if cpu is not None and cpu not in os.sched_getaffinity(tid):
+                continue
+            out.append({"pid": pid, "tid": tid, "priority": prio, "comm": stat[stat.index("(") + 1:
+                                                                             stat.rindex(")")],
+                        "cmd": (task.parent.parent / "cmdline").read_bytes().replace(b"\0", b" ")
+                        .decode(errors="replace")[:120].strip()})
+        except (OSError, ValueError, IndexError):  # a task that ended meanwhile
+            continue
+    return out
+
+
+def loop_cpu_alone(cpu: int | None, priority: int) -> str:
+    """"ok", or who else runs at SCHED_FIFO/RR ``priority`` or above on ``cpu`` (say, a second
+    target on one PC: both pin their loops to the last CPU by default, and each cycle of one then
+    delays the other's). "skipped: ..." without a pinned real-time loop."""
+    if cpu is None or priority <= 0:
+        return "skipped: the loop is not pinned at SCHED_FIFO"
+    others = rt_threads_on(cpu, priority, {os.getpid()})
+    if not others:
+        return "ok"
+    pids = sorted({o["pid"] for o in others})
+    first = next(o for o in others if o["pid"] == pids[0])
+    return (f"CPU {cpu} is shared at SCHED_FIFO/RR {priority} or above with {len(pids)} other "
+            f"process(es): pid {pids[0]} at {first['priority']} ({first['cmd'] or first['comm']})"
+            + (f" and pid {', '.join(map(str, pids[1:4]))}" if len(pids) > 1 else "")
+            + ": give each real-time loop a CPU of its own (--cpu)")
 
 
 def default_cpu() -> int | None:

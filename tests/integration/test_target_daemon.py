@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 from hsa_rig import protocol as P
 from hsa_rig.drivers.config import CONFIG_DIR
+from hsa_rig.host.client import RigClient
 from hsa_rig.host.launch import target_command
 from hsa_rig.protocol import keys
 
@@ -437,3 +438,26 @@ def test_bad_options_exit_2_with_the_reason(tmp_path):
                         (["--keep-awake", "maybe"], "--keep-awake"), (["--comms-nice", "5"], "-20..0")):
         out = subprocess.run([*target_command(), *args], capture_output=True, text=True, timeout=30)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
+
+
+def test_a_second_target_on_the_same_cpu_says_so(start_target, zenoh_connect):
+    """Two targets on one PC pin their loops to the last CPU by default (target/rt.py
+    ``loop_cpu_alone``): the second one names the first one's real-time process in its status and
+    logs a warning, and runs on (two loops on one CPU delay each other, they do not break)."""
+    a = start_target()
+    st_a = Raw(zenoh_connect(a.endpoint), a.rig).ok("status")
+    if st_a["rt"]["sched_fifo"] != "ok" or st_a["rt"]["cpu_affinity"] != "ok":
+        pytest.skip(f"no pinned SCHED_FIFO loop here: {st_a['rt']}")
+    rt_a = int(re.search(r"rt_pid=(\d+)", a.log()).group(1))
+    b = start_target()
+    raw_b = Raw(zenoh_connect(b.endpoint), b.rig)
+    shared = raw_b.ok("status")["rt"]["loop_cpu_alone"]
+    assert f"pid {rt_a} at 80" in shared and "--cpu" in shared, shared
+    assert "rt loop_cpu_alone: CPU" in b.log() and "delay this loop" in b.log(), b.log()[-2000:]
+    with RigClient(b.endpoint, b.rig) as c:
+        c.arm()
+        assert c.status()["state"] == "ARMED"
+        c.disarm()
+    # a target on a CPU of its own is alone there
+    c = start_target("--cpu", str(min(os.sched_getaffinity(0))))
+    assert Raw(zenoh_connect(c.endpoint), c.rig).ok("status")["rt"]["loop_cpu_alone"] == "ok"
