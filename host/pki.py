@@ -23,6 +23,8 @@ import argparse
 import datetime as dt
 import ipaddress
 import os
+import re
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -169,10 +171,16 @@ def _load_ca(directory: Path, ca_key: str | Path | None):
 
 
 def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None = None,
-          sans: list[str] | tuple[str, ...] = (), rig: str | None = None, days: int = LEAF_DAYS) -> Identity:
+          sans: list[str] | tuple[str, ...] = (), rig: str | None = None, days: int = LEAF_DAYS,
+          replace: bool = False) -> Identity:
     """Issue ``NAME.crt`` / ``NAME.key`` (0600) signed by the directory's CA and record
     ``[identities.NAME] role = ROLE`` (and ``rig``, the rig a target serves when it is not NAME) in
-    roles.toml. Refuses an existing name, an unknown role, a bad SAN; nothing is written then."""
+    roles.toml. Refuses an existing name, an unknown role, a bad SAN; nothing is written then.
+
+    ``replace``: re-issue an existing NAME (expired, or its key exposed) with a new key: its key,
+    certificate and roles.toml entry are replaced (each file by a rename, so none is left half
+    written). The old certificate stays valid for the CA until it expires (there is no revocation
+    list): a lab that must shut a stolen key out makes a new CA (:func:`init_ca`)."""
     x509, hashes, serialization, ec, EKU, NameOID = _crypto()
     d = Path(directory)
     check_name(name)
@@ -189,8 +197,14 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
     if not days > 0:
         raise SecurityError(f"--days {days}: must be positive")
     roles = load_roles(d)
-    if name in roles or cert_path(d, name).exists() or key_path(d, name).exists():
-        raise SecurityError(f"identity {name!r} exists in {d} (nothing changed)")
+    roles_text = None
+    if replace:
+        if name not in roles:
+            raise SecurityError(f"identity {name!r} is not in {d / ROLES_FILE}: nothing to replace "
+                                "(issue it without --replace; nothing changed)")
+        roles_text = _without_entry(d / ROLES_FILE, name)
+    elif name in roles or cert_path(d, name).exists() or key_path(d, name).exists():
+        raise SecurityError(f"identity {name!r} exists in {d} (--replace re-issues it; nothing changed)")
     san_texts = [f"DNS:{name}", *(_LOOPBACK_SANS if role in ("target", "router") else ()), *sans]
     general = []
     for t in dict.fromkeys(san_texts):
@@ -217,16 +231,63 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
             .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
             .add_extension(aki, critical=False)
             .sign(ca_priv, hashes.SHA256()))
-    _write_private(key_path(d, name), _key_pem(key))
-    _write_public(cert_path(d, name), cert.public_bytes(serialization.Encoding.PEM))
     entry = f'\n[identities.{name}]\nrole = "{role}"\n'
     if rig is not None:
         entry += f'rig = "{rig}"\n'
     stamp = not_after.isoformat().replace("+00:00", "Z")
     entry += f'serial = "{cert.serial_number:x}"\nnot_after = {stamp}\n'
-    with open(d / ROLES_FILE, "a") as f:
-        f.write(entry)
+    pem = cert.public_bytes(serialization.Encoding.PEM)
+    if roles_text is None:
+        _write_private(key_path(d, name), _key_pem(key))
+        _write_public(cert_path(d, name), pem)
+        with open(d / ROLES_FILE, "a") as f:
+            f.write(entry)
+        return _identity(d, name, role)
+    # re-issued: every file written beside its old one first, then renamed over it
+    staged = [(d / f".{name}.key.new", key_path(d, name), _write_private, _key_pem(key)),
+              (d / f".{name}.crt.new", cert_path(d, name), _write_public, pem),
+              (d / f".{ROLES_FILE}.new", d / ROLES_FILE, _write_public, (roles_text + entry).encode())]
+    try:
+        for tmp, _, write, data in staged:
+            tmp.unlink(missing_ok=True)  # a leftover of an interrupted re-issue
+            write(tmp, data)
+    except BaseException:
+        for tmp, *_ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, final, *_ in staged:
+        os.replace(tmp, final)
     return _identity(d, name, role)
+
+
+def _without_entry(path: Path, name: str) -> str:
+    """roles.toml's text without the ``[identities.NAME]`` table (header to the next table), checked
+    by reading both: every other entry the same. SecurityError if it cannot be cut out that way (an
+    entry written in another TOML form: edit the file by hand)."""
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    head = re.compile(r"\s*\[\s*identities\s*\.\s*(?:NAME|\"NAME\"|'NAME')\s*\]\s*(?:#.*)?$"
+                      .replace("NAME", re.escape(name)))
+    starts = [i for i, ln in enumerate(lines) if head.match(ln)]
+    out = None
+    if len(starts) == 1:
+        i = starts[0]
+        j = next((k for k in range(i + 1, len(lines)) if lines[k].lstrip().startswith("[")), len(lines))
+        while i > 0 and not lines[i - 1].strip():  # the blank line the entry was appended with
+            i -= 1
+        out = "".join(lines[:i] + lines[j:])
+        try:
+            before, after = tomllib.loads(text), tomllib.loads(out)
+        except tomllib.TOMLDecodeError:
+            out = None
+        else:
+            before.get("identities", {}).pop(name, None)
+            if after != before:
+                out = None
+    if out is None:
+        raise SecurityError(f"{path}: cannot take [identities.{name}] out by itself (edit the file by "
+                            "hand; nothing changed)")
+    return out if out.endswith("\n") or not out else out + "\n"
 
 
 def _identity(d: Path, name: str, role: str) -> Identity:
@@ -284,6 +345,9 @@ def register(sub: argparse._SubParsersAction, epilog: str = "") -> None:
                    help="another subject alternative name (the address a listener is reached at)")
     q.add_argument("--rig", metavar="ID", help="target only: the rig id it serves (default NAME)")
     q.add_argument("--days", type=int, default=LEAF_DAYS, help=f"validity in days (default {LEAF_DAYS})")
+    q.add_argument("--replace", action="store_true",
+                   help="re-issue an existing NAME with a new key (its files and roles.toml entry are "
+                        "replaced; the old certificate stays valid for this CA until it expires)")
     q.set_defaults(func=_cmd_issue)
     q = ps.add_parser("list", help="the identities of DIR with role, expiry and names", epilog=epilog,
                       formatter_class=raw)
@@ -301,10 +365,15 @@ def _cmd_init(args) -> int:
 
 
 def _cmd_issue(args) -> int:
+    old = _identity(Path(args.dir), args.name, "") if args.replace and cert_path(Path(args.dir), args.name) \
+        .is_file() else None
     ident = issue(args.dir, args.name, args.role, ca_key=args.ca_key, sans=args.san, rig=args.rig,
-                  days=args.days)
+                  days=args.days, replace=args.replace)
     print(f"{ident.name} ({ident.role}): {ident.cert}, key {ident.key} (0600); SAN {', '.join(ident.sans)}; "
           f"valid until {ident.not_after:%Y-%m-%d}")
+    if old is not None:
+        print(f"replaced serial {old.serial:x}: it stays valid for this CA until {old.not_after:%Y-%m-%d} "
+              "(no revocation list); to shut it out sooner, make a new CA and issue every identity again")
     return 0
 
 

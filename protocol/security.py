@@ -91,15 +91,21 @@ def load_roles(directory: str | Path) -> dict[str, dict[str, Any]]:
         raise SecurityError(f"{path}: {exc}") from None
     table = raw.get("identities", {})
     if not isinstance(table, dict) or set(raw) - {"identities"}:
-        raise SecurityError(f"{path}: expected only an [identities.NAME] table per identity")
+        extra = sorted(set(raw) - {"identities"})
+        raise SecurityError(f"{path}: expected only an [identities.NAME] table per identity"
+                            + (f", got {', '.join(map(repr, extra))}" if extra else
+                               f", got identities = {table!r}"))
     out: dict[str, dict[str, Any]] = {}
     for name, entry in table.items():
         try:
             check_name(name)
         except SecurityError as exc:
             raise SecurityError(f"{path}: {exc}") from None
-        if not isinstance(entry, dict) or entry.get("role") not in ROLES:
-            raise SecurityError(f"{path}: identities.{name}: role must be one of {', '.join(ROLES)}")
+        if not isinstance(entry, dict):
+            raise SecurityError(f"{path}: identities.{name}: expected a table with a role, got {entry!r}")
+        if entry.get("role") not in ROLES:
+            got = f"got {entry['role']!r}" if "role" in entry else "it has none"
+            raise SecurityError(f"{path}: identities.{name}: role must be one of {', '.join(ROLES)}, {got}")
         if "rig" in entry:
             try:
                 keys.check_id(entry["rig"])

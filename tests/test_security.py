@@ -99,6 +99,70 @@ def test_ca_key_kept_elsewhere(tmp_path: Path) -> None:
     assert security.identity_role(d, "bob") == "operator"
 
 
+def test_pki_replace_reissues_a_name_and_its_roles_entry(tmp_path: Path, capsys) -> None:
+    """``pki issue --replace``: a new key and certificate for an existing name, its roles.toml entry
+    rewritten, every other entry as it was. The old certificate still chains to the CA (no
+    revocation list: the output says so)."""
+    d = tmp_path / "sec"
+    pki.init_ca(d)
+    for name, role in (("rig1", "target"), ("alice", "operator"), ("bob", "viewer")):
+        pki.issue(d, name, role)
+    old_key, old_crt = (d / "alice.key").read_bytes(), (d / "alice.crt").read_bytes()
+    before = security.load_roles(d)
+    capsys.readouterr()
+    assert host_main(["pki", "issue", str(d), "alice", "--role", "operator", "--replace",
+                      "--days", "30"]) == 0
+    out = capsys.readouterr().out
+    assert f"replaced serial {before['alice']['serial']}" in out and "no revocation list" in out, out
+    after = security.load_roles(d)
+    assert (d / "roles.toml").read_text().count("[identities.alice]") == 1
+    assert after["alice"]["serial"] != before["alice"]["serial"] and after["alice"]["role"] == "operator"
+    assert {n: e for n, e in after.items() if n != "alice"} == \
+        {n: e for n, e in before.items() if n != "alice"}
+    assert (d / "alice.key").read_bytes() != old_key
+    assert stat.S_IMODE((d / "alice.key").stat().st_mode) == 0o600
+    ca = x509.load_pem_x509_certificate((d / "ca.crt").read_bytes())
+    new = x509.load_pem_x509_certificate((d / "alice.crt").read_bytes())
+    assert f"{new.serial_number:x}" == after["alice"]["serial"]
+    new.verify_directly_issued_by(ca)
+    x509.load_pem_x509_certificate(old_crt).verify_directly_issued_by(ca)  # still valid: said so above
+    assert not list(d.glob(".*.new"))
+
+    # the new certificate opens a secured session to a target of this CA
+    t = FakeTarget(d)
+    try:
+        s = _open_linked(_secured(d, "alice", connect=t.endpoint))
+        try:
+            assert _ask(s, "status", "alice") == [b"ok status"]
+        finally:
+            s.close()
+    finally:
+        t.close()
+
+    # refused, nothing changed: a name not issued; an entry in a form it cannot take out alone
+    roles_before = (d / "roles.toml").read_text()
+    assert host_main(["pki", "issue", str(d), "carol", "--role", "viewer", "--replace"]) == 2
+    assert "nothing to replace" in capsys.readouterr().err and not (d / "carol.crt").exists()
+    (d / "roles.toml").write_text(roles_before + '\n[identities]\ndave = {role = "viewer"}\n')
+    assert security.load_roles(d)["dave"] == {"role": "viewer"}
+    pki_before = {p.name: p.read_bytes() for p in d.iterdir()}
+    assert host_main(["pki", "issue", str(d), "dave", "--role", "viewer", "--replace"]) == 2
+    assert "edit the file by hand" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in d.iterdir()} == pki_before
+
+
+def test_roles_file_errors_name_the_bad_value(tmp_path: Path) -> None:
+    d = tmp_path / "sec"
+    pki.init_ca(d)
+    for text, words in (('[identities.a]\nrole = "admin"\n', "got 'admin'"),
+                        ('[identities.a]\nrig = "r1"\n', "it has none"),
+                        ('[identities]\na = "operator"\n', "got 'operator'"),
+                        ('[other]\nx = 1\n', "other")):
+        (d / "roles.toml").write_text(text)
+        with pytest.raises(security.SecurityError, match=re.escape(words)):
+            security.load_roles(d)
+
+
 # --- the access control block ----------------------------------------------------------------------
 
 
