@@ -216,6 +216,28 @@ def test_invalid_trajectory_refused_naming_the_key(raw: dict, key: str) -> None:
         trajectory_from_dict(raw, "x.toml")
 
 
+@pytest.mark.parametrize("raw,where", [
+    ({"type": "sine", "amplitude": 40, "frequency": 5.0}, "amplitude = 40"),
+    ({"type": "sine", "amplitude": "40 mm", "frequency": 5.0, "offset": -10}, "offset = -10"),
+    ({"type": "smoothstep", "to": 10, "rise": "1 s"}, "to = 10"),
+    ({"type": "ramphold", "t": [0, 1], "x": [0, 25.0], "corner": "0.1 s"}, "x[1] = 25.0"),
+    ({"type": "multisine", "components": [{"amplitude": 3, "frequency": 1.0}]},
+     "components[0].amplitude = 3"),
+])
+def test_a_bare_length_beyond_any_stroke_gets_a_unit_hint(raw: dict, where: str) -> None:
+    """A bare number is read in m: 40 is 40 m, which nobody meant; the error says so and suggests
+    mm (as a rig config's bare numbers get, drivers/config.py). With a unit any value is taken."""
+    with pytest.raises(ConfigError) as exc:
+        trajectory_from_dict(raw, "x.toml")
+    msg = str(exc.value)
+    assert f"x.toml: {where}: a bare number is read in SI" in msg and "write the unit" in msg, msg
+    assert " mm\")" in msg, msg
+    assert trajectory_from_dict({"type": "sine", "amplitude": "40 m", "frequency": 5.0}).eval(0.05).x == \
+        pytest.approx(40.0)
+    assert trajectory_from_dict({"type": "sine", "amplitude": 0.04, "frequency": 5.0}).eval(0.05).x == \
+        pytest.approx(0.04)
+
+
 def test_unknown_preset_and_infinite_duration() -> None:
     with pytest.raises(ConfigError, match="no preset named"):
         load_trajectory("no-such-trajectory")

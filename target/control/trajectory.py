@@ -437,12 +437,27 @@ _TYPE_KEYS = {
 }
 
 
+# A bare number is read in SI (m). Beyond this it is no position of a servo-hydraulic test actuator
+# (strokes are tens to hundreds of mm): the writer meant mm, as a rig config's bare numbers are
+# checked against their key's range (drivers/config.py). With a unit any value goes to the check.
+BARE_LENGTH_MAX_M = 2.0
+
+
+def _si(value: Any, dim: str, where: str) -> float:
+    x = parse_quantity(value, dim, where)
+    if dim == "length" and not isinstance(value, str | bool) and abs(x) > BARE_LENGTH_MAX_M:
+        raise ConfigError(f"{where} = {value!r}: a bare number is read in SI, {x:g} m, beyond any "
+                          f"actuator's stroke (a bare length is at most {BARE_LENGTH_MAX_M:g} m); write "
+                          f'the unit (e.g. "{value!r} mm")')
+    return x
+
+
 def _q(raw: Mapping[str, Any], key: str, dim: str, where: str, default: float | None = None) -> float:
     if key not in raw:
         if default is None:
             raise ConfigError(f"{where}{key}: missing required key ({dim})")
         return default
-    return parse_quantity(raw[key], dim, f"{where}{key}")
+    return _si(raw[key], dim, f"{where}{key}")
 
 
 def _phase(raw: Mapping[str, Any], where: str) -> float:
@@ -468,7 +483,7 @@ def _qlist(raw: Mapping[str, Any], key: str, dim: str, where: str) -> list[float
     v = raw.get(key)
     if not isinstance(v, list) or not v:
         raise ConfigError(f"{where}{key}: expected a non-empty list ({dim})")
-    return [parse_quantity(e, dim, f"{where}{key}[{i}]") for i, e in enumerate(v)]
+    return [_si(e, dim, f"{where}{key}[{i}]") for i, e in enumerate(v)]
 
 
 def trajectory_from_dict(raw: Mapping[str, Any], source: str = "<dict>", base_dir: Path | None = None
