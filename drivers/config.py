@@ -439,7 +439,8 @@ def rig_from_dict(raw: dict, source: str = "<dict>") -> RigConfig:
     )
 
 
-def _names_a_file(s: str) -> bool:
+def names_a_file(s: str) -> bool:
+    """Whether a preset-or-file value names a file: a file suffix or a path separator."""
     # a name like "exp-40mm-7.5hz" has a dot but is a preset: only a file suffix or a slash means a path
     return Path(s).suffix.lower() in (".toml", ".csv", ".json") or os.sep in s
 
@@ -448,7 +449,7 @@ def reference_name(name_or_path: str | os.PathLike) -> str:
     """The name a run's rows carry for a preset-or-path argument: a preset name as given, a file's
     stem (the same rule as :func:`resolve_preset`)."""
     s = str(name_or_path)
-    return Path(s).stem if Path(s).is_file() or _names_a_file(s) else s
+    return Path(s).stem if Path(s).is_file() or names_a_file(s) else s
 
 
 def resolve_preset(kind: str, name_or_path: str | os.PathLike, suffix: str = ".toml") -> Path:
@@ -457,7 +458,7 @@ def resolve_preset(kind: str, name_or_path: str | os.PathLike, suffix: str = ".t
     p = Path(s)
     if p.is_file():
         return p
-    if _names_a_file(s):
+    if names_a_file(s):
         raise ConfigError(f"{kind}: file not found: {s}")
     cand = CONFIG_DIR / kind / f"{s}{suffix}"
     if cand.is_file():

@@ -56,7 +56,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from hsa_rig.drivers.config import ConfigError, load_rig
+from hsa_rig.drivers.config import ConfigError, load_rig, names_a_file
 from hsa_rig.drivers.registry import BACKENDS as BACKEND_REGISTRY
 from hsa_rig.drivers.registry import add_backend_arguments, backend_names, backend_option_keys
 from hsa_rig.protocol import keys, streams
@@ -478,7 +478,8 @@ def _parser() -> argparse.ArgumentParser:
         "--config",
         metavar="F",
         help="TOML file with a [target] table of these options (or the keys alone, without a table; "
-        "underscores for dashes; relative paths are read from the working directory, not the file's); "
+        "underscores for dashes; its relative paths are read from the file's directory, the command "
+        "line's from the working directory); "
         "command-line options override it",
     )
     p.add_argument("--rig", metavar="ID", help="rig id in the key expressions hsa/<ID>/... (default rig1)")
@@ -590,6 +591,27 @@ DEFAULTS = {
 }
 
 
+def _paths_from(table: dict[str, Any], base: Path) -> None:
+    """A relative path in a --config file is the file's neighbour (a unit's working directory is
+    seldom the config's): directories (security, blackbox_dir), a preset-or-file value that names a
+    file (rig_config, gains: a suffix or a slash, drivers/config.py ``resolve_preset``; a preset name
+    stays one) and a zenoh json5 file (an item without ``=``). The command line's stay relative to
+    the working directory."""
+    def rel(v: str) -> bool:
+        return not Path(v).expanduser().is_absolute() and not v.startswith("~")
+
+    for k in ("security", "blackbox_dir"):
+        if isinstance(table.get(k), str) and rel(table[k]):
+            table[k] = str(base / table[k])
+    for k in ("rig_config", "gains"):
+        v = table.get(k)
+        if isinstance(v, str) and names_a_file(v) and rel(v):
+            table[k] = str(base / v)
+    if isinstance(table.get("zenoh_config"), list):
+        table["zenoh_config"] = [str(base / i) if isinstance(i, str) and "=" not in i and rel(i) else i
+                                 for i in table["zenoh_config"]]
+
+
 def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
     """Defaults <- --config file [target] table <- command line."""
     merged = dict(DEFAULTS)
@@ -630,6 +652,7 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
                 v = table[k] = float(v)
             if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
                 raise StartupError(f"--config {args.config}: {k} must be {_TYPE_WORDS[want]}, got {v!r}")
+        _paths_from(table, Path(args.config).resolve().parent)
         merged.update(table)
         table_zc = table.get("zenoh_config") or []
     for k in DEFAULTS:

@@ -461,3 +461,31 @@ def test_a_second_target_on_the_same_cpu_says_so(start_target, zenoh_connect):
     # a target on a CPU of its own is alone there
     c = start_target("--cpu", str(min(os.sched_getaffinity(0))))
     assert Raw(zenoh_connect(c.endpoint), c.rig).ok("status")["rt"]["loop_cpu_alone"] == "ok"
+
+
+def test_relative_paths_in_a_config_file_are_read_beside_it(start_target, zenoh_connect, tmp_path,
+                                                            monkeypatch):
+    """A --config file's relative paths are its neighbours (a service's working directory is
+    seldom its config's): rig_config and gains here, the target started from another directory. A
+    preset name stays a preset; the command line's paths stay relative to the working directory."""
+    from rigfiles import tolerant_rig  # tests/rigfiles.py: the bench rig with overrun max 900
+
+    etc, cwd = tmp_path / "etc", tmp_path / "cwd"
+    etc.mkdir()
+    cwd.mkdir()
+    rig = tolerant_rig(etc)
+    bench = (CONFIG_DIR / "gains" / "bench.toml").read_text()
+    assert "\neta = 10.0\n" in bench
+    (etc / "mine.toml").write_text(bench.replace("\neta = 10.0\n", "\neta = 12.5\n"))
+    (etc / "rig1.toml").write_text(f'[target]\nrig_config = "{rig.name}"\ngains = "mine.toml"\n')
+    monkeypatch.chdir(cwd)
+    t = start_target("--config", str(etc / "rig1.toml"))
+    raw = Raw(zenoh_connect(t.endpoint), t.rig)
+    assert raw.ok("config")["rig"]["overrun"]["max"] == 900  # the file's neighbour, not configs/rig
+    assert raw.ok("gains")["gains"]["eta"] == 12.5
+    # the command line's relative path is read from the working directory; a preset name is a preset
+    (cwd / "here.toml").write_text(rig.read_text().replace("overrun_max = 900", "overrun_max = 700"))
+    t2 = start_target("--config", str(etc / "rig1.toml"), "--rig-config", "here.toml", "--gains", "bench")
+    raw2 = Raw(zenoh_connect(t2.endpoint), t2.rig)
+    assert raw2.ok("config")["rig"]["overrun"]["max"] == 700
+    assert raw2.ok("gains")["gains"]["eta"] == 10.0
