@@ -131,6 +131,63 @@ def identity_role(directory: str | Path, name: str) -> str:
 # --- TLS -------------------------------------------------------------------------------------------
 
 
+# X509_V_ERR_INVALID_PURPOSE: a certificate made elsewhere without serverAuth is for zenoh to judge
+_PURPOSE = 26
+
+
+def check_identity(directory: str | Path, identity: str) -> None:
+    """Check, before any link is tried, that ``NAME.key`` is the key of ``NAME.crt`` and that the
+    certificate verifies against the directory's ``ca.crt`` now (signed by it, within its dates).
+    Otherwise zenoh fails every handshake and a host waits its whole timeout to say only that the
+    rig is unreachable. A TLS handshake with itself in memory (stdlib :mod:`ssl`: a rig PC has no
+    ``cryptography``): 2.5 ms on this VM (12 ms for the first, with the import). Raises
+    SecurityError naming the file and the reason."""
+    import ssl
+
+    d = Path(directory)
+    ca, crt, key = d / CA_CERT, cert_path(d, identity), key_path(d, identity)
+    try:
+        server = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        server.load_cert_chain(str(crt), str(key))
+    except ssl.SSLError as exc:
+        raise SecurityError(f"identity {identity!r}: {key} is not the key of {crt}, or either is not PEM "
+                            f"({exc.reason or exc})") from None
+    client = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    client.check_hostname = False  # the name is zenoh's check at connect (verify_name_on_connect)
+    try:
+        client.load_verify_locations(cafile=str(ca))
+    except ssl.SSLError as exc:
+        raise SecurityError(f"{ca}: not a PEM CA certificate ({exc.reason or exc})") from None
+    to_server, from_server, to_client, from_client = (ssl.MemoryBIO() for _ in range(4))
+    srv = server.wrap_bio(to_server, from_server, server_side=True)
+    cli = client.wrap_bio(to_client, from_client)
+    for _ in range(8):  # TLS 1.3: three flights
+        try:
+            cli.do_handshake()
+            return
+        except ssl.SSLWantReadError:
+            pass
+        except ssl.SSLCertVerificationError as exc:
+            if exc.verify_code == _PURPOSE:
+                return
+            why = str(exc.verify_message)
+            hint = (f"re-issue it: hsa-host pki issue {directory} {identity} --role ROLE --replace"
+                    if "expired" in why or "not yet valid" in why else
+                    f"it is not signed by {ca} (another lab's CA, or made by hand?)")
+            raise SecurityError(f"identity {identity!r}: {crt} does not verify against {ca}: {why}; "
+                                f"{hint}") from None
+        to_server.write(from_client.read())
+        try:
+            srv.do_handshake()
+        except ssl.SSLWantReadError:
+            pass
+        except ssl.SSLError:  # the client's verdict comes next round
+            pass
+        to_client.write(from_server.read())
+    raise SecurityError(f"identity {identity!r}: a TLS handshake with {crt} against {ca} did not "
+                        "complete")
+
+
 def tls_settings(directory: str | Path, identity: str) -> dict[str, Any]:
     """zenoh's ``transport/link/tls`` block for ``identity``: our CA as the only root, the identity's
     certificate and key on both the listening and the connecting side, mutual TLS, and the server
@@ -138,8 +195,10 @@ def tls_settings(directory: str | Path, identity: str) -> dict[str, Any]:
 
     The same block serves a listener (target, router) and a connecting client (host): zenoh reads
     ``listen_*`` when it accepts and ``connect_*`` when it opens a link. Raises SecurityError when
-    the identity is unknown or a file is missing."""
+    the identity is unknown, a file is missing, or its certificate is not good now
+    (:func:`check_identity`)."""
     identity_role(directory, identity)
+    check_identity(directory, identity)
     d = Path(directory).resolve()
     crt, key = str(cert_path(d, identity)), str(key_path(d, identity))
     return {

@@ -558,6 +558,62 @@ def test_identity_errors_name_the_problem(lab: Path) -> None:
     assert security.no_reply_message("vic") == "no reply: not permitted for vic, or the rig is unreachable"
 
 
+def test_a_bad_own_certificate_is_refused_before_any_link(lab: Path, tmp_path: Path, capsys) -> None:
+    """protocol/security.py check_identity: a certificate of another CA, a key that is not its
+    certificate's, or an expired certificate is refused at once, naming the file and the reason
+    (zenoh would fail every handshake, and a host would wait its whole timeout to say only that
+    the rig is unreachable)."""
+    import datetime as dt
+    import shutil
+
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    d = tmp_path / "sec"
+    shutil.copytree(lab, d)
+    security.check_identity(d, "alice")  # as issued: good
+    t0 = time.perf_counter()
+    security.check_identity(d, "vic")
+    took = time.perf_counter() - t0
+    other = tmp_path / "other"
+    pki.init_ca(other)
+    pki.issue(other, "alice", "operator")
+    for f in ("alice.crt", "alice.key"):
+        shutil.copy(other / f, d / f)
+    with pytest.raises(security.SecurityError, match=r"alice.crt does not verify against .*ca.crt: unable "
+                                                     r"to get local issuer certificate; it is not signed"):
+        security.tls_settings(d, "alice")
+    t1 = time.monotonic()
+    assert host_main(["--security", str(d), "--identity", "alice", "--connect", "tls/127.0.0.1:1",
+                      "--rig", "rig1", "--timeout", "5", "status"]) == 2
+    assert time.monotonic() - t1 < 2.0 and "does not verify" in capsys.readouterr().err  # not the timeout
+    shutil.copy(lab / "alice.crt", d / "alice.crt")
+    shutil.copy(lab / "vic.key", d / "alice.key")
+    with pytest.raises(security.SecurityError, match=r"alice.key is not the key of .*alice.crt"):
+        security.tls_settings(d, "alice")
+
+    # expired: signed by our CA, dates in the past
+    ca_cert = x509.load_pem_x509_certificate((lab / "ca.crt").read_bytes())
+    ca_key = serialization.load_pem_private_key((lab / "ca.key").read_bytes(), password=None)
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = dt.datetime.now(dt.UTC)
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "alice")]))
+            .issuer_name(ca_cert.subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(days=10)).not_valid_after(now - dt.timedelta(days=1))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .sign(ca_key, hashes.SHA256()))
+    (d / "alice.crt").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    (d / "alice.key").write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                                    serialization.PrivateFormat.PKCS8,
+                                                    serialization.NoEncryption()))
+    with pytest.raises(security.SecurityError, match=r"certificate has expired; re-issue it: hsa-host pki "
+                                                     r"issue .* alice --role ROLE --replace"):
+        security.tls_settings(d, "alice")
+    print(f"\ncheck_identity took {took * 1e3:.1f} ms")
+
+
 # --- the target's side (target/access.py) and the session builder -------------------------------
 
 
