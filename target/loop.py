@@ -51,6 +51,10 @@ EARLY_MAX_BYTES = 16 << 10  # ... and only if its record is at most this large (
 # this long before each deadline until the loop runs (at the latest this long after it). On this VM
 # a halted vCPU took the timer's wake-up to p99 196-242 us, max 1.6-1.8 ms (hsa-target latency-test,
 # 8 s); beside a SCHED_IDLE busy loop p99 47-134 us, max 0.24-0.43 ms.
+# At most one "cycle K started late" event per this many cycles (10 s at 1 kHz): on a VM that
+# stalls a few times a second, one a second filled the log. Each event counts the late cycles it
+# stands for; the status's overrun counter has them all.
+LATE_EVENT_CYCLES = 10_000
 AWAKE_BEFORE_NS = 200_000
 AWAKE_AFTER_NS = 300_000
 
@@ -92,6 +96,9 @@ class Loop:
         self._miss_at = np.full(max(1, self.overrun_max), -(1 << 62), dtype=np.int64)
         self._miss_i = 0
         self._late_event_k = -(1 << 62)
+        self.late_event_cycles = LATE_EVENT_CYCLES
+        self._late_untold = 0  # late cycles since the last such event, not told yet
+        self._late_worst = 0.0  # the latest start among them (us)
         self._pending: list[Envelope] = []
         self._estop_seen = int(shm.words[W.ESTOP_REQ])
         self._comms_beat = int(shm.words[W.COMMS_BEAT])
@@ -385,9 +392,12 @@ class Loop:
                 self.overruns += 1
                 words[OVERRUNS] = self.overruns
                 self._miss(k)
-                if k - self._late_event_k >= 1000:  # at most one such event per 1000 cycles
+                if k - self._late_event_k >= self.late_event_cycles:
                     self._late_event_k = k
-                    self._post(("event", _info(cycle.t, f"cycle {k - 1} started {late:.0f} us late")))
+                    self._post(("event", _info(cycle.t, self._late_text(k, late))))
+                else:
+                    self._late_untold += 1
+                    self._late_worst = max(self._late_worst, late)
             self._slack(k)
             deadline += period
             behind = now() - deadline
@@ -401,6 +411,13 @@ class Loop:
                 d = deadline * 1e-9
                 put_awake(awake, 0, d - before_s, d + after_s)
         self._tet_prev = tet_prev
+
+    def _late_text(self, k: int, late: float) -> str:
+        n, worst = self._late_untold, self._late_worst
+        self._late_untold, self._late_worst = 0, 0.0
+        more = (f"; {n} other cycle{'s' if n != 1 else ''} more than a period late since the last such "
+                f"event, the worst {worst:.0f} us") if n else ""
+        return f"cycle {k - 1} started {late:.0f} us late{more}"
 
     def _finish(self, tet_prev: float) -> None:
         """Last act: valve to null, state IDLE (a FAULT stays latched), one final cycle so that the

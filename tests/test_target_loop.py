@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import re
 import time
 
 import msgpack
@@ -18,6 +19,7 @@ import pytest
 import zenoh
 from hsa_rig import protocol as P
 from hsa_rig.protocol.fields import FIELD_INDEX
+from hsa_rig.target import rt
 from hsa_rig.target.commands import Arm, Estop, Event, Reset, Result, SetGains, Start, Trip
 from hsa_rig.target.cycle import Mode
 from hsa_rig.target.loop import Envelope
@@ -442,6 +444,48 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
         shm = h.link.shm
         b, _, _ = shm.read_rows(max(0, int(shm.words[W.TEL_HEAD]) - 5))
         assert np.all(b[:, STATE] == Mode.FAULT) and np.all(b[:, U] == 0.0)
+    finally:
+        h.close()
+
+
+def test_late_cycle_events_count_what_they_stand_for(monkeypatch):
+    """target/loop.py LATE_EVENT_CYCLES: a cycle that starts more than a period late is told at
+    once, then at most once per ``late_event_cycles``, and that event counts the late cycles since
+    the last one and the worst of them. Late wakes are injected in the loop's sleep (a stalled vCPU
+    wakes the loop that late), not in its step, whose overrun the loop skips deadlines for."""
+    h = Harness()
+    late = {"n": 0}
+    for cls in (rt.Sleeper, rt.WakeableSleeper):
+        orig = cls.until
+
+        def until(self, deadline_ns, _orig=orig):
+            r = _orig(self, deadline_ns)
+            if late["n"] > 0 and r is not False:  # not an early wake by the pipe
+                late["n"] -= 1
+                time.sleep(0.0025)  # woken 2.5 periods after the deadline
+            return True if r is None else r
+        monkeypatch.setattr(cls, "until", until)
+    h.loop.late_event_cycles = 300
+    try:
+        # past the gate of any late start-up cycle (a loaded machine's): the next one is told
+        assert h.wait(lambda: h.cycle.k > h.loop._late_event_k + 300, timeout=5.0)
+        h.events.drain()
+        late["n"] = 20
+        assert h.wait(lambda: late["n"] == 0)
+        time.sleep(0.05)
+        first = [e.text for e in h.events.drain() if "started" in e.text]
+        assert len(first) == 1, first  # the burst's first, told at once; the other 19 wait
+        assert h.wait(lambda: h.cycle.k > h.loop._late_event_k + 300, timeout=5.0)
+        late["n"] = 1
+        assert h.wait(lambda: late["n"] == 0)
+        time.sleep(0.05)
+        second = [e.text for e in h.events.drain() if "started" in e.text]
+        assert len(second) == 1, second
+        m = re.search(r"started (\d+) us late; (\d+) other cycles more than a period late since the last "
+                      r"such event, the worst (\d+) us", second[0])
+        # 19 of the burst (the VM's own stalls may add some); each at least 1.5 periods late
+        assert m and int(m.group(2)) >= 19 and int(m.group(3)) >= 1500 and int(m.group(1)) >= 1500, second
+        assert h.loop.overruns >= 21 and h.cycle.mode == Mode.IDLE
     finally:
         h.close()
 
