@@ -91,7 +91,7 @@ RT_COST = {  # what a failed real-time step costs, said when it fails
                   "telemetry, events and replies can come tens of ms late",
     "timer_slack": "wake-ups may be up to 50 us later",
     "keep_awake": "the loop's CPU may halt between cycles: on a VM its wake-ups can come milliseconds late",
-    "loop_cpu_alone": "each cycle of the other real-time task can delay this loop's, and this loop's its",
+    "loop_cpu_alone": "the other real-time task's cycles can delay this loop's, and this loop's delay it",
 }
 FAST_VERBS = frozenset({"status", "config"})  # never wait behind a command
 # an estop has a worker of its own: never queued behind the 200 status queries/s a monitor may send
@@ -597,8 +597,8 @@ def _paths_from(table: dict[str, Any], base: Path) -> None:
     file (rig_config, gains: a suffix or a slash, drivers/config.py ``resolve_preset``; a preset name
     stays one) and a zenoh json5 file (an item without ``=``). The command line's stay relative to
     the working directory."""
-    def rel(v: str) -> bool:
-        return not Path(v).expanduser().is_absolute() and not v.startswith("~")
+    def rel(v: str) -> bool:  # "" stays "" (blackbox_dir: none)
+        return bool(v) and not Path(v).expanduser().is_absolute() and not v.startswith("~")
 
     for k in ("security", "blackbox_dir"):
         if isinstance(table.get(k), str) and rel(table[k]):
@@ -652,7 +652,7 @@ def resolve_options(args: argparse.Namespace) -> argparse.Namespace:
                 v = table[k] = float(v)
             if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
                 raise StartupError(f"--config {args.config}: {k} must be {_TYPE_WORDS[want]}, got {v!r}")
-        _paths_from(table, Path(args.config).resolve().parent)
+        _paths_from(table, Path(args.config).absolute().parent)  # a symlink's neighbours, as given
         merged.update(table)
         table_zc = table.get("zenoh_config") or []
     for k in DEFAULTS:

@@ -325,20 +325,30 @@ def rt_threads_on(cpu: int | None, priority: int, exclude: set[int]) -> list[dic
 
 
 def loop_cpu_alone(cpu: int | None, priority: int) -> str:
-    """"ok", or who else runs at SCHED_FIFO/RR ``priority`` or above on ``cpu`` (say, a second
-    target on one PC: both pin their loops to the last CPU by default, and each cycle of one then
-    delays the other's). "skipped: ..." without a pinned real-time loop."""
+    """"ok", or which other processes have a real-time task at SCHED_FIFO/RR ``priority`` or above
+    pinned to CPUs that include ``cpu`` (say, a second target on one PC: both pin their loops to
+    the last CPU by default, and the cycles of one then delay the other's). A task that may run on
+    every CPU (a system daemon at a high priority that sleeps) is no loop on this one and is left
+    out. "skipped: ..." without a pinned real-time loop."""
     if cpu is None or priority <= 0:
         return "skipped: the loop is not pinned at SCHED_FIFO"
-    others = rt_threads_on(cpu, priority, {os.getpid()})
+    try:
+        every = os.sched_getaffinity(0) | {cpu}
+        online = set(range(os.cpu_count() or 0)) | every
+    except OSError:
+        online = set()
+    others: dict[int, dict[str, Any]] = {}
+    for t in rt_threads_on(cpu, priority, {os.getpid()}):
+        with contextlib.suppress(OSError):  # a task that ended meanwhile
+            if os.sched_getaffinity(t["tid"]) >= online:
+                continue
+            others.setdefault(t["pid"], t)
     if not others:
         return "ok"
-    pids = sorted({o["pid"] for o in others})
-    first = next(o for o in others if o["pid"] == pids[0])
-    return (f"CPU {cpu} is shared at SCHED_FIFO/RR {priority} or above with {len(pids)} other "
-            f"process(es): pid {pids[0]} at {first['priority']} ({first['cmd'] or first['comm']})"
-            + (f" and pid {', '.join(map(str, pids[1:4]))}" if len(pids) > 1 else "")
-            + ": give each real-time loop a CPU of its own (--cpu)")
+    named = [f"pid {pid} at {t['priority']} ({t['cmd'] or t['comm']})" for pid, t in sorted(others.items())]
+    more = f"; and {len(named) - 8} more" if len(named) > 8 else ""
+    return (f"CPU {cpu} is shared at SCHED_FIFO/RR {priority} or above with {len(named)} other "
+            f"process(es): {'; '.join(named[:8])}{more}: give each real-time loop a CPU of its own (--cpu)")
 
 
 def default_cpu() -> int | None:

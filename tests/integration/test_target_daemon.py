@@ -452,7 +452,7 @@ def test_a_second_target_on_the_same_cpu_says_so(start_target, zenoh_connect):
     b = start_target()
     raw_b = Raw(zenoh_connect(b.endpoint), b.rig)
     shared = raw_b.ok("status")["rt"]["loop_cpu_alone"]
-    assert f"pid {rt_a} at 80" in shared and "--cpu" in shared, shared
+    assert f"pid {rt_a} at 80 (" in shared and "--cpu" in shared, shared
     assert "rt loop_cpu_alone: CPU" in b.log() and "delay this loop" in b.log(), b.log()[-2000:]
     with RigClient(b.endpoint, b.rig) as c:
         c.arm()
@@ -489,3 +489,11 @@ def test_relative_paths_in_a_config_file_are_read_beside_it(start_target, zenoh_
     raw2 = Raw(zenoh_connect(t2.endpoint), t2.rig)
     assert raw2.ok("config")["rig"]["overrun"]["max"] == 700
     assert raw2.ok("gains")["gains"]["eta"] == 10.0
+    # what each key becomes (target/daemon.py _paths_from); "" stays "" (blackbox_dir: none)
+    from hsa_rig.target.daemon import _parser, resolve_options
+
+    (etc / "all.toml").write_text('[target]\nblackbox_dir = ""\nsecurity = "sec"\nrig_config = "bench"\n'
+                                  'gains = "g/x.toml"\nzenoh_config = ["z.json5", "a/b=1"]\n')
+    o = resolve_options(_parser().parse_args(["--config", str(etc / "all.toml")]))
+    assert (o.blackbox_dir, o.security, o.rig_config, o.gains, o.zenoh_config) == (
+        "", str(etc / "sec"), "bench", str(etc / "g" / "x.toml"), [str(etc / "z.json5"), "a/b=1"])
