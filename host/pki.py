@@ -20,10 +20,12 @@ only ``ca.crt``, their own pair and roles.toml (a target builds its access contr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import ipaddress
 import os
 import re
+import stat
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -174,13 +176,15 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
           sans: list[str] | tuple[str, ...] = (), rig: str | None = None, days: int = LEAF_DAYS,
           replace: bool = False) -> Identity:
     """Issue ``NAME.crt`` / ``NAME.key`` (0600) signed by the directory's CA and record
-    ``[identities.NAME] role = ROLE`` (and ``rig``, the rig a target serves when it is not NAME) in
+    ``[identities."NAME"] role = ROLE`` (and ``rig``, the rig a target serves when it is not NAME) in
     roles.toml. Refuses an existing name, an unknown role, a bad SAN; nothing is written then.
 
     ``replace``: re-issue an existing NAME (expired, or its key exposed) with a new key: its key,
     certificate and roles.toml entry are replaced (each file by a rename, so none is left half
-    written). The old certificate stays valid for the CA until it expires (there is no revocation
-    list): a lab that must shut a stolen key out makes a new CA (:func:`init_ca`)."""
+    written). Its SANs and ``rig`` stay as they were unless given (a listener's address SAN lost
+    would fail every host's name check). The old certificate stays valid for the CA until it
+    expires (there is no revocation list): a lab that must shut a stolen key out makes a new CA
+    (:func:`init_ca`)."""
     x509, hashes, serialization, ec, EKU, NameOID = _crypto()
     d = Path(directory)
     check_name(name)
@@ -203,6 +207,13 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
             raise SecurityError(f"identity {name!r} is not in {d / ROLES_FILE}: nothing to replace "
                                 "(issue it without --replace; nothing changed)")
         roles_text = _without_entry(d / ROLES_FILE, name)
+        if not sans:
+            try:
+                sans = _identity(d, name, role).sans
+            except Exception:  # noqa: BLE001 - an unreadable old certificate: the defaults
+                sans = ()
+        if rig is None and role == "target" and isinstance(roles[name].get("rig"), str):
+            rig = roles[name]["rig"]
     elif name in roles or cert_path(d, name).exists() or key_path(d, name).exists():
         raise SecurityError(f"identity {name!r} exists in {d} (--replace re-issues it; nothing changed)")
     san_texts = [f"DNS:{name}", *(_LOOPBACK_SANS if role in ("target", "router") else ()), *sans]
@@ -231,7 +242,7 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
             .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
             .add_extension(aki, critical=False)
             .sign(ca_priv, hashes.SHA256()))
-    entry = f'\n[identities.{name}]\nrole = "{role}"\n'
+    entry = f'\n[identities."{name}"]\nrole = "{role}"\n'
     if rig is not None:
         entry += f'rig = "{rig}"\n'
     stamp = not_after.isoformat().replace("+00:00", "Z")
@@ -244,6 +255,7 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
             f.write(entry)
         return _identity(d, name, role)
     # re-issued: every file written beside its old one first, then renamed over it
+    mode = stat.S_IMODE((d / ROLES_FILE).stat().st_mode)
     staged = [(d / f".{name}.key.new", key_path(d, name), _write_private, _key_pem(key)),
               (d / f".{name}.crt.new", cert_path(d, name), _write_public, pem),
               (d / f".{ROLES_FILE}.new", d / ROLES_FILE, _write_public, (roles_text + entry).encode())]
@@ -251,6 +263,7 @@ def issue(directory: str | Path, name: str, role: str, ca_key: str | Path | None
         for tmp, _, write, data in staged:
             tmp.unlink(missing_ok=True)  # a leftover of an interrupted re-issue
             write(tmp, data)
+        os.chmod(staged[-1][0], mode)  # roles.toml keeps its mode
     except BaseException:
         for tmp, *_ in staged:
             tmp.unlink(missing_ok=True)
@@ -273,6 +286,8 @@ def _without_entry(path: Path, name: str) -> str:
     if len(starts) == 1:
         i = starts[0]
         j = next((k for k in range(i + 1, len(lines)) if lines[k].lstrip().startswith("[")), len(lines))
+        while j < len(lines) and j - 1 > i and lines[j - 1].lstrip().startswith("#"):
+            j -= 1  # a comment right above the next table is that table's
         while i > 0 and not lines[i - 1].strip():  # the blank line the entry was appended with
             i -= 1
         out = "".join(lines[:i] + lines[j:])
@@ -365,8 +380,10 @@ def _cmd_init(args) -> int:
 
 
 def _cmd_issue(args) -> int:
-    old = _identity(Path(args.dir), args.name, "") if args.replace and cert_path(Path(args.dir), args.name) \
-        .is_file() else None
+    old = None
+    if args.replace:
+        with contextlib.suppress(Exception):  # an unreadable old certificate is replaced all the same
+            old = _identity(Path(args.dir), args.name, "")
     ident = issue(args.dir, args.name, args.role, ca_key=args.ca_key, sans=args.san, rig=args.rig,
                   days=args.days, replace=args.replace)
     print(f"{ident.name} ({ident.role}): {ident.cert}, key {ident.key} (0600); SAN {', '.join(ident.sans)}; "
@@ -374,6 +391,8 @@ def _cmd_issue(args) -> int:
     if old is not None:
         print(f"replaced serial {old.serial:x}: it stays valid for this CA until {old.not_after:%Y-%m-%d} "
               "(no revocation list); to shut it out sooner, make a new CA and issue every identity again")
+        if set(old.sans) != set(ident.sans):
+            print(f"SAN was {', '.join(old.sans)}")
     return 0
 
 

@@ -131,61 +131,102 @@ def identity_role(directory: str | Path, name: str) -> str:
 # --- TLS -------------------------------------------------------------------------------------------
 
 
-# X509_V_ERR_INVALID_PURPOSE: a certificate made elsewhere without serverAuth is for zenoh to judge
-_PURPOSE = 26
+# OpenSSL's X509_V_ERR_* codes the hints of check_own_certificate tell apart
+_NOT_YET_VALID, _EXPIRED, _PURPOSE = 9, 10, 26
+_OTHER_CA = frozenset({2, 7, 18, 19, 20, 21})  # no issuer here, bad signature, self-signed
 
 
-def check_identity(directory: str | Path, identity: str) -> None:
+def _handshake(server, client) -> None:
+    """A TLS handshake between two contexts in memory; raises what either side raises."""
+    import ssl
+
+    to_server, from_server, to_client, from_client = (ssl.MemoryBIO() for _ in range(4))
+    srv = server.wrap_bio(to_server, from_server, server_side=True)
+    cli = client.wrap_bio(to_client, from_client)
+    for _ in range(8):  # TLS 1.3 takes two rounds, 1.2 three
+        done = 0
+        try:
+            cli.do_handshake()
+            done += 1
+        except ssl.SSLWantReadError:
+            pass
+        to_server.write(from_client.read())
+        try:
+            srv.do_handshake()
+            done += 1
+        except ssl.SSLWantReadError:
+            pass
+        to_client.write(from_server.read())
+        if done == 2:
+            return
+    raise ssl.SSLError("the handshake did not complete")
+
+
+def check_own_certificate(directory: str | Path, identity: str, role: str | None = None) -> None:
     """Check, before any link is tried, that ``NAME.key`` is the key of ``NAME.crt`` and that the
-    certificate verifies against the directory's ``ca.crt`` now (signed by it, within its dates).
-    Otherwise zenoh fails every handshake and a host waits its whole timeout to say only that the
-    rig is unreachable. A TLS handshake with itself in memory (stdlib :mod:`ssl`: a rig PC has no
-    ``cryptography``): 2.5 ms on this VM (12 ms for the first, with the import). Raises
-    SecurityError naming the file and the reason."""
+    certificate verifies against the directory's ``ca.crt`` now (signed by it, within its dates),
+    as a server's certificate and as a client's: otherwise zenoh fails every handshake, and a host
+    waits its whole timeout to say only that the rig is unreachable. A purpose the certificate
+    lacks (made elsewhere, without serverAuth or clientAuth) is refused only where the role needs
+    it: a target or router listens (serverAuth); every node connects (clientAuth) unless it only
+    listens. Two TLS handshakes with itself in memory (stdlib :mod:`ssl`: a rig PC has no
+    ``cryptography``): a few ms. Raises SecurityError naming the file and the reason."""
     import ssl
 
     d = Path(directory)
     ca, crt, key = d / CA_CERT, cert_path(d, identity), key_path(d, identity)
-    try:
-        server = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
-        server.load_cert_chain(str(crt), str(key))
-    except ssl.SSLError as exc:
-        raise SecurityError(f"identity {identity!r}: {key} is not the key of {crt}, or either is not PEM "
-                            f"({exc.reason or exc})") from None
-    client = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
-    client.check_hostname = False  # the name is zenoh's check at connect (verify_name_on_connect)
-    try:
-        client.load_verify_locations(cafile=str(ca))
-    except ssl.SSLError as exc:
-        raise SecurityError(f"{ca}: not a PEM CA certificate ({exc.reason or exc})") from None
-    to_server, from_server, to_client, from_client = (ssl.MemoryBIO() for _ in range(4))
-    srv = server.wrap_bio(to_server, from_server, server_side=True)
-    cli = client.wrap_bio(to_client, from_client)
-    for _ in range(8):  # TLS 1.3: three flights
+    who = f"identity {identity!r}"
+
+    def contexts(side: str):  # the certificate presented by ``side``, verified by the other
+        me = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER if side == "server" else ssl.PROTOCOL_TLS_CLIENT)
+        peer = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT if side == "server" else ssl.PROTOCOL_TLS_SERVER)
         try:
-            cli.do_handshake()
-            return
-        except ssl.SSLWantReadError:
-            pass
+            me.load_cert_chain(str(crt), str(key))
+        except ssl.SSLError as exc:
+            raise SecurityError(f"{who}: {key} is not the key of {crt}, or either is not PEM "
+                                f"({exc.reason or exc})") from None
+        except OSError as exc:
+            raise SecurityError(f"{who}: cannot read {crt} or {key}: {exc.strerror or exc}") from None
+        try:
+            peer.load_verify_locations(cafile=str(ca))
+        except ssl.SSLError as exc:
+            raise SecurityError(f"{ca}: not a PEM CA certificate ({exc.reason or exc})") from None
+        except OSError as exc:
+            raise SecurityError(f"cannot read {ca}: {exc.strerror or exc}") from None
+        peer.check_hostname = False  # the name is zenoh's check at connect (verify_name_on_connect)
+        if side == "client":
+            peer.verify_mode = ssl.CERT_REQUIRED
+            me.check_hostname, me.verify_mode = False, ssl.CERT_NONE  # only its certificate is judged
+            peer.load_cert_chain(str(crt), str(key))  # a server must show one: the same, not judged
+        else:
+            me.verify_mode = ssl.CERT_NONE
+        return (me, peer) if side == "server" else (peer, me)
+
+    needs = {"server": role in ("target", "router"), "client": role != "router"}
+    lacking = []
+    for side in ("server", "client"):
+        try:
+            _handshake(*contexts(side))
         except ssl.SSLCertVerificationError as exc:
-            if exc.verify_code == _PURPOSE:
-                return
-            why = str(exc.verify_message)
-            hint = (f"re-issue it: hsa-host pki issue {directory} {identity} --role ROLE --replace"
-                    if "expired" in why or "not yet valid" in why else
-                    f"it is not signed by {ca} (another lab's CA, or made by hand?)")
-            raise SecurityError(f"identity {identity!r}: {crt} does not verify against {ca}: {why}; "
-                                f"{hint}") from None
-        to_server.write(from_client.read())
-        try:
-            srv.do_handshake()
-        except ssl.SSLWantReadError:
-            pass
-        except ssl.SSLError:  # the client's verdict comes next round
-            pass
-        to_client.write(from_server.read())
-    raise SecurityError(f"identity {identity!r}: a TLS handshake with {crt} against {ca} did not "
-                        "complete")
+            code, why = exc.verify_code, str(exc.verify_message)
+            if code == _PURPOSE:
+                lacking.append(side)
+                continue
+            hint = (f"re-issue it: hsa-host pki issue {directory} {identity} --role {role or 'ROLE'} "
+                    f"--replace (or, if {ca} itself expired, make a new CA)" if code == _EXPIRED else
+                    "check this PC's clock" if code == _NOT_YET_VALID else
+                    f"it is not signed by {ca} (another lab's CA, or made by hand?)" if code in _OTHER_CA
+                    else "")
+            raise SecurityError(f"{who}: {crt} does not verify against {ca}: {why}"
+                                + (f"; {hint}" if hint else "")) from None
+        except ssl.SSLError as exc:
+            raise SecurityError(f"{who}: a TLS handshake with {crt} against {ca} failed: "
+                                f"{exc.reason or exc}") from None
+    bad = [side for side in lacking if needs[side]] or (lacking if len(lacking) == 2 else [])
+    if bad:
+        use = " and ".join({"server": "serverAuth", "client": "clientAuth"}[b] for b in bad)
+        raise SecurityError(f"{who}: {crt} is not for {use}, which a {role or 'node'} needs "
+                            "(issue it with hsa-host pki issue)")
 
 
 def tls_settings(directory: str | Path, identity: str) -> dict[str, Any]:
@@ -196,9 +237,9 @@ def tls_settings(directory: str | Path, identity: str) -> dict[str, Any]:
     The same block serves a listener (target, router) and a connecting client (host): zenoh reads
     ``listen_*`` when it accepts and ``connect_*`` when it opens a link. Raises SecurityError when
     the identity is unknown, a file is missing, or its certificate is not good now
-    (:func:`check_identity`)."""
-    identity_role(directory, identity)
-    check_identity(directory, identity)
+    (:func:`check_own_certificate`)."""
+    role = identity_role(directory, identity)
+    check_own_certificate(directory, identity, role)
     d = Path(directory).resolve()
     crt, key = str(cert_path(d, identity)), str(key_path(d, identity))
     return {

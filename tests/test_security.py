@@ -9,6 +9,7 @@ at all, so "denied" is asserted as no reply within 1 s beside a positive control
 from __future__ import annotations
 
 import json
+import os
 import re
 import stat
 import time
@@ -115,7 +116,7 @@ def test_pki_replace_reissues_a_name_and_its_roles_entry(tmp_path: Path, capsys)
     out = capsys.readouterr().out
     assert f"replaced serial {before['alice']['serial']}" in out and "no revocation list" in out, out
     after = security.load_roles(d)
-    assert (d / "roles.toml").read_text().count("[identities.alice]") == 1
+    assert (d / "roles.toml").read_text().count('[identities."alice"]') == 1
     assert after["alice"]["serial"] != before["alice"]["serial"] and after["alice"]["role"] == "operator"
     assert {n: e for n, e in after.items() if n != "alice"} == \
         {n: e for n, e in before.items() if n != "alice"}
@@ -127,6 +128,24 @@ def test_pki_replace_reissues_a_name_and_its_roles_entry(tmp_path: Path, capsys)
     new.verify_directly_issued_by(ca)
     x509.load_pem_x509_certificate(old_crt).verify_directly_issued_by(ca)  # still valid: said so above
     assert not list(d.glob(".*.new"))
+
+    # a listener keeps its address SAN and a target its rig unless told otherwise; a dotted name
+    # (a host name) is one key of roles.toml, and a comment above the next entry stays
+    pki.issue(d, "hub.lab", "router", sans=["IP:10.0.0.2"])
+    pki.issue(d, "bench2", "target", rig="rig2")
+    with open(d / "roles.toml", "a") as f:
+        f.write("# the last one\n")
+    text = (d / "roles.toml").read_text()
+    (d / "roles.toml").write_text(text.replace('\n[identities."bench2"]',
+                                               '\n# bench 2, room 4\n[identities."bench2"]'))
+    os.chmod(d / "roles.toml", 0o640)
+    hub = pki.issue(d, "hub.lab", "router", replace=True)
+    assert "IP:10.0.0.2" in hub.sans and "DNS:hub.lab" in hub.sans
+    pki.issue(d, "bench2", "target", replace=True)
+    roles = security.load_roles(d)
+    assert roles["bench2"]["rig"] == "rig2" and roles["hub.lab"]["role"] == "router"
+    assert "# bench 2, room 4\n" in (d / "roles.toml").read_text()
+    assert stat.S_IMODE((d / "roles.toml").stat().st_mode) == 0o640
 
     # the new certificate opens a secured session to a target of this CA
     t = FakeTarget(d)
@@ -559,7 +578,7 @@ def test_identity_errors_name_the_problem(lab: Path) -> None:
 
 
 def test_a_bad_own_certificate_is_refused_before_any_link(lab: Path, tmp_path: Path, capsys) -> None:
-    """protocol/security.py check_identity: a certificate of another CA, a key that is not its
+    """protocol/security.py check_own_certificate: a certificate of another CA, a key that is not its
     certificate's, or an expired certificate is refused at once, naming the file and the reason
     (zenoh would fail every handshake, and a host would wait its whole timeout to say only that
     the rig is unreachable)."""
@@ -571,9 +590,9 @@ def test_a_bad_own_certificate_is_refused_before_any_link(lab: Path, tmp_path: P
 
     d = tmp_path / "sec"
     shutil.copytree(lab, d)
-    security.check_identity(d, "alice")  # as issued: good
+    security.check_own_certificate(d, "alice")  # as issued: good
     t0 = time.perf_counter()
-    security.check_identity(d, "vic")
+    security.check_own_certificate(d, "vic")
     took = time.perf_counter() - t0
     other = tmp_path / "other"
     pki.init_ca(other)
@@ -592,26 +611,46 @@ def test_a_bad_own_certificate_is_refused_before_any_link(lab: Path, tmp_path: P
     with pytest.raises(security.SecurityError, match=r"alice.key is not the key of .*alice.crt"):
         security.tls_settings(d, "alice")
 
-    # expired: signed by our CA, dates in the past
+    # signed by our CA, made by hand: dates and purposes (ExtendedKeyUsage) as given
     ca_cert = x509.load_pem_x509_certificate((lab / "ca.crt").read_bytes())
     ca_key = serialization.load_pem_private_key((lab / "ca.key").read_bytes(), password=None)
-    key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.UTC)
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "alice")]))
-            .issuer_name(ca_cert.subject).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(days=10)).not_valid_after(now - dt.timedelta(days=1))
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .sign(ca_key, hashes.SHA256()))
-    (d / "alice.crt").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    (d / "alice.key").write_bytes(key.private_bytes(serialization.Encoding.PEM,
-                                                    serialization.PrivateFormat.PKCS8,
-                                                    serialization.NoEncryption()))
-    with pytest.raises(security.SecurityError, match=r"certificate has expired; re-issue it: hsa-host pki "
-                                                     r"issue .* alice --role ROLE --replace"):
+
+    def forge(name: str, days: tuple[int, int], eku: list | None) -> None:
+        key = ec.generate_private_key(ec.SECP256R1())
+        b = (x509.CertificateBuilder()
+             .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+             .issuer_name(ca_cert.subject).public_key(key.public_key())
+             .serial_number(x509.random_serial_number())
+             .not_valid_before(now + dt.timedelta(days=days[0]))
+             .not_valid_after(now + dt.timedelta(days=days[1]))
+             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True))
+        if eku is not None:
+            b = b.add_extension(x509.ExtendedKeyUsage(eku), critical=False)
+        cert = b.sign(ca_key, hashes.SHA256())
+        (d / f"{name}.crt").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        (d / f"{name}.key").write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                                          serialization.PrivateFormat.PKCS8,
+                                                          serialization.NoEncryption()))
+
+    client_only = [ExtendedKeyUsageOID.CLIENT_AUTH]
+    for eku in (None, client_only):  # expired, whatever its purposes
+        forge("alice", (-10, -1), eku)
+        with pytest.raises(security.SecurityError, match=r"certificate has expired; re-issue it: hsa-host "
+                                                         r"pki issue .* alice --role operator --replace"):
+            security.tls_settings(d, "alice")
+    forge("alice", (-1, 10), None)
+    security.tls_settings(d, "alice")  # no ExtendedKeyUsage at all: every purpose
+    forge("alice", (1, 10), None)
+    with pytest.raises(security.SecurityError, match=r"not yet valid; check this PC's clock"):
         security.tls_settings(d, "alice")
-    print(f"\ncheck_identity took {took * 1e3:.1f} ms")
+    # clientAuth only: an operator connects, so it may; a target listens, so it may not
+    forge("alice", (-1, 10), client_only)
+    security.tls_settings(d, "alice")
+    forge("rig1", (-1, 10), client_only)
+    with pytest.raises(security.SecurityError, match=r"rig1.crt is not for serverAuth, which a target needs"):
+        security.tls_settings(d, "rig1")
+    print(f"\ncheck_own_certificate took {took * 1e3:.1f} ms")
 
 
 # --- the target's side (target/access.py) and the session builder -------------------------------
