@@ -393,11 +393,12 @@ class Loop:
                 words[OVERRUNS] = self.overruns
                 self._miss(k)
                 if k - self._late_event_k >= self.late_event_cycles:
-                    self._late_event_k = k
                     self._post(("event", _info(cycle.t, self._late_text(k, late))))
                 else:
                     self._late_untold += 1
                     self._late_worst = max(self._late_worst, late)
+            elif self._late_untold and k - self._late_event_k >= self.late_event_cycles:
+                self._post(("event", _info(cycle.t, self._late_text(k, None))))  # a burst, then quiet
             self._slack(k)
             deadline += period
             behind = now() - deadline
@@ -412,12 +413,16 @@ class Loop:
                 put_awake(awake, 0, d - before_s, d + after_s)
         self._tet_prev = tet_prev
 
-    def _late_text(self, k: int, late: float) -> str:
-        n, worst = self._late_untold, self._late_worst
-        self._late_untold, self._late_worst = 0, 0.0
-        more = (f"; {n} other cycle{'s' if n != 1 else ''} more than a period late since the last such "
-                f"event, the worst {worst:.0f} us") if n else ""
-        return f"cycle {k - 1} started {late:.0f} us late{more}"
+    def _late_text(self, k: int, late: float | None) -> str:
+        """The late-cycle event of cycle ``k - 1`` (``late``: its lateness, us; None: it was on
+        time, and the event only counts the late cycles not told yet)."""
+        n, worst, since = self._late_untold, self._late_worst, self._late_event_k - 1
+        self._late_untold, self._late_worst, self._late_event_k = 0, 0.0, k
+        many = f"{n} {'other ' if late is not None else ''}cycle{'s' if n != 1 else ''}"
+        count = f"{many} started more than a period late since cycle {since}, the worst {worst:.0f} us"
+        if late is None:
+            return count
+        return f"cycle {k - 1} started {late:.0f} us late" + (f"; {count}" if n else "")
 
     def _finish(self, tet_prev: float) -> None:
         """Last act: valve to null, state IDLE (a FAULT stays latched), one final cycle so that the
@@ -441,6 +446,8 @@ class Loop:
         for e in cycle.events:
             self._post(("event", e))
         cycle.events.clear()
+        if self._late_untold:  # the count of the last burst, not told before the end
+            self._post(("event", _info(cycle.t, self._late_text(cycle.k, None))))
         self._refuse_pending()
         self._post(("snapshot", self.snapshot()))
 

@@ -450,9 +450,11 @@ def test_overrun_policy_trips_on_forced_slow_cycles():
 
 def test_late_cycle_events_count_what_they_stand_for(monkeypatch):
     """target/loop.py LATE_EVENT_CYCLES: a cycle that starts more than a period late is told at
-    once, then at most once per ``late_event_cycles``, and that event counts the late cycles since
-    the last one and the worst of them. Late wakes are injected in the loop's sleep (a stalled vCPU
-    wakes the loop that late), not in its step, whose overrun the loop skips deadlines for."""
+    once; the late cycles after it within ``late_event_cycles`` are counted, and the count (with
+    the worst of them) comes in the next such event or, after a quiet gap, in an event of its own.
+    Late wakes are injected in the loop's sleep (a stalled vCPU wakes the loop that late), not in
+    its step, whose overrun the loop skips deadlines for. The VM's own late cycles (the harness loop
+    shares the test's GIL) only add to the counts."""
     h = Harness()
     late = {"n": 0}
     for cls in (rt.Sleeper, rt.WakeableSleeper):
@@ -466,26 +468,33 @@ def test_late_cycle_events_count_what_they_stand_for(monkeypatch):
             return True if r is None else r
         monkeypatch.setattr(cls, "until", until)
     h.loop.late_event_cycles = 300
+    pat = re.compile(r"(?:cycle \d+ started (\d+) us late)?(?:; )?(?:(\d+) (?:other )?cycles? started more "
+                     r"than a period late since cycle -?\d+, the worst (\d+) us)?$")
     try:
-        # past the gate of any late start-up cycle (a loaded machine's): the next one is told
-        assert h.wait(lambda: h.cycle.k > h.loop._late_event_k + 300, timeout=5.0)
         h.events.drain()
         late["n"] = 20
         assert h.wait(lambda: late["n"] == 0)
+        k_burst = h.cycle.k
+        # past the gate, the burst's count comes: by itself after a quiet gap, or with the next late
+        # cycle's event (the VM's own); either event is after the burst
+        assert h.wait(lambda: h.loop._late_event_k > k_burst, timeout=5.0)
         time.sleep(0.05)
-        first = [e.text for e in h.events.drain() if "started" in e.text]
-        assert len(first) == 1, first  # the burst's first, told at once; the other 19 wait
-        assert h.wait(lambda: h.cycle.k > h.loop._late_event_k + 300, timeout=5.0)
-        late["n"] = 1
-        assert h.wait(lambda: late["n"] == 0)
-        time.sleep(0.05)
-        second = [e.text for e in h.events.drain() if "started" in e.text]
-        assert len(second) == 1, second
-        m = re.search(r"started (\d+) us late; (\d+) other cycles more than a period late since the last "
-                      r"such event, the worst (\d+) us", second[0])
-        # 19 of the burst (the VM's own stalls may add some); each at least 1.5 periods late
-        assert m and int(m.group(2)) >= 19 and int(m.group(3)) >= 1500 and int(m.group(1)) >= 1500, second
-        assert h.loop.overruns >= 21 and h.cycle.mode == Mode.IDLE
+        texts = [e.text for e in h.events.drain() if "late" in e.text]
+        told = counted = 0
+        for t in texts:
+            m = pat.match(t)
+            assert m and (m.group(1) or m.group(2)), texts
+            if m.group(1):
+                told += 1
+                assert int(m.group(1)) > 1000, texts  # more than a period
+            if m.group(2):
+                counted += int(m.group(2))
+                assert int(m.group(3)) > 1000, texts
+        # the burst's first told at once and its other 19 counted in a later event (by themselves
+        # after the quiet gap, or in the next late cycle's event if the VM made one); or, if a late
+        # cycle of the VM's had just been told, all 20 counted
+        assert counted >= 19 and told + counted >= 20, texts
+        assert h.loop.overruns >= 20 and h.cycle.mode == Mode.IDLE
     finally:
         h.close()
 
