@@ -229,7 +229,7 @@ class _Run:
         self.t0 = float(t[running[0]]) if running.size else float(t[0])
         # a recording with no RUNNING sample (a hold) is plotted from its first sample
         self.xlabel = "t [s] from the trajectory's start" if running.size else \
-            "t [s] from the recording's start (no RUNNING sample: no reference, no error)"
+            "t [s] from the recording's start (no RUNNING sample: no evaluation window)"
         self.t = t - self.t0
         self.skip = float(skip)
         self.fade = (0.0, self.skip) if running.size and self.skip > 0 else None

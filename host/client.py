@@ -989,10 +989,10 @@ def analyze_file(path: str | Path, skip: float | None = None, *,
     the evaluation window), ``ended`` (the recorder's end, ``hsa-run-end`` reason: None in a file
     without it), ``stopped`` (the event of a stop before the trajectory's end, by an operator or a
     detector, else None), ``file_complete`` (the file has its footer) and ``complete`` (that, no
-    fault, not ended early, EARLY_ENDS, and not stopped). A recording with no RUNNING sample and no
-    fault raises ValueError, unless ``allow_no_run``: then its indices are NaN and ``no_run`` says
-    why, with the states the telemetry shows (a recorded hold, to be plotted); else ``no_run`` is
-    None."""
+    fault, not ended early, EARLY_ENDS, and not stopped). A recording with no sample to evaluate
+    (no RUNNING sample, or none after the fade-in with a measured error) and no fault raises
+    ValueError, unless ``allow_no_run``: then its indices are NaN and ``no_run`` says why, with
+    the states the telemetry shows (a recorded hold, to be plotted); else ``no_run`` is None."""
     from hsa_rig.host.analysis import INDEX_KEYS, evaluation_mask, indices_of_run
     from hsa_rig.host.record import read_recording
 
@@ -1020,7 +1020,11 @@ def analyze_file(path: str | Path, skip: float | None = None, *,
         if fault is None:
             st = [float(v) for v in rec.data["state"]]
             seen = sorted({int(v) for v in st if math.isfinite(v)})
-            no_run = f"{exc} (its states: {', '.join(_state_name(v) for v in seen) or 'none'})"
+            states = ", ".join(_state_name(v) for v in seen) or "none"
+            # RUNNING samples, but none after the fade-in with a measured error
+            no_run = (f"{exc} (its states: {states})" if 2 not in seen else
+                      f"no RUNNING sample to evaluate after the fade-in ({skip:g} s) with a measured error "
+                      f"(its states: {states})")
     rig_cfg = run.get("rig_config")
     rig_name = rig_cfg.get("name") if isinstance(rig_cfg, Mapping) else run.get("rig")
     return {"rig": rig_name, "reference": run.get("reference") or _traj_name(run.get("trajectory")),

@@ -220,7 +220,7 @@ def test_invalid_trajectory_refused_naming_the_key(raw: dict, key: str) -> None:
     ({"type": "sine", "amplitude": 40, "frequency": 5.0}, "amplitude = 40"),
     ({"type": "sine", "amplitude": "40 mm", "frequency": 5.0, "offset": -10}, "offset = -10"),
     ({"type": "smoothstep", "to": 10, "rise": "1 s"}, "to = 10"),
-    ({"type": "ramphold", "t": [0, 1], "x": [0, 25.0], "corner": "0.1 s"}, "x[1] = 25.0"),
+    ({"type": "ramphold", "t": [0, 1], "x": [0, 25.0], "corner": "0.1 s"}, "x[1] = 25"),
     ({"type": "multisine", "components": [{"amplitude": 3, "frequency": 1.0}]},
      "components[0].amplitude = 3"),
 ])

@@ -446,9 +446,9 @@ BARE_LENGTH_MAX_M = 2.0
 def _si(value: Any, dim: str, where: str) -> float:
     x = parse_quantity(value, dim, where)
     if dim == "length" and not isinstance(value, str | bool) and abs(x) > BARE_LENGTH_MAX_M:
-        raise ConfigError(f"{where} = {value!r}: a bare number is read in SI, {x:g} m, beyond any "
+        raise ConfigError(f"{where} = {value:g}: a bare number is read in SI, {x:g} m, beyond any "
                           f"actuator's stroke (a bare length is at most {BARE_LENGTH_MAX_M:g} m); write "
-                          f'the unit (e.g. "{value!r} mm")')
+                          f'the unit (e.g. "{value:g} mm")')
     return x
 
 
