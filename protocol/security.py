@@ -170,7 +170,7 @@ def check_own_certificate(directory: str | Path, identity: str, role: str | None
     lacks (made elsewhere, without serverAuth or clientAuth) is refused only where the role needs
     it: a target or router listens (serverAuth); every node connects (clientAuth) unless it only
     listens. Two TLS handshakes with itself in memory (stdlib :mod:`ssl`: a rig PC has no
-    ``cryptography``): a few ms. Raises SecurityError naming the file and the reason."""
+    ``cryptography``): 5 ms on this VM. Raises SecurityError naming the file and the reason."""
     import ssl
 
     d = Path(directory)
