@@ -328,19 +328,18 @@ def loop_cpu_alone(cpu: int | None, priority: int) -> str:
     """"ok", or which other processes have a real-time task at SCHED_FIFO/RR ``priority`` or above
     pinned to CPUs that include ``cpu`` (say, a second target on one PC: both pin their loops to
     the last CPU by default, and the cycles of one then delay the other's). A task that may run on
-    every CPU (a system daemon at a high priority that sleeps) is no loop on this one and is left
-    out. "skipped: ..." without a pinned real-time loop."""
+    every CPU this process may use (a system daemon at a high priority that sleeps) is no loop on
+    this one and is left out. "skipped: ..." without a pinned real-time loop."""
     if cpu is None or priority <= 0:
         return "skipped: the loop is not pinned at SCHED_FIFO"
-    try:
+    try:  # the CPUs this process may use (the loop's was taken off it: target/daemon.py)
         every = os.sched_getaffinity(0) | {cpu}
-        online = set(range(os.cpu_count() or 0)) | every
     except OSError:
-        online = set()
+        every = {cpu}
     others: dict[int, dict[str, Any]] = {}
     for t in rt_threads_on(cpu, priority, {os.getpid()}):
         with contextlib.suppress(OSError):  # a task that ended meanwhile
-            if os.sched_getaffinity(t["tid"]) >= online:
+            if os.sched_getaffinity(t["tid"]) >= every:  # free to run anywhere: no loop on this CPU
                 continue
             others.setdefault(t["pid"], t)
     if not others:
