@@ -59,7 +59,7 @@ from hsa_rig.protocol import keys, streams
 from hsa_rig.protocol import security as security_mod
 from hsa_rig.protocol.codec import decode
 from hsa_rig.protocol.errors import ProtocolError
-from hsa_rig.protocol.fields import STATE_NAMES
+from hsa_rig.protocol.fields import STATE_NAMES, state_name
 from hsa_rig.protocol.messages import decode_event, decode_status, decode_telemetry, make_request, parse_reply
 from hsa_rig.protocol.security import check_name
 from hsa_rig.protocol.session import DEFAULT_ENDPOINT, config_from_items
@@ -1020,7 +1020,7 @@ def analyze_file(path: str | Path, skip: float | None = None, *,
         if fault is None:
             st = [float(v) for v in rec.data["state"]]
             seen = sorted({int(v) for v in st if math.isfinite(v)})
-            states = ", ".join(_state_name(v) for v in seen) or "none"
+            states = ", ".join(state_name(v) for v in seen) or "none"
             # RUNNING samples, but none after the fade-in with a measured error
             no_run = (f"{exc} (its states: {states})" if 2 not in seen else
                       f"no RUNNING sample to evaluate after the fade-in ({skip:g} s) with a measured error "
@@ -1036,10 +1036,6 @@ def analyze_file(path: str | Path, skip: float | None = None, *,
             "file_complete": rec.complete,
             "truncated_reason": rec.truncated_reason, "fault": fault, "fault_detail": fault_detail,
             "no_run": no_run, "_data": rec.data}
-
-
-def _state_name(v: int) -> str:
-    return STATE_NAMES[v] if 0 <= v < len(STATE_NAMES) else str(v)
 
 
 def _traj_name(t: Any) -> str | None:

@@ -30,7 +30,7 @@ from typing import IO, Any
 
 from hsa_rig.host.client import RigClient, Subscription
 from hsa_rig.protocol import keys
-from hsa_rig.protocol.fields import STATE_NAMES
+from hsa_rig.protocol.fields import state_name
 
 STALE_S = 0.5  # telemetry older than this is shown as stale (issue 12: 0.5 s)
 STATUS_STALE_S = 1.5  # the status is published at ~5 Hz: older than this it is stale
@@ -147,11 +147,6 @@ def _n(v: Any, scale: float = 1.0, spec: str = ".3f") -> str:
     return _num(v, scale, spec).strip()
 
 
-def _state_name(v: Any) -> str:
-    i = int(v)
-    return STATE_NAMES[i] if 0 <= i < len(STATE_NAMES) else str(v)
-
-
 def _ago(s: float | None) -> str:
     return "never" if s is None else f"{s:.1f} s ago"
 
@@ -169,7 +164,7 @@ def line(snap: dict[str, Any], where: str) -> str:
         return f"{head}: waiting for telemetry  {counts}"
     stale = f"  STALE: last sample {_ago(snap['age'])}" if snap["stale"] else ""
     st = snap["status"] or {}
-    state = _state_name(last["state"])
+    state = state_name(last["state"])
     said = f"{st.get('state')}" + (f" {st.get('fault')}" if st.get("fault") else "")
     status = f" (status: {said})" if st and said != state else ""
     return (f"{head}: {state}{status} t {last['t']:.3f} s"
@@ -201,7 +196,7 @@ def render(snap: dict[str, Any], where: str):
         sig.add_column("value", justify="right")
         sig.add_column("unit")
         if last:
-            state = _state_name(last["state"])
+            state = state_name(last["state"])
             sig.add_row("state", Text(state, style=_STATE_STYLE.get(state, "")), "")
             sig.add_row("seq", str(int(last["seq"])), "")
             sig.add_row("t", _num(last["t"]), "s")

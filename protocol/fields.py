@@ -12,6 +12,7 @@ columns of the same batch, named by the controller's declaration (:func:`is_extr
 from __future__ import annotations
 
 import re
+from typing import Any
 
 # (name, unit, description): one row per column, in wire order. The unit is SI ("" for counters and
 # enumerations); the recordings' and the Foxglove bridge's JSON schemas (host/record.py) say both.
@@ -54,6 +55,12 @@ TELEMETRY_FIELDS: tuple[str, ...] = BASE_FIELDS + SIGNAL_FIELDS + TAIL_FIELDS
 FIELD_INDEX = {name: i for i, name in enumerate(TELEMETRY_FIELDS)}
 
 STATE_NAMES = ("IDLE", "ARMED", "RUNNING", "FAULT")
+
+
+def state_name(v: Any) -> str:
+    """The name of a telemetry ``state`` value (a number; an unknown one as given)."""
+    i = int(v)
+    return STATE_NAMES[i] if 0 <= i < len(STATE_NAMES) else str(v)
 
 _SIGNAL_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
 
