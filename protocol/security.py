@@ -145,18 +145,13 @@ def _handshake(server, client) -> None:
     cli = client.wrap_bio(to_client, from_client)
     for _ in range(8):  # TLS 1.3 takes two rounds, 1.2 three
         done = 0
-        try:
-            cli.do_handshake()
-            done += 1
-        except ssl.SSLWantReadError:
-            pass
-        to_server.write(from_client.read())
-        try:
-            srv.do_handshake()
-            done += 1
-        except ssl.SSLWantReadError:
-            pass
-        to_client.write(from_server.read())
+        for end, out, to_peer in ((cli, from_client, to_server), (srv, from_server, to_client)):
+            try:
+                end.do_handshake()
+                done += 1
+            except ssl.SSLWantReadError:
+                pass
+            to_peer.write(out.read())
         if done == 2:
             return
     raise ssl.SSLError("the handshake did not complete")
