@@ -301,7 +301,7 @@ def rt_threads_on(cpu: int | None, priority: int, exclude: set[int]) -> list[dic
     """User-space SCHED_FIFO/RR threads at ``priority`` or above that may run on ``cpu`` (any CPU if
     None), other than those of the processes ``exclude``: they share a loop's CPU at its priority
     (another target's loop, a test tool). Kernel threads are left out. Each: pid, tid, priority,
-    comm, cmd (the command line, 120 characters at most)."""
+    cpus (its affinity, sorted), comm, cmd (the command line, 120 characters at most)."""
     out = []
     for task in Path("/proc").glob("[0-9]*/task/[0-9]*"):
         try:
@@ -313,10 +313,11 @@ def rt_threads_on(cpu: int | None, priority: int, exclude: set[int]) -> list[dic
             prio, policy = int(f[37]), int(f[38])  # fields 40 (rt_priority) and 41 (policy)
             if policy not in (1, 2) or prio < priority:
                 continue
-            if cpu is not None and cpu not in os.sched_getaffinity(tid):
+            cpus = os.sched_getaffinity(tid)
+            if cpu is not None and cpu not in cpus:
                 continue
-            out.append({"pid": pid, "tid": tid, "priority": prio, "comm": stat[stat.index("(") + 1:
-                                                                             stat.rindex(")")],
+            out.append({"pid": pid, "tid": tid, "priority": prio, "cpus": sorted(cpus),
+                        "comm": stat[stat.index("(") + 1:stat.rindex(")")],
                         "cmd": (task.parent.parent / "cmdline").read_bytes().replace(b"\0", b" ")
                         .decode(errors="replace")[:120].strip()})
         except (OSError, ValueError, IndexError):  # a task that ended meanwhile
@@ -338,9 +339,7 @@ def loop_cpu_alone(cpu: int | None, priority: int) -> str:
         every = {cpu}
     others: dict[int, dict[str, Any]] = {}
     for t in rt_threads_on(cpu, priority, {os.getpid()}):
-        with contextlib.suppress(OSError):  # a task that ended meanwhile
-            if os.sched_getaffinity(t["tid"]) >= every:  # free to run anywhere: no loop on this CPU
-                continue
+        if not set(t["cpus"]) >= every:  # pinned; one free to run anywhere is no loop on this CPU
             others.setdefault(t["pid"], t)
     if not others:
         return "ok"
