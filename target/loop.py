@@ -47,14 +47,14 @@ from hsa_rig.target.shm import STATS_WINDOW, Shm, W
 
 EARLY_GUARD_NS = 400_000  # a command woken for is applied at once only this long before a deadline
 EARLY_MAX_BYTES = 16 << 10  # ... and only if its record is at most this large (else at the slack)
-# The keep-awake window (drivers/keepawake.py, target/rtproc.py): the loop's CPU is kept busy from
-# this long before each deadline until the loop runs (at the latest this long after it). On this VM
-# a halted vCPU took the timer's wake-up to p99 196-242 us, max 1.6-1.8 ms (hsa-target latency-test,
-# 8 s); beside a SCHED_IDLE busy loop p99 47-134 us, max 0.24-0.43 ms.
 # At most one "cycle K started late" event per this many cycles (10 s at 1 kHz): on a VM that
 # stalls a few times a second, one a second filled the log. Each event counts the late cycles it
 # stands for; the status's overrun counter has them all.
 LATE_EVENT_CYCLES = 10_000
+# The keep-awake window (drivers/keepawake.py, target/rtproc.py): the loop's CPU is kept busy from
+# this long before each deadline until the loop runs (at the latest this long after it). On this VM
+# a halted vCPU took the timer's wake-up to p99 196-242 us, max 1.6-1.8 ms (hsa-target latency-test,
+# 8 s); beside a SCHED_IDLE busy loop p99 47-134 us, max 0.24-0.43 ms.
 AWAKE_BEFORE_NS = 200_000
 AWAKE_AFTER_NS = 300_000
 
